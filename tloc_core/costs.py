@@ -1,0 +1,89 @@
+"""The cost of Eq. 12, linearised into the affine-quadratic form of the DP (Eq. 25-34).
+
+With x̄ = (x, 1) ∈ R¹³:
+
+    final     cost_f(x) = f_pv(x)ᵀ W_f f_pv(x),  f_pv = (f_kin(q) − p, f_vel(q, q̇) − v),
+              W_f = diag(q_p I, q_v I)                                    (Eq. 25)
+              linearised at x*:  f_pv ≈ J̄_f x̄,  J̄_f = (J_f, f_pv(x*) − J_f x*)   (Eq. 26-27)
+              Q̄_f = J̄_fᵀ W_f J̄_f                                          (Eq. 28-29)
+    vibration cost_vib(x) = q_vib |q̇ − θ̇|²: f_vib is linear, so its affine
+              column is zero and Q̄ = J̄ᵀ W J̄ is exact                      (Eq. 30-33)
+    torque    R = r_τ I                                                   (Eq. 34)
+
+The running costs are summed once per DP step, as Eq. 39 writes them (the
+weights' units, r_τ in (N m)⁻² and q_vib in s², make each term dimensionless per
+step). ``running_cost_scale`` lets a caller multiply them by T_s instead, turning
+the sum into the continuous integral of Eq. 11-12; the README reports what that
+changes.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .kinematics import f_kin, f_vel, kin_jacobian, kin_jacobian_dot
+from .params import Robot, Weights
+
+__all__ = ["final_residual", "final_residual_jacobian", "linearise_final_cost", "vibration_cost", "torque_cost", "final_cost"]
+
+AUG_DIM = 13  # x̄ = (x, 1)
+
+
+def _check_state(x: np.ndarray, name: str = "x") -> np.ndarray:
+    x = np.asarray(x, dtype=float)
+    if x.shape != (12,):
+        raise ValueError(f"{name}: expected shape (12,), got {x.shape}")
+    if not np.all(np.isfinite(x)):
+        raise ValueError(f"{name}: expected finite values, got {x.tolist()}")
+    return x
+
+
+def final_residual(robot: Robot, x: np.ndarray, p: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """f_pv(x, p, v) = (f_kin(q) − p, f_vel(q, q̇) − v), (6,) [m, m/s] (Eq. 25)."""
+    x = _check_state(x)
+    q, qd = x[0:3], x[3:6]
+    return np.concatenate([f_kin(robot, q) - p, f_vel(robot, q, qd) - v])
+
+
+def final_residual_jacobian(robot: Robot, x: np.ndarray) -> np.ndarray:
+    """J_f = ∂f_pv/∂x, (6, 12): [[J, 0, 0, 0], [J̇ = ∂(J q̇)/∂q, J, 0, 0]]."""
+    x = _check_state(x)
+    q, qd = x[0:3], x[3:6]
+    J = kin_jacobian(robot, q)
+    Jf = np.zeros((6, 12))
+    Jf[0:3, 0:3] = J
+    Jf[3:6, 0:3] = kin_jacobian_dot(robot, q, qd)
+    Jf[3:6, 3:6] = J
+    return Jf
+
+
+def final_cost(robot: Robot, x: np.ndarray, p: np.ndarray, v: np.ndarray, weights: Weights) -> float:
+    """The nonlinear final cost q_p |f_kin − p|² + q_v |f_vel − v|² (Eq. 13, 15, 25)."""
+    r = final_residual(robot, x, p, v)
+    return float(weights.q_p * r[:3] @ r[:3] + weights.q_v * r[3:] @ r[3:])
+
+
+def linearise_final_cost(robot: Robot, x_star: np.ndarray, p: np.ndarray, v: np.ndarray, weights: Weights) -> np.ndarray:
+    """Q̄_f of Eq. 28, (13, 13): the final cost linearised around the forecast's last state x*_N.
+
+    This is the paper's lineariseFpv (Algorithm 1, line 7).
+    """
+    x_star = _check_state(x_star, "x_star")
+    Jf = final_residual_jacobian(robot, x_star)
+    c = final_residual(robot, x_star, p, v) - Jf @ x_star  # Eq. 26
+    J_bar = np.hstack([Jf, c[:, None]])
+    W_f = np.diag([weights.q_p] * 3 + [weights.q_v] * 3)
+    return J_bar.T @ W_f @ J_bar
+
+
+def vibration_cost(weights: Weights, *, scale: float = 1.0) -> np.ndarray:
+    """Q̄ of Eq. 32, (13, 13): q_vib |q̇ − θ̇|² on the augmented state, times ``scale``."""
+    J = np.zeros((3, AUG_DIM))
+    J[:, 3:6] = np.eye(3)
+    J[:, 9:12] = -np.eye(3)
+    return scale * weights.q_vib * (J.T @ J)
+
+
+def torque_cost(weights: Weights, *, scale: float = 1.0) -> np.ndarray:
+    """R = r_τ I (Eq. 34), (3, 3), times ``scale``."""
+    return scale * weights.r_tau * np.eye(3)

@@ -1,0 +1,538 @@
+"""Rigid-body and flexible-joint dynamics of Doggy (Eq. 3-10), with exact derivatives.
+
+Rigid part (Eq. 3):  M(q) q̈ + c(q, q̇) + τ_g(q) = τ.
+
+Every joint of Doggy rotates about an axis through the fixed pivot, so each body
+is a rigid body turning about a fixed point. In Featherstone's spatial algebra,
+expressed at the pivot, every spatial velocity then has a zero linear part and
+the joint forces' linear parts pass through the pivot where they do no work:
+the recursive Newton-Euler algorithm (RNEA) and the composite-rigid-body
+algorithm (CRBA) reduce exactly to their angular (3-D) halves, written here in
+world coordinates:
+
+    forward   ω_i = ω_{i-1} + a_i q̇_i
+              α_i = α_{i-1} + a_i q̈_i + ω_{i-1} × a_i q̇_i      (a_i fixed in body i-1)
+    moments   n_i = I_i α_i + ω_i × I_i ω_i − (m_i c_i) × g      (about the pivot)
+    backward  f_i = n_i + f_{i+1},   τ_i = a_i · f_i
+    CRBA      M_ij = a_i · (Σ_{k ≥ max(i,j)} I_k) a_j
+
+with I_i = R_i I_i^o R_iᵀ the body's inertia about the pivot in world axes and
+m_i c_i its first moment of mass.
+
+Flexible joints (Eq. 4-10), state x = (q, q̇, θ, θ̇) ∈ R¹², input u ∈ R³:
+
+    M(q) q̈ + c + τ_g + K(q − θ) + D(q̇ − θ̇) = 0
+    B θ̈ + K(θ − q) + D(θ̇ − q̇) = u + τ_motor
+
+(τ_motor: any extra motor-side torque — a disturbance or friction in the plant;
+zero in the controller's model.)
+
+Derivatives are exact: the tangent of every RNEA line is propagated alongside
+it (forward-mode differentiation written out by hand), and the forward-dynamics
+Jacobian uses ∂q̈/∂(q, q̇) = −M⁻¹ ∂ID(q, q̇, q̈)/∂(q, q̇) at the current q̈
+(Carpentier & Mansard's identity), so no finite difference is in the hot path.
+
+The kernels are compiled with numba: one linearisation of the whole forecast
+(N = 500 points) must fit in a fraction of a millisecond. Public functions take
+arrays with any leading (time) axes, e.g. x of shape (N, 12).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+
+from .params import Robot
+
+__all__ = [
+    "Model",
+    "mass_matrix",
+    "inverse_dynamics",
+    "inverse_dynamics_jacobians",
+    "bias_torques",
+    "gravity_torques",
+    "potential_energy",
+    "energy",
+    "f_dyn",
+    "f_dyn_jacobians",
+    "STATE_DIM",
+    "INPUT_DIM",
+]
+
+STATE_DIM = 12
+INPUT_DIM = 3
+
+
+@dataclass(frozen=True)
+class Model:
+    """The arrays the compiled kernels need, built once from a Robot.
+
+    Attributes:
+        inertia: I_i^o, inertia of body i about the pivot in its own frame, (3, 3, 3) [kg m^2].
+        mass_com: m_i c_i, first moment of mass of body i in its own frame, (3, 3) [kg m].
+        gravity: gravity vector in world coordinates, (3,) [m/s^2].
+        B: motor inertia, joint side, diagonal, (3,) [kg m^2].
+        K: belt stiffness, diagonal, (3,) [N m/rad].
+        D: belt damping, diagonal, (3,) [N m s/rad].
+    """
+
+    inertia: np.ndarray
+    mass_com: np.ndarray
+    gravity: np.ndarray
+    B: np.ndarray
+    K: np.ndarray
+    D: np.ndarray
+
+    @classmethod
+    def from_robot(cls, robot: Robot) -> "Model":
+        arrays = dict(
+            inertia=np.stack([b.inertia_about_pivot() for b in robot.bodies]),
+            mass_com=np.stack([b.mass_kg * b.com_m for b in robot.bodies]),
+            gravity=np.array([0.0, 0.0, -robot.gravity_mps2]),
+            B=np.array(robot.motor_inertia_kgm2, dtype=float),
+            K=np.array(robot.stiffness_nm_per_rad, dtype=float),
+            D=np.array(robot.damping_nms_per_rad, dtype=float),
+        )
+        for a in arrays.values():
+            a.setflags(write=False)
+        return cls(**arrays)
+
+
+# --------------------------------------------------------------------------- #
+# 3-vector and 3x3 helpers on tuples: numba keeps them in registers, so the
+# kernels below allocate nothing per point.
+
+@njit(cache=True)
+def _add(a, b):
+    return (a[0] + b[0], a[1] + b[1], a[2] + b[2])
+
+
+@njit(cache=True)
+def _sub(a, b):
+    return (a[0] - b[0], a[1] - b[1], a[2] - b[2])
+
+
+@njit(cache=True)
+def _scale(a, s):
+    return (a[0] * s, a[1] * s, a[2] * s)
+
+
+@njit(cache=True)
+def _dot(a, b):
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+@njit(cache=True)
+def _cross(a, b):
+    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+
+
+@njit(cache=True)
+def _matvec(M, v):
+    return (_dot(M[0], v), _dot(M[1], v), _dot(M[2], v))
+
+
+@njit(cache=True)
+def _col(M, j):
+    return (M[0][j], M[1][j], M[2][j])
+
+
+@njit(cache=True)
+def _matmul(A, B):
+    c0, c1, c2 = _col(B, 0), _col(B, 1), _col(B, 2)
+    return (
+        (_dot(A[0], c0), _dot(A[0], c1), _dot(A[0], c2)),
+        (_dot(A[1], c0), _dot(A[1], c1), _dot(A[1], c2)),
+        (_dot(A[2], c0), _dot(A[2], c1), _dot(A[2], c2)),
+    )
+
+
+@njit(cache=True)
+def _transpose(A):
+    return (_col(A, 0), _col(A, 1), _col(A, 2))
+
+
+@njit(cache=True)
+def _madd(A, B):
+    return (_add(A[0], B[0]), _add(A[1], B[1]), _add(A[2], B[2]))
+
+
+@njit(cache=True)
+def _as_mat(a):
+    return ((a[0, 0], a[0, 1], a[0, 2]), (a[1, 0], a[1, 1], a[1, 2]), (a[2, 0], a[2, 1], a[2, 2]))
+
+
+@njit(cache=True)
+def _as_vec(a):
+    return (a[0], a[1], a[2])
+
+
+@njit(cache=True)
+def _solve_spd(M, b):
+    """M⁻¹ b for a symmetric positive definite 3x3 M (adjugate; exact enough for 3x3)."""
+    a, b_, c = M[0][0], M[0][1], M[0][2]
+    e, f, i = M[1][1], M[1][2], M[2][2]
+    A = e * i - f * f
+    Bc = c * f - b_ * i
+    C = b_ * f - c * e
+    E = a * i - c * c
+    F = b_ * c - a * f
+    I = a * e - b_ * b_
+    inv_det = 1.0 / (a * A + b_ * Bc + c * C)
+    return (
+        (A * b[0] + Bc * b[1] + C * b[2]) * inv_det,
+        (Bc * b[0] + E * b[1] + F * b[2]) * inv_det,
+        (C * b[0] + F * b[1] + I * b[2]) * inv_det,
+    )
+
+
+# --------------------------------------------------------------------------- #
+# Kinematic chain (Eq. 1) and rigid-body algorithms.
+
+@njit(cache=True)
+def _chain(q0, q1, q2):
+    """World rotations of the three bodies and the world joint axes a_i."""
+    c, s = np.cos(q0), np.sin(q0)
+    R1 = ((c, -s, 0.0), (s, c, 0.0), (0.0, 0.0, 1.0))  # Rz(q1)
+    c, s = np.cos(q1), np.sin(q1)
+    R2 = _matmul(R1, ((c, 0.0, s), (0.0, 1.0, 0.0), (-s, 0.0, c)))  # · Ry(q2)
+    c, s = np.cos(-q2), np.sin(-q2)
+    R3 = _matmul(R2, ((1.0, 0.0, 0.0), (0.0, c, -s), (0.0, s, c)))  # · Rx(-q3)
+    a1 = (0.0, 0.0, 1.0)
+    a2 = _col(R1, 1)
+    a3 = _scale(_col(R2, 0), -1.0)
+    return R1, R2, R3, a1, a2, a3
+
+
+@njit(cache=True)
+def _bodies_in_world(R1, R2, R3, inertia, mass_com):
+    """I_i = R_i I_i^o R_iᵀ and m_i c_i in world coordinates."""
+    I1 = _matmul(_matmul(R1, _as_mat(inertia[0])), _transpose(R1))
+    I2 = _matmul(_matmul(R2, _as_mat(inertia[1])), _transpose(R2))
+    I3 = _matmul(_matmul(R3, _as_mat(inertia[2])), _transpose(R3))
+    h1 = _matvec(R1, _as_vec(mass_com[0]))
+    h2 = _matvec(R2, _as_vec(mass_com[1]))
+    h3 = _matvec(R3, _as_vec(mass_com[2]))
+    return I1, I2, I3, h1, h2, h3
+
+
+@njit(cache=True)
+def _crba(a1, a2, a3, I1, I2, I3):
+    """Joint-space inertia M(q) from the composite inertias about the pivot."""
+    C3 = I3
+    C2 = _madd(I2, C3)
+    C1 = _madd(I1, C2)
+    m11 = _dot(a1, _matvec(C1, a1))
+    m12 = _dot(a1, _matvec(C2, a2))
+    m13 = _dot(a1, _matvec(C3, a3))
+    m22 = _dot(a2, _matvec(C2, a2))
+    m23 = _dot(a2, _matvec(C3, a3))
+    m33 = _dot(a3, _matvec(C3, a3))
+    return ((m11, m12, m13), (m12, m22, m23), (m13, m23, m33))
+
+
+@njit(cache=True)
+def _moment(I, h, g, w, al):
+    """n = I α + ω × I ω − h × g: moment about the pivot that moves one body."""
+    return _sub(_add(_matvec(I, al), _cross(w, _matvec(I, w))), _cross(h, g))
+
+
+@njit(cache=True)
+def _rnea(a1, a2, a3, I1, I2, I3, h1, h2, h3, g, qd, qdd):
+    """Inverse dynamics τ = M q̈ + c + τ_g, and the forward-pass velocities."""
+    w1 = _scale(a1, qd[0])
+    w2 = _add(w1, _scale(a2, qd[1]))
+    w3 = _add(w2, _scale(a3, qd[2]))
+    al1 = _scale(a1, qdd[0])
+    al2 = _add(_add(al1, _scale(a2, qdd[1])), _cross(w1, _scale(a2, qd[1])))
+    al3 = _add(_add(al2, _scale(a3, qdd[2])), _cross(w2, _scale(a3, qd[2])))
+    f3 = _moment(I3, h3, g, w3, al3)
+    f2 = _add(_moment(I2, h2, g, w2, al2), f3)
+    f1 = _add(_moment(I1, h1, g, w1, al1), f2)
+    tau = (_dot(a1, f1), _dot(a2, f2), _dot(a3, f3))
+    return tau, w1, w2, w3, al1, al2, al3, f1, f2, f3
+
+
+@njit(cache=True)
+def _inertia_tangent(I, dR, v, dv):
+    """δ(I v) with δI = [δR]× I − I [δR]× (the body turned by the small rotation δR)."""
+    return _add(_sub(_cross(dR, _matvec(I, v)), _matvec(I, _cross(dR, v))), _matvec(I, dv))
+
+
+@njit(cache=True)
+def _moment_tangent(I, h, g, w, al, dR, dw, dal):
+    """Tangent of _moment along a small rotation dR of the body and (dw, dal)."""
+    d_Ial = _inertia_tangent(I, dR, al, dal)
+    Iw = _matvec(I, w)
+    d_Iw = _inertia_tangent(I, dR, w, dw)
+    d_gyro = _add(_cross(dw, Iw), _cross(w, d_Iw))
+    d_h = _cross(dR, h)
+    return _sub(_add(d_Ial, d_gyro), _cross(d_h, g))
+
+
+@njit(cache=True)
+def _rnea_tangent(a1, a2, a3, I1, I2, I3, h1, h2, h3, g, qd, qdd, w1, w2, f1, f2, f3, dq, dqd):
+    """δτ of the RNEA along (δq, δq̇) with δq̈ = 0: forward-mode differentiation.
+
+    A joint perturbation δq turns body i by the small world rotation
+    δR_i = Σ_{j≤i} a_j δq_j, which moves its axis, inertia and first moment.
+    """
+    dR1 = _scale(a1, dq[0])
+    dR2 = _add(dR1, _scale(a2, dq[1]))
+    dR3 = _add(dR2, _scale(a3, dq[2]))
+    da2 = _cross(dR1, a2)
+    da3 = _cross(dR2, a3)
+    dw1 = _scale(a1, dqd[0])
+    dw2 = _add(dw1, _add(_scale(da2, qd[1]), _scale(a2, dqd[1])))
+    dw3 = _add(dw2, _add(_scale(da3, qd[2]), _scale(a3, dqd[2])))
+    dal1 = (0.0, 0.0, 0.0)
+    v2 = _scale(a2, qd[1])
+    dv2 = _add(_scale(da2, qd[1]), _scale(a2, dqd[1]))
+    dal2 = _add(_add(dal1, _scale(da2, qdd[1])), _add(_cross(dw1, v2), _cross(w1, dv2)))
+    v3 = _scale(a3, qd[2])
+    dv3 = _add(_scale(da3, qd[2]), _scale(a3, dqd[2]))
+    dal3 = _add(_add(dal2, _scale(da3, qdd[2])), _add(_cross(dw2, v3), _cross(w2, dv3)))
+    al1 = _scale(a1, qdd[0])
+    al2 = _add(_add(al1, _scale(a2, qdd[1])), _cross(w1, v2))
+    al3 = _add(_add(al2, _scale(a3, qdd[2])), _cross(w2, v3))
+    w3 = _add(w2, v3)
+    df3 = _moment_tangent(I3, h3, g, w3, al3, dR3, dw3, dal3)
+    df2 = _add(_moment_tangent(I2, h2, g, w2, al2, dR2, dw2, dal2), df3)
+    df1 = _add(_moment_tangent(I1, h1, g, w1, al1, dR1, dw1, dal1), df2)
+    return (_dot(a1, df1), _dot(a2, df2) + _dot(da2, f2), _dot(a3, df3) + _dot(da3, f3))
+
+
+@njit(cache=True)
+def _unit(k):
+    return (1.0 if k == 0 else 0.0, 1.0 if k == 1 else 0.0, 1.0 if k == 2 else 0.0)
+
+
+# --------------------------------------------------------------------------- #
+# Kernels over stacked points (P, ...).
+
+@njit(cache=True)
+def _rigid_kernel(q, qd, qdd, inertia, mass_com, g, want_jacobians, M_out, tau_out, dq_out, dqd_out):
+    zero = (0.0, 0.0, 0.0)
+    for p in range(q.shape[0]):
+        R1, R2, R3, a1, a2, a3 = _chain(q[p, 0], q[p, 1], q[p, 2])
+        I1, I2, I3, h1, h2, h3 = _bodies_in_world(R1, R2, R3, inertia, mass_com)
+        M = _crba(a1, a2, a3, I1, I2, I3)
+        vqd, vqdd = _as_vec(qd[p]), _as_vec(qdd[p])
+        tau, w1, w2, _, _, _, _, f1, f2, f3 = _rnea(a1, a2, a3, I1, I2, I3, h1, h2, h3, g, vqd, vqdd)
+        for i in range(3):
+            tau_out[p, i] = tau[i]
+            for j in range(3):
+                M_out[p, i, j] = M[i][j]
+        if want_jacobians:
+            for k in range(3):
+                e = _unit(k)
+                dq = _rnea_tangent(a1, a2, a3, I1, I2, I3, h1, h2, h3, g, vqd, vqdd, w1, w2, f1, f2, f3, e, zero)
+                dqd = _rnea_tangent(a1, a2, a3, I1, I2, I3, h1, h2, h3, g, vqd, vqdd, w1, w2, f1, f2, f3, zero, e)
+                for i in range(3):
+                    dq_out[p, i, k] = dq[i]
+                    dqd_out[p, i, k] = dqd[i]
+
+
+@njit(cache=True)
+def _flexible_point(x, u, tau_motor, inertia, mass_com, g, B, K, D):
+    """ẋ of Eq. 10 (with damping and an extra motor torque) at one point, and the pieces the Jacobian reuses."""
+    q, qd = (x[0], x[1], x[2]), (x[3], x[4], x[5])
+    th, thd = (x[6], x[7], x[8]), (x[9], x[10], x[11])
+    R1, R2, R3, a1, a2, a3 = _chain(q[0], q[1], q[2])
+    I1, I2, I3, h1, h2, h3 = _bodies_in_world(R1, R2, R3, inertia, mass_com)
+    M = _crba(a1, a2, a3, I1, I2, I3)
+    bias = _rnea(a1, a2, a3, I1, I2, I3, h1, h2, h3, g, qd, (0.0, 0.0, 0.0))[0]
+    # Belt torque acting on the joints: K(θ − q) + D(θ̇ − q̇).
+    spring = (
+        K[0] * (th[0] - q[0]) + D[0] * (thd[0] - qd[0]),
+        K[1] * (th[1] - q[1]) + D[1] * (thd[1] - qd[1]),
+        K[2] * (th[2] - q[2]) + D[2] * (thd[2] - qd[2]),
+    )
+    qdd = _solve_spd(M, _sub(spring, bias))
+    thdd = (
+        (u[0] + tau_motor[0] - spring[0]) / B[0],
+        (u[1] + tau_motor[1] - spring[1]) / B[1],
+        (u[2] + tau_motor[2] - spring[2]) / B[2],
+    )
+    return qd, qdd, thd, thdd, (a1, a2, a3, I1, I2, I3, h1, h2, h3, M)
+
+
+@njit(cache=True)
+def _f_dyn_kernel(x, u, tau_motor, inertia, mass_com, g, B, K, D, out):
+    for p in range(x.shape[0]):
+        qd, qdd, thd, thdd, _ = _flexible_point(x[p], u[p], tau_motor[p], inertia, mass_com, g, B, K, D)
+        for i in range(3):
+            out[p, i] = qd[i]
+            out[p, 3 + i] = qdd[i]
+            out[p, 6 + i] = thd[i]
+            out[p, 9 + i] = thdd[i]
+
+
+@njit(cache=True)
+def _f_dyn_jacobian_kernel(x, u, inertia, mass_com, g, B, K, D, xdot_out, A_out, B_out):
+    zero = (0.0, 0.0, 0.0)
+    for p in range(x.shape[0]):
+        A_out[p, :, :] = 0.0
+        B_out[p, :, :] = 0.0
+        qd, qdd, thd, thdd, rigid = _flexible_point(x[p], u[p], zero, inertia, mass_com, g, B, K, D)
+        a1, a2, a3, I1, I2, I3, h1, h2, h3, M = rigid
+        _, w1, w2, _, _, _, _, f1, f2, f3 = _rnea(a1, a2, a3, I1, I2, I3, h1, h2, h3, g, qd, qdd)
+        for i in range(3):
+            xdot_out[p, i] = qd[i]
+            xdot_out[p, 3 + i] = qdd[i]
+            xdot_out[p, 6 + i] = thd[i]
+            xdot_out[p, 9 + i] = thdd[i]
+            A_out[p, i, 3 + i] = 1.0
+            A_out[p, 6 + i, 9 + i] = 1.0
+            # θ̈ = B⁻¹(u − K(θ − q) − D(θ̇ − q̇))
+            A_out[p, 9 + i, i] = K[i] / B[i]
+            A_out[p, 9 + i, 3 + i] = D[i] / B[i]
+            A_out[p, 9 + i, 6 + i] = -K[i] / B[i]
+            A_out[p, 9 + i, 9 + i] = -D[i] / B[i]
+            B_out[p, 9 + i, i] = 1.0 / B[i]
+        for k in range(3):
+            e = _unit(k)
+            # q̈ = M⁻¹(spring − bias): ∂q̈/∂q_k = −M⁻¹(∂ID/∂q_k + K e_k) at the current q̈.
+            dID_dq = _rnea_tangent(a1, a2, a3, I1, I2, I3, h1, h2, h3, g, qd, qdd, w1, w2, f1, f2, f3, e, zero)
+            dID_dqd = _rnea_tangent(a1, a2, a3, I1, I2, I3, h1, h2, h3, g, qd, qdd, w1, w2, f1, f2, f3, zero, e)
+            col_q = _solve_spd(M, _scale(_add(dID_dq, _scale(e, K[k])), -1.0))
+            col_qd = _solve_spd(M, _scale(_add(dID_dqd, _scale(e, D[k])), -1.0))
+            col_th = _solve_spd(M, _scale(e, K[k]))
+            col_thd = _solve_spd(M, _scale(e, D[k]))
+            for i in range(3):
+                A_out[p, 3 + i, k] = col_q[i]
+                A_out[p, 3 + i, 3 + k] = col_qd[i]
+                A_out[p, 3 + i, 6 + k] = col_th[i]
+                A_out[p, 3 + i, 9 + k] = col_thd[i]
+
+
+@njit(cache=True)
+def _energy_kernel(x, inertia, mass_com, g, B, K, out):
+    for p in range(x.shape[0]):
+        R1, R2, R3, a1, a2, a3 = _chain(x[p, 0], x[p, 1], x[p, 2])
+        I1, I2, I3, h1, h2, h3 = _bodies_in_world(R1, R2, R3, inertia, mass_com)
+        w1 = _scale(a1, x[p, 3])
+        w2 = _add(w1, _scale(a2, x[p, 4]))
+        w3 = _add(w2, _scale(a3, x[p, 5]))
+        kinetic = 0.5 * (_dot(w1, _matvec(I1, w1)) + _dot(w2, _matvec(I2, w2)) + _dot(w3, _matvec(I3, w3)))
+        potential = -_dot(_add(_add(h1, h2), h3), g)  # relative to the pivot's height
+        motor_and_spring = 0.0
+        for i in range(3):
+            motor_and_spring += 0.5 * B[i] * x[p, 9 + i] ** 2 + 0.5 * K[i] * (x[p, i] - x[p, 6 + i]) ** 2
+        out[p, 0] = kinetic
+        out[p, 1] = potential
+        out[p, 2] = motor_and_spring
+
+
+# --------------------------------------------------------------------------- #
+# Public API: arrays with leading axes.
+
+def _points(a: np.ndarray, size: int, name: str) -> np.ndarray:
+    """Validate the trailing size and flatten leading axes to (P, size), C-contiguous float64."""
+    a = np.asarray(a, dtype=float)
+    if a.ndim == 0 or a.shape[-1] != size:
+        raise ValueError(f"{name}: expected shape (..., {size}), got {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{name}: expected finite values, got NaN or inf")
+    return np.ascontiguousarray(a.reshape(-1, size))
+
+
+def _rigid(model: Model, q, qd, qdd, want_jacobians: bool):
+    """Run the rigid-body kernel on stacked points; outputs are flat (P, ...)."""
+    shape = np.shape(q)
+    q = _points(q, 3, "q")
+    qd = _points(np.broadcast_to(qd, shape), 3, "qd")
+    qdd = _points(np.broadcast_to(qdd, shape), 3, "qdd")
+    P = q.shape[0]
+    M, tau = np.empty((P, 3, 3)), np.empty((P, 3))
+    dq, dqd = (np.empty((P, 3, 3)), np.empty((P, 3, 3))) if want_jacobians else (np.empty((0, 3, 3)),) * 2
+    _rigid_kernel(q, qd, qdd, model.inertia, model.mass_com, model.gravity, want_jacobians, M, tau, dq, dqd)
+    return M, tau, dq, dqd
+
+
+def mass_matrix(model: Model, q: np.ndarray) -> np.ndarray:
+    """M(q) by the CRBA, (..., 3, 3) [kg m^2]."""
+    q = np.asarray(q, dtype=float)
+    M, *_ = _rigid(model, q, np.zeros_like(q), np.zeros_like(q), False)
+    return M.reshape(q.shape[:-1] + (3, 3))
+
+
+def inverse_dynamics(model: Model, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray) -> np.ndarray:
+    """τ = M(q) q̈ + c(q, q̇) + τ_g(q) by the RNEA (Eq. 3), (..., 3) [N m]."""
+    q = np.asarray(q, dtype=float)
+    _, tau, *_ = _rigid(model, q, qd, qdd, False)
+    return tau.reshape(q.shape)
+
+
+def inverse_dynamics_jacobians(
+    model: Model, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """(∂τ/∂q, ∂τ/∂q̇) of the RNEA at (q, q̇, q̈), each (..., 3, 3)."""
+    q = np.asarray(q, dtype=float)
+    _, _, dq, dqd = _rigid(model, q, qd, qdd, True)
+    shape = q.shape[:-1] + (3, 3)
+    return dq.reshape(shape), dqd.reshape(shape)
+
+
+def bias_torques(model: Model, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
+    """c(q, q̇) + τ_g(q): the RNEA with q̈ = 0 (as the paper obtains them), (..., 3) [N m]."""
+    q = np.asarray(q, dtype=float)
+    return inverse_dynamics(model, q, qd, np.zeros_like(q))
+
+
+def gravity_torques(model: Model, q: np.ndarray) -> np.ndarray:
+    """τ_g(q): the RNEA with q̇ = q̈ = 0, (..., 3) [N m]."""
+    q = np.asarray(q, dtype=float)
+    return inverse_dynamics(model, q, np.zeros_like(q), np.zeros_like(q))
+
+
+def _energies(model: Model, x: np.ndarray) -> np.ndarray:
+    xs = _points(x, STATE_DIM, "x")
+    out = np.empty((xs.shape[0], 3))
+    _energy_kernel(xs, model.inertia, model.mass_com, model.gravity, model.B, model.K, out)
+    return out.reshape(np.shape(x)[:-1] + (3,))
+
+
+def potential_energy(model: Model, q: np.ndarray) -> np.ndarray:
+    """Gravitational potential energy relative to the pivot's height, (...) [J]."""
+    q = np.asarray(q, dtype=float)
+    x = np.concatenate([q, np.zeros(q.shape[:-1] + (9,))], axis=-1)
+    return _energies(model, x)[..., 1]
+
+
+def energy(model: Model, x: np.ndarray) -> np.ndarray:
+    """Total energy of the flexible robot: links' kinetic + gravity + motors' kinetic + belts, (...) [J]."""
+    return _energies(model, x).sum(axis=-1)
+
+
+def f_dyn(model: Model, x: np.ndarray, u: np.ndarray, tau_motor: np.ndarray | None = None) -> np.ndarray:
+    """ẋ = f_dyn(x, u) (Eq. 10, with damping D and an extra motor-side torque), (..., 12).
+
+    Args:
+        x: state (q, q̇, θ, θ̇), (..., 12).
+        u: motor torque, joint side, (..., 3) [N m] (broadcast against x).
+        tau_motor: extra torque on the motor equation (disturbance, friction), (..., 3) [N m].
+    """
+    xs = _points(x, STATE_DIM, "x")
+    lead = np.shape(x)[:-1]
+    us = _points(np.broadcast_to(u, lead + (INPUT_DIM,)), INPUT_DIM, "u")
+    extra = np.zeros_like(us) if tau_motor is None else _points(np.broadcast_to(tau_motor, us.shape), 3, "tau_motor")
+    out = np.empty_like(xs)
+    _f_dyn_kernel(xs, us, extra, model.inertia, model.mass_com, model.gravity, model.B, model.K, model.D, out)
+    return out.reshape(lead + (STATE_DIM,))
+
+
+def f_dyn_jacobians(model: Model, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """f_dyn and its exact Jacobians at (x, u) (Eq. 20): (ẋ (...,12), ∂f/∂x (...,12,12), ∂f/∂u (...,12,3)).
+
+    The Jacobians are of the model without extra motor torque (the controller's model).
+    """
+    xs = _points(x, STATE_DIM, "x")
+    lead = np.shape(x)[:-1]
+    us = _points(np.broadcast_to(u, lead + (INPUT_DIM,)), INPUT_DIM, "u")
+    P = xs.shape[0]
+    xdot, A, B = np.empty((P, 12)), np.empty((P, 12, 12)), np.empty((P, 12, 3))
+    _f_dyn_jacobian_kernel(xs, us, model.inertia, model.mass_com, model.gravity, model.B, model.K, model.D, xdot, A, B)
+    return xdot.reshape(lead + (12,)), A.reshape(lead + (12, 12)), B.reshape(lead + (12, 3))

@@ -1,0 +1,349 @@
+"""Algorithm 1: one iteration of task-level optimal control per optimiser update.
+
+Problem (Eq. 11-17, 39): bring the bat to position p with velocity v at the
+absolute tick T, i.e. over the N = T − k remaining 1 ms steps minimise
+
+    q_p |f_kin(q_N) − p|² + q_v |f_vel(x_N) − v|² + Σ_n q_vib |q̇_n − θ̇_n|² + r_τ |u_n|²
+
+subject to the flexible-joint dynamics ẋ = f_dyn(x, u) with u held over each step.
+
+Each ``update(x, tick)`` (every 50 ms, from the measured state) does:
+
+1. systemForecast (Eq. 18-19): roll the previous policy u_n = K̄_n x̄_n forward
+   from the measured state, giving the linearisation points x*_n, u*_n. By
+   default through the nonlinear model (the forecast then says what the
+   robot will really do under that policy, as an iLQR forward pass does);
+   ``forecast="linear"`` uses the previous discrete linear models, as the
+   paper writes it.
+2. linearise f_dyn along the forecast (Eq. 20-24) with exact Jacobians, and
+   discretise (exact zero-order hold by default, Eq. 36-37; Eq. 38 optional).
+3. lineariseFpv: the final cost around x*_N (Eq. 25-29).
+4. dplqrAffine (Eq. 39-41) gives the new gain schedule K̄_n.
+
+The first update after a new goal uses the initial guess (Eq. 42-45) instead
+of step 1.
+
+Two measures beyond the paper, each switchable (OptimiserSettings):
+
+* ``proximal_weight``: a Levenberg-Marquardt style term ρ |x_n − x*_n|² on
+  the deviation from the forecast, added to the running cost. The final cost
+  depends on x only through p and v, so along the redundancy it has a null
+  space in joint space; without the term, an iteration may move far along it,
+  where the linearisation no longer holds. The term keeps each step within
+  the region where the linear model is valid; as the iterations converge
+  the forecast moves and the term fades (x_n → x*_n).
+* ``estimate_disturbance``: an unmodelled constant motor torque d̂ is estimated
+  from how far the measured state departs from the forecast made at the
+  previous update, through the closed-loop sensitivity of the state to a
+  torque (S_{n+1} = (A_n + B_n K_n) S_n + B_n, least squares). d̂ enters the
+  model's affine term (f_dyn(x, u + d̂)), so the next policy compensates it.
+
+Pure numerics: no I/O, no bus, no clock but the perf counter that times the parts.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, replace
+from typing import Literal
+
+import numpy as np
+from numba import njit
+
+from .costs import linearise_final_cost, torque_cost, vibration_cost
+from .dynamics import Model, f_dyn_jacobians
+from .initial_guess import straight_line_forecast
+from .lqr import discretise_euler, discretise_zoh, dplqr_affine
+from .params import Robot, Timing, Weights
+from .plant import Plant, simulate_policy
+from .schedule import GainSchedule, Timings
+
+__all__ = ["Goal", "OptimiserSettings", "Plan", "Optimiser"]
+
+
+@dataclass(frozen=True)
+class Goal:
+    """Be at p with velocity v at absolute time T (Section 1.2).
+
+    Attributes:
+        p_m: desired bat position, (3,) [m].
+        v_mps: desired bat velocity, (3,) [m/s].
+        T_tick: absolute firmware tick at which p and v are due.
+        weights: cost weights.
+        goal_id: id, so that schedules can name the goal they serve.
+    """
+
+    p_m: np.ndarray
+    v_mps: np.ndarray
+    T_tick: int
+    weights: Weights = field(default_factory=Weights)
+    goal_id: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("p_m", "v_mps"):
+            value = np.asarray(getattr(self, name), dtype=float)
+            if value.shape != (3,) or not np.all(np.isfinite(value)):
+                raise ValueError(f"Goal.{name}: expected 3 finite numbers, got {getattr(self, name)!r}")
+            object.__setattr__(self, name, value)
+        if not isinstance(self.T_tick, (int, np.integer)):
+            raise ValueError(f"Goal.T_tick: expected an integer tick, got {self.T_tick!r}")
+        object.__setattr__(self, "T_tick", int(self.T_tick))
+
+
+@dataclass(frozen=True)
+class OptimiserSettings:
+    """How Algorithm 1 is carried out.
+
+    Attributes:
+        discretisation: "zoh" (exact zero-order hold, default) or "euler" (Eq. 38).
+        forecast: "nonlinear" (roll the policy through f_dyn) or "linear" (Eq. 18-19 with the previous models).
+        rollout_substeps: RK4 substeps per 1 ms in the nonlinear forecast.
+        iterations_per_update: Algorithm 1 iterations from the same measured state (the paper: 1).
+        proximal_weight: ρ of the proximal term on x − x* (0 disables it) [per state unit²].
+        estimate_disturbance: estimate and compensate a constant unmodelled motor torque.
+        running_cost_scale: "per_step" (Eq. 39 as written) or "integral" (running costs times T_s).
+    """
+
+    discretisation: Literal["zoh", "euler"] = "zoh"
+    forecast: Literal["nonlinear", "linear"] = "nonlinear"
+    rollout_substeps: int = 2
+    iterations_per_update: int = 1
+    proximal_weight: float = 1.0
+    estimate_disturbance: bool = True
+    running_cost_scale: Literal["per_step", "integral"] = "per_step"
+
+    def __post_init__(self) -> None:
+        if self.discretisation not in ("zoh", "euler"):
+            raise ValueError(f"discretisation: expected 'zoh' or 'euler', got {self.discretisation!r}")
+        if self.forecast not in ("nonlinear", "linear"):
+            raise ValueError(f"forecast: expected 'nonlinear' or 'linear', got {self.forecast!r}")
+        if self.running_cost_scale not in ("per_step", "integral"):
+            raise ValueError(f"running_cost_scale: expected 'per_step' or 'integral', got {self.running_cost_scale!r}")
+        if int(self.iterations_per_update) < 1 or int(self.rollout_substeps) < 1:
+            raise ValueError(
+                "iterations_per_update and rollout_substeps: expected >= 1, "
+                f"got {self.iterations_per_update} and {self.rollout_substeps}"
+            )
+        if not (np.isfinite(self.proximal_weight) and self.proximal_weight >= 0.0):
+            raise ValueError(f"proximal_weight: expected a finite number >= 0, got {self.proximal_weight!r}")
+
+
+@dataclass(frozen=True)
+class Plan:
+    """What one update produced, over ticks first_tick … first_tick + N.
+
+    Attributes:
+        first_tick: absolute tick of index 0.
+        x_star: forecast x*_n, (N + 1, 12).
+        u_star: forecast inputs u*_n, (N, 3) [N m].
+        A_d: discrete affine models Ā_n, (N, 13, 13).
+        B_d: discrete input matrices B̄_n, (N, 13, 3).
+        gains: K̄_n, (N, 3, 13).
+        cost_to_go: P̄_0 of the DP, (13, 13); x̄_0ᵀ P̄_0 x̄_0 is the linearised optimal cost.
+        disturbance: the torque estimate d̂ the models include, (3,) [N m].
+    """
+
+    first_tick: int
+    x_star: np.ndarray
+    u_star: np.ndarray
+    A_d: np.ndarray
+    B_d: np.ndarray
+    gains: np.ndarray
+    cost_to_go: np.ndarray
+    disturbance: np.ndarray
+
+    @property
+    def N(self) -> int:
+        return int(self.gains.shape[0])
+
+
+@njit(cache=True)
+def _linear_forecast(A_d, B_d, gains, x0, xs, us):
+    """x̄_{n+1} = Ā_n x̄_n + B̄_n K̄_n x̄_n (Eq. 18-19) from x0, filling xs (M+1, 12), us (M, 3)."""
+    xbar = np.empty(13)
+    xbar[:12] = x0
+    xbar[12] = 1.0
+    xs[0, :] = x0
+    for n in range(gains.shape[0]):
+        u = gains[n] @ xbar
+        us[n, :] = u
+        xbar = A_d[n] @ xbar + B_d[n] @ u
+        xbar[12] = 1.0
+        xs[n + 1, :] = xbar[:12]
+
+
+@njit(cache=True)
+def _torque_sensitivity(A_d, B_d, gains):
+    """∂x_M/∂d for a constant extra torque d over M closed-loop steps, (12, 3)."""
+    S = np.zeros((13, 3))
+    for n in range(gains.shape[0]):
+        closed = A_d[n] + B_d[n] @ gains[n]
+        S = closed @ S + B_d[n]
+    return S[:12]
+
+
+def _check_measured_state(x: np.ndarray) -> np.ndarray:
+    x = np.asarray(x, dtype=float)
+    if x.shape != (12,):
+        raise ValueError(f"x_measured: expected shape (12,) = (q, q̇, θ, θ̇), got {x.shape}")
+    if not np.all(np.isfinite(x)):
+        raise ValueError(f"x_measured: expected finite values, got {x.tolist()}")
+    return x
+
+
+class Optimiser:
+    """Algorithm 1 for one robot: set a goal, then call ``update`` every optimiser period.
+
+    Args:
+        robot: the controller's model of the robot (always the nominal one).
+        timing: firmware and optimiser periods.
+        settings: how Algorithm 1 is carried out.
+    """
+
+    def __init__(self, robot: Robot, timing: Timing, *, settings: OptimiserSettings | None = None) -> None:
+        self.robot = robot
+        self.timing = timing
+        self.settings = settings or OptimiserSettings()
+        self.model = Model.from_robot(robot)
+        # The forecast integrates the nominal, frictionless model.
+        self._forecast_plant = Plant(model=self.model, friction=None, substeps=self.settings.rollout_substeps)
+        self.goal: Goal | None = None
+        self.plan: Plan | None = None
+        self._schedule_id = 0
+
+    # ------------------------------------------------------------------ goals
+    def set_goal(self, goal: Goal) -> None:
+        """A new goal replaces the old one; the next update starts from the initial guess."""
+        if not isinstance(goal, Goal):
+            raise ValueError(f"set_goal: expected a Goal, got {type(goal).__name__}")
+        self.goal = goal
+        self.plan = None
+
+    # ----------------------------------------------------------------- update
+    def update(self, x_measured: np.ndarray, tick: int, *, latency_ticks: int = 0) -> GainSchedule:
+        """One Algorithm 1 update from the state measured at ``tick``.
+
+        Args:
+            x_measured: measured state x(0), (12,).
+            tick: absolute firmware tick of the measurement.
+            latency_ticks: the schedule applies from tick + latency_ticks (a delayed
+                optimiser plans from the state its previous policy forecasts there).
+
+        Returns:
+            the gain schedule for ticks tick + latency_ticks … T − 1.
+        """
+        t_start = time.perf_counter()
+        x = _check_measured_state(x_measured)
+        if self.goal is None:
+            raise ValueError("update: no goal set; call set_goal(Goal(...)) first")
+        if latency_ticks < 0:
+            raise ValueError(f"latency_ticks: expected >= 0, got {latency_ticks}")
+        first_tick = int(tick) + int(latency_ticks)
+        N = self.goal.T_tick - first_tick
+        if N < 1:
+            raise ValueError(
+                f"goal time: expected T after the first planned tick {first_tick} by at least one step "
+                f"({self.timing.firmware_period_s * 1e3:g} ms), got T at tick {self.goal.T_tick}"
+            )
+        parts = dict(forecast_ms=0.0, linearise_ms=0.0, discretise_ms=0.0, dp_ms=0.0)
+        disturbance = self._estimate_disturbance(x, int(tick))
+        for _ in range(self.settings.iterations_per_update):
+            t0 = time.perf_counter()
+            x_star, u_star = self._forecast(x, int(tick), first_tick, N, disturbance)
+            parts["forecast_ms"] += (time.perf_counter() - t0) * 1e3
+            self.plan = self._solve(first_tick, x_star, u_star, disturbance, parts)
+        self._schedule_id += 1
+        timings = Timings(**parts, total_ms=(time.perf_counter() - t_start) * 1e3)
+        return GainSchedule(
+            schedule_id=self._schedule_id,
+            first_tick=first_tick,
+            gains=self.plan.gains,
+            forecast=self.plan.x_star,
+            goal_id=self.goal.goal_id,
+            timings=timings,
+        )
+
+    # ------------------------------------------------------------ the parts
+    def _forecast(self, x: np.ndarray, tick: int, first_tick: int, N: int, disturbance: np.ndarray):
+        """systemForecast (Eq. 18-19), or the initial guess (Eq. 42-45) for a new goal.
+
+        Returns (x* (N + 1, 12), u* (N, 3)) for ticks first_tick … T.
+        """
+        plan = self.plan
+        if plan is None or not (plan.first_tick <= tick < plan.first_tick + plan.N):
+            goal = self.goal
+            return straight_line_forecast(self.robot, self.model, x, goal.p_m, goal.v_mps, N)
+        j = tick - plan.first_tick
+        gains = plan.gains[j:]
+        if self.settings.forecast == "linear":
+            xs, us = np.empty((gains.shape[0] + 1, 12)), np.empty((gains.shape[0], 3))
+            _linear_forecast(plan.A_d[j:], plan.B_d[j:], gains, x, xs, us)
+        else:
+            xs, us = simulate_policy(self._forecast_plant, x, gains, disturbance, self.timing.firmware_period_s)
+        skip = first_tick - tick  # latency: the new plan starts where the old policy gets to
+        return xs[skip:], us[skip:]
+
+    def _solve(self, first_tick: int, x_star: np.ndarray, u_star: np.ndarray, disturbance: np.ndarray, parts) -> Plan:
+        """Linearise along the forecast, discretise, linearise the final cost, run the DP."""
+        dt = self.timing.firmware_period_s
+        N = u_star.shape[0]
+        t0 = time.perf_counter()
+        # Eq. 20-24: the model is f_dyn(x, u + d̂); d̂ only shifts the affine term.
+        xdot, A, B = f_dyn_jacobians(self.model, x_star[:-1], u_star + disturbance)
+        c = xdot - np.einsum("nij,nj->ni", A, x_star[:-1]) - np.einsum("nij,nj->ni", B, u_star)  # Eq. 21
+        A_bar = np.zeros((N, 13, 13))
+        A_bar[:, :12, :12] = A
+        A_bar[:, :12, 12] = c
+        B_bar = np.zeros((N, 13, 3))
+        B_bar[:, :12, :] = B
+        t1 = time.perf_counter()
+        discretise = discretise_zoh if self.settings.discretisation == "zoh" else discretise_euler
+        A_d, B_d = discretise(A_bar, B_bar, dt)
+        t2 = time.perf_counter()
+        goal = self.goal
+        Q_f = linearise_final_cost(self.robot, x_star[-1], goal.p_m, goal.v_mps, goal.weights)  # Eq. 28
+        Q, R = self._running_costs(x_star[:-1], goal.weights)
+        K, P = dplqr_affine(A_d, B_d, Q, R, Q_f)  # Eq. 40-41
+        t3 = time.perf_counter()
+        parts["linearise_ms"] += (t1 - t0) * 1e3
+        parts["discretise_ms"] += (t2 - t1) * 1e3
+        parts["dp_ms"] += (t3 - t2) * 1e3
+        return Plan(first_tick, x_star, u_star, A_d, B_d, K, P[0], disturbance)
+
+    def _running_costs(self, x_star: np.ndarray, weights: Weights) -> tuple[np.ndarray, np.ndarray]:
+        """Q̄_n (N, 13, 13): vibration (Eq. 32) plus the proximal term; R (3, 3) (Eq. 34)."""
+        scale = self.timing.firmware_period_s if self.settings.running_cost_scale == "integral" else 1.0
+        Q_vib = vibration_cost(weights, scale=scale)
+        N = x_star.shape[0]
+        Q = np.broadcast_to(Q_vib, (N, 13, 13)).copy()
+        rho = self.settings.proximal_weight
+        if rho > 0.0:
+            # ρ |x − x*_n|² = x̄ᵀ [[ρI, −ρx*], [−ρx*ᵀ, ρ|x*|²]] x̄
+            Q[:, :12, :12] += rho * np.eye(12)
+            Q[:, :12, 12] -= rho * x_star
+            Q[:, 12, :12] -= rho * x_star
+            Q[:, 12, 12] += rho * np.einsum("ni,ni->n", x_star, x_star)
+        return Q, torque_cost(weights, scale=scale)
+
+    def _estimate_disturbance(self, x: np.ndarray, tick: int) -> np.ndarray:
+        """d̂ after comparing the measured state with what the applied policy predicts for this tick.
+
+        The prediction rolls the schedule the firmware actually ran (this plan's
+        gains, from its first state) through the nominal model with the current
+        d̂; the residual is then due to what the model lacks, and the closed-loop
+        sensitivity S maps a constant torque error onto it.
+        """
+        plan = self.plan
+        if plan is None:
+            return np.zeros(3)
+        j = tick - plan.first_tick
+        if not self.settings.estimate_disturbance or not (0 < j <= plan.N):
+            return plan.disturbance
+        dt = self.timing.firmware_period_s
+        predicted, _ = simulate_policy(self._forecast_plant, plan.x_star[0], plan.gains[:j], plan.disturbance, dt)
+        S = _torque_sensitivity(plan.A_d[:j], plan.B_d[:j], plan.gains[:j])
+        residual = x - predicted[-1]
+        # Positions weighted by 1/interval so that they count like the velocities they integrate.
+        w = np.concatenate([np.full(3, 1.0 / (j * dt)), np.ones(3)] * 2)
+        delta, *_ = np.linalg.lstsq(w[:, None] * S, w * residual, rcond=None)
+        return plan.disturbance + delta

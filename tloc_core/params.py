@@ -1,0 +1,318 @@
+"""Parameters of the robot, the cost weights and the paper's experiments.
+
+Everything is loaded from a TOML file (``tloc_core/data/doggy.toml`` by default)
+into frozen dataclasses. Units are SI and stated per field; joint-side
+quantities everywhere (motor inertia and torque already multiplied by the gear
+ratio, Eq. 6-7).
+
+Arrays inside the frozen dataclasses are read-only copies so that a parameter
+object can be shared between the controller and the plant without one of them
+changing the other's robot by accident.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import tomllib
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = [
+    "Body",
+    "Robot",
+    "Weights",
+    "Friction",
+    "Timing",
+    "Experiment",
+    "Parameters",
+    "load_parameters",
+    "default_parameters",
+]
+
+
+def _vector(value: Any, size: int, name: str) -> np.ndarray:
+    """A read-only float vector of ``size`` entries, or a ValueError saying what came."""
+    array = np.array(value, dtype=float).reshape(-1) if np.ndim(value) else np.full(size, float(value))
+    if array.shape != (size,):
+        raise ValueError(f"{name}: expected {size} numbers, got {np.shape(value)}")
+    if not np.all(np.isfinite(array)):
+        raise ValueError(f"{name}: expected finite numbers, got {array.tolist()}")
+    array.setflags(write=False)
+    return array
+
+
+def _positive(value: float, name: str) -> float:
+    value = float(value)
+    if not (np.isfinite(value) and value > 0.0):
+        raise ValueError(f"{name}: expected a positive finite number, got {value!r}")
+    return value
+
+
+@dataclass(frozen=True)
+class Body:
+    """One rigid body; its frame has its origin at the pivot.
+
+    Attributes:
+        name: label.
+        mass_kg: mass [kg].
+        com_m: centre of mass in the body's own frame, shape (3,) [m].
+        inertia_com_kgm2: diagonal of the inertia tensor about the COM, shape (3,) [kg m^2].
+    """
+
+    name: str
+    mass_kg: float
+    com_m: np.ndarray
+    inertia_com_kgm2: np.ndarray
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "mass_kg", _positive(self.mass_kg, f"{self.name}.mass_kg"))
+        object.__setattr__(self, "com_m", _vector(self.com_m, 3, f"{self.name}.com_m"))
+        object.__setattr__(
+            self, "inertia_com_kgm2", _vector(self.inertia_com_kgm2, 3, f"{self.name}.inertia_com_kgm2")
+        )
+
+    def inertia_about_pivot(self) -> np.ndarray:
+        """Inertia tensor about the frame origin (the pivot), in the body frame, (3, 3) [kg m^2].
+
+        Parallel-axis theorem: I_o = I_c + m (|c|^2 I - c c^T).
+        """
+        c = self.com_m
+        return np.diag(self.inertia_com_kgm2) + self.mass_kg * (c @ c * np.eye(3) - np.outer(c, c))
+
+
+@dataclass(frozen=True)
+class Robot:
+    """Doggy: three revolute joints whose axes meet in the pivot, belts as springs.
+
+    Attributes:
+        gravity_mps2: g, acting along -z of the world [m/s^2].
+        pivot_m: T_1^0, the pivot in world coordinates, (3,) [m].
+        bat_offset_m: T_EOF^3, the bat centre in frame 3, (3,) [m].
+        gear_ratio: n_G [-].
+        motor_rotor_inertia_kgm2: rotor inertia on the motor side [kg m^2].
+        motor_inertia_kgm2: B = n_G^2 B_motor, joint side, diagonal (3,) [kg m^2].
+        stiffness_nm_per_rad: K, diagonal (3,) [N m/rad].
+        damping_nms_per_rad: D, diagonal (3,) [N m s/rad].
+        bodies: hip, yoke, bat.
+    """
+
+    gravity_mps2: float
+    pivot_m: np.ndarray
+    bat_offset_m: np.ndarray
+    gear_ratio: float
+    motor_rotor_inertia_kgm2: float
+    motor_inertia_kgm2: np.ndarray
+    stiffness_nm_per_rad: np.ndarray
+    damping_nms_per_rad: np.ndarray
+    bodies: tuple[Body, Body, Body]
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "gravity_mps2", _positive(self.gravity_mps2, "robot.gravity_mps2"))
+        for name in ("pivot_m", "bat_offset_m", "motor_inertia_kgm2", "stiffness_nm_per_rad", "damping_nms_per_rad"):
+            object.__setattr__(self, name, _vector(getattr(self, name), 3, f"robot.{name}"))
+        for name in ("motor_inertia_kgm2", "stiffness_nm_per_rad"):
+            if np.any(getattr(self, name) <= 0.0):
+                raise ValueError(f"robot.{name}: expected positive entries, got {getattr(self, name).tolist()}")
+        if np.any(self.damping_nms_per_rad < 0.0):
+            raise ValueError(f"robot.damping_nms_per_rad: expected >= 0, got {self.damping_nms_per_rad.tolist()}")
+        if len(self.bodies) != 3:
+            raise ValueError(f"robot.bodies: expected 3 bodies (hip, yoke, bat), got {len(self.bodies)}")
+        object.__setattr__(self, "bodies", tuple(self.bodies))
+
+    @property
+    def arm_length_m(self) -> float:
+        """Radius of the sphere the bat centre moves on [m]."""
+        return float(np.linalg.norm(self.bat_offset_m))
+
+    def replace(self, **changes: Any) -> "Robot":
+        """A copy with some fields changed (e.g. a perturbed plant)."""
+        return dataclasses.replace(self, **changes)
+
+
+@dataclass(frozen=True)
+class Weights:
+    """Cost weights of Eq. 12-17 (paper Tables 1-2).
+
+    Attributes:
+        q_p: final position weight [m^-2].
+        q_v: final velocity weight [s^2 m^-2].
+        q_vib: vibration weight on (q̇ - θ̇)^2 [s^2].
+        r_tau: torque weight [(N m)^-2].
+    """
+
+    q_p: float = 5e6
+    q_v: float = 5e6
+    q_vib: float = 1.0
+    r_tau: float = 0.01
+
+    def __post_init__(self) -> None:
+        for name in ("q_p", "q_v", "q_vib", "r_tau"):
+            object.__setattr__(self, name, _positive(getattr(self, name), f"weights.{name}"))
+
+
+@dataclass(frozen=True)
+class Friction:
+    """Smooth motor-side friction (plant only, never in the controller's model).
+
+    tau_f(θ̇) = -(F_c + (F_s - F_c) exp(-(θ̇/v_s)^2)) tanh(θ̇/ε)
+
+    Attributes:
+        static_nm: F_s [N m].
+        coulomb_nm: F_c [N m].
+        stribeck_velocity_radps: v_s [rad/s].
+        smoothing_velocity_radps: ε [rad/s].
+    """
+
+    static_nm: float = 5.0
+    coulomb_nm: float = 4.0
+    stribeck_velocity_radps: float = 0.1
+    smoothing_velocity_radps: float = 0.01
+
+    def __post_init__(self) -> None:
+        for name in ("static_nm", "coulomb_nm", "stribeck_velocity_radps", "smoothing_velocity_radps"):
+            object.__setattr__(self, name, _positive(getattr(self, name), f"friction.{name}"))
+
+
+@dataclass(frozen=True)
+class Timing:
+    """Loop periods.
+
+    Attributes:
+        firmware_period_s: T_s, the DP step and the firmware's sample-and-hold period [s].
+        optimiser_period_s: T_up, one Algorithm 1 iteration per update [s].
+    """
+
+    firmware_period_s: float = 0.001
+    optimiser_period_s: float = 0.050
+
+    def __post_init__(self) -> None:
+        _positive(self.firmware_period_s, "timing.firmware_period_s")
+        _positive(self.optimiser_period_s, "timing.optimiser_period_s")
+        ratio = self.optimiser_period_s / self.firmware_period_s
+        if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
+            raise ValueError(
+                "timing: expected the optimiser period to be a whole number of firmware periods, "
+                f"got {self.optimiser_period_s} s / {self.firmware_period_s} s = {ratio}"
+            )
+
+    @property
+    def firmware_period_ns(self) -> int:
+        return round(self.firmware_period_s * 1e9)
+
+    @property
+    def ticks_per_update(self) -> int:
+        """Firmware ticks between two optimiser updates (50)."""
+        return round(self.optimiser_period_s / self.firmware_period_s)
+
+
+@dataclass(frozen=True)
+class Experiment:
+    """One of the paper's experiments (Section 8), or a user's goal.
+
+    The start is always upright at rest (q = θ = 0, q̇ = θ̇ = 0).
+
+    Attributes:
+        name: e.g. "a".
+        paper: section of the paper it reproduces.
+        p_m: desired bat position p_d, (3,) [m].
+        v_mps: desired bat velocity v_d, (3,) [m/s].
+        T_s: goal time T after the start [s].
+        weights: cost weights.
+        disturbance_nm: step disturbance torque added to u, (3,) [N m] (zero: none).
+        disturbance_start_s: when the disturbance step starts [s].
+        friction: whether the plant has motor-side friction.
+        runs: Monte Carlo plants (1: a single nominal run).
+        seed: seed of the Monte Carlo parameter draws.
+        inertia_stiffness_spread: each B and K entry uniform in ±spread of nominal [-].
+        damping_max_fraction_of_stiffness: each D entry uniform in [0, fraction·K] [s].
+    """
+
+    name: str
+    p_m: np.ndarray
+    v_mps: np.ndarray
+    T_s: float
+    paper: str = ""
+    weights: Weights = field(default_factory=Weights)
+    disturbance_nm: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    disturbance_start_s: float = 0.0
+    friction: bool = False
+    runs: int = 1
+    seed: int = 0
+    inertia_stiffness_spread: float = 0.0
+    damping_max_fraction_of_stiffness: float = 0.0
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "p_m", _vector(self.p_m, 3, f"{self.name}.p_m"))
+        object.__setattr__(self, "v_mps", _vector(self.v_mps, 3, f"{self.name}.v_mps"))
+        object.__setattr__(self, "disturbance_nm", _vector(self.disturbance_nm, 3, f"{self.name}.disturbance_nm"))
+        object.__setattr__(self, "T_s", _positive(self.T_s, f"{self.name}.T_s"))
+        if int(self.runs) < 1:
+            raise ValueError(f"{self.name}.runs: expected at least 1, got {self.runs}")
+
+    @property
+    def is_monte_carlo(self) -> bool:
+        return self.runs > 1
+
+
+@dataclass(frozen=True)
+class Parameters:
+    """Everything a run needs: the nominal robot, loop timing, weights, friction, experiments."""
+
+    robot: Robot
+    timing: Timing
+    weights: Weights
+    friction: Friction
+    experiments: dict[str, Experiment]
+
+    def experiment(self, name: str) -> Experiment:
+        try:
+            return self.experiments[name]
+        except KeyError:
+            raise ValueError(f"unknown experiment {name!r}; expected one of {sorted(self.experiments)}") from None
+
+
+def _experiment(name: str, table: dict[str, Any], weights: Weights) -> Experiment:
+    table = dict(table)
+    known = {f.name for f in dataclasses.fields(Experiment)}
+    unknown = set(table) - known
+    if unknown:
+        raise ValueError(f"experiments.{name}: unknown keys {sorted(unknown)}; expected some of {sorted(known)}")
+    if "weights" in table:
+        table["weights"] = Weights(**{**dataclasses.asdict(weights), **table["weights"]})
+    return Experiment(name=name, weights=table.pop("weights", weights), **table)
+
+
+def parameters_from_dict(data: dict[str, Any]) -> Parameters:
+    """Build Parameters from the TOML's table layout (see tloc_core/data/doggy.toml)."""
+    robot_table = dict(data["robot"])
+    bodies = tuple(Body(**b) for b in robot_table.pop("bodies"))
+    robot = Robot(bodies=bodies, **robot_table)  # type: ignore[arg-type]
+    weights = Weights(**data.get("weights", {}))
+    experiments = {name: _experiment(name, table, weights) for name, table in data.get("experiments", {}).items()}
+    return Parameters(
+        robot=robot,
+        timing=Timing(**data.get("timing", {})),
+        weights=weights,
+        friction=Friction(**data.get("friction", {})),
+        experiments=experiments,
+    )
+
+
+def load_parameters(path: str | Path | None = None) -> Parameters:
+    """Load a parameter file; ``None`` loads the packaged reference robot."""
+    if path is None:
+        text = resources.files("tloc_core").joinpath("data/doggy.toml").read_text(encoding="utf-8")
+    else:
+        text = Path(path).read_text(encoding="utf-8")
+    return parameters_from_dict(tomllib.loads(text))
+
+
+@functools.cache
+def default_parameters() -> Parameters:
+    """The packaged reference robot (parsed once; the objects are immutable)."""
+    return load_parameters()

@@ -1,0 +1,199 @@
+"""The simulated robot: the nonlinear flexible-joint model integrated over each 1 ms.
+
+The plant is what the controller does not know exactly. On top of the nominal
+model (Eq. 10) it can have belt damping D, deviating B, K, D (Monte Carlo,
+Section 8.4), smooth motor-side friction (Section 8.3)
+
+    τ_f(θ̇) = −(F_c + (F_s − F_c) exp(−(θ̇/v_s)²)) tanh(θ̇/ε)
+
+and an additive disturbance torque on the motor equation (Section 8.2 c):
+
+    B θ̈ + K(θ − q) + D(θ̇ − q̇) = u + τ_dist + τ_f(θ̇).
+
+Integration: the firmware holds u constant over each step, so one plant step
+integrates [t, t + dt) with u and τ_dist constant, by classical RK4 with a fixed
+number of substeps. Fixed steps make the run deterministic and cheap (one 1 ms
+step costs a few µs compiled); the substep count is chosen so that the
+friction's stiff zone (slope F_c/ε on the motor inertia, λ ≈ 8000 1/s) stays
+well inside RK4's stability region. tests/test_plant.py measures the error
+against a much finer adaptive integration.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+
+from .dynamics import Model, STATE_DIM, INPUT_DIM, _f_dyn_kernel, _points
+from .params import Friction, Robot
+
+__all__ = ["Plant", "plant_step", "simulate_policy", "plant_rhs", "friction_torque", "perturbed_robot", "DEFAULT_SUBSTEPS"]
+
+DEFAULT_SUBSTEPS = 10
+
+
+@dataclass(frozen=True)
+class Plant:
+    """The robot as simulated.
+
+    Attributes:
+        model: the plant's true rigid-body and belt parameters (may deviate from the controller's).
+        friction: motor-side friction, or None for a frictionless plant.
+        substeps: RK4 substeps per plant step.
+    """
+
+    model: Model
+    friction: Friction | None = None
+    substeps: int = DEFAULT_SUBSTEPS
+
+    def __post_init__(self) -> None:
+        if int(self.substeps) < 1:
+            raise ValueError(f"Plant.substeps: expected >= 1, got {self.substeps}")
+
+    @classmethod
+    def from_robot(cls, robot: Robot, *, friction: Friction | None = None, substeps: int = DEFAULT_SUBSTEPS) -> "Plant":
+        return cls(model=Model.from_robot(robot), friction=friction, substeps=substeps)
+
+    def _friction_array(self) -> np.ndarray:
+        """(enabled, F_s, F_c, v_s, ε) for the kernel."""
+        f = self.friction
+        if f is None:
+            return np.array([0.0, 0.0, 0.0, 1.0, 1.0])
+        return np.array([1.0, f.static_nm, f.coulomb_nm, f.stribeck_velocity_radps, f.smoothing_velocity_radps])
+
+
+def perturbed_robot(robot: Robot, *, B_scale: np.ndarray, K_scale: np.ndarray, D: np.ndarray) -> Robot:
+    """The robot with B and K scaled per axis and damping D set (Monte Carlo plants, Section 8.4)."""
+    return dataclasses.replace(
+        robot,
+        motor_inertia_kgm2=robot.motor_inertia_kgm2 * np.asarray(B_scale, dtype=float),
+        stiffness_nm_per_rad=robot.stiffness_nm_per_rad * np.asarray(K_scale, dtype=float),
+        damping_nms_per_rad=np.asarray(D, dtype=float),
+    )
+
+
+@njit(cache=True)
+def _friction(thd, fr):
+    """τ_f per axis (zero when fr[0] == 0)."""
+    out = np.zeros(3)
+    if fr[0] == 0.0:
+        return out
+    for i in range(3):
+        level = fr[2] + (fr[1] - fr[2]) * np.exp(-((thd[i] / fr[3]) ** 2))
+        out[i] = -level * np.tanh(thd[i] / fr[4])
+    return out
+
+
+@njit(cache=True)
+def _rhs(x, u, tau_dist, fr, inertia, mass_com, g, B, K, D, work_x, work_u, work_t, work_out):
+    work_x[0, :] = x
+    work_u[0, :] = u
+    work_t[0, :] = tau_dist + _friction(x[9:12], fr)
+    _f_dyn_kernel(work_x, work_u, work_t, inertia, mass_com, g, B, K, D, work_out)
+    return work_out[0].copy()
+
+
+@njit(cache=True)
+def _rk4_kernel(x0, u, tau_dist, dt, substeps, fr, inertia, mass_com, g, B, K, D):
+    work_x, work_u = np.empty((1, 12)), np.empty((1, 3))
+    work_t, work_out = np.empty((1, 3)), np.empty((1, 12))
+    h = dt / substeps
+    x = x0.copy()
+    for _ in range(substeps):
+        k1 = _rhs(x, u, tau_dist, fr, inertia, mass_com, g, B, K, D, work_x, work_u, work_t, work_out)
+        k2 = _rhs(x + 0.5 * h * k1, u, tau_dist, fr, inertia, mass_com, g, B, K, D, work_x, work_u, work_t, work_out)
+        k3 = _rhs(x + 0.5 * h * k2, u, tau_dist, fr, inertia, mass_com, g, B, K, D, work_x, work_u, work_t, work_out)
+        k4 = _rhs(x + h * k3, u, tau_dist, fr, inertia, mass_com, g, B, K, D, work_x, work_u, work_t, work_out)
+        x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    return x
+
+
+def _check_step_inputs(x: np.ndarray, u: np.ndarray, tau_dist: np.ndarray | None, dt: float):
+    """Validated (x (12,), u (3,), τ_dist (3,)) as float arrays, or a ValueError saying what came."""
+    for value, name, size in ((x, "x", STATE_DIM), (u, "u", INPUT_DIM), (tau_dist, "tau_dist", 3)):
+        if value is not None and np.shape(value) != (size,):
+            raise ValueError(f"{name}: expected shape ({size},), got {np.shape(value)}")
+    if not (np.isfinite(dt) and dt > 0.0):
+        raise ValueError(f"dt: expected a positive finite step [s], got {dt!r}")
+    tau = np.zeros(3) if tau_dist is None else _points(tau_dist, 3, "tau_dist")[0]
+    return _points(x, STATE_DIM, "x")[0], _points(u, INPUT_DIM, "u")[0], tau
+
+
+def plant_step(plant: Plant, x: np.ndarray, u: np.ndarray, tau_dist: np.ndarray | None, dt: float) -> np.ndarray:
+    """Integrate the plant over [t, t + dt) with u and τ_dist held constant.
+
+    Args:
+        plant: the simulated robot.
+        x: state at t, (12,).
+        u: commanded torque, joint side, (3,) [N m].
+        tau_dist: disturbance torque added to u, (3,) [N m], or None.
+        dt: step [s] (the firmware period, 1 ms).
+
+    Returns:
+        state at t + dt, (12,).
+    """
+    x, u, tau = _check_step_inputs(x, u, tau_dist, dt)
+    m = plant.model
+    return _rk4_kernel(
+        x, u, tau, float(dt), int(plant.substeps), plant._friction_array(),
+        m.inertia, m.mass_com, m.gravity, m.B, m.K, m.D,
+    )
+
+
+def plant_rhs(plant: Plant, x: np.ndarray, u: np.ndarray, tau_dist: np.ndarray | None = None) -> np.ndarray:
+    """ẋ of the plant (with its friction and the disturbance), (12,); for tests and reference integrators."""
+    x, u, tau = _check_step_inputs(x, u, tau_dist, 1.0)
+    m = plant.model
+    work = (np.empty((1, 12)), np.empty((1, 3)), np.empty((1, 3)), np.empty((1, 12)))
+    return _rhs(x, u, tau, plant._friction_array(), m.inertia, m.mass_com, m.gravity, m.B, m.K, m.D, *work)
+
+
+def friction_torque(friction: Friction, thd: np.ndarray) -> np.ndarray:
+    """τ_f(θ̇) for each axis, (..., 3) [N m]."""
+    thd = np.asarray(thd, dtype=float)
+    level = friction.coulomb_nm + (friction.static_nm - friction.coulomb_nm) * np.exp(
+        -((thd / friction.stribeck_velocity_radps) ** 2)
+    )
+    return -level * np.tanh(thd / friction.smoothing_velocity_radps)
+
+
+@njit(cache=True)
+def _policy_rollout_kernel(x0, gains, tau_dist, dt, substeps, fr, inertia, mass_com, g, B, K, D, xs, us):
+    xs[0, :] = x0
+    for n in range(gains.shape[0]):
+        x = xs[n]
+        u = gains[n, :, :12] @ x + gains[n, :, 12]
+        us[n, :] = u
+        xs[n + 1, :] = _rk4_kernel(x, u, tau_dist, dt, substeps, fr, inertia, mass_com, g, B, K, D)
+
+
+def simulate_policy(
+    plant: Plant, x0: np.ndarray, gains: np.ndarray, tau_dist: np.ndarray | None, dt: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Closed-loop rollout of a gain schedule: u_n = K̄_n (x_n, 1) held over each step.
+
+    Args:
+        plant: the model to integrate.
+        x0: start state, (12,).
+        gains: K̄_n, (N, 3, 13).
+        tau_dist: constant extra motor torque over the whole rollout, (3,) [N m], or None.
+        dt: step [s].
+
+    Returns:
+        (x (N + 1, 12), u (N, 3)).
+    """
+    x0, _, tau = _check_step_inputs(x0, np.zeros(3), tau_dist, dt)
+    gains = np.ascontiguousarray(gains, dtype=float)
+    if gains.ndim != 3 or gains.shape[1:] != (3, 13):
+        raise ValueError(f"gains: expected shape (N, 3, 13), got {gains.shape}")
+    N = gains.shape[0]
+    xs, us = np.empty((N + 1, 12)), np.empty((N, 3))
+    m = plant.model
+    _policy_rollout_kernel(
+        x0, gains, tau, float(dt), int(plant.substeps), plant._friction_array(),
+        m.inertia, m.mass_com, m.gravity, m.B, m.K, m.D, xs, us,
+    )
+    return xs, us
