@@ -72,8 +72,9 @@ def linearise_final_cost(robot: Robot, x_star: np.ndarray, p: np.ndarray, v: np.
     Jf = final_residual_jacobian(robot, x_star)
     c = final_residual(robot, x_star, p, v) - Jf @ x_star  # Eq. 26
     J_bar = np.hstack([Jf, c[:, None]])
-    W_f = np.diag([weights.q_p] * 3 + [weights.q_v] * 3)
-    return J_bar.T @ W_f @ J_bar
+    scaled = np.sqrt([weights.q_p] * 3 + [weights.q_v] * 3)[:, None] * J_bar  # W_f^½ J̄_f
+    Q_f = scaled.T @ scaled
+    return 0.5 * (Q_f + Q_f.T)  # exactly symmetric: the DP relies on it
 
 
 def vibration_cost(weights: Weights, *, scale: float = 1.0) -> np.ndarray:

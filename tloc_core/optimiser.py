@@ -58,7 +58,7 @@ from .params import Robot, Timing, Weights
 from .plant import Plant, simulate_policy
 from .schedule import GainSchedule, Timings
 
-__all__ = ["Goal", "OptimiserSettings", "Plan", "Optimiser"]
+__all__ = ["Goal", "OptimiserSettings", "Plan", "Optimiser", "warm_up"]
 
 
 @dataclass(frozen=True)
@@ -347,3 +347,16 @@ class Optimiser:
         w = np.concatenate([np.full(3, 1.0 / (j * dt)), np.ones(3)] * 2)
         delta, *_ = np.linalg.lstsq(w[:, None] * S, w * residual, rcond=None)
         return plan.disturbance + delta
+
+
+def warm_up(robot: Robot, timing: Timing, settings: OptimiserSettings | None = None) -> None:
+    """Run two tiny updates so that every compiled kernel is loaded before timing matters.
+
+    numba compiles (or loads from its cache) on first call; a node or an
+    experiment calls this once at start so that its first real update is not
+    charged hundreds of milliseconds of compilation.
+    """
+    optimiser = Optimiser(robot, timing, settings=settings)
+    optimiser.set_goal(Goal(p_m=np.array([0.0, 0.3, 1.85]), v_mps=np.array([0.5, 0.0, 0.0]), T_tick=20))
+    optimiser.update(np.zeros(12), 0)
+    optimiser.update(np.zeros(12), 5)

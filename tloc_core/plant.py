@@ -30,9 +30,14 @@ from numba import njit
 from .dynamics import Model, STATE_DIM, INPUT_DIM, _f_dyn_kernel, _points
 from .params import Friction, Robot
 
-__all__ = ["Plant", "plant_step", "simulate_policy", "plant_rhs", "friction_torque", "perturbed_robot", "DEFAULT_SUBSTEPS"]
+__all__ = ["Plant", "plant_step", "simulate_policy", "plant_rhs", "friction_torque", "perturbed_robot", "DEFAULT_SUBSTEPS", "FRICTION_SUBSTEPS"]
 
+# RK4 substeps per 1 ms step. Measured against DOP853 at rtol 1e-12 over 100 ms
+# of random held torques (tests/test_plant.py): without friction 10 substeps
+# leave 4e-10 rad and 8e-8 rad/s; friction's steep tanh (ε = 0.01 rad/s) needs
+# 40 substeps for 2e-6 rad and 1e-4 rad/s (10 would leave 6e-5 rad, 3e-3 rad/s).
 DEFAULT_SUBSTEPS = 10
+FRICTION_SUBSTEPS = 40
 
 
 @dataclass(frozen=True)
@@ -54,7 +59,10 @@ class Plant:
             raise ValueError(f"Plant.substeps: expected >= 1, got {self.substeps}")
 
     @classmethod
-    def from_robot(cls, robot: Robot, *, friction: Friction | None = None, substeps: int = DEFAULT_SUBSTEPS) -> "Plant":
+    def from_robot(cls, robot: Robot, *, friction: Friction | None = None, substeps: int | None = None) -> "Plant":
+        """The plant for a robot; substeps default to what the friction's stiffness needs."""
+        if substeps is None:
+            substeps = DEFAULT_SUBSTEPS if friction is None else FRICTION_SUBSTEPS
         return cls(model=Model.from_robot(robot), friction=friction, substeps=substeps)
 
     def _friction_array(self) -> np.ndarray:

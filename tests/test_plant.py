@@ -1,0 +1,97 @@
+"""The plant's fixed-step integration against a much finer adaptive one, and its extras."""
+
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
+
+from conftest import random_state
+from tloc_core.dynamics import Model, f_dyn
+from tloc_core.plant import DEFAULT_SUBSTEPS, FRICTION_SUBSTEPS, Plant, friction_torque, perturbed_robot, plant_rhs, plant_step, simulate_policy
+
+
+def _reference(plant, x0, us, taus, dt):
+    """DOP853 at rtol 1e-12, restarted at every tick because u jumps there."""
+    x = x0.copy()
+    for u, tau in zip(us, taus):
+        x = solve_ivp(lambda t, s: plant_rhs(plant, s, u, tau), (0, dt), x, method="DOP853", rtol=1e-12, atol=1e-12).y[:, -1]
+    return x
+
+
+@pytest.mark.parametrize("with_friction", [False, True])
+def test_integration_error_against_fine_reference(robot, params, rng, with_friction):
+    """The default RK4 substeps over 100 ms of random held torques; the measured error is in the README."""
+    plant = Plant.from_robot(robot, friction=params.friction if with_friction else None)
+    dt, ticks = 1e-3, 100
+    us = rng.uniform(-40, 40, (ticks, 3))
+    taus = np.where(np.arange(ticks)[:, None] >= 40, np.array([10.0, 0.0, 2.0]), 0.0)
+    x0 = random_state(rng)
+    x = x0.copy()
+    for u, tau in zip(us, taus):
+        x = plant_step(plant, x, u, tau, dt)
+    ref = _reference(plant, x0, us, taus, dt)
+    err = np.abs(x - ref)
+    angle_bound, speed_bound = (1e-5, 1e-3) if with_friction else (1e-8, 1e-6)  # rad, rad/s
+    assert err[[0, 1, 2, 6, 7, 8]].max() < angle_bound
+    assert err[[3, 4, 5, 9, 10, 11]].max() < speed_bound
+
+
+def test_nominal_rhs_is_the_model(robot, rng):
+    plant = Plant.from_robot(robot)
+    x, u = random_state(rng), rng.normal(size=3)
+    np.testing.assert_array_equal(plant_rhs(plant, x, u), f_dyn(plant.model, x, u))
+    # The disturbance adds to u on the motor equation.
+    np.testing.assert_allclose(plant_rhs(plant, x, u, np.array([1.0, 2, 3])), f_dyn(plant.model, x, u + [1, 2, 3]))
+
+
+def test_friction_formula(params):
+    f = params.friction
+    assert friction_torque(f, np.array([0.0]))[0] == 0.0
+    assert friction_torque(f, np.array([1e-3]))[0] == pytest.approx(-5.0 * np.tanh(0.1), rel=1e-4)  # static level
+    assert friction_torque(f, np.array([-10.0]))[0] == pytest.approx(4.0)  # Coulomb, opposing motion
+    plant = Plant.from_robot(params.robot, friction=f)
+    x = np.zeros(12)
+    x[9:] = [0.05, -1.0, 3.0]
+    expected = f_dyn(plant.model, x, np.zeros(3), friction_torque(f, x[9:]))
+    np.testing.assert_allclose(plant_rhs(plant, x, np.zeros(3)), expected)
+
+
+def test_perturbed_robot(robot):
+    p = perturbed_robot(robot, B_scale=[1.1, 1, 0.9], K_scale=[0.9, 1, 1.1], D=[1, 2, 3])
+    np.testing.assert_allclose(p.motor_inertia_kgm2, [0.055, 0.05, 0.045])
+    np.testing.assert_allclose(p.stiffness_nm_per_rad, [1350, 1500, 1650])
+    np.testing.assert_allclose(p.damping_nms_per_rad, [1, 2, 3])
+    np.testing.assert_array_equal(robot.damping_nms_per_rad, 0.0)  # the original is untouched
+
+
+def test_simulate_policy_equals_stepping(robot, rng):
+    plant = Plant.from_robot(robot)
+    gains = rng.normal(scale=0.5, size=(20, 3, 13))
+    x0 = random_state(rng)
+    xs, us = simulate_policy(plant, x0, gains, None, 1e-3)
+    x = x0.copy()
+    for n in range(20):
+        u = gains[n, :, :12] @ x + gains[n, :, 12]
+        np.testing.assert_allclose(us[n], u, rtol=1e-13, atol=1e-13)
+        x = plant_step(plant, x, u, None, 1e-3)
+        np.testing.assert_allclose(xs[n + 1], x, rtol=1e-13, atol=1e-13)
+
+
+def test_default_substeps_follow_friction(robot, params):
+    assert Plant.from_robot(robot).substeps == DEFAULT_SUBSTEPS
+    assert Plant.from_robot(robot, friction=params.friction).substeps == FRICTION_SUBSTEPS
+    assert Plant.from_robot(robot, friction=params.friction, substeps=3).substeps == 3
+
+
+@pytest.mark.parametrize(
+    "x, u, tau, dt, message",
+    [
+        (np.zeros(11), np.zeros(3), None, 1e-3, r"x: expected shape \(12,\), got \(11,\)"),
+        (np.zeros(12), np.zeros(2), None, 1e-3, r"u: expected shape \(3,\)"),
+        (np.zeros(12), np.array([0, np.nan, 0]), None, 1e-3, "u: expected finite"),
+        (np.zeros(12), np.zeros(3), np.zeros(2), 1e-3, "tau_dist: expected shape"),
+        (np.zeros(12), np.zeros(3), None, 0.0, "dt: expected a positive"),
+    ],
+)
+def test_bad_step_inputs(robot, x, u, tau, dt, message):
+    with pytest.raises(ValueError, match=message):
+        plant_step(Plant.from_robot(robot), x, u, tau, dt)
