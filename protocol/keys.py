@@ -1,0 +1,175 @@
+"""Zenoh key expressions, per-topic message types and QoS of the tloc protocol.
+
+Every key is namespaced by robot, ``tloc/<robot>/<topic>``, so several
+robots can share one Zenoh network and ``all_topics(robot)`` selects exactly
+one robot's traffic. Only strings and constants live here, no sessions.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+from types import MappingProxyType
+from typing import Any, Final, NamedTuple
+
+import zenoh
+
+from .messages import (
+    Clock,
+    Command,
+    Disturbance,
+    GainSchedule,
+    Goal,
+    Message,
+    ProtocolError,
+    State,
+    Status,
+    validate_name,
+)
+
+PREFIX: Final = "tloc"
+
+TOPIC_MESSAGES: Final[Mapping[str, type[Message]]] = MappingProxyType(
+    {
+        "state": State,
+        "command": Command,
+        "gains": GainSchedule,
+        "goal": Goal,
+        "disturbance": Disturbance,
+        "clock": Clock,
+        "status": Status,  # one key per node: tloc/<robot>/status/<node>
+    }
+)
+"""Topic suffix -> message class, so a recorder can decode any tloc key."""
+
+PROTOBUF_TYPES: Final[Mapping[str, str]] = MappingProxyType(
+    {topic: cls.protobuf_type() for topic, cls in TOPIC_MESSAGES.items()}
+)
+"""Topic suffix -> full protobuf type name (the MCAP schema name), e.g. "state" -> "tloc.v1.State"."""
+
+
+def _key(robot: str, topic: str) -> str:
+    return f"{PREFIX}/{validate_name(robot)}/{topic}"
+
+
+def state(robot: str) -> str:
+    """``tloc/<robot>/state``: :class:`State` from the plant, every tick."""
+    return _key(robot, "state")
+
+
+def command(robot: str) -> str:
+    """``tloc/<robot>/command``: :class:`Command` from the firmware, every tick."""
+    return _key(robot, "command")
+
+
+def gains(robot: str) -> str:
+    """``tloc/<robot>/gains``: :class:`GainSchedule` from the optimiser, every 50 ms."""
+    return _key(robot, "gains")
+
+
+def goal(robot: str) -> str:
+    """``tloc/<robot>/goal``: :class:`Goal` from the goal node, on change."""
+    return _key(robot, "goal")
+
+
+def disturbance(robot: str) -> str:
+    """``tloc/<robot>/disturbance``: :class:`Disturbance`, on injection."""
+    return _key(robot, "disturbance")
+
+
+def clock(robot: str) -> str:
+    """``tloc/<robot>/clock``: :class:`Clock`, every tick."""
+    return _key(robot, "clock")
+
+
+def status(robot: str, node: str) -> str:
+    """``tloc/<robot>/status/<node>``: :class:`Status` of one node."""
+    return _key(robot, f"status/{validate_name(node, 'node name')}")
+
+
+def all_topics(robot: str) -> str:
+    """``tloc/<robot>/**``: every key of one robot (e.g. for the recorder)."""
+    return _key(robot, "**")
+
+
+class Topic(NamedTuple):
+    """A parsed tloc key: robot, topic suffix and, for status keys, the node."""
+
+    robot: str
+    topic: str
+    node: str | None = None
+
+    @property
+    def message_class(self) -> type[Message]:
+        """The message class carried on this key."""
+        return TOPIC_MESSAGES[self.topic]
+
+
+def parse_key(key: str | zenoh.KeyExpr) -> Topic:
+    """Split a concrete key such as ``tloc/doggy/status/plant``; raise ProtocolError if it is not a tloc key."""
+    chunks = str(key).split("/")
+    if len(chunks) < 3 or chunks[0] != PREFIX:
+        raise ProtocolError(f"key {str(key)!r}: expected '{PREFIX}/<robot>/<topic>'")
+    robot, topic, rest = chunks[1], chunks[2], chunks[3:]
+    validate_name(robot)
+    if topic not in TOPIC_MESSAGES:
+        raise ProtocolError(f"key {str(key)!r}: expected a topic in {sorted(TOPIC_MESSAGES)}, got {topic!r}")
+    if topic == "status":
+        if len(rest) != 1:
+            raise ProtocolError(f"key {str(key)!r}: expected '{PREFIX}/<robot>/status/<node>'")
+        return Topic(robot, topic, validate_name(rest[0], "node name"))
+    if rest:
+        raise ProtocolError(f"key {str(key)!r}: expected nothing after '{topic}'")
+    return Topic(robot, topic)
+
+
+# ----------------------------------------------------------------------- QoS
+
+
+@dataclass(frozen=True)
+class QoS:
+    """Zenoh publisher settings for one topic."""
+
+    priority: zenoh.Priority
+    congestion_control: zenoh.CongestionControl
+    express: bool  # send at once instead of batching: lower latency, more packets
+
+
+# The 1 kHz control loop (clock -> state -> command) must never be held up
+# behind bulk traffic, and a co-simulation must not silently lose a tick: so
+# real-time priority, express, and BLOCK (back-pressure rather than drop).
+_CONTROL_LOOP = QoS(zenoh.Priority.REAL_TIME, zenoh.CongestionControl.BLOCK, express=True)
+# Gain schedules are ~200 kB every 50 ms: batched, just below the loop.
+_BULK = QoS(zenoh.Priority.INTERACTIVE_HIGH, zenoh.CongestionControl.BLOCK, express=False)
+# Goals and disturbances are rare events that must arrive.
+_EVENT = QoS(zenoh.Priority.DATA_HIGH, zenoh.CongestionControl.BLOCK, express=False)
+# Status is periodic and superseded by the next report: dropping is fine.
+_HEALTH = QoS(zenoh.Priority.BACKGROUND, zenoh.CongestionControl.DROP, express=False)
+
+QOS: Final[Mapping[str, QoS]] = MappingProxyType(
+    {
+        "state": _CONTROL_LOOP,
+        "command": _CONTROL_LOOP,
+        "clock": _CONTROL_LOOP,
+        "gains": _BULK,
+        "goal": _EVENT,
+        "disturbance": _EVENT,
+        "status": _HEALTH,
+    }
+)
+"""Topic suffix -> publisher QoS."""
+
+
+def publisher_options(topic: str) -> dict[str, Any]:
+    """Keyword arguments for ``zenoh.Session.declare_publisher`` on ``topic`` (a suffix of TOPIC_MESSAGES).
+
+    The encoding ``application/protobuf;tloc.v1.<Type>`` tells Zenoh tools
+    what the payload is.
+    """
+    qos = QOS[topic]
+    return {
+        "encoding": zenoh.Encoding.APPLICATION_PROTOBUF.with_schema(PROTOBUF_TYPES[topic]),
+        "priority": qos.priority,
+        "congestion_control": qos.congestion_control,
+        "express": qos.express,
+    }

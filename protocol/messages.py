@@ -1,0 +1,662 @@
+"""Validated, immutable Python views of the tloc wire messages.
+
+One frozen dataclass per message of ``tloc.proto``, in the style of
+mcap-python's ``records.py``: ``encode() -> bytes`` and
+``classmethod decode(data) -> Self``. Vectors are read-only float64 numpy
+arrays, ticks and times are Python ints (times in integer ns, never floats).
+
+Construction validates (types, shapes, finiteness, ranges) and ``decode``
+reuses the same checks, so every instance in the system is well formed.
+Every failure raises :class:`ProtocolError` naming the field, what was
+expected and what came.
+"""
+
+from __future__ import annotations
+
+import abc
+import dataclasses
+import enum
+import functools
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any, ClassVar, Final, Self
+
+import numpy as np
+from google.protobuf.descriptor import FileDescriptor
+from google.protobuf.descriptor_pb2 import FileDescriptorSet
+from google.protobuf.message import DecodeError
+from google.protobuf.message import Message as PbMessage
+
+from . import tloc_pb2 as pb
+
+SCHEMA_VERSION: Final = 1
+"""Version of tloc.proto's message layout; decode rejects any other."""
+
+SCHEMA_ENCODING: Final = "protobuf"
+"""MCAP schema encoding of ``Message.file_descriptor_set()`` data."""
+
+MESSAGE_ENCODING: Final = "protobuf"
+"""MCAP channel message encoding of ``encode()`` output."""
+
+N_JOINTS: Final = 3
+STATE_DIM: Final = 12  # x = (q, q_dot, theta, theta_dot), 3 joints each
+GAIN_COLUMNS: Final = STATE_DIM + 1  # gains act on the homogeneous state (x, 1)
+CARTESIAN_DIM: Final = 3
+
+UINT64_MAX: Final = 2**64 - 1
+INT64_MAX: Final = 2**63 - 1
+
+_NAME_FORBIDDEN: Final = "/*$?#"  # key-expression separators and wildcards
+
+
+class ProtocolError(ValueError):
+    """A message failed validation, on construction or when decoding a payload."""
+
+
+class NodeState(enum.IntEnum):
+    """Lifecycle state of a node, as in ``tloc.v1.NodeState`` (0 = unset is not a state)."""
+
+    STARTING = pb.NODE_STATE_STARTING
+    WAITING = pb.NODE_STATE_WAITING  # up, waiting for its inputs
+    RUNNING = pb.NODE_STATE_RUNNING
+    STOPPING = pb.NODE_STATE_STOPPING
+    STOPPED = pb.NODE_STATE_STOPPED
+    FAILED = pb.NODE_STATE_FAILED
+
+
+# ---------------------------------------------------------------- validation
+
+
+def validate_name(name: object, what: str = "robot name") -> str:
+    """Return ``name`` if it can be one chunk of a key expression, else raise.
+
+    Robot and node names end up in keys like ``tloc/<robot>/status/<node>``,
+    so they must be non-empty, printable and free of ``/ * $ ? #`` and whitespace.
+    """
+    if not isinstance(name, str):
+        raise ProtocolError(f"{what}: expected a str, got {type(name).__name__} {name!r}")
+    if not name:
+        raise ProtocolError(f"{what}: expected a non-empty name, got ''")
+    for char in name:
+        if char in _NAME_FORBIDDEN or char.isspace() or not char.isprintable():
+            raise ProtocolError(
+                f"{what}: {name!r} contains {char!r}; names must be non-empty, printable "
+                f"and contain no '/', '*', '$', '?', '#' or whitespace"
+            )
+    return name
+
+
+def _integer(field: str, value: object, low: int, high: int, unit: str = "") -> int:
+    """Return ``value`` as an int in [low, high]; floats are rejected, not truncated."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise ProtocolError(f"{field}: expected an integer{unit}, got {type(value).__name__} {value!r}")
+    number = int(value)
+    if not low <= number <= high:
+        raise ProtocolError(f"{field}: expected {low} <= value <= {high}, got {number}")
+    return number
+
+
+def _uint64(field: str, value: object, low: int = 0) -> int:
+    return _integer(field, value, low, UINT64_MAX)
+
+
+def _time_ns(field: str, value: object) -> int:
+    """Sim time: integer ns from the start of the simulation, so >= 0."""
+    return _integer(field, value, 0, INT64_MAX, unit=" number of ns")
+
+
+def _real(field: str, value: object, low: float = -math.inf) -> float:
+    """Return ``value`` as a finite float >= low."""
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise ProtocolError(f"{field}: expected a float, got {type(value).__name__} {value!r}")
+    number = float(value)
+    if not math.isfinite(number):
+        raise ProtocolError(f"{field}: expected a finite float, got {number}")
+    if number < low:
+        raise ProtocolError(f"{field}: expected a float >= {low}, got {number}")
+    return number
+
+
+def _float_array(field: str, value: object) -> np.ndarray:
+    """Return a float64 copy of ``value``: a copy, so the message cannot change when the caller's array does."""
+    try:
+        return np.array(value, dtype=np.float64)
+    except (TypeError, ValueError) as error:
+        raise ProtocolError(f"{field}: expected an array of floats, got {type(value).__name__}") from error
+
+
+def _frozen(field: str, array: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
+    """Return ``array`` made read-only after checking it has exactly ``shape`` and only finite values."""
+    if array.shape != shape:
+        raise ProtocolError(f"{field}: expected shape {shape}, got {array.shape}")
+    bad = np.flatnonzero(~np.isfinite(array))
+    if bad.size:
+        index = np.unravel_index(bad[0], shape)
+        raise ProtocolError(f"{field}: expected finite values, got {array[index]} at index {[int(i) for i in index]}")
+    array.flags.writeable = False
+    return array
+
+
+def _array(field: str, value: object, shape: tuple[int, ...]) -> np.ndarray:
+    """Return a read-only float64 copy of ``value`` with exactly ``shape``, all finite."""
+    return _frozen(field, _float_array(field, value), shape)
+
+
+def _unpack(field: str, values: Sequence[float], shape: tuple[int, ...], expected: str = "") -> np.ndarray:
+    """Check a decoded repeated field's length before reshaping it to ``shape``.
+
+    ``expected`` explains the count, e.g. "N*3*13 = 19500 values for N=500".
+    """
+    count = math.prod(shape)
+    if len(values) != count:
+        raise ProtocolError(f"{field}: expected {expected or f'{count} values'}, got {len(values)}")
+    return np.asarray(values, dtype=np.float64).reshape(shape)
+
+
+def _set(instance: object, name: str, value: object) -> None:
+    """Store a normalised value on a frozen dataclass from its __post_init__."""
+    object.__setattr__(instance, name, value)
+
+
+# ------------------------------------------------------------------ messages
+
+
+@dataclass(frozen=True, kw_only=True)
+class Header:
+    """Carried by every message.
+
+    The schema version is not stored: ``encode`` always writes
+    :data:`SCHEMA_VERSION` and ``decode`` rejects any other.
+    """
+
+    robot: str  # robot name, as in the key tloc/<robot>/...
+    publisher: str  # publishing node, e.g. "plant"
+    sequence: int  # per publisher, +1 per message, so gaps reveal loss
+
+    def __post_init__(self) -> None:
+        validate_name(self.robot, "Header.robot")
+        validate_name(self.publisher, "Header.publisher")
+        _set(self, "sequence", _uint64("Header.sequence", self.sequence))
+
+
+class Message(abc.ABC):
+    """Base of the tloc messages: protobuf encoding, decoding and schema access."""
+
+    _PB: ClassVar[type[PbMessage]]  # generated protobuf class
+    _TYPE: ClassVar[int]  # tloc.v1.MessageType value written into the header
+    header: Header
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.header, Header):
+            raise ProtocolError(f"{type(self).__name__}.header: expected a Header, got {type(self.header).__name__}")
+        self._validate()
+
+    def encode(self) -> bytes:
+        """Serialize to protobuf bytes; deterministic (map keys sorted)."""
+        message = self._PB()
+        self._fill(message)
+        _fill_header(message.header, self.header, self._TYPE)
+        return message.SerializeToString(deterministic=True)
+
+    @classmethod
+    def decode(cls, data: bytes | bytearray | memoryview) -> Self:
+        """Parse and validate protobuf bytes; raise :class:`ProtocolError` if they are not one of ours."""
+        if not isinstance(data, bytes):
+            data = bytes(data)  # protobuf < 6 parses only bytes
+        message = cls._PB()
+        try:
+            message.ParseFromString(data)
+        except DecodeError as error:
+            raise ProtocolError(
+                f"{cls.__name__}: cannot parse {len(data)} bytes as {cls.protobuf_type()} "
+                f"(truncated or not protobuf): {error}"
+            ) from error
+        return cls._from_pb(_header_from_pb(cls, message), message)
+
+    @classmethod
+    def protobuf_type(cls) -> str:
+        """Full protobuf type name, e.g. "tloc.v1.State" (the MCAP schema name)."""
+        return cls._PB.DESCRIPTOR.full_name
+
+    @classmethod
+    def file_descriptor_set(cls) -> bytes:
+        """Serialized FileDescriptorSet of tloc.proto and its dependencies (the MCAP schema data)."""
+        return _file_descriptor_set(cls._PB.DESCRIPTOR.file)
+
+    @abc.abstractmethod
+    def _validate(self) -> None:
+        """Check and normalise the fields other than the header (called on construction)."""
+
+    @abc.abstractmethod
+    def _fill(self, message: Any) -> None:
+        """Copy the fields other than the header into the protobuf ``message``."""
+
+    @classmethod
+    @abc.abstractmethod
+    def _from_pb(cls, header: Header, message: Any) -> Self:
+        """Build the dataclass from a parsed protobuf ``message`` (validating via __init__)."""
+
+    def __eq__(self, other: object) -> bool:
+        """Field-wise equality; arrays compare element-wise (the default would fail on them)."""
+        if type(other) is not type(self):
+            return NotImplemented
+        return all(
+            _field_equal(getattr(self, field.name), getattr(other, field.name))
+            for field in dataclasses.fields(self)  # type: ignore[arg-type]
+        )
+
+    __hash__ = None  # type: ignore[assignment]  # equal by value but holds arrays
+
+
+def _field_equal(a: object, b: object) -> bool:
+    if isinstance(a, np.ndarray):
+        return np.array_equal(a, b)  # type: ignore[arg-type]
+    return a == b
+
+
+def _fill_header(target: Any, header: Header, message_type: int) -> None:
+    target.schema_version = SCHEMA_VERSION
+    target.type = message_type
+    target.sequence = header.sequence
+    target.robot = header.robot
+    target.publisher = header.publisher
+
+
+def _type_name(message_type: int) -> str:
+    try:
+        return pb.MessageType.Name(message_type)
+    except ValueError:
+        return f"unknown MessageType {message_type}"
+
+
+def _header_from_pb(cls: type[Message], message: Any) -> Header:
+    """Check version and type before anything else: later errors would mislead."""
+    name = cls.__name__
+    if not message.HasField("header"):
+        raise ProtocolError(f"{name}.header: missing; the payload is empty, truncated or not a tloc message")
+    header = message.header
+    if header.schema_version != SCHEMA_VERSION:
+        raise ProtocolError(f"{name}.header.schema_version: expected {SCHEMA_VERSION}, got {header.schema_version}")
+    if header.type != cls._TYPE:
+        raise ProtocolError(f"{name}.header.type: expected {_type_name(cls._TYPE)}, got {_type_name(header.type)}")
+    return Header(robot=header.robot, publisher=header.publisher, sequence=header.sequence)
+
+
+@functools.cache
+def _file_descriptor_set(file: FileDescriptor) -> bytes:
+    """Dependencies first, as protobuf pools need them added in that order."""
+    files = FileDescriptorSet()
+    seen: set[str] = set()
+
+    def add(descriptor: FileDescriptor) -> None:
+        if descriptor.name in seen:
+            return
+        seen.add(descriptor.name)
+        for dependency in descriptor.dependencies:
+            add(dependency)
+        descriptor.CopyToProto(files.file.add())
+
+    add(file)
+    return files.SerializeToString()
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class State(Message):
+    """Plant state at one tick.
+
+    x = (q, q_dot, theta, theta_dot): link angles [rad], link rates [rad/s],
+    motor angles [rad], motor rates [rad/s]; bat position [m] and velocity
+    [m/s] in the world frame.
+    """
+
+    _PB: ClassVar = pb.State
+    _TYPE: ClassVar = pb.MESSAGE_TYPE_STATE
+
+    header: Header
+    tick: int
+    sim_time_ns: int
+    x: np.ndarray  # (12,)
+    bat_position: np.ndarray  # (3,) [m]
+    bat_velocity: np.ndarray  # (3,) [m/s]
+
+    def _validate(self) -> None:
+        _set(self, "tick", _uint64("State.tick", self.tick))
+        _set(self, "sim_time_ns", _time_ns("State.sim_time_ns", self.sim_time_ns))
+        _set(self, "x", _array("State.x", self.x, (STATE_DIM,)))
+        _set(self, "bat_position", _array("State.bat_position", self.bat_position, (CARTESIAN_DIM,)))
+        _set(self, "bat_velocity", _array("State.bat_velocity", self.bat_velocity, (CARTESIAN_DIM,)))
+
+    def _fill(self, message: Any) -> None:
+        message.tick = self.tick
+        message.sim_time_ns = self.sim_time_ns
+        message.x.extend(self.x.tolist())  # tolist: ~2x faster than extending from numpy
+        message.bat_position.extend(self.bat_position.tolist())
+        message.bat_velocity.extend(self.bat_velocity.tolist())
+
+    @classmethod
+    def _from_pb(cls, header: Header, message: Any) -> Self:
+        return cls(
+            header=header,
+            tick=message.tick,
+            sim_time_ns=message.sim_time_ns,
+            x=_unpack("State.x", message.x, (STATE_DIM,)),
+            bat_position=_unpack("State.bat_position", message.bat_position, (CARTESIAN_DIM,)),
+            bat_velocity=_unpack("State.bat_velocity", message.bat_velocity, (CARTESIAN_DIM,)),
+        )
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class Command(Message):
+    """Joint-side torque u [N·m] for one tick, and the gain schedule that produced it (0 = none yet)."""
+
+    _PB: ClassVar = pb.Command
+    _TYPE: ClassVar = pb.MESSAGE_TYPE_COMMAND
+
+    header: Header
+    tick: int
+    torque: np.ndarray  # (3,) [N·m]
+    gain_schedule_id: int
+
+    def _validate(self) -> None:
+        _set(self, "tick", _uint64("Command.tick", self.tick))
+        _set(self, "torque", _array("Command.torque", self.torque, (N_JOINTS,)))
+        _set(self, "gain_schedule_id", _uint64("Command.gain_schedule_id", self.gain_schedule_id))
+
+    def _fill(self, message: Any) -> None:
+        message.tick = self.tick
+        message.torque.extend(self.torque.tolist())
+        message.gain_schedule_id = self.gain_schedule_id
+
+    @classmethod
+    def _from_pb(cls, header: Header, message: Any) -> Self:
+        return cls(
+            header=header,
+            tick=message.tick,
+            torque=_unpack("Command.torque", message.torque, (N_JOINTS,)),
+            gain_schedule_id=message.gain_schedule_id,
+        )
+
+
+@dataclass(frozen=True, kw_only=True)
+class OptimiserTiming:
+    """Wall-clock time [ms] the optimiser spent on each part of one gain schedule."""
+
+    forecast_ms: float
+    linearise_ms: float
+    discretise_ms: float
+    dp_ms: float
+    total_ms: float
+
+    def __post_init__(self) -> None:
+        for field in dataclasses.fields(self):
+            _set(self, field.name, _real(f"OptimiserTiming.{field.name}", getattr(self, field.name), low=0.0))
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class GainSchedule(Message):
+    """Time-varying feedback gains for N firmware ticks from ``first_tick``.
+
+    ``gains[k]`` (3×13) applies at tick ``first_tick + k`` to the homogeneous
+    state (x, 1), giving torque [N·m]; ``forecast[k]`` is the state x* the
+    optimiser predicted for that tick (``forecast[N]`` is the end state).
+    """
+
+    _PB: ClassVar = pb.GainSchedule
+    _TYPE: ClassVar = pb.MESSAGE_TYPE_GAIN_SCHEDULE
+
+    header: Header
+    id: int  # >= 1; 0 means "no schedule" in Command
+    first_tick: int
+    gains: np.ndarray  # (N, 3, 13)
+    forecast: np.ndarray  # (N + 1, 12), units as State.x
+    goal_id: int  # Goal.id aimed at; 0 = none
+    timing: OptimiserTiming
+
+    def _validate(self) -> None:
+        _set(self, "id", _uint64("GainSchedule.id", self.id, low=1))
+        _set(self, "first_tick", _uint64("GainSchedule.first_tick", self.first_tick))
+        gains = _float_array("GainSchedule.gains", self.gains)
+        horizon = gains.shape[0] if gains.ndim == 3 else 0
+        if horizon < 1:
+            raise ProtocolError(f"GainSchedule.gains: expected shape (N, 3, 13) with N >= 1, got {gains.shape}")
+        _set(self, "gains", _frozen("GainSchedule.gains", gains, (horizon, N_JOINTS, GAIN_COLUMNS)))
+        _set(self, "forecast", _array("GainSchedule.forecast", self.forecast, (horizon + 1, STATE_DIM)))
+        _set(self, "goal_id", _uint64("GainSchedule.goal_id", self.goal_id))
+        if not isinstance(self.timing, OptimiserTiming):
+            raise ProtocolError(f"GainSchedule.timing: expected OptimiserTiming, got {type(self.timing).__name__}")
+
+    @property
+    def horizon(self) -> int:
+        """N, the number of ticks the schedule covers."""
+        return self.gains.shape[0]
+
+    def _fill(self, message: Any) -> None:
+        message.id = self.id
+        message.first_tick = self.first_tick
+        message.horizon = self.horizon
+        message.gains.extend(self.gains.ravel().tolist())
+        message.forecast.extend(self.forecast.ravel().tolist())
+        message.goal_id = self.goal_id
+        for field in dataclasses.fields(self.timing):
+            setattr(message.timing, field.name, getattr(self.timing, field.name))
+
+    @classmethod
+    def _from_pb(cls, header: Header, message: Any) -> Self:
+        n = message.horizon
+        if n < 1:
+            raise ProtocolError(f"GainSchedule.horizon: expected N >= 1, got {n}")
+        gains_shape = (n, N_JOINTS, GAIN_COLUMNS)
+        forecast_shape = (n + 1, STATE_DIM)
+        return cls(
+            header=header,
+            id=message.id,
+            first_tick=message.first_tick,
+            gains=_unpack(
+                "GainSchedule.gains",
+                message.gains,
+                gains_shape,
+                f"N*{N_JOINTS}*{GAIN_COLUMNS} = {math.prod(gains_shape)} values for N={n}",
+            ),
+            forecast=_unpack(
+                "GainSchedule.forecast",
+                message.forecast,
+                forecast_shape,
+                f"(N+1)*{STATE_DIM} = {math.prod(forecast_shape)} values for N={n}",
+            ),
+            goal_id=message.goal_id,
+            timing=OptimiserTiming(
+                **{field.name: getattr(message.timing, field.name) for field in dataclasses.fields(OptimiserTiming)}
+            ),
+        )
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class Goal(Message):
+    """Batting goal: bat at ``position`` [m] with ``velocity`` [m/s] at sim time ``hit_time_ns``.
+
+    The weights (all >= 0) scale the optimiser's cost terms: q_p the squared
+    position error [m²], q_v the squared velocity error [(m/s)²], q_vib the
+    joint vibration, r_tau the squared torque.
+    """
+
+    _PB: ClassVar = pb.Goal
+    _TYPE: ClassVar = pb.MESSAGE_TYPE_GOAL
+
+    header: Header
+    id: int  # >= 1; 0 means "no goal" in GainSchedule
+    position: np.ndarray  # (3,) [m], world frame
+    velocity: np.ndarray  # (3,) [m/s], world frame
+    hit_time_ns: int  # T, absolute sim time [ns]
+    q_p: float
+    q_v: float
+    q_vib: float
+    r_tau: float
+
+    def _validate(self) -> None:
+        _set(self, "id", _uint64("Goal.id", self.id, low=1))
+        _set(self, "position", _array("Goal.position", self.position, (CARTESIAN_DIM,)))
+        _set(self, "velocity", _array("Goal.velocity", self.velocity, (CARTESIAN_DIM,)))
+        _set(self, "hit_time_ns", _time_ns("Goal.hit_time_ns", self.hit_time_ns))
+        for name in ("q_p", "q_v", "q_vib", "r_tau"):
+            _set(self, name, _real(f"Goal.{name}", getattr(self, name), low=0.0))
+
+    def _fill(self, message: Any) -> None:
+        message.id = self.id
+        message.position.extend(self.position.tolist())
+        message.velocity.extend(self.velocity.tolist())
+        message.hit_time_ns = self.hit_time_ns
+        message.q_p = self.q_p
+        message.q_v = self.q_v
+        message.q_vib = self.q_vib
+        message.r_tau = self.r_tau
+
+    @classmethod
+    def _from_pb(cls, header: Header, message: Any) -> Self:
+        return cls(
+            header=header,
+            id=message.id,
+            position=_unpack("Goal.position", message.position, (CARTESIAN_DIM,)),
+            velocity=_unpack("Goal.velocity", message.velocity, (CARTESIAN_DIM,)),
+            hit_time_ns=message.hit_time_ns,
+            q_p=message.q_p,
+            q_v=message.q_v,
+            q_vib=message.q_vib,
+            r_tau=message.r_tau,
+        )
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class Disturbance(Message):
+    """External torque [N·m] per joint, acting over sim time [start_ns, end_ns); end_ns None = open."""
+
+    _PB: ClassVar = pb.Disturbance
+    _TYPE: ClassVar = pb.MESSAGE_TYPE_DISTURBANCE
+
+    header: Header
+    torque: np.ndarray  # (3,) [N·m]
+    start_ns: int
+    end_ns: int | None = None
+
+    def _validate(self) -> None:
+        _set(self, "torque", _array("Disturbance.torque", self.torque, (N_JOINTS,)))
+        _set(self, "start_ns", _time_ns("Disturbance.start_ns", self.start_ns))
+        if self.end_ns is not None:
+            end_ns = _time_ns("Disturbance.end_ns", self.end_ns)
+            if end_ns <= self.start_ns:
+                raise ProtocolError(
+                    f"Disturbance.end_ns: expected > start_ns = {self.start_ns} or None (open), got {end_ns}"
+                )
+            _set(self, "end_ns", end_ns)
+
+    def is_active(self, sim_time_ns: int) -> bool:
+        """Whether the torque acts at ``sim_time_ns`` [ns]: start inclusive, end exclusive."""
+        return self.start_ns <= sim_time_ns and (self.end_ns is None or sim_time_ns < self.end_ns)
+
+    def _fill(self, message: Any) -> None:
+        message.torque.extend(self.torque.tolist())
+        message.start_ns = self.start_ns
+        if self.end_ns is not None:
+            message.end_ns = self.end_ns
+
+    @classmethod
+    def _from_pb(cls, header: Header, message: Any) -> Self:
+        return cls(
+            header=header,
+            torque=_unpack("Disturbance.torque", message.torque, (N_JOINTS,)),
+            start_ns=message.start_ns,
+            end_ns=message.end_ns if message.HasField("end_ns") else None,
+        )
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class Clock(Message):
+    """Simulation clock: firmware tick and sim time [ns]."""
+
+    _PB: ClassVar = pb.Clock
+    _TYPE: ClassVar = pb.MESSAGE_TYPE_CLOCK
+
+    header: Header
+    tick: int
+    sim_time_ns: int
+
+    def _validate(self) -> None:
+        _set(self, "tick", _uint64("Clock.tick", self.tick))
+        _set(self, "sim_time_ns", _time_ns("Clock.sim_time_ns", self.sim_time_ns))
+
+    def _fill(self, message: Any) -> None:
+        message.tick = self.tick
+        message.sim_time_ns = self.sim_time_ns
+
+    @classmethod
+    def _from_pb(cls, header: Header, message: Any) -> Self:
+        return cls(header=header, tick=message.tick, sim_time_ns=message.sim_time_ns)
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class Status(Message):
+    """Health report of one node: lifecycle state, counters, last error ("" = none), sim time [ns]."""
+
+    _PB: ClassVar = pb.Status
+    _TYPE: ClassVar = pb.MESSAGE_TYPE_STATUS
+
+    header: Header
+    node: str
+    state: NodeState
+    sim_time_ns: int
+    counters: Mapping[str, int] = dataclasses.field(default_factory=dict)
+    last_error: str = ""
+
+    def _validate(self) -> None:
+        validate_name(self.node, "Status.node")
+        _set(self, "state", _node_state(self.state))
+        _set(self, "sim_time_ns", _time_ns("Status.sim_time_ns", self.sim_time_ns))
+        _set(self, "counters", _counters(self.counters))
+        if not isinstance(self.last_error, str):
+            raise ProtocolError(f"Status.last_error: expected a str, got {type(self.last_error).__name__}")
+
+    def _fill(self, message: Any) -> None:
+        message.node = self.node
+        message.state = self.state
+        message.sim_time_ns = self.sim_time_ns
+        message.counters.update(self.counters)
+        message.last_error = self.last_error
+
+    @classmethod
+    def _from_pb(cls, header: Header, message: Any) -> Self:
+        return cls(
+            header=header,
+            node=message.node,
+            state=message.state,
+            sim_time_ns=message.sim_time_ns,
+            counters=dict(message.counters),
+            last_error=message.last_error,
+        )
+
+
+def _node_state(value: object) -> NodeState:
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise ProtocolError(f"Status.state: expected a NodeState, got {type(value).__name__} {value!r}")
+    try:
+        return NodeState(value)
+    except ValueError:
+        names = ", ".join(state.name for state in NodeState)
+        raise ProtocolError(f"Status.state: expected one of {names}, got {value}") from None
+
+
+def _counters(value: object) -> dict[str, int]:
+    """A copy with non-empty str keys and uint64 values.
+
+    A plain dict rather than a read-only proxy so that dataclasses.asdict and
+    copy.deepcopy keep working on Status; treat it as read-only.
+    """
+    if not isinstance(value, Mapping):
+        raise ProtocolError(f"Status.counters: expected a mapping str -> int, got {type(value).__name__}")
+    for key in value:
+        if not isinstance(key, str) or not key:
+            raise ProtocolError(f"Status.counters: expected non-empty str keys, got {key!r}")
+    return {key: _uint64(f"Status.counters[{key!r}]", count) for key, count in value.items()}
+
+
+MESSAGE_TYPES: Final[tuple[type[Message], ...]] = (State, Command, GainSchedule, Goal, Disturbance, Clock, Status)
+"""Every message class, in tloc.v1.MessageType order."""

@@ -1,0 +1,610 @@
+"""Tests of the protocol package: round trips, rejection of bad payloads, keys, schemas, MCAP."""
+
+from __future__ import annotations
+
+import dataclasses
+import inspect
+import math
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import zenoh
+from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+
+import protocol
+from protocol import (
+    Clock,
+    Command,
+    Disturbance,
+    GainSchedule,
+    Goal,
+    Header,
+    NodeState,
+    OptimiserTiming,
+    ProtocolError,
+    State,
+    Status,
+    keys,
+)
+from protocol import tloc_pb2 as pb
+from protocol.messages import INT64_MAX, UINT64_MAX, Message
+
+ROBOT = "doggy"
+
+
+# ------------------------------------------------------------------- samples
+
+
+def _header(sequence: int = 7) -> Header:
+    return Header(robot=ROBOT, publisher="plant", sequence=sequence)
+
+
+def _awkward(rng: np.random.Generator, shape: tuple[int, ...]) -> np.ndarray:
+    """Random doubles plus the values a lossy encoding would get wrong: -0.0, subnormal, extremes."""
+    values = rng.standard_normal(shape)
+    flat = values.reshape(-1)
+    specials = [-0.0, 5e-324, np.finfo(np.float64).max, -np.finfo(np.float64).max, 1 / 3]
+    flat[: len(specials)] = specials[: flat.size]
+    return values
+
+
+def _samples(extreme: bool, horizon: int = 500) -> list[Message]:
+    """One message of each type; ``extreme`` puts every integer at its maximum, else at 0."""
+    rng = np.random.default_rng(1 if extreme else 2)
+    big, time = (UINT64_MAX, INT64_MAX) if extreme else (0, 0)
+    header = _header(big)
+    timing = OptimiserTiming(forecast_ms=1.5, linearise_ms=2.25, discretise_ms=0.0, dp_ms=30.125, total_ms=34.0)
+    return [
+        State(
+            header=header,
+            tick=big,
+            sim_time_ns=time,
+            x=_awkward(rng, (12,)),
+            bat_position=_awkward(rng, (3,)),
+            bat_velocity=_awkward(rng, (3,)),
+        ),
+        Command(header=header, tick=big, torque=_awkward(rng, (3,)), gain_schedule_id=big),
+        GainSchedule(
+            header=header,
+            id=big or 1,
+            first_tick=big,
+            gains=_awkward(rng, (horizon, 3, 13)),
+            forecast=_awkward(rng, (horizon + 1, 12)),
+            goal_id=big,
+            timing=timing,
+        ),
+        Goal(
+            header=header,
+            id=big or 1,
+            position=_awkward(rng, (3,)),
+            velocity=_awkward(rng, (3,)),
+            hit_time_ns=time,
+            q_p=1e6,
+            q_v=0.0,
+            q_vib=np.finfo(np.float64).max,
+            r_tau=5e-324,
+        ),
+        Disturbance(
+            header=header,
+            torque=_awkward(rng, (3,)),
+            start_ns=time - 1 if extreme else 0,
+            end_ns=time if extreme else None,
+        ),
+        Clock(header=header, tick=big, sim_time_ns=time),
+        Status(
+            header=header,
+            node="firmware",
+            state=NodeState.FAILED if extreme else NodeState.STARTING,
+            sim_time_ns=time,
+            counters={"deadline_misses": big, "messages_sent": 3, "ünïcode": 1} if extreme else {},
+            last_error="solver diverged: ‖x‖ = ∞" if extreme else "",
+        ),
+    ]
+
+
+SAMPLES = _samples(True) + _samples(False)
+SMALL = _samples(True, horizon=2)  # for per-byte loops over whole payloads
+IDS = [f"{type(m).__name__}-{'max' if i < 7 else 'zero'}" for i, m in enumerate(SAMPLES)]
+
+
+def _mutated(message: Message, change: Callable[[Any], None]) -> bytes:
+    """``message`` encoded, changed at the protobuf level by ``change`` and re-encoded."""
+    raw = type(message)._PB.FromString(message.encode())
+    change(raw)
+    return raw.SerializeToString()
+
+
+# ---------------------------------------------------------------- round trip
+
+
+@pytest.mark.parametrize("message", SAMPLES, ids=IDS)
+def test_round_trip_is_exact(message: Message) -> None:
+    decoded = type(message).decode(message.encode())
+    assert decoded == message
+    for field in dataclasses.fields(message):
+        value = getattr(message, field.name)
+        if isinstance(value, np.ndarray):
+            got = getattr(decoded, field.name)
+            assert got.dtype == np.float64 and got.shape == value.shape
+            assert got.tobytes() == value.tobytes()  # bit-exact, e.g. -0.0 stays -0.0
+
+
+@pytest.mark.parametrize("message", SAMPLES, ids=IDS)
+def test_decode_accepts_bytearray_and_memoryview(message: Message) -> None:
+    data = message.encode()
+    assert type(message).decode(bytearray(data)) == message
+    assert type(message).decode(memoryview(data)) == message
+
+
+def test_encode_is_deterministic_for_maps() -> None:
+    a = Status(header=_header(), node="n", state=NodeState.RUNNING, sim_time_ns=1, counters={"a": 1, "b": 2})
+    b = Status(header=_header(), node="n", state=NodeState.RUNNING, sim_time_ns=1, counters={"b": 2, "a": 1})
+    assert a.encode() == b.encode()
+
+
+def test_messages_are_immutable_and_copy_their_arrays() -> None:
+    x = np.zeros(12)
+    state = State(header=_header(), tick=0, sim_time_ns=0, x=x, bat_position=[0, 0, 0], bat_velocity=(0, 0, 0))
+    x[0] = 1.0
+    assert state.x[0] == 0.0
+    with pytest.raises(ValueError):
+        state.x[0] = 2.0
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        state.tick = 1  # type: ignore[misc]
+
+
+@pytest.mark.parametrize("message", SAMPLES, ids=IDS)
+def test_messages_work_with_dataclass_tools(message: Message) -> None:
+    assert dataclasses.replace(message) == message
+    assert set(dataclasses.asdict(message)) == {f.name for f in dataclasses.fields(message)}
+
+
+def test_gain_schedule_horizon() -> None:
+    assert SAMPLES[2].horizon == 500
+    assert SMALL[2].horizon == 2
+
+
+def test_disturbance_interval_is_half_open() -> None:
+    closed = Disturbance(header=_header(), torque=[1, 0, 0], start_ns=10, end_ns=20)
+    assert [closed.is_active(t) for t in (9, 10, 19, 20)] == [False, True, True, False]
+    open_ended = Disturbance(header=_header(), torque=[1, 0, 0], start_ns=10)
+    assert open_ended.end_ns is None and open_ended.is_active(INT64_MAX)
+    assert not pb.Disturbance.FromString(open_ended.encode()).HasField("end_ns")
+
+
+def test_python_enums_match_the_proto() -> None:
+    proto_states = {v.name.removeprefix("NODE_STATE_"): v.number for v in pb.NodeState.DESCRIPTOR.values if v.number}
+    assert {s.name: s.value for s in NodeState} == proto_states
+    proto_types = {v.number for v in pb.MessageType.DESCRIPTOR.values if v.number}
+    assert sorted(cls._TYPE for cls in protocol.MESSAGE_TYPES) == sorted(proto_types)
+
+
+# ---------------------------------------------------------- decode rejection
+
+
+@pytest.mark.parametrize("cls", protocol.MESSAGE_TYPES)
+def test_decode_rejects_empty_payload(cls: type[Message]) -> None:
+    with pytest.raises(ProtocolError, match=rf"^{cls.__name__}\.header: missing"):
+        cls.decode(b"")
+
+
+@pytest.mark.parametrize("message", SAMPLES[:7], ids=IDS[:7])
+@pytest.mark.parametrize("version", [0, 2, 2**32 - 1])
+def test_decode_rejects_other_schema_versions(message: Message, version: int) -> None:
+    data = _mutated(message, lambda raw: setattr(raw.header, "schema_version", version))
+    with pytest.raises(
+        ProtocolError, match=rf"{type(message).__name__}\.header\.schema_version: expected 1, got {version}"
+    ):
+        type(message).decode(data)
+
+
+@pytest.mark.parametrize("message", SMALL, ids=lambda m: type(m).__name__)
+def test_decode_rejects_other_message_types(message: Message) -> None:
+    """Caught by the header's type, unless the field layouts already clash in parsing."""
+    data = message.encode()
+    for cls in protocol.MESSAGE_TYPES:
+        if cls is not type(message):
+            with pytest.raises(
+                ProtocolError,
+                match=rf"^{cls.__name__}(\.header\.type: expected MESSAGE_TYPE_\w+, got MESSAGE_TYPE_|: cannot parse)",
+            ):
+                cls.decode(data)
+
+
+@pytest.mark.parametrize("message", SMALL, ids=lambda m: type(m).__name__)
+def test_decode_rejects_every_truncation(message: Message) -> None:
+    """The header is the last field on the wire, so no proper prefix decodes."""
+    data = message.encode()
+    for length in range(len(data)):
+        with pytest.raises(ProtocolError, match=rf"^{type(message).__name__}"):
+            type(message).decode(data[:length])
+
+
+def test_decode_rejects_truncated_large_gain_schedule() -> None:
+    data = SAMPLES[2].encode()
+    for length in (1, len(data) // 2, len(data) - 100, len(data) - 1):
+        with pytest.raises(ProtocolError, match=r"^GainSchedule"):
+            GainSchedule.decode(data[:length])
+
+
+@pytest.mark.parametrize("cls", protocol.MESSAGE_TYPES)
+def test_decode_rejects_random_garbage(cls: type[Message]) -> None:
+    rng = np.random.default_rng(3)
+    for length in list(range(1, 64)) + [200, 1000, 10_000]:
+        with pytest.raises(ProtocolError, match=rf"^{cls.__name__}"):
+            cls.decode(rng.bytes(length))
+
+
+def test_decode_wraps_protobuf_errors() -> None:
+    with pytest.raises(ProtocolError, match=r"State: cannot parse 3 bytes as tloc\.v1\.State") as info:
+        State.decode(b"\xff\xff\xff")
+    assert type(info.value.__cause__).__name__ == "DecodeError"
+
+
+def _array_fields(message: Message) -> list[str]:
+    return [f.name for f in dataclasses.fields(message) if isinstance(getattr(message, f.name), np.ndarray)]
+
+
+ARRAY_CASES = [(m, name) for m in SMALL for name in _array_fields(m)]
+
+
+@pytest.mark.parametrize(("message", "field"), ARRAY_CASES, ids=[f"{type(m).__name__}.{f}" for m, f in ARRAY_CASES])
+@pytest.mark.parametrize("delta", [-1, +1])
+def test_decode_rejects_wrong_array_sizes(message: Message, field: str, delta: int) -> None:
+    def resize(raw: Any) -> None:
+        values = getattr(raw, field)
+        if delta < 0:
+            del values[-1]
+        else:
+            values.append(0.0)
+
+    n = getattr(message, field).size
+    with pytest.raises(
+        ProtocolError, match=rf"^{type(message).__name__}\.{field}: expected .*{n} values.*, got {n + delta}$"
+    ):
+        type(message).decode(_mutated(message, resize))
+
+
+def test_gain_schedule_size_error_explains_the_count() -> None:
+    data = _mutated(SAMPLES[2], lambda raw: raw.gains.__delitem__(-1))
+    with pytest.raises(ProtocolError) as info:
+        GainSchedule.decode(data)
+    assert str(info.value) == "GainSchedule.gains: expected N*3*13 = 19500 values for N=500, got 19499"
+    data = _mutated(SAMPLES[2], lambda raw: raw.forecast.append(1.0))
+    with pytest.raises(
+        ProtocolError, match=r"^GainSchedule\.forecast: expected \(N\+1\)\*12 = 6012 values for N=500, got 6013$"
+    ):
+        GainSchedule.decode(data)
+
+
+def test_decode_rejects_zero_horizon() -> None:
+    data = _mutated(SMALL[2], lambda raw: setattr(raw, "horizon", 0))
+    with pytest.raises(ProtocolError, match=r"GainSchedule\.horizon: expected N >= 1, got 0"):
+        GainSchedule.decode(data)
+
+
+def _float_paths(descriptor: Any, prefix: tuple[str, ...] = ()) -> list[tuple[str, ...]]:
+    """Every double field of a protobuf message type, nested ones included, except the header."""
+    paths = []
+    for field in descriptor.fields:
+        if field.type == field.TYPE_DOUBLE:
+            paths.append((*prefix, field.name))
+        elif (
+            field.message_type is not None and field.name != "header" and not field.message_type.GetOptions().map_entry
+        ):
+            paths.extend(_float_paths(field.message_type, (*prefix, field.name)))
+    return paths
+
+
+FLOAT_CASES = [(m, path) for m in SMALL for path in _float_paths(type(m)._PB.DESCRIPTOR)]
+
+
+@pytest.mark.parametrize(
+    ("message", "path"), FLOAT_CASES, ids=[f"{type(m).__name__}.{'.'.join(p)}" for m, p in FLOAT_CASES]
+)
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
+def test_decode_rejects_non_finite_floats(message: Message, path: tuple[str, ...], bad: float) -> None:
+    def poison(raw: Any) -> None:
+        *parents, name = path
+        for parent in parents:
+            raw = getattr(raw, parent)
+        if isinstance(getattr(raw, name), float):
+            setattr(raw, name, bad)
+        else:
+            getattr(raw, name)[-1] = bad
+
+    owner = "OptimiserTiming" if len(path) > 1 else type(message).__name__
+    with pytest.raises(ProtocolError, match=rf"^{owner}\.{path[-1]}: expected (a )?finite"):
+        type(message).decode(_mutated(message, poison))
+
+
+@pytest.mark.parametrize("state", [0, 99])
+def test_decode_rejects_unknown_node_states(state: int) -> None:
+    data = _mutated(SAMPLES[6], lambda raw: setattr(raw, "state", state))
+    with pytest.raises(ProtocolError, match=rf"Status\.state: expected one of STARTING, .*, got {state}"):
+        Status.decode(data)
+
+
+@pytest.mark.parametrize(("field", "value"), [("robot", ""), ("robot", "a/b"), ("publisher", "p*")])
+def test_decode_rejects_bad_header_names(field: str, value: str) -> None:
+    data = _mutated(SMALL[5], lambda raw: setattr(raw.header, field, value))
+    with pytest.raises(ProtocolError, match=rf"Header\.{field}"):
+        Clock.decode(data)
+
+
+# ---------------------------------------------------- construction rejection
+
+
+def _state(**changes: Any) -> State:
+    fields = dict(
+        header=_header(), tick=1, sim_time_ns=1, x=np.zeros(12), bat_position=np.zeros(3), bat_velocity=np.zeros(3)
+    )
+    return State(**(fields | changes))
+
+
+def _schedule(**changes: Any) -> GainSchedule:
+    fields = dataclasses.asdict(SMALL[2]) | {"header": _header(), "timing": SMALL[2].timing}
+    return GainSchedule(**(fields | changes))
+
+
+@pytest.mark.parametrize(
+    ("build", "pattern"),
+    [
+        (lambda: _state(x=np.zeros(11)), r"State\.x: expected shape \(12,\), got \(11,\)"),
+        (lambda: _state(x=np.zeros((12, 1))), r"State\.x: expected shape"),
+        (lambda: _state(x=["a"] * 12), r"State\.x: expected an array of floats"),
+        (
+            lambda: _state(bat_velocity=[0, math.nan, 0]),
+            r"State\.bat_velocity: expected finite values, got nan at index \[1\]",
+        ),
+        (lambda: _state(bat_position=[0, 0, -math.inf]), r"State\.bat_position: expected finite values, got -inf"),
+        (lambda: _state(sim_time_ns=0.001), r"State\.sim_time_ns: expected an integer number of ns, got float"),
+        (lambda: _state(sim_time_ns=-1), r"State\.sim_time_ns: expected 0 <= value"),
+        (lambda: _state(sim_time_ns=INT64_MAX + 1), r"State\.sim_time_ns: expected 0 <= value"),
+        (lambda: _state(tick=True), r"State\.tick: expected an integer, got bool"),
+        (lambda: _state(tick=UINT64_MAX + 1), r"State\.tick: expected 0 <= value"),
+        (lambda: _state(header=None), r"State\.header: expected a Header"),
+        (
+            lambda: _schedule(gains=np.zeros((0, 3, 13)), forecast=np.zeros((1, 12))),
+            r"GainSchedule\.gains: expected shape \(N, 3, 13\) with N >= 1",
+        ),
+        (lambda: _schedule(gains=np.zeros((2, 3, 12))), r"GainSchedule\.gains: expected shape \(2, 3, 13\)"),
+        (
+            lambda: _schedule(forecast=np.zeros((2, 12))),
+            r"GainSchedule\.forecast: expected shape \(3, 12\), got \(2, 12\)",
+        ),
+        (lambda: _schedule(id=0), r"GainSchedule\.id: expected 1 <= value"),
+        (lambda: _schedule(timing=None), r"GainSchedule\.timing: expected OptimiserTiming"),
+        (
+            lambda: OptimiserTiming(forecast_ms=-1, linearise_ms=0, discretise_ms=0, dp_ms=0, total_ms=0),
+            r"OptimiserTiming\.forecast_ms: expected a float >= 0",
+        ),
+        (lambda: dataclasses.replace(SMALL[3], q_vib=-0.5), r"Goal\.q_vib: expected a float >= 0"),
+        (lambda: dataclasses.replace(SMALL[3], r_tau="1"), r"Goal\.r_tau: expected a float, got str"),
+        (
+            lambda: dataclasses.replace(SMALL[3], hit_time_ns=1.0),
+            r"Goal\.hit_time_ns: expected an integer number of ns",
+        ),
+        (
+            lambda: Disturbance(header=_header(), torque=[0, 0, 0], start_ns=5, end_ns=5),
+            r"Disturbance\.end_ns: expected > start_ns = 5",
+        ),
+        (lambda: dataclasses.replace(SMALL[6], state=0), r"Status\.state: expected one of"),
+        (lambda: dataclasses.replace(SMALL[6], state="RUNNING"), r"Status\.state: expected a NodeState, got str"),
+        (lambda: dataclasses.replace(SMALL[6], counters={"": 1}), r"Status\.counters: expected non-empty str keys"),
+        (lambda: dataclasses.replace(SMALL[6], counters={"n": -1}), r"Status\.counters\['n'\]: expected 0 <= value"),
+        (lambda: dataclasses.replace(SMALL[6], node="a b"), r"Status\.node: 'a b' contains ' '"),
+        (lambda: Header(robot="doggy", publisher="plant", sequence=-1), r"Header\.sequence: expected 0 <= value"),
+    ],
+)
+def test_construction_validates(build: Callable[[], object], pattern: str) -> None:
+    with pytest.raises(ProtocolError, match=pattern):
+        build()
+
+
+def test_protocol_error_is_a_value_error() -> None:
+    assert issubclass(ProtocolError, ValueError)
+
+
+# ---------------------------------------------------------------------- keys
+
+
+def _all_keys(robot: str) -> list[str]:
+    return [
+        keys.state(robot),
+        keys.command(robot),
+        keys.gains(robot),
+        keys.goal(robot),
+        keys.disturbance(robot),
+        keys.clock(robot),
+        keys.status(robot, "plant"),
+    ]
+
+
+def test_keys_are_namespaced_by_robot() -> None:
+    assert _all_keys("doggy") == [
+        "tloc/doggy/state",
+        "tloc/doggy/command",
+        "tloc/doggy/gains",
+        "tloc/doggy/goal",
+        "tloc/doggy/disturbance",
+        "tloc/doggy/clock",
+        "tloc/doggy/status/plant",
+    ]
+    assert keys.all_topics("doggy") == "tloc/doggy/**"
+
+
+@pytest.mark.parametrize(("a", "b"), [("doggy", "kitty"), ("a", "ab"), ("ab", "a"), ("status", "state")])
+def test_two_robots_keys_never_overlap(a: str, b: str) -> None:
+    own, other = zenoh.KeyExpr(keys.all_topics(a)), zenoh.KeyExpr(keys.all_topics(b))
+    for key in map(zenoh.KeyExpr, _all_keys(a)):
+        assert own.includes(key)
+        assert not key.intersects(other)
+    assert not own.intersects(other)
+
+
+BAD_NAMES = [
+    "",
+    "a/b",
+    "/",
+    "*",
+    "**",
+    "a*",
+    "$*",
+    "a$b",
+    "a?",
+    "#x",
+    " a",
+    "a b",
+    "a\tb",
+    "a\n",
+    "a\u00a0b",
+    "a\x00",
+    7,
+    None,
+]
+
+
+@pytest.mark.parametrize("name", BAD_NAMES, ids=repr)
+def test_bad_robot_names_are_rejected(name: Any) -> None:
+    with pytest.raises(ProtocolError, match=r"robot name: "):
+        keys.state(name)
+    with pytest.raises(ProtocolError, match=r"node name: "):
+        keys.status(ROBOT, name)
+
+
+def test_every_key_is_a_valid_zenoh_key() -> None:
+    for key in _all_keys("doggy-2_α.v1") + [keys.all_topics("x")]:
+        assert str(zenoh.KeyExpr(key)) == key
+
+
+def test_parse_key_maps_keys_to_message_classes() -> None:
+    found = {keys.parse_key(key) for key in _all_keys(ROBOT)}
+    assert {t.message_class for t in found} == set(protocol.MESSAGE_TYPES)
+    assert keys.parse_key(zenoh.KeyExpr("tloc/doggy/status/optimiser")) == keys.Topic("doggy", "status", "optimiser")
+    assert keys.parse_key("tloc/doggy/gains").message_class is GainSchedule
+
+
+@pytest.mark.parametrize(
+    "key",
+    [
+        "tloc/doggy",
+        "other/doggy/state",
+        "tloc/doggy/stat",
+        "tloc/doggy/state/x",
+        "tloc/doggy/status",
+        "tloc/a b/state",
+        "tloc/doggy/status/a/b",
+    ],
+)
+def test_parse_key_rejects_foreign_keys(key: str) -> None:
+    with pytest.raises(ProtocolError):
+        keys.parse_key(key)
+
+
+def test_topic_tables_are_complete() -> None:
+    assert set(keys.TOPIC_MESSAGES.values()) == set(protocol.MESSAGE_TYPES)
+    assert set(keys.QOS) == set(keys.TOPIC_MESSAGES) == set(keys.PROTOBUF_TYPES)
+    assert keys.PROTOBUF_TYPES["gains"] == "tloc.v1.GainSchedule"
+    assert keys.PROTOBUF_TYPES["status"] == "tloc.v1.Status"
+
+
+def test_publisher_options_fit_declare_publisher() -> None:
+    accepted = set(inspect.signature(zenoh.Session.declare_publisher).parameters)
+    for topic in keys.TOPIC_MESSAGES:
+        options = keys.publisher_options(topic)
+        assert set(options) <= accepted
+        assert str(options["encoding"]) == f"application/protobuf;{keys.PROTOBUF_TYPES[topic]}"
+
+
+# ------------------------------------------------------ schemas, MCAP, codegen
+
+
+def _assert_matches(raw: Any, message: Message) -> None:
+    """A protobuf message decoded without project code holds the dataclass's values."""
+    assert raw.DESCRIPTOR.full_name == type(message).protobuf_type()
+    assert raw.header.schema_version == protocol.SCHEMA_VERSION
+    for field in dataclasses.fields(message):
+        value, got = getattr(message, field.name), getattr(raw, field.name)
+        if isinstance(value, np.ndarray):
+            assert np.array(got).tobytes() == value.ravel().tobytes()
+        elif dataclasses.is_dataclass(value):
+            assert {f.name: getattr(got, f.name) for f in dataclasses.fields(value)} == dataclasses.asdict(value)
+        elif value is None:
+            assert not raw.HasField(field.name)
+        elif isinstance(value, dict):
+            assert dict(got) == dict(value)
+        else:
+            assert got == value
+    if isinstance(message, GainSchedule):
+        assert raw.horizon == message.horizon
+
+
+def _class_from_schema(name: str, schema: bytes) -> Any:
+    """What a generic tool does: rebuild the class from the schema bytes in a fresh pool."""
+    pool = descriptor_pool.DescriptorPool()
+    for file in descriptor_pb2.FileDescriptorSet.FromString(schema).file:
+        pool.Add(file)
+    return message_factory.GetMessageClass(pool.FindMessageTypeByName(name))
+
+
+@pytest.mark.parametrize("topic", sorted(keys.TOPIC_MESSAGES))
+def test_file_descriptor_set_alone_decodes_each_topic(topic: str) -> None:
+    cls = keys.TOPIC_MESSAGES[topic]
+    rebuilt = _class_from_schema(keys.PROTOBUF_TYPES[topic], cls.file_descriptor_set())
+    assert rebuilt is not cls._PB
+    for message in SAMPLES:
+        if type(message) is cls:
+            _assert_matches(rebuilt.FromString(message.encode()), message)
+
+
+def test_mcap_round_trip_decodes_without_project_code(tmp_path: Path) -> None:
+    from mcap.reader import make_reader
+    from mcap.writer import Writer
+    from mcap_protobuf.decoder import DecoderFactory
+
+    path = tmp_path / "all.mcap"
+    messages = {keys.parse_key(k).topic: k for k in _all_keys(ROBOT)}
+    with path.open("wb") as stream:
+        writer = Writer(stream)
+        writer.start()
+        for log_time, message in enumerate(SAMPLES[:7]):
+            cls = type(message)
+            schema_id = writer.register_schema(
+                name=cls.protobuf_type(), encoding=protocol.SCHEMA_ENCODING, data=cls.file_descriptor_set()
+            )
+            topic = next(t for t, c in keys.TOPIC_MESSAGES.items() if c is cls)
+            channel_id = writer.register_channel(
+                topic=messages[topic], message_encoding=protocol.MESSAGE_ENCODING, schema_id=schema_id
+            )
+            writer.add_message(channel_id=channel_id, log_time=log_time, data=message.encode(), publish_time=log_time)
+        writer.finish()
+
+    with path.open("rb") as stream:
+        read = list(make_reader(stream, decoder_factories=[DecoderFactory()]).iter_decoded_messages())
+    assert len(read) == 7
+    for (schema, channel, record, decoded), message in zip(read, SAMPLES[:7], strict=True):
+        assert schema.encoding == "protobuf" and channel.message_encoding == "protobuf"
+        assert keys.parse_key(channel.topic).message_class is type(message)
+        assert type(decoded) is not type(message)._PB  # built from the file's schema, not our module
+        _assert_matches(decoded, message)
+        assert type(message).decode(record.data) == message
+
+
+def test_committed_tloc_pb2_matches_the_proto() -> None:
+    pytest.importorskip("grpc_tools", reason="grpcio-tools not installed: pip install --no-deps grpcio-tools==1.65.5")
+    from protocol.generate import compile_file_descriptor
+
+    compiled = descriptor_pb2.FileDescriptorProto.FromString(compile_file_descriptor())
+    committed = descriptor_pb2.FileDescriptorProto.FromString(pb.DESCRIPTOR.serialized_pb)
+    assert committed == compiled, "protocol/tloc_pb2.py is stale: run .venv/bin/python protocol/generate.py"
+
+
+def test_generated_code_does_not_pin_the_protobuf_runtime() -> None:
+    """Gencode calling runtime_version would demand protobuf >= its protoc version (see generate.py)."""
+    source = Path(pb.__file__).read_text()
+    assert "runtime_version" not in source
+    assert "# Protobuf Python Version: 5.26.1" in source
