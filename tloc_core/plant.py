@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from .dynamics import Model, STATE_DIM, INPUT_DIM, _f_dyn_kernel, _points
+from .dynamics import INPUT_DIM, STATE_DIM, Model, _flexible_point, _points
 from .params import Friction, Robot
 
 __all__ = ["Plant", "plant_step", "simulate_policy", "plant_rhs", "friction_torque", "perturbed_robot", "DEFAULT_SUBSTEPS", "FRICTION_SUBSTEPS"]
@@ -85,37 +85,53 @@ def perturbed_robot(robot: Robot, *, B_scale: np.ndarray, K_scale: np.ndarray, D
 
 @njit(cache=True)
 def _friction(thd, fr):
-    """τ_f per axis (zero when fr[0] == 0)."""
-    out = np.zeros(3)
+    """τ_f per axis as a tuple (zero when fr[0] == 0)."""
     if fr[0] == 0.0:
-        return out
+        return (0.0, 0.0, 0.0)
+    out = [0.0, 0.0, 0.0]
     for i in range(3):
         level = fr[2] + (fr[1] - fr[2]) * np.exp(-((thd[i] / fr[3]) ** 2))
         out[i] = -level * np.tanh(thd[i] / fr[4])
-    return out
+    return (out[0], out[1], out[2])
 
 
 @njit(cache=True)
-def _rhs(x, u, tau_dist, fr, inertia, mass_com, g, B, K, D, work_x, work_u, work_t, work_out):
-    work_x[0, :] = x
-    work_u[0, :] = u
-    work_t[0, :] = tau_dist + _friction(x[9:12], fr)
-    _f_dyn_kernel(work_x, work_u, work_t, inertia, mass_com, g, B, K, D, work_out)
-    return work_out[0].copy()
+def _rhs_into(x, u, tau_dist, fr, inertia, mass_com, g, B, K, D, out):
+    """ẋ of the plant at one point, written into out (12,): no allocation in the integrator loop."""
+    f = _friction((x[9], x[10], x[11]), fr)
+    tau = (tau_dist[0] + f[0], tau_dist[1] + f[1], tau_dist[2] + f[2])
+    qd, qdd, thd, thdd, _ = _flexible_point(x, u, tau, inertia, mass_com, g, B, K, D)
+    for i in range(3):
+        out[i] = qd[i]
+        out[3 + i] = qdd[i]
+        out[6 + i] = thd[i]
+        out[9 + i] = thdd[i]
+
+
+@njit(cache=True)
+def _rk4_into(x, u, tau_dist, dt, substeps, fr, inertia, mass_com, g, B, K, D, work):
+    """Classical RK4 over [0, dt) in place on x (12,); work is (5, 12) scratch."""
+    k1, k2, k3, k4, xt = work[0], work[1], work[2], work[3], work[4]
+    h = dt / substeps
+    for _ in range(substeps):
+        _rhs_into(x, u, tau_dist, fr, inertia, mass_com, g, B, K, D, k1)
+        for i in range(12):
+            xt[i] = x[i] + 0.5 * h * k1[i]
+        _rhs_into(xt, u, tau_dist, fr, inertia, mass_com, g, B, K, D, k2)
+        for i in range(12):
+            xt[i] = x[i] + 0.5 * h * k2[i]
+        _rhs_into(xt, u, tau_dist, fr, inertia, mass_com, g, B, K, D, k3)
+        for i in range(12):
+            xt[i] = x[i] + h * k3[i]
+        _rhs_into(xt, u, tau_dist, fr, inertia, mass_com, g, B, K, D, k4)
+        for i in range(12):
+            x[i] += (h / 6.0) * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
 
 
 @njit(cache=True)
 def _rk4_kernel(x0, u, tau_dist, dt, substeps, fr, inertia, mass_com, g, B, K, D):
-    work_x, work_u = np.empty((1, 12)), np.empty((1, 3))
-    work_t, work_out = np.empty((1, 3)), np.empty((1, 12))
-    h = dt / substeps
     x = x0.copy()
-    for _ in range(substeps):
-        k1 = _rhs(x, u, tau_dist, fr, inertia, mass_com, g, B, K, D, work_x, work_u, work_t, work_out)
-        k2 = _rhs(x + 0.5 * h * k1, u, tau_dist, fr, inertia, mass_com, g, B, K, D, work_x, work_u, work_t, work_out)
-        k3 = _rhs(x + 0.5 * h * k2, u, tau_dist, fr, inertia, mass_com, g, B, K, D, work_x, work_u, work_t, work_out)
-        k4 = _rhs(x + h * k3, u, tau_dist, fr, inertia, mass_com, g, B, K, D, work_x, work_u, work_t, work_out)
-        x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    _rk4_into(x, u, tau_dist, dt, substeps, fr, inertia, mass_com, g, B, K, D, np.empty((5, 12)))
     return x
 
 
@@ -155,8 +171,9 @@ def plant_rhs(plant: Plant, x: np.ndarray, u: np.ndarray, tau_dist: np.ndarray |
     """ẋ of the plant (with its friction and the disturbance), (12,); for tests and reference integrators."""
     x, u, tau = _check_step_inputs(x, u, tau_dist, 1.0)
     m = plant.model
-    work = (np.empty((1, 12)), np.empty((1, 3)), np.empty((1, 3)), np.empty((1, 12)))
-    return _rhs(x, u, tau, plant._friction_array(), m.inertia, m.mass_com, m.gravity, m.B, m.K, m.D, *work)
+    out = np.empty(12)
+    _rhs_into(x, u, tau, plant._friction_array(), m.inertia, m.mass_com, m.gravity, m.B, m.K, m.D, out)
+    return out
 
 
 def friction_torque(friction: Friction, thd: np.ndarray) -> np.ndarray:
@@ -170,12 +187,19 @@ def friction_torque(friction: Friction, thd: np.ndarray) -> np.ndarray:
 
 @njit(cache=True)
 def _policy_rollout_kernel(x0, gains, tau_dist, dt, substeps, fr, inertia, mass_com, g, B, K, D, xs, us):
-    xs[0, :] = x0
+    work = np.empty((5, 12))
+    x = x0.copy()
+    u = np.empty(3)
+    xs[0, :] = x
     for n in range(gains.shape[0]):
-        x = xs[n]
-        u = gains[n, :, :12] @ x + gains[n, :, 12]
+        for i in range(3):  # u = K̄_n (x, 1)
+            acc = gains[n, i, 12]
+            for j in range(12):
+                acc += gains[n, i, j] * x[j]
+            u[i] = acc
         us[n, :] = u
-        xs[n + 1, :] = _rk4_kernel(x, u, tau_dist, dt, substeps, fr, inertia, mass_com, g, B, K, D)
+        _rk4_into(x, u, tau_dist, dt, substeps, fr, inertia, mass_com, g, B, K, D, work)
+        xs[n + 1, :] = x
 
 
 def simulate_policy(
