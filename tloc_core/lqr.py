@@ -1,0 +1,622 @@
+r"""Discretisation and finite-horizon LQR for the affine, time-varying LQ problem.
+
+Paper: Schütte & Frese, Sections 5.2-5.3 (Eq. 35-41).  Everything here is a pure
+function over arrays with time as axis 0; the hot loops are numba kernels.
+
+Notation
+--------
+``N`` time steps, augmented state dimension ``n`` (``x̄ = (x, 1)``, so ``x`` has
+``n - 1`` components; 13 in the project), input dimension ``m`` (3).
+
+Continuous affine linearisation at step k (Eq. 22-24)::
+
+    d/dt x̄ = Ā_k x̄ + B̄_k u,     Ā_k = [[A_k, c_k], [0, 0]],   B̄_k = [[B_k], [0]]
+
+Discretisation with sample time dt (Eq. 35-38)::
+
+    exp([[Ā_k, B̄_k], [0, 0]] dt) = [[A_d,k, B_d,k], [0, I]]      (ZOH, exact)
+    A_d,k = I + Ā_k dt,  B_d,k = B̄_k dt                           (Euler, Eq. 38)
+
+Discrete LQ problem solved by :func:`dplqr_affine` (Eq. 39, plus a cross term)::
+
+    minimise   J = x̄_Nᵀ Q_f x̄_N + Σ_{k=0}^{N-1} ( x̄_kᵀ Q_k x̄_k + u_kᵀ R_k u_k + 2 u_kᵀ S_k x̄_k )
+    subject to x̄_{k+1} = A_k x̄_k + B_k u_k,    x̄_0 given.
+
+Backward Riccati recursion (Eq. 40-41), P_N = Q_f::
+
+    H_k = R_k + B_kᵀ P_{k+1} B_k                       (m, m), SPD
+    G_k = B_kᵀ P_{k+1} A_k + S_k                       (m, n)
+    K_k = -H_k⁻¹ G_k                                   u_k = K_k x̄_k
+    P_k = Q_k + A_kᵀ P_{k+1} A_k - G_kᵀ H_k⁻¹ G_k      optimal cost x̄_0ᵀ P_0 x̄_0
+
+Because the last state component is the constant 1, the affine terms (c_k, the
+linear cost terms) live in the last row/column of the matrices and the plain LQ
+recursion handles them without special cases.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+__all__ = ["discretise_zoh", "discretise_euler", "dplqr_affine"]
+
+# Truncation thresholds for the degree-q Taylor polynomial of exp used by
+# discretise_zoh, q = 8, 12, 16 (Paterson-Stockmeyer with 4, 5, 6 products):
+# theta_q is the root of h_q(θ) = Σ_{j≥q} θ^j/(j+1)! = 2⁻⁵³.
+# h_q bounds the relative truncation error of Γ = Σ_j X^j Y/(j+1)! (and θ·h_q
+# that of Φ = exp(X)), so below theta_q truncation is at unit-roundoff level.
+# Computed offline with scipy.optimize.brentq; tests/test_lqr.py re-derives them.
+_TAYLOR_THETAS = (0.05016187769488725, 0.30608499749137436, 0.8147526971970065)
+
+
+# --------------------------------------------------------------------------- #
+# input validation (plain Python: runs once per call, not per time step)
+# --------------------------------------------------------------------------- #
+
+
+def _as_float_array(name: str, value, ndim_expected: tuple[int, ...], shape_text: str) -> np.ndarray:
+    arr = np.asarray(value)
+    if arr.dtype.kind not in "iuf":
+        raise ValueError(f"{name} must be a real float array of shape {shape_text}, got dtype {arr.dtype}")
+    if arr.ndim not in ndim_expected:
+        raise ValueError(f"{name} must have shape {shape_text}, got {arr.shape}")
+    arr = np.ascontiguousarray(arr, dtype=np.float64)
+    if not np.isfinite(arr).all():
+        idx = tuple(int(i) for i in np.argwhere(~np.isfinite(arr))[0])
+        raise ValueError(f"{name} must be finite, got {arr[idx]} at index {idx}")
+    return arr
+
+
+def _check_shape(name: str, arr: np.ndarray, expected: tuple[int, ...], shape_text: str) -> None:
+    if arr.shape != expected:
+        raise ValueError(f"{name} must have shape {shape_text} = {expected}, got {arr.shape}")
+
+
+def _validate_continuous(A_bar, B_bar, dt) -> tuple[np.ndarray, np.ndarray, float]:
+    A_bar = _as_float_array("A_bar", A_bar, (3,), "(N, n, n)")
+    B_bar = _as_float_array("B_bar", B_bar, (3,), "(N, n, m)")
+    N, n, n2 = A_bar.shape
+    if n != n2 or n < 1:
+        raise ValueError(f"A_bar must have shape (N, n, n) with n >= 1, got {A_bar.shape}")
+    if B_bar.shape[:2] != (N, n):
+        raise ValueError(f"B_bar must have shape (N, n, m) = ({N}, {n}, m) to match A_bar, got {B_bar.shape}")
+    # Augmented form x̄ = (x, 1): d/dt of the constant component is 0 (Eq. 23-24).
+    if np.any(A_bar[:, -1, :] != 0.0):
+        k = int(np.nonzero(np.any(A_bar[:, -1, :] != 0.0, axis=1))[0][0])
+        raise ValueError(
+            f"A_bar must be in augmented form with a zero last row (x̄ = (x, 1)), "
+            f"got nonzero last row at time step {k}: {A_bar[k, -1, :]}"
+        )
+    if np.any(B_bar[:, -1, :] != 0.0):
+        k = int(np.nonzero(np.any(B_bar[:, -1, :] != 0.0, axis=1))[0][0])
+        raise ValueError(
+            f"B_bar must be in augmented form with a zero last row, got nonzero last row at time step {k}: "
+            f"{B_bar[k, -1, :]}"
+        )
+    try:
+        dt_f = float(dt)
+    except (TypeError, ValueError):
+        raise ValueError(f"dt must be a positive finite float, got {dt!r}") from None
+    if not (math.isfinite(dt_f) and dt_f > 0.0):
+        raise ValueError(f"dt must be a positive finite float, got {dt!r}")
+    return A_bar, B_bar, dt_f
+
+
+# --------------------------------------------------------------------------- #
+# discretisation
+# --------------------------------------------------------------------------- #
+
+
+@njit(cache=True)
+def _norm1(X: np.ndarray, ncols: int, colsum: np.ndarray) -> float:
+    # 1-norm (max column sum) of the square block X[:, :ncols].  Column sums are
+    # accumulated row by row into colsum (length >= ncols): independent
+    # accumulators vectorise, unlike one serial sum per column.
+    for j in range(ncols):
+        colsum[j] = 0.0
+    for i in range(X.shape[0]):
+        for j in range(ncols):
+            colsum[j] += abs(X[i, j])
+    best = 0.0
+    for j in range(ncols):
+        best = max(best, colsum[j])
+    return best
+
+
+@njit(cache=True)
+def _balance(X: np.ndarray, Y: np.ndarray, d: np.ndarray, rs: np.ndarray, cs: np.ndarray) -> bool:
+    # Osborne / LAPACK-gebal style diagonal balancing X <- D⁻¹ X D, Y <- D⁻¹ Y,
+    # d <- d·diag(D), with D a power of two per row (exact in floating point).
+    # Why: the flexible-joint A mixes positions and velocities, so A·dt has
+    # entries ~50 (K/B_m·dt, M⁻¹K·dt) next to entries ~1e-3 (dt·I) although
+    # |λ dt| ≈ 0.3.  Balancing brings ‖X‖₁ from ~75 to ~0.5, so the Taylor
+    # degree stays low and no squaring is needed for dt = 1 ms.  Any D gives the
+    # same exp mathematically (and the degree is chosen from the balanced
+    # powers), so D only affects speed, never correctness.
+    # rs, cs: (nx,) work arrays for the off-diagonal row and column 1-norms.
+    # Returns whether D changed.
+    nx = X.shape[0]
+    changed = False
+    for _sweep in range(20):  # converges in a few sweeps; cap guards pathologies
+        # All row/column sums in one row-major pass (independent accumulators
+        # vectorise); within the sweep they are updated incrementally.
+        for j in range(nx):
+            cs[j] = 0.0
+        for i in range(nx):
+            s = 0.0
+            for j in range(nx):
+                a = abs(X[i, j])
+                cs[j] += a
+                s += a
+            rs[i] = s
+        for i in range(nx):
+            a = abs(X[i, i])
+            rs[i] -= a
+            cs[i] -= a
+        converged = True
+        for i in range(nx):
+            c = cs[i]
+            r = rs[i]
+            if c == 0.0 or r == 0.0:
+                continue
+            # f = 2^e with f²·c ≈ r (ratio r/c ends in (1/2, 2]); loops rather
+            # than log2 because with a warm start they almost never iterate.
+            s = c + r
+            f = 1.0
+            while c < 0.5 * r and f < 1e100:
+                f *= 2.0
+                c *= 2.0
+                r *= 0.5
+            while 0.5 * c >= r and f > 1e-100:
+                f *= 0.5
+                c *= 0.5
+                r *= 2.0
+            if c + r >= 0.95 * s:
+                continue
+            converged = False
+            changed = True
+            d[i] *= f
+            finv = 1.0 / f
+            for j in range(nx):
+                if j != i:
+                    cs[j] += abs(X[i, j]) * (finv - 1.0)
+                    rs[j] += abs(X[j, i]) * (f - 1.0)
+            cs[i] = c
+            rs[i] = r
+            for j in range(nx):
+                X[i, j] *= finv
+            for j in range(nx):
+                X[j, i] *= f
+            for j in range(Y.shape[1]):
+                Y[i, j] *= finv
+        if converged:
+            break
+    return changed
+
+
+@njit(cache=True)
+def _powers(X, P1, P2, P3, P4, colsum) -> float:
+    # P1 = [X, Y] (X block copied in), P_{k+1} = X P_k for Paterson-Stockmeyer
+    # with block size 4 (3 products).  Returns α for the truncation bound:
+    # ‖h(X)‖ ≤ h(α) for a power series h with nonnegative coefficients starting
+    # at power ℓ ≥ p(p-1), α = max(‖X^p‖^{1/p}, ‖X^{p+1}‖^{1/(p+1)}) (Al-Mohy &
+    # Higham 2009, Thm 4.2).  With p = 3 (ℓ ≥ 8 here) α is close to the spectral
+    # radius even when ‖X‖ overestimates it (non-normal X), and X³, X⁴ are
+    # needed anyway.
+    nx = X.shape[0]
+    for i in range(nx):
+        for j in range(nx):
+            P1[i, j] = X[i, j]
+    np.dot(X, P1, P2)
+    np.dot(X, P2, P3)
+    np.dot(X, P3, P4)
+    return max(np.cbrt(_norm1(P3, nx, colsum)), math.sqrt(math.sqrt(_norm1(P4, nx, colsum))))
+
+
+@njit(cache=True)
+def _zoh_kernel(A_bar, B_bar, dt, thetas, A_d, B_d) -> int:
+    # Per step: with X = A dt (nx, nx) and Y = [c, B] dt (nx, 1+m), the
+    # augmented matrix F dt = [[X, Y], [0, 0]] (Eq. 36-37) has powers
+    # F^k = [[X^k, X^{k-1} Y], [0, 0]], so every block we need lives in an
+    # (nx, w) array P_k = [X^k, X^{k-1} Y], w = nx + 1 + m, with P_{k+1} = X P_k.
+    # exp(F dt) = [[Φ, Γ], [0, I]],  Φ = exp(X),  Γ = Σ_j X^j Y/(j+1)!.
+    # Products go through np.dot (BLAS dgemm): ~3x faster than numba loops at
+    # 12x16 because numba does not SLP-vectorise short fixed loops.
+    # Returns -1, or the first step whose powers overflowed.
+    N, n, _ = A_bar.shape
+    m = B_bar.shape[2]
+    nx = n - 1
+    w = nx + 1 + m
+    # Flat buffers with 2-D views: element-wise updates run as one long loop
+    # over nx*w entries (vectorises well), products use the (nx, w) views.
+    buf = np.empty((6, nx * w))
+    P1f, P2f, P3f, P4f, Rf, Tf = buf[0], buf[1], buf[2], buf[3], buf[4], buf[5]
+    P1 = P1f.reshape((nx, w))
+    P2 = P2f.reshape((nx, w))
+    P3 = P3f.reshape((nx, w))
+    P4 = P4f.reshape((nx, w))
+    R = Rf.reshape((nx, w))
+    T = Tf.reshape((nx, w))
+    X = np.empty((nx, nx))
+    X4 = np.empty((nx, nx))
+    d = np.ones(nx)
+    dinv = np.ones(nx)
+    colsum = np.empty(nx)
+    rs = np.empty(nx)
+    coef = np.empty(17)  # 1/k!, k = 0..16
+    coef[0] = 1.0
+    for k in range(1, 17):
+        coef[k] = coef[k - 1] / k
+
+    for k in range(N):
+        # Warm start: apply the current balancing D (computed at k = 0; the
+        # linearisations change slowly along a trajectory).  D is a power of
+        # two per row, so this is exact.
+        for i in range(nx):
+            di = dt * dinv[i]
+            for j in range(nx):
+                X[i, j] = A_bar[k, i, j] * d[j] * di
+            P1[i, nx] = A_bar[k, i, nx] * di
+            for j in range(m):
+                P1[i, nx + 1 + j] = B_bar[k, i, j] * di
+        if k == 0:
+            _balance(X, P1[:, nx:], d, rs, colsum)
+        alpha = _powers(X, P1, P2, P3, P4, colsum)
+        # Re-balance only if the inherited D is not good enough for the top
+        # degree without squaring; a balancing sweep costs about as much as the
+        # products it could save, so it is not run every step.
+        if alpha > thetas[2] and k > 0 and _balance(X, P1[:, nx:], d, rs, colsum):
+            alpha = _powers(X, P1, P2, P3, P4, colsum)
+        if not math.isfinite(alpha):  # X⁴ overflowed: ‖A dt‖ ≳ 1e77
+            return k
+        for i in range(nx):
+            dinv[i] = 1.0 / d[i]
+
+        s = 0
+        if alpha <= thetas[0]:
+            r = 2
+        elif alpha <= thetas[1]:
+            r = 3
+        else:
+            r = 4
+            if alpha > thetas[2]:
+                # Scaling and squaring: exp(F dt) = exp(F dt/2^s)^(2^s); the
+                # powers rescale exactly by 2^{-sk}.
+                s = int(math.ceil(math.log2(alpha / thetas[2])))
+                sc = 0.5**s
+                sc2 = sc * sc
+                for i in range(nx * w):
+                    P1f[i] *= sc
+                    P2f[i] *= sc2
+                    P3f[i] = (P3f[i] * sc2) * sc  # stepwise: no underflow of
+                    P4f[i] = (P4f[i] * sc2) * sc2  # the factor for large s
+        q = 4 * r
+        for i in range(nx):
+            for j in range(nx):
+                X4[i, j] = P4[i, j]
+
+        # Horner in F⁴ over B_b = Σ_{j=0..3} c_{4b+j} F^j (c_k = 1/k!).  F^0 = I
+        # adds c_{4b} to the X block's diagonal and c_{4b}·I to the implicit
+        # bottom-right block (tracked as rho), and F⁴·[[R_x, R_y], [0, rho I]]
+        # = [[X⁴R_x, X⁴R_y + rho X³Y], [0, 0]].
+        a1 = coef[q - 3]
+        a2 = coef[q - 2]
+        a3 = coef[q - 1]
+        a4 = coef[q]
+        for i in range(nx * w):
+            Rf[i] = a1 * P1f[i] + a2 * P2f[i] + a3 * P3f[i] + a4 * P4f[i]
+        rho = coef[q - 4]
+        for i in range(nx):
+            R[i, i] += rho
+        for b in range(r - 2, -1, -1):
+            np.dot(X4, R, T)
+            a1 = coef[4 * b + 1]
+            a2 = coef[4 * b + 2]
+            a3 = coef[4 * b + 3]
+            for i in range(nx * w):
+                Rf[i] = Tf[i] + a1 * P1f[i] + a2 * P2f[i] + a3 * P3f[i]
+            for i in range(nx):
+                for j in range(nx, w):
+                    R[i, j] += rho * P4[i, j]
+            rho = coef[4 * b]
+            for i in range(nx):
+                R[i, i] += rho
+
+        # Squaring: [[Φ, Γ], [0, I]]² = [[Φ², ΦΓ + Γ], [0, I]].
+        for _ in range(s):
+            for i in range(nx):
+                for j in range(nx):
+                    X4[i, j] = R[i, j]
+            np.dot(X4, R, T)
+            for i in range(nx):
+                for j in range(nx, w):
+                    T[i, j] += R[i, j]
+            for i in range(nx * w):
+                Rf[i] = Tf[i]
+
+        # Undo balancing: Φ = D Φ̃ D⁻¹, Γ = D Γ̃.  The last rows are set, not
+        # computed, so they are exactly (0, …, 0, 1) and 0.
+        for i in range(nx):
+            di = d[i]
+            for j in range(nx):
+                A_d[k, i, j] = R[i, j] * di * dinv[j]
+            A_d[k, i, nx] = R[i, nx] * di
+            for j in range(m):
+                B_d[k, i, j] = R[i, nx + 1 + j] * di
+        for j in range(nx):
+            A_d[k, nx, j] = 0.0
+        A_d[k, nx, nx] = 1.0
+        for j in range(m):
+            B_d[k, nx, j] = 0.0
+    return -1
+
+
+def discretise_zoh(A_bar: np.ndarray, B_bar: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """Exact zero-order-hold discretisation of the augmented affine system (Eq. 36-37).
+
+    The firmware holds u constant over each sample, so the exact discrete system is
+    ``exp([[Ā_k, B̄_k], [0, 0]] dt) = [[A_d,k, B_d,k], [0, I]]``.
+
+    Args:
+        A_bar: (N, n, n) continuous Ā_k = [[A_k, c_k], [0, 0]]; last row must be zero.
+        B_bar: (N, n, m) continuous B̄_k = [[B_k], [0]]; last row must be zero.
+        dt: sample time T_s > 0.
+
+    Returns:
+        A_d: (N, n, n) = [[exp(A dt), Γ_c], [0, 1]], last row exactly (0, …, 0, 1).
+        B_d: (N, n, m) = [[Γ_B], [0]], last row exactly 0; [Γ_c, Γ_B] = ∫₀^dt exp(A s) ds [c, B].
+
+    Method: with X = A dt and Y = [c, B] dt, a degree q ∈ {8, 12, 16} Taylor
+    polynomial of exp([[X, Y], [0, 0]]) is evaluated by Paterson-Stockmeyer
+    (4-6 products of (n-1, n-1) by (n-1, n+m)), q chosen from ‖X^p‖^{1/p}
+    bounds so that the truncation error is below 2⁻⁵³ relative; scaling and
+    squaring only when that is not enough (e.g. dt = 50 ms on the robot).  X is
+    first balanced by an exact power-of-two diagonal similarity D, which makes
+    the norm bounds sharp for the stiff flexible-joint matrices.  D is computed
+    at k = 0 and inherited by later steps (refreshed when it is not good
+    enough), so A_d[k] may differ from discretising step k alone by rounding,
+    ~1e-16 relative.  Agrees with scipy.linalg.expm to ~1e-15 relative at
+    dt = 1 ms.
+
+    Raises:
+        ValueError: on wrong shapes, non-finite entries, a nonzero last row of
+            A_bar or B_bar, dt not positive and finite, or ‖A dt‖ so large that
+            the powers overflow.
+    """
+    A_bar, B_bar, dt = _validate_continuous(A_bar, B_bar, dt)
+    N, n, m = B_bar.shape
+    A_d = np.empty((N, n, n))
+    B_d = np.empty((N, n, m))
+    if n == 1:  # no x at all, only the constant component
+        A_d[:] = 1.0
+        B_d[:] = 0.0
+    elif N:
+        bad = _zoh_kernel(A_bar, B_bar, dt, np.array(_TAYLOR_THETAS), A_d, B_d)
+        if bad >= 0:
+            raise ValueError(
+                f"‖A_bar[{bad}]‖₁·dt must be small enough for its powers not to overflow (≲ 1e77), "
+                f"got {np.abs(A_bar[bad]).sum(axis=0).max() * dt:.3g}"
+            )
+    return A_d, B_d
+
+
+def discretise_euler(A_bar: np.ndarray, B_bar: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """First-order (explicit Euler) discretisation, the paper's Eq. 38.
+
+    ``[[A_d, B_d], [0, I]] = I + [[Ā, B̄], [0, 0]] dt``, i.e. A_d = I + Ā dt, B_d = B̄ dt.
+
+    Args:
+        A_bar: (N, n, n) continuous Ā_k; last row must be zero.
+        B_bar: (N, n, m) continuous B̄_k; last row must be zero.
+        dt: sample time T_s > 0.
+
+    Returns:
+        A_d: (N, n, n), last row exactly (0, …, 0, 1).
+        B_d: (N, n, m), last row exactly 0.
+    """
+    A_bar, B_bar, dt = _validate_continuous(A_bar, B_bar, dt)
+    n = A_bar.shape[1]
+    A_d = A_bar * dt
+    A_d += np.eye(n)  # broadcasts over time; one allocation in total
+    B_d = B_bar * dt
+    return A_d, B_d
+
+
+# --------------------------------------------------------------------------- #
+# finite-horizon affine LQR (dplqrAffine)
+# --------------------------------------------------------------------------- #
+
+
+@njit(cache=True)
+def _first_non_pd(R: np.ndarray) -> int:
+    # Index of the first R_k whose symmetric part has no Cholesky factor, or -1.
+    T, m, _ = R.shape
+    L = np.empty((m, m))
+    for k in range(T):
+        for j in range(m):
+            for i in range(j, m):
+                s = 0.5 * (R[k, i, j] + R[k, j, i])
+                for l in range(j):
+                    s -= L[i, l] * L[j, l]
+                if i == j:
+                    if not s > 0.0:
+                        return k
+                    L[j, j] = math.sqrt(s)
+                else:
+                    L[i, j] = s / L[j, j]
+    return -1
+
+
+@njit(cache=True)
+def _dplqr_kernel(A, B, Q, R, Q_f, S, K, P) -> int:
+    # Backward Riccati recursion (Eq. 40-41 with cross term).  Q and R have a
+    # leading dimension of N or 1 (broadcast); S has N or 0 (no cross term).
+    # Returns -1 on success, else the step k where H_k was not positive definite.
+    N, n, _ = A.shape
+    m = B.shape[2]
+    w = n + m
+    nQ = Q.shape[0]
+    nR = R.shape[0]
+    nS = S.shape[0]
+    AB = np.empty((n, w))   # [A_k, B_k]
+    M = np.empty((n, w))    # P_{k+1} [A_k, B_k] = [PA, PB]
+    Z = np.empty((w, w))    # [A, B]ᵀ P_{k+1} [A, B] (upper triangle used)
+    L = np.empty((m, m))    # Cholesky factor of H_k
+    Linv = np.empty(m)      # 1 / diag(L): multiply instead of divide
+    Gt = np.empty((m, n))   # L⁻¹ G_k
+
+    # Only the symmetric part of Q_f, Q, R enters the cost (x̄ᵀQx̄ = x̄ᵀ sym(Q) x̄).
+    for i in range(n):
+        for j in range(n):
+            P[N, i, j] = 0.5 * (Q_f[i, j] + Q_f[j, i])
+
+    for k in range(N - 1, -1, -1):
+        kq = k if nQ > 1 else 0
+        kr = k if nR > 1 else 0
+        for i in range(n):
+            for j in range(n):
+                AB[i, j] = A[k, i, j]
+            for j in range(m):
+                AB[i, n + j] = B[k, i, j]
+        # M = P_{k+1} [A, B] = [PA, PB] and Z = [A, B]ᵀ M, both by BLAS: one
+        # (n, n+m) and one (n+m, n+m) product per step instead of four.  The
+        # full square Z costs a little more than its triangle but keeps dgemm;
+        # only Z's upper triangle is read below.
+        np.dot(P[k + 1], AB, M)
+        np.dot(AB.T, M, Z)
+        # H = R + BᵀPB (Z's lower-right block) -> Cholesky H = L Lᵀ.
+        for j in range(m):
+            for i in range(j, m):
+                s = 0.5 * (R[kr, i, j] + R[kr, j, i]) + Z[n + j, n + i]
+                for l in range(j):
+                    s -= L[i, l] * L[j, l]
+                if i == j:
+                    if not s > 0.0:  # also catches NaN from overflow
+                        return k
+                    L[j, j] = math.sqrt(s)
+                    Linv[j] = 1.0 / L[j, j]
+                else:
+                    L[i, j] = s * Linv[j]
+        # Gt = L⁻¹ G, G = BᵀPA + S (Z's upper-right block read transposed).
+        for i in range(m):
+            for c in range(n):
+                Gt[i, c] = Z[c, n + i]
+            if nS > 0:
+                for c in range(n):
+                    Gt[i, c] += S[k, i, c]
+            for l in range(i):
+                g = L[i, l]
+                for c in range(n):
+                    Gt[i, c] -= g * Gt[l, c]
+            for c in range(n):
+                Gt[i, c] *= Linv[i]
+        # K = -L⁻ᵀ Gt  (Eq. 41) by back substitution.
+        for i in range(m - 1, -1, -1):
+            for c in range(n):
+                K[k, i, c] = -Gt[i, c]
+            for l in range(i + 1, m):
+                g = L[l, i]
+                for c in range(n):
+                    K[k, i, c] -= g * K[k, l, c]
+            for c in range(n):
+                K[k, i, c] *= Linv[i]
+        # P_k = Q + AᵀPA - GᵀH⁻¹G = Q + AᵀPA - Gtᵀ Gt  (Eq. 40).  Upper triangle
+        # only, then mirrored: P stays exactly symmetric, so rounding asymmetry
+        # cannot build up over hundreds of steps (it would make H and the gains
+        # depend on which triangle a product happens to read).
+        for i in range(n):
+            for j in range(i, n):
+                P[k, i, j] = Z[i, j] + 0.5 * (Q[kq, i, j] + Q[kq, j, i])
+            for l in range(m):
+                g = Gt[l, i]
+                for j in range(i, n):
+                    P[k, i, j] -= g * Gt[l, j]
+        for i in range(1, n):
+            for j in range(i):
+                P[k, i, j] = P[k, j, i]
+    return -1
+
+
+def dplqr_affine(
+    A: np.ndarray,
+    B: np.ndarray,
+    Q: np.ndarray,
+    R: np.ndarray,
+    Q_f: np.ndarray,
+    *,
+    S: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Finite-horizon time-varying LQR by backward dynamic programming (dplqrAffine, Eq. 39-41).
+
+    Minimises ``x̄_Nᵀ Q_f x̄_N + Σ_k x̄_kᵀQ_k x̄_k + u_kᵀR_k u_k + 2 u_kᵀS_k x̄_k``
+    subject to ``x̄_{k+1} = A_k x̄_k + B_k u_k`` (see the module docstring).
+    Only the symmetric parts of Q, Q_f and R enter the cost and are used.  That
+    Q and Q_f are PSD is not checked (an eigendecomposition per step would cost
+    more than the recursion); a non-convex problem shows up as an H_k that is
+    not positive definite.
+
+    Args:
+        A: (N, n, n) discrete system matrices A_k.
+        B: (N, n, m) discrete input matrices B_k.
+        Q: (N, n, n) or (n, n) (broadcast over time) state cost, symmetric PSD.
+        R: (N, m, m) or (m, m) (broadcast over time) input cost, symmetric positive definite.
+        Q_f: (n, n) final cost, symmetric PSD.
+        S: (N, m, n) cross term, or None for zero.
+
+    Returns:
+        K: (N, m, n) feedback gains, u_k = K_k x̄_k (Eq. 41).
+        P: (N + 1, n, n) symmetric cost-to-go matrices, P_N = Q_f (sym. part);
+           the optimal cost from x̄_0 is x̄_0ᵀ P_0 x̄_0.
+
+    Raises:
+        ValueError: on wrong shapes, non-finite entries, R_k not positive definite,
+            or R_k + B_kᵀP_{k+1}B_k not positive definite (non-convex problem,
+            e.g. an indefinite Q).
+    """
+    A = _as_float_array("A", A, (3,), "(N, n, n)")
+    N, n, n2 = A.shape
+    if n != n2 or n < 1:
+        raise ValueError(f"A must have shape (N, n, n) with n >= 1, got {A.shape}")
+    B = _as_float_array("B", B, (3,), "(N, n, m)")
+    if B.shape[:2] != (N, n):
+        raise ValueError(f"B must have shape (N, n, m) = ({N}, {n}, m) to match A, got {B.shape}")
+    m = B.shape[2]
+    Q = _as_float_array("Q", Q, (2, 3), "(N, n, n) or (n, n)")
+    if Q.ndim == 2:
+        _check_shape("Q", Q, (n, n), "(n, n)")
+        Q = Q[None]
+    else:
+        _check_shape("Q", Q, (N, n, n), "(N, n, n)")
+    R = _as_float_array("R", R, (2, 3), "(N, m, m) or (m, m)")
+    if R.ndim == 2:
+        _check_shape("R", R, (m, m), "(m, m)")
+        R = R[None]
+    else:
+        _check_shape("R", R, (N, m, m), "(N, m, m)")
+    Q_f = _as_float_array("Q_f", Q_f, (2,), "(n, n)")
+    _check_shape("Q_f", Q_f, (n, n), "(n, n)")
+    if S is None:
+        S = np.zeros((0, m, n))
+    else:
+        S = _as_float_array("S", S, (3,), "(N, m, n)")
+        _check_shape("S", S, (N, m, n), "(N, m, n)")
+
+    bad = _first_non_pd(R)
+    if bad >= 0:
+        raise ValueError(
+            f"R must be symmetric positive definite, got R[{bad}] with eigenvalues "
+            f"{np.linalg.eigvalsh(0.5 * (R[bad] + R[bad].T))}"
+        )
+
+    K = np.empty((N, m, n))
+    P = np.empty((N + 1, n, n))
+    bad = _dplqr_kernel(A, B, Q, R, Q_f, S, K, P)
+    if bad >= 0:
+        raise ValueError(
+            f"R_k + B_kᵀ P_(k+1) B_k must be positive definite, but is not at k = {bad}: "
+            f"the LQ problem is not convex (Q and Q_f must be positive semidefinite)"
+        )
+    return K, P
