@@ -135,25 +135,23 @@ class QoS:
     express: bool  # send at once instead of batching: lower latency, more packets
 
 
-# The 1 kHz control loop (clock -> state -> command) must never be held up
-# behind bulk traffic, and a co-simulation must not silently lose a tick: so
-# real-time priority, express, and BLOCK (back-pressure rather than drop).
-_CONTROL_LOOP = QoS(zenoh.Priority.REAL_TIME, zenoh.CongestionControl.BLOCK, express=True)
-# Gain schedules are ~200 kB every 50 ms: batched, just below the loop.
-_BULK = QoS(zenoh.Priority.INTERACTIVE_HIGH, zenoh.CongestionControl.BLOCK, express=False)
-# Goals and disturbances are rare events that must arrive.
-_EVENT = QoS(zenoh.Priority.DATA_HIGH, zenoh.CongestionControl.BLOCK, express=False)
-# Status is periodic and superseded by the next report: dropping is fine.
-_HEALTH = QoS(zenoh.Priority.BACKGROUND, zenoh.CongestionControl.DROP, express=False)
+# Control topics (the 1 kHz loop, the gains it runs on, goals, disturbances)
+# must never be held up behind other traffic, and a co-simulation must not
+# silently lose a message: real-time priority, express (no batching delay)
+# and BLOCK (back-pressure; Zenoh's default DROP loses messages under load).
+_CONTROL = QoS(zenoh.Priority.REAL_TIME, zenoh.CongestionControl.BLOCK, express=True)
+# Status is for people and the recorder: lower priority, batched, but still
+# not dropped, so that a recording counts every message without gaps.
+_HEALTH = QoS(zenoh.Priority.DATA_LOW, zenoh.CongestionControl.BLOCK, express=False)
 
 QOS: Final[Mapping[str, QoS]] = MappingProxyType(
     {
-        "state": _CONTROL_LOOP,
-        "command": _CONTROL_LOOP,
-        "clock": _CONTROL_LOOP,
-        "gains": _BULK,
-        "goal": _EVENT,
-        "disturbance": _EVENT,
+        "state": _CONTROL,
+        "command": _CONTROL,
+        "clock": _CONTROL,
+        "gains": _CONTROL,
+        "goal": _CONTROL,
+        "disturbance": _CONTROL,
         "status": _HEALTH,
     }
 )

@@ -400,6 +400,11 @@ class GainSchedule(Message):
     ``gains[k]`` (3×13) applies at tick ``first_tick + k`` to the homogeneous
     state (x, 1), giving torque [N·m]; ``forecast[k]`` is the state x* the
     optimiser predicted for that tick (``forecast[N]`` is the end state).
+
+    N = 0 is an acknowledgement: the optimiser ran the update for
+    ``first_tick`` and has no new policy (no goal, or its time has come), so
+    the firmware keeps what it has. In lockstep the firmware waits for the
+    answer to every update, so every update publishes exactly one schedule.
     """
 
     _PB: ClassVar = pb.GainSchedule
@@ -417,9 +422,9 @@ class GainSchedule(Message):
         _set(self, "id", _uint64("GainSchedule.id", self.id, low=1))
         _set(self, "first_tick", _uint64("GainSchedule.first_tick", self.first_tick))
         gains = _float_array("GainSchedule.gains", self.gains)
-        horizon = gains.shape[0] if gains.ndim == 3 else 0
-        if horizon < 1:
-            raise ProtocolError(f"GainSchedule.gains: expected shape (N, 3, 13) with N >= 1, got {gains.shape}")
+        if gains.ndim != 3:
+            raise ProtocolError(f"GainSchedule.gains: expected shape (N, 3, 13) with N >= 0, got {gains.shape}")
+        horizon = gains.shape[0]
         _set(self, "gains", _frozen("GainSchedule.gains", gains, (horizon, N_JOINTS, GAIN_COLUMNS)))
         _set(self, "forecast", _array("GainSchedule.forecast", self.forecast, (horizon + 1, STATE_DIM)))
         _set(self, "goal_id", _uint64("GainSchedule.goal_id", self.goal_id))
@@ -444,8 +449,6 @@ class GainSchedule(Message):
     @classmethod
     def _from_pb(cls, header: Header, message: Any) -> Self:
         n = message.horizon
-        if n < 1:
-            raise ProtocolError(f"GainSchedule.horizon: expected N >= 1, got {n}")
         gains_shape = (n, N_JOINTS, GAIN_COLUMNS)
         forecast_shape = (n + 1, STATE_DIM)
         return cls(

@@ -280,9 +280,13 @@ def test_gain_schedule_size_error_explains_the_count() -> None:
         GainSchedule.decode(data)
 
 
-def test_decode_rejects_zero_horizon() -> None:
+def test_zero_horizon_is_an_acknowledgement() -> None:
+    """N = 0: the update ran and there is no new policy; it round-trips, and stray arrays are rejected."""
+    ack = dataclasses.replace(SMALL[2], gains=np.zeros((0, 3, 13)), forecast=np.zeros((1, 12)))
+    back = GainSchedule.decode(ack.encode())
+    assert back.horizon == 0 and back.forecast.shape == (1, 12) and back.first_tick == ack.first_tick
     data = _mutated(SMALL[2], lambda raw: setattr(raw, "horizon", 0))
-    with pytest.raises(ProtocolError, match=r"GainSchedule\.horizon: expected N >= 1, got 0"):
+    with pytest.raises(ProtocolError, match=r"GainSchedule\.gains: expected N\*3\*13 = 0 values for N=0"):
         GainSchedule.decode(data)
 
 
@@ -368,8 +372,8 @@ def _schedule(**changes: Any) -> GainSchedule:
         (lambda: _state(tick=UINT64_MAX + 1), r"State\.tick: expected 0 <= value"),
         (lambda: _state(header=None), r"State\.header: expected a Header"),
         (
-            lambda: _schedule(gains=np.zeros((0, 3, 13)), forecast=np.zeros((1, 12))),
-            r"GainSchedule\.gains: expected shape \(N, 3, 13\) with N >= 1",
+            lambda: _schedule(gains=np.zeros((3, 13)), forecast=np.zeros((1, 12))),
+            r"GainSchedule\.gains: expected shape \(N, 3, 13\) with N >= 0",
         ),
         (lambda: _schedule(gains=np.zeros((2, 3, 12))), r"GainSchedule\.gains: expected shape \(2, 3, 13\)"),
         (

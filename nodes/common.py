@@ -1,0 +1,120 @@
+"""What every node shares: the command line, logging, counters, Status, clean shutdown."""
+
+from __future__ import annotations
+
+import os
+
+# Several processes share two cores: one BLAS thread each, before numpy loads.
+for _name in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_name, "1")
+
+import argparse
+import logging
+import signal
+import sys
+from collections import Counter
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from protocol import messages as msg
+from protocol.messages import Header, NodeState
+
+from .transport import Transport
+
+__all__ = [
+    "Output",
+    "NodeHealth",
+    "status_message",
+    "setup_logging",
+    "install_stop_handler",
+    "StopRequested",
+    "node_parser",
+    "check_finite_vector",
+]
+
+Output = tuple[str, msg.Message]
+"""(topic suffix, message) a step wants published."""
+
+CLOCK_MODES = ("lockstep", "realtime")
+
+
+@dataclass
+class NodeHealth:
+    """Counters and the last error a node reports on Status.
+
+    Attributes:
+        node: node name.
+        state: lifecycle state.
+        counters: monotonically increasing counts (messages, rejections, waits, …).
+        last_error: the latest error, "" if none.
+    """
+
+    node: str
+    state: NodeState = NodeState.STARTING
+    counters: Counter = field(default_factory=Counter)
+    last_error: str = ""
+
+    def error(self, logger: logging.Logger, text: str, counter: str) -> None:
+        """Log, count and remember an error; the node keeps running."""
+        logger.error(text)
+        self.counters[counter] += 1
+        self.last_error = text
+
+
+def status_message(health: NodeHealth, header: Header, sim_time_ns: int) -> msg.Status:
+    return msg.Status(
+        header=header,
+        node=health.node,
+        state=health.state,
+        counters={k: int(v) for k, v in health.counters.items()},
+        last_error=health.last_error[:1000],
+        sim_time_ns=max(0, int(sim_time_ns)),
+    )
+
+
+def check_finite_vector(value: np.ndarray, size: int, name: str) -> np.ndarray:
+    value = np.asarray(value, dtype=float)
+    if value.shape != (size,) or not np.all(np.isfinite(value)):
+        raise ValueError(f"{name}: expected {size} finite numbers, got {value.tolist()}")
+    return value
+
+
+def setup_logging(node: str, level: str = "INFO") -> logging.Logger:
+    logging.basicConfig(
+        level=getattr(logging, level.upper(), logging.INFO),
+        format=f"%(asctime)s {node:<9} %(levelname)-7s %(message)s",
+        stream=sys.stderr,
+    )
+    return logging.getLogger(f"tloc.{node}")
+
+
+class StopRequested(Exception):
+    """SIGTERM or SIGINT: finish cleanly (Status STOPPED, session closed)."""
+
+
+def install_stop_handler() -> None:
+    def _stop(signum, frame):  # noqa: ARG001
+        raise StopRequested(signal.Signals(signum).name)
+
+    signal.signal(signal.SIGTERM, _stop)
+    signal.signal(signal.SIGINT, _stop)
+
+
+def node_parser(prog: str, description: str) -> argparse.ArgumentParser:
+    from .transport import add_bus_arguments
+
+    parser = argparse.ArgumentParser(prog=prog, description=description)
+    add_bus_arguments(parser)
+    parser.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+    return parser
+
+
+def publish_all(transport: Transport, outputs: list[Output]) -> None:
+    for topic, message in outputs:
+        transport.publish(topic, message)
+
+
+def header_source(transport: Transport) -> Callable[[str], Header]:
+    return transport.header

@@ -1,0 +1,194 @@
+"""The firmware node: every tick, u = K̄ₖ·(xₖ, 1) from the latest gain schedule. Nothing else.
+
+    python -m nodes.firmware [--mode lockstep|realtime] [--latency-ms D]
+
+It imports nothing from the optimiser: it knows gain schedules, not how they
+are made. Without a schedule covering the tick (none yet, or past its last
+step) it commands tloc_core.firmware.SAFE_COMMAND (zero torque).
+
+Lockstep: at the ticks where an optimiser update is due (k − D a multiple of
+the 50-tick update period) the firmware waits for the optimiser's answer for
+that tick — a schedule with first_tick = k, or an empty acknowledgement —
+unless the optimiser's liveliness token is gone (then it goes on with the
+last schedule, and says so on Status). Realtime: it never waits; a schedule
+applies from the tick at which it arrives.
+"""
+
+from __future__ import annotations
+
+from . import common  # noqa: F401  (BLAS thread limits before numpy loads)
+
+import logging
+import time
+from bisect import insort
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from protocol import messages as msg
+from protocol.messages import Header, NodeState
+from tloc_core.firmware import firmware_step
+from tloc_core.schedule import GainSchedule
+
+from .common import NodeHealth, Output, StopRequested, install_stop_handler, node_parser, setup_logging, status_message
+from .transport import Event, PeerAlive, PeerLost, Received, Rejected, Transport
+
+log = logging.getLogger("tloc.firmware")
+
+NODE = "firmware"
+
+
+@dataclass
+class FirmwareState:
+    """What the firmware holds.
+
+    Attributes:
+        lockstep: wait for the optimiser's answer at update ticks.
+        latency_ticks: D, the optimiser's latency (schedules from update k start at k + D).
+        update_period_ticks: ticks between optimiser updates (50).
+        header: next header for a topic.
+        active: the schedule in use.
+        pending: received schedules not yet due, by first tick.
+        answered: update ticks the optimiser has answered (schedule or acknowledgement).
+        waiting: the State held while waiting for the optimiser.
+        optimiser_alive: whether the optimiser's liveliness token is present.
+    """
+
+    lockstep: bool
+    latency_ticks: int
+    update_period_ticks: int
+    header: Callable[[str], Header]
+    active: GainSchedule | None = None
+    pending: list[tuple[int, int, GainSchedule]] = field(default_factory=list)
+    answered: set[int] = field(default_factory=set)
+    waiting: msg.State | None = None
+    optimiser_alive: bool = False
+    sim_time_ns: int = 0
+    health: NodeHealth = field(default_factory=lambda: NodeHealth(NODE, NodeState.RUNNING))
+
+
+def _due(state: FirmwareState, tick: int) -> bool:
+    k = tick - state.latency_ticks
+    return k >= 0 and k % state.update_period_ticks == 0
+
+
+def _schedule(m: msg.GainSchedule) -> GainSchedule:
+    return GainSchedule(schedule_id=m.id, first_tick=m.first_tick, gains=m.gains, forecast=m.forecast, goal_id=m.goal_id)
+
+
+def command(state: FirmwareState, s: msg.State) -> list[Output]:
+    """Command(k) for State(k): promote the schedules due by k, then u = K̄ₖ·(xₖ, 1)."""
+    while state.pending and state.pending[0][0] <= s.tick:
+        _, _, state.active = state.pending.pop(0)
+    u, covered = firmware_step(state.active, s.tick, s.x)
+    c = state.health.counters
+    c["commands"] += 1
+    if not covered:
+        c["safe_commands"] += 1
+    state.answered.discard(s.tick)
+    state.sim_time_ns = s.sim_time_ns
+    out: list[Output] = [(
+        "command",
+        msg.Command(header=state.header("command"), tick=s.tick, torque=u,
+                    gain_schedule_id=state.active.schedule_id if covered else 0),
+    )]
+    if s.tick % 100 == 0:
+        out.append(status(state))
+    return out
+
+
+def status(state: FirmwareState) -> Output:
+    return ("status", status_message(state.health, state.header("status"), state.sim_time_ns))
+
+
+def step(state: FirmwareState, event: Event) -> tuple[FirmwareState, list[Output]]:
+    """The firmware's reaction to one event (updates ``state`` in place and returns it)."""
+    c = state.health.counters
+    if isinstance(event, Rejected):
+        state.health.error(log, f"rejected a {event.topic} message: {event.error}", "rejected")
+        return state, [status(state)]
+    if isinstance(event, PeerAlive) and event.node == "optimiser":
+        state.optimiser_alive = True
+        return state, []
+    if isinstance(event, PeerLost) and event.node == "optimiser":
+        state.optimiser_alive = False
+        state.health.error(log, "optimiser lost: going on with the last gain schedule", "optimiser_lost")
+        held, state.waiting = state.waiting, None
+        return state, ([status(state)] + (command(state, held) if held is not None else []))
+    if not isinstance(event, Received):
+        return state, []
+    m = event.message
+    if event.topic == "gains":
+        c["schedules"] += 1
+        state.answered.add(m.first_tick)
+        if m.horizon > 0:
+            insort(state.pending, (m.first_tick, m.id, _schedule(m)), key=lambda item: (item[0], item[1]))
+        else:
+            c["acknowledgements"] += 1
+        if state.waiting is not None and state.waiting.tick in state.answered:
+            held, state.waiting = state.waiting, None
+            return state, command(state, held)
+        return state, []
+    if event.topic == "state":
+        if state.lockstep and state.optimiser_alive and _due(state, m.tick) and m.tick not in state.answered:
+            state.waiting = m  # the optimiser's answer for this tick is on its way
+            c["waits"] += 1
+            return state, []
+        return state, command(state, m)
+    return state, []
+
+
+def run(state: FirmwareState, transport: Transport, *, optimiser_timeout_s: float) -> None:
+    waiting_since = None
+    while True:
+        event = transport.receive(0.05)
+        if event is None:
+            if state.waiting is not None and waiting_since is not None and time.monotonic() - waiting_since > optimiser_timeout_s:
+                state.health.error(log, f"no answer from the optimiser for tick {state.waiting.tick} within "
+                                   f"{optimiser_timeout_s:.1f} s: going on with the last schedule", "optimiser_late")
+                held, state.waiting = state.waiting, None
+                outputs = command(state, held)
+            else:
+                continue
+        else:
+            state, outputs = step(state, event)
+        if state.waiting is None:
+            waiting_since = None
+        elif waiting_since is None:
+            waiting_since = time.monotonic()
+        for topic, message in outputs:
+            transport.publish(topic, message)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = node_parser("python -m nodes.firmware", __doc__.split("\n\n")[0])
+    parser.add_argument("--mode", default="lockstep", choices=("lockstep", "realtime"), help="clock mode (default: %(default)s)")
+    parser.add_argument("--latency-ms", type=int, default=0, help="optimiser latency D in whole ms (default: 0)")
+    parser.add_argument("--update-period-ticks", type=int, default=50, help="ticks between optimiser updates (default: 50)")
+    parser.add_argument("--optimiser-timeout-s", type=float, default=10.0,
+                        help="lockstep: longest wait for the optimiser's answer before going on (default: %(default)s)")
+    args = parser.parse_args(argv)
+    setup_logging(NODE, args.log_level)
+    from nodes.transport import ZenohTransport, bus_config_from_args
+
+    install_stop_handler()
+    transport = ZenohTransport(bus_config_from_args(args), NODE, subscribe=("state", "gains"), watch=True)
+    state = FirmwareState(lockstep=args.mode == "lockstep", latency_ticks=args.latency_ms,
+                          update_period_ticks=args.update_period_ticks, header=transport.header)
+    try:
+        firmware_step(None, 0, np.zeros(12))
+        transport.announce()
+        transport.publish(*status(state))
+        run(state, transport, optimiser_timeout_s=args.optimiser_timeout_s)
+    except StopRequested:
+        state.health.state = NodeState.STOPPED
+        transport.publish(*status(state))
+        log.info("stopped: %s", dict(state.health.counters))
+    finally:
+        transport.close()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

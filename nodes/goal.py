@@ -1,0 +1,151 @@
+"""The goal node: plays a scenario's goals (and scripted disturbances), then starts the clock.
+
+    python -m nodes.goal --scenario batting
+
+It waits until plant, firmware and optimiser are alive (liveliness tokens),
+publishes every goal of the scenario (id 1, 2, …, T absolute) and its
+disturbances, re-sends until the optimiser and the plant acknowledge them on
+Status, and then publishes Clock(tick = 0), which starts the plant. Goals are
+all known before tick 0, so a lockstep run is deterministic.
+"""
+
+from __future__ import annotations
+
+from . import common  # noqa: F401  (BLAS thread limits before numpy loads)
+
+import logging
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from protocol import messages as msg
+from protocol.messages import Header
+
+from .common import Output, StopRequested, install_stop_handler, node_parser, setup_logging
+from .scenarios import SCENARIOS, Scenario, scenario
+from .transport import Event, PeerAlive, Received, Transport
+
+log = logging.getLogger("tloc.goal")
+
+NODE = "goal"
+PEERS = ("plant", "firmware", "optimiser")
+
+
+def goal_messages(sc: Scenario, header: Callable[[str], Header]) -> list[msg.Goal]:
+    return [
+        msg.Goal(header=header("goal"), id=i, position=np.asarray(g.p_m), velocity=np.asarray(g.v_mps),
+                 hit_time_ns=round(g.T_s * 1e9), q_p=g.weights.q_p, q_v=g.weights.q_v,
+                 q_vib=g.weights.q_vib, r_tau=g.weights.r_tau)
+        for i, g in enumerate(sc.goals, start=1)
+    ]
+
+
+def disturbance_messages(sc: Scenario, header: Callable[[str], Header]) -> list[msg.Disturbance]:
+    return [
+        msg.Disturbance(header=header("disturbance"), torque=np.asarray(d.torque_nm), start_ns=round(d.start_s * 1e9),
+                        end_ns=None if d.end_s is None else round(d.end_s * 1e9))
+        for d in sc.disturbances
+    ]
+
+
+@dataclass
+class GoalState:
+    """Progress of the scenario set-up: peers seen, acknowledgements, started."""
+
+    scenario: Scenario
+    header: Callable[[str], Header]
+    alive: set[str] = field(default_factory=set)
+    goals_acknowledged: bool = False
+    disturbances_acknowledged: bool = False
+    sent: bool = False
+    started: bool = False
+
+    def __post_init__(self) -> None:
+        self.disturbances_acknowledged = not self.scenario.disturbances
+
+    @property
+    def ready(self) -> bool:
+        return self.alive >= set(PEERS)
+
+    @property
+    def acknowledged(self) -> bool:
+        return self.goals_acknowledged and self.disturbances_acknowledged
+
+
+def send_all(state: GoalState) -> list[Output]:
+    state.sent = True
+    return ([("goal", g) for g in goal_messages(state.scenario, state.header)]
+            + [("disturbance", d) for d in disturbance_messages(state.scenario, state.header)])
+
+
+def step(state: GoalState, event: Event) -> tuple[GoalState, list[Output]]:
+    """Track peers and acknowledgements; send the scenario once all peers are up, start once acknowledged."""
+    if isinstance(event, PeerAlive):
+        state.alive.add(event.node)
+        if state.ready and not state.sent:
+            return state, send_all(state)
+        return state, []
+    if isinstance(event, Received) and event.topic == "status":
+        s = event.message
+        if s.node == "optimiser" and s.counters.get("goals_known", 0) >= len(state.scenario.goals):
+            state.goals_acknowledged = True
+        if s.node == "plant" and s.counters.get("disturbances_received", 0) >= len(state.scenario.disturbances):
+            state.disturbances_acknowledged = True
+        if s.node == "plant" and s.state == msg.NodeState.RUNNING:
+            state.started = True
+        if state.acknowledged and not state.started:
+            return state, [("clock", msg.Clock(header=state.header("clock"), tick=0, sim_time_ns=0))]
+    return state, []
+
+
+def run(state: GoalState, transport: Transport, *, timeout_s: float, resend_s: float = 1.0) -> bool:
+    start = last_send = time.monotonic()
+    while not state.started:
+        now = time.monotonic()
+        if now - start > timeout_s:
+            missing = sorted(set(PEERS) - state.alive)
+            log.error("scenario not started within %.0f s (missing peers: %s, goals acknowledged: %s, disturbances: %s)",
+                      timeout_s, missing or "none", state.goals_acknowledged, state.disturbances_acknowledged)
+            return False
+        event = transport.receive(0.05)
+        outputs: list[Output] = []
+        if event is not None:
+            state, outputs = step(state, event)
+        elif state.sent and now - last_send > resend_s:
+            outputs = send_all(state) if not state.acknowledged else [
+                ("clock", msg.Clock(header=state.header("clock"), tick=0, sim_time_ns=0))]
+        if outputs:
+            last_send = now
+        for topic, message in outputs:
+            transport.publish(topic, message)
+    log.info("scenario %s started: %d goals, %d disturbances", state.scenario.name, len(state.scenario.goals),
+             len(state.scenario.disturbances))
+    return True
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = node_parser("python -m nodes.goal", __doc__.split("\n\n")[0])
+    parser.add_argument("--scenario", default="a", choices=SCENARIOS, help="what to play (default: %(default)s)")
+    parser.add_argument("--timeout-s", type=float, default=120.0, help="give up if the stack is not up by then (default: %(default)s)")
+    args = parser.parse_args(argv)
+    setup_logging(NODE, args.log_level)
+    from nodes.transport import ZenohTransport, bus_config_from_args
+
+    install_stop_handler()
+    transport = ZenohTransport(bus_config_from_args(args), NODE, subscribe=("status",), watch=True)
+    state = GoalState(scenario=scenario(args.scenario), header=transport.header)
+    try:
+        transport.announce()
+        ok = run(state, transport, timeout_s=args.timeout_s)
+        time.sleep(0.2)
+    except StopRequested:
+        ok = False
+    finally:
+        transport.close()
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,230 @@
+"""The optimiser node: one Algorithm 1 iteration every 50 ms from the measured state.
+
+    python -m nodes.optimiser [--mode lockstep|realtime] [--latency-ms D]
+
+It keeps the goals it has received by id: a goal with a known id replaces
+that goal (a refined prediction of the same ball), new ids queue up by their
+time T. At every update tick k it plans for the earliest goal still ahead
+(T > k + D) and publishes a GainSchedule from tick k + D; with nothing to
+plan it publishes an empty schedule (N = 0) as the update's acknowledgement.
+
+Bad goals (T not after the current time, NaN — the latter never get past
+decoding) are reported on Status and ignored; an unreachable p is not an
+error: the distance is minimised, as the paper says. Updates that take
+longer than the 50 ms budget are counted as overruns.
+"""
+
+from __future__ import annotations
+
+from . import common  # noqa: F401  (BLAS thread limits before numpy loads)
+
+import logging
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from protocol import messages as msg
+from protocol.messages import Header, NodeState
+from tloc_core.optimiser import Goal, Optimiser, OptimiserSettings, warm_up
+from tloc_core.params import Timing, Weights, default_parameters
+
+from .common import NodeHealth, Output, StopRequested, install_stop_handler, node_parser, setup_logging, status_message
+from .transport import Event, Received, Rejected, Transport
+
+log = logging.getLogger("tloc.optimiser")
+
+NODE = "optimiser"
+
+
+@dataclass
+class OptimiserNodeState:
+    """What the optimiser node holds.
+
+    Attributes:
+        optimiser: Algorithm 1 (tloc_core).
+        timing: periods.
+        latency_ticks: D: a schedule built from State(k) applies from k + D.
+        lockstep: update exactly at the update ticks (else: at the first state past each).
+        header: next header for a topic.
+        goals: received goals by id.
+        planning: id of the goal the optimiser is planning for.
+        last_tick: latest state tick seen.
+        next_update_tick: realtime: the next update is due at the first state from here.
+    """
+
+    optimiser: Optimiser
+    timing: Timing
+    latency_ticks: int
+    lockstep: bool
+    header: Callable[[str], Header]
+    goals: dict[int, msg.Goal] = field(default_factory=dict)
+    planning: tuple | None = None  # what the optimiser plans for: _goal_key of that goal
+    last_tick: int = -1
+    next_update_tick: int = 0
+    health: NodeHealth = field(default_factory=lambda: NodeHealth(NODE, NodeState.WAITING))
+
+    @property
+    def period(self) -> int:
+        return self.timing.ticks_per_update
+
+
+def goal_tick(state: OptimiserNodeState, goal: msg.Goal) -> int:
+    return round(goal.hit_time_ns / state.timing.firmware_period_ns)
+
+
+def status(state: OptimiserNodeState) -> Output:
+    t = max(0, state.last_tick) * state.timing.firmware_period_ns
+    return ("status", status_message(state.health, state.header("status"), t))
+
+
+def _receive_goal(state: OptimiserNodeState, goal: msg.Goal) -> list[Output]:
+    now = max(state.last_tick, 0) if state.last_tick >= 0 else -1
+    T = goal_tick(state, goal)
+    if T <= now + state.latency_ticks:
+        state.health.error(
+            log,
+            f"goal {goal.id}: expected T after the current time {max(now, 0) * 1e-3:.3f} s"
+            f"{f' + latency {state.latency_ticks} ms' if state.latency_ticks else ''}, got T = {goal.hit_time_ns * 1e-9:.3f} s; ignored",
+            "goals_rejected",
+        )
+        return [status(state)]
+    replaced = goal.id in state.goals
+    state.goals[goal.id] = goal
+    state.health.counters["goals_received"] += 1
+    state.health.counters["goals_known"] = len(state.goals)
+    log.info("goal %d %s: p %s m, v %s m/s, T %.3f s", goal.id, "replaced" if replaced else "queued",
+             goal.position.tolist(), goal.velocity.tolist(), goal.hit_time_ns * 1e-9)
+    return [status(state)]
+
+
+def _active_goal(state: OptimiserNodeState, tick: int) -> msg.Goal | None:
+    """The earliest goal still ahead of the first planned tick."""
+    ahead = [g for g in state.goals.values() if goal_tick(state, g) > tick + state.latency_ticks]
+    for gid in [gid for gid, g in state.goals.items() if goal_tick(state, g) <= tick]:
+        del state.goals[gid]  # its time has come and gone
+    state.health.counters["goals_known"] = len(state.goals)
+    return min(ahead, key=lambda g: (goal_tick(state, g), g.id)) if ahead else None
+
+
+def _goal_key(goal: msg.Goal) -> tuple:
+    """A goal's identity and content: a re-sent identical goal changes nothing, a changed one replans."""
+    return (goal.id, goal.position.tobytes(), goal.velocity.tobytes(), goal.hit_time_ns, goal.q_p, goal.q_v, goal.q_vib, goal.r_tau)
+
+
+def _acknowledge(state: OptimiserNodeState, first_tick: int, x: np.ndarray) -> msg.GainSchedule:
+    state.health.counters["acknowledgements"] += 1
+    return msg.GainSchedule(
+        header=state.header("gains"), id=_next_id(state), first_tick=first_tick,
+        gains=np.zeros((0, 3, 13)), forecast=x[None, :], goal_id=0,
+        timing=msg.OptimiserTiming(forecast_ms=0.0, linearise_ms=0.0, discretise_ms=0.0, dp_ms=0.0, total_ms=0.0),
+    )
+
+
+def _next_id(state: OptimiserNodeState) -> int:
+    state.health.counters["schedules"] += 1
+    return int(state.health.counters["schedules"])
+
+
+def update(state: OptimiserNodeState, s: msg.State) -> list[Output]:
+    """One Algorithm 1 update from State(k), as a GainSchedule from k + D."""
+    k = s.tick
+    first_tick = k + state.latency_ticks
+    goal = _active_goal(state, k)
+    if goal is None:
+        state.health.state = NodeState.WAITING
+        return [("gains", _acknowledge(state, first_tick, s.x))]
+    key = _goal_key(goal)
+    if state.planning != key:
+        weights = Weights(q_p=goal.q_p, q_v=goal.q_v, q_vib=goal.q_vib, r_tau=goal.r_tau)
+        state.optimiser.set_goal(Goal(p_m=goal.position, v_mps=goal.velocity, T_tick=goal_tick(state, goal),
+                                      weights=weights, goal_id=goal.id))
+        state.planning = key
+        log.info("planning for goal %d from tick %d", goal.id, k)
+    state.health.state = NodeState.RUNNING
+    try:
+        schedule = state.optimiser.update(s.x, k, latency_ticks=state.latency_ticks)
+    except ValueError as error:
+        state.health.error(log, f"update at tick {k} for goal {goal.id}: {error}", "update_errors")
+        return [("gains", _acknowledge(state, first_tick, s.x)), status(state)]
+    t = schedule.timings
+    c = state.health.counters
+    c["updates"] += 1
+    if t.total_ms > state.timing.optimiser_period_s * 1e3:
+        c["overruns"] += 1
+        log.warning("update at tick %d took %.1f ms, over the %.0f ms budget", k, t.total_ms, state.timing.optimiser_period_s * 1e3)
+    c["update_us_total"] += int(t.total_ms * 1e3)
+    c["update_us_max"] = max(c["update_us_max"], int(t.total_ms * 1e3))
+    out = msg.GainSchedule(
+        header=state.header("gains"), id=_next_id(state), first_tick=schedule.first_tick,
+        gains=schedule.gains, forecast=schedule.forecast, goal_id=goal.id,
+        timing=msg.OptimiserTiming(forecast_ms=t.forecast_ms, linearise_ms=t.linearise_ms,
+                                   discretise_ms=t.discretise_ms, dp_ms=t.dp_ms, total_ms=t.total_ms),
+    )
+    return [("gains", out), status(state)]
+
+
+def step(state: OptimiserNodeState, event: Event) -> tuple[OptimiserNodeState, list[Output]]:
+    """The optimiser node's reaction to one event (updates ``state`` in place and returns it)."""
+    if isinstance(event, Rejected):
+        state.health.error(log, f"rejected a {event.topic} message: {event.error}", "rejected")
+        return state, [status(state)]
+    if not isinstance(event, Received):
+        return state, []
+    m = event.message
+    if event.topic == "goal":
+        return state, _receive_goal(state, m)
+    if event.topic == "state":
+        state.last_tick = m.tick
+        if state.lockstep:
+            due = m.tick % state.period == 0
+        else:
+            due = m.tick >= state.next_update_tick
+            if due:
+                state.next_update_tick = (m.tick // state.period + 1) * state.period
+        return state, (update(state, m) if due else [])
+    return state, []
+
+
+def run(state: OptimiserNodeState, transport: Transport) -> None:
+    while True:
+        event = transport.receive(0.05)
+        if event is None:
+            continue
+        state, outputs = step(state, event)
+        for topic, message in outputs:
+            transport.publish(topic, message)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = node_parser("python -m nodes.optimiser", __doc__.split("\n\n")[0])
+    parser.add_argument("--mode", default="lockstep", choices=("lockstep", "realtime"), help="clock mode (default: %(default)s)")
+    parser.add_argument("--latency-ms", type=int, default=0, help="schedules built from State(k) apply from k + this (default: 0)")
+    parser.add_argument("--iterations", type=int, default=1, help="Algorithm 1 iterations per update (default: 1)")
+    parser.add_argument("--no-disturbance-estimate", action="store_true", help="do not estimate unmodelled torque")
+    args = parser.parse_args(argv)
+    setup_logging(NODE, args.log_level)
+    from nodes.transport import ZenohTransport, bus_config_from_args
+
+    params = default_parameters()
+    settings = OptimiserSettings(iterations_per_update=args.iterations, estimate_disturbance=not args.no_disturbance_estimate)
+    install_stop_handler()
+    transport = ZenohTransport(bus_config_from_args(args), NODE, subscribe=("state", "goal"))
+    state = OptimiserNodeState(optimiser=Optimiser(params.robot, params.timing, settings=settings), timing=params.timing,
+                               latency_ticks=args.latency_ms, lockstep=args.mode == "lockstep", header=transport.header)
+    try:
+        warm_up(params.robot, params.timing, settings)
+        transport.announce()
+        transport.publish(*status(state))
+        run(state, transport)
+    except StopRequested:
+        state.health.state = NodeState.STOPPED
+        transport.publish(*status(state))
+        log.info("stopped: %s", dict(state.health.counters))
+    finally:
+        transport.close()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,298 @@
+"""The plant node: the nonlinear flexible-joint robot, one State per 1 ms tick.
+
+    python -m nodes.plant --scenario a [--mode lockstep|realtime] [--end-tick N]
+
+Lockstep (default): the plant is the clock. It publishes State(k) and waits
+for Command(k), integrates [t_k, t_k+1) with u held, and publishes State(k+1).
+It starts on Clock(tick=0) from the goal node. Realtime: ticks are paced by
+the wall clock at 1 kHz with the latest command.
+
+A plant that hears no command — the firmware's liveliness token is gone, or
+no Command for ``--command-timeout-ms`` — applies zero torque, reports it on
+Status and runs on to the end.
+"""
+
+from __future__ import annotations
+
+from . import common  # noqa: F401  (sets the BLAS thread limits before numpy loads)
+
+import logging
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from protocol import messages as msg
+from protocol.messages import Header, NodeState
+from tloc_core.firmware import SAFE_COMMAND
+from tloc_core.kinematics import f_kin, f_vel
+from tloc_core.params import Robot
+from tloc_core.plant import Plant, plant_step
+
+from .common import NodeHealth, Output, StopRequested, install_stop_handler, node_parser, setup_logging, status_message
+from .transport import Event, PeerLost, Received, Rejected, Transport
+
+log = logging.getLogger("tloc.plant")
+
+NODE = "plant"
+
+
+@dataclass(frozen=True)
+class NoCommand:
+    """Synthetic event: advance this tick without a command (firmware lost or late)."""
+
+    reason: str
+
+
+@dataclass
+class PlantState:
+    """Everything the plant node knows.
+
+    Attributes:
+        robot: the robot's kinematics (for the bat's p and v on State).
+        plant: the simulated robot.
+        dt_ns: tick length [ns].
+        end_tick: last tick published; the run ends there.
+        header: next header for a topic.
+        tick: current tick k.
+        x: state at tick k, (12,).
+        started: the clock has started.
+        firmware_lost: no commands are coming; advance with zero torque.
+        disturbances: received disturbances (added to u while active).
+    """
+
+    robot: Robot
+    plant: Plant
+    dt_ns: int
+    end_tick: int
+    header: Callable[[str], Header]
+    tick: int = 0
+    x: np.ndarray = field(default_factory=lambda: np.zeros(12))
+    started: bool = False
+    done: bool = False
+    firmware_lost: bool = False
+    disturbances: list[msg.Disturbance] = field(default_factory=list)
+    health: NodeHealth = field(default_factory=lambda: NodeHealth(NODE, NodeState.WAITING))
+
+    @property
+    def sim_time_ns(self) -> int:
+        return self.tick * self.dt_ns
+
+    @property
+    def waiting_for_command(self) -> bool:
+        return self.started and not self.done
+
+
+def disturbance_torque(state: PlantState) -> np.ndarray | None:
+    """Sum of the disturbances active at the current tick's start, (3,) [N m], or None."""
+    t = state.sim_time_ns
+    active = [d.torque for d in state.disturbances if d.is_active(t)]
+    return np.sum(active, axis=0) if active else None
+
+
+def state_message(state: PlantState) -> msg.State:
+    q, qd = state.x[0:3], state.x[3:6]
+    return msg.State(
+        header=state.header("state"),
+        tick=state.tick,
+        sim_time_ns=state.sim_time_ns,
+        x=state.x,
+        bat_position=f_kin(state.robot, q),
+        bat_velocity=f_vel(state.robot, q, qd),
+    )
+
+
+def status(state: PlantState) -> Output:
+    return ("status", status_message(state.health, state.header("status"), state.sim_time_ns))
+
+
+def _advance(state: PlantState, u: np.ndarray) -> list[Output]:
+    """Integrate one tick with u held and publish the new State (and Status at the end)."""
+    dt = state.dt_ns * 1e-9
+    state.x = plant_step(state.plant, state.x, u, disturbance_torque(state), dt)
+    state.tick += 1
+    state.health.counters["ticks"] += 1
+    outputs: list[Output] = [("state", state_message(state))]
+    if state.tick >= state.end_tick:
+        state.done = True
+        state.health.state = NodeState.STOPPED
+        outputs.append(status(state))
+    elif state.tick % 100 == 0:
+        outputs.append(status(state))
+    return outputs
+
+
+def step(state: PlantState, event: Event | NoCommand) -> tuple[PlantState, list[Output]]:
+    """The plant's reaction to one event (updates ``state`` in place and returns it)."""
+    c = state.health.counters
+    if isinstance(event, Rejected):
+        state.health.error(log, f"rejected a {event.topic} message: {event.error}", "rejected")
+        return state, [status(state)]
+    if isinstance(event, PeerLost) and event.node == "firmware" and state.started and not state.done:
+        state.firmware_lost = True
+        state.health.error(log, f"firmware lost at tick {state.tick}: applying zero torque", "firmware_lost")
+        return state, [status(state)]
+    if isinstance(event, NoCommand):
+        if not state.waiting_for_command:
+            return state, []
+        c["ticks_without_command"] += 1
+        if not state.firmware_lost:
+            state.firmware_lost = True
+            state.health.error(log, f"no command at tick {state.tick} ({event.reason}): applying zero torque", "firmware_lost")
+        return state, _advance(state, SAFE_COMMAND)
+    if not isinstance(event, Received):
+        return state, []
+    m = event.message
+    if event.topic == "clock" and not state.started:
+        state.started = True
+        state.health.state = NodeState.RUNNING
+        log.info("clock started; running to tick %d", state.end_tick)
+        return state, [("state", state_message(state)), status(state)]
+    if event.topic == "disturbance":
+        state.disturbances.append(m)
+        c["disturbances_received"] += 1
+        log.info("disturbance %s N m from %.3f s%s", m.torque.tolist(), m.start_ns * 1e-9,
+                 "" if m.end_ns is None else f" to {m.end_ns * 1e-9:.3f} s")
+        return state, [status(state)]
+    if event.topic == "command":
+        if not state.waiting_for_command or m.tick != state.tick:
+            c["stale_commands"] += 1
+            return state, []
+        c["commands"] += 1
+        if state.firmware_lost:
+            log.info("commands are back at tick %d", state.tick)
+            state.firmware_lost = False
+        return state, _advance(state, np.asarray(m.torque))
+    return state, []
+
+
+# --------------------------------------------------------------------- loop
+
+def run_lockstep(state: PlantState, transport: Transport, *, command_timeout_s: float, stop: Callable[[], bool]) -> None:
+    """Wait for each tick's command; without one for command_timeout_s (or with the firmware gone), zero torque."""
+    waited_since = time.monotonic()
+    while not state.done and not stop():
+        if state.firmware_lost and state.waiting_for_command:
+            event: Event | NoCommand | None = transport.receive(0) or NoCommand("firmware lost")
+        else:
+            event = transport.receive(0.05)
+            if event is None:
+                if state.waiting_for_command and time.monotonic() - waited_since > command_timeout_s:
+                    event = NoCommand(f"none for {command_timeout_s * 1e3:.0f} ms")
+                else:
+                    continue
+        tick = state.tick
+        state, outputs = step(state, event)
+        for topic, message in outputs:
+            transport.publish(topic, message)
+        if state.tick != tick:
+            waited_since = time.monotonic()
+
+
+def run_realtime(state: PlantState, transport: Transport, *, command_timeout_s: float, stop: Callable[[], bool]) -> dict:
+    """1 kHz against the wall clock; returns tick lateness [µs] and missed ticks.
+
+    State(k) goes out at t_k; the command for tick k must arrive before
+    t_{k+1}, when [t_k, t_{k+1}) is integrated with it and State(k+1) goes out.
+    A tick whose command is late is *missed*: the latest earlier command is
+    held (zero torque once none came for command_timeout_s).
+    """
+    while not state.started and not stop():  # wait for the start
+        event = transport.receive(0.05)
+        if event is not None:
+            state, outputs = step(state, event)
+            for topic, message in outputs:
+                transport.publish(topic, message)
+    period = state.dt_ns * 1e-9
+    timeout_ticks = round(command_timeout_s / period)
+    latest: msg.Command | None = None
+    t0 = time.perf_counter() - state.tick * period
+    lateness, missed = [], 0
+    while not state.done and not stop():
+        deadline = t0 + (state.tick + 1) * period
+        while True:  # take events until this tick's deadline
+            remaining = deadline - time.perf_counter()
+            event = transport.receive(min(remaining, 0.0005) if remaining > 0 else 0)
+            if event is None:
+                if remaining <= 0:
+                    break
+                continue
+            if isinstance(event, Received) and event.topic == "command":
+                if event.message.tick <= state.tick and (latest is None or event.message.tick > latest.tick):
+                    latest = event.message
+                continue
+            state, outputs = step(state, event)
+            for topic, message in outputs:
+                transport.publish(topic, message)
+        if latest is None or latest.tick != state.tick:
+            missed += 1
+        if latest is not None and state.tick - latest.tick <= timeout_ticks:
+            u = np.asarray(latest.torque)
+            state.health.counters["commands"] += 1
+            state.firmware_lost = False
+        else:
+            u = SAFE_COMMAND
+            state.health.counters["ticks_without_command"] += 1
+            if latest is not None and not state.firmware_lost:
+                state.firmware_lost = True
+                state.health.error(log, f"no command for {command_timeout_s * 1e3:.0f} ms at tick {state.tick}: zero torque", "firmware_lost")
+        lateness.append((time.perf_counter() - deadline) * 1e6)
+        for topic, message in _advance(state, u):
+            transport.publish(topic, message)
+    lateness_us = np.array(lateness) if lateness else np.zeros(1)
+    return {
+        "p50": float(np.percentile(lateness_us, 50)),
+        "p99": float(np.percentile(lateness_us, 99)),
+        "max": float(lateness_us.max()),
+        "missed_ticks": missed,
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    from nodes.scenarios import SCENARIOS, plant_for, scenario
+
+    parser = node_parser("python -m nodes.plant", __doc__.split("\n\n")[0])
+    parser.add_argument("--scenario", default="a", choices=sorted(SCENARIOS), help="sets the plant extras (friction) and the end tick")
+    parser.add_argument("--mode", default="lockstep", choices=("lockstep", "realtime"), help="clock mode (default: %(default)s)")
+    parser.add_argument("--end-tick", type=int, help="last tick (default: the scenario's end)")
+    parser.add_argument("--command-timeout-ms", type=float, default=500.0,
+                        help="no command for this long: zero torque (lockstep: wall ms; realtime: sim ms; default: %(default)s)")
+    args = parser.parse_args(argv)
+    setup_logging(NODE, args.log_level)
+    from nodes.transport import ZenohTransport, bus_config_from_args
+
+    sc = scenario(args.scenario)
+    params = sc.params
+    robot, plant = plant_for(sc)
+    state_end = args.end_tick if args.end_tick is not None else sc.end_tick
+    install_stop_handler()
+    transport = ZenohTransport(bus_config_from_args(args), NODE, subscribe=("command", "disturbance", "clock"), watch=True)
+    state = PlantState(robot=params.robot, plant=plant, dt_ns=params.timing.firmware_period_ns, end_tick=state_end,
+                       header=transport.header)
+    try:
+        plant_step(plant, state.x, np.zeros(3), None, 1e-3)  # compile before announcing 'ready'
+        transport.announce()
+        transport.publish("status", status_message(state.health, state.header("status"), 0))
+        timeout = args.command_timeout_ms * 1e-3
+        if args.mode == "lockstep":
+            run_lockstep(state, transport, command_timeout_s=timeout, stop=lambda: False)
+        else:
+            stats = run_realtime(state, transport, command_timeout_s=timeout, stop=lambda: False)
+            state.health.counters.update({f"lateness_{k}_us": int(round(v)) for k, v in stats.items() if k != "missed_ticks"})
+            state.health.counters["missed_ticks"] = stats["missed_ticks"]
+            log.info("tick lateness p50 %.0f µs, p99 %.0f µs, max %.0f µs, missed %d",
+                     stats["p50"], stats["p99"], stats["max"], stats["missed_ticks"])
+        state.health.state = NodeState.STOPPED
+        transport.publish("status", status_message(state.health, state.header("status"), state.sim_time_ns))
+        log.info("done at tick %d", state.tick)
+        time.sleep(0.2)  # let the last messages leave before the session closes
+    except StopRequested:
+        log.info("stopped at tick %d", state.tick)
+    finally:
+        transport.close()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

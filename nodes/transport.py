@@ -1,0 +1,317 @@
+"""How nodes talk: a Zenoh transport for the real stack and an in-memory one for tests.
+
+A node's loop is: ``event = transport.receive(timeout)``, ``state, outputs =
+step(state, event)``, ``transport.publish(topic, message)`` for each output.
+The transport turns bytes into validated messages and back; the node logic
+never sees Zenoh.
+
+Zenoh specifics, and why:
+
+* peer mode with explicit endpoints and multicast scouting off: nodes find
+  each other only through the configured ``listen``/``connect`` endpoints
+  (gossip then completes the mesh), so two stacks on one machine, or a
+  test, never join each other by accident;
+* publisher QoS per topic from :data:`protocol.keys.QOS` (control topics:
+  reliable, congestion control BLOCK, express, real-time priority);
+* subscriber callbacks only copy the payload into the node's inbox (a
+  thread-safe queue): they never block and never call Zenoh; the node's own
+  loop decodes and steps;
+* each node declares a liveliness token ``tloc/<robot>/alive/<node>`` once it
+  is ready; watchers see PeerAlive / PeerLost events.
+"""
+
+from __future__ import annotations
+
+import abc
+import argparse
+import json
+import logging
+import queue
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterable, Union
+
+import zenoh
+
+from protocol import keys
+from protocol.messages import Header, Message, ProtocolError
+
+__all__ = [
+    "BusConfig",
+    "Received",
+    "Rejected",
+    "PeerAlive",
+    "PeerLost",
+    "Event",
+    "Transport",
+    "ZenohTransport",
+    "MemoryBus",
+    "alive_key",
+    "add_bus_arguments",
+    "bus_config_from_args",
+]
+
+log = logging.getLogger("tloc.transport")
+
+
+def alive_key(robot: str, node: str) -> str:
+    """Liveliness token of a node: ``tloc/<robot>/alive/<node>`` (``*`` for all)."""
+    keys.validate_name(robot)
+    if node != "*":
+        keys.validate_name(node, "node name")
+    return f"{keys.PREFIX}/{robot}/alive/{node}"
+
+
+# ------------------------------------------------------------------ events
+
+@dataclass(frozen=True)
+class Received:
+    """A decoded, validated message from ``topic`` (a suffix such as "state")."""
+
+    topic: str
+    message: Message
+    receive_ns: int = 0
+
+
+@dataclass(frozen=True)
+class Rejected:
+    """A payload that failed to decode or validate; the node counts and logs it."""
+
+    topic: str
+    error: str
+
+
+@dataclass(frozen=True)
+class PeerAlive:
+    node: str
+
+
+@dataclass(frozen=True)
+class PeerLost:
+    node: str
+
+
+Event = Union[Received, Rejected, PeerAlive, PeerLost]
+
+
+# ------------------------------------------------------------------ config
+
+@dataclass(frozen=True)
+class BusConfig:
+    """Where a node's Zenoh session listens and whom it connects to.
+
+    Attributes:
+        robot: robot name: every key is under ``tloc/<robot>/``.
+        listen: endpoints to listen on (``tcp/127.0.0.1:0``: any free loopback port).
+        connect: endpoints of peers (or a router) to connect to.
+        config_file: a Zenoh JSON5 configuration to start from (endpoints above are added).
+    """
+
+    robot: str = "doggy"
+    listen: tuple[str, ...] = ("tcp/127.0.0.1:0",)
+    connect: tuple[str, ...] = ()
+    config_file: Path | None = None
+
+    def __post_init__(self) -> None:
+        keys.validate_name(self.robot)
+
+    def zenoh_config(self) -> zenoh.Config:
+        config = zenoh.Config.from_file(str(self.config_file)) if self.config_file else zenoh.Config()
+        config.insert_json5("mode", json.dumps("peer"))
+        config.insert_json5("scouting/multicast/enabled", "false")
+        if self.listen:
+            config.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
+        if self.connect:
+            config.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
+        return config
+
+    def as_args(self) -> list[str]:
+        """Command-line arguments that rebuild this configuration in a child process."""
+        args = ["--robot", self.robot]
+        for endpoint in self.listen:
+            args += ["--listen", endpoint]
+        for endpoint in self.connect:
+            args += ["--connect", endpoint]
+        if self.config_file:
+            args += ["--zenoh-config", str(self.config_file)]
+        return args
+
+
+def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
+    group = parser.add_argument_group("bus (Eclipse Zenoh, peer mode, multicast scouting off)")
+    group.add_argument("--robot", default="doggy", help="robot name; keys are tloc/<robot>/... (default: %(default)s)")
+    group.add_argument("--listen", action="append", metavar="ENDPOINT",
+                       help="endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable; default: tcp/127.0.0.1:0)")
+    group.add_argument("--connect", action="append", metavar="ENDPOINT",
+                       help="peer or router endpoint to connect to, e.g. tcp/192.168.1.5:7447 (repeatable)")
+    group.add_argument("--zenoh-config", type=Path, metavar="FILE", help="Zenoh JSON5 config file to start from")
+
+
+def bus_config_from_args(args: argparse.Namespace) -> BusConfig:
+    return BusConfig(
+        robot=args.robot,
+        listen=tuple(args.listen or ("tcp/127.0.0.1:0",)),
+        connect=tuple(args.connect or ()),
+        config_file=args.zenoh_config,
+    )
+
+
+# -------------------------------------------------------------- transports
+
+class Transport(abc.ABC):
+    """What a node loop needs from the bus."""
+
+    robot: str
+    node: str
+
+    def __init__(self, robot: str, node: str) -> None:
+        self.robot = keys.validate_name(robot)
+        self.node = keys.validate_name(node, "node name")
+        self._sequence: dict[str, int] = {}
+        self.published: dict[str, int] = {}
+
+    def header(self, topic: str) -> Header:
+        """The next header for a message on ``topic``: sequence numbers count per publisher and topic."""
+        n = self._sequence.get(topic, 0)
+        self._sequence[topic] = n + 1
+        return Header(robot=self.robot, publisher=self.node, sequence=n)
+
+    def key(self, topic: str) -> str:
+        return keys.status(self.robot, self.node) if topic == "status" else f"{keys.PREFIX}/{self.robot}/{topic}"
+
+    def publish(self, topic: str, message: Message) -> None:
+        self._send(topic, message.encode())
+        self.published[topic] = self.published.get(topic, 0) + 1
+
+    @abc.abstractmethod
+    def _send(self, topic: str, payload: bytes) -> None: ...
+
+    @abc.abstractmethod
+    def receive(self, timeout: float | None) -> Event | None:
+        """The next event, or None after ``timeout`` seconds (None: wait for ever)."""
+
+    def announce(self) -> None:
+        """Declare this node alive (after its warm-up, so that 'alive' means 'ready')."""
+
+    def close(self) -> None:
+        pass
+
+
+def _decode(topic: str, payload: bytes, receive_ns: int) -> Received | Rejected:
+    cls = keys.TOPIC_MESSAGES[topic]
+    try:
+        return Received(topic, cls.decode(payload), receive_ns)
+    except ProtocolError as error:
+        return Rejected(topic, str(error))
+
+
+def _topic_of(key: str) -> str:
+    """'tloc/doggy/status/plant' -> 'status'."""
+    return key.split("/")[2]
+
+
+class ZenohTransport(Transport):
+    """A node's Zenoh session: publishers per topic, subscribers feeding one inbox."""
+
+    def __init__(self, config: BusConfig, node: str, *, subscribe: Iterable[str] = (), watch: bool = False) -> None:
+        super().__init__(config.robot, node)
+        self.config = config
+        self.session = zenoh.open(config.zenoh_config())
+        self._inbox: queue.SimpleQueue = queue.SimpleQueue()
+        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._subscribers = []
+        self._token = None
+        for topic in subscribe:
+            if topic not in keys.TOPIC_MESSAGES:
+                raise ValueError(f"subscribe: expected topics from {sorted(keys.TOPIC_MESSAGES)}, got {topic!r}")
+            key = f"{keys.PREFIX}/{self.robot}/status/*" if topic == "status" else self.key(topic)
+            self._subscribers.append(self.session.declare_subscriber(key, self._on_sample))
+        if watch:
+            self._subscribers.append(
+                self.session.liveliness().declare_subscriber(alive_key(self.robot, "*"), self._on_liveliness, history=True)
+            )
+
+    # Callbacks run on Zenoh's threads: copy and enqueue, nothing else.
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        self._inbox.put((str(sample.key_expr), sample.payload.to_bytes(), time.monotonic_ns()))
+
+    def _on_liveliness(self, sample: zenoh.Sample) -> None:
+        self._inbox.put((str(sample.key_expr), sample.kind, None))
+
+    def _send(self, topic: str, payload: bytes) -> None:
+        publisher = self._publishers.get(topic)
+        if publisher is None:
+            publisher = self.session.declare_publisher(self.key(topic), **keys.publisher_options(topic))
+            self._publishers[topic] = publisher
+        publisher.put(payload)
+
+    def receive(self, timeout: float | None) -> Event | None:
+        try:
+            key, payload, stamp = self._inbox.get(timeout=timeout) if timeout != 0 else self._inbox.get_nowait()
+        except queue.Empty:
+            return None
+        if stamp is None:  # liveliness
+            node = key.rsplit("/", 1)[-1]
+            return PeerAlive(node) if payload == zenoh.SampleKind.PUT else PeerLost(node)
+        return _decode(_topic_of(key), payload, stamp)
+
+    def announce(self) -> None:
+        if self._token is None:
+            self._token = self.session.liveliness().declare_token(alive_key(self.robot, self.node))
+
+    def close(self) -> None:
+        try:
+            if self._token is not None:
+                self._token.undeclare()
+            for sub in self._subscribers:
+                sub.undeclare()
+            for pub in self._publishers.values():
+                pub.undeclare()
+        finally:
+            self.session.close()
+
+
+@dataclass
+class MemoryBus:
+    """An in-process bus for tests: endpoints exchange encoded bytes through queues.
+
+    Messages go through encode/decode exactly as on Zenoh, so node logic is
+    tested with the real wire format but without sessions or timing.
+    """
+
+    robot: str = "doggy"
+    _endpoints: list["MemoryTransport"] = field(default_factory=list)
+
+    def endpoint(self, node: str, subscribe: Iterable[str] = ()) -> "MemoryTransport":
+        endpoint = MemoryTransport(self, node, tuple(subscribe))
+        self._endpoints.append(endpoint)
+        return endpoint
+
+    def deliver(self, sender: "MemoryTransport", topic: str, payload: bytes) -> None:
+        for endpoint in self._endpoints:
+            if topic in endpoint.subscriptions and endpoint is not sender:
+                endpoint.inbox.append((topic, payload))
+
+    def inject(self, topic: str, payload: bytes) -> None:
+        """Deliver raw bytes (garbage included) to every subscriber of ``topic``."""
+        for endpoint in self._endpoints:
+            if topic in endpoint.subscriptions:
+                endpoint.inbox.append((topic, payload))
+
+
+class MemoryTransport(Transport):
+    def __init__(self, bus: MemoryBus, node: str, subscriptions: tuple[str, ...]) -> None:
+        super().__init__(bus.robot, node)
+        self.bus = bus
+        self.subscriptions = subscriptions
+        self.inbox: list[tuple[str, bytes]] = []
+
+    def _send(self, topic: str, payload: bytes) -> None:
+        self.bus.deliver(self, topic, payload)
+
+    def receive(self, timeout: float | None) -> Event | None:
+        if not self.inbox:
+            return None
+        topic, payload = self.inbox.pop(0)
+        return _decode(topic, payload, 0)
