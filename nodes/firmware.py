@@ -110,9 +110,11 @@ def step(state: FirmwareState, event: Event) -> tuple[FirmwareState, list[Output
         return state, [status(state)]
     if isinstance(event, PeerAlive) and event.node == "optimiser":
         state.optimiser_alive = True
-        return state, []
+        c["optimiser_alive"] = 1  # the goal node starts a lockstep run only once the firmware sees it
+        return state, [status(state)]
     if isinstance(event, PeerLost) and event.node == "optimiser":
         state.optimiser_alive = False
+        c["optimiser_alive"] = 0
         state.health.error(log, "optimiser lost: going on with the last gain schedule", "optimiser_lost")
         held, state.waiting = state.waiting, None
         return state, ([status(state)] + (command(state, held) if held is not None else []))
@@ -168,12 +170,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--update-period-ticks", type=int, default=50, help="ticks between optimiser updates (default: 50)")
     parser.add_argument("--optimiser-timeout-s", type=float, default=10.0,
                         help="lockstep: longest wait for the optimiser's answer before going on (default: %(default)s)")
+    parser.add_argument("--spin-us", type=float, default=0.0,
+                        help="lockstep: poll this long for the reply before blocking (0: always block; default: %(default)s)")
     args = parser.parse_args(argv)
     setup_logging(NODE, args.log_level)
     from nodes.transport import ZenohTransport, bus_config_from_args
 
     install_stop_handler()
-    transport = ZenohTransport(bus_config_from_args(args), NODE, subscribe=("state", "gains"), watch=True)
+    transport = ZenohTransport(bus_config_from_args(args), NODE, subscribe=("state", "gains"), watch=True,
+                               spin_s=args.spin_us * 1e-6 if args.mode == "lockstep" else 0.0)
     state = FirmwareState(lockstep=args.mode == "lockstep", latency_ticks=args.latency_ms,
                           update_period_ticks=args.update_period_ticks, header=transport.header)
     try:

@@ -59,11 +59,16 @@ class GoalState:
     alive: set[str] = field(default_factory=set)
     goals_acknowledged: bool = False
     disturbances_acknowledged: bool = False
+    firmware_sees_optimiser: bool = False
     sent: bool = False
     started: bool = False
+    outbox: list[Output] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         self.disturbances_acknowledged = not self.scenario.disturbances
+        # Built once: a re-send carries the same sequence numbers, so receivers can tell it is one.
+        self.outbox = ([("goal", g) for g in goal_messages(self.scenario, self.header)]
+                       + [("disturbance", d) for d in disturbance_messages(self.scenario, self.header)])
 
     @property
     def ready(self) -> bool:
@@ -71,13 +76,13 @@ class GoalState:
 
     @property
     def acknowledged(self) -> bool:
-        return self.goals_acknowledged and self.disturbances_acknowledged
+        """Everyone has what tick 0 needs: goals, disturbances, and a firmware that will wait for the optimiser."""
+        return self.goals_acknowledged and self.disturbances_acknowledged and self.firmware_sees_optimiser
 
 
 def send_all(state: GoalState) -> list[Output]:
     state.sent = True
-    return ([("goal", g) for g in goal_messages(state.scenario, state.header)]
-            + [("disturbance", d) for d in disturbance_messages(state.scenario, state.header)])
+    return list(state.outbox)
 
 
 def step(state: GoalState, event: Event) -> tuple[GoalState, list[Output]]:
@@ -93,6 +98,8 @@ def step(state: GoalState, event: Event) -> tuple[GoalState, list[Output]]:
             state.goals_acknowledged = True
         if s.node == "plant" and s.counters.get("disturbances_received", 0) >= len(state.scenario.disturbances):
             state.disturbances_acknowledged = True
+        if s.node == "firmware" and s.counters.get("optimiser_alive", 0):
+            state.firmware_sees_optimiser = True
         if s.node == "plant" and s.state == msg.NodeState.RUNNING:
             state.started = True
         if state.acknowledged and not state.started:

@@ -26,9 +26,8 @@ import numpy as np
 from protocol import messages as msg
 from protocol.messages import Header, NodeState
 from tloc_core.firmware import SAFE_COMMAND
-from tloc_core.kinematics import f_kin, f_vel
 from tloc_core.params import Robot
-from tloc_core.plant import Plant, plant_step
+from tloc_core.plant import Plant, bat_motion, plant_step
 
 from .common import NodeHealth, Output, StopRequested, install_stop_handler, node_parser, setup_logging, status_message
 from .transport import Event, PeerLost, Received, Rejected, Transport
@@ -92,15 +91,9 @@ def disturbance_torque(state: PlantState) -> np.ndarray | None:
 
 
 def state_message(state: PlantState) -> msg.State:
-    q, qd = state.x[0:3], state.x[3:6]
-    return msg.State(
-        header=state.header("state"),
-        tick=state.tick,
-        sim_time_ns=state.sim_time_ns,
-        x=state.x,
-        bat_position=f_kin(state.robot, q),
-        bat_velocity=f_vel(state.robot, q, qd),
-    )
+    p, v = bat_motion(state.robot, state.x)
+    return msg.State(header=state.header("state"), tick=state.tick, sim_time_ns=state.sim_time_ns,
+                     x=state.x, bat_position=p, bat_velocity=v)
 
 
 def status(state: PlantState) -> Output:
@@ -150,6 +143,9 @@ def step(state: PlantState, event: Event | NoCommand) -> tuple[PlantState, list[
         log.info("clock started; running to tick %d", state.end_tick)
         return state, [("state", state_message(state)), status(state)]
     if event.topic == "disturbance":
+        if any(d.header.publisher == m.header.publisher and d.header.sequence == m.header.sequence
+               for d in state.disturbances):
+            return state, [status(state)]  # a re-send of one we have: acknowledge again, apply once
         state.disturbances.append(m)
         c["disturbances_received"] += 1
         log.info("disturbance %s N m from %.3f s%s", m.torque.tolist(), m.start_ns * 1e-9,
@@ -258,6 +254,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--end-tick", type=int, help="last tick (default: the scenario's end)")
     parser.add_argument("--command-timeout-ms", type=float, default=500.0,
                         help="no command for this long: zero torque (lockstep: wall ms; realtime: sim ms; default: %(default)s)")
+    parser.add_argument("--spin-us", type=float, default=0.0,
+                        help="lockstep: poll this long for the reply before blocking (0: always block; default: %(default)s)")
     args = parser.parse_args(argv)
     setup_logging(NODE, args.log_level)
     from nodes.transport import ZenohTransport, bus_config_from_args
@@ -267,7 +265,8 @@ def main(argv: list[str] | None = None) -> int:
     robot, plant = plant_for(sc)
     state_end = args.end_tick if args.end_tick is not None else sc.end_tick
     install_stop_handler()
-    transport = ZenohTransport(bus_config_from_args(args), NODE, subscribe=("command", "disturbance", "clock"), watch=True)
+    transport = ZenohTransport(bus_config_from_args(args), NODE, subscribe=("command", "disturbance", "clock"), watch=True,
+                               spin_s=args.spin_us * 1e-6 if args.mode == "lockstep" else 0.0)
     state = PlantState(robot=params.robot, plant=plant, dt_ns=params.timing.firmware_period_ns, end_tick=state_end,
                        header=transport.header)
     try:

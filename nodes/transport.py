@@ -214,9 +214,17 @@ def _topic_of(key: str) -> str:
 class ZenohTransport(Transport):
     """A node's Zenoh session: publishers per topic, subscribers feeding one inbox."""
 
-    def __init__(self, config: BusConfig, node: str, *, subscribe: Iterable[str] = (), watch: bool = False) -> None:
+    def __init__(
+        self, config: BusConfig, node: str, *, subscribe: Iterable[str] = (), watch: bool = False, spin_s: float = 0.0
+    ) -> None:
         super().__init__(config.robot, node)
         self.config = config
+        # Waking a thread blocked on the inbox costs ~100 µs here; a node whose
+        # reply is due within a few hundred µs may poll that long first. It
+        # shortened a bare plant-firmware round trip from 0.86 to 0.55 ms but
+        # not the full stack on two cores (the pollers starve the others), so
+        # it is off by default (--spin-us).
+        self.spin_s = spin_s
         self.session = zenoh.open(config.zenoh_config())
         self._inbox: queue.SimpleQueue = queue.SimpleQueue()
         self._publishers: dict[str, zenoh.Publisher] = {}
@@ -247,14 +255,32 @@ class ZenohTransport(Transport):
         publisher.put(payload)
 
     def receive(self, timeout: float | None) -> Event | None:
-        try:
-            key, payload, stamp = self._inbox.get(timeout=timeout) if timeout != 0 else self._inbox.get_nowait()
-        except queue.Empty:
+        item = self._next(timeout)
+        if item is None:
             return None
+        key, payload, stamp = item
         if stamp is None:  # liveliness
             node = key.rsplit("/", 1)[-1]
             return PeerAlive(node) if payload == zenoh.SampleKind.PUT else PeerLost(node)
         return _decode(_topic_of(key), payload, stamp)
+
+    def _next(self, timeout: float | None):
+        """The next inbox item: spin briefly first (a reply in a lockstep chain is usually that close), then block."""
+        try:
+            return self._inbox.get_nowait()
+        except queue.Empty:
+            if timeout == 0:
+                return None
+        spin_until = time.perf_counter() + self.spin_s
+        while time.perf_counter() < spin_until:
+            try:
+                return self._inbox.get_nowait()
+            except queue.Empty:
+                pass
+        try:
+            return self._inbox.get(timeout=timeout)
+        except queue.Empty:
+            return None
 
     def announce(self) -> None:
         if self._token is None:

@@ -6,7 +6,8 @@ from scipy.integrate import solve_ivp
 
 from conftest import random_state
 from tloc_core.dynamics import Model, f_dyn
-from tloc_core.plant import DEFAULT_SUBSTEPS, FRICTION_SUBSTEPS, Plant, friction_torque, perturbed_robot, plant_rhs, plant_step, simulate_policy
+from tloc_core.kinematics import f_kin as _f_kin, f_vel as _f_vel
+from tloc_core.plant import bat_motion, DEFAULT_SUBSTEPS, FRICTION_SUBSTEPS, Plant, friction_torque, perturbed_robot, plant_rhs, plant_step, simulate_policy
 
 
 def _reference(plant, x0, us, taus, dt):
@@ -95,3 +96,11 @@ def test_default_substeps_follow_friction(robot, params):
 def test_bad_step_inputs(robot, x, u, tau, dt, message):
     with pytest.raises(ValueError, match=message):
         plant_step(Plant.from_robot(robot), x, u, tau, dt)
+
+
+def test_bat_motion_equals_kinematics(robot, rng):
+    for _ in range(10):
+        x = random_state(rng)
+        p, v = bat_motion(robot, x)
+        np.testing.assert_allclose(p, _f_kin(robot, x[:3]), atol=1e-14)
+        np.testing.assert_allclose(v, _f_vel(robot, x[:3], x[3:6]), atol=1e-13)

@@ -27,10 +27,10 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from .dynamics import INPUT_DIM, STATE_DIM, Model, _flexible_point, _points
+from .dynamics import INPUT_DIM, STATE_DIM, Model, _add, _chain, _cross, _flexible_point, _matvec, _points, _scale
 from .params import Friction, Robot
 
-__all__ = ["Plant", "plant_step", "simulate_policy", "plant_rhs", "friction_torque", "perturbed_robot", "DEFAULT_SUBSTEPS", "FRICTION_SUBSTEPS"]
+__all__ = ["Plant", "plant_step", "simulate_policy", "bat_motion", "plant_rhs", "friction_torque", "perturbed_robot", "DEFAULT_SUBSTEPS", "FRICTION_SUBSTEPS"]
 
 # RK4 substeps per 1 ms step. Measured against DOP853 at rtol 1e-12 over 100 ms
 # of random held torques (tests/test_plant.py): without friction 10 substeps
@@ -229,3 +229,26 @@ def simulate_policy(
         m.inertia, m.mass_com, m.gravity, m.B, m.K, m.D, xs, us,
     )
     return xs, us
+
+
+@njit(cache=True)
+def _bat_kernel(x, pivot, offset, out):
+    R1, R2, R3, a1, a2, a3 = _chain(x[0], x[1], x[2])
+    r = _matvec(R3, (offset[0], offset[1], offset[2]))
+    w = _add(_add(_scale(a1, x[3]), _scale(a2, x[4])), _scale(a3, x[5]))
+    v = _cross(w, r)
+    for i in range(3):
+        out[i] = pivot[i] + r[i]
+        out[3 + i] = v[i]
+
+
+def bat_motion(robot: Robot, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Bat position (3,) [m] and velocity (3,) [m/s] at one state: f_kin and f_vel (Eq. 1, 14), compiled.
+
+    The plant reports them on every 1 ms State; the numpy versions in
+    tloc_core.kinematics cost ~60 µs per call, this one ~2 µs.
+    """
+    x = _points(x, STATE_DIM, "x")[0]
+    out = np.empty(6)
+    _bat_kernel(x, robot.pivot_m, robot.bat_offset_m, out)
+    return out[:3], out[3:]

@@ -1,0 +1,383 @@
+#!/usr/bin/env python3
+"""Start the whole distributed stack with one command, run a scenario to its end, report.
+
+    python launch.py                          # scenario a, lockstep, embedded Zenoh peers on loopback
+    python launch.py --scenario batting --json result.json
+    python launch.py --scenario c --mode realtime
+
+Every node (plant, firmware, optimiser, goal) runs as its own process and
+talks over Eclipse Zenoh in peer mode: launch listens on one loopback
+endpoint, every node connects to it and gossip completes the mesh; no router
+is needed, multicast scouting is off. launch waits until all nodes are alive
+(liveliness tokens), lets the goal node start the scenario, follows the run,
+stops every child at the end or on Ctrl-C, and prints desired versus reached
+bat position and velocity at each goal time T.
+
+Exit codes: 0 the run completed; 1 a node failed or the run did not
+complete; 2 bad command line; 130 interrupted.
+"""
+
+from __future__ import annotations
+
+import os
+
+for _name in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_name, "1")
+
+import argparse
+import datetime as _dt
+import json
+import platform
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent
+sys.path.insert(0, str(ROOT))
+
+from nodes.scenarios import SCENARIOS, Scenario, scenario  # noqa: E402
+from nodes.transport import BusConfig, PeerAlive, PeerLost, Received, Rejected, ZenohTransport  # noqa: E402
+from protocol.messages import NodeState  # noqa: E402
+
+NODES = ("plant", "firmware", "optimiser", "goal")
+EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
+
+
+def _die_with_parent() -> None:
+    """In the child, before exec: ask Linux for SIGTERM when the parent (launch) dies."""
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        PR_SET_PDEATHSIG = 1
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+
+
+def free_port() -> int:
+    """A loopback TCP port nobody listens on right now (the OS picks it)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@dataclass
+class Child:
+    name: str
+    argv: list[str]
+    log_path: Path
+    process: subprocess.Popen | None = None
+
+    def start(self, env: dict[str, str]) -> None:
+        self.log_path.parent.mkdir(parents=True, exist_ok=True)
+        with self.log_path.open("w") as log:
+            # A new session: Ctrl-C reaches launch only, which then stops the children in order.
+            # And a child gets SIGTERM if launch itself dies (Linux), so none is ever left behind.
+            self.process = subprocess.Popen(self.argv, cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT,
+                                            stdin=subprocess.DEVNULL, start_new_session=True,
+                                            preexec_fn=_die_with_parent)
+
+    def returncode(self) -> int | None:
+        return None if self.process is None else self.process.poll()
+
+    def stop(self, timeout: float = 5.0) -> None:
+        """SIGTERM, then SIGKILL after ``timeout``: by PID, never by name."""
+        p = self.process
+        if p is None or p.poll() is not None:
+            return
+        p.send_signal(signal.SIGTERM)
+        try:
+            p.wait(timeout)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait(timeout)
+
+    def tail(self, lines: int = 15) -> str:
+        try:
+            return "\n".join(self.log_path.read_text(errors="replace").splitlines()[-lines:])
+        except OSError:
+            return ""
+
+
+@dataclass
+class RunMonitor:
+    """What launch learns from the bus while the run goes on."""
+
+    scenario: Scenario
+    goal_ticks: list[int]
+    end_tick: int
+    states_at_goals: dict[int, Any] = field(default_factory=dict)
+    last_tick: int = -1
+    peak_torque: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    status: dict[str, Any] = field(default_factory=dict)
+    alive: set[str] = field(default_factory=set)
+    lost: list[str] = field(default_factory=list)
+    rejected: int = 0
+    started_wall: float | None = None
+    ended_wall: float | None = None
+    failed: list[str] = field(default_factory=list)
+
+    def handle(self, event) -> None:
+        if isinstance(event, PeerAlive):
+            self.alive.add(event.node)
+        elif isinstance(event, PeerLost):
+            self.alive.discard(event.node)
+            if self.started_wall is not None and self.ended_wall is None and event.node != "goal":
+                self.lost.append(event.node)  # during the run; the goal node leaves once it has started it
+        elif isinstance(event, Rejected):
+            self.rejected += 1
+        elif isinstance(event, Received):
+            m = event.message
+            if event.topic == "state":
+                if self.started_wall is None:
+                    self.started_wall = time.monotonic()
+                self.last_tick = max(self.last_tick, m.tick)
+                if m.tick in self.goal_ticks:
+                    self.states_at_goals[m.tick] = m
+                if m.tick >= self.end_tick:
+                    self.ended_wall = time.monotonic()
+            elif event.topic == "command" and m.tick < self.end_tick:
+                self.peak_torque = np.maximum(self.peak_torque, np.abs(m.torque))
+            elif event.topic == "status":
+                self.status[m.node] = m
+
+    @property
+    def complete(self) -> bool:
+        return all(t in self.states_at_goals for t in self.goal_ticks)
+
+    def rtf(self) -> float | None:
+        if self.started_wall is None or self.ended_wall is None or self.ended_wall <= self.started_wall:
+            return None
+        return self.end_tick * self.scenario.params.timing.firmware_period_s / (self.ended_wall - self.started_wall)
+
+
+def goal_results(mon: RunMonitor) -> list[dict[str, Any]]:
+    out = []
+    for g, tick in zip(mon.scenario.goals, mon.goal_ticks):
+        s = mon.states_at_goals.get(tick)
+        row: dict[str, Any] = {"T_s": g.T_s, "tick": tick, "desired_position_m": list(g.p_m), "desired_velocity_mps": list(g.v_mps)}
+        if s is not None:
+            row.update(
+                reached_position_m=s.bat_position.tolist(),
+                reached_velocity_mps=s.bat_velocity.tolist(),
+                position_error_m=float(np.linalg.norm(s.bat_position - np.asarray(g.p_m))),
+                velocity_error_mps=float(np.linalg.norm(s.bat_velocity - np.asarray(g.v_mps))),
+                final_state=s.x.tolist(),
+            )
+        out.append(row)
+    return out
+
+
+def format_results(rows: list[dict[str, Any]]) -> str:
+    def vec(v, scale=1.0, digits=1):
+        return "(" + ", ".join(f"{x * scale:.{digits}f}" for x in v) + ")"
+
+    lines = [f"{'goal':>4} {'T [s]':>6}  {'desired p [mm]':<24} {'reached p [mm]':<26} {'|Δp| [mm]':>9}  "
+             f"{'desired v [m/s]':<22} {'reached v [m/s]':<26} {'|Δv| [m/s]':>10}"]
+    for i, r in enumerate(rows, start=1):
+        if "reached_position_m" not in r:
+            lines.append(f"{i:>4} {r['T_s']:>6.3f}  not reached: the run ended before T")
+            continue
+        lines.append(
+            f"{i:>4} {r['T_s']:>6.3f}  {vec(r['desired_position_m'], 1e3):<24} {vec(r['reached_position_m'], 1e3, 2):<26} "
+            f"{r['position_error_m'] * 1e3:>9.3f}  {vec(r['desired_velocity_mps'], 1, 3):<22} "
+            f"{vec(r['reached_velocity_mps'], 1, 4):<26} {r['velocity_error_mps']:>10.5f}"
+        )
+    return "\n".join(lines)
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(
+        prog="python launch.py",
+        description=__doc__.split("\n\n")[0] + " Every node is its own process; they talk over Eclipse Zenoh.",
+        epilog=("Nodes on other hosts: start them with python -m nodes.<name> --connect tcp/<this host>:<port>, "
+                "or give --zenoh-config with a router's endpoint. Inject a disturbance into a running stack with "
+                "python -m nodes.disturb --torque 10 0 2 --at 0.054 --connect <the endpoint launch prints>."),
+    )
+    parser.add_argument("--scenario", default="a", choices=SCENARIOS,
+                        help="a, b, c, elasticity, friction (the paper's Section 8) or batting (8.5) (default: %(default)s)")
+    parser.add_argument("--mode", default="lockstep", choices=("lockstep", "realtime"),
+                        help="lockstep: deterministic, as fast as the machine allows; realtime: 1 kHz wall clock (default: %(default)s)")
+    parser.add_argument("--latency-ms", type=int, default=0,
+                        help="optimiser latency in lockstep: a schedule built at t applies from t + this (default: 0)")
+    parser.add_argument("--robot", default="doggy", help="robot name; all keys are tloc/<robot>/... (default: %(default)s)")
+    parser.add_argument("--port", type=int, default=0, help="loopback port launch listens on (default: a free one)")
+    parser.add_argument("--listen", action="append", metavar="ENDPOINT",
+                        help="endpoint(s) launch listens on instead of tcp/127.0.0.1:<port> (e.g. tcp/0.0.0.0:7447 for other hosts)")
+    parser.add_argument("--connect", action="append", metavar="ENDPOINT", help="extra peer/router endpoint(s) every process connects to")
+    parser.add_argument("--zenoh-config", type=Path, metavar="FILE", help="Zenoh JSON5 config every process starts from")
+    parser.add_argument("--json", type=Path, metavar="FILE", help="write the result (experiments' keys plus per-node counters)")
+    parser.add_argument("--run-dir", type=Path, help="where node logs go (default: recordings/<UTC time>-<scenario>-logs)")
+    parser.add_argument("--start-timeout-s", type=float, default=180.0,
+                        help="give up if the nodes are not all alive by then (first run compiles; default: %(default)s)")
+    parser.add_argument("--run-timeout-s", type=float, default=600.0, help="give up if the run has not ended by then (default: %(default)s)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress line")
+    args = parser.parse_args(argv)
+    if args.latency_ms < 0:
+        parser.error(f"--latency-ms: expected >= 0, got {args.latency_ms}")
+    if args.latency_ms and args.mode == "realtime":
+        parser.error("--latency-ms is for lockstep; in realtime the optimiser's real compute time is the latency")
+    return args
+
+
+def node_commands(args: argparse.Namespace, bus: BusConfig, endpoint: str) -> dict[str, list[str]]:
+    child_bus = BusConfig(robot=args.robot, listen=("tcp/127.0.0.1:0",), connect=(endpoint, *bus.connect),
+                          config_file=args.zenoh_config)
+    common = child_bus.as_args()
+    mode = ["--mode", args.mode]
+    py = [sys.executable, "-m"]
+    return {
+        "plant": [*py, "nodes.plant", *common, *mode, "--scenario", args.scenario],
+        "firmware": [*py, "nodes.firmware", *common, *mode, "--latency-ms", str(args.latency_ms)],
+        "optimiser": [*py, "nodes.optimiser", *common, *mode, "--latency-ms", str(args.latency_ms)],
+        "goal": [*py, "nodes.goal", *common, "--scenario", args.scenario],
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    sc = scenario(args.scenario)
+    port = args.port or free_port()
+    listen = tuple(args.listen or (f"tcp/127.0.0.1:{port}",))
+    bus = BusConfig(robot=args.robot, listen=listen, connect=tuple(args.connect or ()), config_file=args.zenoh_config)
+    endpoint = listen[0].replace("0.0.0.0", "127.0.0.1")
+    stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%dT%H%M%SZ")
+    run_dir = args.run_dir or ROOT / "recordings" / f"{stamp}-{sc.name}-logs"
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
+    children = {name: Child(name, argv_, run_dir / f"{name}.log") for name, argv_ in node_commands(args, bus, endpoint).items()}
+
+    transport = ZenohTransport(bus, "launch", subscribe=("state", "command", "status"), watch=True)
+    mon = RunMonitor(sc, sc.goal_ticks(), sc.end_tick)
+    print(f"tloc: scenario {sc.name} ({sc.description}), {args.mode}, robot {args.robot!r}; bus endpoint {endpoint}")
+    print(f"      node logs in {run_dir}")
+    code = EXIT_FAILED
+    interrupted = False
+    t_launch = time.monotonic()
+    previous_sigint = signal.getsignal(signal.SIGINT)
+
+    def _interrupt(signum, frame):  # noqa: ARG001
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGINT, _interrupt)
+    signal.signal(signal.SIGTERM, _interrupt)
+    try:
+        for child in children.values():
+            child.start(env)
+        # Who is who, for tests and people that want to stop or kill one node.
+        (run_dir / "pids.json").write_text(json.dumps({name: c.process.pid for name, c in children.items()}))
+        code = _follow(args, mon, transport, children, t_launch)
+    except KeyboardInterrupt:
+        interrupted = True
+        print("\ninterrupted: stopping the nodes …", file=sys.stderr)
+        code = EXIT_INTERRUPTED
+    finally:
+        for name in ("goal", "firmware", "optimiser", "plant"):  # the firmware first: it watches the optimiser
+            children[name].stop()
+        _drain(mon, transport, 0.3)
+        transport.close()
+        signal.signal(signal.SIGINT, previous_sigint)
+    return _report(args, sc, mon, children, code, interrupted, time.monotonic() - t_launch, run_dir)
+
+
+def _drain(mon: RunMonitor, transport: ZenohTransport, seconds: float) -> None:
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        event = transport.receive(0.02)
+        if event is not None:
+            mon.handle(event)
+
+
+def _follow(args, mon: RunMonitor, transport: ZenohTransport, children: dict[str, Child], t_launch: float) -> int:
+    """Wait for liveliness, then follow the run until the plant is done; EXIT_OK or EXIT_FAILED."""
+    needed = set(NODES)
+    failed = mon.failed
+    last_print = 0.0
+    while True:
+        event = transport.receive(0.05)
+        if event is not None:
+            mon.handle(event)
+        now = time.monotonic()
+        for name, child in children.items():
+            rc = child.returncode()
+            if rc is None or (name == "goal" and rc == 0) or name in failed:
+                continue
+            if name == "plant" and rc == 0:
+                _drain(mon, transport, 0.3)
+                return EXIT_OK if mon.complete and not failed else EXIT_FAILED
+            failed.append(name)
+            print(f"\nnode {name} exited with code {rc}; its log ends:\n{child.tail()}", file=sys.stderr)
+            if name in ("plant", "goal"):
+                return EXIT_FAILED  # nothing can go on without them
+            # Without the optimiser the firmware keeps the last schedule; without the firmware
+            # the plant applies zero torque: the run goes on, and the result says what happened.
+        if mon.started_wall is None:
+            if now - t_launch > args.start_timeout_s:
+                missing = sorted(needed - mon.alive)
+                print(f"the stack did not start within {args.start_timeout_s:.0f} s (not alive: {missing or 'none'})", file=sys.stderr)
+                return EXIT_FAILED
+        elif now - mon.started_wall > args.run_timeout_s:
+            print(f"the run did not end within {args.run_timeout_s:.0f} s (at tick {mon.last_tick})", file=sys.stderr)
+            return EXIT_FAILED
+        if not args.no_progress and now - last_print > 1.0 and mon.started_wall is not None:
+            last_print = now
+            t = max(mon.last_tick, 0) * 1e-3
+            elapsed = max(now - mon.started_wall, 1e-9)
+            print(f"\r  t = {t:6.3f} s of {mon.end_tick * 1e-3:.3f} s   real-time factor {t / elapsed:5.2f}",
+                  end="", file=sys.stderr, flush=True)
+
+
+def _report(args, sc: Scenario, mon: RunMonitor, children: dict[str, Child], code: int, interrupted: bool,
+            wall_s: float, run_dir: Path) -> int:
+    if not args.no_progress:
+        print(file=sys.stderr)
+    rows = goal_results(mon)
+    print(format_results(rows))
+    rtf = mon.rtf()
+    print(f"peak |u| per axis: ({', '.join(f'{u:.1f}' for u in mon.peak_torque)}) N m"
+          + (f"; real-time factor {rtf:.2f}" if rtf else ""))
+    nodes = {name: {"state": NodeState(s.state).name, "counters": dict(s.counters), "last_error": s.last_error}
+             for name, s in sorted(mon.status.items())}
+    for name, info in nodes.items():
+        counters = ", ".join(f"{k} {v}" for k, v in sorted(info["counters"].items()))
+        print(f"  {name:<9} {info['state']:<8} {counters}" + (f"  last error: {info['last_error']}" if info["last_error"] else ""))
+    exit_codes = {name: child.returncode() for name, child in children.items()}
+    if mon.lost:
+        print(f"liveliness lost during the run: {mon.lost}")
+    reached = [r for r in rows if "reached_position_m" in r]
+    if args.json:
+        worst = max(reached, key=lambda r: r["position_error_m"]) if reached else {}
+        result = {
+            **worst,
+            "peak_torque_nm": mon.peak_torque.tolist(),
+            "goals": rows,
+            "mode": args.mode,
+            "latency_ms": args.latency_ms,
+            "real_time_factor": rtf,
+            "wall_s": wall_s,
+            "completed": code == EXIT_OK,
+            "interrupted": interrupted,
+            "nodes": nodes,
+            "exit_codes": exit_codes,
+            "failed_nodes": mon.failed,
+            "rejected_by_launch": mon.rejected,
+            "machine": {"platform": platform.platform(), "cpus": os.cpu_count()},
+        }
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps({"experiments": {sc.name: result}}, indent=2))
+        print(f"result written to {args.json}")
+    print(f"node logs: {run_dir}")
+    if mon.failed:
+        print(f"failed nodes: {mon.failed}")
+    if code == EXIT_OK:
+        print(f"run complete: {len(reached)} of {len(rows)} goals reached in {wall_s:.1f} s")
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())
