@@ -360,7 +360,7 @@ def _report(args, sc: Scenario, mon: RunMonitor, children: dict[str, Child], cod
             "latency_ms": args.latency_ms,
             "real_time_factor": rtf,
             "wall_s": wall_s,
-            "completed": code == EXIT_OK,
+            "completed": mon.complete and children["plant"].returncode() == 0,
             "interrupted": interrupted,
             "nodes": nodes,
             "exit_codes": exit_codes,

@@ -12,6 +12,7 @@ import argparse
 import logging
 import signal
 import sys
+import time
 from collections import Counter
 from dataclasses import dataclass, field
 from typing import Callable
@@ -32,6 +33,7 @@ __all__ = [
     "StopRequested",
     "node_parser",
     "check_finite_vector",
+    "Heartbeat",
 ]
 
 Output = tuple[str, msg.Message]
@@ -79,6 +81,25 @@ def check_finite_vector(value: np.ndarray, size: int, name: str) -> np.ndarray:
     if value.shape != (size,) or not np.all(np.isfinite(value)):
         raise ValueError(f"{name}: expected {size} finite numbers, got {value.tolist()}")
     return value
+
+
+class Heartbeat:
+    """Says when an idle node should repeat its Status (every ``period_s`` of wall time).
+
+    Status is not latched: a node that joins late (the goal node, launch) learns
+    a peer's counters only from its next Status, so idle nodes repeat theirs.
+    """
+
+    def __init__(self, period_s: float = 0.5) -> None:
+        self.period_s = period_s
+        self._last = 0.0
+
+    def due(self) -> bool:
+        now = time.monotonic()
+        if now - self._last >= self.period_s:
+            self._last = now
+            return True
+        return False
 
 
 def setup_logging(node: str, level: str = "INFO") -> logging.Logger:

@@ -31,7 +31,7 @@ from protocol.messages import Header, NodeState
 from tloc_core.firmware import firmware_step
 from tloc_core.schedule import GainSchedule
 
-from .common import NodeHealth, Output, StopRequested, install_stop_handler, node_parser, setup_logging, status_message
+from .common import Heartbeat, NodeHealth, Output, StopRequested, install_stop_handler, node_parser, setup_logging, status_message
 from .transport import Event, PeerAlive, PeerLost, Received, Rejected, Transport
 
 log = logging.getLogger("tloc.firmware")
@@ -143,9 +143,12 @@ def step(state: FirmwareState, event: Event) -> tuple[FirmwareState, list[Output
 
 def run(state: FirmwareState, transport: Transport, *, optimiser_timeout_s: float) -> None:
     waiting_since = None
+    heartbeat = Heartbeat()
     while True:
         event = transport.receive(0.05)
         if event is None:
+            if heartbeat.due():
+                transport.publish(*status(state))
             if state.waiting is not None and waiting_since is not None and time.monotonic() - waiting_since > optimiser_timeout_s:
                 state.health.error(log, f"no answer from the optimiser for tick {state.waiting.tick} within "
                                    f"{optimiser_timeout_s:.1f} s: going on with the last schedule", "optimiser_late")

@@ -29,7 +29,7 @@ from protocol.messages import Header, NodeState
 from tloc_core.optimiser import Goal, Optimiser, OptimiserSettings, warm_up
 from tloc_core.params import Timing, Weights, default_parameters
 
-from .common import NodeHealth, Output, StopRequested, install_stop_handler, node_parser, setup_logging, status_message
+from .common import Heartbeat, NodeHealth, Output, StopRequested, install_stop_handler, node_parser, setup_logging, status_message
 from .transport import Event, Received, Rejected, Transport
 
 log = logging.getLogger("tloc.optimiser")
@@ -89,7 +89,11 @@ def _receive_goal(state: OptimiserNodeState, goal: msg.Goal) -> list[Output]:
             "goals_rejected",
         )
         return [status(state)]
-    replaced = goal.id in state.goals
+    previous = state.goals.get(goal.id)
+    if previous is not None and _goal_key(previous) == _goal_key(goal):
+        log.debug("goal %d re-sent, unchanged", goal.id)
+        return [status(state)]
+    replaced = previous is not None
     state.goals[goal.id] = goal
     state.health.counters["goals_received"] += 1
     state.health.counters["goals_known"] = len(state.goals)
@@ -187,9 +191,12 @@ def step(state: OptimiserNodeState, event: Event) -> tuple[OptimiserNodeState, l
 
 
 def run(state: OptimiserNodeState, transport: Transport) -> None:
+    heartbeat = Heartbeat()
     while True:
         event = transport.receive(0.05)
         if event is None:
+            if heartbeat.due():
+                transport.publish(*status(state))
             continue
         state, outputs = step(state, event)
         for topic, message in outputs:

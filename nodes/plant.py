@@ -29,7 +29,7 @@ from tloc_core.firmware import SAFE_COMMAND
 from tloc_core.params import Robot
 from tloc_core.plant import Plant, bat_motion, plant_step
 
-from .common import NodeHealth, Output, StopRequested, install_stop_handler, node_parser, setup_logging, status_message
+from .common import Heartbeat, NodeHealth, Output, StopRequested, install_stop_handler, node_parser, setup_logging, status_message
 from .transport import Event, PeerLost, Received, Rejected, Transport
 
 log = logging.getLogger("tloc.plant")
@@ -168,6 +168,7 @@ def step(state: PlantState, event: Event | NoCommand) -> tuple[PlantState, list[
 def run_lockstep(state: PlantState, transport: Transport, *, command_timeout_s: float, stop: Callable[[], bool]) -> None:
     """Wait for each tick's command; without one for command_timeout_s (or with the firmware gone), zero torque."""
     waited_since = time.monotonic()
+    heartbeat = Heartbeat()
     while not state.done and not stop():
         if state.firmware_lost and state.waiting_for_command:
             event: Event | NoCommand | None = transport.receive(0) or NoCommand("firmware lost")
@@ -177,6 +178,8 @@ def run_lockstep(state: PlantState, transport: Transport, *, command_timeout_s: 
                 if state.waiting_for_command and time.monotonic() - waited_since > command_timeout_s:
                     event = NoCommand(f"none for {command_timeout_s * 1e3:.0f} ms")
                 else:
+                    if heartbeat.due():
+                        transport.publish(*status(state))
                     continue
         tick = state.tick
         state, outputs = step(state, event)
@@ -194,8 +197,11 @@ def run_realtime(state: PlantState, transport: Transport, *, command_timeout_s: 
     A tick whose command is late is *missed*: the latest earlier command is
     held (zero torque once none came for command_timeout_s).
     """
+    heartbeat = Heartbeat()
     while not state.started and not stop():  # wait for the start
         event = transport.receive(0.05)
+        if event is None and heartbeat.due():
+            transport.publish(*status(state))
         if event is not None:
             state, outputs = step(state, event)
             for topic, message in outputs:

@@ -1,0 +1,121 @@
+"""The full stack's speed: lockstep real-time factor, realtime tick lateness.
+
+    python benchmarks/bench_stack.py [--repeat 3] [--json FILE] [--quick]
+
+Lockstep: launch.py runs plant, firmware, optimiser and goal on experiment a
+(and batting, a longer run) and reports simulated seconds per wall second.
+Realtime: a custom-length run paced at 1 kHz by the wall clock; the plant
+reports its tick lateness (publication time minus the tick's deadline) and
+the ticks whose command came after the deadline (missed). It also measures
+the bare Zenoh round trip between two Python processes, the floor under any
+lockstep tick.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _machine import machine  # noqa: E402
+from launch import free_port  # noqa: E402
+
+
+def launch(scenario: str, mode: str, tmp: Path, extra: list[str] = ()) -> dict:
+    robot = f"bench{os.getpid()}{int(time.time() * 1e3) % 100000}"
+    out = tmp / f"{robot}.json"
+    argv = [sys.executable, str(ROOT / "launch.py"), "--scenario", scenario, "--mode", mode, "--robot", robot,
+            "--port", str(free_port()), "--json", str(out), "--run-dir", str(tmp / robot), "--no-progress", *extra]
+    done = subprocess.run(argv, cwd=ROOT, capture_output=True, text=True, timeout=900)
+    if done.returncode != 0:
+        raise RuntimeError(f"launch failed ({done.returncode}):\n{done.stdout[-2000:]}\n{done.stderr[-2000:]}")
+    return json.loads(out.read_text())["experiments"][scenario]
+
+
+def zenoh_round_trip_us(count: int) -> float:
+    """Median round trip of a 200-byte message between two Python processes over loopback TCP."""
+    code = r'''
+import json, queue, sys, time, zenoh
+role, port, n = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
+c = zenoh.Config()
+c.insert_json5("mode", '"peer"'); c.insert_json5("scouting/multicast/enabled", "false")
+c.insert_json5("listen/endpoints" if role == "pong" else "connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+s = zenoh.open(c); q = queue.SimpleQueue()
+me, other = ("ping", "pong") if role == "ping" else ("pong", "ping")
+pub = s.declare_publisher(f"bench/{port}/{me}", congestion_control=zenoh.CongestionControl.BLOCK,
+                          priority=zenoh.Priority.REAL_TIME, express=True)
+sub = s.declare_subscriber(f"bench/{port}/{other}", lambda x: q.put(x.payload.to_bytes()))
+if role == "pong":
+    while (d := q.get(timeout=60)) != b"end":
+        pub.put(d)
+else:
+    time.sleep(1.5); ts = []
+    for _ in range(n):
+        t = time.perf_counter(); pub.put(b"x" * 200); q.get(timeout=10); ts.append(time.perf_counter() - t)
+    pub.put(b"end"); print(sorted(ts)[n // 2] * 1e6)
+s.close()
+'''
+    port = free_port()
+    pong = subprocess.Popen([sys.executable, "-c", code, "pong", str(port), "0"])
+    try:
+        time.sleep(0.5)
+        ping = subprocess.run([sys.executable, "-c", code, "ping", str(port), str(count)], capture_output=True, text=True, timeout=120)
+        return float(ping.stdout.strip())
+    finally:
+        pong.kill()
+        pong.wait()
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--repeat", type=int, default=3, help="lockstep runs per scenario (default: %(default)s)")
+    parser.add_argument("--quick", action="store_true", help="one short run of each kind (CI size)")
+    parser.add_argument("--json", type=Path, metavar="FILE", help="write the figures as JSON")
+    args = parser.parse_args(argv)
+    repeat = 1 if args.quick else args.repeat
+    info = machine()
+    print(f"machine: {info.get('cpu_model', info['processor'])}, {info['cpus']} cpus, {info['platform']}")
+    with tempfile.TemporaryDirectory() as tmp_name:
+        tmp = Path(tmp_name)
+        rtt = zenoh_round_trip_us(300 if args.quick else 3000)
+        print(f"bare Zenoh round trip between two Python processes: {rtt:.0f} µs (median)")
+        rtf = {}
+        for scenario in (("a",) if args.quick else ("a", "batting")):
+            values = [launch(scenario, "lockstep", tmp)["real_time_factor"] for _ in range(repeat)]
+            rtf[scenario] = float(np.median(values))
+            print(f"lockstep {scenario}: real-time factor median {rtf[scenario]:.2f} over {repeat} runs ({', '.join(f'{v:.2f}' for v in values)})")
+        # Realtime: batting three times (3 x 3.6 s, about 10 s of 1 kHz ticks); the worst run's percentiles count.
+        realtime_scenario, runs = ("a", 1) if args.quick else ("batting", 3)
+        results = [launch(realtime_scenario, "realtime", tmp) for _ in range(runs)]
+        counters = [r["nodes"]["plant"]["counters"] for r in results]
+        lateness = {k: max(c[f"lateness_{k}_us"] for c in counters) for k in ("p50", "p99", "max")}
+        missed = sum(c["missed_ticks"] for c in counters)
+        ticks = sum(c["ticks"] for c in counters)
+        worst = max(r["position_error_m"] for r in results)
+        print(f"realtime {realtime_scenario} x{runs} ({ticks} ticks): lateness p50 {lateness['p50']} µs, p99 {lateness['p99']} µs, "
+              f"max {lateness['max']} µs (worst run); missed ticks {missed} of {ticks}; worst position error {worst * 1e3:.2f} mm")
+    if args.json:
+        args.json.write_text(json.dumps({
+            "lockstep_rtf": rtf.get("a"), "lockstep_rtf_by_scenario": rtf,
+            "realtime_lateness_us": lateness, "missed_ticks": missed, "realtime_ticks": ticks,
+            "zenoh_round_trip_us": rtt, "machine": info,
+        }, indent=2))
+        print(f"written {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

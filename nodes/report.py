@@ -1,0 +1,211 @@
+"""Figures like the paper's Figures 6-10 and a Markdown summary from a tloc MCAP recording.
+
+    python -m nodes.report recordings/run.mcap                # -> recordings/run-report/
+    python -m nodes.report run.mcap --out /tmp/report
+
+Writes into the output directory:
+
+* ``states_and_torque.png``: joint angles q, joint velocities q̇, motor angles
+  θ, motor velocities θ̇ and commanded torque u over time (Figure 6);
+* ``joints_and_torque.png``: q, q̇ and u (Figures 7-10);
+* ``summary.md``: desired against reached p and v at each goal time T, the
+  errors, peak torque per axis, optimiser timing (median and maximum of the
+  total and of each part), overruns, and messages per topic.
+
+Axis 1 blue, 2 green, 3 red; the disturbance torque dashed in the u panel;
+the update times (each new policy) as dashed vertical lines. Exit codes: 0
+done; 2 bad command line, missing file or not an MCAP recording.
+"""
+
+from __future__ import annotations
+
+from . import common  # noqa: F401  (BLAS thread limits before numpy loads)
+
+import argparse
+import sys
+import warnings
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Final
+
+import matplotlib
+
+matplotlib.use("Agg")  # files only: no display needed
+
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from .recording import TICK_NS, TIMING_FIELDS, Recording, RecordingError, goal_outcomes, load  # noqa: E402
+
+EXIT_OK, EXIT_USAGE = 0, 2
+
+AXIS_COLOURS: Final = ("tab:blue", "tab:green", "tab:red")  # the paper: axis 1 blue, 2 green, 3 red
+UPDATE_COLOUR: Final = "0.6"
+
+# (title, y label, which data): "x" slices of State.x, or "u" for the command.
+QUANTITIES: Final = {
+    "q": ("joint angles", "q [rad]", slice(0, 3)),
+    "qd": ("joint velocities", "q̇ [rad/s]", slice(3, 6)),
+    "theta": ("motor angles", "θ [rad]", slice(6, 9)),
+    "thetad": ("motor velocities", "θ̇ [rad/s]", slice(9, 12)),
+    "u": ("commanded torque", "u [N m]", None),
+}
+FIGURES: Final = {
+    "states_and_torque.png": ("q", "qd", "theta", "thetad", "u"),
+    "joints_and_torque.png": ("q", "qd", "u"),
+}
+
+
+# ------------------------------------------------------------------ figures
+
+
+def _series(rec: Recording, key: str) -> tuple[np.ndarray, np.ndarray]:
+    """(time [s], values (n, 3)) of one quantity."""
+    columns = QUANTITIES[key][2]
+    if columns is None:
+        return rec.command_sim_time_ns * 1e-9, rec.u
+    return rec.sim_time_s, rec.x[:, columns]
+
+
+def _plot_panel(ax: plt.Axes, rec: Recording, key: str) -> None:
+    title, label, _ = QUANTITIES[key]
+    t, values = _series(rec, key)
+    for axis in range(3):
+        ax.plot(t, values[:, axis], color=AXIS_COLOURS[axis], linewidth=1.2, label=f"axis {axis + 1}")
+    if key == "u" and rec.disturbances:
+        torque = rec.disturbance_at(rec.command_sim_time_ns)
+        for axis in np.flatnonzero(np.any(torque != 0, axis=0)):
+            ax.step(t, torque[:, axis], where="post", color=AXIS_COLOURS[axis], linestyle="--", linewidth=1.0,
+                    label=f"τ_dist {axis + 1}")
+    for tick in rec.update_ticks:
+        ax.axvline(tick * TICK_NS * 1e-9, color=UPDATE_COLOUR, linestyle="--", linewidth=0.7, zorder=0)
+    ax.set_ylabel(label)
+    ax.set_title(title, fontsize=9, loc="left")
+    ax.grid(True, linewidth=0.3)
+
+
+def plot_figure(rec: Recording, keys: Sequence[str], path: Path) -> Path:
+    """One column of panels over sim time [s], written as a PNG; returns ``path``."""
+    fig, axes = plt.subplots(len(keys), 1, sharex=True, figsize=(7.0, 1.9 * len(keys) + 0.6), squeeze=False)
+    for ax, key in zip(axes[:, 0], keys):
+        _plot_panel(ax, rec, key)
+    axes[0, 0].legend(loc="upper left", fontsize=7, ncols=3)
+    if "u" in keys:
+        axes[list(keys).index("u"), 0].legend(loc="upper left", fontsize=7, ncols=3)
+    axes[-1, 0].set_xlabel("t [s]  (dashed vertical lines: update times)")
+    fig.suptitle(_title(rec), fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def _title(rec: Recording) -> str:
+    scenario = rec.run.get("scenario")
+    return f"tloc: scenario {scenario} ({rec.path.name})" if scenario else f"tloc: {rec.path.name}"
+
+
+# ------------------------------------------------------------------ summary
+
+
+def _vector(v: np.ndarray, scale: float, digits: int) -> str:
+    return "(" + ", ".join(f"{value * scale:.{digits}f}" for value in v) + ")"
+
+
+def goals_table(rec: Recording) -> list[str]:
+    """Markdown rows: desired vs reached p [mm] and v [m/s] at each goal's T, and the errors."""
+    lines = ["| goal | T [s] | desired p [mm] | reached p [mm] | \\|Δp\\| [mm] | desired v [m/s] | reached v [m/s] "
+             "| \\|Δv\\| [m/s] |", "|---:|---:|---|---|---:|---|---|---:|"]
+    for o in goal_outcomes(rec):
+        g = o.goal
+        head = f"| {g.id} | {g.hit_time_ns * 1e-9:.3f} | {_vector(g.position, 1e3, 1)} |"
+        if not o.reached:
+            lines.append(f"{head} not reached: no State at T | – | {_vector(g.velocity, 1, 3)} | – | – |")
+            continue
+        lines.append(f"{head} {_vector(o.reached_position_m, 1e3, 2)} | {o.position_error_m * 1e3:.3f} | "
+                     f"{_vector(g.velocity, 1, 3)} | {_vector(o.reached_velocity_mps, 1, 4)} | "
+                     f"{o.velocity_error_mps:.5f} |")
+    return lines
+
+
+def peak_torque(rec: Recording) -> np.ndarray:
+    """max |u| per axis over all recorded commands, (3,) [N m] (zeros without commands)."""
+    return np.max(np.abs(rec.u), axis=0) if rec.u.size else np.zeros(3)
+
+
+def timing_table(rec: Recording) -> list[str]:
+    """Markdown rows: median and maximum optimiser wall time of each part and the total [ms]."""
+    timing = rec.timing_ms
+    lines = [f"{timing.shape[0]} updates with a policy.", "", "| part | median [ms] | max [ms] |", "|---|---:|---:|"]
+    if timing.size:
+        for name, column in zip(TIMING_FIELDS, timing.T):
+            lines.append(f"| {name.removesuffix('_ms')} | {np.median(column):.3f} | {column.max():.3f} |")
+    return lines
+
+
+def counts_table(rec: Recording) -> list[str]:
+    lines = ["| topic | messages | failed to decode |", "|---|---:|---:|"]
+    for c in rec.counts.values():
+        note = " (rejected by the recorder; not decoded)" if c.rejected_channel else ""
+        lines.append(f"| `{c.topic}`{note} | {c.messages} | {c.invalid} |")
+    return lines
+
+
+def summary_markdown(rec: Recording) -> str:
+    """The whole summary.md."""
+    lines = [f"# {_title(rec)}", ""]
+    if rec.run:
+        lines += [", ".join(f"{k}: {v}" for k, v in sorted(rec.run.items())), ""]
+    lines += [f"{rec.tick.size} states, {rec.command_tick.size} commands, "
+              f"{'truncated file' if rec.truncated else 'complete file'}.", ""]
+    lines += [f"- warning: {w}" for w in rec.warnings] + ([""] if rec.warnings else [])
+    lines += ["## Goals: desired against reached at T", "", *goals_table(rec), ""]
+    peak = peak_torque(rec)
+    lines += ["## Peak torque", "", "| axis 1 [N m] | axis 2 [N m] | axis 3 [N m] |", "|---:|---:|---:|",
+              "| " + " | ".join(f"{value:.2f}" for value in peak) + " |", ""]
+    lines += ["## Optimiser timing", "", *timing_table(rec), ""]
+    overruns = rec.overruns
+    lines += ["Overruns (Status counter `overruns`): "
+              + (", ".join(f"{node} {n}" for node, n in overruns.items()) if overruns else "no Status reports one"), ""]
+    lines += ["## Messages per topic", "", *counts_table(rec), ""]
+    return "\n".join(lines)
+
+
+# -------------------------------------------------------------------- main
+
+
+def write_report(rec: Recording, out: Path) -> list[Path]:
+    """Every figure and summary.md into ``out``; returns the files written."""
+    out.mkdir(parents=True, exist_ok=True)
+    written = [plot_figure(rec, keys, out / name) for name, keys in FIGURES.items()]
+    summary = out / "summary.md"
+    summary.write_text(summary_markdown(rec), encoding="utf-8")
+    return [*written, summary]
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(prog="python -m nodes.report", description=__doc__.split("\n\n")[0])
+    parser.add_argument("recording", type=Path, metavar="FILE.mcap", help="a tloc MCAP recording")
+    parser.add_argument("--out", type=Path, metavar="DIR", help="output directory (default: FILE-report next to FILE)")
+    return parser.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        try:
+            rec = load(args.recording)
+        except RecordingError as error:
+            print(f"error: {error}", file=sys.stderr)
+            return EXIT_USAGE
+    for warning in caught:
+        print(f"warning: {warning.message}", file=sys.stderr)
+    out = args.out or args.recording.with_name(f"{args.recording.stem}-report")
+    for path in write_report(rec, out):
+        print(path)
+    return EXIT_OK
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,91 @@
+"""Show a tloc MCAP recording in Rerun: the robot in 3D and the paper's time series.
+
+    python -m nodes.view recordings/run.mcap                 # no display: writes recordings/run.rrd
+    python -m nodes.view run.mcap --save /tmp/run.rrd
+    python -m nodes.view run.mcap --spawn                     # a native viewer (needs a display)
+    python -m nodes.view run.mcap --serve                     # gRPC + web viewer; Ctrl-C ends
+
+Everything is sent as columns, one send per entity. Exit codes: 0 done;
+2 bad command line, missing file or not an MCAP recording.
+"""
+
+from __future__ import annotations
+
+from . import common  # noqa: F401  (BLAS thread limits before numpy loads)
+
+import argparse
+import signal
+import sys
+import warnings
+from pathlib import Path
+
+import rerun as rr
+
+from tloc_core.params import Robot, default_parameters
+
+from . import rerun_log as rl
+from .recording import Recording, RecordingError, load
+
+EXIT_OK, EXIT_USAGE = 0, 2
+
+
+def log_recording(rec: rr.RecordingStream, recording: Recording, robot: Robot) -> None:
+    """Log every entity of :mod:`nodes.rerun_log` from a loaded recording."""
+    rl.log_static_scene(rec, robot)
+    rl.log_states(rec, robot, recording.tick, recording.sim_time_ns, recording.x)
+    rl.log_bat_path(rec, *rl.path_strips(recording.tick, recording.sim_time_ns, recording.bat_position_m))
+    rl.log_commands(rec, recording.command_tick, recording.u)
+    if recording.disturbances:
+        rl.log_disturbance(rec, recording.command_tick, recording.disturbance_at(recording.command_sim_time_ns))
+    rl.log_policies(rec, robot, recording.schedules)
+    rl.log_update_markers(rec, recording.update_ticks, rl.panel_ranges(recording.x, recording.u))
+    rl.log_goals(rec, recording.goals)
+    rl.log_statuses(rec, [s for statuses in recording.statuses.values() for s in statuses])
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(prog="python -m nodes.view", description=__doc__.split("\n\n")[0],
+                                     epilog="Without --save/--spawn/--serve: --spawn where a display exists, "
+                                            "else --save FILE.rrd next to the recording.")
+    parser.add_argument("recording", type=Path, metavar="FILE.mcap", help="a tloc MCAP recording")
+    rl.add_sink_arguments(parser)
+    return parser.parse_args(argv)
+
+
+def _wait_for_interrupt() -> None:
+    """Keep the process (and so the gRPC and web servers) alive until Ctrl-C or SIGTERM."""
+    signal.signal(signal.SIGTERM, signal.default_int_handler)
+    try:
+        while True:
+            signal.pause()
+    except KeyboardInterrupt:
+        pass
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        try:
+            recording = load(args.recording)
+        except RecordingError as error:
+            print(f"error: {error}", file=sys.stderr)
+            return EXIT_USAGE
+    for warning in caught:
+        print(f"warning: {warning.message}", file=sys.stderr)
+    rec = rr.RecordingStream(rl.APPLICATION_ID, recording_id=args.recording.stem)
+    for note in rl.open_sinks(rec, args, args.recording.with_suffix(".rrd")):
+        print(note)
+    log_recording(rec, recording, default_parameters().robot)
+    rec.flush()
+    print(f"logged {recording.tick.size} states, {recording.command_tick.size} commands, "
+          f"{len(recording.policies)} policies, {len(recording.goals)} goals")
+    if args.serve:
+        print("serving until Ctrl-C")
+        _wait_for_interrupt()
+    rec.disconnect()
+    return EXIT_OK
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

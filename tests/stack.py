@@ -1,0 +1,129 @@
+"""Run the real stack (launch.py and its node processes) from tests, and always stop it.
+
+Every run gets its own robot name and loopback port, so parallel test workers
+never hear each other. Processes are stopped by PID — launch's Popen, and the
+children listed in its run directory's pids.json — even when a test fails.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+import uuid
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Iterator
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from launch import free_port  # noqa: E402
+
+
+def unique_robot() -> str:
+    return f"t{uuid.uuid4().hex[:10]}"
+
+
+def env() -> dict[str, str]:
+    e = dict(os.environ)
+    e["PYTHONPATH"] = os.pathsep.join([str(ROOT), str(ROOT / "tests"), e.get("PYTHONPATH", "")]).rstrip(os.pathsep)
+    for name in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        e.setdefault(name, "1")
+    return e
+
+
+def kill_pid(pid: int) -> None:
+    try:
+        os.kill(pid, signal.SIGKILL)
+    except (ProcessLookupError, PermissionError):
+        pass
+
+
+class Run:
+    """A launch.py process and what it leaves behind."""
+
+    def __init__(self, tmp: Path, *args: str, robot: str | None = None, port: int | None = None) -> None:
+        self.robot = robot or unique_robot()
+        self.port = port or free_port()
+        self.run_dir = tmp / f"run-{self.robot}"
+        self.json_path = tmp / f"{self.robot}.json"
+        self.argv = [sys.executable, str(ROOT / "launch.py"), "--robot", self.robot, "--port", str(self.port),
+                     "--run-dir", str(self.run_dir), "--json", str(self.json_path), "--no-progress", *args]
+        self.process = subprocess.Popen(self.argv, cwd=ROOT, env=env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                                        text=True, start_new_session=True)
+        self.output = ""
+
+    @property
+    def endpoint(self) -> str:
+        return f"tcp/127.0.0.1:{self.port}"
+
+    def pids(self, timeout: float = 120.0) -> dict[str, int]:
+        """The node PIDs launch wrote, waiting for the file to appear."""
+        path = self.run_dir / "pids.json"
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if path.exists():
+                try:
+                    return json.loads(path.read_text())
+                except json.JSONDecodeError:
+                    pass
+            time.sleep(0.05)
+        raise TimeoutError(f"{path} did not appear within {timeout} s")
+
+    def wait(self, timeout: float = 300.0) -> int:
+        try:
+            self.output, _ = self.process.communicate(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            self.stop()
+            self.output, _ = self.process.communicate()
+            raise
+        return self.process.returncode
+
+    def result(self) -> dict:
+        return json.loads(self.json_path.read_text())["experiments"]
+
+    def log(self, node: str) -> str:
+        return (self.run_dir / f"{node}.log").read_text(errors="replace")
+
+    def stop(self) -> None:
+        """Kill launch and every child it started, by PID."""
+        if self.process.poll() is None:
+            kill_pid(self.process.pid)
+        path = self.run_dir / "pids.json"
+        if path.exists():
+            for pid in json.loads(path.read_text()).values():
+                kill_pid(pid)
+
+
+@contextmanager
+def launched(tmp: Path, *args: str, **kwargs) -> Iterator[Run]:
+    run = Run(tmp, *args, **kwargs)
+    try:
+        yield run
+    finally:
+        run.stop()
+        if run.process.stdout and not run.process.stdout.closed:
+            run.process.stdout.close()
+
+
+@contextmanager
+def processes(*argvs: list[str]) -> Iterator[list[subprocess.Popen]]:
+    """Start node processes directly; kill them by PID on the way out."""
+    started: list[subprocess.Popen] = []
+    try:
+        for argv in argvs:
+            started.append(subprocess.Popen(argv, cwd=ROOT, env=env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                                            text=True, start_new_session=True))
+        yield started
+    finally:
+        for p in started:
+            if p.poll() is None:
+                kill_pid(p.pid)
+            try:
+                p.communicate(timeout=10)
+            except subprocess.TimeoutExpired:
+                pass

@@ -1,0 +1,266 @@
+"""Node logic through the in-memory transport: no sessions, real encode/decode."""
+
+import numpy as np
+import pytest
+
+from memory_stack import MemoryStack
+from nodes import firmware as F
+from nodes import optimiser as O
+from nodes import plant as P
+from nodes.scenarios import SCENARIOS, plant_for, scenario
+from nodes.transport import MemoryBus, PeerAlive, PeerLost, Received, Rejected
+from protocol import messages as msg
+from protocol import tloc_pb2 as pb
+from tloc_core.experiments import run_experiment
+from tloc_core.kinematics import f_kin, f_vel
+from tloc_core.optimiser import Optimiser
+
+
+def _header(publisher="test", sequence=0):
+    return msg.Header(robot="doggy", publisher=publisher, sequence=sequence)
+
+
+def _state(tick, x=None):
+    return msg.State(header=_header("plant", tick), tick=tick, sim_time_ns=tick * 1_000_000,
+                     x=np.zeros(12) if x is None else x, bat_position=np.zeros(3), bat_velocity=np.zeros(3))
+
+
+def _schedule(first_tick, N=60, value=1.0, sid=1):
+    return msg.GainSchedule(header=_header("optimiser", sid), id=sid, first_tick=first_tick,
+                            gains=np.full((N, 3, 13), value), forecast=np.zeros((N + 1, 12)), goal_id=1,
+                            timing=msg.OptimiserTiming(forecast_ms=0, linearise_ms=0, discretise_ms=0, dp_ms=0, total_ms=0))
+
+
+@pytest.mark.parametrize("name", ["a", "c"])
+def test_lockstep_stack_equals_in_process_simulation(params, name):
+    """Same functions, same arithmetic: the node logic reproduces tloc_core.sim bit for bit."""
+    stack = MemoryStack(scenario(name)).run()
+    expected = run_experiment(params, name)
+    T = scenario(name).goal_ticks()[0]
+    np.testing.assert_array_equal(stack.states_at[T], expected["final_state"])
+
+
+def test_batting_reaches_every_goal():
+    sc = scenario("batting")
+    stack = MemoryStack(sc).run()
+    assert len(sc.goals) >= 8 and len(stack.states_at) == len(sc.goals)
+    robot = sc.params.robot
+    for g, tick in zip(sc.goals, sc.goal_ticks()):
+        x = stack.states_at[tick]
+        assert np.linalg.norm(f_kin(robot, x[:3]) - g.p_m) < 1e-3
+        assert np.linalg.norm(f_vel(robot, x[:3], x[3:6]) - g.v_mps) < 0.01
+    rests = sc.goals[1::2]
+    assert all(g.v_mps == (0.0, 0.0, 0.0) and g.p_m == (0.0, 0.0, 1.9) for g in rests)
+
+
+def test_scenarios_are_the_papers():
+    assert set(SCENARIOS) == {"a", "b", "c", "elasticity", "friction", "batting"}
+    assert scenario("c").disturbances[0].torque_nm == (10.0, 0.0, 2.0)
+    assert scenario("friction").friction and not scenario("a").friction
+    with pytest.raises(ValueError, match="unknown scenario 'x'"):
+        scenario("x")
+
+
+# ------------------------------------------------------------------ firmware
+
+def _firmware(lockstep=True, latency=0):
+    bus = MemoryBus()
+    t = bus.endpoint("firmware", ())
+    return F.FirmwareState(lockstep=lockstep, latency_ticks=latency, update_period_ticks=50, header=t.header)
+
+
+def test_firmware_waits_for_the_update_answer_in_lockstep():
+    fw = _firmware()
+    fw, out = F.step(fw, PeerAlive("optimiser"))
+    fw, out = F.step(fw, Received("state", _state(0)))
+    assert out == [] and fw.waiting is not None  # tick 0 is an update tick: wait
+    fw, out = F.step(fw, Received("gains", _schedule(0)))
+    (topic, command), = [o for o in out if o[0] == "command"]
+    assert command.tick == 0 and command.gain_schedule_id == 1
+    np.testing.assert_allclose(command.torque, 1.0)  # K x̄ with x = 0 is the affine column
+    fw, out = F.step(fw, Received("state", _state(1)))
+    assert [o[0] for o in out] == ["command"]  # no update due: answer at once
+
+
+def test_firmware_acknowledgement_keeps_the_schedule():
+    fw = _firmware()
+    F.step(fw, PeerAlive("optimiser"))
+    F.step(fw, Received("state", _state(0)))
+    F.step(fw, Received("gains", _schedule(0, N=100, value=2.0)))
+    F.step(fw, Received("state", _state(50)))
+    ack = msg.GainSchedule(header=_header("optimiser", 2), id=2, first_tick=50, gains=np.zeros((0, 3, 13)),
+                           forecast=np.zeros((1, 12)), goal_id=0,
+                           timing=msg.OptimiserTiming(forecast_ms=0, linearise_ms=0, discretise_ms=0, dp_ms=0, total_ms=0))
+    fw, out = F.step(fw, Received("gains", ack))
+    command = out[0][1]
+    assert command.tick == 50 and command.gain_schedule_id == 1
+    np.testing.assert_allclose(command.torque, 2.0)
+
+
+def test_firmware_goes_on_when_the_optimiser_is_lost():
+    fw = _firmware()
+    F.step(fw, PeerAlive("optimiser"))
+    F.step(fw, Received("state", _state(0)))
+    fw, out = F.step(fw, PeerLost("optimiser"))
+    commands = [m for t, m in out if t == "command"]
+    assert len(commands) == 1 and commands[0].gain_schedule_id == 0  # no schedule yet: the safe command
+    assert fw.health.counters["optimiser_lost"] == 1 and "optimiser lost" in fw.health.last_error
+    fw, out = F.step(fw, Received("state", _state(50)))
+    assert [t for t, _ in out if t == "command"] == ["command"]  # no more waiting
+
+
+def test_firmware_safe_command_past_the_schedule_and_realtime_never_waits():
+    fw = _firmware(lockstep=False)
+    F.step(fw, PeerAlive("optimiser"))
+    F.step(fw, Received("gains", _schedule(0, N=10)))
+    fw, out = F.step(fw, Received("state", _state(50)))
+    command = out[0][1]
+    assert command.gain_schedule_id == 0 and not command.torque.any()
+    assert fw.health.counters["safe_commands"] == 1
+
+
+def test_firmware_latency_shifts_the_waits():
+    fw = _firmware(latency=5)
+    F.step(fw, PeerAlive("optimiser"))
+    _, out = F.step(fw, Received("state", _state(0)))
+    assert out and out[0][0] == "command"  # tick 0 is not due with latency 5
+    _, out = F.step(fw, Received("state", _state(5)))
+    assert out == []  # tick 5 is
+
+
+# ------------------------------------------------------------------ plant
+
+def _plant(end_tick=100):
+    sc = scenario("a")
+    bus = MemoryBus()
+    t = bus.endpoint("plant", ())
+    robot, plant = plant_for(sc)
+    return P.PlantState(robot=robot, plant=plant, dt_ns=1_000_000, end_tick=end_tick, header=t.header)
+
+
+def test_plant_advances_on_the_matching_command_only():
+    ps = _plant()
+    ps, out = P.step(ps, Received("clock", msg.Clock(header=_header(), tick=0, sim_time_ns=0)))
+    assert out[0][0] == "state" and out[0][1].tick == 0
+    stale = msg.Command(header=_header(), tick=7, torque=np.ones(3), gain_schedule_id=1)
+    ps, out = P.step(ps, Received("command", stale))
+    assert out == [] and ps.tick == 0 and ps.health.counters["stale_commands"] == 1
+    good = msg.Command(header=_header(), tick=0, torque=np.ones(3), gain_schedule_id=1)
+    ps, out = P.step(ps, Received("command", good))
+    assert ps.tick == 1 and out[0][1].tick == 1
+
+
+def test_plant_without_firmware_applies_zero_torque_and_reports():
+    ps = _plant(end_tick=5)
+    P.step(ps, Received("clock", msg.Clock(header=_header(), tick=0, sim_time_ns=0)))
+    ps, out = P.step(ps, P.NoCommand("none for 500 ms"))
+    assert ps.tick == 1 and ps.firmware_lost
+    assert ps.health.counters["ticks_without_command"] == 1 and "no command at tick 0" in ps.health.last_error
+    ps, _ = P.step(ps, PeerLost("firmware"))
+    for _ in range(4):
+        ps, out = P.step(ps, P.NoCommand("firmware lost"))
+    assert ps.done and ps.tick == 5
+
+
+def test_plant_applies_a_disturbance_once_even_if_resent():
+    ps = _plant()
+    d = msg.Disturbance(header=_header("disturb", 3), torque=np.array([10.0, 0, 2]), start_ns=0, end_ns=None)
+    P.step(ps, Received("disturbance", d))
+    P.step(ps, Received("disturbance", d))
+    assert len(ps.disturbances) == 1 and ps.health.counters["disturbances_received"] == 1
+    np.testing.assert_array_equal(P.disturbance_torque(ps), [10.0, 0, 2])
+
+
+# --------------------------------------------------------------- optimiser
+
+def _optimiser(params, lockstep=True):
+    bus = MemoryBus()
+    t = bus.endpoint("optimiser", ())
+    return O.OptimiserNodeState(optimiser=Optimiser(params.robot, params.timing), timing=params.timing,
+                                latency_ticks=0, lockstep=lockstep, header=t.header)
+
+
+def _goal(gid, T_s, p=(0.0, 0.0, 1.9), v=(5.0, 0.0, 0.0)):
+    return msg.Goal(header=_header("goal", gid), id=gid, position=np.array(p), velocity=np.array(v),
+                    hit_time_ns=round(T_s * 1e9), q_p=5e6, q_v=5e6, q_vib=1.0, r_tau=0.01)
+
+
+def test_optimiser_rejects_a_goal_in_the_past_and_keeps_running(params):
+    opt = _optimiser(params)
+    O.step(opt, Received("state", _state(100)))
+    opt, out = O.step(opt, Received("goal", _goal(1, 0.05)))
+    assert opt.health.counters["goals_rejected"] == 1 and not opt.goals
+    assert "goal 1: expected T after the current time 0.100 s" in opt.health.last_error
+    assert out[0][0] == "status" and "expected T after" in out[0][1].last_error
+    opt, out = O.step(opt, Received("goal", _goal(2, 0.4)))
+    assert 2 in opt.goals
+    opt, out = O.step(opt, Received("state", _state(150)))
+    schedules = [m for t, m in out if t == "gains"]
+    assert schedules[0].horizon == 250 and schedules[0].goal_id == 2
+
+
+def test_optimiser_acknowledges_without_goal_and_plans_goals_in_time_order(params):
+    opt = _optimiser(params)
+    opt, out = O.step(opt, Received("state", _state(0)))
+    assert out[0][1].horizon == 0  # nothing to plan: acknowledgement
+    O.step(opt, Received("goal", _goal(2, 0.6, p=(0, 0, 1.9), v=(0, 0, 0))))
+    O.step(opt, Received("goal", _goal(1, 0.3)))
+    _, out = O.step(opt, Received("state", _state(50)))
+    assert out[0][1].goal_id == 1 and out[0][1].horizon == 250
+    _, out = O.step(opt, Received("state", _state(300)))
+    assert out[0][1].goal_id == 2 and out[0][1].first_tick == 300  # the next goal is planned the tick the first is due
+    _, out = O.step(opt, Received("state", _state(51)))
+    assert out == []  # not an update tick
+
+
+def test_optimiser_replaces_a_goal_with_the_same_id(params):
+    opt = _optimiser(params)
+    O.step(opt, Received("goal", _goal(1, 0.3)))
+    O.step(opt, Received("goal", _goal(1, 0.5)))
+    assert len(opt.goals) == 1 and O.goal_tick(opt, opt.goals[1]) == 500
+
+
+def test_unreachable_goal_is_planned_not_rejected(params):
+    opt = _optimiser(params)
+    O.step(opt, Received("goal", _goal(1, 0.4, p=(0.5, 0.5, 2.5), v=(0, 0, 0))))
+    _, out = O.step(opt, Received("state", _state(0)))
+    assert out[0][1].horizon == 400 and not opt.health.last_error
+
+
+# ----------------------------------------------------------- bad messages
+
+def _garbage_payloads():
+    wrong_version = pb.State()
+    wrong_version.header.schema_version = 99
+    wrong_version.header.type = pb.MESSAGE_TYPE_STATE
+    nan_state = pb.State(tick=1, x=[float("nan")] * 12, bat_position=[0] * 3, bat_velocity=[0] * 3)
+    nan_state.header.schema_version = msg.SCHEMA_VERSION
+    nan_state.header.type = pb.MESSAGE_TYPE_STATE
+    nan_state.header.robot, nan_state.header.publisher = "doggy", "x"
+    good = _state(3).encode()
+    return {
+        "garbage": b"\xff\x00 not protobuf \x13\x37" * 3,
+        "empty": b"",
+        "wrong version": wrong_version.SerializeToString(),
+        "truncated": good[: len(good) // 2],
+        "nan": nan_state.SerializeToString(),
+    }
+
+
+@pytest.mark.parametrize("kind", list(_garbage_payloads()))
+def test_every_node_rejects_bad_payloads_and_keeps_running(params, kind):
+    payload = _garbage_payloads()[kind]
+    stack = MemoryStack(scenario("a"))
+    for topic in ("state", "command", "gains", "goal", "disturbance", "clock", "status"):
+        stack.bus.inject(topic, payload)
+    stack.run()
+    for state in (stack.plant, stack.firmware, stack.optimiser):
+        assert state.health.counters["rejected"] >= 1, (kind, state.health.node)
+    assert stack.plant.done and len(stack.states_at) == 1  # and the run completed
+
+
+def test_rejected_event_names_the_field():
+    from nodes.transport import _decode
+
+    event = _decode("state", _garbage_payloads()["nan"], 0)
+    assert isinstance(event, Rejected) and "x" in event.error and "finite" in event.error
