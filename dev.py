@@ -1,9 +1,10 @@
 #!/usr/bin/env python3
 """Set up the project and run its main job or its tests, on a machine with only Python 3.11+.
 
-    python3 dev.py run [ARGS...]    set up, then run the main job (the experiments for now)
-    python3 dev.py test [ARGS...]   set up, then run the whole test suite (ARGS go to pytest)
-    python3 dev.py setup            only set up
+    python3 dev.py run [ARGS...]          set up, then run the main job: the distributed stack (launch.py ARGS)
+    python3 dev.py experiments [ARGS...]  set up, then run the paper's experiments in one process (default: --all)
+    python3 dev.py test [ARGS...]         set up, then run the whole test suite (ARGS go to pytest)
+    python3 dev.py setup                  only set up
 
 Set-up creates ./.venv and installs the project with its test extras into it
 (editable), skipping the install when pyproject.toml has not changed since.
@@ -52,6 +53,10 @@ def _env() -> dict[str, str]:
 
 
 def run(args: list[str]) -> int:
+    return subprocess.run([str(PYTHON), str(ROOT / "launch.py"), *args], cwd=ROOT, env=_env()).returncode
+
+
+def experiments(args: list[str]) -> int:
     command = [str(PYTHON), "-m", "tloc_core.experiments", *(args or ["--all"])]
     return subprocess.run(command, cwd=ROOT, env=_env()).returncode
 
@@ -63,13 +68,12 @@ def test(args: list[str]) -> int:
 
 
 def main(argv: list[str]) -> int:
-    if not argv or argv[0] in ("-h", "--help") or argv[0] not in ("run", "test", "setup"):
+    jobs = {"run": run, "experiments": experiments, "test": test, "setup": lambda _: 0}
+    if not argv or argv[0] not in jobs:
         print(__doc__)
         return 0 if argv and argv[0] in ("-h", "--help") else 2
     setup()
-    if argv[0] == "setup":
-        return 0
-    return run(argv[1:]) if argv[0] == "run" else test(argv[1:])
+    return jobs[argv[0]](argv[1:])
 
 
 if __name__ == "__main__":

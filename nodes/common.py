@@ -34,6 +34,9 @@ __all__ = [
     "node_parser",
     "check_finite_vector",
     "Heartbeat",
+    "add_clock_arguments",
+    "spin_seconds",
+    "serve",
 ]
 
 Output = tuple[str, msg.Message]
@@ -132,10 +135,30 @@ def node_parser(prog: str, description: str) -> argparse.ArgumentParser:
     return parser
 
 
-def publish_all(transport: Transport, outputs: list[Output]) -> None:
-    for topic, message in outputs:
-        transport.publish(topic, message)
+def add_clock_arguments(parser: argparse.ArgumentParser, *, spin: bool = False) -> None:
+    """--mode (lockstep or realtime), and for the nodes on the lockstep chain --spin-us."""
+    parser.add_argument("--mode", default="lockstep", choices=CLOCK_MODES, help="clock mode (default: %(default)s)")
+    if spin:
+        parser.add_argument("--spin-us", type=float, default=0.0,
+                            help="lockstep: poll this long for the reply before blocking (0: always block; default: %(default)s)")
 
 
-def header_source(transport: Transport) -> Callable[[str], Header]:
-    return transport.header
+def spin_seconds(args: argparse.Namespace) -> float:
+    return args.spin_us * 1e-6 if args.mode == "lockstep" else 0.0
+
+
+def serve(transport: Transport, health: NodeHealth, status: Callable[[], Output], loop: Callable[[], None],
+          logger: logging.Logger, *, warm_up: Callable[[], object] = lambda: None) -> int:
+    """A node's life: warm up, declare itself alive, run its loop until SIGTERM/SIGINT, say STOPPED, close."""
+    try:
+        warm_up()  # compile before announcing: 'alive' means 'ready'
+        transport.announce()
+        transport.publish(*status())
+        loop()
+    except StopRequested:
+        health.state = NodeState.STOPPED
+        transport.publish(*status())
+        logger.info("stopped: %s", dict(health.counters))
+    finally:
+        transport.close()
+    return 0

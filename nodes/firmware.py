@@ -31,7 +31,10 @@ from protocol.messages import Header, NodeState
 from tloc_core.firmware import firmware_step
 from tloc_core.schedule import GainSchedule
 
-from .common import Heartbeat, NodeHealth, Output, StopRequested, install_stop_handler, node_parser, setup_logging, status_message
+from .common import (
+    Heartbeat, NodeHealth, Output, add_clock_arguments, install_stop_handler, node_parser, serve, setup_logging,
+    spin_seconds, status_message,
+)
 from .transport import Event, PeerAlive, PeerLost, Received, Rejected, Transport
 
 log = logging.getLogger("tloc.firmware")
@@ -168,34 +171,23 @@ def run(state: FirmwareState, transport: Transport, *, optimiser_timeout_s: floa
 
 def main(argv: list[str] | None = None) -> int:
     parser = node_parser("python -m nodes.firmware", __doc__.split("\n\n")[0])
-    parser.add_argument("--mode", default="lockstep", choices=("lockstep", "realtime"), help="clock mode (default: %(default)s)")
+    add_clock_arguments(parser, spin=True)
     parser.add_argument("--latency-ms", type=int, default=0, help="optimiser latency D in whole ms (default: 0)")
     parser.add_argument("--update-period-ticks", type=int, default=50, help="ticks between optimiser updates (default: 50)")
     parser.add_argument("--optimiser-timeout-s", type=float, default=10.0,
                         help="lockstep: longest wait for the optimiser's answer before going on (default: %(default)s)")
-    parser.add_argument("--spin-us", type=float, default=0.0,
-                        help="lockstep: poll this long for the reply before blocking (0: always block; default: %(default)s)")
     args = parser.parse_args(argv)
     setup_logging(NODE, args.log_level)
     from nodes.transport import ZenohTransport, bus_config_from_args
 
     install_stop_handler()
     transport = ZenohTransport(bus_config_from_args(args), NODE, subscribe=("state", "gains"), watch=True,
-                               spin_s=args.spin_us * 1e-6 if args.mode == "lockstep" else 0.0)
+                               spin_s=spin_seconds(args))
     state = FirmwareState(lockstep=args.mode == "lockstep", latency_ticks=args.latency_ms,
                           update_period_ticks=args.update_period_ticks, header=transport.header)
-    try:
-        firmware_step(None, 0, np.zeros(12))
-        transport.announce()
-        transport.publish(*status(state))
-        run(state, transport, optimiser_timeout_s=args.optimiser_timeout_s)
-    except StopRequested:
-        state.health.state = NodeState.STOPPED
-        transport.publish(*status(state))
-        log.info("stopped: %s", dict(state.health.counters))
-    finally:
-        transport.close()
-    return 0
+    return serve(transport, state.health, lambda: status(state),
+                 lambda: run(state, transport, optimiser_timeout_s=args.optimiser_timeout_s), log,
+                 warm_up=lambda: firmware_step(None, 0, np.zeros(12)))
 
 
 if __name__ == "__main__":

@@ -29,7 +29,10 @@ from protocol.messages import Header, NodeState
 from tloc_core.optimiser import Goal, Optimiser, OptimiserSettings, warm_up
 from tloc_core.params import Timing, Weights, default_parameters
 
-from .common import Heartbeat, NodeHealth, Output, StopRequested, install_stop_handler, node_parser, setup_logging, status_message
+from .common import (
+    Heartbeat, NodeHealth, Output, add_clock_arguments, install_stop_handler, node_parser, serve, setup_logging,
+    status_message,
+)
 from .transport import Event, Received, Rejected, Transport
 
 log = logging.getLogger("tloc.optimiser")
@@ -205,7 +208,7 @@ def run(state: OptimiserNodeState, transport: Transport) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     parser = node_parser("python -m nodes.optimiser", __doc__.split("\n\n")[0])
-    parser.add_argument("--mode", default="lockstep", choices=("lockstep", "realtime"), help="clock mode (default: %(default)s)")
+    add_clock_arguments(parser)
     parser.add_argument("--latency-ms", type=int, default=0, help="schedules built from State(k) apply from k + this (default: 0)")
     parser.add_argument("--iterations", type=int, default=1, help="Algorithm 1 iterations per update (default: 1)")
     parser.add_argument("--no-disturbance-estimate", action="store_true", help="do not estimate unmodelled torque")
@@ -219,18 +222,8 @@ def main(argv: list[str] | None = None) -> int:
     transport = ZenohTransport(bus_config_from_args(args), NODE, subscribe=("state", "goal"))
     state = OptimiserNodeState(optimiser=Optimiser(params.robot, params.timing, settings=settings), timing=params.timing,
                                latency_ticks=args.latency_ms, lockstep=args.mode == "lockstep", header=transport.header)
-    try:
-        warm_up(params.robot, params.timing, settings)
-        transport.announce()
-        transport.publish(*status(state))
-        run(state, transport)
-    except StopRequested:
-        state.health.state = NodeState.STOPPED
-        transport.publish(*status(state))
-        log.info("stopped: %s", dict(state.health.counters))
-    finally:
-        transport.close()
-    return 0
+    return serve(transport, state.health, lambda: status(state), lambda: run(state, transport), log,
+                 warm_up=lambda: warm_up(params.robot, params.timing, settings))
 
 
 if __name__ == "__main__":

@@ -29,7 +29,10 @@ from tloc_core.firmware import SAFE_COMMAND
 from tloc_core.params import Robot
 from tloc_core.plant import Plant, bat_motion, plant_step
 
-from .common import Heartbeat, NodeHealth, Output, StopRequested, install_stop_handler, node_parser, setup_logging, status_message
+from .common import (
+    Heartbeat, NodeHealth, Output, StopRequested, add_clock_arguments, install_stop_handler, node_parser, setup_logging,
+    spin_seconds, status_message,
+)
 from .transport import Event, PeerLost, Received, Rejected, Transport
 
 log = logging.getLogger("tloc.plant")
@@ -256,12 +259,10 @@ def main(argv: list[str] | None = None) -> int:
 
     parser = node_parser("python -m nodes.plant", __doc__.split("\n\n")[0])
     parser.add_argument("--scenario", default="a", choices=sorted(SCENARIOS), help="sets the plant extras (friction) and the end tick")
-    parser.add_argument("--mode", default="lockstep", choices=("lockstep", "realtime"), help="clock mode (default: %(default)s)")
+    add_clock_arguments(parser, spin=True)
     parser.add_argument("--end-tick", type=int, help="last tick (default: the scenario's end)")
     parser.add_argument("--command-timeout-ms", type=float, default=500.0,
                         help="no command for this long: zero torque (lockstep: wall ms; realtime: sim ms; default: %(default)s)")
-    parser.add_argument("--spin-us", type=float, default=0.0,
-                        help="lockstep: poll this long for the reply before blocking (0: always block; default: %(default)s)")
     args = parser.parse_args(argv)
     setup_logging(NODE, args.log_level)
     from nodes.transport import ZenohTransport, bus_config_from_args
@@ -272,7 +273,7 @@ def main(argv: list[str] | None = None) -> int:
     state_end = args.end_tick if args.end_tick is not None else sc.end_tick
     install_stop_handler()
     transport = ZenohTransport(bus_config_from_args(args), NODE, subscribe=("command", "disturbance", "clock"), watch=True,
-                               spin_s=args.spin_us * 1e-6 if args.mode == "lockstep" else 0.0)
+                               spin_s=spin_seconds(args))
     state = PlantState(robot=params.robot, plant=plant, dt_ns=params.timing.firmware_period_ns, end_tick=state_end,
                        header=transport.header)
     try:

@@ -32,7 +32,7 @@ def test_safe_command_without_schedule_or_outside_it(rng):
 
 
 def test_bad_state(rng):
-    with pytest.raises(ValueError, match=r"x: expected shape \(12,\), got \(13,\)"):
+    with pytest.raises(ValueError, match=r"x: expected shape \(12,\) = \(q, q̇, θ, θ̇\), got \(13,\)"):
         firmware_step(_schedule(rng), 100, np.zeros(13))
     with pytest.raises(ValueError, match="x: expected finite"):
         firmware_step(_schedule(rng), 100, np.full(12, np.inf))
@@ -51,7 +51,7 @@ def test_firmware_imports_nothing_from_the_optimiser():
     code = (
         "import sys, tloc_core.firmware; "
         "bad = [m for m in sys.modules if m.startswith('tloc_core.') and m not in "
-        "('tloc_core.firmware', 'tloc_core.schedule')]; "
+        "('tloc_core.firmware', 'tloc_core.schedule', 'tloc_core.checks')]; "
         "assert not bad, bad"
     )
     subprocess.run([sys.executable, "-c", code], check=True, timeout=60)

@@ -29,7 +29,7 @@ from nodes.scenarios import plant_for, scenario
 from nodes.transport import MemoryBus, MemoryTransport, PeerAlive
 from protocol import keys
 from protocol import messages as msg
-from tloc_core.optimiser import Optimiser
+from tloc_core.optimiser import Optimiser, warm_up
 
 ROOT = Path(__file__).resolve().parents[1]
 ROBOT = "doggy"
@@ -75,6 +75,7 @@ def run_scenario(name: str = "c") -> tuple[Recorded, ...]:
     ot = bus.endpoint("optimiser", ("state", "goal"))
     gt = bus.endpoint("goal", ())
     robot, plant_model = plant_for(sc)
+    warm_up(robot, sc.params.timing)  # as the optimiser node does before it announces itself
     nodes = [
         (pt, plant.step, plant.PlantState(robot=robot, plant=plant_model, dt_ns=TICK_NS, end_tick=sc.end_tick,
                                           header=pt.header)),

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from .checks import check_state
 from .kinematics import f_kin, f_vel, kin_jacobian, kin_jacobian_dot
 from .params import Robot, Weights
 
@@ -29,25 +30,16 @@ __all__ = ["final_residual", "final_residual_jacobian", "linearise_final_cost", 
 AUG_DIM = 13  # x̄ = (x, 1)
 
 
-def _check_state(x: np.ndarray, name: str = "x") -> np.ndarray:
-    x = np.asarray(x, dtype=float)
-    if x.shape != (12,):
-        raise ValueError(f"{name}: expected shape (12,), got {x.shape}")
-    if not np.all(np.isfinite(x)):
-        raise ValueError(f"{name}: expected finite values, got {x.tolist()}")
-    return x
-
-
 def final_residual(robot: Robot, x: np.ndarray, p: np.ndarray, v: np.ndarray) -> np.ndarray:
     """f_pv(x, p, v) = (f_kin(q) − p, f_vel(q, q̇) − v), (6,) [m, m/s] (Eq. 25)."""
-    x = _check_state(x)
+    x = check_state(x)
     q, qd = x[0:3], x[3:6]
     return np.concatenate([f_kin(robot, q) - p, f_vel(robot, q, qd) - v])
 
 
 def final_residual_jacobian(robot: Robot, x: np.ndarray) -> np.ndarray:
     """J_f = ∂f_pv/∂x, (6, 12): [[J, 0, 0, 0], [J̇ = ∂(J q̇)/∂q, J, 0, 0]]."""
-    x = _check_state(x)
+    x = check_state(x)
     q, qd = x[0:3], x[3:6]
     J = kin_jacobian(robot, q)
     Jf = np.zeros((6, 12))
@@ -68,7 +60,7 @@ def linearise_final_cost(robot: Robot, x_star: np.ndarray, p: np.ndarray, v: np.
 
     This is the paper's lineariseFpv (Algorithm 1, line 7).
     """
-    x_star = _check_state(x_star, "x_star")
+    x_star = check_state(x_star, "x_star")
     Jf = final_residual_jacobian(robot, x_star)
     c = final_residual(robot, x_star, p, v) - Jf @ x_star  # Eq. 26
     J_bar = np.hstack([Jf, c[:, None]])

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from .checks import check_state
 from .schedule import GainSchedule
 
 __all__ = ["SAFE_COMMAND", "firmware_step"]
@@ -31,11 +32,7 @@ def firmware_step(schedule: GainSchedule | None, tick: int, x: np.ndarray) -> tu
     Returns:
         (u (3,) [N m], whether the schedule covered the tick; False means SAFE_COMMAND).
     """
-    x = np.asarray(x, dtype=float)
-    if x.shape != (12,):
-        raise ValueError(f"x: expected shape (12,), got {x.shape}")
-    if not np.all(np.isfinite(x)):
-        raise ValueError(f"x: expected finite values, got {x.tolist()}")
+    x = check_state(x)
     if schedule is None or not schedule.covers(tick):
         return SAFE_COMMAND.copy(), False
     K = schedule.gains[tick - schedule.first_tick]

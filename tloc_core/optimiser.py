@@ -50,6 +50,7 @@ from typing import Literal
 import numpy as np
 from numba import njit
 
+from .checks import check_state
 from .costs import linearise_final_cost, torque_cost, vibration_cost
 from .dynamics import Model, f_dyn_jacobians
 from .initial_guess import straight_line_forecast
@@ -182,15 +183,6 @@ def _torque_sensitivity(A_d, B_d, gains):
     return S[:12]
 
 
-def _check_measured_state(x: np.ndarray) -> np.ndarray:
-    x = np.asarray(x, dtype=float)
-    if x.shape != (12,):
-        raise ValueError(f"x_measured: expected shape (12,) = (q, q̇, θ, θ̇), got {x.shape}")
-    if not np.all(np.isfinite(x)):
-        raise ValueError(f"x_measured: expected finite values, got {x.tolist()}")
-    return x
-
-
 class Optimiser:
     """Algorithm 1 for one robot: set a goal, then call ``update`` every optimiser period.
 
@@ -233,7 +225,7 @@ class Optimiser:
             the gain schedule for ticks tick + latency_ticks … T − 1.
         """
         t_start = time.perf_counter()
-        x = _check_measured_state(x_measured)
+        x = check_state(x_measured, "x_measured")
         if self.goal is None:
             raise ValueError("update: no goal set; call set_goal(Goal(...)) first")
         if latency_ticks < 0:

@@ -1,0 +1,209 @@
+"""The live viewer: follows a running stack on the bus and shows it in Rerun.
+
+    python -m nodes.viewer --connect tcp/127.0.0.1:7447                 # no display: saves recordings/<time>-live.rrd
+    python -m nodes.viewer --connect tcp/127.0.0.1:7447 --save run.rrd --spawn
+
+It subscribes to every tloc/<robot> topic it shows (state, command, gains,
+goal, disturbance, status); Zenoh's callbacks only enqueue the bytes, the
+loop here decodes them and buffers States and Commands, and sends them to
+Rerun as columns every ``--flush-ms`` of wall time (or every
+``--flush-samples`` samples), the same entities as ``nodes.view`` logs from a
+file. Gain schedules, goals, disturbances and Status are rare and logged as
+they come. It declares the liveliness token ``tloc/<robot>/alive/viewer``
+once Rerun is set up, and on SIGTERM or Ctrl-C it logs what is buffered and
+finishes the .rrd before it exits.
+
+Exit codes: 0 stopped cleanly; 2 bad command line.
+"""
+
+from __future__ import annotations
+
+from . import common  # noqa: F401  (BLAS thread limits before numpy loads)
+
+import argparse
+import datetime as dt
+import logging
+import signal
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import rerun as rr
+
+from protocol import messages as msg
+from tloc_core.params import Robot, default_parameters
+
+from . import rerun_log as rl
+from .common import StopRequested, install_stop_handler, node_parser, setup_logging
+from .recording import TICK_NS, disturbance_torque
+from .transport import Event, Received, Rejected, Transport
+
+log = logging.getLogger("tloc.viewer")
+
+NODE = "viewer"
+TOPICS = ("state", "command", "gains", "goal", "disturbance", "status")
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@dataclass
+class LiveScene:
+    """What the viewer has seen and not yet sent, and what it needs to log the rest.
+
+    Attributes:
+        rec: the Rerun recording stream.
+        robot: the nominal robot (kinematics of the forecast).
+        states, commands: buffered since the last flush.
+        path: bat positions kept for the path, one per PATH_SAMPLE_TICKS.
+        goals: latest goal per id.
+        disturbances: each disturbance once, by (publisher, sequence).
+        ranges: per panel, the values seen so far (for the update lines).
+        received: messages per topic; rejected: payloads that failed to decode.
+    """
+
+    rec: rr.RecordingStream
+    robot: Robot
+    states: list[msg.State] = field(default_factory=list)
+    commands: list[msg.Command] = field(default_factory=list)
+    path: list[np.ndarray] = field(default_factory=list)
+    goals: dict[int, msg.Goal] = field(default_factory=dict)
+    disturbances: dict[tuple[str, int], msg.Disturbance] = field(default_factory=dict)
+    ranges: rl.Ranges = field(default_factory=dict)
+    received: Counter = field(default_factory=Counter)
+    rejected: Counter = field(default_factory=Counter)
+    last_flush: float = field(default_factory=time.monotonic)
+
+    @property
+    def buffered(self) -> int:
+        return len(self.states) + len(self.commands)
+
+    def handle(self, event: Event) -> None:
+        """Buffer a State or Command; log anything else at once."""
+        if isinstance(event, Rejected):
+            self.rejected[event.topic] += 1
+            log.warning("rejected a %s payload: %s", event.topic, event.error)
+            return
+        if not isinstance(event, Received):
+            return
+        self.received[event.topic] += 1
+        m = event.message
+        if event.topic == "state":
+            self.states.append(m)
+        elif event.topic == "command":
+            self.commands.append(m)
+        elif event.topic == "gains":
+            self._schedule(m)
+        elif event.topic == "goal":
+            self.goals[m.id] = m
+            rl.log_goals(self.rec, self.goals.values())
+        elif event.topic == "disturbance":
+            self.disturbances[(m.header.publisher, m.header.sequence)] = m
+        elif event.topic == "status":
+            rl.log_statuses(self.rec, [m])
+
+    def _schedule(self, m: msg.GainSchedule) -> None:
+        """A policy's forecast, timings and update line, spanning what was seen and what it predicts."""
+        if m.horizon == 0:
+            return
+        rl.log_policies(self.rec, self.robot, [m])
+        rl.log_update_markers(self.rec, [m.first_tick], rl.merge_ranges(self.ranges, rl.forecast_ranges(m)))
+
+    def due(self, now: float, period_s: float, samples: int) -> bool:
+        return self.buffered >= samples or (self.buffered > 0 and now - self.last_flush >= period_s)
+
+    def flush(self) -> None:
+        """Send the buffered States and Commands as columns."""
+        states, self.states = self.states, []
+        commands, self.commands = self.commands, []
+        self.last_flush = time.monotonic()
+        x = np.array([s.x for s in states]).reshape(-1, msg.STATE_DIM)
+        u = np.array([c.torque for c in commands]).reshape(-1, 3)
+        if states:
+            tick = np.array([s.tick for s in states], dtype=np.int64)
+            rl.log_states(self.rec, self.robot, tick, np.array([s.sim_time_ns for s in states], dtype=np.int64), x)
+            self._path(states)
+        if commands:
+            tick = np.array([c.tick for c in commands], dtype=np.int64)
+            rl.log_commands(self.rec, tick, u)
+            if self.disturbances:
+                rl.log_disturbance(self.rec, tick, disturbance_torque(list(self.disturbances.values()), tick * TICK_NS))
+        self.ranges = rl.merge_ranges(self.ranges, rl.panel_ranges(x, u))
+
+    def _path(self, states: list[msg.State]) -> None:
+        """Extend the kept path and log it up to the last State: one strip per flush."""
+        self.path += [s.bat_position for s in states if s.tick % rl.PATH_SAMPLE_TICKS == 0]
+        last = states[-1]
+        strip = np.array([*self.path, last.bat_position])
+        rl.log_bat_path(self.rec, np.array([last.tick]), np.array([last.sim_time_ns]), [strip])
+
+
+def run(scene: LiveScene, transport: Transport, *, period_s: float, samples: int) -> None:
+    """Receive, buffer and flush until StopRequested."""
+    while True:
+        event = transport.receive(min(period_s, 0.05))
+        if event is not None:
+            scene.handle(event)
+        if scene.due(time.monotonic(), period_s, samples):
+            scene.flush()
+
+
+def finish(scene: LiveScene, transport: Transport) -> None:
+    """Log what is still queued or buffered and close the .rrd properly.
+
+    Further SIGTERM/SIGINT are ignored meanwhile: a second signal must not
+    cut the file short (whoever insists can still SIGKILL).
+    """
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    while (event := transport.receive(0)) is not None:
+        scene.handle(event)
+    scene.flush()
+    scene.rec.flush()
+    scene.rec.disconnect()
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    parser = node_parser("python -m nodes.viewer", __doc__.split("\n\n")[0])
+    rl.add_sink_arguments(parser)
+    parser.add_argument("--flush-ms", type=float, default=100.0,
+                        help="send buffered samples at least this often [wall ms] (default: %(default)s)")
+    parser.add_argument("--flush-samples", type=int, default=200,
+                        help="or as soon as this many States and Commands are buffered (default: %(default)s)")
+    args = parser.parse_args(argv)
+    if args.flush_ms <= 0 or args.flush_samples <= 0:
+        parser.error("--flush-ms and --flush-samples: expected > 0")
+    return args
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    setup_logging(NODE, args.log_level)
+    from nodes.transport import ZenohTransport, bus_config_from_args
+
+    install_stop_handler()
+    stamp = dt.datetime.now(dt.timezone.utc).strftime("%Y%m%dT%H%M%SZ")
+    rec = rr.RecordingStream(rl.APPLICATION_ID, recording_id=f"{args.robot}-live-{stamp}")
+    for note in rl.open_sinks(rec, args, ROOT / "recordings" / f"{stamp}-{args.robot}-live.rrd"):
+        log.info("%s", note)
+    robot = default_parameters().robot
+    scene = LiveScene(rec, robot)
+    rl.log_static_scene(rec, robot)
+    transport = ZenohTransport(bus_config_from_args(args), NODE, subscribe=TOPICS)
+    try:
+        transport.announce()
+        log.info("following tloc/%s/**", args.robot)
+        run(scene, transport, period_s=args.flush_ms * 1e-3, samples=args.flush_samples)
+    except StopRequested as stop:
+        log.info("stopping (%s)", stop)
+    finally:
+        try:
+            finish(scene, transport)
+        finally:
+            transport.close()
+    log.info("logged %s; rejected %s", dict(scene.received), dict(scene.rejected) or "none")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,335 @@
+"""The recorder: MCAP layout, time-bounded chunks, crash safety, and nothing lost from a live lockstep stack."""
+
+from __future__ import annotations
+
+import datetime as dt
+import signal
+import subprocess
+import sys
+import time
+from collections import defaultdict
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.exceptions import EndOfFile
+from mcap.reader import NonSeekingReader, make_reader
+from mcap_protobuf.decoder import DecoderFactory
+
+from launch import free_port
+from nodes.mcap_io import RUN_METADATA, Recording, topic_suffix
+from nodes.recorder import McapRecorder, create_file, default_path, run_metadata
+from nodes.transport import BusConfig, Event, PeerAlive, Received, ZenohTransport
+from protocol import keys
+from protocol.messages import Command, GainSchedule, Goal, Header, NodeState, OptimiserTiming, State, Status
+from stack import ROOT, launched, processes, unique_robot
+
+pytestmark = pytest.mark.timeout(300)
+
+ROBOT = "doggy"
+
+
+# ------------------------------------------------------------------ samples
+
+def state(k: int, sequence: int | None = None, robot: str = ROBOT) -> State:
+    """State(k) from "plant" with recognisable numbers."""
+    return State(header=Header(robot=robot, publisher="plant", sequence=k if sequence is None else sequence), tick=k,
+                 sim_time_ns=k * 1_000_000, x=np.arange(12) * 0.1 + k, bat_position=np.full(3, 0.5 * k),
+                 bat_velocity=np.full(3, -1.0 * k))
+
+
+def command(k: int, torque: tuple[float, float, float] = (1.0, -2.0, 0.25), schedule: int = 1) -> Command:
+    return Command(header=Header(robot=ROBOT, publisher="firmware", sequence=k), tick=k, torque=np.array(torque),
+                   gain_schedule_id=schedule)
+
+
+def gains(first_tick: int, horizon: int, schedule: int, sequence: int = 0) -> GainSchedule:
+    rng = np.random.default_rng(schedule)
+    return GainSchedule(header=Header(robot=ROBOT, publisher="optimiser", sequence=sequence), id=schedule,
+                        first_tick=first_tick, gains=rng.standard_normal((horizon, 3, 13)),
+                        forecast=rng.standard_normal((horizon + 1, 12)), goal_id=1,
+                        timing=OptimiserTiming(forecast_ms=1, linearise_ms=1, discretise_ms=1, dp_ms=1, total_ms=4))
+
+
+def status(node: str, sim_time_ns: int, sequence: int = 0) -> Status:
+    return Status(header=Header(robot=ROBOT, publisher=node, sequence=sequence), node=node, state=NodeState.RUNNING,
+                  sim_time_ns=sim_time_ns, counters={"ticks": 3})
+
+
+def goal() -> Goal:
+    return Goal(header=Header(robot=ROBOT, publisher="goal", sequence=0), id=1, position=np.array([0.0, 0.0, 1.9]),
+                velocity=np.array([5.0, 0.0, 0.0]), hit_time_ns=300_000_000, q_p=1.0, q_v=1.0, q_vib=0.0, r_tau=0.0)
+
+
+class FakeClock:
+    """A monotonic clock [s] the test moves by hand."""
+
+    def __init__(self) -> None:
+        self.now = 0.0
+
+    def __call__(self) -> float:
+        return self.now
+
+
+# ------------------------------------------------------------------ bus helpers (also used by test_replay)
+
+def bus_session(robot: str, connect: tuple[str, ...] = (), subscribe: tuple[str, ...] = ("status",),
+           port: int | None = None) -> ZenohTransport:
+    """A test-side Zenoh session on loopback that watches liveliness."""
+    config = BusConfig(robot=robot, listen=(f"tcp/127.0.0.1:{port or free_port()}",), connect=connect)
+    return ZenohTransport(config, "tester", subscribe=subscribe, watch=True)
+
+
+def wait_for(bus: ZenohTransport, predicate: Callable[[Event], bool], what: str, *,
+             watch: tuple[subprocess.Popen, ...] = (), timeout_s: float = 120.0) -> Event:
+    """The first event that satisfies ``predicate``; fail early if a watched process exits."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        event = bus.receive(0.05)
+        if event is not None and predicate(event):
+            return event
+        for process in watch:
+            if process.poll() is not None:
+                output = process.communicate()[0]
+                raise AssertionError(f"waiting for {what}: expected {process.args[2]} to run, it exited "
+                                     f"with {process.returncode}:\n{output}")
+    raise AssertionError(f"expected {what} within {timeout_s} s, it did not come")
+
+
+def recorder_status(counter: str, at_least: int) -> Callable[[Event], bool]:
+    """Predicate: a recorder Status whose ``counter`` reached ``at_least``."""
+    return lambda e: (isinstance(e, Received) and e.topic == "status" and e.message.node == "recorder"
+                      and e.message.counters.get(counter, 0) >= at_least)
+
+
+@contextmanager
+def running_recorder(robot: str, path: Path, *extra: str) -> Iterator[tuple[subprocess.Popen, str, ZenohTransport]]:
+    """A recorder process listening on its own port, alive (token seen); its process, endpoint and a tester session."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    argv = [sys.executable, "-m", "nodes.recorder", "--robot", robot, "--listen", endpoint, "--file", str(path), *extra]
+    with processes(argv) as (recorder,):
+        bus = bus_session(robot, connect=(endpoint,))
+        try:
+            wait_for(bus, lambda e: isinstance(e, PeerAlive) and e.node == "recorder", "the recorder's liveliness token",
+                     watch=(recorder,))
+            yield recorder, endpoint, bus
+        finally:
+            bus.close()
+
+
+def stop(process: subprocess.Popen, timeout_s: float = 30.0) -> tuple[int, str]:
+    """SIGTERM, then its exit code and output."""
+    process.send_signal(signal.SIGTERM)
+    output, _ = process.communicate(timeout=timeout_s)
+    return process.returncode, output
+
+
+def record_lockstep_run(tmp: Path, scenario: str) -> tuple[Path, dict, str]:
+    """Record a lockstep run of ``scenario`` (recorder alive before launch starts): file, launch's result, robot."""
+    robot = unique_robot()
+    path = tmp / f"{scenario}.mcap"
+    with running_recorder(robot, path, "--scenario", scenario) as (recorder, endpoint, _):
+        # Every node connects to the recorder directly: through gossip alone its first messages could miss it.
+        with launched(tmp, "--scenario", scenario, "--connect", endpoint, robot=robot) as run:
+            code = run.wait(timeout=300)
+            assert code == 0, f"expected launch.py to exit 0, got {code}:\n{run.output}"
+        code, output = stop(recorder)
+        assert code == 0, f"expected the recorder to exit 0 on SIGTERM, got {code}:\n{output}"
+    return path, run.result()[scenario], robot
+
+
+# ------------------------------------------------------------------ without the bus
+
+def test_layout_bytes_sequences_and_times(tmp_path):
+    """Channels per key, protobuf schemas, raw bytes, 32-bit sequence, sim-time publish_time, rejected payloads."""
+    path = tmp_path / "layout.mcap"
+    big = 2**40 + 7
+    samples = [("tloc/doggy/state", state(3, sequence=big)), ("tloc/doggy/command", command(3)),
+               ("tloc/doggy/gains", gains(50, 10, 2)), ("tloc/doggy/status/plant", status("plant", 42_000_000)),
+               ("tloc/doggy/goal", goal())]
+    with path.open("wb") as f:
+        recorder = McapRecorder(f, metadata={"scenario": "unit"})
+        for i, (key, message) in enumerate(samples):
+            recorder.record(key, message.encode(), 1_000 + i)
+        recorder.record("tloc/doggy/state", b"\x08\x01garbage", 2_000)
+        recorder.record("tloc/doggy/nonsense", b"x", 2_001)
+        recorder.finish()
+    with path.open("rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        summary = reader.get_summary()
+        decoded = [(channel.topic, message, proto) for _, channel, message, proto in reader.iter_decoded_messages(
+            topics=[key for key, _ in samples], log_time_order=False)]
+        rejected = [(channel.topic, channel.schema_id, message.data)
+                    for _, channel, message in reader.iter_messages(log_time_order=False)
+                    if channel.topic.endswith("/rejected")]
+        metadata = {m.name: m.metadata for m in reader.iter_metadata()}
+    assert summary is not None and summary.statistics.message_count == 7
+    schemas = {s.name: s for s in summary.schemas.values()}
+    assert set(schemas) == {m.protobuf_type() for _, m in samples}
+    assert all(s.encoding == "protobuf" and s.data == State.file_descriptor_set() for s in schemas.values())
+    assert sorted(c.topic for c in summary.channels.values()) == sorted(
+        [key for key, _ in samples] + ["tloc/doggy/state/rejected", "tloc/doggy/nonsense/rejected"])
+    assert len(decoded) == len(samples)
+    expected_publish = {"state": 3_000_000, "command": 3_000_000, "gains": 50_000_000, "status/plant": 42_000_000,
+                        "goal": 1_004}  # a goal has no sim time: its log time
+    for (key, message), (topic, record, proto) in zip(samples, decoded):
+        assert topic == key
+        assert record.data == message.encode(), f"{key}: expected the bytes as published"
+        assert record.publish_time == expected_publish[topic_suffix(key)], f"{key}: publish_time {record.publish_time}"
+        assert record.sequence == message.header.sequence % 2**32
+        assert proto.header.sequence == message.header.sequence  # the full 64-bit value, from the payload
+    assert rejected == [("tloc/doggy/state/rejected", 0, b"\x08\x01garbage"), ("tloc/doggy/nonsense/rejected", 0, b"x")]
+    assert metadata[RUN_METADATA] == {"scenario": "unit"}
+    c = recorder.health.counters
+    assert (c["messages"], c["rejected"], c["state.messages"], c["state.rejected"], c["nonsense.rejected"]) == (5, 2, 1, 1, 1)
+    assert c["state.bytes"] == len(samples[0][1].encode())
+
+
+@pytest.mark.parametrize("compression", ["zstd", "lz4", "none"])
+def test_chunks_are_closed_within_the_flush_interval_and_read_back_without_summary(tmp_path, compression):
+    """After maybe_flush, everything so far is on disk in complete chunks: a copy of the file reads back."""
+    from nodes.recorder import COMPRESSION
+
+    clock = FakeClock()
+    path = tmp_path / "chunks.mcap"
+    with path.open("wb") as f:
+        recorder = McapRecorder(f, compression=COMPRESSION[compression], clock=clock, flush_interval_s=0.5)
+        sent = [state(k).encode() for k in range(20)]
+        for k, data in enumerate(sent[:10]):
+            recorder.record("tloc/doggy/state", data, k)
+        clock.now = 0.49
+        assert not recorder.maybe_flush(), "expected no flush before the chunk's first message is 0.5 s old"
+        clock.now = 0.5
+        assert recorder.maybe_flush(), "expected a flush once the chunk's first message is 0.5 s old"
+        for k, data in enumerate(sent[10:], start=10):
+            recorder.record("tloc/doggy/state", data, k)  # in the open chunk: lost if the process died now
+        crashed = path.read_bytes()
+        recorder.finish()
+    copy = tmp_path / "crashed.mcap"
+    copy.write_bytes(crashed)
+    recording = Recording(copy)
+    assert [m.data for m in recording.messages()] == sent[:10]
+    assert not recording.complete and "cut short" in recording.problem
+    assert [m.data for m in Recording(path).messages()] == sent
+    with path.open("rb") as f:
+        chunks = make_reader(f).get_summary().chunk_indexes
+    assert {c.compression for c in chunks} == {"" if compression == "none" else compression}
+
+
+def test_file_names_never_overwrite(tmp_path):
+    stamp = dt.datetime(2026, 12, 12, 8, 14, 32, tzinfo=dt.timezone.utc)
+    path = default_path(tmp_path / "recordings", "batting", stamp)
+    assert path == tmp_path / "recordings" / "20261212T081432Z-batting.mcap"
+    created = []
+    for _ in range(3):
+        created_path, stream = create_file(path)
+        stream.close()
+        created.append(created_path.name)
+    assert created == ["20261212T081432Z-batting.mcap", "20261212T081432Z-batting-1.mcap",
+                       "20261212T081432Z-batting-2.mcap"]
+
+
+def test_run_metadata_says_what_ran():
+    metadata = run_metadata("c", "doggy", "zstd")
+    assert metadata["scenario"] == "c" and metadata["robot"] == "doggy"
+    assert metadata["parameters"] == (ROOT / "tloc_core" / "data" / "doggy.toml").read_text()
+    revision = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout.strip()
+    assert metadata["git_revision"] == (revision or "unknown")
+    for name in ("python", "numpy", "zenoh", "mcap", "protobuf", "start_time"):
+        assert metadata[name] and metadata[name] != "unknown", f"{name}: expected a value, got {metadata[name]!r}"
+
+
+# ------------------------------------------------------------------ the node
+
+def test_help():
+    done = subprocess.run([sys.executable, "-m", "nodes.recorder", "--help"], cwd=ROOT, capture_output=True, text=True,
+                          timeout=60)
+    assert done.returncode == 0, done.stderr
+    for option in ("--scenario", "--out", "--file", "--compression", "--connect", "--robot"):
+        assert option in done.stdout, f"expected {option} in --help, got:\n{done.stdout}"
+
+
+def test_records_the_bus_and_finishes_the_file_on_sigterm(tmp_path):
+    robot = unique_robot()
+    path = tmp_path / "short.mcap"
+    sent = [state(k, robot=robot) for k in range(20)]
+    with running_recorder(robot, path, "--scenario", "unit", "--compression", "lz4") as (recorder, _, bus):
+        for message in sent:
+            bus.publish("state", message)
+        bus.session.put(keys.state(robot), b"\x08\x01garbage")
+        bus.session.put(f"tloc/{robot}/nonsense", b"x")
+        wait_for(bus, recorder_status("rejected", 2), "a recorder Status counting 2 rejected payloads", watch=(recorder,))
+        wait_for(bus, recorder_status("state.messages", len(sent)), "a recorder Status counting 20 states",
+                 watch=(recorder,))
+        code, output = stop(recorder)
+    assert code == 0, f"expected exit code 0 after SIGTERM, got {code}:\n{output}"
+    assert f"recording to {path.resolve()}" in output
+    with path.open("rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        records = [(channel.topic, message.data) for _, channel, message in reader.iter_messages()]
+        metadata = {m.name: m.metadata for m in reader.iter_metadata()}
+    assert summary is not None and summary.chunk_indexes, "expected a finished file with summary and chunk index"
+    assert [data for topic, data in records if topic == keys.state(robot)] == [m.encode() for m in sent]
+    assert [data for topic, data in records if topic.endswith("/rejected")].count(b"x") == 1
+    assert any(topic == keys.status(robot, "recorder") for topic, _ in records), "expected the recorder's own Status"
+    run = metadata[RUN_METADATA]
+    assert (run["scenario"], run["robot"], run["compression"]) == ("unit", robot, "lz4")
+
+
+def test_sigkill_leaves_a_file_that_reads_up_to_the_last_flushed_chunk(tmp_path):
+    robot = unique_robot()
+    path = tmp_path / "killed.mcap"
+    sent = [state(k, robot=robot) for k in range(50)]
+    with running_recorder(robot, path) as (recorder, _, bus):
+        for message in sent:
+            bus.publish("state", message)
+        # No more traffic: only the 0.5 s time bound can get the open chunk to disk.
+        deadline = time.monotonic() + 60
+        while _states_on_disk(path, robot) < len(sent) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        recorder.kill()
+        recorder.wait(10)
+    recording = Recording(path)
+    states = [m.data for m in recording.messages() if m.key == keys.state(robot)]
+    assert states == [m.encode() for m in sent], f"expected all 50 states after SIGKILL, got {len(states)}"
+    assert not recording.complete and "cut short" in recording.problem
+    with path.open("rb") as f:  # mcap's own streaming reader, too, reads what is there before the missing end
+        streamed = []
+        try:
+            for _, channel, message in NonSeekingReader(f).iter_messages(topics=[keys.state(robot)], log_time_order=False):
+                streamed.append(message.data)
+        except EndOfFile:
+            pass
+    assert streamed == states
+
+
+def _states_on_disk(path: Path, robot: str) -> int:
+    return sum(m.key == keys.state(robot) for m in Recording(path).messages())
+
+
+def test_nothing_lost_from_a_lockstep_run(tmp_path):
+    """Per key and publisher the sequence numbers are 0..n-1, and n is what the nodes say they published."""
+    path, result, robot = record_lockstep_run(tmp_path, "c")
+    recording = Recording(path)
+    sequences: dict[tuple[str, str], list[int]] = defaultdict(list)
+    for recorded in recording.messages():
+        assert not recorded.rejected, f"expected no rejected payloads, got one on {recorded.key}"
+        message = keys.parse_key(recorded.key).message_class.decode(recorded.data)
+        sequences[(topic_suffix(recorded.key), message.header.publisher)].append(message.header.sequence)
+    assert recording.complete, recording.problem
+    for (topic, publisher), numbers in sequences.items():
+        if topic in ("goal", "disturbance"):  # the goal node re-sends these with their original numbers
+            numbers = sorted(set(numbers))
+        assert sorted(numbers) == list(range(len(numbers))), f"{topic} from {publisher}: expected 0..n-1, got {numbers}"
+    counters = {node: info["counters"] for node, info in result["nodes"].items()}
+    expected = {("state", "plant"): counters["plant"]["ticks"] + 1,
+                ("command", "firmware"): counters["firmware"]["commands"],
+                ("gains", "optimiser"): counters["optimiser"]["schedules"],
+                ("goal", "goal"): 1, ("disturbance", "goal"): 1}
+    got = {k: len(set(sequences[k])) for k in expected}
+    assert got == expected, f"expected per topic and publisher {expected}, got {got}"
+    for node in ("plant", "firmware", "optimiser", "recorder"):
+        assert sequences[(f"status/{node}", node)], f"expected Status of {node} in the recording"
