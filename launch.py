@@ -212,6 +212,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--connect", action="append", metavar="ENDPOINT", help="extra peer/router endpoint(s) every process connects to")
     parser.add_argument("--zenoh-config", type=Path, metavar="FILE", help="Zenoh JSON5 config every process starts from")
     parser.add_argument("--json", type=Path, metavar="FILE", help="write the result (experiments' keys plus per-node counters)")
+    parser.add_argument("--record", action=argparse.BooleanOptionalAction, default=True,
+                        help="record every message into recordings/<UTC time>-<scenario>.mcap with nodes.recorder (default: on)")
     parser.add_argument("--run-dir", type=Path, help="where node logs go (default: recordings/<UTC time>-<scenario>-logs)")
     parser.add_argument("--start-timeout-s", type=float, default=180.0,
                         help="give up if the nodes are not all alive by then (first run compiles; default: %(default)s)")
@@ -225,8 +227,12 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     return args
 
 
-def node_commands(args: argparse.Namespace, bus: BusConfig, endpoint: str) -> dict[str, list[str]]:
-    child_bus = BusConfig(robot=args.robot, listen=("tcp/127.0.0.1:0",), connect=(endpoint, *bus.connect),
+def node_commands(args: argparse.Namespace, bus: BusConfig, endpoint: str,
+                  recorder_endpoint: str | None = None) -> dict[str, list[str]]:
+    # Every node connects to the recorder directly: reached only through gossip, the recorder
+    # would miss what a node publishes in its first milliseconds.
+    extra = (recorder_endpoint,) if recorder_endpoint else ()
+    child_bus = BusConfig(robot=args.robot, listen=("tcp/127.0.0.1:0",), connect=(endpoint, *extra, *bus.connect),
                           config_file=args.zenoh_config)
     common = child_bus.as_args()
     mode = ["--mode", args.mode]
@@ -237,6 +243,29 @@ def node_commands(args: argparse.Namespace, bus: BusConfig, endpoint: str) -> di
         "optimiser": [*py, "nodes.optimiser", *common, *mode, "--latency-ms", str(args.latency_ms)],
         "goal": [*py, "nodes.goal", *common, "--scenario", args.scenario],
     }
+
+
+def recorder_command(args: argparse.Namespace, bus: BusConfig, endpoint: str, recorder_endpoint: str,
+                     path: Path) -> list[str]:
+    recorder_bus = BusConfig(robot=args.robot, listen=(recorder_endpoint,), connect=(endpoint, *bus.connect),
+                             config_file=args.zenoh_config)
+    return [sys.executable, "-m", "nodes.recorder", *recorder_bus.as_args(), "--scenario", args.scenario,
+            "--file", str(path)]
+
+
+def _wait_for_recorder(mon: RunMonitor, transport: ZenohTransport, recorder: Child, timeout_s: float) -> Path | None:
+    """Wait for the recorder's liveliness token; the file it records into (from its log), None if it did not come up."""
+    deadline = time.monotonic() + timeout_s
+    while "recorder" not in mon.alive:
+        if recorder.returncode() is not None or time.monotonic() > deadline:
+            print(f"the recorder did not come up within {timeout_s:.0f} s; its log ends:\n{recorder.tail()}", file=sys.stderr)
+            return None
+        event = transport.receive(0.05)
+        if event is not None:
+            mon.handle(event)
+    # It prints "recording to <path>" before it declares its token.
+    lines = recorder.log_path.read_text(errors="replace").splitlines()
+    return Path(next(line for line in lines if line.startswith("recording to ")).removeprefix("recording to "))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -250,7 +279,14 @@ def main(argv: list[str] | None = None) -> int:
     run_dir = args.run_dir or ROOT / "recordings" / f"{stamp}-{sc.name}-logs"
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
-    children = {name: Child(name, argv_, run_dir / f"{name}.log") for name, argv_ in node_commands(args, bus, endpoint).items()}
+    recorder_endpoint = f"tcp/127.0.0.1:{free_port()}" if args.record else None
+    children = {name: Child(name, argv_, run_dir / f"{name}.log")
+                for name, argv_ in node_commands(args, bus, endpoint, recorder_endpoint).items()}
+    if recorder_endpoint:
+        path = ROOT / "recordings" / f"{stamp}-{sc.name}.mcap"
+        children["recorder"] = Child("recorder", recorder_command(args, bus, endpoint, recorder_endpoint, path),
+                                     run_dir / "recorder.log")
+    recording: Path | None = None
 
     transport = ZenohTransport(bus, "launch", subscribe=("state", "command", "status"), watch=True)
     mon = RunMonitor(sc, sc.goal_ticks(), sc.end_tick)
@@ -267,11 +303,18 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGINT, _interrupt)
     signal.signal(signal.SIGTERM, _interrupt)
     try:
-        for child in children.values():
-            child.start(env)
-        # Who is who, for tests and people that want to stop or kill one node.
-        (run_dir / "pids.json").write_text(json.dumps({name: c.process.pid for name, c in children.items()}))
-        code = _follow(args, mon, transport, children, t_launch)
+        # The recorder first, alive before anything else starts, so that it misses nothing.
+        for name in ("recorder", *NODES) if "recorder" in children else NODES:
+            children[name].start(env)
+            # Who is who, for tests and people that want to stop or kill one node.
+            (run_dir / "pids.json").write_text(json.dumps({n: c.process.pid for n, c in children.items() if c.process}))
+            if name == "recorder":
+                recording = _wait_for_recorder(mon, transport, children["recorder"], args.start_timeout_s)
+                if recording is None:
+                    break
+                print(f"      recording to {recording}")
+        else:
+            code = _follow(args, mon, transport, children, t_launch)
     except KeyboardInterrupt:
         interrupted = True
         print("\ninterrupted: stopping the nodes …", file=sys.stderr)
@@ -280,9 +323,12 @@ def main(argv: list[str] | None = None) -> int:
         for name in ("goal", "firmware", "optimiser", "plant"):  # the firmware first: it watches the optimiser
             children[name].stop()
         _drain(mon, transport, 0.3)
+        if "recorder" in children:  # last: it records everyone's final Status; finishing the file takes a moment
+            children["recorder"].stop(timeout=15.0)
+            _drain(mon, transport, 0.3)
         transport.close()
         signal.signal(signal.SIGINT, previous_sigint)
-    return _report(args, sc, mon, children, code, interrupted, time.monotonic() - t_launch, run_dir)
+    return _report(args, sc, mon, children, code, interrupted, time.monotonic() - t_launch, run_dir, recording)
 
 
 def _drain(mon: RunMonitor, transport: ZenohTransport, seconds: float) -> None:
@@ -333,7 +379,7 @@ def _follow(args, mon: RunMonitor, transport: ZenohTransport, children: dict[str
 
 
 def _report(args, sc: Scenario, mon: RunMonitor, children: dict[str, Child], code: int, interrupted: bool,
-            wall_s: float, run_dir: Path) -> int:
+            wall_s: float, run_dir: Path, recording: Path | None) -> int:
     if not args.no_progress:
         print(file=sys.stderr)
     rows = goal_results(mon)
@@ -344,7 +390,8 @@ def _report(args, sc: Scenario, mon: RunMonitor, children: dict[str, Child], cod
     nodes = {name: {"state": NodeState(s.state).name, "counters": dict(s.counters), "last_error": s.last_error}
              for name, s in sorted(mon.status.items())}
     for name, info in nodes.items():
-        counters = ", ".join(f"{k} {v}" for k, v in sorted(info["counters"].items()))
+        # Per-topic detail (keys with a dot, e.g. the recorder's "state.bytes") stays in the JSON.
+        counters = ", ".join(f"{k} {v}" for k, v in sorted(info["counters"].items()) if "." not in k)
         print(f"  {name:<9} {info['state']:<8} {counters}" + (f"  last error: {info['last_error']}" if info["last_error"] else ""))
     exit_codes = {name: child.returncode() for name, child in children.items()}
     if mon.lost:
@@ -366,12 +413,15 @@ def _report(args, sc: Scenario, mon: RunMonitor, children: dict[str, Child], cod
             "exit_codes": exit_codes,
             "failed_nodes": mon.failed,
             "rejected_by_launch": mon.rejected,
+            "recording": str(recording) if recording else None,
             "machine": {"platform": platform.platform(), "cpus": os.cpu_count()},
         }
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps({"experiments": {sc.name: result}}, indent=2))
         print(f"result written to {args.json}")
     print(f"node logs: {run_dir}")
+    if recording is not None:
+        print(f"recording: {recording}  (replay: python -m nodes.replay {recording}; figures: python -m nodes.report {recording})")
     if mon.failed:
         print(f"failed nodes: {mon.failed}")
     if code == EXIT_OK:

@@ -332,7 +332,11 @@ def main(argv: list[str] | None = None) -> int:
     stream: BinaryIO | None = None
     try:
         with deferred_stop():
-            path, stream = create_file(args.file or default_path(args.out, args.scenario))
+            try:
+                path, stream = create_file(args.file or default_path(args.out, args.scenario))
+            except OSError as error:
+                log.error("cannot create the recording: expected a writable file, got %s", error)
+                return 1
             recorder = McapRecorder(stream, compression=COMPRESSION[args.compression],
                                     metadata=run_metadata(args.scenario, config.robot, args.compression))
         # Zenoh's threads call this: enqueue and return, the loop does the work.

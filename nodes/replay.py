@@ -17,10 +17,16 @@ replayed. A file cut short (recorder killed) replays up to where it ends,
 with a warning.
 
 --verify stands in for plant and optimiser against a live firmware
-(python -m nodes.firmware --mode realtime, on the same --robot): for each
-recorded tick k it publishes the GainSchedules the recorded firmware had
-by then, then State(k), waits for the live Command(k) and compares it with
-the recorded one: torque exactly (float64) and gain_schedule_id.
+(python -m nodes.firmware on the same --robot, with the recorded run's
+--latency-ms): for each recorded tick k it publishes the GainSchedules the
+recorded firmware had by then, then State(k), waits for the live
+Command(k) and compares it with the recorded one: torque exactly
+(float64) and gain_schedule_id. It declares the optimiser's liveliness
+token, so a lockstep firmware (the default) waits for each update's
+schedule as it did when recorded; a --mode realtime firmware does not wait,
+and as its subscribers run on separate Zenoh threads it may take State(k)
+before a schedule published just before it (then verify reports a
+mismatch that is a race, not a bug).
 
 Exit codes: 0 done (--verify: every tick equal); 1 --verify found a
 difference or the firmware did not answer; 2 bad command line, or FILE is
@@ -36,7 +42,7 @@ import logging
 import sys
 import time
 from collections.abc import Callable, Iterable, Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Final
 
 import numpy as np
@@ -274,11 +280,12 @@ def live_command(transport: Transport, tick: int, timeout_s: float) -> Command |
 
 @dataclass
 class Verdict:
+    """Outcome of --verify: ticks compared, how many differed, the first difference, the tick left unanswered."""
+
     ticks: int = 0
     mismatches: int = 0
     first: str = ""
-    missing_tick: int | None = None  # the tick the firmware did not answer
-    notes: list[str] = field(default_factory=list)
+    missing_tick: int | None = None
 
 
 def verify(plans: list[TickPlan], robot: str, transport: Transport, publishers: Publishers, timeout_s: float) -> Verdict:
@@ -312,11 +319,36 @@ def report(verdict: Verdict, planned: int, timeout_s: float) -> int:
     return EXIT_OK
 
 
+def run_verify(recording: Recording, args: argparse.Namespace, transport: Transport, publishers: Publishers) -> int:
+    plans = verify_plan(recording.messages())
+    if recording.problem:
+        log.warning("%s: %s", recording.path, recording.problem)
+    if not plans:
+        print(f"verify: {recording.path} has no tick with both a State and a Command", file=sys.stderr)
+        return EXIT_MISMATCH
+    # Zenoh hands each subscriber's samples to the firmware on its own thread, so a schedule published
+    # before State(k) may still reach the firmware's inbox after it. A lockstep firmware that sees an
+    # optimiser waits for the schedule of each update tick, whatever the order: so replay is that optimiser.
+    token = transport.session.liveliness().declare_token(alive_key(args.robot, "optimiser"))
+    try:
+        if not wait_for_firmware(transport, args.timeout_s):
+            print(f"verify: no firmware of robot {args.robot!r} reported seeing the stand-in optimiser within "
+                  f"{args.timeout_s:.0f} s (is it running, and is --connect right?)", file=sys.stderr)
+            return EXIT_MISMATCH
+        log.info("verifying %d ticks (%d to %d) against the live firmware", len(plans), plans[0].tick, plans[-1].tick)
+        return report(verify(plans, args.robot, transport, publishers, args.timeout_s), len(plans), args.timeout_s)
+    finally:
+        token.undeclare()
+
+
 # ------------------------------------------------------------------ command line
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser = node_parser("python -m nodes.replay", __doc__.split("\n\n")[0])
-    parser.set_defaults(robot=None)  # default: the recording's robot
+    for action in parser._actions:  # the bus group's --robot: here it defaults to the recording's robot
+        if action.dest == "robot":
+            action.default = None
+            action.help = "replay as this robot: keys become tloc/<robot>/... (default: the recording's robot)"
     parser.add_argument("file", metavar="FILE", help="an MCAP recording of nodes.recorder")
     pace = parser.add_mutually_exclusive_group()
     pace.add_argument("--rate", type=float, default=1.0, help="speed: 2 = twice as fast as recorded (default: 1)")
@@ -384,28 +416,6 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         publishers.close()
         transport.close()
-
-
-def run_verify(recording: Recording, args: argparse.Namespace, transport: Transport, publishers: Publishers) -> int:
-    plans = verify_plan(recording.messages())
-    if recording.problem:
-        log.warning("%s: %s", recording.path, recording.problem)
-    if not plans:
-        print(f"verify: {recording.path} has no tick with both a State and a Command", file=sys.stderr)
-        return EXIT_MISMATCH
-    # Zenoh hands each subscriber's samples to the firmware on its own thread, so a schedule published
-    # before State(k) may still reach the firmware's inbox after it. A lockstep firmware that sees an
-    # optimiser waits for the schedule of each update tick, whatever the order: so replay is that optimiser.
-    token = transport.session.liveliness().declare_token(alive_key(args.robot, "optimiser"))
-    try:
-        if not wait_for_firmware(transport, args.timeout_s):
-            print(f"verify: no firmware of robot {args.robot!r} reported seeing the stand-in optimiser within "
-                  f"{args.timeout_s:.0f} s (is it running, and is --connect right?)", file=sys.stderr)
-            return EXIT_MISMATCH
-        log.info("verifying %d ticks (%d to %d) against the live firmware", len(plans), plans[0].tick, plans[-1].tick)
-        return report(verify(plans, args.robot, transport, publishers, args.timeout_s), len(plans), args.timeout_s)
-    finally:
-        token.undeclare()
 
 
 if __name__ == "__main__":

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import signal
 import subprocess
 import sys
 import time
@@ -100,7 +101,7 @@ def test_selection_by_topic_and_sim_time_with_clock_and_new_robot(tmp_path):
     for k in (2, 3, 4):
         expected += [ClockTick(k, k * MS), Payload("tloc/other/state", by_tick[k])]
         if k == 3:
-            expected.append(Payload("tloc/other/status/plant", status_bytes))  # rejected garbage: not replayed
+            expected.append(Payload("tloc/other/status/plant", status_bytes))  # not the garbage logged after it
     assert items == expected
 
 
@@ -195,6 +196,24 @@ def test_a_file_cut_short_replays_up_to_its_end_with_a_warning(tmp_path):
     assert "cut short" in done.stderr, f"expected a warning about the missing end, got:\n{done.stderr}"
     states = [data for key, data in received if key == keys.state(robot)]
     assert states == [data for key, data, _ in run[:12] if key == "tloc/doggy/state" and data != GARBAGE]
+
+
+def test_loop_starts_again_until_stopped(tmp_path):
+    run = synthetic_run()
+    write_recording(tmp_path / "run.mcap", run)
+    robot = unique_robot()
+    states = [data for key, data, _ in run if key == "tloc/doggy/state" and data != GARBAGE]
+    with listening(robot) as (endpoint, received):
+        argv = [sys.executable, "-m", "nodes.replay", str(tmp_path / "run.mcap"), "--loop", "--rate", "10",
+                "--topics", "state", "--robot", robot, "--connect", endpoint]
+        with processes(argv) as (replaying,):
+            wait_until(lambda: sum(key == keys.state(robot) for key, _ in received) >= 3 * len(states), timeout_s=60)
+            replaying.send_signal(signal.SIGTERM)
+            output, _ = replaying.communicate(timeout=30)
+    assert replaying.returncode == 0, f"expected exit 0 on SIGTERM, got {replaying.returncode}:\n{output}"
+    replayed = [data for key, data in received if key == keys.state(robot)]
+    assert len(replayed) >= 3 * len(states), f"expected at least 3 passes of {len(states)} states, got {len(replayed)}"
+    assert replayed[: 3 * len(states)] == 3 * states
 
 
 # ------------------------------------------------------------------ --verify
