@@ -61,18 +61,20 @@ class Run:
     def endpoint(self) -> str:
         return f"tcp/127.0.0.1:{self.port}"
 
-    def pids(self, timeout: float = 120.0) -> dict[str, int]:
-        """The node PIDs launch wrote, waiting for the file to appear."""
+    def pids(self, timeout: float = 120.0, nodes=("plant", "firmware", "optimiser", "goal")) -> dict[str, int]:
+        """The node PIDs launch wrote (it adds each as it starts it), waiting until all of ``nodes`` are in."""
         path = self.run_dir / "pids.json"
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             if path.exists():
                 try:
-                    return json.loads(path.read_text())
+                    pids = json.loads(path.read_text())
+                    if set(nodes) <= set(pids):
+                        return pids
                 except json.JSONDecodeError:
-                    pass
+                    pass  # being written
             time.sleep(0.05)
-        raise TimeoutError(f"{path} did not appear within {timeout} s")
+        raise TimeoutError(f"{path} did not list {list(nodes)} within {timeout} s")
 
     def wait(self, timeout: float = 300.0) -> int:
         try:

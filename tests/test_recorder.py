@@ -132,7 +132,7 @@ def record_lockstep_run(tmp: Path, scenario: str) -> tuple[Path, dict, str]:
     path = tmp / f"{scenario}.mcap"
     with running_recorder(robot, path, "--scenario", scenario) as (recorder, endpoint, _):
         # Every node connects to the recorder directly: through gossip alone its first messages could miss it.
-        with launched(tmp, "--scenario", scenario, "--connect", endpoint, robot=robot) as run:
+        with launched(tmp, "--scenario", scenario, "--no-record", "--connect", endpoint, robot=robot) as run:
             code = run.wait(timeout=300)
             assert code == 0, f"expected launch.py to exit 0, got {code}:\n{run.output}"
         code, output = stop(recorder)

@@ -8,7 +8,10 @@ import time
 import numpy as np
 import pytest
 
+from pathlib import Path
+
 from memory_stack import MemoryStack
+from nodes.mcap_io import Recording
 from nodes.scenarios import scenario
 from nodes.transport import BusConfig, ZenohTransport
 from protocol import tloc_pb2 as pb
@@ -53,6 +56,14 @@ def test_lockstep_stack_equals_in_process_simulation(tmp_path, params, name):
     assert nodes["plant"]["counters"]["ticks"] == 300 and nodes["plant"]["counters"].get("stale_commands", 0) == 0
     assert nodes["optimiser"]["counters"]["updates"] == 6
     assert got["completed"] and got["failed_nodes"] == []
+    # launch recorded the run by default: every state and command is in the file, in sequence.
+    recording = Recording(got["recording"])
+    sequences = {}
+    for m in recording.messages():
+        sequences.setdefault(m.key.rsplit("/", 1)[-1], []).append(m.sequence)
+    assert recording.complete
+    assert sequences["state"] == list(range(301)) and sequences["command"] == list(range(301))
+    Path(got["recording"]).unlink()
 
 
 def test_two_robots_on_one_network_never_hear_each_other(tmp_path, params):
