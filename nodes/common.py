@@ -15,7 +15,8 @@ import sys
 import time
 from collections import Counter
 from dataclasses import dataclass, field
-from typing import Callable
+from contextlib import contextmanager
+from typing import Callable, Iterator
 
 import numpy as np
 
@@ -37,6 +38,8 @@ __all__ = [
     "add_clock_arguments",
     "spin_seconds",
     "serve",
+    "deferred_stop",
+    "STOP_SIGNALS",
 ]
 
 Output = tuple[str, msg.Message]
@@ -60,6 +63,14 @@ class NodeHealth:
     state: NodeState = NodeState.STARTING
     counters: Counter = field(default_factory=Counter)
     last_error: str = ""
+
+    def hear(self, status: msg.Status) -> bool:
+        """Note a peer's Status: data from it reaches this node. True the first time (worth reporting)."""
+        key = f"heard_{status.node}"
+        if status.node == self.node or self.counters.get(key):
+            return False
+        self.counters[key] = 1
+        return True
 
     def error(self, logger: logging.Logger, text: str, counter: str) -> None:
         """Log, count and remember an error; the node keeps running."""
@@ -116,6 +127,30 @@ def setup_logging(node: str, level: str = "INFO") -> logging.Logger:
 
 class StopRequested(Exception):
     """SIGTERM or SIGINT: finish cleanly (Status STOPPED, session closed)."""
+
+
+STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT)
+
+
+@contextmanager
+def deferred_stop() -> Iterator[None]:
+    """Hold SIGTERM/SIGINT until the block is done, then raise StopRequested.
+
+    install_stop_handler raises StopRequested wherever the main thread is;
+    inside the MCAP writer that could cut a chunk in half and corrupt the
+    file, so writes happen inside this block.
+    """
+    caught: list[int] = []
+    previous = {s: signal.getsignal(s) for s in STOP_SIGNALS}
+    for s in STOP_SIGNALS:
+        signal.signal(s, lambda signum, frame: caught.append(signum))  # noqa: ARG005
+    try:
+        yield
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+    if caught:
+        raise StopRequested(signal.Signals(caught[0]).name)
 
 
 def install_stop_handler() -> None:

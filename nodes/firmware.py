@@ -124,6 +124,8 @@ def step(state: FirmwareState, event: Event) -> tuple[FirmwareState, list[Output
     if not isinstance(event, Received):
         return state, []
     m = event.message
+    if event.topic == "status":
+        return state, ([status(state)] if state.health.hear(m) else [])
     if event.topic == "gains":
         c["schedules"] += 1
         state.answered.add(m.first_tick)
@@ -181,7 +183,7 @@ def main(argv: list[str] | None = None) -> int:
     from nodes.transport import ZenohTransport, bus_config_from_args
 
     install_stop_handler()
-    transport = ZenohTransport(bus_config_from_args(args), NODE, subscribe=("state", "gains"), watch=True,
+    transport = ZenohTransport(bus_config_from_args(args), NODE, subscribe=("state", "gains", "status"), watch=True,
                                spin_s=spin_seconds(args))
     state = FirmwareState(lockstep=args.mode == "lockstep", latency_ticks=args.latency_ms,
                           update_period_ticks=args.update_period_ticks, header=transport.header)

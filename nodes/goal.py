@@ -65,7 +65,6 @@ class GoalState:
     outbox: list[Output] = field(default_factory=list)
 
     def __post_init__(self) -> None:
-        self.disturbances_acknowledged = not self.scenario.disturbances
         # Built once: a re-send carries the same sequence numbers, so receivers can tell it is one.
         self.outbox = ([("goal", g) for g in goal_messages(self.scenario, self.header)]
                        + [("disturbance", d) for d in disturbance_messages(self.scenario, self.header)])
@@ -76,7 +75,8 @@ class GoalState:
 
     @property
     def acknowledged(self) -> bool:
-        """Everyone has what tick 0 needs: goals, disturbances, and a firmware that will wait for the optimiser."""
+        """Everyone has what tick 0 needs (goals, disturbances, a firmware that will wait for the optimiser),
+        and hears the peers it depends on."""
         return self.goals_acknowledged and self.disturbances_acknowledged and self.firmware_sees_optimiser
 
 
@@ -94,12 +94,16 @@ def step(state: GoalState, event: Event) -> tuple[GoalState, list[Output]]:
         return state, []
     if isinstance(event, Received) and event.topic == "status":
         s = event.message
-        if s.node == "optimiser" and s.counters.get("goals_known", 0) >= len(state.scenario.goals):
-            state.goals_acknowledged = True
-        if s.node == "plant" and s.counters.get("disturbances_received", 0) >= len(state.scenario.disturbances):
-            state.disturbances_acknowledged = True
-        if s.node == "firmware" and s.counters.get("optimiser_alive", 0):
-            state.firmware_sees_optimiser = True
+        # Each acknowledgement also proves the data paths tick 0 needs: Zenoh peers reached
+        # through gossip may link up after their liveliness tokens are seen.
+        heard = lambda *peers: all(s.counters.get(f"heard_{p}", 0) for p in peers)  # noqa: E731
+        if s.node == "optimiser":
+            state.goals_acknowledged = s.counters.get("goals_known", 0) >= len(state.scenario.goals) and heard("plant")
+        if s.node == "plant":
+            state.disturbances_acknowledged = (
+                s.counters.get("disturbances_received", 0) >= len(state.scenario.disturbances) and heard("firmware"))
+        if s.node == "firmware":
+            state.firmware_sees_optimiser = bool(s.counters.get("optimiser_alive", 0)) and heard("plant", "optimiser")
         if s.node == "plant" and s.state == msg.NodeState.RUNNING:
             state.started = True
         if state.acknowledged and not state.started:

@@ -179,6 +179,8 @@ def step(state: OptimiserNodeState, event: Event) -> tuple[OptimiserNodeState, l
     if not isinstance(event, Received):
         return state, []
     m = event.message
+    if event.topic == "status":
+        return state, ([status(state)] if state.health.hear(m) else [])
     if event.topic == "goal":
         return state, _receive_goal(state, m)
     if event.topic == "state":
@@ -219,7 +221,7 @@ def main(argv: list[str] | None = None) -> int:
     params = default_parameters()
     settings = OptimiserSettings(iterations_per_update=args.iterations, estimate_disturbance=not args.no_disturbance_estimate)
     install_stop_handler()
-    transport = ZenohTransport(bus_config_from_args(args), NODE, subscribe=("state", "goal"))
+    transport = ZenohTransport(bus_config_from_args(args), NODE, subscribe=("state", "goal", "status"))
     state = OptimiserNodeState(optimiser=Optimiser(params.robot, params.timing, settings=settings), timing=params.timing,
                                latency_ticks=args.latency_ms, lockstep=args.mode == "lockstep", header=transport.header)
     return serve(transport, state.health, lambda: status(state), lambda: run(state, transport), log,

@@ -140,6 +140,8 @@ def step(state: PlantState, event: Event | NoCommand) -> tuple[PlantState, list[
     if not isinstance(event, Received):
         return state, []
     m = event.message
+    if event.topic == "status":
+        return state, ([status(state)] if state.health.hear(m) else [])
     if event.topic == "clock" and not state.started:
         state.started = True
         state.health.state = NodeState.RUNNING
@@ -272,7 +274,7 @@ def main(argv: list[str] | None = None) -> int:
     robot, plant = plant_for(sc)
     state_end = args.end_tick if args.end_tick is not None else sc.end_tick
     install_stop_handler()
-    transport = ZenohTransport(bus_config_from_args(args), NODE, subscribe=("command", "disturbance", "clock"), watch=True,
+    transport = ZenohTransport(bus_config_from_args(args), NODE, subscribe=("command", "disturbance", "clock", "status"), watch=True,
                                spin_s=spin_seconds(args))
     state = PlantState(robot=params.robot, plant=plant, dt_ns=params.timing.firmware_period_ns, end_tick=state_end,
                        header=transport.header)

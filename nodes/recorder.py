@@ -30,8 +30,7 @@ import queue
 import signal
 import subprocess
 import time
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from collections.abc import Callable
 from pathlib import Path
 from typing import BinaryIO, Final
 
@@ -41,7 +40,10 @@ from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
 from protocol import keys
 from protocol.messages import MESSAGE_ENCODING, SCHEMA_ENCODING, SCHEMA_VERSION, Message, NodeState, ProtocolError
 
-from .common import NodeHealth, StopRequested, install_stop_handler, node_parser, setup_logging, status_message
+from .common import (
+    STOP_SIGNALS, NodeHealth, StopRequested, deferred_stop, install_stop_handler, node_parser, setup_logging,
+    status_message,
+)
 from .mcap_io import MCAP_SEQUENCE_MODULUS, REJECTED_ENCODING, REJECTED_SUFFIX, RUN_METADATA, sim_time_ns, topic_suffix
 from .transport import Transport
 
@@ -56,7 +58,6 @@ FLUSH_INTERVAL_S: Final = 0.5  # ... and we close it at the latest this long aft
 STATUS_INTERVAL_S: Final = 1.0
 BATCH: Final = 1000  # messages taken from the inbox per loop turn, between flush and status checks
 COMPRESSION: Final = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
-STOP_SIGNALS: Final = (signal.SIGTERM, signal.SIGINT)
 
 Inbox = queue.SimpleQueue  # of (key, payload, receive time [Unix ns])
 
@@ -213,27 +214,6 @@ def _version(distribution: str) -> str:
 
 
 # ------------------------------------------------------------------- the loop
-
-@contextmanager
-def deferred_stop() -> Iterator[None]:
-    """Hold SIGTERM/SIGINT until the block is done, then raise StopRequested.
-
-    install_stop_handler raises StopRequested wherever the main thread is;
-    inside the MCAP writer that could cut a chunk in half and corrupt the
-    file, so writes happen inside this block.
-    """
-    caught: list[int] = []
-    previous = {s: signal.getsignal(s) for s in STOP_SIGNALS}
-    for s in STOP_SIGNALS:
-        signal.signal(s, lambda signum, frame: caught.append(signum))  # noqa: ARG005
-    try:
-        yield
-    finally:
-        for s, handler in previous.items():
-            signal.signal(s, handler)
-    if caught:
-        raise StopRequested(signal.Signals(caught[0]).name)
-
 
 def take(inbox: Inbox, timeout_s: float, limit: int = BATCH) -> list[tuple[str, bytes, int]]:
     """Up to ``limit`` inbox items: wait up to ``timeout_s`` [s] for the first, take the rest if already there."""

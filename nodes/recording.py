@@ -4,20 +4,22 @@
     rec.x[:, 0:3]                          # joint angles q [rad] at every State tick
     for o in goal_outcomes(rec): print(o.goal.id, o.position_error_m)
 
-The file is what ``nodes.recorder`` writes: one channel per Zenoh key
-(``tloc/<robot>/state``, ``…/status/<node>``), protobuf messages whose bytes
-are ``protocol.messages.<Type>.encode()``, log time = receive wall time [ns],
-publish time = sim time [ns], and a metadata record ``tloc.run``. Channels
-``<key>/rejected`` carry payloads the recorder could not decode: they are
-counted, never decoded.
+The file is what ``nodes.recorder`` writes (layout in ``nodes.mcap_io``):
+one channel per Zenoh key (``tloc/<robot>/state``, ``…/status/<node>``),
+the payloads as they were on the bus, and a metadata record ``tloc.run``.
+Channels ``<key>/rejected`` carry payloads the recorder could not decode:
+they are counted, never decoded.
 
-The file is read front to back without seeking, so a recording cut short
-(the recorder was killed: no summary, maybe half a chunk) still loads: what
-is there is used and :attr:`Recording.truncated` and a warning say so.
+``nodes.mcap_io.Recording`` reads the file front to back without its
+summary, so a recording cut short (the recorder was killed) still loads:
+what is there is used, and :attr:`Recording.truncated` and a warning say so.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import sys
+import tomllib
 import warnings
 from collections import Counter
 from dataclasses import dataclass, field
@@ -25,14 +27,14 @@ from pathlib import Path
 from typing import Any, Final
 
 import numpy as np
-from mcap.records import Channel, Message, Metadata, Schema
-from mcap.stream_reader import StreamReader
-from mcap.writer import MCAP0_MAGIC
 
 from protocol import keys
 from protocol import messages as msg
 from protocol.messages import ProtocolError
-from tloc_core.params import default_parameters
+from tloc_core.params import Robot, default_parameters, parameters_from_dict
+
+from .mcap_io import REJECTED_SUFFIX, RUN_METADATA, TICK_NS, NotMcapError, RecordedMessage
+from .mcap_io import Recording as McapFile
 
 __all__ = [
     "RecordingError",
@@ -40,22 +42,16 @@ __all__ = [
     "GoalOutcome",
     "Recording",
     "TIMING_FIELDS",
+    "TICK_NS",
     "RUN_METADATA",
     "load",
+    "load_printing_warnings",
     "disturbance_torque",
     "goal_outcomes",
 ]
 
-RUN_METADATA: Final = "tloc.run"
-"""Name of the metadata record describing the run (scenario, robot, …)."""
-
-REJECTED_SUFFIX: Final = "/rejected"
-
-TIMING_FIELDS: Final = ("forecast_ms", "linearise_ms", "discretise_ms", "dp_ms", "total_ms")
-"""Columns of :attr:`Recording.timing_ms`, in OptimiserTiming's order."""
-
-TICK_NS: Final = default_parameters().timing.firmware_period_ns
-"""One firmware tick [ns]: converts Command and GainSchedule ticks to sim time."""
+TIMING_FIELDS: Final = tuple(f.name for f in dataclasses.fields(msg.OptimiserTiming))
+"""Columns of :attr:`Recording.timing_ms`: forecast_ms, linearise_ms, discretise_ms, dp_ms, total_ms."""
 
 class RecordingError(Exception):
     """The file cannot be read as a tloc recording: missing, unreadable or not MCAP."""
@@ -202,6 +198,12 @@ class Recording:
         """The ``tloc.run`` metadata (empty if the recorder wrote none)."""
         return self.metadata.get(RUN_METADATA, {})
 
+    @property
+    def robot(self) -> Robot:
+        """The robot of the run: from the parameters the recorder stored, else the packaged reference robot."""
+        text = self.run.get("parameters")
+        return parameters_from_dict(tomllib.loads(text)).robot if text else default_parameters().robot
+
     def disturbance_at(self, sim_time_ns: np.ndarray) -> np.ndarray:
         """Total disturbance torque acting at each sim time, (n, 3) [N m]."""
         return disturbance_torque(self.disturbances, sim_time_ns)
@@ -243,108 +245,94 @@ def goal_outcomes(rec: Recording) -> list[GoalOutcome]:
 class _Collector:
     """Decoded messages and counts while the file is read."""
 
-    schemas: dict[int, Schema] = field(default_factory=dict)
-    channels: dict[int, tuple[str, type[msg.Message] | None]] = field(default_factory=dict)
+    decoders: dict[str, tuple[str, type[msg.Message] | None]] = field(default_factory=dict)  # key -> suffix, class
     messages: Counter = field(default_factory=Counter)
     invalid: Counter = field(default_factory=Counter)
     first_error: dict[str, str] = field(default_factory=dict)
-    metadata: dict[str, dict[str, str]] = field(default_factory=dict)
     decoded: dict[str, list[Any]] = field(default_factory=lambda: {topic: [] for topic in keys.TOPIC_MESSAGES})
     warnings: list[str] = field(default_factory=list)
 
-    def channel(self, record: Channel) -> None:
-        self.channels[record.id] = (record.topic, self._message_class(record))
-
-    def _message_class(self, channel: Channel) -> type[msg.Message] | None:
-        """The class that decodes this channel, or None for a channel to count but not decode."""
-        if channel.topic.endswith(REJECTED_SUFFIX):
-            return None
+    def _decoder(self, item: RecordedMessage) -> tuple[str, type[msg.Message] | None]:
+        """(topic suffix, class that decodes the channel); class None for a channel to count but not decode."""
+        if item.rejected:
+            return "", None
         try:
-            cls = keys.parse_key(channel.topic).message_class
+            topic = keys.parse_key(item.key)
         except ProtocolError as error:
-            self.warnings.append(f"channel {channel.topic!r} skipped: not a tloc key ({error})")
-            return None
-        schema = self.schemas.get(channel.schema_id)
-        if schema is not None and schema.name != cls.protobuf_type():
-            self.warnings.append(
-                f"channel {channel.topic!r} skipped: expected schema {cls.protobuf_type()}, got {schema.name!r}")
-            return None
-        return cls
+            self.warnings.append(f"channel {item.key!r} skipped: not a tloc key ({error})")
+            return "", None
+        expected = topic.message_class.protobuf_type()
+        if item.schema_name != expected:
+            self.warnings.append(f"channel {item.key!r} skipped: expected schema {expected}, got {item.schema_name!r}")
+            return "", None
+        return topic.topic, topic.message_class
 
-    def message(self, record: Message) -> None:
-        topic, cls = self.channels.get(record.channel_id, (f"<channel {record.channel_id}>", None))
-        self.messages[topic] += 1
+    def add(self, item: RecordedMessage) -> None:
+        """Count one message and keep it decoded, if its channel is one of ours and it decodes."""
+        if item.key not in self.decoders:
+            self.decoders[item.key] = self._decoder(item)
+        suffix, cls = self.decoders[item.key]
+        self.messages[item.key] += 1
         if cls is None:
             return
         try:
-            decoded = cls.decode(record.data)
+            decoded = cls.decode(item.data)
         except ProtocolError as error:
-            self.invalid[topic] += 1
-            self.first_error.setdefault(topic, str(error))
+            self.invalid[item.key] += 1
+            self.first_error.setdefault(item.key, str(error))
             return
-        self.decoded[keys.parse_key(topic).topic].append(decoded)
-
-
-def _read(path: Path) -> tuple[_Collector, str | None]:
-    """Every record of the file, front to back: (what was read, why it ended early or None)."""
-    collected = _Collector()
-    try:
-        stream = path.open("rb")
-    except OSError as error:
-        raise RecordingError(f"{path}: cannot open: {error.strerror or error}") from error
-    with stream:
-        if stream.read(len(MCAP0_MAGIC)) != MCAP0_MAGIC:
-            raise RecordingError(f"{path}: not an MCAP file (it does not start with the MCAP magic bytes)")
-        stream.seek(0)
-        records = StreamReader(stream, validate_crcs=False).records
-        while True:
-            try:
-                record = next(records)
-            except StopIteration:
-                return collected, None
-            except Exception as error:  # noqa: BLE001
-                # A record cut off by the end of the file makes the parser or a
-                # chunk's decompressor raise whatever it raises (EndOfFile,
-                # struct.error, ZstdError, ...): everything before it is good.
-                return collected, f"{type(error).__name__}: {error}"
-            _dispatch(collected, record)
-
-
-def _dispatch(collected: _Collector, record: Any) -> None:
-    if isinstance(record, Schema):
-        collected.schemas[record.id] = record
-    elif isinstance(record, Channel):
-        collected.channel(record)
-    elif isinstance(record, Message):
-        collected.message(record)
-    elif isinstance(record, Metadata):
-        collected.metadata[record.name] = dict(record.metadata)
+        self.decoded[suffix].append(decoded)
 
 
 def load(path: str | Path) -> Recording:
-    """Read a tloc MCAP file; RecordingError if it is missing or not MCAP, a warning if it is truncated."""
+    """Read a tloc MCAP file; RecordingError if it is missing or not MCAP, a warning if it is cut short."""
     path = Path(path)
     if not path.is_file():
         raise RecordingError(f"{path}: no such file")
-    collected, cut_short = _read(path)
-    notes = list(collected.warnings)
-    if cut_short:
-        notes.append(f"{path}: the file ends early ({cut_short}); using what is there")
-    for topic, n in sorted(collected.invalid.items()):
-        notes.append(f"{topic}: {n} message(s) failed to decode, e.g. {collected.first_error[topic]}")
+    try:
+        source = McapFile(path)
+    except NotMcapError as error:
+        raise RecordingError(str(error)) from None
+    collected = _Collector()
+    for item in source.messages():
+        collected.add(item)
+    cut_short = None if source.complete else source.problem or "no footer"
+    notes = _notes(path, collected, cut_short)
     for note in notes:
         warnings.warn(note, stacklevel=2)
-    counts = {topic: ChannelCount(topic, n, collected.invalid[topic]) for topic, n in sorted(collected.messages.items())}
-    for topic, _ in collected.channels.values():
-        counts.setdefault(topic, ChannelCount(topic))
     d = collected.decoded
     return Recording(
-        path=path, metadata=collected.metadata, counts=dict(sorted(counts.items())), warnings=tuple(notes),
+        path=path, metadata=source.metadata, counts=_counts(collected), warnings=tuple(notes),
         truncated=cut_short is not None, **_state_arrays(d["state"]), **_command_arrays(d["command"]),
         schedules=tuple(sorted(d["gains"], key=lambda s: (s.first_tick, s.id))),
         goals=_latest_goals(d["goal"]), disturbances=_unique_disturbances(d["disturbance"]),
         statuses=_statuses(d["status"]),
     )
+
+
+def load_printing_warnings(path: str | Path) -> Recording:
+    """:func:`load` for the command lines: each warning goes to stderr as ``warning: …``."""
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        recording = load(path)
+    for warning in caught:
+        print(f"warning: {warning.message}", file=sys.stderr)
+    return recording
+
+
+def _notes(path: Path, collected: _Collector, cut_short: str | None) -> list[str]:
+    """What the reader of the recording should know: skipped channels, truncation, undecodable messages."""
+    notes = list(collected.warnings)
+    if cut_short:
+        notes.append(f"{path}: {cut_short}")
+    for key, n in sorted(collected.invalid.items()):
+        notes.append(f"{key}: {n} message(s) failed to decode, e.g. {collected.first_error[key]}")
+    return notes
+
+
+def _counts(collected: _Collector) -> dict[str, ChannelCount]:
+    """Per channel topic, sorted."""
+    return {key: ChannelCount(key, n, collected.invalid[key]) for key, n in sorted(collected.messages.items())}
 
 
 def _by_tick(items: list[Any]) -> list[Any]:

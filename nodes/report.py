@@ -23,7 +23,6 @@ from . import common  # noqa: F401  (BLAS thread limits before numpy loads)
 
 import argparse
 import sys
-import warnings
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Final
@@ -35,7 +34,8 @@ matplotlib.use("Agg")  # files only: no display needed
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from .recording import TICK_NS, TIMING_FIELDS, Recording, RecordingError, goal_outcomes, load  # noqa: E402
+from .recording import (TICK_NS, TIMING_FIELDS, Recording, RecordingError, goal_outcomes,  # noqa: E402
+                        load_printing_warnings)
 
 EXIT_OK, EXIT_USAGE = 0, 2
 
@@ -155,7 +155,7 @@ def summary_markdown(rec: Recording) -> str:
     """The whole summary.md."""
     lines = [f"# {_title(rec)}", ""]
     if rec.run:
-        lines += [", ".join(f"{k}: {v}" for k, v in sorted(rec.run.items())), ""]
+        lines += [", ".join(f"{k}: {v}" for k, v in sorted(rec.run.items()) if "\n" not in v), ""]  # not the TOML
     lines += [f"{rec.tick.size} states, {rec.command_tick.size} commands, "
               f"{'truncated file' if rec.truncated else 'complete file'}.", ""]
     lines += [f"- warning: {w}" for w in rec.warnings] + ([""] if rec.warnings else [])
@@ -192,15 +192,11 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        try:
-            rec = load(args.recording)
-        except RecordingError as error:
-            print(f"error: {error}", file=sys.stderr)
-            return EXIT_USAGE
-    for warning in caught:
-        print(f"warning: {warning.message}", file=sys.stderr)
+    try:
+        rec = load_printing_warnings(args.recording)
+    except RecordingError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return EXIT_USAGE
     out = args.out or args.recording.with_name(f"{args.recording.stem}-report")
     for path in write_report(rec, out):
         print(path)

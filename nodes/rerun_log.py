@@ -27,6 +27,8 @@ from __future__ import annotations
 
 import argparse
 import os
+import shutil
+import sys
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -63,8 +65,10 @@ __all__ = [
     "log_statuses",
     "blueprint",
     "add_sink_arguments",
+    "check_sink_arguments",
     "open_sinks",
     "has_display",
+    "rerun_command",
 ]
 
 APPLICATION_ID: Final = "tloc"
@@ -73,12 +77,16 @@ AXIS_COLOURS: Final = np.array([[31, 119, 180], [44, 160, 44], [214, 39, 40]], d
 """Axis 1 blue, 2 green, 3 red (matplotlib's tab: colours, as in nodes.report)."""
 AXIS_NAMES: Final = ("axis 1", "axis 2", "axis 3")
 MARKER_COLOUR: Final = (128, 128, 128)
+PATH_COLOUR: Final = (255, 140, 0)
+FORECAST_COLOUR: Final = (0, 170, 220)
+GOAL_COLOUR: Final = (220, 0, 220)
+BAT_COLOUR: Final = (240, 240, 230, 90)  # see-through: the path and the forecast run inside the sphere
 BAT_RADIUS_M: Final = 0.2  # Doggy's head: a 40 cm styrofoam sphere
 JOINT_AXIS_LENGTH_M: Final = 0.35
 VELOCITY_ARROW_S: Final = 0.1  # the desired velocity is drawn as the displacement over 0.1 s
 PATH_SAMPLE_TICKS: Final = 5  # the bat path keeps one point per 5 ms: smooth enough, small enough
 PATH_ROW_TICKS: Final = 10  # the file view logs the path so far every 10 ms
-RANGE_MARGIN: Final = 0.05  # update lines reach 5 % beyond the data, so that they frame it
+RANGE_MARGIN: Final = 0.05  # update lines reach 5 % beyond the data
 
 
 @dataclass(frozen=True)
@@ -131,13 +139,12 @@ def log_static_scene(rec: rr.RecordingStream, robot: Robot) -> None:
     rec.log("world/robot/pivot", rr.Points3D([pivot], radii=0.05, colors=[40, 40, 40]), static=True)
     rec.log("world/robot/arm/rod", rr.LineStrips3D([[[0.0, 0.0, 0.0], robot.bat_offset_m]], radii=0.015,
                                                    colors=[60, 60, 60]), static=True)
-    rec.log("world/robot/arm/bat", rr.Ellipsoids3D(centers=[robot.bat_offset_m], half_sizes=[[BAT_RADIUS_M] * 3],
-                                                   colors=[240, 240, 230, 90],  # see-through: the path and forecast run inside it
-                                                   fill_mode=rr.components.FillMode.TransparentFillMajorWireframe),
-            static=True)
+    rec.log("world/robot/arm/bat", rr.Ellipsoids3D(
+        centers=[robot.bat_offset_m], half_sizes=[[BAT_RADIUS_M] * 3], colors=BAT_COLOUR,
+        fill_mode=rr.components.FillMode.TransparentFillMajorWireframe), static=True)
     for panel in PANELS:
         rec.log(panel.path, rr.SeriesLines(colors=AXIS_COLOURS, names=AXIS_NAMES), static=True)
-        # No aggregation: averaging neighbouring samples when zoomed out would flatten the 2 ns spikes.
+        # No aggregation: averaging neighbouring samples when zoomed out would shorten the 1 ns lines.
         rec.log(f"{panel.path}/updates", rr.SeriesLines(colors=MARKER_COLOUR, names="update", widths=1.0,
                                                         aggregation_policy="Off"), static=True)
     rec.log("plots/u/disturbance", rr.SeriesLines(colors=AXIS_COLOURS // 2 + 127, widths=1.0,
@@ -151,7 +158,10 @@ def log_static_scene(rec: rr.RecordingStream, robot: Robot) -> None:
 
 def log_states(rec: rr.RecordingStream, robot: Robot, tick: np.ndarray, sim_time_ns: np.ndarray,
                x: np.ndarray) -> None:
-    """q, q̇, θ, θ̇ series and the robot's pose, for States at ``tick`` (n,), ``sim_time_ns`` (n,), ``x`` (n, 12)."""
+    """q, q̇, θ, θ̇ series and the robot's pose for States at ``tick`` (n,), ``sim_time_ns`` (n,) [ns].
+
+    ``x`` (n, 12) is (q, q̇, θ, θ̇) [rad, rad/s].
+    """
     if len(tick) == 0:
         return
     index = time_columns(tick, sim_time_ns)
@@ -190,7 +200,7 @@ def log_bat_path(rec: rr.RecordingStream, tick: np.ndarray, sim_time_ns: np.ndar
     if strips:
         rec.send_columns("world/bat_path", indexes=time_columns(tick, sim_time_ns),
                          columns=rr.LineStrips3D.columns(strips=strips, radii=np.full(len(strips), 0.008),
-                                                         colors=np.tile([255, 140, 0], (len(strips), 1))))
+                                                         colors=np.tile(PATH_COLOUR, (len(strips), 1))))
 
 
 # ---------------------------------------------------------------- commands
@@ -220,28 +230,29 @@ def log_policies(rec: rr.RecordingStream, robot: Robot, schedules: Iterable[msg.
     index = time_columns(*_ticks_ns([s.first_tick for s in policies]))
     strips = [f_kin(robot, s.forecast[:, 0:3]) for s in policies]
     rec.send_columns("world/forecast", indexes=index, columns=rr.LineStrips3D.columns(
-        strips=strips, radii=np.full(len(strips), 0.006), colors=np.tile([0, 170, 220], (len(strips), 1))))
+        strips=strips, radii=np.full(len(strips), 0.006), colors=np.tile(FORECAST_COLOUR, (len(strips), 1))))
     timing = np.array([[getattr(s.timing, name) for name in TIMING_FIELDS] for s in policies])
     rec.send_columns("plots/optimiser", indexes=index, columns=rr.Scalars.columns(scalars=timing))
 
 
 def log_update_markers(rec: rr.RecordingStream, ticks: Sequence[int] | np.ndarray, ranges: Ranges) -> None:
-    """A vertical line in every panel at each update tick, spanning that panel's range.
+    """A vertical line in every panel that has a range, at each update tick, spanning that range.
 
-    A time-series view has no vertical-line primitive, so each line is a
-    spike: (t − 1 ns, low), (t, high), (t + 1 ns, low); on the tick
-    timeline all three share tick k, which draws the same line.
+    A time-series view has no vertical-line primitive, so each line is drawn
+    as (t, low), (t + 1 ns, high), (t + 2 ns, NaN): Rerun 0.41 breaks a line
+    at a NaN, so the lines are not joined. On the tick timeline all three
+    rows share tick k, which draws the same line.
     """
     ticks, ns = _ticks_ns(ticks)
     if ticks.size == 0:
         return
     rows_tick = np.repeat(ticks, 3)
-    rows_ns = (ns[:, None] + np.array([-1, 0, 1])).ravel()
+    rows_ns = (ns[:, None] + np.array([0, 1, 2])).ravel()
     index = time_columns(rows_tick, rows_ns)
     for panel in PANELS:
         if panel.key in ranges:
             low, high = ranges[panel.key]
-            values = np.tile([low, high, low], ticks.size)
+            values = np.tile([low, high, np.nan], ticks.size)
             rec.send_columns(f"{panel.path}/updates", indexes=index, columns=rr.Scalars.columns(scalars=values))
 
 
@@ -255,17 +266,17 @@ def _span(values: np.ndarray) -> tuple[float, float] | None:
 
 
 def panel_ranges(x: np.ndarray, u: np.ndarray) -> Ranges:
-    """Each panel's data range (with a margin) from states x (n, 12) and commands u (m, 3)."""
+    """Each panel's data range (with a margin) from states x (n, 12) and commands u (m, 3); empty data: no range."""
     spans = {p.key: _span(x[:, p.columns] if p.columns is not None else u) for p in PANELS}
     return {key: span for key, span in spans.items() if span is not None}
 
 
 def forecast_ranges(schedule: msg.GainSchedule) -> Ranges:
-    """The range a policy predicts for each panel: x* for the states, u* = K̄ₙ·(x*ₙ, 1) for the torque."""
+    """The range a policy's forecast x* spans in each state panel (not u: x* is where the plan was
+    linearised, and K̄ₙ·(x*ₙ, 1) there is not the torque the plan will command)."""
     x_star = schedule.forecast
-    homogeneous = np.hstack([x_star[:-1], np.ones((schedule.horizon, 1))])
-    u_star = np.einsum("nij,nj->ni", schedule.gains, homogeneous)
-    return panel_ranges(x_star, u_star)
+    spans = {p.key: _span(x_star[:, p.columns]) for p in PANELS if p.columns is not None}
+    return {key: span for key, span in spans.items() if span is not None}
 
 
 def merge_ranges(*ranges: Ranges) -> Ranges:
@@ -291,11 +302,11 @@ def log_goals(rec: rr.RecordingStream, goals: Iterable[msg.Goal]) -> None:
     positions = np.array([g.position for g in goals])
     labels = [f"goal {g.id}: T = {g.hit_time_ns * 1e-9:.3f} s" for g in goals]
     rec.send_columns("world/goal", indexes=index, columns=rr.Points3D.columns(
-        positions=positions, radii=np.full(len(goals), 0.03), colors=np.tile([220, 0, 220], (len(goals), 1)),
+        positions=positions, radii=np.full(len(goals), 0.03), colors=np.tile(GOAL_COLOUR, (len(goals), 1)),
         labels=labels))
     rec.send_columns("world/goal/velocity", indexes=index, columns=rr.Arrows3D.columns(
         origins=positions, vectors=VELOCITY_ARROW_S * np.array([g.velocity for g in goals]),
-        radii=np.full(len(goals), 0.01), colors=np.tile([220, 0, 220], (len(goals), 1))))
+        radii=np.full(len(goals), 0.01), colors=np.tile(GOAL_COLOUR, (len(goals), 1))))
 
 
 # ------------------------------------------------------------------- status
@@ -332,7 +343,7 @@ def blueprint() -> rrb.Blueprint:
     series = [rrb.TimeSeriesView(origin=p.path, name=p.title, plot_legend=rrb.PlotLegend(visible=i == 0))
               for i, p in enumerate(PANELS)]
     scene = rrb.Spatial3DView(origin="world", name="Doggy", eye_controls=rrb.EyeControls3D(
-        position=(1.9, -1.6, 2.0), look_target=(0.0, 0.0, 1.45), eye_up=(0.0, 0.0, 1.0)))
+        kind=rrb.Eye3DKind.Orbital, position=(1.5, -1.25, 2.0), look_target=(0.0, 0.0, 1.45), eye_up=(0.0, 0.0, 1.0)))
     left = rrb.Vertical(
         scene,
         rrb.Tabs(rrb.TimeSeriesView(origin="plots/optimiser", name="optimiser wall time per update [ms]"),
@@ -350,21 +361,36 @@ def blueprint() -> rrb.Blueprint:
 # -------------------------------------------------------------------- sinks
 
 
+def rerun_command() -> str:
+    """How to start the Rerun viewer here: ``rerun`` on PATH, else the one installed next to this interpreter."""
+    if shutil.which("rerun"):
+        return "rerun"
+    beside = Path(sys.executable).with_name("rerun")  # the venv's bin/, not on PATH unless activated
+    return str(beside) if beside.exists() else "rerun"
+
+
 def has_display() -> bool:
     """Whether a native viewer window could open here (X11 or Wayland)."""
     return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
 
 
 def add_sink_arguments(parser: argparse.ArgumentParser) -> None:
-    group = parser.add_argument_group("where the Rerun data goes (several may be given)")
+    group = parser.add_argument_group("where the Rerun data goes (--save with --spawn or --serve)")
     group.add_argument("--save", type=Path, metavar="OUT.rrd", help="write an .rrd file")
-    group.add_argument("--spawn", action="store_true", help="start a native Rerun viewer and stream to it")
-    group.add_argument("--serve", action="store_true",
-                       help="host a gRPC server (and a web viewer on --web-port) that viewers connect to")
+    viewer = group.add_mutually_exclusive_group()  # both would want --grpc-port
+    viewer.add_argument("--spawn", action="store_true", help="start a native Rerun viewer and stream to it")
+    viewer.add_argument("--serve", action="store_true",
+                        help="host a gRPC server (and a web viewer on --web-port) that viewers connect to")
     group.add_argument("--grpc-port", type=int, default=9876, help="port for --spawn/--serve (default: %(default)s)")
     group.add_argument("--bind", default="127.0.0.1",
                        help="address --serve listens on; 0.0.0.0 for other hosts (default: %(default)s)")
     group.add_argument("--web-port", type=int, default=9090, help="web viewer port for --serve (default: %(default)s)")
+
+
+def check_sink_arguments(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    """Refuse --spawn without a display: the native viewer would die at once, and the data with it."""
+    if args.spawn and not has_display():
+        parser.error("--spawn needs a display (DISPLAY or WAYLAND_DISPLAY); use --save FILE.rrd or --serve")
 
 
 def open_sinks(rec: rr.RecordingStream, args: argparse.Namespace, default_save: Path) -> list[str]:
@@ -372,26 +398,25 @@ def open_sinks(rec: rr.RecordingStream, args: argparse.Namespace, default_save: 
 
     Without --save/--spawn/--serve: spawn a viewer where a display exists, else save to ``default_save``.
     """
-    save = args.save
-    if not (save or args.spawn or args.serve):
-        if has_display():
-            args.spawn = True
-        else:
-            save = default_save
+    save, spawn = args.save, args.spawn
+    if not (save or spawn or args.serve):
+        spawn = has_display()
+        save = None if spawn else default_save
     sinks: list[rr.FileSink | rr.GrpcSink | rr.GrpcServerSink] = []
     notes = []
     if save:
         save.parent.mkdir(parents=True, exist_ok=True)
         sinks.append(rr.FileSink(save))
-        notes.append(f"writing {save}; open it with: rerun {save}")
-    if args.spawn:
-        rec.spawn(port=args.grpc_port, connect=False)
+        notes.append(f"writing {save}; open it with: {rerun_command()} {save}")
+    if spawn:
+        rr.spawn(port=args.grpc_port, connect=False, executable_path=shutil.which(rerun_command()), recording=rec)
         sinks.append(rr.GrpcSink(f"rerun+http://127.0.0.1:{args.grpc_port}/proxy"))
         notes.append(f"streaming to a Rerun viewer on port {args.grpc_port}")
     server = rr.GrpcServerSink(bind_ip=args.bind, port=args.grpc_port) if args.serve else None
     if server is not None:
         sinks.append(server)
-        notes.append(f"serving: rerun {server.uri}  (web viewer: http://localhost:{args.web_port}/?url={server.uri})")
+        notes.append(f"serving: {rerun_command()} {server.uri}  "
+                     f"(web viewer: http://localhost:{args.web_port}/?url={server.uri})")
     rec.set_sinks(*sinks, default_blueprint=blueprint())
     if server is not None:
         rr.serve_web_viewer(web_port=args.web_port, open_browser=False, connect_to=server.uri)

@@ -16,21 +16,19 @@ from . import common  # noqa: F401  (BLAS thread limits before numpy loads)
 import argparse
 import signal
 import sys
-import warnings
 from pathlib import Path
 
 import rerun as rr
 
-from tloc_core.params import Robot, default_parameters
-
 from . import rerun_log as rl
-from .recording import Recording, RecordingError, load
+from .recording import Recording, RecordingError, load_printing_warnings
 
 EXIT_OK, EXIT_USAGE = 0, 2
 
 
-def log_recording(rec: rr.RecordingStream, recording: Recording, robot: Robot) -> None:
+def log_recording(rec: rr.RecordingStream, recording: Recording) -> None:
     """Log every entity of :mod:`nodes.rerun_log` from a loaded recording."""
+    robot = recording.robot
     rl.log_static_scene(rec, robot)
     rl.log_states(rec, robot, recording.tick, recording.sim_time_ns, recording.x)
     rl.log_bat_path(rec, *rl.path_strips(recording.tick, recording.sim_time_ns, recording.bat_position_m))
@@ -49,7 +47,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                                             "else --save FILE.rrd next to the recording.")
     parser.add_argument("recording", type=Path, metavar="FILE.mcap", help="a tloc MCAP recording")
     rl.add_sink_arguments(parser)
-    return parser.parse_args(argv)
+    args = parser.parse_args(argv)
+    rl.check_sink_arguments(parser, args)
+    return args
 
 
 def _wait_for_interrupt() -> None:
@@ -64,19 +64,15 @@ def _wait_for_interrupt() -> None:
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        try:
-            recording = load(args.recording)
-        except RecordingError as error:
-            print(f"error: {error}", file=sys.stderr)
-            return EXIT_USAGE
-    for warning in caught:
-        print(f"warning: {warning.message}", file=sys.stderr)
+    try:
+        recording = load_printing_warnings(args.recording)
+    except RecordingError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return EXIT_USAGE
     rec = rr.RecordingStream(rl.APPLICATION_ID, recording_id=args.recording.stem)
     for note in rl.open_sinks(rec, args, args.recording.with_suffix(".rrd")):
         print(note)
-    log_recording(rec, recording, default_parameters().robot)
+    log_recording(rec, recording)
     rec.flush()
     print(f"logged {recording.tick.size} states, {recording.command_tick.size} commands, "
           f"{len(recording.policies)} policies, {len(recording.goals)} goals")

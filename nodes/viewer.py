@@ -10,8 +10,9 @@ Rerun as columns every ``--flush-ms`` of wall time (or every
 ``--flush-samples`` samples), the same entities as ``nodes.view`` logs from a
 file. Gain schedules, goals, disturbances and Status are rare and logged as
 they come. It declares the liveliness token ``tloc/<robot>/alive/viewer``
-once Rerun is set up, and on SIGTERM or Ctrl-C it logs what is buffered and
-finishes the .rrd before it exits.
+once Rerun is set up and publishes its own Status (messages per topic) about
+once a second. On SIGTERM or Ctrl-C it takes what is still arriving (until
+the bus is quiet for 0.2 s), logs what is buffered and finishes the .rrd.
 
 Exit codes: 0 stopped cleanly; 2 bad command line.
 """
@@ -25,7 +26,6 @@ import datetime as dt
 import logging
 import signal
 import time
-from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -33,10 +33,12 @@ import numpy as np
 import rerun as rr
 
 from protocol import messages as msg
+from protocol.messages import NodeState
 from tloc_core.params import Robot, default_parameters
 
 from . import rerun_log as rl
-from .common import StopRequested, install_stop_handler, node_parser, setup_logging
+from .common import (Heartbeat, deferred_stop, NodeHealth, StopRequested, install_stop_handler, node_parser, setup_logging,
+                     status_message)
 from .recording import TICK_NS, disturbance_torque
 from .transport import Event, Received, Rejected, Transport
 
@@ -44,6 +46,8 @@ log = logging.getLogger("tloc.viewer")
 
 NODE = "viewer"
 TOPICS = ("state", "command", "gains", "goal", "disturbance", "status")
+STATUS_INTERVAL_S = 1.0
+DRAIN_QUIET_S, DRAIN_LIMIT_S = 0.2, 2.0
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -59,7 +63,8 @@ class LiveScene:
         goals: latest goal per id.
         disturbances: each disturbance once, by (publisher, sequence).
         ranges: per panel, the values seen so far (for the update lines).
-        received: messages per topic; rejected: payloads that failed to decode.
+        health: Status counters: messages per topic ("state.messages", …), "rejected", "flushes".
+        sim_time_ns: the latest State's sim time [ns].
     """
 
     rec: rr.RecordingStream
@@ -70,8 +75,8 @@ class LiveScene:
     goals: dict[int, msg.Goal] = field(default_factory=dict)
     disturbances: dict[tuple[str, int], msg.Disturbance] = field(default_factory=dict)
     ranges: rl.Ranges = field(default_factory=dict)
-    received: Counter = field(default_factory=Counter)
-    rejected: Counter = field(default_factory=Counter)
+    health: NodeHealth = field(default_factory=lambda: NodeHealth(NODE, NodeState.RUNNING))
+    sim_time_ns: int = 0
     last_flush: float = field(default_factory=time.monotonic)
 
     @property
@@ -81,15 +86,15 @@ class LiveScene:
     def handle(self, event: Event) -> None:
         """Buffer a State or Command; log anything else at once."""
         if isinstance(event, Rejected):
-            self.rejected[event.topic] += 1
-            log.warning("rejected a %s payload: %s", event.topic, event.error)
+            self.health.error(log, f"rejected a {event.topic} payload: {event.error}", "rejected")
             return
         if not isinstance(event, Received):
             return
-        self.received[event.topic] += 1
+        self.health.counters[f"{event.topic}.messages"] += 1
         m = event.message
         if event.topic == "state":
             self.states.append(m)
+            self.sim_time_ns = max(self.sim_time_ns, m.sim_time_ns)
         elif event.topic == "command":
             self.commands.append(m)
         elif event.topic == "gains":
@@ -107,7 +112,8 @@ class LiveScene:
         if m.horizon == 0:
             return
         rl.log_policies(self.rec, self.robot, [m])
-        rl.log_update_markers(self.rec, [m.first_tick], rl.merge_ranges(self.ranges, rl.forecast_ranges(m)))
+        buffered = rl.panel_ranges(_states_x(self.states), _commands_u(self.commands))
+        rl.log_update_markers(self.rec, [m.first_tick], rl.merge_ranges(self.ranges, buffered, rl.forecast_ranges(m)))
 
     def due(self, now: float, period_s: float, samples: int) -> bool:
         return self.buffered >= samples or (self.buffered > 0 and now - self.last_flush >= period_s)
@@ -117,8 +123,8 @@ class LiveScene:
         states, self.states = self.states, []
         commands, self.commands = self.commands, []
         self.last_flush = time.monotonic()
-        x = np.array([s.x for s in states]).reshape(-1, msg.STATE_DIM)
-        u = np.array([c.torque for c in commands]).reshape(-1, 3)
+        self.health.counters["flushes"] += 1
+        x, u = _states_x(states), _commands_u(commands)
         if states:
             tick = np.array([s.tick for s in states], dtype=np.int64)
             rl.log_states(self.rec, self.robot, tick, np.array([s.sim_time_ns for s in states], dtype=np.int64), x)
@@ -138,26 +144,55 @@ class LiveScene:
         rl.log_bat_path(self.rec, np.array([last.tick]), np.array([last.sim_time_ns]), [strip])
 
 
+def _states_x(states: list[msg.State]) -> np.ndarray:
+    return np.array([s.x for s in states]).reshape(-1, msg.STATE_DIM)
+
+
+def _commands_u(commands: list[msg.Command]) -> np.ndarray:
+    return np.array([c.torque for c in commands]).reshape(-1, msg.N_JOINTS)
+
+
+def publish_status(scene: LiveScene, transport: Transport) -> None:
+    transport.publish("status", status_message(scene.health, transport.header("status"), scene.sim_time_ns))
+
+
+def take(scene: LiveScene, transport: Transport, timeout_s: float, limit: int) -> int:
+    """Handle the next event (waiting up to ``timeout_s``) and up to ``limit`` queued ones; how many were handled."""
+    n = 0
+    event = transport.receive(timeout_s)
+    while event is not None:
+        scene.handle(event)
+        n += 1
+        event = transport.receive(0) if n < limit else None
+    return n
+
+
 def run(scene: LiveScene, transport: Transport, *, period_s: float, samples: int) -> None:
-    """Receive, buffer and flush until StopRequested."""
+    """Receive, buffer, flush and report Status until StopRequested."""
+    heartbeat = Heartbeat(STATUS_INTERVAL_S)
     while True:
-        event = transport.receive(min(period_s, 0.05))
-        if event is not None:
-            scene.handle(event)
-        if scene.due(time.monotonic(), period_s, samples):
-            scene.flush()
+        # A stop signal waits for the block's end: raised inside it, an event taken off the queue would be lost.
+        with deferred_stop():
+            take(scene, transport, min(period_s, 0.05), samples)
+            if scene.due(time.monotonic(), period_s, samples):
+                scene.flush()
+            if heartbeat.due():
+                publish_status(scene, transport)
 
 
 def finish(scene: LiveScene, transport: Transport) -> None:
-    """Log what is still queued or buffered and close the .rrd properly.
+    """Status STOPPED, what is still arriving (until 0.2 s of quiet, at most 2 s), the buffer, the .rrd closed.
 
     Further SIGTERM/SIGINT are ignored meanwhile: a second signal must not
     cut the file short (whoever insists can still SIGKILL).
     """
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    while (event := transport.receive(0)) is not None:
-        scene.handle(event)
+    scene.health.state = NodeState.STOPPED
+    publish_status(scene, transport)
+    end = time.monotonic() + DRAIN_LIMIT_S
+    while time.monotonic() < end and take(scene, transport, DRAIN_QUIET_S, limit=10_000):
+        pass
     scene.flush()
     scene.rec.flush()
     scene.rec.disconnect()
@@ -173,6 +208,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     args = parser.parse_args(argv)
     if args.flush_ms <= 0 or args.flush_samples <= 0:
         parser.error("--flush-ms and --flush-samples: expected > 0")
+    rl.check_sink_arguments(parser, args)
     return args
 
 
@@ -201,7 +237,7 @@ def main(argv: list[str] | None = None) -> int:
             finish(scene, transport)
         finally:
             transport.close()
-    log.info("logged %s; rejected %s", dict(scene.received), dict(scene.rejected) or "none")
+    log.info("logged: %s", dict(scene.health.counters))
     return 0
 
 

@@ -30,9 +30,9 @@ class MemoryStack:
 
     def __post_init__(self) -> None:
         sc, params = self.scenario, self.scenario.params
-        self.tp = self.bus.endpoint("plant", ("command", "disturbance", "clock"))
-        self.tf = self.bus.endpoint("firmware", ("state", "gains"))
-        self.to = self.bus.endpoint("optimiser", ("state", "goal"))
+        self.tp = self.bus.endpoint("plant", ("command", "disturbance", "clock", "status"))
+        self.tf = self.bus.endpoint("firmware", ("state", "gains", "status"))
+        self.to = self.bus.endpoint("optimiser", ("state", "goal", "status"))
         self.tg = self.bus.endpoint("goal", ("status",))
         robot, plant = plant_for(sc)
         self.plant = P.PlantState(robot=robot, plant=plant, dt_ns=params.timing.firmware_period_ns,
@@ -47,6 +47,9 @@ class MemoryStack:
             (self.tp, P.step, self.plant), (self.tf, F.step, self.firmware),
             (self.to, O.step, self.optimiser), (self.tg, G.step, self.goal),
         ]
+        # Each node announces itself with a Status, as nodes.common.serve does.
+        for transport, state in ((self.tp, self.plant), (self.tf, self.firmware), (self.to, self.optimiser)):
+            transport.publish(*{P.PlantState: P.status, F.FirmwareState: F.status, O.OptimiserNodeState: O.status}[type(state)](state))
         # Liveliness: the firmware watches the optimiser, the goal node watches everyone.
         for transport, node_step, state in self.nodes:
             if transport.node in ("firmware", "goal"):

@@ -1,11 +1,10 @@
-"""nodes.recording and nodes.report on MCAP files written here from a real in-process run.
+"""nodes.recording and nodes.report on MCAP files of a real in-process run, written by the real recorder.
 
-The run: the plant, firmware and optimiser nodes' own step functions on a
-MemoryBus, lockstep, scenario c (the paper's disturbance experiment). A
-"recorder" endpoint on the bus sees every payload; the files follow the
-recording spec (one channel per Zenoh key, protobuf schema = the message's
-FileDescriptorSet, log time = wall ns, publish time = sim ns, metadata
-"tloc.run"). ``write_recording`` is also used by tests/test_viewer.py.
+The run: the plant, firmware, optimiser and goal nodes' own step functions
+on a MemoryBus (tests/memory_stack.py), lockstep, scenario c (the paper's
+disturbance experiment). A "recorder" endpoint on the bus sees every
+payload, and nodes.recorder.McapRecorder writes them as the recorder node
+does. ``write_recording`` is also used by tests/test_viewer.py.
 """
 
 from __future__ import annotations
@@ -13,7 +12,6 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
-import warnings
 from dataclasses import dataclass
 from functools import cache
 from pathlib import Path
@@ -21,124 +19,68 @@ from pathlib import Path
 import numpy as np
 import pytest
 from matplotlib import image as mpimg
-from mcap.writer import CompressionType, Writer
+from mcap.writer import Writer
 
-from nodes import firmware, goal, optimiser, plant
-from nodes.recording import TICK_NS, RecordingError, goal_outcomes, load
-from nodes.scenarios import plant_for, scenario
-from nodes.transport import MemoryBus, MemoryTransport, PeerAlive
+from memory_stack import MemoryStack
+from nodes.recorder import McapRecorder, run_metadata
+from nodes.recording import RecordingError, goal_outcomes, load
+from nodes.scenarios import scenario
+from nodes.transport import MemoryBus
 from protocol import keys
 from protocol import messages as msg
-from tloc_core.optimiser import Optimiser, warm_up
+from tloc_core.optimiser import warm_up
 
 ROOT = Path(__file__).resolve().parents[1]
 ROBOT = "doggy"
+WALL_START_NS = 1_797_000_000_000_000_000  # receive wall time of the first message [ns]
 
 
 @dataclass(frozen=True)
 class Recorded:
-    """One payload as the recorder saw it: channel topic (the Zenoh key), bytes, publish (sim) time [ns]."""
+    """One payload as the recorder received it: the Zenoh key it came on, and its bytes."""
 
     key: str
     payload: bytes
-    sim_time_ns: int
-
-
-def _pump(nodes: list[tuple[MemoryTransport, object, object]]) -> None:
-    """Step every node on every event until the bus is quiet (lockstep needs no clock: the chain drives itself)."""
-    busy = True
-    while busy:
-        busy = False
-        for i, (transport, step, state) in enumerate(nodes):
-            while (event := transport.receive(0)) is not None:
-                busy = True
-                state, outputs = step(state, event)
-                nodes[i] = (transport, step, state)
-                for topic, message in outputs:
-                    transport.publish(topic, message)
 
 
 def _key(topic: str, payload: bytes) -> str:
+    """The Zenoh key of a MemoryBus topic (the bus has one "status" topic; Zenoh one key per node)."""
     if topic == "status":
         return keys.status(ROBOT, msg.Status.decode(payload).node)
     return f"{keys.PREFIX}/{ROBOT}/{topic}"
 
 
 @cache
+def recorder_metadata() -> dict[str, str]:
+    """The "tloc.run" record as the recorder node writes it (scenario, robot, the parameter TOML, versions, …)."""
+    return run_metadata("c", ROBOT, "zstd")
+
+
+@cache
 def run_scenario(name: str = "c") -> tuple[Recorded, ...]:
     """Every payload of one lockstep run of scenario ``name``, in the order the recorder received them."""
     sc = scenario(name)
+    warm_up(sc.params.robot, sc.params.timing)  # as the optimiser node does before it announces itself
     bus = MemoryBus(ROBOT)
-    recorder = bus.endpoint("recorder", tuple(keys.TOPIC_MESSAGES))
-    pt = bus.endpoint("plant", ("command", "disturbance", "clock"))
-    ft = bus.endpoint("firmware", ("state", "gains"))
-    ot = bus.endpoint("optimiser", ("state", "goal"))
-    gt = bus.endpoint("goal", ())
-    robot, plant_model = plant_for(sc)
-    warm_up(robot, sc.params.timing)  # as the optimiser node does before it announces itself
-    nodes = [
-        (pt, plant.step, plant.PlantState(robot=robot, plant=plant_model, dt_ns=TICK_NS, end_tick=sc.end_tick,
-                                          header=pt.header)),
-        (ft, firmware.step, firmware.FirmwareState(lockstep=True, latency_ticks=0, update_period_ticks=50,
-                                                   header=ft.header)),
-        (ot, optimiser.step, optimiser.OptimiserNodeState(optimiser=Optimiser(robot, sc.params.timing),
-                                                          timing=sc.params.timing, latency_ticks=0, lockstep=True,
-                                                          header=ot.header)),
-    ]
-    # On Zenoh the firmware learns from the optimiser's liveliness token that it must wait for its answers.
-    nodes[1] = (ft, firmware.step, firmware.step(nodes[1][2], PeerAlive("optimiser"))[0])
-    for m in goal.goal_messages(sc, gt.header):
-        gt.publish("goal", m)
-    for m in goal.disturbance_messages(sc, gt.header):
-        gt.publish("disturbance", m)
-    _pump(nodes)
-    gt.publish("clock", msg.Clock(header=gt.header("clock"), tick=0, sim_time_ns=0))
-    _pump(nodes)
-    out, now_ns = [], 0
-    for topic, payload in recorder.inbox:
-        if topic == "state":
-            now_ns = msg.State.decode(payload).sim_time_ns
-        out.append(Recorded(_key(topic, payload), payload, now_ns))
-    return tuple(out)
-
-
-WALL_START_NS = 1_797_000_000_000_000_000  # receive wall time of the first message [ns]
-RUN_METADATA = {"scenario": "c", "robot": ROBOT, "mode": "lockstep"}
+    recorder = bus.endpoint("recorder", tuple(keys.TOPIC_MESSAGES))  # before the stack: it sees the goals too
+    MemoryStack(sc, bus=bus).run()
+    return tuple(Recorded(_key(topic, payload), payload) for topic, payload in recorder.inbox)
 
 
 def write_recording(path: Path, records: tuple[Recorded, ...] | None = None, *, garbage: int = 0,
-                    chunk_size: int = 64 * 1024) -> Path:
-    """An MCAP file of ``records`` (default: the scenario c run) as the recorder writes it.
+                    chunk_bytes: int = 64 * 1024) -> Path:
+    """An MCAP file of ``records`` (default: the scenario c run), written by the recorder's McapRecorder.
 
-    ``garbage`` adds that many undecodable payloads on ``tloc/<robot>/state/rejected``
-    and one on ``tloc/<robot>/command`` (a recorder that passes bytes through).
+    ``garbage`` adds that many undecodable payloads on tloc/<robot>/state (the recorder files them
+    under tloc/<robot>/state/rejected).
     """
     records = run_scenario() if records is None else records
+    garbage_records = (Recorded(f"{keys.PREFIX}/{ROBOT}/state", b"\x07garbage"),) * garbage
     with path.open("wb") as stream:
-        writer = Writer(stream, chunk_size=chunk_size, compression=CompressionType.ZSTD)
-        writer.start(profile="", library="tloc tests")
-        schemas: dict[str, int] = {}
-        channels: dict[str, int] = {}
-
-        def channel(key: str) -> int:
-            if key not in channels:
-                if key.endswith("/rejected"):
-                    channels[key] = writer.register_channel(key, "application/octet-stream", 0)
-                else:
-                    cls = keys.parse_key(key).message_class
-                    name = cls.protobuf_type()
-                    if name not in schemas:
-                        schemas[name] = writer.register_schema(name, msg.SCHEMA_ENCODING, cls.file_descriptor_set())
-                    channels[key] = writer.register_channel(key, msg.MESSAGE_ENCODING, schemas[name])
-            return channels[key]
-
-        extra = [Recorded(f"{keys.PREFIX}/{ROBOT}/state/rejected", b"\x07garbage", 0)] * garbage
-        extra += [Recorded(f"{keys.PREFIX}/{ROBOT}/command", b"\x0a\x03abc", 0)] if garbage else []
-        for i, r in enumerate((*records, *extra)):
-            writer.add_message(channel(r.key), log_time=WALL_START_NS + 1000 * i, data=r.payload,
-                               publish_time=r.sim_time_ns, sequence=i % 2**32)
-        writer.add_metadata("tloc.run", RUN_METADATA)
-        writer.finish()
+        recorder = McapRecorder(stream, metadata=recorder_metadata(), chunk_bytes=chunk_bytes)
+        for i, r in enumerate((*records, *garbage_records)):
+            recorder.record(r.key, r.payload, WALL_START_NS + 1000 * i)
+        recorder.finish()
     return path
 
 
@@ -172,7 +114,9 @@ def test_load_gives_every_state_command_and_schedule(mcap_file):
     np.testing.assert_array_equal(rec.u, [c.torque for c in commands])
     assert rec.update_ticks.tolist() == [0, 50, 100, 150, 200, 250]  # policies; the ack at T = 300 is no update
     assert [f.shape for f in rec.forecasts] == [(301 - k, 12) for k in rec.update_ticks]
-    assert rec.run == RUN_METADATA and not rec.truncated and not rec.warnings
+    assert rec.run == recorder_metadata() and not rec.truncated and not rec.warnings
+    # The robot is parsed from the parameter TOML in the metadata.
+    np.testing.assert_array_equal(rec.robot.bat_offset_m, scenario("c").params.robot.bat_offset_m)
     [disturbance] = rec.disturbances
     assert disturbance.start_ns == 54_000_000
     assert rec.disturbance_at(np.array([53_000_000, 54_000_000])).tolist() == [[0, 0, 0], [10, 0, 2]]
@@ -191,20 +135,36 @@ def test_goal_outcome_is_the_state_at_T(mcap_file):
 
 
 def test_rejected_channels_are_counted_not_decoded(tmp_path):
-    path = write_recording(tmp_path / "garbage.mcap", garbage=3)
-    with pytest.warns(UserWarning, match="failed to decode"):
-        rec = load(path)
+    rec = load(write_recording(tmp_path / "garbage.mcap", garbage=3))
     rejected = rec.counts[f"tloc/{ROBOT}/state/rejected"]
     assert rejected.rejected_channel and rejected.messages == 3 and rejected.invalid == 0
-    assert rec.counts[f"tloc/{ROBOT}/command"].invalid == 1
-    assert rec.command_tick.size == 301  # the bad one is dropped, the others kept
+    assert rec.tick.size == 301 and not rec.warnings
+
+
+def test_undecodable_payload_on_a_channel_is_counted_and_dropped(tmp_path):
+    """A file written by something other than our recorder may hold bad payloads on an ordinary channel."""
+    good = [r for r in run_scenario() if r.key.endswith("/command")][:2]
+    path = tmp_path / "bad.mcap"
+    with path.open("wb") as stream:
+        writer = Writer(stream)
+        writer.start()
+        schema = writer.register_schema(msg.Command.protobuf_type(), msg.SCHEMA_ENCODING,
+                                        msg.Command.file_descriptor_set())
+        channel = writer.register_channel(good[0].key, msg.MESSAGE_ENCODING, schema)
+        for i, payload in enumerate((good[0].payload, b"\x0a\x03abc", good[1].payload)):
+            writer.add_message(channel, log_time=i, data=payload, publish_time=i)
+        writer.finish()
+    with pytest.warns(UserWarning, match="1 message.* failed to decode"):
+        rec = load(path)
+    assert rec.counts[good[0].key].messages == 3 and rec.counts[good[0].key].invalid == 1
+    assert rec.command_tick.tolist() == [0, 1]
 
 
 def test_truncated_file_loads_what_is_there(tmp_path):
-    whole = write_recording(tmp_path / "whole.mcap", chunk_size=4096).read_bytes()
+    whole = write_recording(tmp_path / "whole.mcap", chunk_bytes=4096).read_bytes()
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(whole[: len(whole) * 2 // 3])
-    with pytest.warns(UserWarning, match="ends early"):
+    with pytest.warns(UserWarning, match="cut short"):
         rec = load(cut)
     assert rec.truncated
     assert 0 < rec.tick.size < 301
@@ -220,7 +180,7 @@ def test_not_mcap_and_missing_files_are_clear_errors(tmp_path):
         load(tmp_path / "absent.mcap")
     empty = tmp_path / "empty.mcap"
     empty.write_bytes(b"")
-    with pytest.raises(RecordingError, match="not an MCAP file"):
+    with pytest.raises(RecordingError, match="expected an MCAP file"):
         load(empty)
 
 
@@ -248,6 +208,7 @@ def test_report_figures_and_summary(mcap_file, tmp_path):
         colours = np.unique((image[..., :3] * 255).astype(np.uint8).reshape(-1, 3), axis=0)
         assert len(colours) > 50  # lines in three colours, antialiased: not a blank canvas
     summary = (out / "summary.md").read_text(encoding="utf-8")
+    assert "scenario: c" in summary and "[robot]" not in summary  # the metadata, but not its parameter TOML
 
     # Expected numbers computed here from the decoded messages, not from nodes.recording.
     [state_T] = [s for s in decoded(msg.State) if s.sim_time_ns == 300_000_000]

@@ -1,7 +1,7 @@
 """nodes.view (MCAP file -> .rrd) and nodes.viewer (live bus -> .rrd), checked with Rerun's own reader.
 
-Real components throughout: MCAP files written by tests/test_report.py's
-``write_recording`` from an in-process run, the CLIs as subprocesses, a
+Real components throughout: MCAP files written by the recorder's McapRecorder (tests/test_report.py's
+``write_recording``) from an in-process run, the CLIs as subprocesses, a
 real Zenoh session on a loopback port for the live viewer, and the .rrd
 files read back with ``rerun.chunk.RrdReader`` (rerun-sdk 0.41 has no
 ``rerun.dataframe``; its reader streams the file's chunks).
@@ -17,6 +17,7 @@ import sys
 import time
 import uuid
 from collections import Counter
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -24,13 +25,18 @@ import pyarrow as pa
 import pytest
 from rerun.chunk import RrdReader
 
-from nodes.transport import BusConfig, PeerAlive, ZenohTransport
+from nodes.transport import BusConfig, PeerAlive, Received, ZenohTransport
 from protocol import keys
 from protocol import messages as msg
 
 from test_report import ROOT, decoded, run_scenario, write_recording  # the shared in-process run
 
-STATES, COMMANDS, POLICIES = 301, 301, 6  # scenario c: ticks 0..300, one policy per 50 ms before T
+POLICIES = 6  # scenario c: one policy per 50 ms update before T = 0.3 s
+
+
+def _sizes() -> tuple[int, int]:
+    """(States, Commands) of the run, counted from its payloads."""
+    return len(decoded(msg.State)), len(decoded(msg.Command))
 
 
 def _env() -> dict[str, str]:
@@ -88,26 +94,27 @@ def test_view_saves_next_to_the_input_without_display(mcap_file):
     rrd = mcap_file.with_suffix(".rrd")
     assert f"rerun {rrd}" in result.stdout
     rows, chunks, blueprints = rrd_contents(rrd)
-    assert blueprints == 1
+    states, commands = _sizes()
+    assert states == 301 and blueprints == 1
     for entity in ("/plots/q", "/plots/qd", "/plots/theta", "/plots/thetad", "/world/robot/arm",
                    "/world/robot/joint_axes"):
-        assert rows[entity] == STATES, entity
-    assert rows["/plots/u"] == rows["/plots/u/disturbance"] == COMMANDS
+        assert rows[entity] == states, entity
+    assert rows["/plots/u"] == rows["/plots/u/disturbance"] == commands
     assert rows["/world/forecast"] == rows["/plots/optimiser"] == POLICIES
     assert rows["/plots/q/updates"] == 3 * POLICIES  # one spike (3 points) per update
     assert rows["/world/goal"] == rows["/world/goal/velocity"] == 1
     assert rows["/status/optimiser"] == len([s for s in decoded(msg.Status) if s.node == "optimiser"])
-    states = decoded(msg.State)
-    assert column(chunks["/plots/q"], "sim_time") == [s.sim_time_ns for s in states]
+    sent = decoded(msg.State)
+    assert column(chunks["/plots/q"], "sim_time") == [s.sim_time_ns for s in sent]  # exact ns
     q = np.array(column(chunks["/plots/q"], "Scalars:scalars"))
-    np.testing.assert_allclose(q, [s.x[0:3] for s in states])
+    np.testing.assert_allclose(q, [s.x[0:3] for s in sent])
 
 
 def test_view_save_option(mcap_file, tmp_path):
     out = tmp_path / "elsewhere" / "out.rrd"
     result = run_module("nodes.view", str(mcap_file), "--save", str(out))
     assert result.returncode == 0, result.stderr
-    assert rrd_contents(out)[0]["/plots/u"] == COMMANDS
+    assert rrd_contents(out)[0]["/plots/u"] == _sizes()[1]
 
 
 def test_view_bad_input_exits_2(tmp_path):
@@ -118,6 +125,12 @@ def test_view_bad_input_exits_2(tmp_path):
     assert not text.with_suffix(".rrd").exists()
     result = run_module("nodes.view", str(tmp_path / "absent.mcap"))
     assert result.returncode == 2 and "no such file" in result.stderr
+
+
+def test_spawn_without_display_is_refused(mcap_file):
+    for module, args in (("nodes.view", [str(mcap_file)]), ("nodes.viewer", [])):
+        result = run_module(module, *args, "--spawn")
+        assert result.returncode == 2 and "needs a display" in result.stderr, module
 
 
 # -------------------------------------------------------------------- viewer
@@ -138,7 +151,7 @@ def _free_port() -> int:
 def bus():
     """A publisher's Zenoh session on its own loopback port, for a robot name no other test uses."""
     config = BusConfig(robot=f"viewertest{uuid.uuid4().hex[:8]}", listen=(f"tcp/127.0.0.1:{_free_port()}",))
-    transport = ZenohTransport(config, "testpub", watch=True)
+    transport = ZenohTransport(config, "testpub", subscribe=("status",), watch=True)
     try:
         yield transport
     finally:
@@ -164,13 +177,25 @@ def processes():
             p.wait(10)
 
 
-def _wait_for(transport: ZenohTransport, node: str, timeout_s: float) -> bool:
+def _wait_for(transport: ZenohTransport, seen: Callable[[object], bool], timeout_s: float) -> bool:
+    """Whether an event for which ``seen`` holds arrives within ``timeout_s`` [s] (generous: the machine is noisy)."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         event = transport.receive(0.1)
-        if isinstance(event, PeerAlive) and event.node == node:
+        if event is not None and seen(event):
             return True
     return False
+
+
+def _viewer_counted(sent: Counter, rejected: int) -> Callable[[object], bool]:
+    """A viewer Status whose per-topic message counters have reached ``sent``, and its rejections ``rejected``."""
+    def seen(event: object) -> bool:
+        if not (isinstance(event, Received) and event.topic == "status" and event.message.node == "viewer"):
+            return False
+        counters = event.message.counters
+        return (counters.get("rejected", 0) >= rejected
+                and all(counters.get(f"{t}.messages", 0) >= n for t, n in sent.items()))
+    return seen
 
 
 def _publishers(transport: ZenohTransport, topics: tuple[str, ...], timeout_s: float) -> dict:
@@ -188,7 +213,7 @@ def test_viewer_records_a_live_run(bus, processes, tmp_path):
     rrd = tmp_path / "live.rrd"
     viewer = processes("-m", "nodes.viewer", "--robot", bus.robot, "--connect", bus.config.listen[0],
                        "--save", str(rrd), "--flush-ms", "50", log=tmp_path / "viewer.log")
-    assert _wait_for(bus, "viewer", 60), (tmp_path / "viewer.log").read_text()
+    assert _wait_for(bus, lambda e: e == PeerAlive("viewer"), 60), (tmp_path / "viewer.log").read_text()
     pubs = _publishers(bus, ("goal", "disturbance", "gains", "state", "command", "status"), 30)
     records = run_scenario()
     sent: Counter = Counter()
@@ -197,15 +222,18 @@ def test_viewer_records_a_live_run(bus, processes, tmp_path):
         if topic.topic in pubs and (topic.topic != "status" or topic.node == "optimiser"):
             pubs[topic.topic].put(r.payload)
             sent[topic.topic] += 1
-    time.sleep(0.5)  # the last samples cross the loopback link before the stop
+    pubs["state"].put(b"\x07garbage")  # counted as rejected, and logged nowhere
+    # The viewer's Status says when it has everything: no sleep that a slow machine could outlast.
+    assert _wait_for(bus, _viewer_counted(sent, rejected=1), 60), (tmp_path / "viewer.log").read_text()
     viewer.send_signal(signal.SIGTERM)
     assert viewer.wait(30) == 0, (tmp_path / "viewer.log").read_text()
 
     rows, chunks, blueprints = rrd_contents(rrd)
+    states, commands = _sizes()
     assert blueprints == 1
-    assert sent["state"] == STATES and sent["command"] == COMMANDS
-    assert rows["/plots/q"] == rows["/world/robot/arm"] == STATES
-    assert rows["/plots/u"] == rows["/plots/u/disturbance"] == COMMANDS
+    assert sent["state"] == states and sent["command"] == commands
+    assert rows["/plots/q"] == rows["/world/robot/arm"] == states
+    assert rows["/plots/u"] == rows["/plots/u/disturbance"] == commands
     assert rows["/world/forecast"] == POLICIES and rows["/plots/q/updates"] == 3 * POLICIES
     assert rows["/world/goal"] >= 1 and rows["/status/optimiser"] == sent["status"]
     assert rows["/world/bat_path"] >= 1
