@@ -214,6 +214,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--json", type=Path, metavar="FILE", help="write the result (experiments' keys plus per-node counters)")
     parser.add_argument("--record", action=argparse.BooleanOptionalAction, default=True,
                         help="record every message into recordings/<UTC time>-<scenario>.mcap with nodes.recorder (default: on)")
+    parser.add_argument("--viewer", action="store_true",
+                        help="also run the live Rerun viewer node, saving recordings/<UTC time>-<scenario>.rrd (open it with: rerun FILE)")
     parser.add_argument("--run-dir", type=Path, help="where node logs go (default: recordings/<UTC time>-<scenario>-logs)")
     parser.add_argument("--start-timeout-s", type=float, default=180.0,
                         help="give up if the nodes are not all alive by then (first run compiles; default: %(default)s)")
@@ -228,12 +230,11 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
 
 
 def node_commands(args: argparse.Namespace, bus: BusConfig, endpoint: str,
-                  recorder_endpoint: str | None = None) -> dict[str, list[str]]:
-    # Every node connects to the recorder directly: reached only through gossip, the recorder
-    # would miss what a node publishes in its first milliseconds.
-    extra = (recorder_endpoint,) if recorder_endpoint else ()
-    child_bus = BusConfig(robot=args.robot, listen=("tcp/127.0.0.1:0",), connect=(endpoint, *extra, *bus.connect),
-                          config_file=args.zenoh_config)
+                  observer_endpoints: tuple[str, ...] = ()) -> dict[str, list[str]]:
+    # Every node connects to the observers (recorder, viewer) directly: reached only through
+    # gossip, an observer would miss what a node publishes in its first milliseconds.
+    child_bus = BusConfig(robot=args.robot, listen=("tcp/127.0.0.1:0",),
+                          connect=(endpoint, *observer_endpoints, *bus.connect), config_file=args.zenoh_config)
     common = child_bus.as_args()
     mode = ["--mode", args.mode]
     py = [sys.executable, "-m"]
@@ -245,25 +246,37 @@ def node_commands(args: argparse.Namespace, bus: BusConfig, endpoint: str,
     }
 
 
-def recorder_command(args: argparse.Namespace, bus: BusConfig, endpoint: str, recorder_endpoint: str,
-                     path: Path) -> list[str]:
-    recorder_bus = BusConfig(robot=args.robot, listen=(recorder_endpoint,), connect=(endpoint, *bus.connect),
-                             config_file=args.zenoh_config)
-    return [sys.executable, "-m", "nodes.recorder", *recorder_bus.as_args(), "--scenario", args.scenario,
-            "--file", str(path)]
+def observer_commands(args: argparse.Namespace, bus: BusConfig, endpoint: str, endpoints: dict[str, str],
+                      stem: Path) -> dict[str, list[str]]:
+    """The recorder (MCAP) and the live viewer (Rerun .rrd), each listening on its own endpoint."""
+    def common(name: str) -> list[str]:
+        return BusConfig(robot=args.robot, listen=(endpoints[name],), connect=(endpoint, *bus.connect),
+                         config_file=args.zenoh_config).as_args()
+
+    commands = {}
+    if "recorder" in endpoints:
+        commands["recorder"] = [sys.executable, "-m", "nodes.recorder", *common("recorder"), "--scenario", args.scenario,
+                                "--file", str(stem.with_suffix(".mcap"))]
+    if "viewer" in endpoints:
+        commands["viewer"] = [sys.executable, "-m", "nodes.viewer", *common("viewer"), "--save", str(stem.with_suffix(".rrd"))]
+    return commands
 
 
-def _wait_for_recorder(mon: RunMonitor, transport: ZenohTransport, recorder: Child, timeout_s: float) -> Path | None:
-    """Wait for the recorder's liveliness token; the file it records into (from its log), None if it did not come up."""
+def _wait_alive(name: str, mon: RunMonitor, transport: ZenohTransport, child: Child, timeout_s: float) -> bool:
+    """Wait for an observer's liveliness token (declared once it is ready)."""
     deadline = time.monotonic() + timeout_s
-    while "recorder" not in mon.alive:
-        if recorder.returncode() is not None or time.monotonic() > deadline:
-            print(f"the recorder did not come up within {timeout_s:.0f} s; its log ends:\n{recorder.tail()}", file=sys.stderr)
-            return None
+    while name not in mon.alive:
+        if child.returncode() is not None or time.monotonic() > deadline:
+            print(f"the {name} did not come up within {timeout_s:.0f} s; its log ends:\n{child.tail()}", file=sys.stderr)
+            return False
         event = transport.receive(0.05)
         if event is not None:
             mon.handle(event)
-    # It prints "recording to <path>" before it declares its token.
+    return True
+
+
+def _recording_path(recorder: Child) -> Path:
+    # The recorder prints "recording to <path>" (a suffix may have been added) before it declares its token.
     lines = recorder.log_path.read_text(errors="replace").splitlines()
     return Path(next(line for line in lines if line.startswith("recording to ")).removeprefix("recording to "))
 
@@ -279,13 +292,12 @@ def main(argv: list[str] | None = None) -> int:
     run_dir = args.run_dir or ROOT / "recordings" / f"{stamp}-{sc.name}-logs"
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
-    recorder_endpoint = f"tcp/127.0.0.1:{free_port()}" if args.record else None
-    children = {name: Child(name, argv_, run_dir / f"{name}.log")
-                for name, argv_ in node_commands(args, bus, endpoint, recorder_endpoint).items()}
-    if recorder_endpoint:
-        path = ROOT / "recordings" / f"{stamp}-{sc.name}.mcap"
-        children["recorder"] = Child("recorder", recorder_command(args, bus, endpoint, recorder_endpoint, path),
-                                     run_dir / "recorder.log")
+    observers = [name for name, on in (("recorder", args.record), ("viewer", args.viewer)) if on]
+    observer_endpoints = {name: f"tcp/127.0.0.1:{free_port()}" for name in observers}
+    stem = ROOT / "recordings" / f"{stamp}-{sc.name}"
+    commands = {**observer_commands(args, bus, endpoint, observer_endpoints, stem),
+                **node_commands(args, bus, endpoint, tuple(observer_endpoints.values()))}
+    children = {name: Child(name, argv_, run_dir / f"{name}.log") for name, argv_ in commands.items()}
     recording: Path | None = None
 
     transport = ZenohTransport(bus, "launch", subscribe=("state", "command", "status"), watch=True)
@@ -303,16 +315,19 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGINT, _interrupt)
     signal.signal(signal.SIGTERM, _interrupt)
     try:
-        # The recorder first, alive before anything else starts, so that it misses nothing.
-        for name in ("recorder", *NODES) if "recorder" in children else NODES:
+        # Observers first, alive before anything else starts, so that they miss nothing.
+        for name in (*observers, *NODES):
             children[name].start(env)
             # Who is who, for tests and people that want to stop or kill one node.
             (run_dir / "pids.json").write_text(json.dumps({n: c.process.pid for n, c in children.items() if c.process}))
-            if name == "recorder":
-                recording = _wait_for_recorder(mon, transport, children["recorder"], args.start_timeout_s)
-                if recording is None:
+            if name in observers:
+                if not _wait_alive(name, mon, transport, children[name], args.start_timeout_s):
                     break
-                print(f"      recording to {recording}")
+                if name == "recorder":
+                    recording = _recording_path(children["recorder"])
+                    print(f"      recording to {recording}")
+                else:
+                    print(f"      Rerun view saved to {stem.with_suffix('.rrd')} at the end")
         else:
             code = _follow(args, mon, transport, children, t_launch)
     except KeyboardInterrupt:
@@ -323,12 +338,14 @@ def main(argv: list[str] | None = None) -> int:
         for name in ("goal", "firmware", "optimiser", "plant"):  # the firmware first: it watches the optimiser
             children[name].stop()
         _drain(mon, transport, 0.3)
-        if "recorder" in children:  # last: it records everyone's final Status; finishing the file takes a moment
-            children["recorder"].stop(timeout=15.0)
-            _drain(mon, transport, 0.3)
+        for name in ("viewer", "recorder"):  # last: they record everyone's final Status; finishing files takes a moment
+            if name in children:
+                children[name].stop(timeout=15.0)
+        _drain(mon, transport, 0.3)
         transport.close()
         signal.signal(signal.SIGINT, previous_sigint)
-    return _report(args, sc, mon, children, code, interrupted, time.monotonic() - t_launch, run_dir, recording)
+    rerun_file = stem.with_suffix(".rrd") if "viewer" in children and stem.with_suffix(".rrd").exists() else None
+    return _report(args, sc, mon, children, code, interrupted, time.monotonic() - t_launch, run_dir, recording, rerun_file)
 
 
 def _drain(mon: RunMonitor, transport: ZenohTransport, seconds: float) -> None:
@@ -379,7 +396,7 @@ def _follow(args, mon: RunMonitor, transport: ZenohTransport, children: dict[str
 
 
 def _report(args, sc: Scenario, mon: RunMonitor, children: dict[str, Child], code: int, interrupted: bool,
-            wall_s: float, run_dir: Path, recording: Path | None) -> int:
+            wall_s: float, run_dir: Path, recording: Path | None, rerun_file: Path | None) -> int:
     if not args.no_progress:
         print(file=sys.stderr)
     rows = goal_results(mon)
@@ -414,6 +431,7 @@ def _report(args, sc: Scenario, mon: RunMonitor, children: dict[str, Child], cod
             "failed_nodes": mon.failed,
             "rejected_by_launch": mon.rejected,
             "recording": str(recording) if recording else None,
+            "rerun_file": str(rerun_file) if rerun_file else None,
             "machine": {"platform": platform.platform(), "cpus": os.cpu_count()},
         }
         args.json.parent.mkdir(parents=True, exist_ok=True)
@@ -422,6 +440,8 @@ def _report(args, sc: Scenario, mon: RunMonitor, children: dict[str, Child], cod
     print(f"node logs: {run_dir}")
     if recording is not None:
         print(f"recording: {recording}  (replay: python -m nodes.replay {recording}; figures: python -m nodes.report {recording})")
+    if rerun_file is not None:
+        print(f"Rerun view: {rerun_file}  (open it with: rerun {rerun_file})")
     if mon.failed:
         print(f"failed nodes: {mon.failed}")
     if code == EXIT_OK:

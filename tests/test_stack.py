@@ -256,3 +256,16 @@ def test_disturb_bad_input():
     out = subprocess.run([sys.executable, "-m", "nodes.disturb", "--torque", "nan", "0", "0", "--robot", unique_robot()],
                          cwd=ROOT, env=env(), capture_output=True, text=True, timeout=60)
     assert out.returncode == 2 and "--torque: expected 3 finite numbers" in out.stderr
+
+
+def test_launch_with_live_viewer_saves_a_complete_rerun_file(tmp_path):
+    from test_viewer import rrd_contents
+
+    with launched(tmp_path, "--scenario", "c", "--viewer") as run:
+        assert run.wait() == 0, run.output
+        r = run.result()["c"]
+    rows, _, blueprints = rrd_contents(Path(r["rerun_file"]))
+    assert rows["/plots/q"] == 301 and rows["/plots/u"] == 301 and rows["/world/goal"] == 1
+    assert blueprints == 1
+    Path(r["rerun_file"]).unlink()
+    Path(r["recording"]).unlink()
