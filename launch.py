@@ -203,8 +203,10 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                         help="a, b, c, elasticity, friction (the paper's Section 8) or batting (8.5) (default: %(default)s)")
     parser.add_argument("--mode", default="lockstep", choices=("lockstep", "realtime"),
                         help="lockstep: deterministic, as fast as the machine allows; realtime: 1 kHz wall clock (default: %(default)s)")
-    parser.add_argument("--latency-ms", type=int, default=0,
-                        help="optimiser latency in lockstep: a schedule built at t applies from t + this (default: 0)")
+    parser.add_argument("--latency-ms", type=int,
+                        help="a schedule built from the state at t applies from t + this; in lockstep a simulated delay "
+                             "(default 0), in realtime the optimiser's planning budget: it plans from where the running "
+                             "policy will have brought the robot by then, so a schedule that arrives in time fits (default 10)")
     parser.add_argument("--robot", default="doggy", help="robot name; all keys are tloc/<robot>/... (default: %(default)s)")
     parser.add_argument("--port", type=int, default=0, help="loopback port launch listens on (default: a free one)")
     parser.add_argument("--listen", action="append", metavar="ENDPOINT",
@@ -222,10 +224,10 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--run-timeout-s", type=float, default=600.0, help="give up if the run has not ended by then (default: %(default)s)")
     parser.add_argument("--no-progress", action="store_true", help="no progress line")
     args = parser.parse_args(argv)
+    if args.latency_ms is None:
+        args.latency_ms = 10 if args.mode == "realtime" else 0
     if args.latency_ms < 0:
         parser.error(f"--latency-ms: expected >= 0, got {args.latency_ms}")
-    if args.latency_ms and args.mode == "realtime":
-        parser.error("--latency-ms is for lockstep; in realtime the optimiser's real compute time is the latency")
     return args
 
 

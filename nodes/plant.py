@@ -106,7 +106,15 @@ def status(state: PlantState) -> Output:
 def _advance(state: PlantState, u: np.ndarray) -> list[Output]:
     """Integrate one tick with u held and publish the new State (and Status at the end)."""
     dt = state.dt_ns * 1e-9
-    state.x = plant_step(state.plant, state.x, u, disturbance_torque(state), dt)
+    x = plant_step(state.plant, state.x, u, disturbance_torque(state), dt)
+    if not np.all(np.isfinite(x)):
+        # The robot has been driven to infinity (e.g. torques of 1e9 N m): nothing left to simulate.
+        state.done = True
+        state.health.state = NodeState.FAILED
+        state.health.error(log, f"the state became non-finite integrating tick {state.tick} with u = {u.tolist()} N m: "
+                                "the run diverged; stopping", "diverged")
+        return [status(state)]
+    state.x = x
     state.tick += 1
     state.health.counters["ticks"] += 1
     outputs: list[Output] = [("state", state_message(state))]
@@ -195,12 +203,17 @@ def run_lockstep(state: PlantState, transport: Transport, *, command_timeout_s: 
 
 
 def run_realtime(state: PlantState, transport: Transport, *, command_timeout_s: float, stop: Callable[[], bool]) -> dict:
-    """1 kHz against the wall clock; returns tick lateness [µs] and missed ticks.
+    """Ticks paced by the wall clock at 1 kHz; returns tick lateness [µs] and missed ticks.
 
-    State(k) goes out at t_k; the command for tick k must arrive before
-    t_{k+1}, when [t_k, t_{k+1}) is integrated with it and State(k+1) goes out.
-    A tick whose command is late is *missed*: the latest earlier command is
-    held (zero torque once none came for command_timeout_s).
+    Tick k is due one period after tick k-1 went out. The plant publishes
+    State(k), waits for Command(k) (zero torque after command_timeout_s, as in
+    lockstep) and never starts the next tick before it is due. A command that
+    comes after the tick's deadline makes the tick *missed* and late: the plant
+    waits for it rather than run the tick on an older command, because the
+    flexible robot under these gains does not tolerate held stale commands
+    (holding them made batting diverge within 1.5 s on this machine). The
+    firmware never waits for the optimiser in this mode, so the optimiser's
+    real compute time is real latency.
     """
     heartbeat = Heartbeat()
     while not state.started and not stop():  # wait for the start
@@ -212,41 +225,31 @@ def run_realtime(state: PlantState, transport: Transport, *, command_timeout_s: 
             for topic, message in outputs:
                 transport.publish(topic, message)
     period = state.dt_ns * 1e-9
-    timeout_ticks = round(command_timeout_s / period)
-    latest: msg.Command | None = None
-    t0 = time.perf_counter() - state.tick * period
     lateness, missed = [], 0
+    published = time.perf_counter()  # State(0) went out when the clock started
     while not state.done and not stop():
-        deadline = t0 + (state.tick + 1) * period
-        while True:  # take events until this tick's deadline
-            remaining = deadline - time.perf_counter()
-            event = transport.receive(min(remaining, 0.0005) if remaining > 0 else 0)
+        deadline = published + period
+        tick = state.tick
+        waited_since = time.monotonic()
+        while state.tick == tick and not state.done:
+            event = transport.receive(0.05)
             if event is None:
-                if remaining <= 0:
-                    break
-                continue
-            if isinstance(event, Received) and event.topic == "command":
-                if event.message.tick <= state.tick and (latest is None or event.message.tick > latest.tick):
-                    latest = event.message
-                continue
+                if time.monotonic() - waited_since > command_timeout_s or state.firmware_lost:
+                    event = NoCommand(f"none for {command_timeout_s * 1e3:.0f} ms")
+                else:
+                    continue
+            if isinstance(event, Received) and event.topic == "command" and event.message.tick == tick:
+                if time.perf_counter() > deadline:
+                    missed += 1
+                while (remaining := deadline - time.perf_counter()) > 0:  # not before the tick is due
+                    time.sleep(remaining)
             state, outputs = step(state, event)
+            if state.tick != tick:
+                now = time.perf_counter()
+                lateness.append(max(0.0, now - deadline) * 1e6)
+                published = max(now, deadline)
             for topic, message in outputs:
                 transport.publish(topic, message)
-        if latest is None or latest.tick != state.tick:
-            missed += 1
-        if latest is not None and state.tick - latest.tick <= timeout_ticks:
-            u = np.asarray(latest.torque)
-            state.health.counters["commands"] += 1
-            state.firmware_lost = False
-        else:
-            u = SAFE_COMMAND
-            state.health.counters["ticks_without_command"] += 1
-            if latest is not None and not state.firmware_lost:
-                state.firmware_lost = True
-                state.health.error(log, f"no command for {command_timeout_s * 1e3:.0f} ms at tick {state.tick}: zero torque", "firmware_lost")
-        lateness.append((time.perf_counter() - deadline) * 1e6)
-        for topic, message in _advance(state, u):
-            transport.publish(topic, message)
     lateness_us = np.array(lateness) if lateness else np.zeros(1)
     return {
         "p50": float(np.percentile(lateness_us, 50)),
@@ -291,7 +294,8 @@ def main(argv: list[str] | None = None) -> int:
             state.health.counters["missed_ticks"] = stats["missed_ticks"]
             log.info("tick lateness p50 %.0f µs, p99 %.0f µs, max %.0f µs, missed %d",
                      stats["p50"], stats["p99"], stats["max"], stats["missed_ticks"])
-        state.health.state = NodeState.STOPPED
+        if state.health.state != NodeState.FAILED:
+            state.health.state = NodeState.STOPPED
         transport.publish("status", status_message(state.health, state.header("status"), state.sim_time_ns))
         log.info("done at tick %d", state.tick)
         time.sleep(0.2)  # let the last messages leave before the session closes
@@ -299,7 +303,7 @@ def main(argv: list[str] | None = None) -> int:
         log.info("stopped at tick %d", state.tick)
     finally:
         transport.close()
-    return 0
+    return 1 if state.health.state == NodeState.FAILED else 0
 
 
 if __name__ == "__main__":

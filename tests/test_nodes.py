@@ -264,3 +264,25 @@ def test_rejected_event_names_the_field():
 
     event = _decode("state", _garbage_payloads()["nan"], 0)
     assert isinstance(event, Rejected) and "x" in event.error and "finite" in event.error
+
+
+def test_plant_stops_cleanly_when_the_run_diverges():
+    ps = _plant()
+    P.step(ps, Received("clock", msg.Clock(header=_header(), tick=0, sim_time_ns=0)))
+    huge = msg.Command(header=_header(), tick=0, torque=np.array([1e308, -1e308, 1e308]), gain_schedule_id=1)
+    ps, out = P.step(ps, Received("command", huge))
+    assert ps.done and ps.health.counters["diverged"] == 1 and "non-finite" in ps.health.last_error
+    assert [t for t, _ in out] == ["status"] and np.all(np.isfinite(ps.x))
+
+
+def test_disturbance_estimate_is_clipped(params):
+    """A wildly wrong prediction must not turn into a huge 'disturbance' in the plan."""
+    from tloc_core.optimiser import Goal as CoreGoal
+
+    opt = Optimiser(params.robot, params.timing)
+    opt.set_goal(CoreGoal(p_m=np.array([0, 0, 1.9]), v_mps=np.array([5.0, 0, 0]), T_tick=300))
+    opt.update(np.zeros(12), 0)
+    x = np.zeros(12)
+    x[9:] = 500.0  # motor speeds no torque in 50 ms could explain
+    opt.update(x, 50)
+    assert np.all(np.abs(opt.plan.disturbance) <= opt.settings.disturbance_limit_nm)

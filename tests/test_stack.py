@@ -244,7 +244,6 @@ def test_help(module):
     [
         (["--latency-ms", "-1"], "--latency-ms: expected >= 0"),
         (["--scenario", "z"], "invalid choice"),
-        (["--mode", "realtime", "--latency-ms", "5"], "--latency-ms is for lockstep"),
     ],
 )
 def test_launch_bad_arguments(args, message):

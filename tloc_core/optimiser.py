@@ -102,6 +102,7 @@ class OptimiserSettings:
         iterations_per_update: Algorithm 1 iterations from the same measured state (the paper: 1).
         proximal_weight: ρ of the proximal term on x − x* (0 disables it) [per state unit²].
         estimate_disturbance: estimate and compensate a constant unmodelled motor torque.
+        disturbance_limit_nm: the estimate is clipped to ± this per axis [N m].
         running_cost_scale: "per_step" (Eq. 39 as written) or "integral" (running costs times T_s).
     """
 
@@ -111,6 +112,7 @@ class OptimiserSettings:
     iterations_per_update: int = 1
     proximal_weight: float = 1.0
     estimate_disturbance: bool = True
+    disturbance_limit_nm: float = 50.0
     running_cost_scale: Literal["per_step", "integral"] = "per_step"
 
     def __post_init__(self) -> None:
@@ -338,7 +340,13 @@ class Optimiser:
         # Positions weighted by 1/interval so that they count like the velocities they integrate.
         w = np.concatenate([np.full(3, 1.0 / (j * dt)), np.ones(3)] * 2)
         delta, *_ = np.linalg.lstsq(w[:, None] * S, w * residual, rcond=None)
-        return plan.disturbance + delta
+        estimate = plan.disturbance + delta
+        if not np.all(np.isfinite(estimate)):
+            return plan.disturbance
+        # A constant unmodelled torque beyond what the motors could produce is not a disturbance
+        # but a broken prediction (e.g. a schedule applied late): do not let it drive the plan.
+        limit = self.settings.disturbance_limit_nm
+        return np.clip(estimate, -limit, limit)
 
 
 def warm_up(robot: Robot, timing: Timing, settings: OptimiserSettings | None = None) -> None:
