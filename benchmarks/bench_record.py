@@ -211,36 +211,35 @@ def throughput(ladders: dict[str, tuple[int, ...]], seconds: float, work: Path) 
 
 # ------------------------------------------------------------------ real-time factor
 
-def launch_rtf(scenario: str, work: Path, with_recorder: bool) -> float:
-    """real_time_factor of one lockstep launch.py run, with or without a recorder attached."""
+VARIANTS = {"bare": ["--no-record"], "recorder": [], "recorder+viewer": ["--viewer"]}
+
+
+def launch_rtf(scenario: str, work: Path, variant: str) -> float:
+    """real_time_factor of one lockstep launch.py run: bare, with its recorder, or with recorder and live viewer."""
     robot = f"b{uuid.uuid4().hex[:8]}"
     out = work / f"{robot}.json"
     argv = [sys.executable, str(ROOT / "launch.py"), "--scenario", scenario, "--robot", robot, "--port", str(free_port()),
-            "--json", str(out), "--run-dir", str(work / f"{robot}-logs"), "--no-progress"]
-
-    def run(extra: list[str]) -> None:
-        process = subprocess.Popen(argv + extra, cwd=ROOT, env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                                   start_new_session=True)
-        try:
-            if process.wait(600) != 0:
-                raise RuntimeError(f"launch.py {' '.join(argv[2:])} exited with {process.returncode}")
-        finally:
-            _stop(process)
-
-    if with_recorder:
-        with recorder(robot, work / f"{robot}.mcap") as (_, endpoint, _bus):
-            run(["--connect", endpoint])
-    else:
-        run([])
-    return json.loads(out.read_text())["experiments"][scenario]["real_time_factor"]
+            "--json", str(out), "--run-dir", str(work / f"{robot}-logs"), "--no-progress", *VARIANTS[variant]]
+    process = subprocess.Popen(argv, cwd=ROOT, env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                               start_new_session=True)
+    try:
+        if process.wait(600) != 0:
+            raise RuntimeError(f"launch.py {' '.join(argv[2:])} exited with {process.returncode}")
+    finally:
+        _stop(process)
+    result = json.loads(out.read_text())["experiments"][scenario]
+    for key in ("recording", "rerun_file"):  # the benchmark's files are not the user's recordings
+        if result.get(key):
+            Path(result[key]).unlink(missing_ok=True)
+    return result["real_time_factor"]
 
 
 def real_time_factors(scenario: str, repeat: int, work: Path) -> dict[str, list[float]]:
-    runs: dict[str, list[float]] = {"without": [], "with": []}
+    runs: dict[str, list[float]] = {name: [] for name in VARIANTS}
     for i in range(repeat):
-        for name in ("without", "with"):  # alternating, so that machine noise hits both alike
-            runs[name].append(launch_rtf(scenario, work, with_recorder=name == "with"))
-            print(f"  {scenario} run {i + 1}/{repeat} {name:<7} recorder: real-time factor {runs[name][-1]:.3f}", flush=True)
+        for name in VARIANTS:  # interleaved, so that machine noise hits every variant alike
+            runs[name].append(launch_rtf(scenario, work, name))
+            print(f"  {scenario} run {i + 1}/{repeat} {name:<16}: real-time factor {runs[name][-1]:.3f}", flush=True)
     return runs
 
 
@@ -259,7 +258,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", type=Path, metavar="FILE", help="also write the results as JSON")
     parser.add_argument("--quick", action="store_true", help="tiny CI-size run")
     parser.add_argument("--seconds", type=float, help="length of each throughput level [s] (default 3; quick 1)")
-    parser.add_argument("--repeat", type=int, help="runs of the stack with and without recorder (default 3; quick 1)")
+    parser.add_argument("--repeat", type=int, help="runs of the stack per variant: bare, recorder, recorder+viewer (default 3; quick 1)")
     args = parser.parse_args(argv)
     seconds = args.seconds or (1.0 if args.quick else 3.0)
     repeat = args.repeat or (1 if args.quick else 3)
@@ -278,7 +277,10 @@ def main(argv: list[str] | None = None) -> int:
     print("\nsummary (highest level that kept up; medians of the real-time factors):")
     for kind, top in summary.items():
         print(f"  {kind:<6} " + (f"{top['messages_per_s']:.0f} messages/s, {top['mb_per_s']:.1f} MB/s" if top else "no level kept up"))
-    print(f"  {scenario}: real-time factor {medians['without']:.3f} without recorder, {medians['with']:.3f} with")
+    bare = medians["bare"]
+    print(f"  {scenario}: real-time factor " + ", ".join(
+        f"{name} {value:.3f} ({(1 - value / bare) * 100:+.0f} % slower)" if name != "bare" else f"bare {value:.3f}"
+        for name, value in medians.items()))
     if args.json:
         report = {"machine": info, "level_seconds": seconds, "lag_limit_ms": LAG_LIMIT_MS,
                   "throughput": {kind: {"levels": [asdict(level) | {"ok": level.ok} for level in ls], "best": summary[kind]}
