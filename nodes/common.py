@@ -35,6 +35,7 @@ __all__ = [
     "node_parser",
     "check_finite_vector",
     "Heartbeat",
+    "housekeeping",
     "add_clock_arguments",
     "spin_seconds",
     "serve",
@@ -77,6 +78,19 @@ class NodeHealth:
         logger.error(text)
         self.counters[counter] += 1
         self.last_error = text
+
+
+def housekeeping(health: NodeHealth, event, status: Callable[[], Output], logger: logging.Logger) -> list[Output] | None:
+    """What every node does with a rejected payload (log, count, report) and with a peer's Status
+    (note that it hears that peer); None for every other event, which is the node's own business."""
+    from .transport import Received, Rejected
+
+    if isinstance(event, Rejected):
+        health.error(logger, f"rejected a {event.topic} message: {event.error}", "rejected")
+        return [status()]
+    if isinstance(event, Received) and event.topic == "status":
+        return [status()] if health.hear(event.message) else []
+    return None
 
 
 def status_message(health: NodeHealth, header: Header, sim_time_ns: int) -> msg.Status:

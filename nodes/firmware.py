@@ -32,10 +32,10 @@ from tloc_core.firmware import firmware_step
 from tloc_core.schedule import GainSchedule
 
 from .common import (
-    Heartbeat, NodeHealth, Output, add_clock_arguments, install_stop_handler, node_parser, serve, setup_logging,
+    Heartbeat, housekeeping, NodeHealth, Output, add_clock_arguments, install_stop_handler, node_parser, serve, setup_logging,
     spin_seconds, status_message,
 )
-from .transport import Event, PeerAlive, PeerLost, Received, Rejected, Transport
+from .transport import Event, PeerAlive, PeerLost, Received, Transport
 
 log = logging.getLogger("tloc.firmware")
 
@@ -108,9 +108,8 @@ def status(state: FirmwareState) -> Output:
 def step(state: FirmwareState, event: Event) -> tuple[FirmwareState, list[Output]]:
     """The firmware's reaction to one event (updates ``state`` in place and returns it)."""
     c = state.health.counters
-    if isinstance(event, Rejected):
-        state.health.error(log, f"rejected a {event.topic} message: {event.error}", "rejected")
-        return state, [status(state)]
+    if (done := housekeeping(state.health, event, lambda: status(state), log)) is not None:
+        return state, done
     if isinstance(event, PeerAlive) and event.node == "optimiser":
         state.optimiser_alive = True
         c["optimiser_alive"] = 1  # the goal node starts a lockstep run only once the firmware sees it
@@ -124,8 +123,6 @@ def step(state: FirmwareState, event: Event) -> tuple[FirmwareState, list[Output
     if not isinstance(event, Received):
         return state, []
     m = event.message
-    if event.topic == "status":
-        return state, ([status(state)] if state.health.hear(m) else [])
     if event.topic == "gains":
         c["schedules"] += 1
         state.answered.add(m.first_tick)

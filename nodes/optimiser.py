@@ -30,10 +30,10 @@ from tloc_core.optimiser import Goal, Optimiser, OptimiserSettings, warm_up
 from tloc_core.params import Timing, Weights, default_parameters
 
 from .common import (
-    Heartbeat, NodeHealth, Output, add_clock_arguments, install_stop_handler, node_parser, serve, setup_logging,
+    Heartbeat, housekeeping, NodeHealth, Output, add_clock_arguments, install_stop_handler, node_parser, serve, setup_logging,
     status_message,
 )
-from .transport import Event, Received, Rejected, Transport
+from .transport import Event, Received, Transport
 
 log = logging.getLogger("tloc.optimiser")
 
@@ -173,14 +173,11 @@ def update(state: OptimiserNodeState, s: msg.State) -> list[Output]:
 
 def step(state: OptimiserNodeState, event: Event) -> tuple[OptimiserNodeState, list[Output]]:
     """The optimiser node's reaction to one event (updates ``state`` in place and returns it)."""
-    if isinstance(event, Rejected):
-        state.health.error(log, f"rejected a {event.topic} message: {event.error}", "rejected")
-        return state, [status(state)]
+    if (done := housekeeping(state.health, event, lambda: status(state), log)) is not None:
+        return state, done
     if not isinstance(event, Received):
         return state, []
     m = event.message
-    if event.topic == "status":
-        return state, ([status(state)] if state.health.hear(m) else [])
     if event.topic == "goal":
         return state, _receive_goal(state, m)
     if event.topic == "state":

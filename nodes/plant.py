@@ -30,10 +30,10 @@ from tloc_core.params import Robot
 from tloc_core.plant import Plant, bat_motion, plant_step
 
 from .common import (
-    Heartbeat, NodeHealth, Output, StopRequested, add_clock_arguments, install_stop_handler, node_parser, setup_logging,
+    Heartbeat, housekeeping, NodeHealth, Output, StopRequested, add_clock_arguments, install_stop_handler, node_parser, setup_logging,
     spin_seconds, status_message,
 )
-from .transport import Event, PeerLost, Received, Rejected, Transport
+from .transport import Event, PeerLost, Received, Transport
 
 log = logging.getLogger("tloc.plant")
 
@@ -130,9 +130,8 @@ def _advance(state: PlantState, u: np.ndarray) -> list[Output]:
 def step(state: PlantState, event: Event | NoCommand) -> tuple[PlantState, list[Output]]:
     """The plant's reaction to one event (updates ``state`` in place and returns it)."""
     c = state.health.counters
-    if isinstance(event, Rejected):
-        state.health.error(log, f"rejected a {event.topic} message: {event.error}", "rejected")
-        return state, [status(state)]
+    if (done := housekeeping(state.health, event, lambda: status(state), log)) is not None:
+        return state, done
     if isinstance(event, PeerLost) and event.node == "firmware" and state.started and not state.done:
         state.firmware_lost = True
         state.health.error(log, f"firmware lost at tick {state.tick}: applying zero torque", "firmware_lost")
@@ -148,8 +147,6 @@ def step(state: PlantState, event: Event | NoCommand) -> tuple[PlantState, list[
     if not isinstance(event, Received):
         return state, []
     m = event.message
-    if event.topic == "status":
-        return state, ([status(state)] if state.health.hear(m) else [])
     if event.topic == "clock" and not state.started:
         state.started = True
         state.health.state = NodeState.RUNNING
