@@ -286,3 +286,10 @@ def test_disturbance_estimate_is_clipped(params):
     x[9:] = 500.0  # motor speeds no torque in 50 ms could explain
     opt.update(x, 50)
     assert np.all(np.abs(opt.plan.disturbance) <= opt.settings.disturbance_limit_nm)
+
+
+def test_lockstep_with_latency_equals_in_process_simulation(params):
+    """A schedule built from State(k) applies from k + D in both; the runs agree to the last bit."""
+    stack = MemoryStack(scenario("c"), latency_ticks=7).run()
+    expected = run_experiment(params, "c", latency_ticks=7)
+    np.testing.assert_array_equal(stack.states_at[300], expected["final_state"])
