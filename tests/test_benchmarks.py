@@ -1,0 +1,40 @@
+"""Every benchmark script answers --help and completes a tiny run with its JSON (speed is not asserted here)."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from stack import ROOT, env
+
+TINY = {
+    "bench_optimiser.py": ["--sizes", "20", "30", "--repeat", "2"],
+    "bench_lqr.py": ["--sizes", "20", "--repeat", "2"],
+    "bench_protocol.py": ["--repeat", "1"],
+    "bench_stack.py": ["--quick"],
+    "bench_record.py": ["--quick"],
+}
+
+
+@pytest.mark.parametrize("script", sorted(TINY))
+def test_help(script):
+    out = subprocess.run([sys.executable, str(ROOT / "benchmarks" / script), "--help"], cwd=ROOT, env=env(),
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0 and "--json" in out.stdout
+
+
+@pytest.mark.timeout(600)
+@pytest.mark.parametrize("script", ["bench_optimiser.py", "bench_lqr.py", "bench_protocol.py", "bench_stack.py"])
+def test_tiny_run_writes_json(script, tmp_path):
+    path = tmp_path / "out.json"
+    out = subprocess.run([sys.executable, str(ROOT / "benchmarks" / script), *TINY[script], "--json", str(path)],
+                         cwd=ROOT, env=env(), capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stdout + out.stderr
+    data = json.loads(path.read_text())
+    assert data and "machine" in data
+    if script == "bench_optimiser.py":
+        assert set(data["iteration_ms"]) == {"20", "30"} and data["plant_step_ms"] > 0
+    if script == "bench_stack.py":
+        assert {"lockstep_rtf", "realtime_lateness_us", "missed_ticks"} <= set(data)
+        assert set(data["realtime_lateness_us"]) == {"p50", "p99", "max"}
