@@ -218,7 +218,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                         help="record every message into recordings/<UTC time>-<scenario>.mcap with nodes.recorder (default: on)")
     parser.add_argument("--viewer", action="store_true",
                         help="also run the live Rerun viewer node, saving recordings/<UTC time>-<scenario>.rrd (open it with: rerun FILE)")
-    parser.add_argument("--run-dir", type=Path, help="where node logs go (default: recordings/<UTC time>-<scenario>-logs)")
+    parser.add_argument("--recordings", type=Path, default=ROOT / "recordings", metavar="DIR",
+                        help="where the .mcap (and .rrd) go (default: recordings/ of this checkout)")
+    parser.add_argument("--run-dir", type=Path, help="where node logs go (default: <recordings>/<UTC time>-<scenario>-logs)")
     parser.add_argument("--start-timeout-s", type=float, default=180.0,
                         help="give up if the nodes are not all alive by then (first run compiles; default: %(default)s)")
     parser.add_argument("--run-timeout-s", type=float, default=600.0, help="give up if the run has not ended by then (default: %(default)s)")
@@ -291,12 +293,13 @@ def main(argv: list[str] | None = None) -> int:
     bus = BusConfig(robot=args.robot, listen=listen, connect=tuple(args.connect or ()), config_file=args.zenoh_config)
     endpoint = listen[0].replace("0.0.0.0", "127.0.0.1")
     stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%dT%H%M%SZ")
-    run_dir = args.run_dir or ROOT / "recordings" / f"{stamp}-{sc.name}-logs"
+    args.recordings.mkdir(parents=True, exist_ok=True)
+    run_dir = args.run_dir or args.recordings / f"{stamp}-{sc.name}-logs"
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
     observers = [name for name, on in (("recorder", args.record), ("viewer", args.viewer)) if on]
     observer_endpoints = {name: f"tcp/127.0.0.1:{free_port()}" for name in observers}
-    stem = ROOT / "recordings" / f"{stamp}-{sc.name}"
+    stem = args.recordings / f"{stamp}-{sc.name}"
     commands = {**observer_commands(args, bus, endpoint, observer_endpoints, stem),
                 **node_commands(args, bus, endpoint, tuple(observer_endpoints.values()))}
     children = {name: Child(name, argv_, run_dir / f"{name}.log") for name, argv_ in commands.items()}

@@ -219,7 +219,8 @@ def launch_rtf(scenario: str, work: Path, variant: str) -> float:
     robot = f"b{uuid.uuid4().hex[:8]}"
     out = work / f"{robot}.json"
     argv = [sys.executable, str(ROOT / "launch.py"), "--scenario", scenario, "--robot", robot, "--port", str(free_port()),
-            "--json", str(out), "--run-dir", str(work / f"{robot}-logs"), "--no-progress", *VARIANTS[variant]]
+            "--json", str(out), "--run-dir", str(work / f"{robot}-logs"), "--recordings", str(work), "--no-progress",
+            *VARIANTS[variant]]
     process = subprocess.Popen(argv, cwd=ROOT, env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                                start_new_session=True)
     try:

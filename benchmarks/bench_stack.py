@@ -38,7 +38,8 @@ def launch(scenario: str, mode: str, tmp: Path, extra: list[str] = ()) -> dict:
     robot = f"bench{os.getpid()}{int(time.time() * 1e3) % 100000}"
     out = tmp / f"{robot}.json"
     argv = [sys.executable, str(ROOT / "launch.py"), "--scenario", scenario, "--mode", mode, "--robot", robot,
-            "--port", str(free_port()), "--json", str(out), "--run-dir", str(tmp / robot), "--no-progress", *extra]
+            "--port", str(free_port()), "--json", str(out), "--run-dir", str(tmp / robot), "--recordings", str(tmp),
+            "--no-progress", *extra]
     done = subprocess.run(argv, cwd=ROOT, capture_output=True, text=True, timeout=900)
     if done.returncode != 0:
         raise RuntimeError(f"launch failed ({done.returncode}):\n{done.stdout[-2000:]}\n{done.stderr[-2000:]}")

@@ -52,7 +52,8 @@ class Run:
         self.run_dir = tmp / f"run-{self.robot}"
         self.json_path = tmp / f"{self.robot}.json"
         self.argv = [sys.executable, str(ROOT / "launch.py"), "--robot", self.robot, "--port", str(self.port),
-                     "--run-dir", str(self.run_dir), "--json", str(self.json_path), "--no-progress", *args]
+                     "--run-dir", str(self.run_dir), "--recordings", str(tmp), "--json", str(self.json_path),
+                     "--no-progress", *args]
         self.process = subprocess.Popen(self.argv, cwd=ROOT, env=env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                                         text=True, start_new_session=True)
         self.output = ""
