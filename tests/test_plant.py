@@ -5,7 +5,7 @@ import pytest
 from scipy.integrate import solve_ivp
 
 from conftest import random_state
-from tloc_core.dynamics import Model, f_dyn
+from tloc_core.dynamics import f_dyn
 from tloc_core.kinematics import f_kin as _f_kin, f_vel as _f_vel
 from tloc_core.plant import bat_motion, DEFAULT_SUBSTEPS, FRICTION_SUBSTEPS, Plant, friction_torque, perturbed_robot, plant_rhs, plant_step, simulate_policy
 

@@ -1,6 +1,5 @@
 """The distributed stack end to end: real processes, real Zenoh sessions on loopback."""
 
-import json
 import subprocess
 import sys
 import time

@@ -44,7 +44,7 @@ Pure numerics: no I/O, no bus, no clock but the perf counter that times the part
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
