@@ -28,6 +28,7 @@ import argparse
 import datetime as _dt
 import json
 import platform
+import random
 import signal
 import socket
 import subprocess
@@ -60,10 +61,23 @@ def _die_with_parent() -> None:
 
 
 def free_port() -> int:
-    """A loopback TCP port nobody listens on right now (the OS picks it)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    """A loopback TCP port nobody listens on right now, below Linux's ephemeral range.
+
+    Nodes listen on port 0, which the kernel serves from the ephemeral range
+    (32768 and up); a port picked there and released could be handed to such a
+    listener before its intended owner binds it. Random picks below that range
+    avoid the race.
+    """
+    rng = random.Random()
+    for _ in range(200):
+        port = rng.randrange(20000, 32768)
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                continue
+            return port
+    raise RuntimeError("no free loopback port found in 20000-32767")
 
 
 @dataclass

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -23,6 +22,8 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 import pytest
+
+from stack import free_port
 from rerun.chunk import RrdReader
 
 from nodes.transport import BusConfig, PeerAlive, Received, ZenohTransport
@@ -141,16 +142,10 @@ def test_viewer_cli_help():
     assert result.returncode == 0 and "--connect" in result.stdout and "--save" in result.stdout
 
 
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.fixture
 def bus():
     """A publisher's Zenoh session on its own loopback port, for a robot name no other test uses."""
-    config = BusConfig(robot=f"viewertest{uuid.uuid4().hex[:8]}", listen=(f"tcp/127.0.0.1:{_free_port()}",))
+    config = BusConfig(robot=f"viewertest{uuid.uuid4().hex[:8]}", listen=(f"tcp/127.0.0.1:{free_port()}",))
     transport = ZenohTransport(config, "testpub", subscribe=("status",), watch=True)
     try:
         yield transport
