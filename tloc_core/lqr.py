@@ -75,6 +75,16 @@ def _check_shape(name: str, arr: np.ndarray, expected: tuple[int, ...], shape_te
         raise ValueError(f"{name} must have shape {shape_text} = {expected}, got {arr.shape}")
 
 
+def _per_step(name: str, value, N: int, size: int, letter: str) -> np.ndarray:
+    """A cost matrix given per step, (N, size, size), or once for all steps, (size, size) -> (1, size, size)."""
+    arr = _as_float_array(name, value, (2, 3), f"(N, {letter}, {letter}) or ({letter}, {letter})")
+    if arr.ndim == 2:
+        _check_shape(name, arr, (size, size), f"({letter}, {letter})")
+        return arr[None]
+    _check_shape(name, arr, (N, size, size), f"(N, {letter}, {letter})")
+    return arr
+
+
 def _validate_continuous(A_bar, B_bar, dt) -> tuple[np.ndarray, np.ndarray, float]:
     A_bar = _as_float_array("A_bar", A_bar, (3,), "(N, n, n)")
     B_bar = _as_float_array("B_bar", B_bar, (3,), "(N, n, m)")
@@ -584,18 +594,8 @@ def dplqr_affine(
     if B.shape[:2] != (N, n):
         raise ValueError(f"B must have shape (N, n, m) = ({N}, {n}, m) to match A, got {B.shape}")
     m = B.shape[2]
-    Q = _as_float_array("Q", Q, (2, 3), "(N, n, n) or (n, n)")
-    if Q.ndim == 2:
-        _check_shape("Q", Q, (n, n), "(n, n)")
-        Q = Q[None]
-    else:
-        _check_shape("Q", Q, (N, n, n), "(N, n, n)")
-    R = _as_float_array("R", R, (2, 3), "(N, m, m) or (m, m)")
-    if R.ndim == 2:
-        _check_shape("R", R, (m, m), "(m, m)")
-        R = R[None]
-    else:
-        _check_shape("R", R, (N, m, m), "(N, m, m)")
+    Q = _per_step("Q", Q, N, n, "n")
+    R = _per_step("R", R, N, m, "m")
     Q_f = _as_float_array("Q_f", Q_f, (2,), "(n, n)")
     _check_shape("Q_f", Q_f, (n, n), "(n, n)")
     if S is None:
