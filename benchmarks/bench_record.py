@@ -25,7 +25,6 @@ import argparse
 import json
 import multiprocessing
 import os
-import signal
 import statistics
 import subprocess
 import sys
@@ -45,7 +44,7 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 import numpy as np  # noqa: E402
 
 from _machine import machine  # noqa: E402
-from launch import free_port  # noqa: E402
+from launch import free_port, stop_process  # noqa: E402
 from nodes.mcap_io import Recording  # noqa: E402
 from nodes.recorder import FLUSH_INTERVAL_S  # noqa: E402
 from nodes.transport import BusConfig, PeerAlive, Received, ZenohTransport  # noqa: E402
@@ -66,17 +65,6 @@ def _env() -> dict[str, str]:
     return env
 
 
-def _stop(process: subprocess.Popen, timeout_s: float = 30.0) -> None:
-    """SIGTERM, SIGKILL if it does not end: by PID."""
-    if process.poll() is None:
-        process.send_signal(signal.SIGTERM)
-        try:
-            process.wait(timeout_s)
-        except subprocess.TimeoutExpired:
-            process.kill()
-            process.wait(timeout_s)
-
-
 @contextmanager
 def recorder(robot: str, path: Path) -> Iterator[tuple[subprocess.Popen, str, ZenohTransport]]:
     """A recorder on its own port, alive; its process, endpoint and a session watching its Status."""
@@ -93,7 +81,7 @@ def recorder(robot: str, path: Path) -> Iterator[tuple[subprocess.Popen, str, Ze
         yield process, endpoint, bus
     finally:
         bus.close()
-        _stop(process)
+        stop_process(process, 30.0)
         log.close()
 
 
@@ -227,7 +215,7 @@ def launch_rtf(scenario: str, work: Path, variant: str) -> float:
         if process.wait(600) != 0:
             raise RuntimeError(f"launch.py {' '.join(argv[2:])} exited with {process.returncode}")
     finally:
-        _stop(process)
+        stop_process(process, 30.0)
     result = json.loads(out.read_text())["experiments"][scenario]
     for key in ("recording", "rerun_file"):  # the benchmark's files are not the user's recordings
         if result.get(key):
