@@ -17,6 +17,7 @@ import abc
 import dataclasses
 import enum
 import functools
+import itertools
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -74,6 +75,8 @@ def validate_name(name: object, what: str = "robot name") -> str:
     Robot and node names end up in keys like ``tloc/<robot>/status/<node>``,
     so they must be non-empty, printable and free of ``/ * $ ? #`` and whitespace.
     """
+    if type(name) is str and name in _VALID_NAMES:
+        return name  # every message carries two names, the same ones all run long: check each once
     if not isinstance(name, str):
         raise ProtocolError(f"{what}: expected a str, got {type(name).__name__} {name!r}")
     if not name:
@@ -84,7 +87,12 @@ def validate_name(name: object, what: str = "robot name") -> str:
                 f"{what}: {name!r} contains {char!r}; names must be non-empty, printable "
                 f"and contain no '/', '*', '$', '?', '#' or whitespace"
             )
+    if len(_VALID_NAMES) < 4096:  # bounded: garbage with ever-new names cannot grow it without end
+        _VALID_NAMES.add(name)
     return name
+
+
+_VALID_NAMES: set[str] = set()
 
 
 def _integer(field: str, value: object, low: int, high: int, unit: str = "") -> int:
@@ -130,8 +138,8 @@ def _frozen(field: str, array: np.ndarray, shape: tuple[int, ...]) -> np.ndarray
     """Return ``array`` made read-only after checking it has exactly ``shape`` and only finite values."""
     if array.shape != shape:
         raise ProtocolError(f"{field}: expected shape {shape}, got {array.shape}")
-    bad = np.flatnonzero(~np.isfinite(array))
-    if bad.size:
+    if not np.isfinite(array).all():
+        bad = np.flatnonzero(~np.isfinite(array))
         index = np.unravel_index(bad[0], shape)
         raise ProtocolError(f"{field}: expected finite values, got {array[index]} at index {[int(i) for i in index]}")
     array.flags.writeable = False
@@ -157,6 +165,43 @@ def _unpack(field: str, values: Sequence[float], shape: tuple[int, ...], expecte
 def _set(instance: object, name: str, value: object) -> None:
     """Store a normalised value on a frozen dataclass from its __post_init__."""
     object.__setattr__(instance, name, value)
+
+
+def _decoded(cls: type, **fields: object) -> Any:
+    """An instance of ``cls`` from decoded fields that the caller has already checked.
+
+    The 1 kHz messages (State, Command) skip __post_init__ on decode: their
+    checks (lengths, finiteness, ranges) are done once on the protobuf fields,
+    where they cost a third of the generic path. Same checks, same errors.
+    """
+    instance = object.__new__(cls)
+    for name, value in fields.items():
+        object.__setattr__(instance, name, value)
+    return instance
+
+
+def _packed(message_name: str, fields: tuple[tuple[str, Sequence[float], int], ...]) -> list[np.ndarray]:
+    """Read-only float64 arrays of decoded repeated fields (name, values, expected length), all finite.
+
+    One array holds them all (one allocation, one finiteness check); each
+    field is a view of it.
+    """
+    for name, values, count in fields:
+        if len(values) != count:
+            raise ProtocolError(f"{message_name}.{name}: expected {count} values, got {len(values)}")
+    flat = np.fromiter(itertools.chain.from_iterable(values for _, values, _ in fields), np.float64,
+                       sum(count for *_, count in fields))
+    if not np.isfinite(flat).all():
+        start = 0
+        for name, _, count in fields:
+            _frozen(f"{message_name}.{name}", flat[start:start + count], (count,))  # raises at the first bad field
+            start += count
+    flat.flags.writeable = False
+    out, start = [], 0
+    for _, _, count in fields:
+        out.append(flat[start:start + count])
+        start += count
+    return out
 
 
 # ------------------------------------------------------------------ messages
@@ -213,6 +258,23 @@ class Message(abc.ABC):
                 f"(truncated or not protobuf): {error}"
             ) from error
         return cls._from_pb(_header_from_pb(cls, message), message)
+
+    @classmethod
+    def parse_ours(cls, data: bytes) -> Any | None:
+        """The parsed protobuf message, unvalidated, if ``data`` parses as this type with our schema
+        version and message type in its header; else None (decode then says what is wrong).
+
+        For a quick look (a tick) at a message a node may not need: a few µs where ``decode`` costs ten times that.
+        """
+        message = cls._PB()
+        try:
+            message.ParseFromString(data)
+        except DecodeError:
+            return None
+        header = message.header
+        if header.schema_version != SCHEMA_VERSION or header.type != cls._TYPE:
+            return None
+        return message
 
     @classmethod
     def protobuf_type(cls) -> str:
@@ -336,14 +398,10 @@ class State(Message):
 
     @classmethod
     def _from_pb(cls, header: Header, message: Any) -> Self:
-        return cls(
-            header=header,
-            tick=message.tick,
-            sim_time_ns=message.sim_time_ns,
-            x=_unpack("State.x", message.x, (STATE_DIM,)),
-            bat_position=_unpack("State.bat_position", message.bat_position, (CARTESIAN_DIM,)),
-            bat_velocity=_unpack("State.bat_velocity", message.bat_velocity, (CARTESIAN_DIM,)),
-        )
+        x, p, v = _packed("State", (("x", message.x, STATE_DIM), ("bat_position", message.bat_position, CARTESIAN_DIM),
+                                    ("bat_velocity", message.bat_velocity, CARTESIAN_DIM)))
+        return _decoded(cls, header=header, tick=message.tick, sim_time_ns=_time_ns("State.sim_time_ns", message.sim_time_ns),
+                        x=x, bat_position=p, bat_velocity=v)
 
 
 @dataclass(frozen=True, kw_only=True, eq=False)
@@ -370,12 +428,8 @@ class Command(Message):
 
     @classmethod
     def _from_pb(cls, header: Header, message: Any) -> Self:
-        return cls(
-            header=header,
-            tick=message.tick,
-            torque=_unpack("Command.torque", message.torque, (N_JOINTS,)),
-            gain_schedule_id=message.gain_schedule_id,
-        )
+        (torque,) = _packed("Command", (("torque", message.torque, N_JOINTS),))
+        return _decoded(cls, header=header, tick=message.tick, torque=torque, gain_schedule_id=message.gain_schedule_id)
 
 
 @dataclass(frozen=True, kw_only=True)
