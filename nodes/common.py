@@ -2,13 +2,8 @@
 
 from __future__ import annotations
 
-import os
-
-# Several processes share two cores: one BLAS thread each, before numpy loads.
-for _name in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_name, "1")
-
 import argparse
+import gc
 import logging
 import signal
 import sys
@@ -39,6 +34,7 @@ __all__ = [
     "add_clock_arguments",
     "spin_seconds",
     "serve",
+    "settle_after_warm_up",
     "deferred_stop",
     "STOP_SIGNALS",
 ]
@@ -196,11 +192,20 @@ def spin_seconds(args: argparse.Namespace) -> float:
     return args.spin_us * 1e-6 if args.mode == "lockstep" else 0.0
 
 
+def settle_after_warm_up() -> None:
+    """Move everything made while starting up (numba, numpy, protobuf, zenoh: ~57 000 objects) out of
+    the garbage collector's sight: a full collection over them takes ~20 ms, a stall no 1 kHz loop
+    can take. Objects made later are collected as usual."""
+    gc.collect()
+    gc.freeze()
+
+
 def serve(transport: Transport, health: NodeHealth, status: Callable[[], Output], loop: Callable[[], None],
           logger: logging.Logger, *, warm_up: Callable[[], object] = lambda: None) -> int:
     """A node's life: warm up, declare itself alive, run its loop until SIGTERM/SIGINT, say STOPPED, close."""
     try:
         warm_up()  # compile before announcing: 'alive' means 'ready'
+        settle_after_warm_up()
         transport.announce()
         transport.publish(*status())
         loop()

@@ -11,7 +11,6 @@ plant's next tick. launch.py prints the endpoint to connect to.
 
 from __future__ import annotations
 
-from . import common  # noqa: F401  (BLAS thread limits before numpy loads)
 
 import logging
 import math

@@ -16,7 +16,6 @@ applies from the tick at which it arrives.
 
 from __future__ import annotations
 
-from . import common  # noqa: F401  (BLAS thread limits before numpy loads)
 
 import logging
 import time

@@ -11,7 +11,6 @@ all known before tick 0, so a lockstep run is deterministic.
 
 from __future__ import annotations
 
-from . import common  # noqa: F401  (BLAS thread limits before numpy loads)
 
 import logging
 import time

@@ -18,7 +18,6 @@ tloc/<robot>/status/recorder about once a second (and is recorded too).
 
 from __future__ import annotations
 
-from . import common  # noqa: F401  (BLAS thread limits before numpy loads)
 
 import datetime as _dt
 import importlib.metadata

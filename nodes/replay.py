@@ -35,7 +35,6 @@ not a readable MCAP file.
 
 from __future__ import annotations
 
-from . import common  # noqa: F401  (BLAS thread limits before numpy loads)
 
 import argparse
 import logging

@@ -19,7 +19,6 @@ done; 2 bad command line, missing file or not an MCAP recording.
 
 from __future__ import annotations
 
-from . import common  # noqa: F401  (BLAS thread limits before numpy loads)
 
 import argparse
 import sys

@@ -11,7 +11,6 @@ Everything is sent as columns, one send per entity. Exit codes: 0 done;
 
 from __future__ import annotations
 
-from . import common  # noqa: F401  (BLAS thread limits before numpy loads)
 
 import argparse
 import signal

@@ -19,7 +19,6 @@ Exit codes: 0 stopped cleanly; 2 bad command line.
 
 from __future__ import annotations
 
-from . import common  # noqa: F401  (BLAS thread limits before numpy loads)
 
 import argparse
 import datetime as dt
