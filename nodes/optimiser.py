@@ -16,7 +16,6 @@ longer than the 50 ms budget are counted as overruns.
 
 from __future__ import annotations
 
-from . import common  # noqa: F401  (BLAS thread limits before numpy loads)
 
 import logging
 from dataclasses import dataclass, field
@@ -52,7 +51,8 @@ class OptimiserNodeState:
         header: next header for a topic.
         goals: received goals by id.
         planning: id of the goal the optimiser is planning for.
-        last_tick: latest state tick seen.
+        planned: ids of every goal planned for so far.
+        last_tick: latest state tick seen (the transport's gate lets only update ticks through).
         next_update_tick: realtime: the next update is due at the first state from here.
     """
 
@@ -63,6 +63,7 @@ class OptimiserNodeState:
     header: Callable[[str], Header]
     goals: dict[int, msg.Goal] = field(default_factory=dict)
     planning: tuple | None = None  # what the optimiser plans for: _goal_key of that goal
+    planned: set[int] = field(default_factory=set)  # ids of the goals planned for at least once
     last_tick: int = -1
     next_update_tick: int = 0
     health: NodeHealth = field(default_factory=lambda: NodeHealth(NODE, NodeState.WAITING))
@@ -109,7 +110,11 @@ def _active_goal(state: OptimiserNodeState, tick: int) -> msg.Goal | None:
     """The earliest goal still ahead of the first planned tick."""
     ahead = [g for g in state.goals.values() if goal_tick(state, g) > tick + state.latency_ticks]
     for gid in [gid for gid, g in state.goals.items() if goal_tick(state, g) <= tick]:
-        del state.goals[gid]  # its time has come and gone
+        goal = state.goals.pop(gid)  # its time has come and gone
+        if gid not in state.planned:
+            # Accepted (its T was ahead of the last state this node had heard of) but never planned for.
+            state.health.error(log, f"goal {gid}: its time T = {goal.hit_time_ns * 1e-9:.3f} s passed before it "
+                                    "could be planned for; dropped", "goals_missed")
     state.health.counters["goals_known"] = len(state.goals)
     return min(ahead, key=lambda g: (goal_tick(state, g), g.id)) if ahead else None
 
@@ -147,6 +152,7 @@ def update(state: OptimiserNodeState, s: msg.State) -> list[Output]:
         state.optimiser.set_goal(Goal(p_m=goal.position, v_mps=goal.velocity, T_tick=goal_tick(state, goal),
                                       weights=weights, goal_id=goal.id))
         state.planning = key
+        state.planned.add(goal.id)
         log.info("planning for goal %d from tick %d", goal.id, k)
     state.health.state = NodeState.RUNNING
     try:
@@ -181,15 +187,21 @@ def step(state: OptimiserNodeState, event: Event) -> tuple[OptimiserNodeState, l
     if event.topic == "goal":
         return state, _receive_goal(state, m)
     if event.topic == "state":
-        state.last_tick = m.tick
-        if state.lockstep:
-            due = m.tick % state.period == 0
-        else:
-            due = m.tick >= state.next_update_tick
-            if due:
-                state.next_update_tick = (m.tick // state.period + 1) * state.period
-        return state, (update(state, m) if due else [])
+        state.last_tick = max(state.last_tick, m.tick)
+        if not update_due(state, m.tick):
+            return state, []
+        state.next_update_tick = (m.tick // state.period + 1) * state.period
+        return state, update(state, m)
     return state, []
+
+
+def update_due(state: OptimiserNodeState, tick: int) -> bool:
+    """Whether State(tick) starts an update: in lockstep exactly the update ticks, in realtime
+    the first state from each update tick on (a late or missing state must not skip an update).
+
+    Also the transport's gate: the node is woken only by the states it plans from.
+    """
+    return tick % state.period == 0 if state.lockstep else tick >= state.next_update_tick
 
 
 def run(state: OptimiserNodeState, transport: Transport) -> None:
@@ -218,9 +230,12 @@ def main(argv: list[str] | None = None) -> int:
     params = default_parameters()
     settings = OptimiserSettings(iterations_per_update=args.iterations, estimate_disturbance=not args.no_disturbance_estimate)
     install_stop_handler()
-    transport = ZenohTransport(bus_config_from_args(args), NODE, subscribe=("state", "goal", "status"))
     state = OptimiserNodeState(optimiser=Optimiser(params.robot, params.timing, settings=settings), timing=params.timing,
-                               latency_ticks=args.latency_ms, lockstep=args.mode == "lockstep", header=transport.header)
+                               latency_ticks=args.latency_ms, lockstep=args.mode == "lockstep", header=lambda topic: transport.header(topic))
+    # Woken by the 20 Hz states it plans from, not by all 1 kHz ones (update_due only ever lets more through than
+    # step takes, as next_update_tick only grows).
+    transport = ZenohTransport(bus_config_from_args(args), NODE, subscribe=("state", "goal", "status"),
+                               gates={"state": lambda m: update_due(state, m.tick)})
     return serve(transport, state.health, lambda: status(state), lambda: run(state, transport), log,
                  warm_up=lambda: warm_up(params.robot, params.timing, settings))
 

@@ -15,7 +15,11 @@ Zenoh specifics, and why:
   reliable, congestion control BLOCK, express, real-time priority);
 * subscriber callbacks only copy the payload into the node's inbox (a
   thread-safe queue): they never block and never call Zenoh; the node's own
-  loop decodes and steps;
+  loop decodes and steps. A node that needs only some messages of a
+  1 kHz topic (the optimiser: the states of update ticks) gives a *gate*:
+  the callback parses the protobuf and asks the gate, and only what it
+  wants (and whatever does not parse as ours) reaches the inbox, so the
+  node is not woken a thousand times a second for nothing;
 * each node declares a liveliness token ``tloc/<robot>/alive/<node>`` once it
   is ready; watchers see PeerAlive / PeerLost events.
 """
@@ -30,7 +34,8 @@ import queue
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterable, Union
+from functools import partial
+from typing import Any, Callable, Iterable, Mapping, Union
 
 import zenoh
 
@@ -206,6 +211,21 @@ def _decode(topic: str, payload: bytes, receive_ns: int) -> Received | Rejected:
         return Rejected(topic, str(error))
 
 
+def gate_refuses(topic: str, payload: bytes, gate: Callable[[Any], bool]) -> bool:
+    """Whether a gate drops ``payload``: only a well-formed message of ours (it parses as the topic's
+    protobuf type, with our schema version and type) that the gate does not want.
+
+    The gate sees the parsed protobuf message, not the validated dataclass:
+    parsing costs a few µs where full decoding costs ten times that. Anything
+    else (garbage, a wrong version) reaches the node's loop, which decodes,
+    rejects and counts it; the contents of a dropped message (NaN, say) are
+    not checked here, because this node never reads them: a node that does
+    rejects them.
+    """
+    message = keys.TOPIC_MESSAGES[topic].parse_ours(payload)
+    return message is not None and not gate(message)
+
+
 def _topic_of(key: str) -> str:
     """'tloc/doggy/status/plant' -> 'status'."""
     return key.split("/")[2]
@@ -215,8 +235,11 @@ class ZenohTransport(Transport):
     """A node's Zenoh session: publishers per topic, subscribers feeding one inbox."""
 
     def __init__(
-        self, config: BusConfig, node: str, *, subscribe: Iterable[str] = (), watch: bool = False, spin_s: float = 0.0
+        self, config: BusConfig, node: str, *, subscribe: Iterable[str] = (), watch: bool = False, spin_s: float = 0.0,
+        gates: Mapping[str, Callable[[Any], bool]] | None = None,
     ) -> None:
+        """``gates``: topic -> predicate on the parsed protobuf message; well-formed messages it
+        refuses are dropped and counted in ``gated[topic]`` (see :func:`gate_refuses`)."""
         super().__init__(config.robot, node)
         self.config = config
         # Waking a thread blocked on the inbox costs ~100 µs here; a node whose
@@ -225,16 +248,23 @@ class ZenohTransport(Transport):
         # not the full stack on two cores (the pollers starve the others), so
         # it is off by default (--spin-us).
         self.spin_s = spin_s
+        gates = dict(gates or {})
+        subscribe = tuple(subscribe)
+        for topic in (*subscribe, *gates):  # checked before the session opens: nothing to close on a bad call
+            if topic not in keys.TOPIC_MESSAGES:
+                raise ValueError(f"subscribe: expected topics from {sorted(keys.TOPIC_MESSAGES)}, got {topic!r}")
+        if unknown := set(gates) - set(subscribe):
+            raise ValueError(f"gates: expected gates only for subscribed topics {sorted(subscribe)}, got {sorted(unknown)}")
         self.session = zenoh.open(config.zenoh_config())
         self._inbox: queue.SimpleQueue = queue.SimpleQueue()
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._subscribers = []
         self._token = None
+        self.gated: dict[str, int] = {}
         for topic in subscribe:
-            if topic not in keys.TOPIC_MESSAGES:
-                raise ValueError(f"subscribe: expected topics from {sorted(keys.TOPIC_MESSAGES)}, got {topic!r}")
             key = f"{keys.PREFIX}/{self.robot}/status/*" if topic == "status" else self.key(topic)
-            self._subscribers.append(self.session.declare_subscriber(key, self._on_sample))
+            callback = partial(self._on_gated, topic, gates[topic]) if topic in gates else self._on_sample
+            self._subscribers.append(self.session.declare_subscriber(key, callback))
         if watch:
             self._subscribers.append(
                 self.session.liveliness().declare_subscriber(alive_key(self.robot, "*"), self._on_liveliness, history=True)
@@ -243,6 +273,13 @@ class ZenohTransport(Transport):
     # Callbacks run on Zenoh's threads: copy and enqueue, nothing else.
     def _on_sample(self, sample: zenoh.Sample) -> None:
         self._inbox.put((str(sample.key_expr), sample.payload.to_bytes(), time.monotonic_ns()))
+
+    def _on_gated(self, topic: str, gate: Callable[[Any], bool], sample: zenoh.Sample) -> None:
+        payload = sample.payload.to_bytes()
+        if not gate_refuses(topic, payload, gate):
+            self._inbox.put((str(sample.key_expr), payload, time.monotonic_ns()))
+        else:
+            self.gated[topic] = self.gated.get(topic, 0) + 1
 
     def _on_liveliness(self, sample: zenoh.Sample) -> None:
         self._inbox.put((str(sample.key_expr), sample.kind, None))

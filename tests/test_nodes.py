@@ -293,3 +293,27 @@ def test_lockstep_with_latency_equals_in_process_simulation(params):
     stack = MemoryStack(scenario("c"), latency_ticks=7).run()
     expected = run_experiment(params, "c", latency_ticks=7)
     np.testing.assert_array_equal(stack.states_at[300], expected["final_state"])
+
+
+def test_optimiser_update_ticks_lockstep_and_realtime(params):
+    lock = _optimiser(params)
+    assert [t for t in range(0, 151) if O.update_due(lock, t)] == [0, 50, 100, 150]
+    real = _optimiser(params, lockstep=False)
+    real, _ = O.step(real, Received("state", _state(3)))  # the first state from tick 0 on: an update
+    assert real.next_update_tick == 50
+    assert not O.update_due(real, 49) and O.update_due(real, 52)  # a late state must not skip the update
+    real, out = O.step(real, Received("state", _state(52)))
+    assert out and out[0][1].first_tick == 52 and real.next_update_tick == 100
+
+
+def test_optimiser_reports_a_goal_whose_time_passed_before_it_was_planned(params):
+    opt = _optimiser(params)
+    O.step(opt, Received("state", _state(0)))
+    O.step(opt, Received("goal", _goal(1, 0.3)))
+    O.step(opt, Received("goal", _goal(2, 0.32, p=(0, 0, 1.9), v=(0, 0, 0))))
+    _, out = O.step(opt, Received("state", _state(50)))
+    assert out[0][1].goal_id == 1
+    _, out = O.step(opt, Received("state", _state(350)))  # goal 2's T (tick 320) passed while goal 1 was planned
+    assert opt.health.counters["goals_missed"] == 1
+    assert "goal 2: its time T = 0.320 s passed before it could be planned for" in opt.health.last_error
+    assert opt.health.counters.get("goals_missed") == 1  # goal 1, planned, ends without an error

@@ -1,0 +1,98 @@
+"""The Zenoh transport's gates, on real loopback sessions, and the gate rule itself."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from launch import free_port
+from nodes.transport import BusConfig, Received, Rejected, ZenohTransport, gate_refuses
+from protocol import messages as msg
+from protocol import tloc_pb2 as pb
+
+
+def _state(tick: int, x0: float = 0.0) -> msg.State:
+    x = np.zeros(12)
+    x[0] = x0
+    return msg.State(header=msg.Header(robot="gated", publisher="plant", sequence=tick), tick=tick,
+                     sim_time_ns=tick * 1_000_000, x=x, bat_position=np.zeros(3), bat_velocity=np.zeros(3))
+
+
+def _wrong_version(tick: int) -> bytes:
+    m = pb.State(tick=tick)
+    m.header.schema_version, m.header.type = msg.SCHEMA_VERSION + 1, pb.MESSAGE_TYPE_STATE
+    return m.SerializeToString()
+
+
+def _nan_state(tick: int) -> bytes:
+    m = pb.State.FromString(_state(tick).encode())
+    m.x[0] = float("nan")
+    return m.SerializeToString()
+
+
+def due(m) -> bool:
+    return m.tick % 50 == 0
+
+
+def test_gate_drops_only_well_formed_messages_it_does_not_want():
+    assert gate_refuses("state", _state(7).encode(), due)
+    assert not gate_refuses("state", _state(50).encode(), due)
+    assert not gate_refuses("state", b"\x00\xffgarbage", due)  # does not parse: the loop rejects it
+    assert not gate_refuses("state", _wrong_version(7), due)  # not our version: the loop rejects it
+    assert not gate_refuses("state", msg.Clock(header=_state(0).header, tick=7, sim_time_ns=0).encode(), due)  # not a State
+    # A NaN in a message this node never reads is not its business (the firmware, which reads every state, rejects it).
+    assert gate_refuses("state", _nan_state(7), due)
+    assert not gate_refuses("state", _nan_state(50), due)
+
+
+def test_parse_ours_checks_version_and_type():
+    assert msg.State.parse_ours(_state(3).encode()).tick == 3
+    assert msg.State.parse_ours(_wrong_version(3)) is None
+    assert msg.Command.parse_ours(_state(3).encode()) is None
+    assert msg.State.parse_ours(b"\xff\xff\xff") is None
+
+
+def _collect(transport: ZenohTransport, count: int, timeout_s: float = 10.0) -> list:
+    events, deadline = [], time.monotonic() + timeout_s
+    while len(events) < count and time.monotonic() < deadline:
+        event = transport.receive(0.05)
+        if event is not None:
+            events.append(event)
+    return events
+
+
+def test_a_gated_subscriber_on_a_real_session_is_woken_only_by_what_it_wants():
+    port = free_port()
+    config = BusConfig(robot="gated", listen=(f"tcp/127.0.0.1:{port}",))
+    receiver = ZenohTransport(config, "optimiser", subscribe=("state",), gates={"state": due})
+    sender = ZenohTransport(BusConfig(robot="gated", listen=(), connect=(f"tcp/127.0.0.1:{port}",)), "plant")
+    try:
+        deadline = time.monotonic() + 10
+        while not receiver.gated.get("state") and time.monotonic() < deadline:  # until the sessions have met
+            sender.publish("state", _state(1))
+            time.sleep(0.05)
+        while receiver.receive(0.2) is not None:
+            pass
+        before = receiver.gated["state"]
+        for tick in range(100, 201):
+            sender.publish("state", _state(tick))
+        for payload in (b"\x00\xffgarbage", _wrong_version(101), _nan_state(150)):
+            sender.session.put("tloc/gated/state", payload)
+        events = _collect(receiver, 6)
+        received = [e.message.tick for e in events if isinstance(e, Received)]
+        rejected = [e for e in events if isinstance(e, Rejected)]
+        assert received == [100, 150, 200]
+        assert len(rejected) == 3 and any("schema_version" in e.error for e in rejected)
+        assert any("finite" in e.error for e in rejected)
+        assert receiver.gated["state"] - before == 98  # the other 98 states never reached the loop
+    finally:
+        sender.close()
+        receiver.close()
+
+
+def test_gates_only_for_subscribed_topics():
+    with pytest.raises(ValueError, match="gates: expected gates only for subscribed topics"):
+        ZenohTransport(BusConfig(robot="gated", listen=(f"tcp/127.0.0.1:{free_port()}",)), "x", subscribe=("goal",),
+                       gates={"state": due})
