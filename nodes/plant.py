@@ -31,7 +31,7 @@ from tloc_core.plant import Plant, bat_motion, plant_step
 
 from .common import (
     Heartbeat, housekeeping, NodeHealth, Output, StopRequested, add_clock_arguments, install_stop_handler, node_parser, setup_logging,
-    spin_seconds, status_message,
+    settle_after_warm_up, spin_seconds, status_message,
 )
 from .transport import Event, PeerLost, Received, Transport
 
@@ -202,11 +202,12 @@ def run_lockstep(state: PlantState, transport: Transport, *, command_timeout_s: 
 def run_realtime(state: PlantState, transport: Transport, *, command_timeout_s: float, stop: Callable[[], bool]) -> dict:
     """Ticks paced by the wall clock at 1 kHz; returns tick lateness [µs] and missed ticks.
 
-    Tick k is due one period after tick k-1 went out. The plant publishes
+    Tick k+1 is due one period after State(k) went out. The plant publishes
     State(k), waits for Command(k) (zero torque after command_timeout_s, as in
-    lockstep) and never starts the next tick before it is due. A command that
-    comes after the tick's deadline makes the tick *missed* and late: the plant
-    waits for it rather than run the tick on an older command, because the
+    lockstep), integrates [t_k, t_k+1) as soon as it has the command, and
+    publishes State(k+1) when t_k+1 comes: its *lateness* is how far after.
+    A command that comes after t_k+1 makes the tick *missed*: the plant waits
+    for it rather than run the tick on an older command, because the
     flexible robot under these gains does not tolerate held stale commands
     (holding them made batting diverge within 1.5 s on this machine). The
     firmware never waits for the optimiser in this mode, so the optimiser's
@@ -235,13 +236,12 @@ def run_realtime(state: PlantState, transport: Transport, *, command_timeout_s: 
                     event = NoCommand(f"none for {command_timeout_s * 1e3:.0f} ms")
                 else:
                     continue
-            if isinstance(event, Received) and event.topic == "command" and event.message.tick == tick:
-                if time.perf_counter() > deadline:
-                    missed += 1
-                while (remaining := deadline - time.perf_counter()) > 0:  # not before the tick is due
-                    time.sleep(remaining)
+            if isinstance(event, Received) and event.topic == "command" and event.message.tick == tick \
+                    and time.perf_counter() > deadline:
+                missed += 1
             state, outputs = step(state, event)
             if state.tick != tick:
+                sleep_until(deadline)  # State(k+1) goes out at t_k+1, not when it is ready
                 now = time.perf_counter()
                 lateness.append(max(0.0, now - deadline) * 1e6)
                 published = max(now, deadline)
@@ -256,6 +256,27 @@ def run_realtime(state: PlantState, transport: Transport, *, command_timeout_s: 
     }
 
 
+LOCKSTEP_COMMAND_TIMEOUT_MS = 15_000.0
+"""In lockstep a command may be late for good reasons: the firmware waits for the optimiser, and on a
+loaded machine (three stacks on two CPUs in the test suite) an update can take hundreds of ms; a zero
+torque tick then would make the run differ from the reference, as it once did with 500 ms here. A dead
+firmware is seen at once through its liveliness token, so this only catches a hung one: longer than
+the firmware's own wait for the optimiser (10 s)."""
+REALTIME_COMMAND_TIMEOUT_MS = 500.0
+
+SPIN_S = 100e-6
+"""sleep_until sleeps to this close to the time and polls the clock for the rest: a sleep on this VM
+wakes 50-100 µs late (timer slack and the wake-up), a poll of 100 µs costs 10 % of a CPU."""
+
+
+def sleep_until(t: float) -> None:
+    """Return at perf_counter time t [s], within a few µs (or at once if it has passed)."""
+    while (remaining := t - time.perf_counter()) > SPIN_S:
+        time.sleep(remaining - SPIN_S)
+    while time.perf_counter() < t:
+        pass
+
+
 def main(argv: list[str] | None = None) -> int:
     from nodes.scenarios import SCENARIOS, plant_for, scenario
 
@@ -263,8 +284,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--scenario", default="a", choices=sorted(SCENARIOS), help="sets the plant extras (friction) and the end tick")
     add_clock_arguments(parser, spin=True)
     parser.add_argument("--end-tick", type=int, help="last tick (default: the scenario's end)")
-    parser.add_argument("--command-timeout-ms", type=float, default=500.0,
-                        help="no command for this long: zero torque (lockstep: wall ms; realtime: sim ms; default: %(default)s)")
+    parser.add_argument("--command-timeout-ms", type=float,
+                        help="no command for this long [wall ms] while the firmware is alive: zero torque (default: "
+                             f"{LOCKSTEP_COMMAND_TIMEOUT_MS:.0f} in lockstep, {REALTIME_COMMAND_TIMEOUT_MS:.0f} in realtime)")
     args = parser.parse_args(argv)
     setup_logging(NODE, args.log_level)
     from nodes.transport import ZenohTransport, bus_config_from_args
@@ -280,9 +302,11 @@ def main(argv: list[str] | None = None) -> int:
                        header=transport.header)
     try:
         plant_step(plant, state.x, np.zeros(3), None, 1e-3)  # compile before announcing 'ready'
+        settle_after_warm_up()
         transport.announce()
         transport.publish("status", status_message(state.health, state.header("status"), 0))
-        timeout = args.command_timeout_ms * 1e-3
+        timeout = (args.command_timeout_ms if args.command_timeout_ms is not None else
+                   LOCKSTEP_COMMAND_TIMEOUT_MS if args.mode == "lockstep" else REALTIME_COMMAND_TIMEOUT_MS) * 1e-3
         if args.mode == "lockstep":
             run_lockstep(state, transport, command_timeout_s=timeout, stop=lambda: False)
         else:
