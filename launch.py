@@ -25,18 +25,20 @@ for _name in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_name, "1")
 
 import argparse
+import contextlib
 import datetime as _dt
 import json
 import platform
 import random
 import signal
 import socket
+import struct
 import subprocess
 import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator
 
 import numpy as np
 
@@ -58,6 +60,81 @@ def _die_with_parent() -> None:
 
         PR_SET_PDEATHSIG = 1
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+
+
+def cpu_placement(spec: str, mode: str) -> dict[str, set[int]]:
+    """Which CPUs each process may use, by process name ("rest": everyone not named), or {} for the OS to decide.
+
+    ``spec`` is "off", "auto", or explicit, e.g. "plant=1;firmware=0;rest=0".
+
+    "auto" puts the processes of a tick on the last CPU and everything else
+    (launch, the goal node, the recorder, the viewer) on the others. A
+    lockstep tick is a chain of hand-offs (plant → firmware → plant, and
+    the optimiser at update ticks) in which one process works at a time:
+    between processes on one CPU a hand-off is a context switch, between
+    CPUs a cross-CPU wake-up, which costs far more on this VM (a bare Zenoh
+    round trip: 55 µs on one CPU, 170 µs across two). In realtime the
+    optimiser computes while the chain runs, so it goes to the others.
+    Measured with benchmarks/bench_stack.py: see the README.
+    """
+    if spec == "off" or not hasattr(os, "sched_getaffinity"):
+        return {}
+    cpus = sorted(os.sched_getaffinity(0))
+    if spec == "auto":
+        if len(cpus) < 2:
+            return {}
+        return {name: {cpus[-1]} for name in TICK_PROCESSES[mode]} | {"rest": set(cpus[:-1])}
+    placement: dict[str, set[int]] = {}
+    for item in spec.split(";"):
+        name, _, values = item.partition("=")
+        try:
+            chosen = {int(c) for c in values.split(",")}
+        except ValueError:
+            chosen = set()
+        if not name.strip() or not chosen or not chosen <= set(cpus):
+            raise ValueError(f"--cpus: expected auto, off or NAME=CPU[,CPU...][;NAME=...] with CPUs from {cpus}, got {item!r}")
+        placement[name.strip()] = chosen
+    return placement
+
+
+CONTROL_NODES = ("plant", "firmware", "optimiser")
+OBSERVER_NICE = 10
+"""Niceness added to everything but the control loop (recorder, viewer, goal, launch): they may lag
+a few ms behind, the optimiser sharing their CPU in realtime may not. With equal niceness an update
+of ~5 ms CPU took 27 ms of wall time in realtime batting, time-sliced with the recorder and launch."""
+
+TICK_PROCESSES = {"lockstep": ("plant", "firmware", "optimiser"), "realtime": ("plant", "firmware")}
+
+
+@contextlib.contextmanager
+def idle_cpus_awake(enabled: bool) -> Iterator[str]:
+    """Hold Linux's CPU wake-up latency request at 0 µs (PM QoS) while the block runs, as cyclictest does.
+
+    An idle CPU then polls instead of halting. On a VM a halted virtual CPU
+    is descheduled by the host, and waking it for the next message of a tick
+    took ~100 µs more here (a Zenoh round trip across CPUs: 169 µs median,
+    84 µs with the request held). The request ends when the file is closed,
+    so nothing outlives the run. Yields what happened, for the log.
+    """
+    if not enabled:
+        yield "off"
+        return
+    try:
+        fd = os.open("/dev/cpu_dma_latency", os.O_WRONLY)
+    except OSError as error:
+        yield f"not available ({error.strerror}); idle CPUs may halt between messages"
+        return
+    try:
+        os.write(fd, struct.pack("i", 0))
+        yield "held at 0 µs"
+    finally:
+        os.close(fd)
+
+
+def format_placement(placement: dict[str, set[int]]) -> str:
+    if not placement:
+        return "as the OS decides"
+    return ", ".join(f"{name} on {','.join(map(str, sorted(cpus)))}" for name, cpus in placement.items())
 
 
 def stop_process(process: subprocess.Popen, timeout: float = 5.0) -> None:
@@ -98,6 +175,15 @@ class Child:
     argv: list[str]
     log_path: Path
     process: subprocess.Popen | None = None
+    cpus: set[int] | None = None  # CPU affinity, None: any
+    nice: int = 0  # added to the scheduling niceness
+
+    def _before_exec(self) -> None:
+        _die_with_parent()
+        if self.cpus:
+            os.sched_setaffinity(0, self.cpus)  # before exec: every thread of the node inherits it
+        if self.nice:
+            os.nice(self.nice)
 
     def start(self, env: dict[str, str]) -> None:
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
@@ -106,7 +192,7 @@ class Child:
             # And a child gets SIGTERM if launch itself dies (Linux), so none is ever left behind.
             self.process = subprocess.Popen(self.argv, cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT,
                                             stdin=subprocess.DEVNULL, start_new_session=True,
-                                            preexec_fn=_die_with_parent)
+                                            preexec_fn=self._before_exec)
 
     def returncode(self) -> int | None:
         return None if self.process is None else self.process.poll()
@@ -163,6 +249,15 @@ class RunMonitor:
                 self.peak_torque = np.maximum(self.peak_torque, np.abs(m.torque))
             elif event.topic == "status":
                 self.status[m.node] = m
+
+    def gates(self) -> dict[str, Any]:
+        """What launch needs of the 1 kHz topics: the states of goal ticks, the end and every 100th
+        (progress), and commands that raise the peak torque; the rest never wakes it."""
+        goal_ticks = set(self.goal_ticks)
+        return {
+            "state": lambda m: m.tick in goal_ticks or m.tick % 100 == 0 or m.tick >= self.end_tick,
+            "command": lambda m: m.tick < self.end_tick and bool(np.any(np.abs(m.torque) > self.peak_torque)),
+        }
 
     @property
     def complete(self) -> bool:
@@ -243,7 +338,19 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                         help="give up if the nodes are not all alive by then (first run compiles; default: %(default)s)")
     parser.add_argument("--run-timeout-s", type=float, default=600.0, help="give up if the run has not ended by then (default: %(default)s)")
     parser.add_argument("--no-progress", action="store_true", help="no progress line")
+    parser.add_argument("--cpus", default="auto", metavar="auto|off|NAME=CPUS;...",
+                        help="CPU affinity of the processes: auto (measured best on 2 cores), off (the OS decides), or "
+                             "explicit, e.g. 'plant=1;firmware=0;rest=0' (rest: every process not named, launch included) "
+                             "(default: %(default)s)")
+    parser.add_argument("--hold-cpus-awake", action=argparse.BooleanOptionalAction, default=True,
+                        help="during the run, ask Linux to keep idle CPUs polling rather than halting (PM QoS "
+                             "/dev/cpu_dma_latency = 0, as cyclictest does; needs root, skipped otherwise): a message "
+                             "then wakes its receiver ~100 µs sooner on a VM (default: on)")
     args = parser.parse_args(argv)
+    try:
+        cpu_placement(args.cpus, args.mode)
+    except ValueError as error:
+        parser.error(str(error))
     if args.latency_ms is None:
         args.latency_ms = 10 if args.mode == "realtime" else 0
     if args.latency_ms < 0:
@@ -320,11 +427,17 @@ def main(argv: list[str] | None = None) -> int:
     stem = args.recordings / f"{stamp}-{sc.name}"
     commands = {**observer_commands(args, bus, endpoint, observer_endpoints, stem),
                 **node_commands(args, bus, endpoint, tuple(observer_endpoints.values()))}
-    children = {name: Child(name, argv_, run_dir / f"{name}.log") for name, argv_ in commands.items()}
+    placement = cpu_placement(args.cpus, args.mode)
+    children = {name: Child(name, argv_, run_dir / f"{name}.log", cpus=placement.get(name, placement.get("rest")),
+                            nice=0 if name in CONTROL_NODES else OBSERVER_NICE)
+                for name, argv_ in commands.items()}
+    if placement.get("launch", placement.get("rest")):
+        os.sched_setaffinity(0, placement.get("launch", placement.get("rest")))
+    os.nice(OBSERVER_NICE)  # launch watches, like the recorder
     recording: Path | None = None
 
-    transport = ZenohTransport(bus, "launch", subscribe=("state", "command", "status"), watch=True)
     mon = RunMonitor(sc, sc.goal_ticks(), sc.end_tick)
+    transport = ZenohTransport(bus, "launch", subscribe=("state", "command", "status"), watch=True, gates=mon.gates())
     print(f"tloc: scenario {sc.name} ({sc.description}), {args.mode}, robot {args.robot!r}; bus endpoint {endpoint}")
     print(f"      node logs in {run_dir}")
     code = EXIT_FAILED
@@ -337,7 +450,10 @@ def main(argv: list[str] | None = None) -> int:
 
     signal.signal(signal.SIGINT, _interrupt)
     signal.signal(signal.SIGTERM, _interrupt)
+    awake = contextlib.ExitStack()
     try:
+        print(f"      CPUs: {format_placement(placement)}; idle CPUs awake: "
+              f"{awake.enter_context(idle_cpus_awake(args.hold_cpus_awake))}")
         # Observers first, alive before anything else starts, so that they miss nothing.
         for name in (*observers, *NODES):
             children[name].start(env)
@@ -366,6 +482,7 @@ def main(argv: list[str] | None = None) -> int:
                 children[name].stop(timeout=15.0)
         _drain(mon, transport, 0.3)
         transport.close()
+        awake.close()
         signal.signal(signal.SIGINT, previous_sigint)
     rerun_file = stem.with_suffix(".rrd") if "viewer" in children and stem.with_suffix(".rrd").exists() else None
     return _report(args, sc, mon, children, code, interrupted, time.monotonic() - t_launch, run_dir, recording, rerun_file)

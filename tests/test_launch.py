@@ -1,0 +1,102 @@
+"""launch.py's CPU placement, its PM QoS request and its monitor's gates (the parts without processes)."""
+
+from __future__ import annotations
+
+import gc
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import launch
+from nodes.common import settle_after_warm_up
+from nodes.plant import sleep_until
+from nodes.scenarios import scenario
+from protocol import tloc_pb2 as pb
+
+ROOT = Path(__file__).resolve().parent.parent
+CPUS = sorted(os.sched_getaffinity(0))
+
+
+@pytest.mark.skipif(len(CPUS) < 2, reason="needs two CPUs")
+def test_auto_puts_the_tick_on_the_last_cpu_and_the_rest_elsewhere():
+    lockstep = launch.cpu_placement("auto", "lockstep")
+    assert lockstep["plant"] == lockstep["firmware"] == lockstep["optimiser"] == {CPUS[-1]}
+    assert lockstep["rest"] == set(CPUS[:-1])
+    realtime = launch.cpu_placement("auto", "realtime")
+    assert "optimiser" not in realtime  # it computes while the chain runs: with the rest
+    assert realtime["plant"] == realtime["firmware"] == {CPUS[-1]}
+
+
+def test_explicit_and_off_placements():
+    assert launch.cpu_placement("off", "lockstep") == {}
+    assert launch.cpu_placement(f"plant={CPUS[0]};rest={CPUS[-1]}", "lockstep") == {"plant": {CPUS[0]}, "rest": {CPUS[-1]}}
+    for bad in ("plant=99", "plant", "=0", "plant=x"):
+        with pytest.raises(ValueError, match="--cpus: expected auto, off or NAME=CPU"):
+            launch.cpu_placement(bad, "lockstep")
+
+
+def test_a_bad_cpus_option_is_a_usage_error():
+    done = subprocess.run([sys.executable, str(ROOT / "launch.py"), "--cpus", "plant=99"], cwd=ROOT,
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2 and "--cpus: expected auto, off or NAME=CPU" in done.stderr
+
+
+def test_idle_cpus_awake_says_what_it_did_and_releases_the_request():
+    with launch.idle_cpus_awake(False) as what:
+        assert what == "off"
+    with launch.idle_cpus_awake(True) as what:
+        assert what == "held at 0 µs" or what.startswith("not available")
+        if what == "held at 0 µs":  # the kernel keeps the request while our file is open
+            assert any(Path(f"/proc/self/fd/{fd}").resolve() == Path("/dev/cpu_dma_latency")
+                       for fd in map(int, os.listdir("/proc/self/fd")) if Path(f"/proc/self/fd/{fd}").exists())
+    assert not any(Path(f"/proc/self/fd/{fd}").resolve() == Path("/dev/cpu_dma_latency")
+                   for fd in map(int, os.listdir("/proc/self/fd")) if Path(f"/proc/self/fd/{fd}").exists())
+
+
+def test_sleep_until_returns_at_the_time_not_before():
+    lates = []
+    for _ in range(20):
+        t = time.perf_counter() + 0.002
+        sleep_until(t)
+        now = time.perf_counter()
+        assert now >= t
+        lates.append(now - t)
+    assert np.median(lates) < 1e-3  # a plain sleep would already be late by its slack; the poll is not
+    start = time.perf_counter()
+    sleep_until(start - 1.0)  # in the past: at once
+    assert time.perf_counter() - start < 0.01
+
+
+def test_settle_after_warm_up_freezes_what_exists():
+    try:
+        settle_after_warm_up()
+        assert gc.get_freeze_count() > 1000
+    finally:
+        gc.unfreeze()
+
+
+def _command(tick: int, torque) -> pb.Command:
+    return pb.Command(tick=tick, torque=list(torque))
+
+
+def _state(tick: int) -> pb.State:
+    return pb.State(tick=tick)
+
+
+def test_the_monitor_wakes_only_for_what_the_result_needs():
+    sc = scenario("batting")
+    mon = launch.RunMonitor(sc, sc.goal_ticks(), sc.end_tick)
+    gates = mon.gates()
+    wanted = [t for t in range(sc.end_tick + 1) if gates["state"](_state(t))]
+    assert set(sc.goal_ticks()) <= set(wanted) and sc.end_tick in wanted and 0 in wanted
+    assert len(wanted) < sc.end_tick / 50  # progress every 100 ticks, goals, the end: not 1 kHz
+    assert gates["command"](_command(5, (1.0, -2.0, 0.0)))  # a new peak
+    mon.peak_torque = np.array([1.0, 2.0, 0.0])
+    assert not gates["command"](_command(6, (0.5, -2.0, 0.0)))
+    assert gates["command"](_command(7, (0.0, 0.0, -0.1)))
+    assert not gates["command"](_command(sc.end_tick, (9.0, 9.0, 9.0)))  # after the end: not part of the run
