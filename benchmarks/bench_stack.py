@@ -4,11 +4,13 @@
 
 Lockstep: launch.py runs plant, firmware, optimiser and goal on experiment a
 (and batting, a longer run) and reports simulated seconds per wall second.
-Realtime: a custom-length run paced at 1 kHz by the wall clock; the plant
-reports its tick lateness (publication time minus the tick's deadline) and
-the ticks whose command came after the deadline (missed). It also measures
-the bare Zenoh round trip between two Python processes, the floor under any
-lockstep tick.
+Realtime: batting three times (about 10 s of 1 kHz ticks) paced by the wall
+clock; the plant reports its tick lateness (publication time minus the
+tick's deadline) and the ticks whose command came after the deadline
+(missed). It also measures the bare Zenoh round trip between two Python
+processes on one CPU and across two, the floor under any lockstep tick, and
+(unless --quick) batting with launch's CPU placement and PM QoS request off,
+in the same run, for the ratio.
 """
 
 from __future__ import annotations
@@ -32,6 +34,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _machine import machine  # noqa: E402
 from launch import free_port  # noqa: E402
+from nodes import ZENOH_RUNTIME  # noqa: E402
 
 
 def launch(scenario: str, mode: str, tmp: Path, extra: list[str] = ()) -> dict:
@@ -46,8 +49,9 @@ def launch(scenario: str, mode: str, tmp: Path, extra: list[str] = ()) -> dict:
     return json.loads(out.read_text())["experiments"][scenario]
 
 
-def zenoh_round_trip_us(count: int) -> float:
-    """Median round trip of a 200-byte message between two Python processes over loopback TCP."""
+def zenoh_round_trip_us(count: int, cpus: tuple[int, int] | None = None) -> float:
+    """Median round trip of a 200-byte message between two Python processes over loopback TCP,
+    optionally pinned to the given CPUs (pong, ping)."""
     code = r'''
 import json, queue, sys, time, zenoh
 role, port, n = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
@@ -70,10 +74,13 @@ else:
 s.close()
 '''
     port = free_port()
-    pong = subprocess.Popen([sys.executable, "-c", code, "pong", str(port), "0"])
+    pin = (lambda cpu: (lambda: os.sched_setaffinity(0, {cpu}))) if cpus else (lambda cpu: None)
+    env = dict(os.environ, ZENOH_RUNTIME=ZENOH_RUNTIME)  # as in every node
+    pong = subprocess.Popen([sys.executable, "-c", code, "pong", str(port), "0"], env=env, preexec_fn=pin(cpus and cpus[0]))
     try:
         time.sleep(0.5)
-        ping = subprocess.run([sys.executable, "-c", code, "ping", str(port), str(count)], capture_output=True, text=True, timeout=120)
+        ping = subprocess.run([sys.executable, "-c", code, "ping", str(port), str(count)], capture_output=True, text=True,
+                              timeout=120, env=env, preexec_fn=pin(cpus and cpus[1]))
         return float(ping.stdout.strip())
     finally:
         pong.kill()
@@ -91,13 +98,24 @@ def main(argv: list[str] | None = None) -> int:
     print(f"machine: {info.get('cpu_model', info['processor'])}, {info['cpus']} cpus, {info['platform']}")
     with tempfile.TemporaryDirectory() as tmp_name:
         tmp = Path(tmp_name)
-        rtt = zenoh_round_trip_us(300 if args.quick else 3000)
-        print(f"bare Zenoh round trip between two Python processes: {rtt:.0f} µs (median)")
+        cpus = sorted(os.sched_getaffinity(0))
+        n = 300 if args.quick else 3000
+        rtt = {"os": zenoh_round_trip_us(n)}
+        if len(cpus) >= 2:
+            rtt |= {"one_cpu": zenoh_round_trip_us(n, (cpus[-1], cpus[-1])), "two_cpus": zenoh_round_trip_us(n, (cpus[0], cpus[-1]))}
+        print("bare Zenoh round trip between two Python processes (median): "
+              + ", ".join(f"{where.replace('_', ' ')} {us:.0f} µs" for where, us in rtt.items()))
         rtf = {}
         for scenario in (("a",) if args.quick else ("a", "batting")):
             values = [launch(scenario, "lockstep", tmp)["real_time_factor"] for _ in range(repeat)]
             rtf[scenario] = float(np.median(values))
             print(f"lockstep {scenario}: real-time factor median {rtf[scenario]:.2f} over {repeat} runs ({', '.join(f'{v:.2f}' for v in values)})")
+        if not args.quick:  # the same with launch's placement and PM QoS request off: the OS decides, as before
+            values = [launch("batting", "lockstep", tmp, ["--cpus", "off", "--no-hold-cpus-awake"])["real_time_factor"]
+                      for _ in range(repeat)]
+            rtf["batting_os_placement"] = float(np.median(values))
+            print(f"lockstep batting, --cpus off --no-hold-cpus-awake: real-time factor median {rtf['batting_os_placement']:.2f} "
+                  f"({', '.join(f'{v:.2f}' for v in values)}); with launch's defaults {rtf['batting'] / rtf['batting_os_placement']:.2f}x")
         # Realtime: batting three times (3 x 3.6 s, about 10 s of 1 kHz ticks); the worst run's percentiles count.
         realtime_scenario, runs = ("a", 1) if args.quick else ("batting", 3)
         results = [launch(realtime_scenario, "realtime", tmp) for _ in range(runs)]
