@@ -99,9 +99,11 @@ def cpu_placement(spec: str, mode: str) -> dict[str, set[int]]:
 
 CONTROL_NODES = ("plant", "firmware", "optimiser")
 OBSERVER_NICE = 10
-"""Niceness added to everything but the control loop (recorder, viewer, goal, launch): they may lag
-a few ms behind, the optimiser sharing their CPU in realtime may not. With equal niceness an update
-of ~5 ms CPU took 27 ms of wall time in realtime batting, time-sliced with the recorder and launch."""
+"""Niceness added to the children outside the control loop (recorder, viewer, goal): they may lag a
+few ms behind, the optimiser sharing their CPU in realtime may not. With equal niceness an update of
+~5 ms CPU took 27 ms of wall time in realtime batting, time-sliced with the recorder. (Not launch
+itself: Linux niceness is per thread and inherited, so a reniced launch would start the control
+nodes reniced too.)"""
 
 TICK_PROCESSES = {"lockstep": ("plant", "firmware", "optimiser"), "realtime": ("plant", "firmware")}
 
@@ -433,7 +435,6 @@ def main(argv: list[str] | None = None) -> int:
                 for name, argv_ in commands.items()}
     if placement.get("launch", placement.get("rest")):
         os.sched_setaffinity(0, placement.get("launch", placement.get("rest")))
-    os.nice(OBSERVER_NICE)  # launch watches, like the recorder
     recording: Path | None = None
 
     mon = RunMonitor(sc, sc.goal_ticks(), sc.end_tick)
