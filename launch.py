@@ -102,8 +102,22 @@ OBSERVER_NICE = 10
 """Niceness added to the children outside the control loop (recorder, viewer, goal): they may lag a
 few ms behind, the optimiser sharing their CPU in realtime may not. With equal niceness an update of
 ~5 ms CPU took 27 ms of wall time in realtime batting, time-sliced with the recorder. (Not launch
-itself: Linux niceness is per thread and inherited, so a reniced launch would start the control
-nodes reniced too.)"""
+itself until every child has started: Linux niceness is per thread and inherited, so a reniced
+launch would start the control nodes reniced too.)"""
+
+
+def lower_own_priority(nice: int) -> None:
+    """Add ``nice`` to the niceness of every thread of this process (Zenoh's included; Linux), or of the process."""
+    try:
+        threads = [int(tid) for tid in os.listdir("/proc/self/task")]
+    except OSError:
+        os.nice(nice)
+        return
+    for tid in threads:
+        try:
+            os.setpriority(os.PRIO_PROCESS, tid, os.getpriority(os.PRIO_PROCESS, tid) + nice)
+        except OSError:  # the thread has ended
+            pass
 
 TICK_PROCESSES = {"lockstep": ("plant", "firmware", "optimiser"), "realtime": ("plant", "firmware")}
 
@@ -469,6 +483,7 @@ def main(argv: list[str] | None = None) -> int:
                 else:
                     print(f"      Rerun view saved to {stem.with_suffix('.rrd')} at the end")
         else:
+            lower_own_priority(OBSERVER_NICE)  # launch watches, like the recorder; every child has started
             code = _follow(args, mon, transport, children, t_launch)
     except KeyboardInterrupt:
         interrupted = True

@@ -100,3 +100,22 @@ def test_the_monitor_wakes_only_for_what_the_result_needs():
     assert not gates["command"](_command(6, (0.5, -2.0, 0.0)))
     assert gates["command"](_command(7, (0.0, 0.0, -0.1)))
     assert not gates["command"](_command(sc.end_tick, (9.0, 9.0, 9.0)))  # after the end: not part of the run
+
+
+def test_lower_own_priority_reaches_every_thread():
+    import threading
+
+    done = threading.Event()
+    worker = threading.Thread(target=done.wait, args=(10,))
+    worker.start()
+    code = ("import os, sys, threading; sys.path.insert(0, sys.argv[1]); import launch\n"
+            "e = threading.Event(); t = threading.Thread(target=e.wait, args=(10,)); t.start()\n"
+            "launch.lower_own_priority(5)\n"
+            "print(sorted({os.getpriority(os.PRIO_PROCESS, int(tid)) for tid in os.listdir('/proc/self/task')})); e.set()")
+    try:  # in a child process: niceness cannot be lowered again without privileges
+        done_run = subprocess.run([sys.executable, "-c", code, str(ROOT)], capture_output=True, text=True, timeout=120)
+    finally:
+        done.set()
+        worker.join()
+    base = os.getpriority(os.PRIO_PROCESS, 0)
+    assert done_run.stdout.strip() == f"[{min(base + 5, 19)}]", done_run.stderr
