@@ -52,7 +52,7 @@ class OptimiserNodeState:
         goals: received goals by id.
         planning: id of the goal the optimiser is planning for.
         planned: ids of every goal planned for so far.
-        last_tick: latest state tick seen (the transport's gate lets only update ticks through).
+        last_tick: latest state tick seen (also of the states the transport's gate dropped).
         next_update_tick: realtime: the next update is due at the first state from here.
     """
 
@@ -208,6 +208,8 @@ def run(state: OptimiserNodeState, transport: Transport) -> None:
     heartbeat = Heartbeat()
     while True:
         event = transport.receive(0.05)
+        # The gate keeps most states from the loop; where the run is still matters (a goal's T must lie ahead).
+        state.last_tick = max(state.last_tick, getattr(transport, "newest_tick", {}).get("state", -1))
         if event is None:
             if heartbeat.due():
                 transport.publish(*status(state))

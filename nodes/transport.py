@@ -223,7 +223,7 @@ def gate_refuses(topic: str, payload: bytes, gate: Callable[[Any], bool]) -> boo
     rejects them.
     """
     message = keys.TOPIC_MESSAGES[topic].parse_ours(payload)
-    return message is not None and not gate(message)
+    return message is not None and not gate(message)  # ZenohTransport._on_gated applies this rule
 
 
 def _topic_of(key: str) -> str:
@@ -261,6 +261,7 @@ class ZenohTransport(Transport):
         self._subscribers = []
         self._token = None
         self.gated: dict[str, int] = {}
+        self.newest_tick: dict[str, int] = {}  # of the messages a gate dropped: where the run is, for the loop
         for topic in subscribe:
             key = f"{keys.PREFIX}/{self.robot}/status/*" if topic == "status" else self.key(topic)
             callback = partial(self._on_gated, topic, gates[topic]) if topic in gates else self._on_sample
@@ -276,10 +277,12 @@ class ZenohTransport(Transport):
 
     def _on_gated(self, topic: str, gate: Callable[[Any], bool], sample: zenoh.Sample) -> None:
         payload = sample.payload.to_bytes()
-        if not gate_refuses(topic, payload, gate):
+        message = keys.TOPIC_MESSAGES[topic].parse_ours(payload)
+        if message is None or gate(message):
             self._inbox.put((str(sample.key_expr), payload, time.monotonic_ns()))
         else:
             self.gated[topic] = self.gated.get(topic, 0) + 1
+            self.newest_tick[topic] = max(self.newest_tick.get(topic, -1), message.tick)
 
     def _on_liveliness(self, sample: zenoh.Sample) -> None:
         self._inbox.put((str(sample.key_expr), sample.kind, None))
