@@ -3,141 +3,26 @@
 from __future__ import annotations
 
 import datetime as dt
-import signal
 import subprocess
 import sys
 import time
 from collections import defaultdict
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
 from pathlib import Path
 
-import numpy as np
 import pytest
 from mcap.exceptions import EndOfFile
 from mcap.reader import NonSeekingReader, make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
-from launch import free_port
 from nodes.mcap_io import RUN_METADATA, Recording, topic_suffix
 from nodes.recorder import McapRecorder, create_file, default_path, run_metadata
-from nodes.transport import BusConfig, Event, PeerAlive, Received, ZenohTransport
 from protocol import keys
-from protocol.messages import Command, GainSchedule, Goal, Header, NodeState, OptimiserTiming, State, Status
-from stack import ROOT, launched, processes, unique_robot
+from protocol.messages import State
+from stack import ROOT, unique_robot
 
 pytestmark = pytest.mark.timeout(300)
 
-ROBOT = "doggy"
-
-
-# ------------------------------------------------------------------ samples
-
-def state(k: int, sequence: int | None = None, robot: str = ROBOT) -> State:
-    """State(k) from "plant" with recognisable numbers."""
-    return State(header=Header(robot=robot, publisher="plant", sequence=k if sequence is None else sequence), tick=k,
-                 sim_time_ns=k * 1_000_000, x=np.arange(12) * 0.1 + k, bat_position=np.full(3, 0.5 * k),
-                 bat_velocity=np.full(3, -1.0 * k))
-
-
-def command(k: int, torque: tuple[float, float, float] = (1.0, -2.0, 0.25), schedule: int = 1) -> Command:
-    return Command(header=Header(robot=ROBOT, publisher="firmware", sequence=k), tick=k, torque=np.array(torque),
-                   gain_schedule_id=schedule)
-
-
-def gains(first_tick: int, horizon: int, schedule: int, sequence: int = 0) -> GainSchedule:
-    rng = np.random.default_rng(schedule)
-    return GainSchedule(header=Header(robot=ROBOT, publisher="optimiser", sequence=sequence), id=schedule,
-                        first_tick=first_tick, gains=rng.standard_normal((horizon, 3, 13)),
-                        forecast=rng.standard_normal((horizon + 1, 12)), goal_id=1,
-                        timing=OptimiserTiming(forecast_ms=1, linearise_ms=1, discretise_ms=1, dp_ms=1, total_ms=4))
-
-
-def status(node: str, sim_time_ns: int, sequence: int = 0) -> Status:
-    return Status(header=Header(robot=ROBOT, publisher=node, sequence=sequence), node=node, state=NodeState.RUNNING,
-                  sim_time_ns=sim_time_ns, counters={"ticks": 3})
-
-
-def goal() -> Goal:
-    return Goal(header=Header(robot=ROBOT, publisher="goal", sequence=0), id=1, position=np.array([0.0, 0.0, 1.9]),
-                velocity=np.array([5.0, 0.0, 0.0]), hit_time_ns=300_000_000, q_p=1.0, q_v=1.0, q_vib=0.0, r_tau=0.0)
-
-
-class FakeClock:
-    """A monotonic clock [s] the test moves by hand."""
-
-    def __init__(self) -> None:
-        self.now = 0.0
-
-    def __call__(self) -> float:
-        return self.now
-
-
-# ------------------------------------------------------------------ bus helpers (also used by test_replay)
-
-def bus_session(robot: str, connect: tuple[str, ...] = (), subscribe: tuple[str, ...] = ("status",),
-           port: int | None = None) -> ZenohTransport:
-    """A test-side Zenoh session on loopback that watches liveliness."""
-    config = BusConfig(robot=robot, listen=(f"tcp/127.0.0.1:{port or free_port()}",), connect=connect)
-    return ZenohTransport(config, "tester", subscribe=subscribe, watch=True)
-
-
-def wait_for(bus: ZenohTransport, predicate: Callable[[Event], bool], what: str, *,
-             watch: tuple[subprocess.Popen, ...] = (), timeout_s: float = 120.0) -> Event:
-    """The first event that satisfies ``predicate``; fail early if a watched process exits."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        event = bus.receive(0.05)
-        if event is not None and predicate(event):
-            return event
-        for process in watch:
-            if process.poll() is not None:
-                output = process.communicate()[0]
-                raise AssertionError(f"waiting for {what}: expected {process.args[2]} to run, it exited "
-                                     f"with {process.returncode}:\n{output}")
-    raise AssertionError(f"expected {what} within {timeout_s} s, it did not come")
-
-
-def recorder_status(counter: str, at_least: int) -> Callable[[Event], bool]:
-    """Predicate: a recorder Status whose ``counter`` reached ``at_least``."""
-    return lambda e: (isinstance(e, Received) and e.topic == "status" and e.message.node == "recorder"
-                      and e.message.counters.get(counter, 0) >= at_least)
-
-
-@contextmanager
-def running_recorder(robot: str, path: Path, *extra: str) -> Iterator[tuple[subprocess.Popen, str, ZenohTransport]]:
-    """A recorder process listening on its own port, alive (token seen); its process, endpoint and a tester session."""
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    argv = [sys.executable, "-m", "nodes.recorder", "--robot", robot, "--listen", endpoint, "--file", str(path), *extra]
-    with processes(argv) as (recorder,):
-        bus = bus_session(robot, connect=(endpoint,))
-        try:
-            wait_for(bus, lambda e: isinstance(e, PeerAlive) and e.node == "recorder", "the recorder's liveliness token",
-                     watch=(recorder,))
-            yield recorder, endpoint, bus
-        finally:
-            bus.close()
-
-
-def stop(process: subprocess.Popen, timeout_s: float = 30.0) -> tuple[int, str]:
-    """SIGTERM, then its exit code and output."""
-    process.send_signal(signal.SIGTERM)
-    output, _ = process.communicate(timeout=timeout_s)
-    return process.returncode, output
-
-
-def record_lockstep_run(tmp: Path, scenario: str) -> tuple[Path, dict, str]:
-    """Record a lockstep run of ``scenario`` (recorder alive before launch starts): file, launch's result, robot."""
-    robot = unique_robot()
-    path = tmp / f"{scenario}.mcap"
-    with running_recorder(robot, path, "--scenario", scenario) as (recorder, endpoint, _):
-        # Every node connects to the recorder directly: through gossip alone its first messages could miss it.
-        with launched(tmp, "--scenario", scenario, "--no-record", "--connect", endpoint, robot=robot) as run:
-            code = run.wait(timeout=300)
-            assert code == 0, f"expected launch.py to exit 0, got {code}:\n{run.output}"
-        code, output = stop(recorder)
-        assert code == 0, f"expected the recorder to exit 0 on SIGTERM, got {code}:\n{output}"
-    return path, run.result()[scenario], robot
+from recordings import FakeClock, command, gains, goal, record_lockstep_run, recorder_status, running_recorder, state, status, stop, wait_for
 
 
 # ------------------------------------------------------------------ without the bus

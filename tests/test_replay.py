@@ -20,7 +20,7 @@ from nodes.replay import ClockTick, Payload, Selection, paced, replay_items, ver
 from protocol import keys
 from protocol.messages import Clock, Command, Header, Message, State
 from stack import ROOT, processes, unique_robot
-from test_recorder import FakeClock, bus_session, command, gains, goal, record_lockstep_run, state, status
+from recordings import FakeClock, bus_session, command, gains, goal, record_lockstep_run, state, status
 
 pytestmark = pytest.mark.timeout(300)
 

@@ -1,19 +1,11 @@
-"""nodes.recording and nodes.report on MCAP files of a real in-process run, written by the real recorder.
-
-The run: the plant, firmware, optimiser and goal nodes' own step functions
-on a MemoryBus (tests/memory_stack.py), lockstep, scenario c (the paper's
-disturbance experiment). A "recorder" endpoint on the bus sees every
-payload, and nodes.recorder.McapRecorder writes them as the recorder node
-does. ``write_recording`` is also used by tests/test_viewer.py.
-"""
+"""nodes.recording and nodes.report on MCAP files of a real in-process run, written by the real recorder
+(the run and its writer are in tests/recordings.py, shared with tests/test_viewer.py)."""
 
 from __future__ import annotations
 
 import os
 import subprocess
 import sys
-from dataclasses import dataclass
-from functools import cache
 from pathlib import Path
 
 import numpy as np
@@ -21,72 +13,12 @@ import pytest
 from matplotlib import image as mpimg
 from mcap.writer import Writer
 
-from memory_stack import MemoryStack
-from nodes.recorder import McapRecorder, run_metadata
 from nodes.recording import RecordingError, goal_outcomes, load
 from nodes.scenarios import scenario
-from nodes.transport import MemoryBus
-from protocol import keys
 from protocol import messages as msg
-from tloc_core.optimiser import warm_up
 
-ROOT = Path(__file__).resolve().parents[1]
-ROBOT = "doggy"
-WALL_START_NS = 1_797_000_000_000_000_000  # receive wall time of the first message [ns]
-
-
-@dataclass(frozen=True)
-class Recorded:
-    """One payload as the recorder received it: the Zenoh key it came on, and its bytes."""
-
-    key: str
-    payload: bytes
-
-
-def _key(topic: str, payload: bytes) -> str:
-    """The Zenoh key of a MemoryBus topic (the bus has one "status" topic; Zenoh one key per node)."""
-    if topic == "status":
-        return keys.status(ROBOT, msg.Status.decode(payload).node)
-    return f"{keys.PREFIX}/{ROBOT}/{topic}"
-
-
-@cache
-def recorder_metadata() -> dict[str, str]:
-    """The "tloc.run" record as the recorder node writes it (scenario, robot, the parameter TOML, versions, …)."""
-    return run_metadata("c", ROBOT, "zstd")
-
-
-@cache
-def run_scenario(name: str = "c") -> tuple[Recorded, ...]:
-    """Every payload of one lockstep run of scenario ``name``, in the order the recorder received them."""
-    sc = scenario(name)
-    warm_up(sc.params.robot, sc.params.timing)  # as the optimiser node does before it announces itself
-    bus = MemoryBus(ROBOT)
-    recorder = bus.endpoint("recorder", tuple(keys.TOPIC_MESSAGES))  # before the stack: it sees the goals too
-    MemoryStack(sc, bus=bus).run()
-    return tuple(Recorded(_key(topic, payload), payload) for topic, payload in recorder.inbox)
-
-
-def write_recording(path: Path, records: tuple[Recorded, ...] | None = None, *, garbage: int = 0,
-                    chunk_bytes: int = 64 * 1024) -> Path:
-    """An MCAP file of ``records`` (default: the scenario c run), written by the recorder's McapRecorder.
-
-    ``garbage`` adds that many undecodable payloads on tloc/<robot>/state (the recorder files them
-    under tloc/<robot>/state/rejected).
-    """
-    records = run_scenario() if records is None else records
-    garbage_records = (Recorded(f"{keys.PREFIX}/{ROBOT}/state", b"\x07garbage"),) * garbage
-    with path.open("wb") as stream:
-        recorder = McapRecorder(stream, metadata=recorder_metadata(), chunk_bytes=chunk_bytes)
-        for i, r in enumerate((*records, *garbage_records)):
-            recorder.record(r.key, r.payload, WALL_START_NS + 1000 * i)
-        recorder.finish()
-    return path
-
-
-def decoded(cls: type[msg.Message]) -> list:
-    """The run's messages of one type, decoded here (independently of nodes.recording)."""
-    return [cls.decode(r.payload) for r in run_scenario() if keys.parse_key(r.key).message_class is cls]
+from recordings import ROBOT, decoded, recorder_metadata, run_scenario, write_recording
+from stack import ROOT
 
 
 @pytest.fixture(scope="module")

@@ -23,14 +23,14 @@ import numpy as np
 import pyarrow as pa
 import pytest
 
-from stack import free_port
 from rerun.chunk import RrdReader
 
 from nodes.transport import BusConfig, PeerAlive, Received, ZenohTransport
 from protocol import keys
 from protocol import messages as msg
 
-from test_report import ROOT, decoded, run_scenario, write_recording  # the shared in-process run
+from recordings import decoded, run_scenario, write_recording  # the shared in-process run
+from stack import ROOT, free_port
 
 POLICIES = 6  # scenario c: one policy per 50 ms update before T = 0.3 s
 
