@@ -73,7 +73,7 @@ def cpu_placement(spec: str, mode: str) -> dict[str, set[int]]:
     the optimiser at update ticks) in which one process works at a time:
     between processes on one CPU a hand-off is a context switch, between
     CPUs a cross-CPU wake-up, which costs far more on this VM (a bare Zenoh
-    round trip: 55 µs on one CPU, 170 µs across two). In realtime the
+    round trip: 52-59 µs on one CPU, 176-324 µs across two). In realtime the
     optimiser computes while the chain runs, so it goes to the others.
     Measured with benchmarks/bench_stack.py: see the README.
     """
@@ -118,6 +118,7 @@ def lower_own_priority(nice: int) -> None:
             os.setpriority(os.PRIO_PROCESS, tid, os.getpriority(os.PRIO_PROCESS, tid) + nice)
         except OSError:  # the thread has ended
             pass
+
 
 TICK_PROCESSES = {"lockstep": ("plant", "firmware", "optimiser"), "realtime": ("plant", "firmware")}
 
