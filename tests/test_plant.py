@@ -104,3 +104,20 @@ def test_bat_motion_equals_kinematics(robot, rng):
         p, v = bat_motion(robot, x)
         np.testing.assert_allclose(p, _f_kin(robot, x[:3]), atol=1e-14)
         np.testing.assert_allclose(v, _f_vel(robot, x[:3], x[3:6]), atol=1e-13)
+
+
+def test_read_only_inputs_need_no_second_compilation(model):
+    """Decoded messages hold read-only arrays; numba would compile every kernel again for them, mid-run."""
+    from tloc_core import plant as P
+
+    plant = Plant(model=model)
+    x, u, d = np.zeros(12), np.ones(3), np.full(3, 0.1)
+    P.plant_step(plant, x, u, d, 1e-3)
+    P.simulate_policy(plant, x, np.zeros((4, 3, 13)), d, 1e-3)
+    kernels = (P._rk4_kernel, P._policy_rollout_kernel)
+    before = [len(k.signatures) for k in kernels]
+    for a in (x, u, d):
+        a.flags.writeable = False
+    P.plant_step(plant, x, u, d, 1e-3)
+    P.simulate_policy(plant, x, np.zeros((4, 3, 13)), d, 1e-3)
+    assert [len(k.signatures) for k in kernels] == before

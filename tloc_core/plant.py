@@ -143,7 +143,9 @@ def _check_step_inputs(x: np.ndarray, u: np.ndarray, tau_dist: np.ndarray | None
     if not (np.isfinite(dt) and dt > 0.0):
         raise ValueError(f"dt: expected a positive finite step [s], got {dt!r}")
     tau = np.zeros(3) if tau_dist is None else _points(tau_dist, 3, "tau_dist")[0]
-    return _points(x, STATE_DIM, "x")[0], _points(u, INPUT_DIM, "u")[0], tau
+    # Writable copies: decoded messages hold read-only arrays, and numba compiles a second specialisation
+    # of every kernel for those at their first call (12 ms inside an optimiser update, in the middle of a run).
+    return np.array(_points(x, STATE_DIM, "x")[0]), np.array(_points(u, INPUT_DIM, "u")[0]), np.array(tau)
 
 
 def plant_step(plant: Plant, x: np.ndarray, u: np.ndarray, tau_dist: np.ndarray | None, dt: float) -> np.ndarray:
