@@ -350,13 +350,21 @@ class Optimiser:
 
 
 def warm_up(robot: Robot, timing: Timing, settings: OptimiserSettings | None = None) -> None:
-    """Run two tiny updates so that every compiled kernel is loaded before timing matters.
+    """Run two tiny updates and one long one so that nothing is loaded or mapped for the first time later.
 
     numba compiles (or loads from its cache) on first call; a node or an
     experiment calls this once at start so that its first real update is not
-    charged hundreds of milliseconds of compilation.
+    charged hundreds of milliseconds of compilation. The long update (500
+    ticks, the longest horizon the benchmarks plan) makes the allocator map
+    the memory a real update needs: without it the first real update at
+    N = 300 took 7.0 ms instead of 4.6 (benchmarks/bench_optimiser.py machine).
     """
     optimiser = Optimiser(robot, timing, settings=settings)
     optimiser.set_goal(Goal(p_m=np.array([0.0, 0.3, 1.85]), v_mps=np.array([0.5, 0.0, 0.0]), T_tick=20))
     optimiser.update(np.zeros(12), 0)
     optimiser.update(np.zeros(12), 5)
+    optimiser.set_goal(Goal(p_m=np.array([0.0, 0.3, 1.85]), v_mps=np.array([0.5, 0.0, 0.0]), T_tick=WARM_UP_HORIZON))
+    optimiser.update(np.zeros(12), 0)
+
+
+WARM_UP_HORIZON = 500
