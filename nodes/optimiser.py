@@ -209,7 +209,7 @@ def run(state: OptimiserNodeState, transport: Transport) -> None:
     while True:
         event = transport.receive(0.05)
         # The gate keeps most states from the loop; where the run is still matters (a goal's T must lie ahead).
-        state.last_tick = max(state.last_tick, getattr(transport, "newest_tick", {}).get("state", -1))
+        state.last_tick = max(state.last_tick, transport.newest_tick.get("state", -1))
         if event is None:
             if heartbeat.due():
                 transport.publish(*status(state))

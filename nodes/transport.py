@@ -175,6 +175,7 @@ class Transport(abc.ABC):
         self.node = keys.validate_name(node, "node name")
         self._sequence: dict[str, int] = {}
         self.published: dict[str, int] = {}
+        self.newest_tick: dict[str, int] = {}  # of the messages a gate dropped: where the run is, for the loop
 
     def header(self, topic: str) -> Header:
         """The next header for a message on ``topic``: sequence numbers count per publisher and topic."""
@@ -211,9 +212,10 @@ def _decode(topic: str, payload: bytes, receive_ns: int) -> Received | Rejected:
         return Rejected(topic, str(error))
 
 
-def gate_refuses(topic: str, payload: bytes, gate: Callable[[Any], bool]) -> bool:
-    """Whether a gate drops ``payload``: only a well-formed message of ours (it parses as the topic's
-    protobuf type, with our schema version and type) that the gate does not want.
+def refused_by_gate(topic: str, payload: bytes, gate: Callable[[Any], bool]) -> Any | None:
+    """The parsed message if a gate drops ``payload``, else None: only a well-formed message of ours
+    (it parses as the topic's protobuf type, with our schema version and type) that the gate does
+    not want is dropped.
 
     The gate sees the parsed protobuf message, not the validated dataclass:
     parsing costs a few µs where full decoding costs ten times that. Anything
@@ -223,7 +225,7 @@ def gate_refuses(topic: str, payload: bytes, gate: Callable[[Any], bool]) -> boo
     rejects them.
     """
     message = keys.TOPIC_MESSAGES[topic].parse_ours(payload)
-    return message is not None and not gate(message)  # ZenohTransport._on_gated applies this rule
+    return message if message is not None and not gate(message) else None
 
 
 def _topic_of(key: str) -> str:
@@ -239,7 +241,7 @@ class ZenohTransport(Transport):
         gates: Mapping[str, Callable[[Any], bool]] | None = None,
     ) -> None:
         """``gates``: topic -> predicate on the parsed protobuf message; well-formed messages it
-        refuses are dropped and counted in ``gated[topic]`` (see :func:`gate_refuses`)."""
+        refuses are dropped and counted in ``gated[topic]`` (see :func:`refused_by_gate`)."""
         super().__init__(config.robot, node)
         self.config = config
         # Waking a thread blocked on the inbox costs ~100 µs here; a node whose
@@ -261,7 +263,6 @@ class ZenohTransport(Transport):
         self._subscribers = []
         self._token = None
         self.gated: dict[str, int] = {}
-        self.newest_tick: dict[str, int] = {}  # of the messages a gate dropped: where the run is, for the loop
         for topic in subscribe:
             key = f"{keys.PREFIX}/{self.robot}/status/*" if topic == "status" else self.key(topic)
             callback = partial(self._on_gated, topic, gates[topic]) if topic in gates else self._on_sample
@@ -277,12 +278,12 @@ class ZenohTransport(Transport):
 
     def _on_gated(self, topic: str, gate: Callable[[Any], bool], sample: zenoh.Sample) -> None:
         payload = sample.payload.to_bytes()
-        message = keys.TOPIC_MESSAGES[topic].parse_ours(payload)
-        if message is None or gate(message):
+        dropped = refused_by_gate(topic, payload, gate)
+        if dropped is None:
             self._inbox.put((str(sample.key_expr), payload, time.monotonic_ns()))
         else:
             self.gated[topic] = self.gated.get(topic, 0) + 1
-            self.newest_tick[topic] = max(self.newest_tick.get(topic, -1), message.tick)
+            self.newest_tick[topic] = max(self.newest_tick.get(topic, -1), dropped.tick)
 
     def _on_liveliness(self, sample: zenoh.Sample) -> None:
         self._inbox.put((str(sample.key_expr), sample.kind, None))
