@@ -19,15 +19,11 @@ complete; 2 bad command line; 130 interrupted.
 
 from __future__ import annotations
 
-import os
-
-for _name in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_name, "1")
-
 import argparse
 import contextlib
 import datetime as _dt
 import json
+import os
 import platform
 import random
 import signal
@@ -40,11 +36,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterator
 
-import numpy as np
-
 ROOT = Path(__file__).resolve().parent
 sys.path.insert(0, str(ROOT))
 
+import nodes  # noqa: E402,F401  (first: one BLAS thread and one Zenoh runtime thread, before numpy and zenoh load)
+import numpy as np  # noqa: E402
 from nodes.scenarios import SCENARIOS, Scenario, scenario  # noqa: E402
 from nodes.transport import BusConfig, PeerAlive, PeerLost, Received, Rejected, ZenohTransport  # noqa: E402
 from protocol.messages import NodeState  # noqa: E402
@@ -365,7 +361,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                              "then wakes its receiver ~100 µs sooner on a VM (default: on)")
     args = parser.parse_args(argv)
     try:
-        cpu_placement(args.cpus, args.mode)
+        args.placement = cpu_placement(args.cpus, args.mode)
     except ValueError as error:
         parser.error(str(error))
     if args.latency_ms is None:
@@ -444,12 +440,12 @@ def main(argv: list[str] | None = None) -> int:
     stem = args.recordings / f"{stamp}-{sc.name}"
     commands = {**observer_commands(args, bus, endpoint, observer_endpoints, stem),
                 **node_commands(args, bus, endpoint, tuple(observer_endpoints.values()))}
-    placement = cpu_placement(args.cpus, args.mode)
+    placement = args.placement
     children = {name: Child(name, argv_, run_dir / f"{name}.log", cpus=placement.get(name, placement.get("rest")),
                             nice=0 if name in CONTROL_NODES else OBSERVER_NICE)
                 for name, argv_ in commands.items()}
-    if placement.get("launch", placement.get("rest")):
-        os.sched_setaffinity(0, placement.get("launch", placement.get("rest")))
+    if own_cpus := placement.get("launch", placement.get("rest")):
+        os.sched_setaffinity(0, own_cpus)
     recording: Path | None = None
 
     mon = RunMonitor(sc, sc.goal_ticks(), sc.end_tick)
@@ -561,9 +557,9 @@ def _report(args, sc: Scenario, mon: RunMonitor, children: dict[str, Child], cod
     rtf = mon.rtf()
     print(f"peak |u| per axis: ({', '.join(f'{u:.1f}' for u in mon.peak_torque)}) N m"
           + (f"; real-time factor {rtf:.2f}" if rtf else ""))
-    nodes = {name: {"state": NodeState(s.state).name, "counters": dict(s.counters), "last_error": s.last_error}
+    node_reports = {name: {"state": NodeState(s.state).name, "counters": dict(s.counters), "last_error": s.last_error}
              for name, s in sorted(mon.status.items())}
-    for name, info in nodes.items():
+    for name, info in node_reports.items():
         # Per-topic detail (keys with a dot, e.g. the recorder's "state.bytes") stays in the JSON.
         counters = ", ".join(f"{k} {v}" for k, v in sorted(info["counters"].items()) if "." not in k)
         print(f"  {name:<9} {info['state']:<8} {counters}" + (f"  last error: {info['last_error']}" if info["last_error"] else ""))
@@ -583,7 +579,7 @@ def _report(args, sc: Scenario, mon: RunMonitor, children: dict[str, Child], cod
             "wall_s": wall_s,
             "completed": mon.complete and children["plant"].returncode() == 0,
             "interrupted": interrupted,
-            "nodes": nodes,
+            "nodes": node_reports,
             "exit_codes": exit_codes,
             "failed_nodes": mon.failed,
             "rejected_by_launch": mon.rejected,

@@ -74,13 +74,15 @@ else:
 s.close()
 '''
     port = free_port()
-    pin = (lambda cpu: (lambda: os.sched_setaffinity(0, {cpu}))) if cpus else (lambda cpu: None)
+    def pin(which: int):
+        return (lambda: os.sched_setaffinity(0, {cpus[which]})) if cpus else None
+
     env = dict(os.environ, ZENOH_RUNTIME=ZENOH_RUNTIME)  # as in every node
-    pong = subprocess.Popen([sys.executable, "-c", code, "pong", str(port), "0"], env=env, preexec_fn=pin(cpus and cpus[0]))
+    pong = subprocess.Popen([sys.executable, "-c", code, "pong", str(port), "0"], env=env, preexec_fn=pin(0))
     try:
         time.sleep(0.5)
         ping = subprocess.run([sys.executable, "-c", code, "ping", str(port), str(count)], capture_output=True, text=True,
-                              timeout=120, env=env, preexec_fn=pin(cpus and cpus[1]))
+                              timeout=120, env=env, preexec_fn=pin(1))
         return float(ping.stdout.strip())
     finally:
         pong.kill()

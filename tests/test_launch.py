@@ -46,16 +46,20 @@ def test_a_bad_cpus_option_is_a_usage_error():
     assert done.returncode == 2 and "--cpus: expected auto, off or NAME=CPU" in done.stderr
 
 
+def _holds_cpu_latency_request() -> bool:
+    """Whether this process has /dev/cpu_dma_latency open (the kernel keeps the request while it does)."""
+    fds = (Path(f"/proc/self/fd/{fd}") for fd in os.listdir("/proc/self/fd"))
+    return any(fd.exists() and fd.resolve() == Path("/dev/cpu_dma_latency") for fd in fds)
+
+
 def test_idle_cpus_awake_says_what_it_did_and_releases_the_request():
     with launch.idle_cpus_awake(False) as what:
         assert what == "off"
     with launch.idle_cpus_awake(True) as what:
         assert what == "held at 0 µs" or what.startswith("not available")
-        if what == "held at 0 µs":  # the kernel keeps the request while our file is open
-            assert any(Path(f"/proc/self/fd/{fd}").resolve() == Path("/dev/cpu_dma_latency")
-                       for fd in map(int, os.listdir("/proc/self/fd")) if Path(f"/proc/self/fd/{fd}").exists())
-    assert not any(Path(f"/proc/self/fd/{fd}").resolve() == Path("/dev/cpu_dma_latency")
-                   for fd in map(int, os.listdir("/proc/self/fd")) if Path(f"/proc/self/fd/{fd}").exists())
+        if what == "held at 0 µs":
+            assert _holds_cpu_latency_request()
+    assert not _holds_cpu_latency_request()
 
 
 def test_sleep_until_returns_at_the_time_not_before():
@@ -103,19 +107,11 @@ def test_the_monitor_wakes_only_for_what_the_result_needs():
 
 
 def test_lower_own_priority_reaches_every_thread():
-    import threading
-
-    done = threading.Event()
-    worker = threading.Thread(target=done.wait, args=(10,))
-    worker.start()
     code = ("import os, sys, threading; sys.path.insert(0, sys.argv[1]); import launch\n"
             "e = threading.Event(); t = threading.Thread(target=e.wait, args=(10,)); t.start()\n"
             "launch.lower_own_priority(5)\n"
             "print(sorted({os.getpriority(os.PRIO_PROCESS, int(tid)) for tid in os.listdir('/proc/self/task')})); e.set()")
-    try:  # in a child process: niceness cannot be lowered again without privileges
-        done_run = subprocess.run([sys.executable, "-c", code, str(ROOT)], capture_output=True, text=True, timeout=120)
-    finally:
-        done.set()
-        worker.join()
+    # In a child process: niceness cannot be lowered again without privileges.
+    done_run = subprocess.run([sys.executable, "-c", code, str(ROOT)], capture_output=True, text=True, timeout=120)
     base = os.getpriority(os.PRIO_PROCESS, 0)
     assert done_run.stdout.strip() == f"[{min(base + 5, 19)}]", done_run.stderr
