@@ -189,8 +189,33 @@ def _packed(message_name: str, fields: tuple[tuple[str, Sequence[float], int], .
     for name, values, count in fields:
         if len(values) != count:
             raise ProtocolError(f"{message_name}.{name}: expected {count} values, got {len(values)}")
-    flat = np.fromiter(itertools.chain.from_iterable(values for _, values, _ in fields), np.float64,
-                       sum(count for *_, count in fields))
+    flat = np.fromiter(itertools.chain.from_iterable([values for _, values, _ in fields]), np.float64)
+    return _finite_views(message_name, fields, flat)
+
+
+def _vectors(message_name: str, fields: tuple[tuple[str, object, int], ...]) -> list[np.ndarray]:
+    """Read-only float64 copies of vector fields (name, value, expected length), all finite.
+
+    As :func:`_packed`, for construction: one copy holds them all, so the
+    message never changes with the caller's arrays, and each field is a view
+    of it. State and Command are built every 1 ms tick; three separate
+    copies and checks cost three times as much.
+    """
+    parts = []
+    for name, value, count in fields:
+        try:
+            part = np.asarray(value, dtype=np.float64)
+        except (TypeError, ValueError) as error:
+            raise ProtocolError(f"{message_name}.{name}: expected an array of floats, got {type(value).__name__}") from error
+        if part.shape != (count,):
+            raise ProtocolError(f"{message_name}.{name}: expected shape {(count,)}, got {part.shape}")
+        parts.append(part)
+    return _finite_views(message_name, fields, np.concatenate(parts) if len(parts) > 1 else parts[0].copy())
+
+
+def _finite_views(message_name: str, fields: tuple[tuple[str, Any, int], ...], flat: np.ndarray) -> list[np.ndarray]:
+    """``flat`` made read-only and split into one view per field, after checking it is all finite
+    (the error names the first field with a NaN or inf, and its index)."""
     if not np.isfinite(flat).all():
         start = 0
         for name, _, count in fields:
@@ -342,7 +367,9 @@ def _header_from_pb(cls: type[Message], message: Any) -> Header:
         raise ProtocolError(f"{name}.header.schema_version: expected {SCHEMA_VERSION}, got {header.schema_version}")
     if header.type != cls._TYPE:
         raise ProtocolError(f"{name}.header.type: expected {_type_name(cls._TYPE)}, got {_type_name(header.type)}")
-    return Header(robot=header.robot, publisher=header.publisher, sequence=header.sequence)
+    # A decoded uint64 is always a valid sequence; only the names need checking (and are cached).
+    return _decoded(Header, robot=validate_name(header.robot, "Header.robot"),
+                    publisher=validate_name(header.publisher, "Header.publisher"), sequence=header.sequence)
 
 
 @functools.cache
@@ -385,9 +412,11 @@ class State(Message):
     def _validate(self) -> None:
         _set(self, "tick", _uint64("State.tick", self.tick))
         _set(self, "sim_time_ns", _time_ns("State.sim_time_ns", self.sim_time_ns))
-        _set(self, "x", _array("State.x", self.x, (STATE_DIM,)))
-        _set(self, "bat_position", _array("State.bat_position", self.bat_position, (CARTESIAN_DIM,)))
-        _set(self, "bat_velocity", _array("State.bat_velocity", self.bat_velocity, (CARTESIAN_DIM,)))
+        x, p, v = _vectors("State", (("x", self.x, STATE_DIM), ("bat_position", self.bat_position, CARTESIAN_DIM),
+                                     ("bat_velocity", self.bat_velocity, CARTESIAN_DIM)))
+        _set(self, "x", x)
+        _set(self, "bat_position", p)
+        _set(self, "bat_velocity", v)
 
     def _fill(self, message: Any) -> None:
         message.tick = self.tick
@@ -418,7 +447,8 @@ class Command(Message):
 
     def _validate(self) -> None:
         _set(self, "tick", _uint64("Command.tick", self.tick))
-        _set(self, "torque", _array("Command.torque", self.torque, (N_JOINTS,)))
+        (torque,) = _vectors("Command", (("torque", self.torque, N_JOINTS),))
+        _set(self, "torque", torque)
         _set(self, "gain_schedule_id", _uint64("Command.gain_schedule_id", self.gain_schedule_id))
 
     def _fill(self, message: Any) -> None:

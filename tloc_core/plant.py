@@ -22,6 +22,7 @@ against a much finer adaptive integration.
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -135,17 +136,34 @@ def _rk4_kernel(x0, u, tau_dist, dt, substeps, fr, inertia, mass_com, g, B, K, D
     return x
 
 
+def _vector(value: object, size: int, name: str) -> np.ndarray:
+    """A writable float64 copy of ``value`` with shape (size,), or a ValueError saying what came.
+
+    Writable copies: decoded messages hold read-only arrays, and numba compiles a second specialisation
+    of every kernel for those at their first call (12 ms inside an optimiser update, in the middle of a run).
+    """
+    a = np.array(value, dtype=np.float64)
+    if a.shape != (size,):
+        raise ValueError(f"{name}: expected shape ({size},), got {a.shape}")
+    return a
+
+
 def _check_step_inputs(x: np.ndarray, u: np.ndarray, tau_dist: np.ndarray | None, dt: float):
-    """Validated (x (12,), u (3,), τ_dist (3,)) as float arrays, or a ValueError saying what came."""
-    for value, name, size in ((x, "x", STATE_DIM), (u, "u", INPUT_DIM), (tau_dist, "tau_dist", 3)):
-        if value is not None and np.shape(value) != (size,):
-            raise ValueError(f"{name}: expected shape ({size},), got {np.shape(value)}")
-    if not (np.isfinite(dt) and dt > 0.0):
+    """Validated (x (12,), u (3,), τ_dist (3,)) as writable float64 copies, or a ValueError saying what came.
+
+    This runs every 1 ms tick in the plant node, so the finiteness of all
+    three is checked in one pass (a NumPy call costs ~1 µs here) and the
+    offending input is named only once one is found.
+    """
+    inputs = (_vector(x, STATE_DIM, "x"), _vector(u, INPUT_DIM, "u"),
+              np.zeros(3) if tau_dist is None else _vector(tau_dist, 3, "tau_dist"))
+    if not np.isfinite(np.concatenate(inputs)).all():
+        for value, name in zip(inputs, ("x", "u", "tau_dist")):
+            if not np.isfinite(value).all():
+                raise ValueError(f"{name}: expected finite values, got {value.tolist()}")
+    if not (math.isfinite(dt) and dt > 0.0):
         raise ValueError(f"dt: expected a positive finite step [s], got {dt!r}")
-    tau = np.zeros(3) if tau_dist is None else _points(tau_dist, 3, "tau_dist")[0]
-    # Writable copies: decoded messages hold read-only arrays, and numba compiles a second specialisation
-    # of every kernel for those at their first call (12 ms inside an optimiser update, in the middle of a run).
-    return np.array(_points(x, STATE_DIM, "x")[0]), np.array(_points(u, INPUT_DIM, "u")[0]), np.array(tau)
+    return inputs
 
 
 def plant_step(plant: Plant, x: np.ndarray, u: np.ndarray, tau_dist: np.ndarray | None, dt: float) -> np.ndarray:
