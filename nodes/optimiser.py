@@ -8,6 +8,16 @@ time T. At every update tick k it plans for the earliest goal still ahead
 (T > k + D) and publishes a GainSchedule from tick k + D; with nothing to
 plan it publishes an empty schedule (N = 0) as the update's acknowledgement.
 
+A goal's last update plans the following goal too, when the next update's
+schedule would only start after T (realtime, or a lockstep latency D that
+puts T between two updates' first ticks): the *hand-over*, planned from the
+state the current schedule forecasts at T and applying from T. Without it the
+firmware would hold its safe (zero-torque) command from T until the next
+update's schedule arrives: at least D ticks, with the robot at speed right
+after a hit. In lockstep it is published before the update's own schedule,
+so the firmware, waiting for that answer, has it before it goes on
+(deterministic); in realtime after it, so it does not delay it.
+
 Bad goals (T not after the current time, NaN — the latter never get past
 decoding) are reported on Status and ignored; an unreachable p is not an
 error: the distance is minimised, as the paper says. Updates that take
@@ -39,6 +49,16 @@ log = logging.getLogger("tloc.optimiser")
 NODE = "optimiser"
 
 
+@dataclass(frozen=True)
+class HandOver:
+    """A plan still to make for the goal after the current one: from the state the current
+    schedule forecasts at first_tick (the current goal's T), x (12,)."""
+
+    goal: msg.Goal
+    first_tick: int
+    x: np.ndarray
+
+
 @dataclass
 class OptimiserNodeState:
     """What the optimiser node holds.
@@ -54,6 +74,7 @@ class OptimiserNodeState:
         planned: ids of every goal planned for so far.
         last_tick: latest state tick seen (also of the states the transport's gate dropped).
         next_update_tick: realtime: the next update is due at the first state from here.
+        handover: the hand-over still to plan after this update, if any.
     """
 
     optimiser: Optimiser
@@ -66,6 +87,7 @@ class OptimiserNodeState:
     planned: set[int] = field(default_factory=set)  # ids of the goals planned for at least once
     last_tick: int = -1
     next_update_tick: int = 0
+    handover: HandOver | None = None
     health: NodeHealth = field(default_factory=lambda: NodeHealth(NODE, NodeState.WAITING))
 
     @property
@@ -138,43 +160,79 @@ def _next_id(state: OptimiserNodeState) -> int:
     return int(state.health.counters["schedules"])
 
 
+def _plan_for(state: OptimiserNodeState, goal: msg.Goal, tick: int) -> None:
+    """Make ``goal`` the optimiser's goal, unless it already is (then the next update warm-starts)."""
+    key = _goal_key(goal)
+    if state.planning == key:
+        return
+    weights = Weights(q_p=goal.q_p, q_v=goal.q_v, q_vib=goal.q_vib, r_tau=goal.r_tau)
+    state.optimiser.set_goal(Goal(p_m=goal.position, v_mps=goal.velocity, T_tick=goal_tick(state, goal),
+                                  weights=weights, goal_id=goal.id))
+    state.planning = key
+    state.planned.add(goal.id)
+    log.info("planning for goal %d from tick %d", goal.id, tick)
+
+
+def _schedule_message(state: OptimiserNodeState, schedule, goal: msg.Goal) -> msg.GainSchedule:
+    """The GainSchedule message of one optimiser update, counted (updates, overruns, time)."""
+    t = schedule.timings
+    c = state.health.counters
+    c["updates"] += 1
+    if t.total_ms > state.timing.optimiser_period_s * 1e3:
+        c["overruns"] += 1
+        log.warning("update from tick %d took %.1f ms, over the %.0f ms budget", schedule.first_tick, t.total_ms,
+                    state.timing.optimiser_period_s * 1e3)
+    c["update_us_total"] += int(t.total_ms * 1e3)
+    c["update_us_max"] = max(c["update_us_max"], int(t.total_ms * 1e3))
+    return msg.GainSchedule(
+        header=state.header("gains"), id=_next_id(state), first_tick=schedule.first_tick,
+        gains=schedule.gains, forecast=schedule.forecast, goal_id=goal.id,
+        timing=msg.OptimiserTiming(forecast_ms=t.forecast_ms, linearise_ms=t.linearise_ms,
+                                   discretise_ms=t.discretise_ms, dp_ms=t.dp_ms, total_ms=t.total_ms),
+    )
+
+
+def _following_goal(state: OptimiserNodeState, T: int) -> msg.Goal | None:
+    """The earliest goal due after tick T."""
+    later = [g for g in state.goals.values() if goal_tick(state, g) > T]
+    return min(later, key=lambda g: (goal_tick(state, g), g.id)) if later else None
+
+
 def update(state: OptimiserNodeState, s: msg.State) -> list[Output]:
-    """One Algorithm 1 update from State(k), as a GainSchedule from k + D."""
+    """One Algorithm 1 update from State(k), as a GainSchedule from k + D (and a hand-over to plan, if due)."""
     k = s.tick
     first_tick = k + state.latency_ticks
     goal = _active_goal(state, k)
     if goal is None:
         state.health.state = NodeState.WAITING
         return [("gains", _acknowledge(state, first_tick, s.x))]
-    key = _goal_key(goal)
-    if state.planning != key:
-        weights = Weights(q_p=goal.q_p, q_v=goal.q_v, q_vib=goal.q_vib, r_tau=goal.r_tau)
-        state.optimiser.set_goal(Goal(p_m=goal.position, v_mps=goal.velocity, T_tick=goal_tick(state, goal),
-                                      weights=weights, goal_id=goal.id))
-        state.planning = key
-        state.planned.add(goal.id)
-        log.info("planning for goal %d from tick %d", goal.id, k)
+    _plan_for(state, goal, k)
     state.health.state = NodeState.RUNNING
     try:
         schedule = state.optimiser.update(s.x, k, latency_ticks=state.latency_ticks)
     except ValueError as error:
         state.health.error(log, f"update at tick {k} for goal {goal.id}: {error}", "update_errors")
         return [("gains", _acknowledge(state, first_tick, s.x)), status(state)]
-    t = schedule.timings
-    c = state.health.counters
-    c["updates"] += 1
-    if t.total_ms > state.timing.optimiser_period_s * 1e3:
-        c["overruns"] += 1
-        log.warning("update at tick %d took %.1f ms, over the %.0f ms budget", k, t.total_ms, state.timing.optimiser_period_s * 1e3)
-    c["update_us_total"] += int(t.total_ms * 1e3)
-    c["update_us_max"] = max(c["update_us_max"], int(t.total_ms * 1e3))
-    out = msg.GainSchedule(
-        header=state.header("gains"), id=_next_id(state), first_tick=schedule.first_tick,
-        gains=schedule.gains, forecast=schedule.forecast, goal_id=goal.id,
-        timing=msg.OptimiserTiming(forecast_ms=t.forecast_ms, linearise_ms=t.linearise_ms,
-                                   discretise_ms=t.discretise_ms, dp_ms=t.dp_ms, total_ms=t.total_ms),
-    )
-    return [("gains", out), status(state)]
+    T = goal_tick(state, goal)
+    if T < first_tick + state.period and (following := _following_goal(state, T)) is not None:
+        # The next update's schedule starts after T: this is the goal's last one.
+        state.handover = HandOver(following, T, schedule.forecast[-1])
+    return [("gains", _schedule_message(state, schedule, goal)), status(state)]
+
+
+def hand_over(state: OptimiserNodeState) -> list[Output]:
+    """Plan the hand-over noted by the last update: the following goal from its forecast state at T."""
+    h, state.handover = state.handover, None
+    if h is None or h.goal.id not in state.goals:
+        return []  # nothing noted, or the goal has been dropped since
+    _plan_for(state, h.goal, h.first_tick)
+    try:
+        schedule = state.optimiser.update(h.x, h.first_tick)
+    except ValueError as error:
+        state.health.error(log, f"hand-over at tick {h.first_tick} to goal {h.goal.id}: {error}", "update_errors")
+        return [status(state)]
+    state.health.counters["handovers"] += 1
+    return [("gains", _schedule_message(state, schedule, h.goal))]
 
 
 def step(state: OptimiserNodeState, event: Event) -> tuple[OptimiserNodeState, list[Output]]:
@@ -191,7 +249,10 @@ def step(state: OptimiserNodeState, event: Event) -> tuple[OptimiserNodeState, l
         if not update_due(state, m.tick):
             return state, []
         state.next_update_tick = (m.tick // state.period + 1) * state.period
-        return state, update(state, m)
+        outputs = update(state, m)
+        if state.lockstep and state.handover is not None:
+            outputs = hand_over(state) + outputs  # before this update's answer: the firmware waits for that
+        return state, outputs
     return state, []
 
 
@@ -217,6 +278,9 @@ def run(state: OptimiserNodeState, transport: Transport) -> None:
         state, outputs = step(state, event)
         for topic, message in outputs:
             transport.publish(topic, message)
+        if state.handover is not None:  # realtime: after this update's schedule is out, not before
+            for topic, message in hand_over(state):
+                transport.publish(topic, message)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -317,3 +317,50 @@ def test_optimiser_reports_a_goal_whose_time_passed_before_it_was_planned(params
     assert opt.health.counters["goals_missed"] == 1
     assert "goal 2: its time T = 0.320 s passed before it could be planned for" in opt.health.last_error
     assert opt.health.counters.get("goals_missed") == 1  # goal 1, planned, ends without an error
+
+
+def test_optimiser_hands_over_to_the_next_goal_when_the_next_update_would_start_after_t(params):
+    """Lockstep with D = 10: the update at 250 plans goal 1 from 260 to T = 300, and the next update's
+    schedule would only start at 310; so goal 2 is planned from the forecast state at 300, and published
+    first (the firmware is waiting for the update's own answer)."""
+    opt = _optimiser(params)
+    opt.latency_ticks = 10
+    O.step(opt, Received("goal", _goal(1, 0.3)))
+    O.step(opt, Received("goal", _goal(2, 0.6, v=(0, 0, 0))))
+    _, out = O.step(opt, Received("state", _state(200)))
+    assert [m.goal_id for t, m in out if t == "gains"] == [1] and opt.handover is None  # not goal 1's last update
+    _, out = O.step(opt, Received("state", _state(250)))
+    handover, current = [m for t, m in out if t == "gains"]
+    assert (handover.goal_id, handover.first_tick, handover.horizon) == (2, 300, 300)
+    assert (current.goal_id, current.first_tick, current.horizon) == (1, 260, 40)
+    np.testing.assert_array_equal(handover.forecast[0], current.forecast[-1])  # from where goal 1's schedule ends
+    assert opt.health.counters["handovers"] == 1 and opt.handover is None
+    _, out = O.step(opt, Received("state", _state(300)))  # goal 2's first own update warm-starts from the hand-over
+    (nxt,) = [m for t, m in out if t == "gains"]
+    assert (nxt.goal_id, nxt.first_tick) == (2, 310) and opt.optimiser.plan.first_tick == 310
+
+
+def test_optimiser_hand_over_comes_after_the_update_in_realtime_and_not_on_the_grid_in_lockstep(params):
+    real = _optimiser(params, lockstep=False)
+    real.latency_ticks = 10
+    O.step(real, Received("goal", _goal(1, 0.3)))
+    O.step(real, Received("goal", _goal(2, 0.6, v=(0, 0, 0))))
+    real.next_update_tick = 250
+    _, out = O.step(real, Received("state", _state(251)))
+    assert [m.goal_id for t, m in out if t == "gains"] == [1]  # the update's own schedule goes out alone
+    assert real.handover is not None and real.handover.first_tick == 300
+    (handover,) = [m for t, m in O.hand_over(real) if t == "gains"]
+    assert (handover.goal_id, handover.first_tick) == (2, 300)
+    lock = _optimiser(params)  # D = 0, T on the update grid: the next update starts at T itself
+    O.step(lock, Received("goal", _goal(1, 0.3)))
+    O.step(lock, Received("goal", _goal(2, 0.6, v=(0, 0, 0))))
+    _, out = O.step(lock, Received("state", _state(250)))
+    assert [m.goal_id for t, m in out if t == "gains"] == [1] and lock.handover is None
+
+
+def test_batting_with_latency_commands_safe_torque_only_before_the_first_schedule():
+    """Without hand-overs the firmware would hold zero torque for D ticks after each of the 7 transitions."""
+    stack = MemoryStack(scenario("batting"), latency_ticks=10).run()
+    # Ticks 0-9, before the first schedule applies, and the end tick 3600, past the last goal (81 without hand-overs).
+    assert stack.firmware.health.counters["safe_commands"] == 11
+    assert stack.optimiser.health.counters["handovers"] == len(scenario("batting").goals) - 1
