@@ -43,7 +43,9 @@ import nodes  # noqa: E402,F401  (first: one BLAS thread and one Zenoh runtime t
 import numpy as np  # noqa: E402
 from nodes.scenarios import SCENARIOS, Scenario, scenario  # noqa: E402
 from nodes.transport import BusConfig, PeerAlive, PeerLost, Received, Rejected, ZenohTransport  # noqa: E402
-from protocol.messages import NodeState  # noqa: E402
+from nodes.mcap_io import Recording  # noqa: E402
+from protocol import keys  # noqa: E402
+from protocol.messages import NodeState, ProtocolError  # noqa: E402
 
 NODES = ("plant", "firmware", "optimiser", "goal")
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
@@ -249,26 +251,53 @@ class RunMonitor:
         elif isinstance(event, Rejected):
             self.rejected += 1
         elif isinstance(event, Received):
-            m = event.message
-            if event.topic == "state":
-                if self.started_wall is None:
-                    self.started_wall = time.monotonic()
-                self.last_tick = max(self.last_tick, m.tick)
-                if m.tick in self.goal_ticks:
-                    self.states_at_goals[m.tick] = m
-                if m.tick >= self.end_tick:
-                    self.ended_wall = time.monotonic()
-            elif event.topic == "command" and m.tick < self.end_tick:
-                self.peak_torque = np.maximum(self.peak_torque, np.abs(m.torque))
-            elif event.topic == "status":
-                self.status[m.node] = m
+            if event.topic == "status":
+                self.status[event.message.node] = event.message
+                if event.message.node == "plant":
+                    self._follow_plant(event.message)
+            else:
+                self.take(event.topic, event.message)
+
+    def _follow_plant(self, status) -> None:
+        """Progress and the run's wall-clock span, from the plant's Status: it reports when the clock
+        starts (RUNNING at tick 0), every 100 ticks, and when it reaches the end tick."""
+        now = time.monotonic()
+        tick = status.sim_time_ns // self.scenario.params.timing.firmware_period_ns
+        if status.state == NodeState.RUNNING and self.started_wall is None:
+            self.started_wall = now
+        self.last_tick = max(self.last_tick, tick)
+        if tick >= self.end_tick and self.started_wall is not None and self.ended_wall is None:
+            self.ended_wall = now
+
+    def take(self, topic: str, message) -> None:
+        """A State or Command for the result: from the bus, or read back from the recording."""
+        if topic == "state" and message.tick in self.goal_ticks:
+            self.states_at_goals[message.tick] = message
+        elif topic == "command" and message.tick < self.end_tick:
+            self.peak_torque = np.maximum(self.peak_torque, np.abs(message.torque))
+
+    def take_recording(self, path: Path, robot: str) -> None:
+        """The result's states and commands from a finished recording (every message, as it was on the bus).
+
+        Launch then needs no subscription to the 1 kHz topics during the run: every subscriber session
+        costs the publishing plant or firmware a serialisation and a loopback write per message.
+        """
+        wanted = {keys.state(robot): "state", keys.command(robot): "command"}
+        for item in Recording(path).messages():
+            topic = wanted.get(item.key)
+            if topic is None:
+                continue
+            try:
+                self.take(topic, keys.TOPIC_MESSAGES[topic].decode(item.data))
+            except ProtocolError:
+                self.rejected += 1  # the recorder keeps what it could not decode on its own channels: not expected here
 
     def gates(self) -> dict[str, Any]:
-        """What launch needs of the 1 kHz topics: the states of goal ticks, the end and every 100th
-        (progress), and commands that raise the peak torque; the rest never wakes it."""
+        """What launch needs of the 1 kHz topics when it follows them live (no recording): the states of
+        goal ticks and commands that raise the peak torque; the rest never wakes it."""
         goal_ticks = set(self.goal_ticks)
         return {
-            "state": lambda m: m.tick in goal_ticks or m.tick % 100 == 0 or m.tick >= self.end_tick,
+            "state": lambda m: m.tick in goal_ticks,
             "command": lambda m: m.tick < self.end_tick and bool(np.any(np.abs(m.torque) > self.peak_torque)),
         }
 
@@ -449,7 +478,9 @@ def main(argv: list[str] | None = None) -> int:
     recording: Path | None = None
 
     mon = RunMonitor(sc, sc.goal_ticks(), sc.end_tick)
-    transport = ZenohTransport(bus, "launch", subscribe=("state", "command", "status"), watch=True, gates=mon.gates())
+    # With a recording the result is read from it at the end; only without one does launch follow the 1 kHz topics.
+    live = ("status",) if "recorder" in observers else ("state", "command", "status")
+    transport = ZenohTransport(bus, "launch", subscribe=live, watch=True, gates={t: g for t, g in mon.gates().items() if t in live})
     print(f"tloc: scenario {sc.name} ({sc.description}), {args.mode}, robot {args.robot!r}; bus endpoint {endpoint}")
     print(f"      node logs in {run_dir}")
     code = EXIT_FAILED
@@ -497,6 +528,10 @@ def main(argv: list[str] | None = None) -> int:
         transport.close()
         awake.close()
         signal.signal(signal.SIGINT, previous_sigint)
+    if recording is not None and recording.exists():
+        mon.take_recording(recording, args.robot)
+    if code == EXIT_OK and not mon.complete:
+        code = EXIT_FAILED  # a goal's state is missing
     rerun_file = stem.with_suffix(".rrd") if "viewer" in children and stem.with_suffix(".rrd").exists() else None
     return _report(args, sc, mon, children, code, interrupted, time.monotonic() - t_launch, run_dir, recording, rerun_file)
 
@@ -525,7 +560,7 @@ def _follow(args, mon: RunMonitor, transport: ZenohTransport, children: dict[str
                 continue
             if name == "plant" and rc == 0:
                 _drain(mon, transport, 0.3)
-                return EXIT_OK if mon.complete and not failed else EXIT_FAILED
+                return EXIT_OK if not failed else EXIT_FAILED  # and if the result is complete: checked at the end
             failed.append(name)
             print(f"\nnode {name} exited with code {rc}; its log ends:\n{child.tail()}", file=sys.stderr)
             if name in ("plant", "goal"):

@@ -16,7 +16,10 @@ import launch
 from nodes.common import settle_after_warm_up
 from nodes.plant import sleep_until
 from nodes.scenarios import scenario
+from protocol import keys
+from protocol import messages as msg
 from protocol import tloc_pb2 as pb
+from recordings import ROBOT, run_scenario, write_recording
 
 ROOT = Path(__file__).resolve().parent.parent
 CPUS = sorted(os.sched_getaffinity(0))
@@ -97,8 +100,7 @@ def test_the_monitor_wakes_only_for_what_the_result_needs():
     mon = launch.RunMonitor(sc, sc.goal_ticks(), sc.end_tick)
     gates = mon.gates()
     wanted = [t for t in range(sc.end_tick + 1) if gates["state"](_state(t))]
-    assert set(sc.goal_ticks()) <= set(wanted) and sc.end_tick in wanted and 0 in wanted
-    assert len(wanted) < sc.end_tick / 50  # progress every 100 ticks, goals, the end: not 1 kHz
+    assert wanted == sc.goal_ticks()  # progress and timing come from the plant's Status
     assert gates["command"](_command(5, (1.0, -2.0, 0.0)))  # a new peak
     mon.peak_torque = np.array([1.0, 2.0, 0.0])
     assert not gates["command"](_command(6, (0.5, -2.0, 0.0)))
@@ -115,3 +117,39 @@ def test_lower_own_priority_reaches_every_thread():
     done_run = subprocess.run([sys.executable, "-c", code, str(ROOT)], capture_output=True, text=True, timeout=120)
     base = os.getpriority(os.PRIO_PROCESS, 0)
     assert done_run.stdout.strip() == f"[{min(base + 5, 19)}]", done_run.stderr
+
+
+def test_the_monitor_reads_the_same_result_from_the_recording_as_from_the_bus(tmp_path):
+    """Launch reads the result from the finished recording instead of following 1 kHz topics; the same
+    messages give the same result either way."""
+    sc = scenario("c")
+    live = launch.RunMonitor(sc, sc.goal_ticks(), sc.end_tick)
+    for r in run_scenario("c"):
+        topic = keys.parse_key(r.key)
+        live.handle(launch.Received(topic.topic, topic.message_class.decode(r.payload)))
+    read = launch.RunMonitor(sc, sc.goal_ticks(), sc.end_tick)
+    read.take_recording(write_recording(tmp_path / "c.mcap", garbage=3), ROBOT)
+    assert read.complete and live.complete and read.rejected == 0  # garbage stays on the rejected channel
+    assert launch.goal_results(read) == launch.goal_results(live)
+    np.testing.assert_array_equal(read.peak_torque, live.peak_torque)
+    assert read.peak_torque.max() > 0
+
+
+def test_the_monitor_times_the_run_by_the_plants_status():
+    sc = scenario("a")
+    mon = launch.RunMonitor(sc, sc.goal_ticks(), sc.end_tick)
+
+    def plant(state, tick):
+        h = msg.Header(robot="doggy", publisher="plant", sequence=tick)
+        s = msg.Status(header=h, node="plant", state=state, counters={}, last_error="", sim_time_ns=tick * 1_000_000)
+        mon.handle(launch.Received("status", s))
+
+    plant(launch.NodeState.WAITING, 0)
+    assert mon.started_wall is None
+    plant(launch.NodeState.RUNNING, 0)
+    started = mon.started_wall
+    plant(launch.NodeState.RUNNING, 100)
+    assert mon.last_tick == 100 and mon.started_wall == started and mon.ended_wall is None
+    time.sleep(0.01)
+    plant(launch.NodeState.STOPPED, sc.end_tick)
+    assert mon.ended_wall > started and 0 < mon.rtf() < sc.end_tick * 1e-3 / 0.01
