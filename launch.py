@@ -60,20 +60,24 @@ def _die_with_parent() -> None:
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
 
 
-def cpu_placement(spec: str, mode: str) -> dict[str, set[int]]:
+def cpu_placement(spec: str) -> dict[str, set[int]]:
     """Which CPUs each process may use, by process name ("rest": everyone not named), or {} for the OS to decide.
 
     ``spec`` is "off", "auto", or explicit, e.g. "plant=1;firmware=0;rest=0".
 
-    "auto" puts the processes of a tick on the last CPU and everything else
-    (launch, the goal node, the recorder, the viewer) on the others. A
-    lockstep tick is a chain of hand-offs (plant → firmware → plant, and
-    the optimiser at update ticks) in which one process works at a time:
-    between processes on one CPU a hand-off is a context switch, between
-    CPUs a cross-CPU wake-up, which costs far more on this VM (a bare Zenoh
-    round trip: 52-59 µs on one CPU, 176-324 µs across two). In realtime the
-    optimiser computes while the chain runs, so it goes to the others.
-    Measured with benchmarks/bench_stack.py: see the README.
+    "auto" puts the processes of a tick (plant and firmware) on the last CPU
+    and everything else (the optimiser, launch, the goal node, the recorder,
+    the viewer) on the others. A tick is a chain of hand-offs (plant →
+    firmware → plant) in which one process works at a time: between
+    processes on one CPU a hand-off is a context switch, between CPUs a
+    cross-CPU wake-up, which costs far more on this VM (a bare Zenoh round
+    trip: 52-59 µs on one CPU, 176-324 µs across two). The optimiser joins
+    the chain only at update ticks (20 per second), but it receives every
+    state: on the tick's CPU that costs each tick its wake-up, and lockstep
+    batting ran 12 % faster with it on the other CPU (median RTF 1.42 vs
+    1.27, five runs each, once launch stopped following the 1 kHz topics);
+    in realtime it computes while the chain runs. Measured with
+    benchmarks/bench_stack.py: see the README.
     """
     if spec == "off" or not hasattr(os, "sched_getaffinity"):
         return {}
@@ -81,7 +85,7 @@ def cpu_placement(spec: str, mode: str) -> dict[str, set[int]]:
     if spec == "auto":
         if len(cpus) < 2:
             return {}
-        return {name: {cpus[-1]} for name in TICK_PROCESSES[mode]} | {"rest": set(cpus[:-1])}
+        return {name: {cpus[-1]} for name in TICK_PROCESSES} | {"rest": set(cpus[:-1])}
     placement: dict[str, set[int]] = {}
     for item in spec.split(";"):
         name, _, values = item.partition("=")
@@ -118,7 +122,7 @@ def lower_own_priority(nice: int) -> None:
             pass
 
 
-TICK_PROCESSES = {"lockstep": ("plant", "firmware", "optimiser"), "realtime": ("plant", "firmware")}
+TICK_PROCESSES = ("plant", "firmware")
 
 
 @contextlib.contextmanager
@@ -390,7 +394,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                              "then wakes its receiver ~100 µs sooner on a VM (default: on)")
     args = parser.parse_args(argv)
     try:
-        args.placement = cpu_placement(args.cpus, args.mode)
+        args.placement = cpu_placement(args.cpus)
     except ValueError as error:
         parser.error(str(error))
     if args.latency_ms is None:

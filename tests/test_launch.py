@@ -27,20 +27,17 @@ CPUS = sorted(os.sched_getaffinity(0))
 
 @pytest.mark.skipif(len(CPUS) < 2, reason="needs two CPUs")
 def test_auto_puts_the_tick_on_the_last_cpu_and_the_rest_elsewhere():
-    lockstep = launch.cpu_placement("auto", "lockstep")
-    assert lockstep["plant"] == lockstep["firmware"] == lockstep["optimiser"] == {CPUS[-1]}
-    assert lockstep["rest"] == set(CPUS[:-1])
-    realtime = launch.cpu_placement("auto", "realtime")
-    assert "optimiser" not in realtime  # it computes while the chain runs: with the rest
-    assert realtime["plant"] == realtime["firmware"] == {CPUS[-1]}
+    auto = launch.cpu_placement("auto")
+    assert auto["plant"] == auto["firmware"] == {CPUS[-1]}
+    assert "optimiser" not in auto and auto["rest"] == set(CPUS[:-1])  # the optimiser goes with the rest
 
 
 def test_explicit_and_off_placements():
-    assert launch.cpu_placement("off", "lockstep") == {}
-    assert launch.cpu_placement(f"plant={CPUS[0]};rest={CPUS[-1]}", "lockstep") == {"plant": {CPUS[0]}, "rest": {CPUS[-1]}}
+    assert launch.cpu_placement("off") == {}
+    assert launch.cpu_placement(f"plant={CPUS[0]};rest={CPUS[-1]}") == {"plant": {CPUS[0]}, "rest": {CPUS[-1]}}
     for bad in ("plant=99", "plant", "=0", "plant=x"):
         with pytest.raises(ValueError, match="--cpus: expected auto, off or NAME=CPU"):
-            launch.cpu_placement(bad, "lockstep")
+            launch.cpu_placement(bad)
 
 
 def test_a_bad_cpus_option_is_a_usage_error():
