@@ -18,7 +18,7 @@ import numpy as np
 from protocol import messages as msg
 from protocol.messages import Header, NodeState
 
-from .transport import Transport
+from .transport import Received, Rejected, Transport
 
 __all__ = [
     "Output",
@@ -79,8 +79,6 @@ class NodeHealth:
 def housekeeping(health: NodeHealth, event, status: Callable[[], Output], logger: logging.Logger) -> list[Output] | None:
     """What every node does with a rejected payload (log, count, report) and with a peer's Status
     (note that it hears that peer); None for every other event, which is the node's own business."""
-    from .transport import Received, Rejected
-
     if isinstance(event, Rejected):
         health.error(logger, f"rejected a {event.topic} message: {event.error}", "rejected")
         return [status()]

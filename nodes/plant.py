@@ -107,7 +107,7 @@ def _advance(state: PlantState, u: np.ndarray) -> list[Output]:
     """Integrate one tick with u held and publish the new State (and Status at the end)."""
     dt = state.dt_ns * 1e-9
     x = plant_step(state.plant, state.x, u, disturbance_torque(state), dt)
-    if not np.all(np.isfinite(x)):
+    if not np.isfinite(x).all():
         # The robot has been driven to infinity (e.g. torques of 1e9 N m): nothing left to simulate.
         state.done = True
         state.health.state = NodeState.FAILED

@@ -97,6 +97,8 @@ _VALID_NAMES: set[str] = set()
 
 def _integer(field: str, value: object, low: int, high: int, unit: str = "") -> int:
     """Return ``value`` as an int in [low, high]; floats are rejected, not truncated."""
+    if type(value) is int and low <= value <= high:
+        return value  # the common case, first: ten of these per 1 kHz tick
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
         raise ProtocolError(f"{field}: expected an integer{unit}, got {type(value).__name__} {value!r}")
     number = int(value)
@@ -175,8 +177,7 @@ def _decoded(cls: type, **fields: object) -> Any:
     where they cost a third of the generic path. Same checks, same errors.
     """
     instance = object.__new__(cls)
-    for name, value in fields.items():
-        object.__setattr__(instance, name, value)
+    instance.__dict__.update(fields)  # one dict update: a third of six object.__setattr__ calls
     return instance
 
 
@@ -222,6 +223,8 @@ def _finite_views(message_name: str, fields: tuple[tuple[str, Any, int], ...], f
             _frozen(f"{message_name}.{name}", flat[start:start + count], (count,))  # raises at the first bad field
             start += count
     flat.flags.writeable = False
+    if len(fields) == 1:
+        return [flat]
     out, start = [], 0
     for _, _, count in fields:
         out.append(flat[start:start + count])
@@ -248,6 +251,7 @@ class Header:
         validate_name(self.robot, "Header.robot")
         validate_name(self.publisher, "Header.publisher")
         _set(self, "sequence", _uint64("Header.sequence", self.sequence))
+
 
 
 class Message(abc.ABC):

@@ -12,6 +12,6 @@ def check_state(x: np.ndarray, name: str = "x") -> np.ndarray:
     x = np.asarray(x, dtype=float)
     if x.shape != (12,):
         raise ValueError(f"{name}: expected shape (12,) = (q, q̇, θ, θ̇), got {x.shape}")
-    if not np.all(np.isfinite(x)):
+    if not np.isfinite(x).all():
         raise ValueError(f"{name}: expected finite values, got {x.tolist()}")
     return x

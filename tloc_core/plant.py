@@ -268,7 +268,9 @@ def bat_motion(robot: Robot, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     The plant reports them on every 1 ms State; the numpy versions in
     tloc_core.kinematics cost ~60 µs per call, this one ~2 µs.
     """
-    x = _points(x, STATE_DIM, "x")[0]
+    x = _vector(x, STATE_DIM, "x")  # every 1 ms tick in the plant node: the lean check
+    if not np.isfinite(x).all():
+        raise ValueError(f"x: expected finite values, got {x.tolist()}")
     out = np.empty(6)
     _bat_kernel(x, robot.pivot_m, robot.bat_offset_m, out)
     return out[:3], out[3:]
