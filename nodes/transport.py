@@ -110,7 +110,8 @@ class BusConfig:
         robot: robot name: every key is under ``tloc/<robot>/``.
         listen: endpoints to listen on (``tcp/127.0.0.1:0``: any free loopback port).
         connect: endpoints of peers (or a router) to connect to.
-        config_file: a Zenoh JSON5 configuration to start from (endpoints above are added).
+        config_file: a Zenoh JSON5 configuration to start from (endpoints above are added); without
+            one, Zenoh's shared-memory transport optimisation is off (see ``zenoh_config``).
     """
 
     robot: str = "doggy"
@@ -125,6 +126,13 @@ class BusConfig:
         config = zenoh.Config.from_file(str(self.config_file)) if self.config_file else zenoh.Config()
         config.insert_json5("mode", json.dumps("peer"))
         config.insert_json5("scouting/multicast/enabled", "false")
+        if not self.config_file:
+            # Zenoh moves payloads over 3 kB (here: only gain schedules) through a shared-memory pool
+            # that it creates on first use: the first two such puts on a link took 6-16 ms, the later
+            # ones 0.3 ms, and every run paid it in its first two optimiser updates (~15 ms of
+            # experiment a's ~190). Over TCP a 122 kB schedule takes ~0.8 ms every time. A config
+            # file, if given, decides for itself.
+            config.insert_json5("transport/shared_memory/transport_optimization/enabled", "false")
         if self.listen:
             config.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
         if self.connect:

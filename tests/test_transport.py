@@ -97,3 +97,12 @@ def test_gates_only_for_subscribed_topics():
     with pytest.raises(ValueError, match="gates: expected gates only for subscribed topics"):
         ZenohTransport(BusConfig(robot="gated", listen=(f"tcp/127.0.0.1:{free_port()}",)), "x", subscribe=("goal",),
                        gates={"state": due})
+
+
+def test_shared_memory_transport_is_off_unless_a_config_file_says(tmp_path):
+    """Zenoh's shared-memory pool, made on first use, cost the first two gain schedules 6-16 ms each."""
+    key = "transport/shared_memory/transport_optimization/enabled"
+    assert BusConfig().zenoh_config().get_json(key) == "false"
+    own = tmp_path / "zenoh.json5"
+    own.write_text('{ transport: { shared_memory: { transport_optimization: { enabled: true } } } }')
+    assert BusConfig(config_file=own).zenoh_config().get_json(key) == "true"
