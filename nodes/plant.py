@@ -25,6 +25,7 @@ import numpy as np
 
 from protocol import messages as msg
 from protocol.messages import Header, NodeState
+from tloc_core.checks import all_finite
 from tloc_core.firmware import SAFE_COMMAND
 from tloc_core.params import Robot
 from tloc_core.plant import Plant, bat_motion, plant_step
@@ -107,7 +108,7 @@ def _advance(state: PlantState, u: np.ndarray) -> list[Output]:
     """Integrate one tick with u held and publish the new State (and Status at the end)."""
     dt = state.dt_ns * 1e-9
     x = plant_step(state.plant, state.x, u, disturbance_torque(state), dt)
-    if not np.isfinite(x).all():
+    if not all_finite(x):
         # The robot has been driven to infinity (e.g. torques of 1e9 N m): nothing left to simulate.
         state.done = True
         state.health.state = NodeState.FAILED

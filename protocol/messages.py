@@ -214,10 +214,16 @@ def _vectors(message_name: str, fields: tuple[tuple[str, object, int], ...]) -> 
     return _finite_views(message_name, fields, np.concatenate(parts) if len(parts) > 1 else parts[0].copy())
 
 
+def _all_finite(flat: np.ndarray) -> bool:
+    """Whether every value of ``flat`` is finite: ``np.isfinite(flat).all()`` at half the cost (``all``
+    is a Python wrapper; count_nonzero is not), for the checks that run every 1 ms tick."""
+    return np.count_nonzero(np.isfinite(flat)) == flat.size
+
+
 def _finite_views(message_name: str, fields: tuple[tuple[str, Any, int], ...], flat: np.ndarray) -> list[np.ndarray]:
     """``flat`` made read-only and split into one view per field, after checking it is all finite
     (the error names the first field with a NaN or inf, and its index)."""
-    if not np.isfinite(flat).all():
+    if not _all_finite(flat):
         start = 0
         for name, _, count in fields:
             _frozen(f"{message_name}.{name}", flat[start:start + count], (count,))  # raises at the first bad field
@@ -414,13 +420,11 @@ class State(Message):
     bat_velocity: np.ndarray  # (3,) [m/s]
 
     def _validate(self) -> None:
-        _set(self, "tick", _uint64("State.tick", self.tick))
-        _set(self, "sim_time_ns", _time_ns("State.sim_time_ns", self.sim_time_ns))
+        tick, sim_time_ns = _uint64("State.tick", self.tick), _time_ns("State.sim_time_ns", self.sim_time_ns)
         x, p, v = _vectors("State", (("x", self.x, STATE_DIM), ("bat_position", self.bat_position, CARTESIAN_DIM),
                                      ("bat_velocity", self.bat_velocity, CARTESIAN_DIM)))
-        _set(self, "x", x)
-        _set(self, "bat_position", p)
-        _set(self, "bat_velocity", v)
+        # As _set, in one call: a State is built every 1 ms.
+        self.__dict__.update(tick=tick, sim_time_ns=sim_time_ns, x=x, bat_position=p, bat_velocity=v)
 
     def _fill(self, message: Any) -> None:
         message.tick = self.tick
@@ -450,10 +454,10 @@ class Command(Message):
     gain_schedule_id: int
 
     def _validate(self) -> None:
-        _set(self, "tick", _uint64("Command.tick", self.tick))
+        tick = _uint64("Command.tick", self.tick)
         (torque,) = _vectors("Command", (("torque", self.torque, N_JOINTS),))
-        _set(self, "torque", torque)
-        _set(self, "gain_schedule_id", _uint64("Command.gain_schedule_id", self.gain_schedule_id))
+        # As _set, in one call: a Command is built every 1 ms.
+        self.__dict__.update(tick=tick, torque=torque, gain_schedule_id=_uint64("Command.gain_schedule_id", self.gain_schedule_id))
 
     def _fill(self, message: Any) -> None:
         message.tick = self.tick

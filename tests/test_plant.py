@@ -121,3 +121,18 @@ def test_read_only_inputs_need_no_second_compilation(model):
     P.plant_step(plant, x, u, d, 1e-3)
     P.simulate_policy(plant, x, np.zeros((4, 3, 13)), d, 1e-3)
     assert [len(k.signatures) for k in kernels] == before
+
+
+def test_all_finite_agrees_with_isfinite_on_every_kind_of_value():
+    from tloc_core.checks import all_finite
+    from protocol.messages import _all_finite
+
+    rng = np.random.default_rng(3)
+    specials = [0.0, -0.0, 5e-324, -1e308, 1e308, np.nan, np.inf, -np.inf]
+    for n in (1, 3, 12, 18, 64, 65, 200):
+        for _ in range(50):
+            a = rng.normal(size=n) * 10.0 ** rng.integers(-300, 300, size=n)
+            a[rng.integers(0, n, size=rng.integers(0, 3))] = rng.choice(specials)
+            expected = bool(np.isfinite(a).all())
+            assert all_finite(a) == expected
+            assert bool(_all_finite(a)) == expected
