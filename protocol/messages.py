@@ -540,30 +540,21 @@ class GainSchedule(Message):
 
     @classmethod
     def _from_pb(cls, header: Header, message: Any) -> Self:
+        schedule_id = _uint64("GainSchedule.id", message.id, low=1)
         n = message.horizon
         gains_shape = (n, N_JOINTS, GAIN_COLUMNS)
         forecast_shape = (n + 1, STATE_DIM)
-        return cls(
-            header=header,
-            id=message.id,
-            first_tick=message.first_tick,
-            gains=_unpack(
-                "GainSchedule.gains",
-                message.gains,
-                gains_shape,
-                f"N*{N_JOINTS}*{GAIN_COLUMNS} = {math.prod(gains_shape)} values for N={n}",
-            ),
-            forecast=_unpack(
-                "GainSchedule.forecast",
-                message.forecast,
-                forecast_shape,
-                f"(N+1)*{STATE_DIM} = {math.prod(forecast_shape)} values for N={n}",
-            ),
-            goal_id=message.goal_id,
-            timing=OptimiserTiming(
-                **{field.name: getattr(message.timing, field.name) for field in dataclasses.fields(OptimiserTiming)}
-            ),
-        )
+        # The checks of _validate, done once on the fresh arrays: through __init__ the 100 kB of a
+        # 300-tick schedule would be copied and checked a second time, on the firmware's tick CPU.
+        gains = _frozen("GainSchedule.gains", _unpack(
+            "GainSchedule.gains", message.gains, gains_shape,
+            f"N*{N_JOINTS}*{GAIN_COLUMNS} = {math.prod(gains_shape)} values for N={n}"), gains_shape)
+        forecast = _frozen("GainSchedule.forecast", _unpack(
+            "GainSchedule.forecast", message.forecast, forecast_shape,
+            f"(N+1)*{STATE_DIM} = {math.prod(forecast_shape)} values for N={n}"), forecast_shape)
+        timing = OptimiserTiming(**{field.name: getattr(message.timing, field.name) for field in dataclasses.fields(OptimiserTiming)})
+        return _decoded(cls, header=header, id=schedule_id, first_tick=message.first_tick,
+                        gains=gains, forecast=forecast, goal_id=message.goal_id, timing=timing)
 
 
 @dataclass(frozen=True, kw_only=True, eq=False)

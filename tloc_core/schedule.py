@@ -11,6 +11,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .checks import all_finite
+
 __all__ = ["GainSchedule", "Timings"]
 
 
@@ -54,7 +56,7 @@ class GainSchedule:
             raise ValueError(
                 f"GainSchedule.forecast: expected shape (N + 1, 12) = ({gains.shape[0] + 1}, 12), got {forecast.shape}"
             )
-        if not (np.all(np.isfinite(gains)) and np.all(np.isfinite(forecast))):
+        if not (all_finite(gains) and all_finite(forecast)):
             raise ValueError("GainSchedule: expected finite gains and forecast, got NaN or inf")
         object.__setattr__(self, "gains", gains)
         object.__setattr__(self, "forecast", forecast)
