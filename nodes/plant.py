@@ -242,6 +242,13 @@ def run_realtime(state: PlantState, transport: Transport, *, command_timeout_s: 
                 missed += 1
             state, outputs = step(state, event)
             if state.tick != tick:
+                # Status (every 100 ticks) goes out now, in the slack before the deadline: after
+                # State(k+1) it competed with the firmware's answer on this CPU (3-4 of the ~25
+                # missed ticks of a realtime batting run fell on those ticks).
+                for topic, message in outputs:
+                    if topic != "state":
+                        transport.publish(topic, message)
+                outputs = [(topic, message) for topic, message in outputs if topic == "state"]
                 sleep_until(deadline)  # State(k+1) goes out at t_k+1, not when it is ready
                 now = time.perf_counter()
                 lateness.append(max(0.0, now - deadline) * 1e6)
