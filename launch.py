@@ -43,7 +43,7 @@ import nodes  # noqa: E402,F401  (first: one BLAS thread and one Zenoh runtime t
 import numpy as np  # noqa: E402
 from nodes.scenarios import SCENARIOS, Scenario, scenario  # noqa: E402
 from nodes.transport import BusConfig, PeerAlive, PeerLost, Received, Rejected, ZenohTransport  # noqa: E402
-from nodes.mcap_io import Recording  # noqa: E402
+from nodes.mcap_io import NotMcapError, Recording  # noqa: E402
 from protocol import keys  # noqa: E402
 from protocol.messages import NodeState, ProtocolError  # noqa: E402
 
@@ -533,7 +533,10 @@ def main(argv: list[str] | None = None) -> int:
         awake.close()
         signal.signal(signal.SIGINT, previous_sigint)
     if recording is not None and recording.exists():
-        mon.take_recording(recording, args.robot)
+        try:
+            mon.take_recording(recording, args.robot)
+        except NotMcapError as error:
+            print(f"cannot read the result from the recording: {error}", file=sys.stderr)
     if code == EXIT_OK and not mon.complete:
         code = EXIT_FAILED  # a goal's state is missing
     rerun_file = stem.with_suffix(".rrd") if "viewer" in children and stem.with_suffix(".rrd").exists() else None
