@@ -236,11 +236,6 @@ def refused_by_gate(topic: str, payload: bytes, gate: Callable[[Any], bool]) -> 
     return message if message is not None and not gate(message) else None
 
 
-def _topic_of(key: str) -> str:
-    """'tloc/doggy/status/plant' -> 'status'."""
-    return key.split("/")[2]
-
-
 class ZenohTransport(Transport):
     """A node's Zenoh session: publishers per topic, subscribers feeding one inbox."""
 
@@ -273,7 +268,7 @@ class ZenohTransport(Transport):
         self.gated: dict[str, int] = {}
         for topic in subscribe:
             key = f"{keys.PREFIX}/{self.robot}/status/*" if topic == "status" else self.key(topic)
-            callback = partial(self._on_gated, topic, gates[topic]) if topic in gates else self._on_sample
+            callback = partial(self._on_gated, topic, gates[topic]) if topic in gates else partial(self._on_sample, topic)
             self._subscribers.append(self.session.declare_subscriber(key, callback))
         if watch:
             self._subscribers.append(
@@ -281,14 +276,15 @@ class ZenohTransport(Transport):
             )
 
     # Callbacks run on Zenoh's threads: copy and enqueue, nothing else.
-    def _on_sample(self, sample: zenoh.Sample) -> None:
-        self._inbox.put((str(sample.key_expr), sample.payload.to_bytes(), time.monotonic_ns()))
+    # Each subscription knows its topic (status/* is "status" too), so the key need not be read back.
+    def _on_sample(self, topic: str, sample: zenoh.Sample) -> None:
+        self._inbox.put((topic, sample.payload.to_bytes(), time.monotonic_ns()))
 
     def _on_gated(self, topic: str, gate: Callable[[Any], bool], sample: zenoh.Sample) -> None:
         payload = sample.payload.to_bytes()
         dropped = refused_by_gate(topic, payload, gate)
         if dropped is None:
-            self._inbox.put((str(sample.key_expr), payload, time.monotonic_ns()))
+            self._inbox.put((topic, payload, time.monotonic_ns()))
         else:
             self.gated[topic] = self.gated.get(topic, 0) + 1
             self.newest_tick[topic] = max(self.newest_tick.get(topic, -1), dropped.tick)
@@ -307,11 +303,11 @@ class ZenohTransport(Transport):
         item = self._next(timeout)
         if item is None:
             return None
-        key, payload, stamp = item
-        if stamp is None:  # liveliness
-            node = key.rsplit("/", 1)[-1]
+        topic_or_key, payload, stamp = item
+        if stamp is None:  # liveliness: the key names the node
+            node = topic_or_key.rsplit("/", 1)[-1]
             return PeerAlive(node) if payload == zenoh.SampleKind.PUT else PeerLost(node)
-        return _decode(_topic_of(key), payload, stamp)
+        return _decode(topic_or_key, payload, stamp)
 
     def _next(self, timeout: float | None):
         """The next inbox item: spin briefly first (a reply in a lockstep chain is usually that close), then block."""
