@@ -582,7 +582,7 @@ def _follow(args, mon: RunMonitor, transport: ZenohTransport, children: dict[str
         elif now - mon.started_wall > args.run_timeout_s:
             print(f"the run did not end within {args.run_timeout_s:.0f} s (at tick {mon.last_tick})", file=sys.stderr)
             return EXIT_FAILED
-        if not args.no_progress and now - last_print > 1.0 and mon.started_wall is not None:
+        if not args.no_progress and now - last_print > 1.0 and mon.started_wall is not None and mon.last_tick > 0:
             last_print = now
             t = max(mon.last_tick, 0) * 1e-3
             elapsed = max(now - mon.started_wall, 1e-9)
