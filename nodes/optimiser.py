@@ -26,7 +26,6 @@ longer than the 50 ms budget are counted as overruns.
 
 from __future__ import annotations
 
-
 import logging
 from dataclasses import dataclass, field
 from typing import Callable
@@ -128,9 +127,15 @@ def _receive_goal(state: OptimiserNodeState, goal: msg.Goal) -> list[Output]:
     return [status(state)]
 
 
+def _earliest_goal_after(state: OptimiserNodeState, tick: int) -> msg.Goal | None:
+    """The goal due first after ``tick`` (ties by id), or None."""
+    later = [g for g in state.goals.values() if goal_tick(state, g) > tick]
+    return min(later, key=lambda g: (goal_tick(state, g), g.id)) if later else None
+
+
 def _active_goal(state: OptimiserNodeState, tick: int) -> msg.Goal | None:
     """The earliest goal still ahead of the first planned tick."""
-    ahead = [g for g in state.goals.values() if goal_tick(state, g) > tick + state.latency_ticks]
+    ahead = _earliest_goal_after(state, tick + state.latency_ticks)
     for gid in [gid for gid, g in state.goals.items() if goal_tick(state, g) <= tick]:
         goal = state.goals.pop(gid)  # its time has come and gone
         if gid not in state.planned:
@@ -138,7 +143,7 @@ def _active_goal(state: OptimiserNodeState, tick: int) -> msg.Goal | None:
             state.health.error(log, f"goal {gid}: its time T = {goal.hit_time_ns * 1e-9:.3f} s passed before it "
                                     "could be planned for; dropped", "goals_missed")
     state.health.counters["goals_known"] = len(state.goals)
-    return min(ahead, key=lambda g: (goal_tick(state, g), g.id)) if ahead else None
+    return ahead
 
 
 def _goal_key(goal: msg.Goal) -> tuple:
@@ -192,12 +197,6 @@ def _schedule_message(state: OptimiserNodeState, schedule, goal: msg.Goal) -> ms
     )
 
 
-def _following_goal(state: OptimiserNodeState, T: int) -> msg.Goal | None:
-    """The earliest goal due after tick T."""
-    later = [g for g in state.goals.values() if goal_tick(state, g) > T]
-    return min(later, key=lambda g: (goal_tick(state, g), g.id)) if later else None
-
-
 def update(state: OptimiserNodeState, s: msg.State) -> list[Output]:
     """One Algorithm 1 update from State(k), as a GainSchedule from k + D (and a hand-over to plan, if due)."""
     k = s.tick
@@ -214,7 +213,7 @@ def update(state: OptimiserNodeState, s: msg.State) -> list[Output]:
         state.health.error(log, f"update at tick {k} for goal {goal.id}: {error}", "update_errors")
         return [("gains", _acknowledge(state, first_tick, s.x)), status(state)]
     T = goal_tick(state, goal)
-    if T < first_tick + state.period and (following := _following_goal(state, T)) is not None:
+    if T < first_tick + state.period and (following := _earliest_goal_after(state, T)) is not None:
         # The next update's schedule starts after T: this is the goal's last one.
         state.handover = HandOver(following, T, schedule.forecast[-1])
     return [("gains", _schedule_message(state, schedule, goal)), status(state)]
@@ -297,7 +296,8 @@ def main(argv: list[str] | None = None) -> int:
     settings = OptimiserSettings(iterations_per_update=args.iterations, estimate_disturbance=not args.no_disturbance_estimate)
     install_stop_handler()
     state = OptimiserNodeState(optimiser=Optimiser(params.robot, params.timing, settings=settings), timing=params.timing,
-                               latency_ticks=args.latency_ms, lockstep=args.mode == "lockstep", header=lambda topic: transport.header(topic))
+                               latency_ticks=args.latency_ms, lockstep=args.mode == "lockstep",
+                               header=lambda topic: transport.header(topic))  # the transport needs the state for its gate
     # Woken by the 20 Hz states it plans from, not by all 1 kHz ones (update_due only ever lets more through than
     # step takes, as next_update_tick only grows).
     transport = ZenohTransport(bus_config_from_args(args), NODE, subscribe=("state", "goal", "status"),
