@@ -28,8 +28,8 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from .dynamics import INPUT_DIM, STATE_DIM, Model, _add, _chain, _cross, _flexible_point, _matvec, _points, _scale
-from .checks import all_finite
+from .dynamics import INPUT_DIM, STATE_DIM, Model, _add, _chain, _cross, _flexible_point, _matvec, _scale
+from .checks import all_finite, check_state
 from .params import Friction, Robot
 
 __all__ = ["Plant", "plant_step", "simulate_policy", "bat_motion", "plant_rhs", "friction_torque", "perturbed_robot", "DEFAULT_SUBSTEPS", "FRICTION_SUBSTEPS"]
@@ -160,7 +160,7 @@ def _check_step_inputs(x: np.ndarray, u: np.ndarray, tau_dist: np.ndarray | None
               np.zeros(3) if tau_dist is None else _vector(tau_dist, 3, "tau_dist"))
     if not all_finite(np.concatenate(inputs)):
         for value, name in zip(inputs, ("x", "u", "tau_dist")):
-            if not np.isfinite(value).all():
+            if not all_finite(value):
                 raise ValueError(f"{name}: expected finite values, got {value.tolist()}")
     if not (math.isfinite(dt) and dt > 0.0):
         raise ValueError(f"dt: expected a positive finite step [s], got {dt!r}")
@@ -269,9 +269,7 @@ def bat_motion(robot: Robot, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     The plant reports them on every 1 ms State; the numpy versions in
     tloc_core.kinematics cost ~60 µs per call, this one ~2 µs.
     """
-    x = _vector(x, STATE_DIM, "x")  # every 1 ms tick in the plant node: the lean check
-    if not all_finite(x):
-        raise ValueError(f"x: expected finite values, got {x.tolist()}")
+    x = check_state(x)
     out = np.empty(6)
     _bat_kernel(x, robot.pivot_m, robot.bat_offset_m, out)
     return out[:3], out[3:]
