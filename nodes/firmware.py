@@ -16,7 +16,6 @@ applies from the tick at which it arrives.
 
 from __future__ import annotations
 
-
 import logging
 import time
 from bisect import insort

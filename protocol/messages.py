@@ -136,11 +136,17 @@ def _float_array(field: str, value: object) -> np.ndarray:
         raise ProtocolError(f"{field}: expected an array of floats, got {type(value).__name__}") from error
 
 
+def _all_finite(flat: np.ndarray) -> bool:
+    """Whether every value of ``flat`` is finite: ``np.isfinite(flat).all()`` at half the cost (``all``
+    is a Python wrapper; count_nonzero is not), for the checks that run every 1 ms tick."""
+    return np.count_nonzero(np.isfinite(flat)) == flat.size
+
+
 def _frozen(field: str, array: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
     """Return ``array`` made read-only after checking it has exactly ``shape`` and only finite values."""
     if array.shape != shape:
         raise ProtocolError(f"{field}: expected shape {shape}, got {array.shape}")
-    if not np.isfinite(array).all():
+    if not _all_finite(array):
         bad = np.flatnonzero(~np.isfinite(array))
         index = np.unravel_index(bad[0], shape)
         raise ProtocolError(f"{field}: expected finite values, got {array[index]} at index {[int(i) for i in index]}")
@@ -172,9 +178,10 @@ def _set(instance: object, name: str, value: object) -> None:
 def _decoded(cls: type, **fields: object) -> Any:
     """An instance of ``cls`` from decoded fields that the caller has already checked.
 
-    The 1 kHz messages (State, Command) skip __post_init__ on decode: their
-    checks (lengths, finiteness, ranges) are done once on the protobuf fields,
-    where they cost a third of the generic path. Same checks, same errors.
+    Decoding State, Command (1 kHz), GainSchedule (100 kB at N = 300) and the
+    Header skips __post_init__: their checks (lengths, finiteness, ranges)
+    are done once on the protobuf fields, where they cost a third of the
+    generic path and copy nothing twice. Same checks, same errors.
     """
     instance = object.__new__(cls)
     instance.__dict__.update(fields)  # one dict update: a third of six object.__setattr__ calls
@@ -214,12 +221,6 @@ def _vectors(message_name: str, fields: tuple[tuple[str, object, int], ...]) -> 
     return _finite_views(message_name, fields, np.concatenate(parts) if len(parts) > 1 else parts[0].copy())
 
 
-def _all_finite(flat: np.ndarray) -> bool:
-    """Whether every value of ``flat`` is finite: ``np.isfinite(flat).all()`` at half the cost (``all``
-    is a Python wrapper; count_nonzero is not), for the checks that run every 1 ms tick."""
-    return np.count_nonzero(np.isfinite(flat)) == flat.size
-
-
 def _finite_views(message_name: str, fields: tuple[tuple[str, Any, int], ...], flat: np.ndarray) -> list[np.ndarray]:
     """``flat`` made read-only and split into one view per field, after checking it is all finite
     (the error names the first field with a NaN or inf, and its index)."""
@@ -257,7 +258,6 @@ class Header:
         validate_name(self.robot, "Header.robot")
         validate_name(self.publisher, "Header.publisher")
         _set(self, "sequence", _uint64("Header.sequence", self.sequence))
-
 
 
 class Message(abc.ABC):

@@ -6,6 +6,7 @@ import numpy as np
 
 __all__ = ["all_finite", "check_state"]
 
+
 def all_finite(a: np.ndarray) -> bool:
     """Whether every value of ``a`` is finite: ``np.isfinite(a).all()`` at half the cost (``all``
     is a Python wrapper; count_nonzero is not), for the checks that run every 1 ms tick."""
