@@ -314,9 +314,8 @@ def test_optimiser_reports_a_goal_whose_time_passed_before_it_was_planned(params
     _, out = O.step(opt, Received("state", _state(50)))
     assert out[0][1].goal_id == 1
     _, out = O.step(opt, Received("state", _state(350)))  # goal 2's T (tick 320) passed while goal 1 was planned
-    assert opt.health.counters["goals_missed"] == 1
+    assert opt.health.counters["goals_missed"] == 1  # goal 2 only: goal 1, planned, ends without an error
     assert "goal 2: its time T = 0.320 s passed before it could be planned for" in opt.health.last_error
-    assert opt.health.counters.get("goals_missed") == 1  # goal 1, planned, ends without an error
 
 
 def test_optimiser_hands_over_to_the_next_goal_when_the_next_update_would_start_after_t(params):
