@@ -7,6 +7,8 @@ that goal (a refined prediction of the same ball), new ids queue up by their
 time T. At every update tick k it plans for the earliest goal still ahead
 (T > k + D) and publishes a GainSchedule from tick k + D; with nothing to
 plan it publishes an empty schedule (N = 0) as the update's acknowledgement.
+It hears the plant's States on ``update_state``, which carries those of the
+update ticks only, not on the 1 kHz ``state``.
 
 A goal's last update plans the following goal too, when the next update's
 schedule would only start after T (realtime, or a lockstep latency D that
@@ -71,7 +73,7 @@ class OptimiserNodeState:
         goals: received goals by id.
         planning: id of the goal the optimiser is planning for.
         planned: ids of every goal planned for so far.
-        last_tick: latest state tick seen (also of the states the transport's gate dropped).
+        last_tick: latest state tick seen (on update_state: at most one update period behind).
         next_update_tick: realtime: the next update is due at the first state from here.
         handover: the hand-over still to plan after this update, if any.
     """
@@ -243,7 +245,7 @@ def step(state: OptimiserNodeState, event: Event) -> tuple[OptimiserNodeState, l
     m = event.message
     if event.topic == "goal":
         return state, _receive_goal(state, m)
-    if event.topic == "state":
+    if event.topic == "update_state":
         state.last_tick = max(state.last_tick, m.tick)
         if not update_due(state, m.tick):
             return state, []
@@ -257,10 +259,7 @@ def step(state: OptimiserNodeState, event: Event) -> tuple[OptimiserNodeState, l
 
 def update_due(state: OptimiserNodeState, tick: int) -> bool:
     """Whether State(tick) starts an update: in lockstep exactly the update ticks, in realtime
-    the first state from each update tick on (a late or missing state must not skip an update).
-
-    Also the transport's gate: the node is woken only by the states it plans from.
-    """
+    the first state from each update tick on (a late or missing state must not skip an update)."""
     return tick % state.period == 0 if state.lockstep else tick >= state.next_update_tick
 
 
@@ -268,8 +267,6 @@ def run(state: OptimiserNodeState, transport: Transport) -> None:
     heartbeat = Heartbeat()
     while True:
         event = transport.receive(0.05)
-        # The gate keeps most states from the loop; where the run is still matters (a goal's T must lie ahead).
-        state.last_tick = max(state.last_tick, transport.newest_tick.get("state", -1))
         if event is None:
             if heartbeat.due():
                 transport.publish(*status(state))
@@ -295,13 +292,9 @@ def main(argv: list[str] | None = None) -> int:
     params = default_parameters()
     settings = OptimiserSettings(iterations_per_update=args.iterations, estimate_disturbance=not args.no_disturbance_estimate)
     install_stop_handler()
+    transport = ZenohTransport(bus_config_from_args(args), NODE, subscribe=("update_state", "goal", "status"))
     state = OptimiserNodeState(optimiser=Optimiser(params.robot, params.timing, settings=settings), timing=params.timing,
-                               latency_ticks=args.latency_ms, lockstep=args.mode == "lockstep",
-                               header=lambda topic: transport.header(topic))  # the transport needs the state for its gate
-    # Woken by the 20 Hz states it plans from, not by all 1 kHz ones (update_due only ever lets more through than
-    # step takes, as next_update_tick only grows).
-    transport = ZenohTransport(bus_config_from_args(args), NODE, subscribe=("state", "goal", "status"),
-                               gates={"state": lambda m: update_due(state, m.tick)})
+                               latency_ticks=args.latency_ms, lockstep=args.mode == "lockstep", header=transport.header)
     return serve(transport, state.health, lambda: status(state), lambda: run(state, transport), log,
                  warm_up=lambda: warm_up(params.robot, params.timing, settings))
 

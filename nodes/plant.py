@@ -5,7 +5,9 @@
 Lockstep (default): the plant is the clock. It publishes State(k) and waits
 for Command(k), integrates [t_k, t_k+1) with u held, and publishes State(k+1).
 It starts on Clock(tick=0) from the goal node. Realtime: ticks are paced by
-the wall clock at 1 kHz with the latest command.
+the wall clock at 1 kHz with the latest command. The State of every
+optimiser update tick (a multiple of 50) also goes out on ``update_state``,
+for the optimiser, which plans from those alone.
 
 A plant that hears no command — the firmware's liveliness token is gone, or
 no Command for ``--command-timeout-ms`` — applies zero torque, reports it on
@@ -57,6 +59,8 @@ class PlantState:
         plant: the simulated robot.
         dt_ns: tick length [ns].
         end_tick: last tick published; the run ends there.
+        update_period_ticks: ticks between optimiser updates: the States of their multiples go out on
+            ``update_state`` too.
         header: next header for a topic.
         tick: current tick k.
         x: state at tick k, (12,).
@@ -70,6 +74,7 @@ class PlantState:
     dt_ns: int
     end_tick: int
     header: Callable[[str], Header]
+    update_period_ticks: int = 50
     tick: int = 0
     x: np.ndarray = field(default_factory=lambda: np.zeros(12))
     started: bool = False
@@ -94,10 +99,22 @@ def disturbance_torque(state: PlantState) -> np.ndarray | None:
     return np.sum(active, axis=0) if active else None
 
 
-def state_message(state: PlantState) -> msg.State:
+def state_message(state: PlantState, topic: str = "state") -> msg.State:
     p, v = bat_motion(state.robot, state.x)
-    return msg.State(header=state.header("state"), tick=state.tick, sim_time_ns=state.sim_time_ns,
+    return msg.State(header=state.header(topic), tick=state.tick, sim_time_ns=state.sim_time_ns,
                      x=state.x, bat_position=p, bat_velocity=v)
+
+
+def state_outputs(state: PlantState) -> list[Output]:
+    """State(k), and at update ticks the same State again on ``update_state`` (its own header and sequence)."""
+    outputs: list[Output] = [("state", state_message(state))]
+    if state.tick % state.update_period_ticks == 0:
+        outputs.append(("update_state", state_message(state, "update_state")))
+    return outputs
+
+
+MEASUREMENTS = frozenset({"state", "update_state"})
+"""The topics of State(k): in realtime they go out at t_k, the rest as soon as it is ready."""
 
 
 def status(state: PlantState) -> Output:
@@ -118,7 +135,7 @@ def _advance(state: PlantState, u: np.ndarray) -> list[Output]:
     state.x = x
     state.tick += 1
     state.health.counters["ticks"] += 1
-    outputs: list[Output] = [("state", state_message(state))]
+    outputs = state_outputs(state)
     if state.tick >= state.end_tick:
         state.done = True
         state.health.state = NodeState.STOPPED
@@ -152,7 +169,7 @@ def step(state: PlantState, event: Event | NoCommand) -> tuple[PlantState, list[
         state.started = True
         state.health.state = NodeState.RUNNING
         log.info("clock started; running to tick %d", state.end_tick)
-        return state, [("state", state_message(state)), status(state)]
+        return state, [*state_outputs(state), status(state)]
     if event.topic == "disturbance":
         if any(d.header.publisher == m.header.publisher and d.header.sequence == m.header.sequence
                for d in state.disturbances):
@@ -246,9 +263,9 @@ def run_realtime(state: PlantState, transport: Transport, *, command_timeout_s: 
                 # State(k+1) it competed with the firmware's answer on this CPU (3-4 of the ~25
                 # missed ticks of a realtime batting run fell on those ticks).
                 for topic, message in outputs:
-                    if topic != "state":
+                    if topic not in MEASUREMENTS:
                         transport.publish(topic, message)
-                outputs = [(topic, message) for topic, message in outputs if topic == "state"]
+                outputs = [(topic, message) for topic, message in outputs if topic in MEASUREMENTS]
                 sleep_until(deadline)  # State(k+1) goes out at t_k+1, not when it is ready
                 now = time.perf_counter()
                 lateness.append(max(0.0, now - deadline) * 1e6)
@@ -307,7 +324,7 @@ def main(argv: list[str] | None = None) -> int:
     transport = ZenohTransport(bus_config_from_args(args), NODE, subscribe=("command", "disturbance", "clock", "status"), watch=True,
                                spin_s=spin_seconds(args))
     state = PlantState(robot=params.robot, plant=plant, dt_ns=params.timing.firmware_period_ns, end_tick=state_end,
-                       header=transport.header)
+                       header=transport.header, update_period_ticks=params.timing.ticks_per_update)
     try:
         plant_step(plant, state.x, np.zeros(3), None, 1e-3)  # compile before announcing 'ready'
         settle_after_warm_up()

@@ -16,7 +16,7 @@ Zenoh specifics, and why:
 * subscriber callbacks only copy the payload into the node's inbox (a
   thread-safe queue): they never block and never call Zenoh; the node's own
   loop decodes and steps. A node that needs only some messages of a
-  1 kHz topic (the optimiser: the states of update ticks) gives a *gate*:
+  1 kHz topic (launch without a recorder: the states of goal ticks) gives a *gate*:
   the callback parses the protobuf and asks the gate, and only what it
   wants (and whatever does not parse as ours) reaches the inbox, so the
   node is not woken a thousand times a second for nothing;
@@ -183,7 +183,6 @@ class Transport(abc.ABC):
         self.node = keys.validate_name(node, "node name")
         self._sequence: dict[str, int] = {}
         self.published: dict[str, int] = {}
-        self.newest_tick: dict[str, int] = {}  # of the messages a gate dropped: where the run is, for the loop
 
     def header(self, topic: str) -> Header:
         """The next header for a message on ``topic``: sequence numbers count per publisher and topic."""
@@ -282,12 +281,10 @@ class ZenohTransport(Transport):
 
     def _on_gated(self, topic: str, gate: Callable[[Any], bool], sample: zenoh.Sample) -> None:
         payload = sample.payload.to_bytes()
-        dropped = refused_by_gate(topic, payload, gate)
-        if dropped is None:
+        if refused_by_gate(topic, payload, gate) is None:
             self._inbox.put((topic, payload, time.monotonic_ns()))
         else:
             self.gated[topic] = self.gated.get(topic, 0) + 1
-            self.newest_tick[topic] = max(self.newest_tick.get(topic, -1), dropped.tick)
 
     def _on_liveliness(self, sample: zenoh.Sample) -> None:
         self._inbox.put((str(sample.key_expr), sample.kind, None))

@@ -14,6 +14,8 @@ Topics (``<robot>`` is the robot name, e.g. ``doggy``; rates in sim time)::
       tick, sim_time_ns
     tloc/<robot>/state        State         plant            1 kHz
       tick, sim_time_ns, x[12], bat_position[3], bat_velocity[3]
+    tloc/<robot>/update_state State         plant            20 Hz (update ticks)
+      the State of every optimiser update tick again, for the optimiser
     tloc/<robot>/command      Command       firmware         1 kHz
       tick, torque[3], gain_schedule_id
     tloc/<robot>/gains        GainSchedule  optimiser        20 Hz (every 50 ms)

@@ -32,6 +32,7 @@ PREFIX: Final = "tloc"
 TOPIC_MESSAGES: Final[Mapping[str, type[Message]]] = MappingProxyType(
     {
         "state": State,
+        "update_state": State,  # the State of every update tick again, for the optimiser
         "command": Command,
         "gains": GainSchedule,
         "goal": Goal,
@@ -55,6 +56,17 @@ def _key(robot: str, topic: str) -> str:
 def state(robot: str) -> str:
     """``tloc/<robot>/state``: :class:`State` from the plant, every tick."""
     return _key(robot, "state")
+
+
+def update_state(robot: str) -> str:
+    """``tloc/<robot>/update_state``: the plant's :class:`State` of each optimiser update tick
+    (tick a multiple of 50), published right after it on ``state``.
+
+    The optimiser plans from these states only. Subscribed to ``state`` it cost the plant one
+    more loopback send per tick, 14 % of a lockstep tick here (benchmarks/bench_stack.py), for
+    the 2 % of states it uses.
+    """
+    return _key(robot, "update_state")
 
 
 def command(robot: str) -> str:
@@ -147,6 +159,7 @@ _HEALTH = QoS(zenoh.Priority.DATA_LOW, zenoh.CongestionControl.BLOCK, express=Fa
 QOS: Final[Mapping[str, QoS]] = MappingProxyType(
     {
         "state": _CONTROL,
+        "update_state": _CONTROL,
         "command": _CONTROL,
         "clock": _CONTROL,
         "gains": _CONTROL,

@@ -32,7 +32,7 @@ class MemoryStack:
         sc, params = self.scenario, self.scenario.params
         self.tp = self.bus.endpoint("plant", ("command", "disturbance", "clock", "status"))
         self.tf = self.bus.endpoint("firmware", ("state", "gains", "status"))
-        self.to = self.bus.endpoint("optimiser", ("state", "goal", "status"))
+        self.to = self.bus.endpoint("optimiser", ("update_state", "goal", "status"))
         self.tg = self.bus.endpoint("goal", ("status",))
         robot, plant = plant_for(sc)
         self.plant = P.PlantState(robot=robot, plant=plant, dt_ns=params.timing.firmware_period_ns,

@@ -199,6 +199,7 @@ def write_recording(path: Path, records: tuple[Recorded, ...] | None = None, *, 
     return path
 
 
-def decoded(cls: type[msg.Message]) -> list:
-    """The run's messages of one type, decoded here (independently of nodes.recording)."""
-    return [cls.decode(r.payload) for r in run_scenario() if keys.parse_key(r.key).message_class is cls]
+def decoded(topic: str) -> list:
+    """The run's messages on one topic ("state", "status": every node's), decoded here (independently of nodes.recording)."""
+    cls = keys.TOPIC_MESSAGES[topic]
+    return [cls.decode(r.payload) for r in run_scenario() if keys.parse_key(r.key).topic == topic]

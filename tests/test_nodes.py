@@ -9,6 +9,7 @@ from nodes import optimiser as O
 from nodes import plant as P
 from nodes.scenarios import SCENARIOS, plant_for, scenario
 from nodes.transport import MemoryBus, PeerAlive, PeerLost, Received, Rejected
+from protocol import keys
 from protocol import messages as msg
 from protocol import tloc_pb2 as pb
 from tloc_core.experiments import run_experiment
@@ -150,6 +151,30 @@ def test_plant_advances_on_the_matching_command_only():
     assert ps.tick == 1 and out[0][1].tick == 1
 
 
+def test_plant_repeats_the_states_of_update_ticks_on_update_state():
+    ps = _plant(end_tick=120)
+    _, out = P.step(ps, Received("clock", msg.Clock(header=_header(), tick=0, sim_time_ns=0)))
+    published = [out]
+    for tick in range(120):
+        _, out = P.step(ps, Received("command", msg.Command(header=_header(), tick=tick, torque=np.ones(3), gain_schedule_id=1)))
+        published.append(out)
+    states = {m.tick: m for out in published for topic, m in out if topic == "state"}
+    repeats = [(topic, m) for out in published for topic, m in out if topic == "update_state"]
+    assert sorted(states) == list(range(121))
+    assert [m.tick for _, m in repeats] == [0, 50, 100]
+    for _, m in repeats:
+        same = states[m.tick]
+        assert m.sim_time_ns == same.sim_time_ns and np.array_equal(m.x, same.x)
+        assert np.array_equal(m.bat_position, same.bat_position) and np.array_equal(m.bat_velocity, same.bat_velocity)
+    # Each key counts its own sequence, so a recording shows no gaps on either.
+    assert [m.header.sequence for _, m in repeats] == [0, 1, 2]
+    # Right after State(k): the firmware hears of tick k first, and in realtime both go out at t_k.
+    for out in published:
+        topics = [topic for topic, _ in out]
+        if "update_state" in topics:
+            assert topics.index("update_state") == topics.index("state") + 1
+
+
 def test_plant_without_firmware_applies_zero_torque_and_reports():
     ps = _plant(end_tick=5)
     P.step(ps, Received("clock", msg.Clock(header=_header(), tick=0, sim_time_ns=0)))
@@ -187,29 +212,29 @@ def _goal(gid, T_s, p=(0.0, 0.0, 1.9), v=(5.0, 0.0, 0.0)):
 
 def test_optimiser_rejects_a_goal_in_the_past_and_keeps_running(params):
     opt = _optimiser(params)
-    O.step(opt, Received("state", _state(100)))
+    O.step(opt, Received("update_state", _state(100)))
     opt, out = O.step(opt, Received("goal", _goal(1, 0.05)))
     assert opt.health.counters["goals_rejected"] == 1 and not opt.goals
     assert "goal 1: expected T after the current time 0.100 s" in opt.health.last_error
     assert out[0][0] == "status" and "expected T after" in out[0][1].last_error
     opt, out = O.step(opt, Received("goal", _goal(2, 0.4)))
     assert 2 in opt.goals
-    opt, out = O.step(opt, Received("state", _state(150)))
+    opt, out = O.step(opt, Received("update_state", _state(150)))
     schedules = [m for t, m in out if t == "gains"]
     assert schedules[0].horizon == 250 and schedules[0].goal_id == 2
 
 
 def test_optimiser_acknowledges_without_goal_and_plans_goals_in_time_order(params):
     opt = _optimiser(params)
-    opt, out = O.step(opt, Received("state", _state(0)))
+    opt, out = O.step(opt, Received("update_state", _state(0)))
     assert out[0][1].horizon == 0  # nothing to plan: acknowledgement
     O.step(opt, Received("goal", _goal(2, 0.6, p=(0, 0, 1.9), v=(0, 0, 0))))
     O.step(opt, Received("goal", _goal(1, 0.3)))
-    _, out = O.step(opt, Received("state", _state(50)))
+    _, out = O.step(opt, Received("update_state", _state(50)))
     assert out[0][1].goal_id == 1 and out[0][1].horizon == 250
-    _, out = O.step(opt, Received("state", _state(300)))
+    _, out = O.step(opt, Received("update_state", _state(300)))
     assert out[0][1].goal_id == 2 and out[0][1].first_tick == 300  # the next goal is planned the tick the first is due
-    _, out = O.step(opt, Received("state", _state(51)))
+    _, out = O.step(opt, Received("update_state", _state(51)))
     assert out == []  # not an update tick
 
 
@@ -223,7 +248,7 @@ def test_optimiser_replaces_a_goal_with_the_same_id(params):
 def test_unreachable_goal_is_planned_not_rejected(params):
     opt = _optimiser(params)
     O.step(opt, Received("goal", _goal(1, 0.4, p=(0.5, 0.5, 2.5), v=(0, 0, 0))))
-    _, out = O.step(opt, Received("state", _state(0)))
+    _, out = O.step(opt, Received("update_state", _state(0)))
     assert out[0][1].horizon == 400 and not opt.health.last_error
 
 
@@ -251,7 +276,7 @@ def _garbage_payloads():
 def test_every_node_rejects_bad_payloads_and_keeps_running(params, kind):
     payload = _garbage_payloads()[kind]
     stack = MemoryStack(scenario("a"))
-    for topic in ("state", "command", "gains", "goal", "disturbance", "clock", "status"):
+    for topic in keys.TOPIC_MESSAGES:
         stack.bus.inject(topic, payload)
     stack.run()
     for state in (stack.plant, stack.firmware, stack.optimiser):
@@ -299,21 +324,21 @@ def test_optimiser_update_ticks_lockstep_and_realtime(params):
     lock = _optimiser(params)
     assert [t for t in range(0, 151) if O.update_due(lock, t)] == [0, 50, 100, 150]
     real = _optimiser(params, lockstep=False)
-    real, _ = O.step(real, Received("state", _state(3)))  # the first state from tick 0 on: an update
+    real, _ = O.step(real, Received("update_state", _state(3)))  # the first state from tick 0 on: an update
     assert real.next_update_tick == 50
     assert not O.update_due(real, 49) and O.update_due(real, 52)  # a late state must not skip the update
-    real, out = O.step(real, Received("state", _state(52)))
+    real, out = O.step(real, Received("update_state", _state(52)))
     assert out and out[0][1].first_tick == 52 and real.next_update_tick == 100
 
 
 def test_optimiser_reports_a_goal_whose_time_passed_before_it_was_planned(params):
     opt = _optimiser(params)
-    O.step(opt, Received("state", _state(0)))
+    O.step(opt, Received("update_state", _state(0)))
     O.step(opt, Received("goal", _goal(1, 0.3)))
     O.step(opt, Received("goal", _goal(2, 0.32, p=(0, 0, 1.9), v=(0, 0, 0))))
-    _, out = O.step(opt, Received("state", _state(50)))
+    _, out = O.step(opt, Received("update_state", _state(50)))
     assert out[0][1].goal_id == 1
-    _, out = O.step(opt, Received("state", _state(350)))  # goal 2's T (tick 320) passed while goal 1 was planned
+    _, out = O.step(opt, Received("update_state", _state(350)))  # goal 2's T (tick 320) passed while goal 1 was planned
     assert opt.health.counters["goals_missed"] == 1  # goal 2 only: goal 1, planned, ends without an error
     assert "goal 2: its time T = 0.320 s passed before it could be planned for" in opt.health.last_error
 
@@ -326,15 +351,15 @@ def test_optimiser_hands_over_to_the_next_goal_when_the_next_update_would_start_
     opt.latency_ticks = 10
     O.step(opt, Received("goal", _goal(1, 0.3)))
     O.step(opt, Received("goal", _goal(2, 0.6, v=(0, 0, 0))))
-    _, out = O.step(opt, Received("state", _state(200)))
+    _, out = O.step(opt, Received("update_state", _state(200)))
     assert [m.goal_id for t, m in out if t == "gains"] == [1] and opt.handover is None  # not goal 1's last update
-    _, out = O.step(opt, Received("state", _state(250)))
+    _, out = O.step(opt, Received("update_state", _state(250)))
     handover, current = [m for t, m in out if t == "gains"]
     assert (handover.goal_id, handover.first_tick, handover.horizon) == (2, 300, 300)
     assert (current.goal_id, current.first_tick, current.horizon) == (1, 260, 40)
     np.testing.assert_array_equal(handover.forecast[0], current.forecast[-1])  # from where goal 1's schedule ends
     assert opt.health.counters["handovers"] == 1 and opt.handover is None
-    _, out = O.step(opt, Received("state", _state(300)))  # goal 2's first own update warm-starts from the hand-over
+    _, out = O.step(opt, Received("update_state", _state(300)))  # goal 2's first own update warm-starts from the hand-over
     (nxt,) = [m for t, m in out if t == "gains"]
     assert (nxt.goal_id, nxt.first_tick) == (2, 310) and opt.optimiser.plan.first_tick == 310
 
@@ -345,7 +370,7 @@ def test_optimiser_hand_over_comes_after_the_update_in_realtime_and_not_on_the_g
     O.step(real, Received("goal", _goal(1, 0.3)))
     O.step(real, Received("goal", _goal(2, 0.6, v=(0, 0, 0))))
     real.next_update_tick = 250
-    _, out = O.step(real, Received("state", _state(251)))
+    _, out = O.step(real, Received("update_state", _state(251)))
     assert [m.goal_id for t, m in out if t == "gains"] == [1]  # the update's own schedule goes out alone
     assert real.handover is not None and real.handover.first_tick == 300
     (handover,) = [m for t, m in O.hand_over(real) if t == "gains"]
@@ -353,7 +378,7 @@ def test_optimiser_hand_over_comes_after_the_update_in_realtime_and_not_on_the_g
     lock = _optimiser(params)  # D = 0, T on the update grid: the next update starts at T itself
     O.step(lock, Received("goal", _goal(1, 0.3)))
     O.step(lock, Received("goal", _goal(2, 0.6, v=(0, 0, 0))))
-    _, out = O.step(lock, Received("state", _state(250)))
+    _, out = O.step(lock, Received("update_state", _state(250)))
     assert [m.goal_id for t, m in out if t == "gains"] == [1] and lock.handover is None
 
 

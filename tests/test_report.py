@@ -38,7 +38,7 @@ def run_cli(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
 
 def test_load_gives_every_state_command_and_schedule(mcap_file):
     rec = load(mcap_file)
-    states, commands = decoded(msg.State), decoded(msg.Command)
+    states, commands = decoded("state"), decoded("command")
     assert rec.tick.tolist() == [s.tick for s in states] == list(range(301))
     np.testing.assert_array_equal(rec.x, [s.x for s in states])
     np.testing.assert_array_equal(rec.sim_time_ns, [s.sim_time_ns for s in states])
@@ -59,7 +59,7 @@ def test_load_gives_every_state_command_and_schedule(mcap_file):
 
 def test_goal_outcome_is_the_state_at_T(mcap_file):
     [outcome] = goal_outcomes(load(mcap_file))
-    [state] = [s for s in decoded(msg.State) if s.sim_time_ns == 300_000_000]
+    [state] = [s for s in decoded("state") if s.sim_time_ns == 300_000_000]
     assert outcome.tick == 300
     np.testing.assert_array_equal(outcome.reached_position_m, state.bat_position)
     assert outcome.position_error_m == pytest.approx(np.linalg.norm(state.bat_position - [0.0, 0.0, 1.9]))
@@ -143,22 +143,22 @@ def test_report_figures_and_summary(mcap_file, tmp_path):
     assert "scenario: c" in summary and "[robot]" not in summary  # the metadata, but not its parameter TOML
 
     # Expected numbers computed here from the decoded messages, not from nodes.recording.
-    [state_T] = [s for s in decoded(msg.State) if s.sim_time_ns == 300_000_000]
+    [state_T] = [s for s in decoded("state") if s.sim_time_ns == 300_000_000]
     dp_mm = np.linalg.norm(state_T.bat_position - [0.0, 0.0, 1.9]) * 1e3
     dv = np.linalg.norm(state_T.bat_velocity - [5.0, 0.0, 0.0])
     goal_row = _row(summary, "1")
     assert f"| {dp_mm:.3f} |" in goal_row and f"| {dv:.5f} |" in goal_row
     assert "(" + ", ".join(f"{p * 1e3:.2f}" for p in state_T.bat_position) + ")" in goal_row
 
-    peak = np.max(np.abs([c.torque for c in decoded(msg.Command)]), axis=0)
+    peak = np.max(np.abs([c.torque for c in decoded("command")]), axis=0)
     assert "| " + " | ".join(f"{p:.2f}" for p in peak) + " |" in summary
 
-    timing = np.array([[s.timing.total_ms, s.timing.dp_ms] for s in decoded(msg.GainSchedule) if s.horizon > 0])
+    timing = np.array([[s.timing.total_ms, s.timing.dp_ms] for s in decoded("gains") if s.horizon > 0])
     assert _row(summary, "total") == f"| total | {np.median(timing[:, 0]):.3f} | {timing[:, 0].max():.3f} |"
     assert _row(summary, "dp") == f"| dp | {np.median(timing[:, 1]):.3f} | {timing[:, 1].max():.3f} |"
     assert "6 updates with a policy" in summary
 
-    optimiser_status = [s for s in decoded(msg.Status) if s.node == "optimiser"]
+    optimiser_status = [s for s in decoded("status") if s.node == "optimiser"]
     assert f"optimiser {optimiser_status[-1].counters.get('overruns', 0)}" in summary
 
     for key in {r.key for r in run_scenario()}:

@@ -87,7 +87,6 @@ def test_a_gated_subscriber_on_a_real_session_is_woken_only_by_what_it_wants():
         assert len(rejected) == 3 and any("schema_version" in e.error for e in rejected)
         assert any("finite" in e.error for e in rejected)
         assert receiver.gated["state"] - before == 98  # the other 98 states never reached the loop
-        assert receiver.newest_tick["state"] == 199  # but the loop can still tell where the run is
     finally:
         sender.close()
         receiver.close()

@@ -37,7 +37,7 @@ POLICIES = 6  # scenario c: one policy per 50 ms update before T = 0.3 s
 
 def _sizes() -> tuple[int, int]:
     """(States, Commands) of the run, counted from its payloads."""
-    return len(decoded(msg.State)), len(decoded(msg.Command))
+    return len(decoded("state")), len(decoded("command"))
 
 
 def _env() -> dict[str, str]:
@@ -104,8 +104,8 @@ def test_view_saves_next_to_the_input_without_display(mcap_file):
     assert rows["/world/forecast"] == rows["/plots/optimiser"] == POLICIES
     assert rows["/plots/q/updates"] == 3 * POLICIES  # one spike (3 points) per update
     assert rows["/world/goal"] == rows["/world/goal/velocity"] == 1
-    assert rows["/status/optimiser"] == len([s for s in decoded(msg.Status) if s.node == "optimiser"])
-    sent = decoded(msg.State)
+    assert rows["/status/optimiser"] == len([s for s in decoded("status") if s.node == "optimiser"])
+    sent = decoded("state")
     assert column(chunks["/plots/q"], "sim_time") == [s.sim_time_ns for s in sent]  # exact ns
     q = np.array(column(chunks["/plots/q"], "Scalars:scalars"))
     np.testing.assert_allclose(q, [s.x[0:3] for s in sent])
@@ -233,4 +233,4 @@ def test_viewer_records_a_live_run(bus, processes, tmp_path):
     assert rows["/world/goal"] >= 1 and rows["/status/optimiser"] == sent["status"]
     assert rows["/world/bat_path"] >= 1
     q = np.array(column(chunks["/plots/q"], "Scalars:scalars"))
-    np.testing.assert_allclose(q, [s.x[0:3] for s in decoded(msg.State)])
+    np.testing.assert_allclose(q, [s.x[0:3] for s in decoded("state")])
