@@ -528,12 +528,22 @@ class GainSchedule(Message):
         """N, the number of ticks the schedule covers."""
         return self.gains.shape[0]
 
+    def encode(self) -> bytes:
+        """Message.encode, byte for byte, with the two arrays written from memory.
+
+        Filled through protobuf, the arrays of a 300-tick schedule (15 000
+        floats) took 0.3 ms of every update's critical path. A packed
+        ``repeated double`` on the wire is its tag, its byte length and the
+        little-endian values; serialisers write fields in number order, so
+        the fields before the arrays (1-3), the arrays (4, 5) and the rest
+        (6, 7 and the header, 15, still last) joined are what protobuf
+        would write (a test compares the bytes).
+        """
+        head = self._PB(id=self.id, first_tick=self.first_tick, horizon=self.horizon).SerializeToString(deterministic=True)
+        return head + _packed_doubles(_GAINS_FIELD, self.gains) + _packed_doubles(_FORECAST_FIELD, self.forecast) + super().encode()
+
     def _fill(self, message: Any) -> None:
-        message.id = self.id
-        message.first_tick = self.first_tick
-        message.horizon = self.horizon
-        message.gains.extend(self.gains.ravel().tolist())
-        message.forecast.extend(self.forecast.ravel().tolist())
+        """The fields after the arrays; encode writes those before them and the arrays themselves."""
         message.goal_id = self.goal_id
         for field in dataclasses.fields(self.timing):
             setattr(message.timing, field.name, getattr(self.timing, field.name))
@@ -555,6 +565,28 @@ class GainSchedule(Message):
         timing = OptimiserTiming(**{field.name: getattr(message.timing, field.name) for field in dataclasses.fields(OptimiserTiming)})
         return _decoded(cls, header=header, id=schedule_id, first_tick=message.first_tick,
                         gains=gains, forecast=forecast, goal_id=message.goal_id, timing=timing)
+
+
+_GAINS_FIELD: Final = pb.GainSchedule.DESCRIPTOR.fields_by_name["gains"].number
+_FORECAST_FIELD: Final = pb.GainSchedule.DESCRIPTOR.fields_by_name["forecast"].number
+
+
+def _packed_doubles(number: int, values: np.ndarray) -> bytes:
+    """Field ``number`` as a packed ``repeated double`` on the wire; nothing for no values, as proto3 writes it."""
+    if values.size == 0:
+        return b""
+    data = np.ascontiguousarray(values, dtype="<f8").tobytes()
+    return _varint(number << 3 | 2) + _varint(len(data)) + data  # wire type 2: length-delimited
+
+
+def _varint(value: int) -> bytes:
+    """Protobuf's base-128 varint of a non-negative integer: 7 bits per byte, low first, high bit = more."""
+    out = bytearray()
+    while value > 0x7F:
+        out.append(value & 0x7F | 0x80)
+        value >>= 7
+    out.append(value)
+    return bytes(out)
 
 
 @dataclass(frozen=True, kw_only=True, eq=False)

@@ -167,6 +167,22 @@ def test_gain_schedule_horizon() -> None:
     assert SMALL[2].horizon == 2
 
 
+@pytest.mark.parametrize("horizon", [0, 1, 2, 300])
+@pytest.mark.parametrize("extreme", [False, True])
+def test_gain_schedule_encodes_the_bytes_protobuf_writes(horizon: int, extreme: bool) -> None:
+    """GainSchedule.encode writes its arrays itself; protobuf's own serialiser must write the same bytes."""
+    schedule = next(m for m in _samples(extreme, horizon) if isinstance(m, GainSchedule))
+    header = schedule.header
+    reference = pb.GainSchedule(
+        id=schedule.id, first_tick=schedule.first_tick, horizon=schedule.horizon,
+        gains=schedule.gains.ravel().tolist(), forecast=schedule.forecast.ravel().tolist(), goal_id=schedule.goal_id,
+        timing=pb.OptimiserTiming(**dataclasses.asdict(schedule.timing)),
+        header=pb.Header(schema_version=protocol.SCHEMA_VERSION, type=pb.MESSAGE_TYPE_GAIN_SCHEDULE,
+                         sequence=header.sequence, robot=header.robot, publisher=header.publisher),
+    )
+    assert schedule.encode() == reference.SerializeToString(deterministic=True)
+
+
 def test_disturbance_interval_is_half_open() -> None:
     closed = Disturbance(header=_header(), torque=[1, 0, 0], start_ns=10, end_ns=20)
     assert [closed.is_active(t) for t in (9, 10, 19, 20)] == [False, True, True, False]
