@@ -27,3 +27,38 @@ def machine() -> dict[str, object]:
 
     info.update(numpy=numpy.__version__, scipy=scipy.__version__, numba=numba.__version__)
     return info
+
+
+def steal_ms() -> dict[str, float]:
+    """Per CPU, the time [ms] the hypervisor has so far run something else while this VM's CPU
+    wanted to run (/proc/stat "steal", in USER_HZ ticks of 10 ms); {} where there is no such file.
+
+    A difference over a run says how long the machine itself was taken away: a realtime tick
+    cannot be on time through that, whatever the code does.
+    """
+    try:
+        with open("/proc/stat") as f:
+            lines = [line.split() for line in f if line.startswith("cpu") and line[3].isdigit()]
+    except OSError:
+        return {}
+    hz = os.sysconf("SC_CLK_TCK")
+    return {fields[0]: int(fields[8]) * 1e3 / hz for fields in lines if len(fields) > 8}
+
+
+def python_speed_ms(cpu: int, adds: int = 300_000) -> float:
+    """Median of five timings [ms] of a pure-Python loop of ``adds`` additions pinned to ``cpu``: the
+    same work, so on a shared host a higher figure means a busier neighbour, not slower code."""
+    import time
+
+    before = os.sched_getaffinity(0)
+    os.sched_setaffinity(0, {cpu})
+    try:
+        timings = []
+        for _ in range(6):
+            start, x = time.perf_counter(), 0
+            for i in range(adds):
+                x += i
+            timings.append((time.perf_counter() - start) * 1e3)
+        return sorted(timings[1:])[2]
+    finally:
+        os.sched_setaffinity(0, before)

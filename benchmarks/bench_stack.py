@@ -11,6 +11,10 @@ tick's deadline) and the ticks whose command came after the deadline
 processes on one CPU and across two, the floor under any lockstep tick, and
 (unless --quick) batting with launch's CPU placement and PM QoS request off,
 in the same run, for the ratio.
+
+On a shared host the figures move with the neighbours: it prints, per run,
+the time the hypervisor took each CPU away ("steal" in /proc/stat, 10 ms
+steps), and a fixed pure-Python loop per CPU at the start and the end.
 """
 
 from __future__ import annotations
@@ -32,21 +36,28 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _machine import machine  # noqa: E402
+from _machine import machine, python_speed_ms, steal_ms  # noqa: E402
 from launch import free_port  # noqa: E402
 from nodes import ZENOH_RUNTIME  # noqa: E402
 
 
 def launch(scenario: str, mode: str, tmp: Path, extra: list[str] = ()) -> dict:
+    """One launch.py run: its JSON result, plus "steal_ms", what the hypervisor took from each CPU meanwhile."""
     robot = f"bench{os.getpid()}{int(time.time() * 1e3) % 100000}"
     out = tmp / f"{robot}.json"
     argv = [sys.executable, str(ROOT / "launch.py"), "--scenario", scenario, "--mode", mode, "--robot", robot,
             "--port", str(free_port()), "--json", str(out), "--run-dir", str(tmp / robot), "--recordings", str(tmp),
             "--no-progress", *extra]
+    stolen_before = steal_ms()
     done = subprocess.run(argv, cwd=ROOT, capture_output=True, text=True, timeout=900)
+    stolen = {cpu: ms - stolen_before[cpu] for cpu, ms in steal_ms().items()}
     if done.returncode != 0:
         raise RuntimeError(f"launch failed ({done.returncode}):\n{done.stdout[-2000:]}\n{done.stderr[-2000:]}")
-    return json.loads(out.read_text())["experiments"][scenario]
+    return json.loads(out.read_text())["experiments"][scenario] | {"steal_ms": stolen}
+
+
+def speeds(cpus: list[int]) -> dict[str, float]:
+    return {f"cpu{cpu}": round(python_speed_ms(cpu), 1) for cpu in cpus}
 
 
 def zenoh_round_trip_us(count: int, cpus: tuple[int, int] | None = None) -> float:
@@ -89,6 +100,10 @@ s.close()
         pong.wait()
 
 
+def _stolen(by_cpu: dict[str, float]) -> str:
+    return "/".join(f"{ms:.0f}" for ms in by_cpu.values()) + " ms" if by_cpu else "n/a"
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--repeat", type=int, default=3, help="lockstep runs per scenario (default: %(default)s)")
@@ -102,16 +117,22 @@ def main(argv: list[str] | None = None) -> int:
         tmp = Path(tmp_name)
         cpus = sorted(os.sched_getaffinity(0))
         n = 300 if args.quick else 3000
+        speed_before = speeds(cpus)
+        print("pure-Python loop of 300 000 additions per CPU (ms; higher = a busier host): "
+              + ", ".join(f"{c} {v}" for c, v in speed_before.items()))
         rtt = {"os": zenoh_round_trip_us(n)}
         if len(cpus) >= 2:
             rtt |= {"one_cpu": zenoh_round_trip_us(n, (cpus[-1], cpus[-1])), "two_cpus": zenoh_round_trip_us(n, (cpus[0], cpus[-1]))}
         print("bare Zenoh round trip between two Python processes (median): "
               + ", ".join(f"{where.replace('_', ' ')} {us:.0f} µs" for where, us in rtt.items()))
-        rtf = {}
+        rtf, lockstep_steal = {}, []
         for scenario in (("a",) if args.quick else ("a", "batting")):
-            values = [launch(scenario, "lockstep", tmp)["real_time_factor"] for _ in range(repeat)]
+            runs_ = [launch(scenario, "lockstep", tmp) for _ in range(repeat)]
+            values = [r["real_time_factor"] for r in runs_]
+            lockstep_steal += [r["steal_ms"] for r in runs_]
             rtf[scenario] = float(np.median(values))
-            print(f"lockstep {scenario}: real-time factor median {rtf[scenario]:.2f} over {repeat} runs ({', '.join(f'{v:.2f}' for v in values)})")
+            print(f"lockstep {scenario}: real-time factor median {rtf[scenario]:.2f} over {repeat} runs ({', '.join(f'{v:.2f}' for v in values)}); "
+                  f"stolen by the host per run: {', '.join(_stolen(r['steal_ms']) for r in runs_)}")
         if not args.quick:  # the same with launch's placement and PM QoS request off: the OS decides, as before
             values = [launch("batting", "lockstep", tmp, ["--cpus", "off", "--no-hold-cpus-awake"])["real_time_factor"]
                       for _ in range(repeat)]
@@ -127,12 +148,18 @@ def main(argv: list[str] | None = None) -> int:
         ticks = sum(c["ticks"] for c in counters)
         worst = max(r["position_error_m"] for r in results)
         print(f"realtime {realtime_scenario} x{runs} ({ticks} ticks): lateness p50 {lateness['p50']} µs, p99 {lateness['p99']} µs, "
-              f"max {lateness['max']} µs (worst run); missed ticks {missed} of {ticks}; worst position error {worst * 1e3:.2f} mm")
+              f"max {lateness['max']} µs (worst run); missed ticks {missed} of {ticks} ({', '.join(str(c['missed_ticks']) for c in counters)}); "
+              f"worst position error {worst * 1e3:.2f} mm; stolen by the host per run: {', '.join(_stolen(r['steal_ms']) for r in results)}")
+        speed_after = speeds(cpus)
+        print("pure-Python loop again at the end (ms): " + ", ".join(f"{c} {v}" for c, v in speed_after.items()))
     if args.json:
         args.json.write_text(json.dumps({
             "lockstep_rtf": rtf.get("a"), "lockstep_rtf_by_scenario": rtf,
             "realtime_lateness_us": lateness, "missed_ticks": missed, "realtime_ticks": ticks,
             "zenoh_round_trip_us": rtt, "machine": info,
+            "realtime_missed_per_run": [c["missed_ticks"] for c in counters],
+            "steal_ms": {"lockstep": lockstep_steal, "realtime": [r["steal_ms"] for r in results]},
+            "python_loop_ms": {"start": speed_before, "end": speed_after},
         }, indent=2))
         print(f"written {args.json}")
     return 0

@@ -38,3 +38,5 @@ def test_tiny_run_writes_json(script, tmp_path):
     if script == "bench_stack.py":
         assert {"lockstep_rtf", "realtime_lateness_us", "missed_ticks"} <= set(data)
         assert set(data["realtime_lateness_us"]) == {"p50", "p99", "max"}
+        assert len(data["steal_ms"]["lockstep"]) == len(data["steal_ms"]["realtime"]) == 1
+        assert all(v > 0 for v in data["python_loop_ms"]["start"].values())
