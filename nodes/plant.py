@@ -59,9 +59,9 @@ class PlantState:
         plant: the simulated robot.
         dt_ns: tick length [ns].
         end_tick: last tick published; the run ends there.
+        header: next header for a topic.
         update_period_ticks: ticks between optimiser updates: the States of their multiples go out on
             ``update_state`` too.
-        header: next header for a topic.
         tick: current tick k.
         x: state at tick k, (12,).
         started: the clock has started.
