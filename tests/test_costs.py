@@ -4,7 +4,10 @@ import numpy as np
 import pytest
 
 from conftest import random_state
-from tloc_core.costs import final_cost, final_residual, final_residual_jacobian, linearise_final_cost, torque_cost, vibration_cost
+from tloc_core.costs import (
+    final_cost, final_residual, final_residual_and_jacobian, final_residual_jacobian, linearise_final_cost, torque_cost,
+    vibration_cost,
+)
 from tloc_core.params import Weights
 
 W = Weights()
@@ -38,6 +41,28 @@ def test_final_residual_jacobian_against_differences(robot, rng):
     x = random_state(rng)
     fd = np.stack([(final_residual(robot, x + h * e, p, v) - final_residual(robot, x - h * e, p, v)) / (2 * h) for e in np.eye(12)], 1)
     np.testing.assert_allclose(final_residual_jacobian(robot, x), fd, atol=1e-8)
+
+
+def test_compiled_residual_and_jacobian_equal_the_numpy_versions(robot, rng):
+    for _ in range(20):
+        x, p, v = random_state(rng), rng.normal(size=3), rng.normal(size=3)
+        residual, jacobian = final_residual_and_jacobian(robot, x, p, v)
+        np.testing.assert_allclose(residual, final_residual(robot, x, p, v), rtol=1e-13, atol=1e-13)
+        np.testing.assert_allclose(jacobian, final_residual_jacobian(robot, x), rtol=1e-13, atol=1e-13)
+
+
+def test_read_only_inputs_need_no_second_compilation(robot, rng):
+    """A decoded goal holds read-only arrays; numba would compile the kernel again for them, mid-run."""
+    from tloc_core import costs
+
+    x, p, v = random_state(rng), rng.normal(size=3), rng.normal(size=3)
+    final_residual_and_jacobian(robot, x, p, v)
+    before = len(costs._final_residual_kernel.signatures)
+    for a in (x, p, v):
+        a.flags.writeable = False
+    final_residual_and_jacobian(robot, x, p, v)
+    final_residual_and_jacobian(robot, np.stack([x, x])[:, 0:12][1], p[::1], v)
+    assert len(costs._final_residual_kernel.signatures) == before
 
 
 def test_vibration_and_torque_costs(rng):

@@ -20,12 +20,17 @@ changes.
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
 
 from .checks import check_state
+from .dynamics import _add, _chain, _cross, _matvec, _scale
 from .kinematics import f_kin, f_vel, kin_jacobian, kin_jacobian_dot
 from .params import Robot, Weights
 
-__all__ = ["final_residual", "final_residual_jacobian", "linearise_final_cost", "vibration_cost", "torque_cost", "final_cost"]
+__all__ = [
+    "final_residual", "final_residual_jacobian", "final_residual_and_jacobian", "linearise_final_cost", "vibration_cost",
+    "torque_cost", "final_cost",
+]
 
 AUG_DIM = 13  # x̄ = (x, 1)
 
@@ -49,6 +54,45 @@ def final_residual_jacobian(robot: Robot, x: np.ndarray) -> np.ndarray:
     return Jf
 
 
+def final_residual_and_jacobian(robot: Robot, x: np.ndarray, p: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """f_pv (6,) and J_f (6, 12) at one state, compiled: final_residual and final_residual_jacobian in one pass.
+
+    The numpy versions work on stacks of states, and on a single one their
+    small-array calls cost ~0.25 ms per optimiser update (in its critical path); this ~3 µs.
+    Tested against them.
+    """
+    # Copies: a read-only or strided array (a decoded goal's p, a row of a forecast) would make numba
+    # compile the kernel once more, mid-run.
+    x, p, v = (np.array(a, dtype=float) for a in (check_state(x), p, v))
+    residual, jacobian = np.empty(6), np.zeros((6, 12))
+    _final_residual_kernel(x, robot.pivot_m, robot.bat_offset_m, p, v, residual, jacobian)
+    return residual, jacobian
+
+
+@njit(cache=True)
+def _final_residual_kernel(x, pivot, offset, p, v, residual, jacobian):
+    """Fill residual (6,) and the non-zero blocks of jacobian (6, 12); same formulas as the numpy versions:
+    column j of J is a_j × r, of J̇ (ω_{j-1} × a_j) × r + a_j × (ω_3 × r), with ω_0 = 0."""
+    _, _, R3, a1, a2, a3 = _chain(x[0], x[1], x[2])
+    r = _matvec(R3, (offset[0], offset[1], offset[2]))
+    w1 = _scale(a1, x[3])
+    w2 = _add(w1, _scale(a2, x[4]))
+    w3 = _add(w2, _scale(a3, x[5]))
+    r_dot = _cross(w3, r)  # the bat's velocity, f_vel
+    axes = (a1, a2, a3)
+    before = ((0.0, 0.0, 0.0), w1, w2)  # the angular velocity of the body each axis is fixed in
+    for i in range(3):
+        residual[i] = pivot[i] + r[i] - p[i]
+        residual[3 + i] = r_dot[i] - v[i]
+    for j in range(3):
+        column = _cross(axes[j], r)
+        column_dot = _add(_cross(_cross(before[j], axes[j]), r), _cross(axes[j], r_dot))
+        for i in range(3):
+            jacobian[i, j] = column[i]
+            jacobian[3 + i, j] = column_dot[i]
+            jacobian[3 + i, 3 + j] = column[i]
+
+
 def final_cost(robot: Robot, x: np.ndarray, p: np.ndarray, v: np.ndarray, weights: Weights) -> float:
     """The nonlinear final cost q_p |f_kin − p|² + q_v |f_vel − v|² (Eq. 13, 15, 25)."""
     r = final_residual(robot, x, p, v)
@@ -61,8 +105,8 @@ def linearise_final_cost(robot: Robot, x_star: np.ndarray, p: np.ndarray, v: np.
     This is the paper's lineariseFpv (Algorithm 1, line 7).
     """
     x_star = check_state(x_star, "x_star")
-    Jf = final_residual_jacobian(robot, x_star)
-    c = final_residual(robot, x_star, p, v) - Jf @ x_star  # Eq. 26
+    residual, Jf = final_residual_and_jacobian(robot, x_star, p, v)
+    c = residual - Jf @ x_star  # Eq. 26
     J_bar = np.hstack([Jf, c[:, None]])
     scaled = np.sqrt([weights.q_p] * 3 + [weights.q_v] * 3)[:, None] * J_bar  # W_f^½ J̄_f
     Q_f = scaled.T @ scaled
