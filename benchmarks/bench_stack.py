@@ -100,8 +100,13 @@ s.close()
         pong.wait()
 
 
-def _stolen(by_cpu: dict[str, float]) -> str:
-    return "/".join(f"{ms:.0f}" for ms in by_cpu.values()) + " ms" if by_cpu else "n/a"
+def _listed(values, form: str = "{:.2f}") -> str:
+    return ", ".join(form.format(v) for v in values)
+
+
+def _stolen(runs: list[dict]) -> str:
+    """Steal per run, CPU by CPU: "20/0 ms, 0/10 ms"."""
+    return _listed(("/".join(f"{ms:.0f}" for ms in r["steal_ms"].values()) + " ms" if r["steal_ms"] else "n/a" for r in runs), "{}")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -127,12 +132,12 @@ def main(argv: list[str] | None = None) -> int:
               + ", ".join(f"{where.replace('_', ' ')} {us:.0f} µs" for where, us in rtt.items()))
         rtf, lockstep_steal = {}, []
         for scenario in (("a",) if args.quick else ("a", "batting")):
-            runs_ = [launch(scenario, "lockstep", tmp) for _ in range(repeat)]
-            values = [r["real_time_factor"] for r in runs_]
-            lockstep_steal += [r["steal_ms"] for r in runs_]
+            scenario_runs = [launch(scenario, "lockstep", tmp) for _ in range(repeat)]
+            values = [r["real_time_factor"] for r in scenario_runs]
+            lockstep_steal += [r["steal_ms"] for r in scenario_runs]
             rtf[scenario] = float(np.median(values))
-            print(f"lockstep {scenario}: real-time factor median {rtf[scenario]:.2f} over {repeat} runs ({', '.join(f'{v:.2f}' for v in values)}); "
-                  f"stolen by the host per run: {', '.join(_stolen(r['steal_ms']) for r in runs_)}")
+            print(f"lockstep {scenario}: real-time factor median {rtf[scenario]:.2f} over {repeat} runs ({_listed(values)}); "
+                  f"stolen by the host per run: {_stolen(scenario_runs)}")
         if not args.quick:  # the same with launch's placement and PM QoS request off: the OS decides, as before
             values = [launch("batting", "lockstep", tmp, ["--cpus", "off", "--no-hold-cpus-awake"])["real_time_factor"]
                       for _ in range(repeat)]
@@ -148,8 +153,9 @@ def main(argv: list[str] | None = None) -> int:
         ticks = sum(c["ticks"] for c in counters)
         worst = max(r["position_error_m"] for r in results)
         print(f"realtime {realtime_scenario} x{runs} ({ticks} ticks): lateness p50 {lateness['p50']} µs, p99 {lateness['p99']} µs, "
-              f"max {lateness['max']} µs (worst run); missed ticks {missed} of {ticks} ({', '.join(str(c['missed_ticks']) for c in counters)}); "
-              f"worst position error {worst * 1e3:.2f} mm; stolen by the host per run: {', '.join(_stolen(r['steal_ms']) for r in results)}")
+              f"max {lateness['max']} µs (worst run); missed ticks {missed} of {ticks} "
+              f"({_listed([c['missed_ticks'] for c in counters], '{}')}); worst position error {worst * 1e3:.2f} mm; "
+              f"stolen by the host per run: {_stolen(results)}")
         speed_after = speeds(cpus)
         print("pure-Python loop again at the end (ms): " + ", ".join(f"{c} {v}" for c, v in speed_after.items()))
     if args.json:
