@@ -219,10 +219,9 @@ def _decode(topic: str, payload: bytes, receive_ns: int) -> Received | Rejected:
         return Rejected(topic, str(error))
 
 
-def refused_by_gate(topic: str, payload: bytes, gate: Callable[[Any], bool]) -> Any | None:
-    """The parsed message if a gate drops ``payload``, else None: only a well-formed message of ours
-    (it parses as the topic's protobuf type, with our schema version and type) that the gate does
-    not want is dropped.
+def refused_by_gate(topic: str, payload: bytes, gate: Callable[[Any], bool]) -> bool:
+    """Whether a gate drops ``payload``: only a well-formed message of ours (it parses as the
+    topic's protobuf type, with our schema version and type) that the gate does not want is dropped.
 
     The gate sees the parsed protobuf message, not the validated dataclass:
     parsing costs a few µs where full decoding costs ten times that. Anything
@@ -232,7 +231,7 @@ def refused_by_gate(topic: str, payload: bytes, gate: Callable[[Any], bool]) -> 
     rejects them.
     """
     message = keys.TOPIC_MESSAGES[topic].parse_ours(payload)
-    return message if message is not None and not gate(message) else None
+    return message is not None and not gate(message)
 
 
 class ZenohTransport(Transport):
@@ -281,10 +280,10 @@ class ZenohTransport(Transport):
 
     def _on_gated(self, topic: str, gate: Callable[[Any], bool], sample: zenoh.Sample) -> None:
         payload = sample.payload.to_bytes()
-        if refused_by_gate(topic, payload, gate) is None:
-            self._inbox.put((topic, payload, time.monotonic_ns()))
-        else:
+        if refused_by_gate(topic, payload, gate):
             self.gated[topic] = self.gated.get(topic, 0) + 1
+        else:
+            self._inbox.put((topic, payload, time.monotonic_ns()))
 
     def _on_liveliness(self, sample: zenoh.Sample) -> None:
         self._inbox.put((str(sample.key_expr), sample.kind, None))

@@ -306,10 +306,7 @@ class Message(abc.ABC):
             message.ParseFromString(data)
         except DecodeError:
             return None
-        header = message.header
-        if header.schema_version != SCHEMA_VERSION or header.type != cls._TYPE:
-            return None
-        return message
+        return None if _header_problem(cls, message) else message
 
     @classmethod
     def protobuf_type(cls) -> str:
@@ -367,16 +364,24 @@ def _type_name(message_type: int) -> str:
         return f"unknown MessageType {message_type}"
 
 
-def _header_from_pb(cls: type[Message], message: Any) -> Header:
-    """Check version and type before anything else: later errors would mislead."""
+def _header_problem(cls: type[Message], message: Any) -> str | None:
+    """What makes a parsed message's header not one of ``cls``'s (missing, another schema version, another
+    message type), or None. Checked before anything else: later errors would mislead."""
     name = cls.__name__
     if not message.HasField("header"):
-        raise ProtocolError(f"{name}.header: missing; the payload is empty, truncated or not a tloc message")
+        return f"{name}.header: missing; the payload is empty, truncated or not a tloc message"
     header = message.header
     if header.schema_version != SCHEMA_VERSION:
-        raise ProtocolError(f"{name}.header.schema_version: expected {SCHEMA_VERSION}, got {header.schema_version}")
+        return f"{name}.header.schema_version: expected {SCHEMA_VERSION}, got {header.schema_version}"
     if header.type != cls._TYPE:
-        raise ProtocolError(f"{name}.header.type: expected {_type_name(cls._TYPE)}, got {_type_name(header.type)}")
+        return f"{name}.header.type: expected {_type_name(cls._TYPE)}, got {_type_name(header.type)}"
+    return None
+
+
+def _header_from_pb(cls: type[Message], message: Any) -> Header:
+    if (problem := _header_problem(cls, message)) is not None:
+        raise ProtocolError(problem)
+    header = message.header
     # A decoded uint64 is always a valid sequence; only the names need checking (and are cached).
     return _decoded(Header, robot=validate_name(header.robot, "Header.robot"),
                     publisher=validate_name(header.publisher, "Header.publisher"), sequence=header.sequence)

@@ -37,14 +37,14 @@ def due(m) -> bool:
 
 
 def test_gate_drops_only_well_formed_messages_it_does_not_want():
-    assert refused_by_gate("state", _state(7).encode(), due) is not None
-    assert refused_by_gate("state", _state(50).encode(), due) is None
-    assert refused_by_gate("state", b"\x00\xffgarbage", due) is None  # does not parse: the loop rejects it
-    assert refused_by_gate("state", _wrong_version(7), due) is None  # not our version: the loop rejects it
-    assert refused_by_gate("state", msg.Clock(header=_state(0).header, tick=7, sim_time_ns=0).encode(), due) is None  # not a State
+    assert refused_by_gate("state", _state(7).encode(), due)
+    assert not refused_by_gate("state", _state(50).encode(), due)
+    assert not refused_by_gate("state", b"\x00\xffgarbage", due)  # does not parse: the loop rejects it
+    assert not refused_by_gate("state", _wrong_version(7), due)  # not our version: the loop rejects it
+    assert not refused_by_gate("state", msg.Clock(header=_state(0).header, tick=7, sim_time_ns=0).encode(), due)  # not a State
     # A NaN in a message this node never reads is not its business (the firmware, which reads every state, rejects it).
-    assert refused_by_gate("state", _nan_state(7), due) is not None
-    assert refused_by_gate("state", _nan_state(50), due) is None
+    assert refused_by_gate("state", _nan_state(7), due)
+    assert not refused_by_gate("state", _nan_state(50), due)
 
 
 def test_parse_ours_checks_version_and_type():
@@ -52,6 +52,7 @@ def test_parse_ours_checks_version_and_type():
     assert msg.State.parse_ours(_wrong_version(3)) is None
     assert msg.Command.parse_ours(_state(3).encode()) is None
     assert msg.State.parse_ours(b"\xff\xff\xff") is None
+    assert msg.State.parse_ours(b"") is None  # parses, but has no header
 
 
 def _collect(transport: ZenohTransport, count: int, timeout_s: float = 10.0) -> list:
