@@ -219,9 +219,9 @@ def _decode(topic: str, payload: bytes, receive_ns: int) -> Received | Rejected:
         return Rejected(topic, str(error))
 
 
-def refused_by_gate(topic: str, payload: bytes, gate: Callable[[Any], bool]) -> bool:
-    """Whether a gate drops ``payload``: only a well-formed message of ours (it parses as the
-    topic's protobuf type, with our schema version and type) that the gate does not want is dropped.
+def gate_refuses(topic: str, payload: bytes, gate: Callable[[Any], bool]) -> bool:
+    """Whether a gate drops ``payload``: only a well-formed message of ours (it parses as the topic's
+    protobuf type, with our schema version and type) that the gate does not want.
 
     The gate sees the parsed protobuf message, not the validated dataclass:
     parsing costs a few µs where full decoding costs ten times that. Anything
@@ -242,7 +242,7 @@ class ZenohTransport(Transport):
         gates: Mapping[str, Callable[[Any], bool]] | None = None,
     ) -> None:
         """``gates``: topic -> predicate on the parsed protobuf message; well-formed messages it
-        refuses are dropped and counted in ``gated[topic]`` (see :func:`refused_by_gate`)."""
+        refuses are dropped and counted in ``gated[topic]`` (see :func:`gate_refuses`)."""
         super().__init__(config.robot, node)
         self.config = config
         # Waking a thread blocked on the inbox costs ~100 µs here; a node whose
@@ -280,7 +280,7 @@ class ZenohTransport(Transport):
 
     def _on_gated(self, topic: str, gate: Callable[[Any], bool], sample: zenoh.Sample) -> None:
         payload = sample.payload.to_bytes()
-        if refused_by_gate(topic, payload, gate):
+        if gate_refuses(topic, payload, gate):
             self.gated[topic] = self.gated.get(topic, 0) + 1
         else:
             self._inbox.put((topic, payload, time.monotonic_ns()))

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from launch import free_port
-from nodes.transport import BusConfig, Received, Rejected, ZenohTransport, refused_by_gate
+from nodes.transport import BusConfig, Received, Rejected, ZenohTransport, gate_refuses
 from protocol import messages as msg
 from protocol import tloc_pb2 as pb
 
@@ -37,14 +37,14 @@ def due(m) -> bool:
 
 
 def test_gate_drops_only_well_formed_messages_it_does_not_want():
-    assert refused_by_gate("state", _state(7).encode(), due)
-    assert not refused_by_gate("state", _state(50).encode(), due)
-    assert not refused_by_gate("state", b"\x00\xffgarbage", due)  # does not parse: the loop rejects it
-    assert not refused_by_gate("state", _wrong_version(7), due)  # not our version: the loop rejects it
-    assert not refused_by_gate("state", msg.Clock(header=_state(0).header, tick=7, sim_time_ns=0).encode(), due)  # not a State
+    assert gate_refuses("state", _state(7).encode(), due)
+    assert not gate_refuses("state", _state(50).encode(), due)
+    assert not gate_refuses("state", b"\x00\xffgarbage", due)  # does not parse: the loop rejects it
+    assert not gate_refuses("state", _wrong_version(7), due)  # not our version: the loop rejects it
+    assert not gate_refuses("state", msg.Clock(header=_state(0).header, tick=7, sim_time_ns=0).encode(), due)  # not a State
     # A NaN in a message this node never reads is not its business (the firmware, which reads every state, rejects it).
-    assert refused_by_gate("state", _nan_state(7), due)
-    assert not refused_by_gate("state", _nan_state(50), due)
+    assert gate_refuses("state", _nan_state(7), due)
+    assert not gate_refuses("state", _nan_state(50), due)
 
 
 def test_parse_ours_checks_version_and_type():
