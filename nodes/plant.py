@@ -20,7 +20,7 @@ from . import common  # noqa: F401  (sets the BLAS thread limits before numpy lo
 
 import logging
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Callable
 
 import numpy as np
@@ -99,17 +99,18 @@ def disturbance_torque(state: PlantState) -> np.ndarray | None:
     return np.sum(active, axis=0) if active else None
 
 
-def state_message(state: PlantState, topic: str = "state") -> msg.State:
+def state_message(state: PlantState) -> msg.State:
     p, v = bat_motion(state.robot, state.x)
-    return msg.State(header=state.header(topic), tick=state.tick, sim_time_ns=state.sim_time_ns,
+    return msg.State(header=state.header("state"), tick=state.tick, sim_time_ns=state.sim_time_ns,
                      x=state.x, bat_position=p, bat_velocity=v)
 
 
 def state_outputs(state: PlantState) -> list[Output]:
     """State(k), and at update ticks the same State again on ``update_state`` (its own header and sequence)."""
-    outputs: list[Output] = [("state", state_message(state))]
+    measured = state_message(state)
+    outputs: list[Output] = [("state", measured)]
     if state.tick % state.update_period_ticks == 0:
-        outputs.append(("update_state", state_message(state, "update_state")))
+        outputs.append(("update_state", replace(measured, header=state.header("update_state"))))
     return outputs
 
 
