@@ -44,6 +44,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
+from .checks import all_finite
 from .params import Robot
 
 __all__ = [
@@ -434,7 +435,7 @@ def _points(a: np.ndarray, size: int, name: str) -> np.ndarray:
     a = np.asarray(a, dtype=float)
     if a.ndim == 0 or a.shape[-1] != size:
         raise ValueError(f"{name}: expected shape (..., {size}), got {a.shape}")
-    if not np.isfinite(a).all():  # the method: np.all() costs four times as much on small arrays
+    if not all_finite(a):
         raise ValueError(f"{name}: expected finite values, got NaN or inf")
     return np.ascontiguousarray(a.reshape(-1, size))
 
