@@ -72,11 +72,11 @@ def cpu_placement(spec: str) -> dict[str, set[int]]:
     processes on one CPU a hand-off is a context switch, between CPUs a
     cross-CPU wake-up, which costs far more on this VM (a bare Zenoh round
     trip: 52-59 µs on one CPU, 176-324 µs across two). The optimiser joins
-    the chain only at update ticks (20 per second), but it receives every
-    state: on the tick's CPU that costs each tick its wake-up, and lockstep
-    batting ran 12 % faster with it on the other CPU (median RTF 1.42 vs
-    1.27, five runs each, once launch stopped following the 1 kHz topics);
-    in realtime it computes while the chain runs. Measured with
+    the chain only at update ticks (20 per second); when it still received
+    every state, lockstep batting ran 12 % faster with it on the other CPU
+    (median RTF 1.42 vs 1.27, five runs each), and in realtime it computes
+    while the chain runs. It now hears only the update ticks' states
+    (update_state) and stays on the other CPU. Measured with
     benchmarks/bench_stack.py: see the README.
     """
     if spec == "off" or not hasattr(os, "sched_getaffinity"):
