@@ -104,6 +104,10 @@ def _listed(values, form: str = "{:.2f}") -> str:
     return ", ".join(form.format(v) for v in values)
 
 
+def _per_cpu(figures: dict[str, float]) -> str:
+    return ", ".join(f"{cpu} {value}" for cpu, value in figures.items())
+
+
 def _stolen(runs: list[dict]) -> str:
     """Steal per run, CPU by CPU: "20/0 ms, 0/10 ms"."""
     return _listed(("/".join(f"{ms:.0f}" for ms in r["steal_ms"].values()) + " ms" if r["steal_ms"] else "n/a" for r in runs), "{}")
@@ -123,8 +127,7 @@ def main(argv: list[str] | None = None) -> int:
         cpus = sorted(os.sched_getaffinity(0))
         n = 300 if args.quick else 3000
         speed_before = speeds(cpus)
-        print("pure-Python loop of 300 000 additions per CPU (ms; higher = a busier host): "
-              + ", ".join(f"{c} {v}" for c, v in speed_before.items()))
+        print(f"pure-Python loop of 300 000 additions per CPU (ms; higher = a busier host): {_per_cpu(speed_before)}")
         rtt = {"os": zenoh_round_trip_us(n)}
         if len(cpus) >= 2:
             rtt |= {"one_cpu": zenoh_round_trip_us(n, (cpus[-1], cpus[-1])), "two_cpus": zenoh_round_trip_us(n, (cpus[0], cpus[-1]))}
@@ -157,7 +160,7 @@ def main(argv: list[str] | None = None) -> int:
               f"({_listed([c['missed_ticks'] for c in counters], '{}')}); worst position error {worst * 1e3:.2f} mm; "
               f"stolen by the host per run: {_stolen(results)}")
         speed_after = speeds(cpus)
-        print("pure-Python loop again at the end (ms): " + ", ".join(f"{c} {v}" for c, v in speed_after.items()))
+        print(f"pure-Python loop again at the end (ms): {_per_cpu(speed_after)}")
     if args.json:
         args.json.write_text(json.dumps({
             "lockstep_rtf": rtf.get("a"), "lockstep_rtf_by_scenario": rtf,
