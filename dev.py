@@ -57,7 +57,7 @@ def run(args: list[str]) -> int:
 
 
 def experiments(args: list[str]) -> int:
-    command = [str(PYTHON), "-m", "tloc_core.experiments", *(args or ["--all"])]
+    command = [str(PYTHON), "-m", "nodes.experiments", *(args or ["--all"])]
     return subprocess.run(command, cwd=ROOT, env=_env()).returncode
 
 

@@ -44,10 +44,10 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 import numpy as np  # noqa: E402
 
 from _machine import machine  # noqa: E402
-from launch import free_port, stop_process  # noqa: E402
-from nodes.mcap_io import Recording  # noqa: E402
+from nodes.run.supervise import free_port, stop_process  # noqa: E402
+from nodes.logs.mcap_file import RecordingFile  # noqa: E402
 from nodes.recorder import FLUSH_INTERVAL_S  # noqa: E402
-from nodes.transport import BusConfig, PeerAlive, Received, ZenohTransport  # noqa: E402
+from nodes.bus.transport import BusConfig, PeerAlive, Received, ZenohTransport  # noqa: E402
 from protocol import keys  # noqa: E402
 from protocol import tloc_pb2 as pb  # noqa: E402
 from protocol.messages import GainSchedule, Header, OptimiserTiming, State, Status  # noqa: E402
@@ -171,7 +171,7 @@ def _wait_recorded(bus: ZenohTransport, counter: str, count: int, timeout_s: flo
 def _level(kind: str, rate: float, path: Path, robot: str, count: int, elapsed: float, size: int) -> Level:
     """Read the finished file: sequences on the blasted key, and the recorder's last Status."""
     sequences, last_status = [], None
-    for m in Recording(path).messages():
+    for m in RecordingFile(path).messages():
         if m.key == f"tloc/{robot}/{kind}":
             sequences.append(m.sequence)
         elif m.key == keys.status(robot, "recorder"):

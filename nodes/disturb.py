@@ -20,8 +20,8 @@ import numpy as np
 
 from protocol import messages as msg
 
-from .common import check_finite_vector, node_parser, setup_logging
-from .transport import Received, ZenohTransport, bus_config_from_args
+from nodes.bus.node import check_finite_vector, node_parser, setup_logging
+from nodes.bus.transport import Received, ZenohTransport, bus_config_from_args
 
 log = logging.getLogger("tloc.disturb")
 

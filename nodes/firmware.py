@@ -29,11 +29,11 @@ from protocol.messages import Header, NodeState
 from tloc_core.firmware import firmware_step
 from tloc_core.schedule import GainSchedule
 
-from .common import (
+from nodes.bus.node import (
     Heartbeat, housekeeping, NodeHealth, Output, add_clock_arguments, install_stop_handler, node_parser, serve, setup_logging,
     spin_seconds, status_message,
 )
-from .transport import Event, PeerAlive, PeerLost, Received, Transport
+from nodes.bus.transport import Event, PeerAlive, PeerLost, Received, Transport
 
 log = logging.getLogger("tloc.firmware")
 
@@ -175,7 +175,7 @@ def main(argv: list[str] | None = None) -> int:
                         help="lockstep: longest wait for the optimiser's answer before going on (default: %(default)s)")
     args = parser.parse_args(argv)
     setup_logging(NODE, args.log_level)
-    from nodes.transport import ZenohTransport, bus_config_from_args
+    from nodes.bus.transport import ZenohTransport, bus_config_from_args
 
     install_stop_handler()
     transport = ZenohTransport(bus_config_from_args(args), NODE, subscribe=("state", "gains", "status"), watch=True,

@@ -22,9 +22,9 @@ import numpy as np
 from protocol import messages as msg
 from protocol.messages import Header
 
-from .common import Output, StopRequested, install_stop_handler, node_parser, setup_logging
-from .scenarios import SCENARIOS, Scenario, scenario
-from .transport import Event, PeerAlive, Received, Transport
+from nodes.bus.node import Output, StopRequested, install_stop_handler, node_parser, setup_logging
+from nodes.run.scenarios import SCENARIOS, Scenario, scenario
+from nodes.bus.transport import Event, PeerAlive, Received, Transport
 
 log = logging.getLogger("tloc.goal")
 
@@ -35,7 +35,7 @@ PEERS = ("plant", "firmware", "optimiser")
 def goal_messages(sc: Scenario, header: Callable[[str], Header]) -> list[msg.Goal]:
     return [
         msg.Goal(header=header("goal"), id=i, position=np.asarray(g.p_m), velocity=np.asarray(g.v_mps),
-                 hit_time_ns=round(g.T_s * 1e9), q_p=g.weights.q_p, q_v=g.weights.q_v,
+                 hit_time_ns=round(g.hit_time_s * 1e9), q_p=g.weights.q_p, q_v=g.weights.q_v,
                  q_vib=g.weights.q_vib, r_tau=g.weights.r_tau)
         for i, g in enumerate(sc.goals, start=1)
     ]
@@ -141,7 +141,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--timeout-s", type=float, default=120.0, help="give up if the stack is not up by then (default: %(default)s)")
     args = parser.parse_args(argv)
     setup_logging(NODE, args.log_level)
-    from nodes.transport import ZenohTransport, bus_config_from_args
+    from nodes.bus.transport import ZenohTransport, bus_config_from_args
 
     install_stop_handler()
     transport = ZenohTransport(bus_config_from_args(args), NODE, subscribe=("status",), watch=True)

@@ -39,11 +39,11 @@ from protocol.messages import Header, NodeState
 from tloc_core.optimiser import Goal, Optimiser, OptimiserSettings, warm_up
 from tloc_core.params import Timing, Weights, default_parameters
 
-from .common import (
+from nodes.bus.node import (
     Heartbeat, housekeeping, NodeHealth, Output, add_clock_arguments, install_stop_handler, node_parser, serve, setup_logging,
     status_message,
 )
-from .transport import Event, Received, Transport
+from nodes.bus.transport import Event, Received, Transport
 
 log = logging.getLogger("tloc.optimiser")
 
@@ -287,7 +287,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-disturbance-estimate", action="store_true", help="do not estimate unmodelled torque")
     args = parser.parse_args(argv)
     setup_logging(NODE, args.log_level)
-    from nodes.transport import ZenohTransport, bus_config_from_args
+    from nodes.bus.transport import ZenohTransport, bus_config_from_args
 
     params = default_parameters()
     settings = OptimiserSettings(iterations_per_update=args.iterations, estimate_disturbance=not args.no_disturbance_estimate)

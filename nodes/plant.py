@@ -16,7 +16,7 @@ Status and runs on to the end.
 
 from __future__ import annotations
 
-from . import common  # noqa: F401  (sets the BLAS thread limits before numpy loads)
+import nodes.bus.node  # noqa: F401  (sets the BLAS thread limits before numpy loads)
 
 import logging
 import time
@@ -32,11 +32,11 @@ from tloc_core.firmware import SAFE_COMMAND
 from tloc_core.params import Robot
 from tloc_core.plant import Plant, bat_motion, plant_step
 
-from .common import (
+from nodes.bus.node import (
     Heartbeat, housekeeping, NodeHealth, Output, StopRequested, add_clock_arguments, install_stop_handler, node_parser, setup_logging,
     settle_after_warm_up, spin_seconds, status_message,
 )
-from .transport import Event, PeerLost, Received, Transport
+from nodes.bus.transport import Event, PeerLost, Received, Transport
 
 log = logging.getLogger("tloc.plant")
 
@@ -304,7 +304,7 @@ def sleep_until(t: float) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from nodes.scenarios import SCENARIOS, plant_for, scenario
+    from nodes.run.scenarios import SCENARIOS, plant_for, scenario
 
     parser = node_parser("python -m nodes.plant", __doc__.split("\n\n")[0])
     parser.add_argument("--scenario", default="a", choices=sorted(SCENARIOS), help="sets the plant extras (friction) and the end tick")
@@ -315,7 +315,7 @@ def main(argv: list[str] | None = None) -> int:
                              f"{LOCKSTEP_COMMAND_TIMEOUT_MS:.0f} in lockstep, {REALTIME_COMMAND_TIMEOUT_MS:.0f} in realtime)")
     args = parser.parse_args(argv)
     setup_logging(NODE, args.log_level)
-    from nodes.transport import ZenohTransport, bus_config_from_args
+    from nodes.bus.transport import ZenohTransport, bus_config_from_args
 
     sc = scenario(args.scenario)
     params = sc.params

@@ -11,7 +11,7 @@ Readiness: once the file is open and the subscription is up, it prints
 "recording to <path>" on stdout and declares its liveliness token
 tloc/<robot>/alive/recorder. Chunks are closed and flushed at least every
 0.5 s, so a recorder killed with SIGKILL leaves a file that reads back up to
-its last flushed chunk (nodes.mcap_io.Recording); SIGTERM or SIGINT finishes
+its last flushed chunk (nodes.logs.mcap_file.RecordingFile); SIGTERM or SIGINT finishes
 the file with its summary and index. Status with per-topic counters goes to
 tloc/<robot>/status/recorder about once a second (and is recorded too).
 """
@@ -39,12 +39,12 @@ from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
 from protocol import keys
 from protocol.messages import MESSAGE_ENCODING, SCHEMA_ENCODING, SCHEMA_VERSION, Message, NodeState, ProtocolError
 
-from .common import (
+from nodes.bus.node import (
     STOP_SIGNALS, NodeHealth, StopRequested, deferred_stop, install_stop_handler, node_parser, setup_logging,
     status_message,
 )
-from .mcap_io import MCAP_SEQUENCE_MODULUS, REJECTED_ENCODING, REJECTED_SUFFIX, RUN_METADATA, sim_time_ns, topic_suffix
-from .transport import Transport
+from nodes.logs.mcap_file import MCAP_SEQUENCE_MODULUS, REJECTED_ENCODING, REJECTED_SUFFIX, RUN_METADATA, sim_time_ns, topic_suffix
+from nodes.bus.transport import Transport
 
 log = logging.getLogger("tloc.recorder")
 
@@ -300,7 +300,7 @@ def main(argv: list[str] | None = None) -> int:
     except ProtocolError as error:
         parser.error(str(error))
     setup_logging(NODE, args.log_level)
-    from nodes.transport import ZenohTransport, bus_config_from_args
+    from nodes.bus.transport import ZenohTransport, bus_config_from_args
 
     install_stop_handler()
     config = bus_config_from_args(args)

@@ -50,9 +50,9 @@ import zenoh
 from protocol import keys
 from protocol.messages import Clock, Command, GainSchedule, Message, ProtocolError, State
 
-from .common import StopRequested, install_stop_handler, node_parser, setup_logging
-from .mcap_io import NotMcapError, RecordedMessage, Recording, RUN_METADATA, reroot, sim_time_ns, topic_suffix
-from .transport import PeerLost, Received, Transport, alive_key
+from nodes.bus.node import StopRequested, install_stop_handler, node_parser, setup_logging
+from nodes.logs.mcap_file import NotMcapError, RecordedMessage, RecordingFile, RUN_METADATA, reroot, sim_time_ns, topic_suffix
+from nodes.bus.transport import PeerLost, Received, Transport, alive_key
 
 log = logging.getLogger("tloc.replay")
 
@@ -171,7 +171,7 @@ class Publishers:
             publisher.undeclare()
 
 
-def replay(recording: Recording, selection: Selection, robot: str, rate: float | None, loop: bool,
+def replay(recording: RecordingFile, selection: Selection, robot: str, rate: float | None, loop: bool,
            publishers: Publishers) -> int:
     """Publish the selection (again and again with ``loop``); the number of payloads published."""
     total = 0
@@ -318,7 +318,7 @@ def report(verdict: Verdict, planned: int, timeout_s: float) -> int:
     return EXIT_OK
 
 
-def run_verify(recording: Recording, args: argparse.Namespace, transport: Transport, publishers: Publishers) -> int:
+def run_verify(recording: RecordingFile, args: argparse.Namespace, transport: Transport, publishers: Publishers) -> int:
     plans = verify_plan(recording.messages())
     if recording.problem:
         log.warning("%s: %s", recording.path, recording.problem)
@@ -375,7 +375,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     return args
 
 
-def recorded_robot(recording: Recording) -> str:
+def recorded_robot(recording: RecordingFile) -> str:
     """The robot of the recording: its run metadata, else the first channel's key, else "doggy"."""
     messages = recording.messages()
     first = next(messages, None)
@@ -387,10 +387,10 @@ def recorded_robot(recording: Recording) -> str:
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     setup_logging(NODE, args.log_level)
-    from nodes.transport import ZenohTransport, bus_config_from_args
+    from nodes.bus.transport import ZenohTransport, bus_config_from_args
 
     try:
-        recording = Recording(args.file)
+        recording = RecordingFile(args.file)
     except NotMcapError as error:
         print(f"replay: {error}", file=sys.stderr)
         return EXIT_USAGE

@@ -19,14 +19,14 @@ from pathlib import Path
 
 import rerun as rr
 
-from . import rerun_log as rl
-from .recording import Recording, RecordingError, load_printing_warnings
+import nodes.views.rerun_log as rl
+from nodes.logs.recording import Recording, RecordingError, load_printing_warnings
 
 EXIT_OK, EXIT_USAGE = 0, 2
 
 
 def log_recording(rec: rr.RecordingStream, recording: Recording) -> None:
-    """Log every entity of :mod:`nodes.rerun_log` from a loaded recording."""
+    """Log every entity of :mod:`nodes.views.rerun_log` from a loaded recording."""
     robot = recording.robot
     rl.log_static_scene(rec, robot)
     rl.log_states(rec, robot, recording.tick, recording.sim_time_ns, recording.x)

@@ -35,11 +35,11 @@ from protocol import messages as msg
 from protocol.messages import NodeState
 from tloc_core.params import Robot, default_parameters
 
-from . import rerun_log as rl
-from .common import (Heartbeat, deferred_stop, NodeHealth, StopRequested, install_stop_handler, node_parser, setup_logging,
+import nodes.views.rerun_log as rl
+from nodes.bus.node import (Heartbeat, deferred_stop, NodeHealth, StopRequested, install_stop_handler, node_parser, setup_logging,
                      status_message)
-from .recording import TICK_NS, disturbance_torque
-from .transport import Event, Received, Rejected, Transport
+from nodes.logs.recording import TICK_NS, disturbance_torque
+from nodes.bus.transport import Event, Received, Rejected, Transport
 
 log = logging.getLogger("tloc.viewer")
 
@@ -214,7 +214,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     setup_logging(NODE, args.log_level)
-    from nodes.transport import ZenohTransport, bus_config_from_args
+    from nodes.bus.transport import ZenohTransport, bus_config_from_args
 
     install_stop_handler()
     stamp = dt.datetime.now(dt.timezone.utc).strftime("%Y%m%dT%H%M%SZ")

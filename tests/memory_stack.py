@@ -15,8 +15,8 @@ from nodes import firmware as F
 from nodes import goal as G
 from nodes import optimiser as O
 from nodes import plant as P
-from nodes.scenarios import Scenario, plant_for
-from nodes.transport import MemoryBus, MemoryTransport, PeerAlive
+from nodes.run.scenarios import Scenario, plant_for
+from nodes.bus.transport import MemoryBus, MemoryTransport, PeerAlive
 from tloc_core.optimiser import Optimiser, OptimiserSettings
 
 
@@ -47,7 +47,7 @@ class MemoryStack:
             (self.tp, P.step, self.plant), (self.tf, F.step, self.firmware),
             (self.to, O.step, self.optimiser), (self.tg, G.step, self.goal),
         ]
-        # Each node announces itself with a Status, as nodes.common.serve does.
+        # Each node announces itself with a Status, as nodes.bus.node.serve does.
         for transport, state in ((self.tp, self.plant), (self.tf, self.firmware), (self.to, self.optimiser)):
             transport.publish(*{P.PlantState: P.status, F.FirmwareState: F.status, O.OptimiserNodeState: O.status}[type(state)](state))
         # Liveliness: the firmware watches the optimiser, the goal node watches everyone.

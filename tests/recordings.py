@@ -24,10 +24,10 @@ import numpy as np
 from memory_stack import MemoryStack
 from stack import launched, processes, unique_robot
 
-from launch import free_port
+from nodes.run.supervise import free_port
 from nodes.recorder import McapRecorder, run_metadata
-from nodes.scenarios import scenario
-from nodes.transport import BusConfig, Event, MemoryBus, PeerAlive, Received, ZenohTransport
+from nodes.run.scenarios import scenario
+from nodes.bus.transport import BusConfig, Event, MemoryBus, PeerAlive, Received, ZenohTransport
 from protocol import keys
 from protocol import messages as msg
 from protocol.messages import Command, GainSchedule, Goal, Header, NodeState, OptimiserTiming, State, Status
@@ -200,6 +200,6 @@ def write_recording(path: Path, records: tuple[Recorded, ...] | None = None, *, 
 
 
 def decoded(topic: str) -> list:
-    """The run's messages on one topic ("state", "status": every node's), decoded here (independently of nodes.recording)."""
+    """The run's messages on one topic ("state", "status": every node's), decoded here (independently of nodes.logs.recording)."""
     cls = keys.TOPIC_MESSAGES[topic]
     return [cls.decode(r.payload) for r in run_scenario() if keys.parse_key(r.key).topic == topic]

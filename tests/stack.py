@@ -21,7 +21,7 @@ from typing import Iterator
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from launch import free_port  # noqa: E402
+from nodes.run.supervise import free_port  # noqa: E402
 
 
 def unique_robot() -> str:

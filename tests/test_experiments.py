@@ -7,7 +7,8 @@ import sys
 import numpy as np
 import pytest
 
-from tloc_core.experiments import EXPERIMENT_ORDER, run_experiment, run_goal
+from nodes.experiments import run_experiment
+from tloc_core.experiments import EXPERIMENT_ORDER, run_goal
 
 # (position bound [m], velocity bound [m/s]) per experiment.
 BOUNDS = {"a": (0.5e-3, 0.005), "b": (0.5e-3, 0.005), "friction": (0.5e-3, 0.005), "elasticity": (1.0e-3, 0.01), "c": (1.0e-3, 0.01)}
@@ -52,12 +53,12 @@ def test_monte_carlo(params, name, bound):
 
 def test_goal_rejects_bad_time(params):
     with pytest.raises(ValueError, match="at least one firmware step"):
-        run_goal(params, p=[0, 0, 1.9], v=[0, 0, 0], T_s=0.0002)
+        run_goal(params, p=[0, 0, 1.9], v=[0, 0, 0], hit_time_s=0.0002)
 
 
 def _cli(*args, timeout=300):
     return subprocess.run(
-        [sys.executable, "-m", "tloc_core.experiments", *args], capture_output=True, text=True, timeout=timeout
+        [sys.executable, "-m", "nodes.experiments", *args], capture_output=True, text=True, timeout=timeout
     )
 
 
@@ -85,7 +86,7 @@ def test_cli_runs_experiment_and_goal_with_json(tmp_path):
         (["nonsense"], "unknown experiment"),
         ([], "name at least one experiment"),
         (["goal", "--p", "0", "0", "1.9"], "goal needs --p"),
-        (["goal", "--p", "0", "0", "1.9", "--v", "0", "0", "0", "--T", "-1"], "T_s"),
+        (["goal", "--p", "0", "0", "1.9", "--v", "0", "0", "0", "--T", "-1"], "hit_time_s"),
     ],
 )
 def test_cli_bad_input(args, message):

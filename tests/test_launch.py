@@ -12,10 +12,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import launch
-from nodes.common import settle_after_warm_up
+from nodes.bus.transport import Received
+from nodes.run.monitor import RunMonitor
+from nodes.run.placement import cpu_placement, idle_cpus_awake
+from nodes.run.results import goal_results
+from nodes.bus.node import settle_after_warm_up
 from nodes.plant import sleep_until
-from nodes.scenarios import scenario
+from nodes.run.scenarios import scenario
 from protocol import keys
 from protocol import messages as msg
 from protocol import tloc_pb2 as pb
@@ -27,17 +30,17 @@ CPUS = sorted(os.sched_getaffinity(0))
 
 @pytest.mark.skipif(len(CPUS) < 2, reason="needs two CPUs")
 def test_auto_puts_the_tick_on_the_last_cpu_and_the_rest_elsewhere():
-    auto = launch.cpu_placement("auto")
+    auto = cpu_placement("auto")
     assert auto["plant"] == auto["firmware"] == {CPUS[-1]}
     assert "optimiser" not in auto and auto["rest"] == set(CPUS[:-1])  # the optimiser goes with the rest
 
 
 def test_explicit_and_off_placements():
-    assert launch.cpu_placement("off") == {}
-    assert launch.cpu_placement(f"plant={CPUS[0]};rest={CPUS[-1]}") == {"plant": {CPUS[0]}, "rest": {CPUS[-1]}}
+    assert cpu_placement("off") == {}
+    assert cpu_placement(f"plant={CPUS[0]};rest={CPUS[-1]}") == {"plant": {CPUS[0]}, "rest": {CPUS[-1]}}
     for bad in ("plant=99", "plant", "=0", "plant=x"):
         with pytest.raises(ValueError, match="--cpus: expected auto, off or NAME=CPU"):
-            launch.cpu_placement(bad)
+            cpu_placement(bad)
 
 
 def test_a_bad_cpus_option_is_a_usage_error():
@@ -53,9 +56,9 @@ def _holds_cpu_latency_request() -> bool:
 
 
 def test_idle_cpus_awake_says_what_it_did_and_releases_the_request():
-    with launch.idle_cpus_awake(False) as what:
+    with idle_cpus_awake(False) as what:
         assert what == "off"
-    with launch.idle_cpus_awake(True) as what:
+    with idle_cpus_awake(True) as what:
         assert what == "held at 0 µs" or what.startswith("not available")
         if what == "held at 0 µs":
             assert _holds_cpu_latency_request()
@@ -94,7 +97,7 @@ def _state(tick: int) -> pb.State:
 
 def test_the_monitor_wakes_only_for_what_the_result_needs():
     sc = scenario("batting")
-    mon = launch.RunMonitor(sc, sc.goal_ticks(), sc.end_tick)
+    mon = RunMonitor(sc, sc.goal_ticks(), sc.end_tick)
     gates = mon.gates()
     wanted = [t for t in range(sc.end_tick + 1) if gates["state"](_state(t))]
     assert wanted == sc.goal_ticks()  # progress and timing come from the plant's Status
@@ -106,9 +109,9 @@ def test_the_monitor_wakes_only_for_what_the_result_needs():
 
 
 def test_lower_own_priority_reaches_every_thread():
-    code = ("import os, sys, threading; sys.path.insert(0, sys.argv[1]); import launch\n"
+    code = ("import os, sys, threading; sys.path.insert(0, sys.argv[1]); from nodes.run import supervise\n"
             "e = threading.Event(); t = threading.Thread(target=e.wait, args=(10,)); t.start()\n"
-            "launch.lower_own_priority(5)\n"
+            "supervise.lower_own_priority(5)\n"
             "print(sorted({os.getpriority(os.PRIO_PROCESS, int(tid)) for tid in os.listdir('/proc/self/task')})); e.set()")
     # In a child process: niceness cannot be lowered again without privileges.
     done_run = subprocess.run([sys.executable, "-c", code, str(ROOT)], capture_output=True, text=True, timeout=120)
@@ -120,33 +123,33 @@ def test_the_monitor_reads_the_same_result_from_the_recording_as_from_the_bus(tm
     """Launch reads the result from the finished recording instead of following 1 kHz topics; the same
     messages give the same result either way."""
     sc = scenario("c")
-    live = launch.RunMonitor(sc, sc.goal_ticks(), sc.end_tick)
+    live = RunMonitor(sc, sc.goal_ticks(), sc.end_tick)
     for r in run_scenario("c"):
         topic = keys.parse_key(r.key)
-        live.handle(launch.Received(topic.topic, topic.message_class.decode(r.payload)))
-    read = launch.RunMonitor(sc, sc.goal_ticks(), sc.end_tick)
+        live.handle(Received(topic.topic, topic.message_class.decode(r.payload)))
+    read = RunMonitor(sc, sc.goal_ticks(), sc.end_tick)
     read.take_recording(write_recording(tmp_path / "c.mcap", garbage=3), ROBOT)
     assert read.complete and live.complete and read.rejected == 0  # garbage stays on the rejected channel
-    assert launch.goal_results(read) == launch.goal_results(live)
+    assert goal_results(read) == goal_results(live)
     np.testing.assert_array_equal(read.peak_torque, live.peak_torque)
     assert read.peak_torque.max() > 0
 
 
 def test_the_monitor_times_the_run_by_the_plants_status():
     sc = scenario("a")
-    mon = launch.RunMonitor(sc, sc.goal_ticks(), sc.end_tick)
+    mon = RunMonitor(sc, sc.goal_ticks(), sc.end_tick)
 
     def plant(state, tick):
         h = msg.Header(robot="doggy", publisher="plant", sequence=tick)
         s = msg.Status(header=h, node="plant", state=state, counters={}, last_error="", sim_time_ns=tick * 1_000_000)
-        mon.handle(launch.Received("status", s))
+        mon.handle(Received("status", s))
 
-    plant(launch.NodeState.WAITING, 0)
+    plant(msg.NodeState.WAITING, 0)
     assert mon.started_wall is None
-    plant(launch.NodeState.RUNNING, 0)
+    plant(msg.NodeState.RUNNING, 0)
     started = mon.started_wall
-    plant(launch.NodeState.RUNNING, 100)
+    plant(msg.NodeState.RUNNING, 100)
     assert mon.last_tick == 100 and mon.started_wall == started and mon.ended_wall is None
     time.sleep(0.01)
-    plant(launch.NodeState.STOPPED, sc.end_tick)
+    plant(msg.NodeState.STOPPED, sc.end_tick)
     assert mon.ended_wall > started and 0 < mon.rtf() < sc.end_tick * 1e-3 / 0.01

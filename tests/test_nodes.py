@@ -7,12 +7,12 @@ from memory_stack import MemoryStack
 from nodes import firmware as F
 from nodes import optimiser as O
 from nodes import plant as P
-from nodes.scenarios import SCENARIOS, plant_for, scenario
-from nodes.transport import MemoryBus, PeerAlive, PeerLost, Received, Rejected
+from nodes.run.scenarios import SCENARIOS, plant_for, scenario
+from nodes.bus.transport import MemoryBus, PeerAlive, PeerLost, Received, Rejected
 from protocol import keys
 from protocol import messages as msg
 from protocol import tloc_pb2 as pb
-from tloc_core.experiments import run_experiment
+from nodes.experiments import run_experiment
 from tloc_core.kinematics import f_kin, f_vel
 from tloc_core.optimiser import Optimiser
 
@@ -205,9 +205,9 @@ def _optimiser(params, lockstep=True):
                                 latency_ticks=0, lockstep=lockstep, header=t.header)
 
 
-def _goal(gid, T_s, p=(0.0, 0.0, 1.9), v=(5.0, 0.0, 0.0)):
+def _goal(gid, hit_time_s, p=(0.0, 0.0, 1.9), v=(5.0, 0.0, 0.0)):
     return msg.Goal(header=_header("goal", gid), id=gid, position=np.array(p), velocity=np.array(v),
-                    hit_time_ns=round(T_s * 1e9), q_p=5e6, q_v=5e6, q_vib=1.0, r_tau=0.01)
+                    hit_time_ns=round(hit_time_s * 1e9), q_p=5e6, q_v=5e6, q_vib=1.0, r_tau=0.01)
 
 
 def test_optimiser_rejects_a_goal_in_the_past_and_keeps_running(params):
@@ -285,7 +285,7 @@ def test_every_node_rejects_bad_payloads_and_keeps_running(params, kind):
 
 
 def test_rejected_event_names_the_field():
-    from nodes.transport import _decode
+    from nodes.bus.transport import _decode
 
     event = _decode("state", _garbage_payloads()["nan"], 0)
     assert isinstance(event, Rejected) and "x" in event.error and "finite" in event.error

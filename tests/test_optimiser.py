@@ -18,7 +18,7 @@ def optimiser(robot, params):
 
 def _run(params, p, v, T, **kwargs):
     plant = Plant.from_robot(params.robot)
-    return simulate(robot=params.robot, plant=plant, timing=params.timing, p=np.asarray(p), v=np.asarray(v), T_s=T, **kwargs)
+    return simulate(robot=params.robot, plant=plant, timing=params.timing, p=np.asarray(p), v=np.asarray(v), hit_time_s=T, **kwargs)
 
 
 def test_schedule_is_indexed_by_absolute_tick(optimiser):
@@ -90,8 +90,8 @@ def test_unreachable_goal_ends_at_the_closest_reachable_point(params):
 def test_more_iterations_per_update_change_little(params, name):
     """Converged: three iterations per update move the reached position by < 0.5 mm."""
     e = params.experiment(name)
-    one = _run(params, e.p_m, e.v_mps, e.T_s)
-    three = _run(params, e.p_m, e.v_mps, e.T_s, settings=OptimiserSettings(iterations_per_update=3))
+    one = _run(params, e.p_m, e.v_mps, e.hit_time_s)
+    three = _run(params, e.p_m, e.v_mps, e.hit_time_s, settings=OptimiserSettings(iterations_per_update=3))
     assert np.linalg.norm(one.reached_position - three.reached_position) < 0.5e-3
     assert three.position_error < 0.5e-3
 
@@ -120,7 +120,7 @@ def test_disturbance_estimate_finds_a_constant_torque(params):
     """A torque present from the start is recovered from the measured motion."""
     torque = np.array([3.0, -4.0, 2.0])
     e = params.experiment("a")
-    r = _run(params, e.p_m, e.v_mps, e.T_s, disturbance=Disturbance(torque_nm=torque, start_tick=0))
+    r = _run(params, e.p_m, e.v_mps, e.hit_time_s, disturbance=Disturbance(torque_nm=torque, start_tick=0))
     assert r.position_error < 0.5e-3
     # The optimiser is deterministic: fed the same measured states at the same
     # ticks, a fresh one repeats the run's updates, and its estimate can be read.
@@ -133,6 +133,6 @@ def test_disturbance_estimate_finds_a_constant_torque(params):
 
 def test_optimiser_latency_runs(params):
     e = params.experiment("a")
-    r = _run(params, e.p_m, e.v_mps, e.T_s, latency_ticks=10)
+    r = _run(params, e.p_m, e.v_mps, e.hit_time_s, latency_ticks=10)
     assert r.update_ticks[0] == 0 and r.schedules_applied[:10].max() == 0  # safe command until the first schedule is due
     assert r.position_error < 5e-3

@@ -88,7 +88,7 @@ def test_weights_timing_friction_experiments(params):
         e = params.experiment(name)
         np.testing.assert_array_equal(e.p_m, p)
         np.testing.assert_array_equal(e.v_mps, v)
-        assert e.T_s == T
+        assert e.hit_time_s == T
         assert e.weights == Weights(*REFERENCE["weights"])
     c = params.experiment("c")
     np.testing.assert_array_equal(c.disturbance_nm, (10, 0, 2))
@@ -114,8 +114,8 @@ def test_parameters_are_immutable(params):
         (lambda: Weights(r_tau=-1.0), "weights.r_tau"),
         (lambda: Weights(q_v=float("nan")), "weights.q_v"),
         (lambda: Body("b", 1.0, (0, 0), (1, 1, 1)), "b.com_m: expected 3 numbers"),
-        (lambda: Experiment("x", (0, 0, 1.9), (5, 0, 0), T_s=0.0), "x.T_s"),
-        (lambda: Experiment("x", (0, 0, float("inf")), (5, 0, 0), T_s=0.3), "x.p_m: expected finite"),
+        (lambda: Experiment("x", (0, 0, 1.9), (5, 0, 0), hit_time_s=0.0), "x.hit_time_s"),
+        (lambda: Experiment("x", (0, 0, float("inf")), (5, 0, 0), hit_time_s=0.3), "x.p_m: expected finite"),
     ],
 )
 def test_bad_parameters_are_rejected(make, message):
@@ -130,6 +130,6 @@ def test_unknown_experiment_and_keys(params, tmp_path):
     from importlib import resources
 
     base = resources.files("tloc_core").joinpath("data/doggy.toml").read_text()
-    text.write_text(base + "\n[experiments.bad]\np_m = [0, 0, 1.9]\nv_mps = [0, 0, 0]\nT_s = 0.3\nspeed = 3\n")
+    text.write_text(base + "\n[experiments.bad]\np_m = [0, 0, 1.9]\nv_mps = [0, 0, 0]\nhit_time_s = 0.3\nspeed = 3\n")
     with pytest.raises(ValueError, match=r"experiments.bad: unknown keys \['speed'\]"):
         load_parameters(text)

@@ -14,7 +14,7 @@ from mcap.exceptions import EndOfFile
 from mcap.reader import NonSeekingReader, make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
-from nodes.mcap_io import RUN_METADATA, Recording, topic_suffix
+from nodes.logs.mcap_file import RUN_METADATA, RecordingFile, topic_suffix
 from nodes.recorder import McapRecorder, create_file, default_path, run_metadata
 from protocol import keys
 from protocol.messages import State
@@ -94,10 +94,10 @@ def test_chunks_are_closed_within_the_flush_interval_and_read_back_without_summa
         recorder.finish()
     copy = tmp_path / "crashed.mcap"
     copy.write_bytes(crashed)
-    recording = Recording(copy)
+    recording = RecordingFile(copy)
     assert [m.data for m in recording.messages()] == sent[:10]
     assert not recording.complete and "cut short" in recording.problem
-    assert [m.data for m in Recording(path).messages()] == sent
+    assert [m.data for m in RecordingFile(path).messages()] == sent
     with path.open("rb") as f:
         chunks = make_reader(f).get_summary().chunk_indexes
     assert {c.compression for c in chunks} == {"" if compression == "none" else compression}
@@ -177,7 +177,7 @@ def test_sigkill_leaves_a_file_that_reads_up_to_the_last_flushed_chunk(tmp_path)
             time.sleep(0.1)
         recorder.kill()
         recorder.wait(10)
-    recording = Recording(path)
+    recording = RecordingFile(path)
     states = [m.data for m in recording.messages() if m.key == keys.state(robot)]
     assert states == [m.encode() for m in sent], f"expected all 50 states after SIGKILL, got {len(states)}"
     assert not recording.complete and "cut short" in recording.problem
@@ -192,13 +192,13 @@ def test_sigkill_leaves_a_file_that_reads_up_to_the_last_flushed_chunk(tmp_path)
 
 
 def _states_on_disk(path: Path, robot: str) -> int:
-    return sum(m.key == keys.state(robot) for m in Recording(path).messages())
+    return sum(m.key == keys.state(robot) for m in RecordingFile(path).messages())
 
 
 def test_nothing_lost_from_a_lockstep_run(tmp_path):
     """Per key and publisher the sequence numbers are 0..n-1, and n is what the nodes say they published."""
     path, result, robot = record_lockstep_run(tmp_path, "c")
-    recording = Recording(path)
+    recording = RecordingFile(path)
     sequences: dict[tuple[str, str], list[int]] = defaultdict(list)
     for recorded in recording.messages():
         assert not recorded.rejected, f"expected no rejected payloads, got one on {recorded.key}"

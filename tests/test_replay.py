@@ -13,8 +13,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from launch import free_port
-from nodes.mcap_io import Recording
+from nodes.run.supervise import free_port
+from nodes.logs.mcap_file import RecordingFile
 from nodes.recorder import McapRecorder
 from nodes.replay import ClockTick, Payload, Selection, paced, replay_items, verify_plan
 from protocol import keys
@@ -94,7 +94,7 @@ def test_selection_by_topic_and_sim_time_with_clock_and_new_robot(tmp_path):
     run = synthetic_run()
     write_recording(tmp_path / "run.mcap", run)
     selection = Selection(topics=("state", "status"), start_ns=2 * MS, end_ns=5 * MS)
-    items = [item for _, item in replay_items(Recording(tmp_path / "run.mcap").messages(), selection, "other")]
+    items = [item for _, item in replay_items(RecordingFile(tmp_path / "run.mcap").messages(), selection, "other")]
     by_tick = {State.decode(data).tick: data for key, data, _ in run if key == "tloc/doggy/state" and data != GARBAGE}
     status_bytes = next(data for key, data, _ in run if key == "tloc/doggy/status/plant")
     expected = []
@@ -108,7 +108,7 @@ def test_selection_by_topic_and_sim_time_with_clock_and_new_robot(tmp_path):
 def test_everything_by_default_but_the_recorded_clock(tmp_path):
     run = synthetic_run()
     write_recording(tmp_path / "run.mcap", run)
-    items = [item for _, item in replay_items(Recording(tmp_path / "run.mcap").messages(), Selection(), "doggy")]
+    items = [item for _, item in replay_items(RecordingFile(tmp_path / "run.mcap").messages(), Selection(), "doggy")]
     payloads = [(p.key, p.data) for p in items if isinstance(p, Payload)]
     assert payloads == [(key, data) for key, data, _ in run if key != "tloc/doggy/clock" and data != GARBAGE]
     assert [c.tick for c in items if isinstance(c, ClockTick)] == list(range(10))
@@ -138,7 +138,7 @@ def test_verify_plan_puts_each_schedule_before_the_first_tick_that_used_it(tmp_p
         order += [("gains", s2)] if k == 5 else [("gains", ack)] if k == 8 else []
         order.append(("command", command(k, schedule=1 if k < 5 else 2)))
     write_recording(tmp_path / "race.mcap", [(f"tloc/doggy/{t}", m.encode(), i) for i, (t, m) in enumerate(order)])
-    plans = verify_plan(Recording(tmp_path / "race.mcap").messages())
+    plans = verify_plan(RecordingFile(tmp_path / "race.mcap").messages())
     assert [p.tick for p in plans] == list(range(10))
     due = {p.tick: p.gains for p in plans if p.gains}
     assert due == {0: [s1.encode()], 5: [s2.encode()], 8: [ack.encode()]}
@@ -226,7 +226,7 @@ def tamper(source: Path, target: Path, tick: int) -> None:
     """A copy of ``source`` in which Command(tick)'s first torque is one ulp off."""
     with target.open("wb") as f:
         recorder = McapRecorder(f)
-        for m in Recording(source).messages():
+        for m in RecordingFile(source).messages():
             data = m.data
             if m.key.endswith("/command") and not m.rejected:
                 c = Command.decode(data)

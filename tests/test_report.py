@@ -1,4 +1,4 @@
-"""nodes.recording and nodes.report on MCAP files of a real in-process run, written by the real recorder
+"""nodes.logs.recording and nodes.report on MCAP files of a real in-process run, written by the real recorder
 (the run and its writer are in tests/recordings.py, shared with tests/test_viewer.py)."""
 
 from __future__ import annotations
@@ -13,8 +13,8 @@ import pytest
 from matplotlib import image as mpimg
 from mcap.writer import Writer
 
-from nodes.recording import RecordingError, goal_outcomes, load
-from nodes.scenarios import scenario
+from nodes.logs.recording import RecordingError, goal_outcomes, load
+from nodes.run.scenarios import scenario
 from protocol import messages as msg
 
 from recordings import ROBOT, decoded, recorder_metadata, run_scenario, write_recording
@@ -142,7 +142,7 @@ def test_report_figures_and_summary(mcap_file, tmp_path):
     summary = (out / "summary.md").read_text(encoding="utf-8")
     assert "scenario: c" in summary and "[robot]" not in summary  # the metadata, but not its parameter TOML
 
-    # Expected numbers computed here from the decoded messages, not from nodes.recording.
+    # Expected numbers computed here from the decoded messages, not from nodes.logs.recording.
     [state_T] = [s for s in decoded("state") if s.sim_time_ns == 300_000_000]
     dp_mm = np.linalg.norm(state_T.bat_position - [0.0, 0.0, 1.9]) * 1e3
     dv = np.linalg.norm(state_T.bat_velocity - [5.0, 0.0, 0.0])

@@ -10,14 +10,14 @@ import pytest
 from pathlib import Path
 
 from memory_stack import MemoryStack
-from nodes.mcap_io import Recording
-from nodes.scenarios import scenario
-from nodes.transport import BusConfig, ZenohTransport
+from nodes.logs.mcap_file import RecordingFile
+from nodes.run.scenarios import scenario
+from nodes.bus.transport import BusConfig, ZenohTransport
 from protocol import tloc_pb2 as pb
 from protocol import messages as msg
 from stack import ROOT, env, launched, processes, unique_robot
-from launch import free_port
-from tloc_core.experiments import run_experiment
+from nodes.run.supervise import free_port
+from nodes.experiments import run_experiment
 
 pytestmark = pytest.mark.timeout(400)
 
@@ -56,7 +56,7 @@ def test_lockstep_stack_equals_in_process_simulation(tmp_path, params, name):
     assert nodes["optimiser"]["counters"]["updates"] == 6
     assert got["completed"] and got["failed_nodes"] == []
     # launch recorded the run by default: every state and command is in the file, in sequence.
-    recording = Recording(got["recording"])
+    recording = RecordingFile(got["recording"])
     sequences = {}
     for m in recording.messages():
         sequences.setdefault(m.key.rsplit("/", 1)[-1], []).append(m.sequence)

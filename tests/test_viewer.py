@@ -25,9 +25,8 @@ import pytest
 
 from rerun.chunk import RrdReader
 
-from nodes.transport import BusConfig, PeerAlive, Received, ZenohTransport
+from nodes.bus.transport import BusConfig, PeerAlive, Received, ZenohTransport
 from protocol import keys
-from protocol import messages as msg
 
 from recordings import decoded, run_scenario, write_recording  # the shared in-process run
 from stack import ROOT, free_port

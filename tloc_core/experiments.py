@@ -1,47 +1,28 @@
-"""The paper's experiments (Section 8) in one process, printed like its Table 3.
+"""The paper's experiments (Section 8) as in-process runs, summarised in SI units like its Table 3.
 
-    python -m tloc_core.experiments a b c          # some
-    python -m tloc_core.experiments --all          # all, Monte Carlo included
-    python -m tloc_core.experiments goal --p 0.3 0.5 1.6 --v 0 -2 0 --T 0.5
+Every experiment starts upright at rest and runs the in-process multi-rate
+loop (``tloc_core.sim``) up to exactly t = T. A Monte Carlo experiment's
+plants deviate from the nominal robot (``monte_carlo_plants``); running them
+in parallel and the command line are ``nodes.experiments``'.
 
-Every experiment starts upright at rest and runs the in-process multi-rate loop
-(tloc_core.sim) up to exactly t = T. Monte Carlo runs its plants in parallel
-worker processes with a progress bar and writes a scatter plot like the
-paper's Figure 11.
+Pure numerics.
 """
 
 from __future__ import annotations
 
-import os
-
-# Several processes share two cores: one BLAS thread each (before numpy loads).
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-os.environ.setdefault("OMP_NUM_THREADS", "1")
-os.environ.setdefault("MKL_NUM_THREADS", "1")
-
-import argparse
-import dataclasses
-import json
-import multiprocessing
-import platform
-import sys
-from concurrent.futures import ProcessPoolExecutor
-from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
 
-from .optimiser import OptimiserSettings, warm_up
-from .params import Experiment, Parameters, Robot, load_parameters
+from .optimiser import OptimiserSettings
+from .params import Experiment, Parameters, Robot
 from .plant import Plant, perturbed_robot
 from .sim import Disturbance, SimResult, simulate
 
-__all__ = ["run_experiment", "run_goal", "monte_carlo_plants", "main", "EXPERIMENT_ORDER"]
+__all__ = ["EXPERIMENT_ORDER", "run_single", "run_goal", "monte_carlo_plants", "monte_carlo_summary"]
 
 EXPERIMENT_ORDER = ("elasticity", "a", "b", "c", "friction", "montecarlo-BK", "montecarlo-BKD")
 
-
-# ------------------------------------------------------------------ running
 
 def _disturbance(exp: Experiment, dt: float) -> Disturbance | None:
     if not np.any(exp.disturbance_nm):
@@ -49,7 +30,7 @@ def _disturbance(exp: Experiment, dt: float) -> Disturbance | None:
     return Disturbance(torque_nm=exp.disturbance_nm, start_tick=int(round(exp.disturbance_start_s / dt)))
 
 
-def _single_run(
+def _simulate(
     params: Parameters, exp: Experiment, plant_robot: Robot, settings: OptimiserSettings, latency_ticks: int
 ) -> SimResult:
     plant = Plant.from_robot(plant_robot, friction=params.friction if exp.friction else None)
@@ -59,7 +40,7 @@ def _single_run(
         timing=params.timing,
         p=exp.p_m,
         v=exp.v_mps,
-        T_s=exp.T_s,
+        hit_time_s=exp.hit_time_s,
         weights=exp.weights,
         settings=settings,
         disturbance=_disturbance(exp, params.timing.firmware_period_s),
@@ -71,7 +52,7 @@ def _summary(exp: Experiment, result: SimResult) -> dict[str, Any]:
     total = np.array([t.total_ms for t in result.timings])
     return {
         "paper": exp.paper,
-        "T_s": exp.T_s,
+        "hit_time_s": exp.hit_time_s,
         "desired_position_m": exp.p_m.tolist(),
         "desired_velocity_mps": exp.v_mps.tolist(),
         "reached_position_m": result.reached_position.tolist(),
@@ -107,38 +88,25 @@ def monte_carlo_plants(params: Parameters, exp: Experiment) -> list[Robot]:
     return plants
 
 
-def _worker_init(params: Parameters, settings: OptimiserSettings) -> None:
-    # Belt and braces: the env var above covers numpy's BLAS; threadpoolctl covers any already loaded.
-    from threadpoolctl import threadpool_limits
 
-    threadpool_limits(1)
-    warm_up(params.robot, params.timing, settings)
-
-
-def _monte_carlo_task(args: tuple[Parameters, Experiment, Robot, OptimiserSettings, int]) -> tuple[float, float, list[float]]:
-    params, exp, plant_robot, settings, latency = args
-    r = _single_run(params, exp, plant_robot, settings, latency)
-    return r.position_error, r.velocity_error, r.peak_torque.tolist()
-
-
-def _run_monte_carlo(
-    params: Parameters, exp: Experiment, settings: OptimiserSettings, latency: int, workers: int, progress: bool
+def run_single(
+    params: Parameters,
+    name: str,
+    *,
+    plant_robot: Robot | None = None,
+    settings: OptimiserSettings | None = None,
+    latency_ticks: int = 0,
 ) -> dict[str, Any]:
-    from tqdm import tqdm
+    """One run of a named experiment on ``plant_robot`` (default: the nominal robot); its JSON summary."""
+    exp = params.experiment(name)
+    result = _simulate(params, exp, plant_robot or params.robot, settings or OptimiserSettings(), latency_ticks)
+    return _summary(exp, result)
 
-    plants = monte_carlo_plants(params, exp)
-    tasks = [(params, exp, robot, settings, latency) for robot in plants]
-    context = multiprocessing.get_context("spawn")  # fresh interpreters: no forked numba/BLAS state
-    with ProcessPoolExecutor(
-        max_workers=workers, mp_context=context, initializer=_worker_init, initargs=(params, settings)
-    ) as pool:
-        results = list(
-            tqdm(pool.map(_monte_carlo_task, tasks), total=len(tasks), desc=exp.name, disable=not progress, file=sys.stderr)
-        )
-    pos = np.array([r[0] for r in results])
-    vel = np.array([r[1] for r in results])
-    # The nominal run gives the table row; the distribution is reported beside it.
-    nominal = _summary(exp, _single_run(params, exp, params.robot, settings, latency))
+
+def monte_carlo_summary(nominal: dict[str, Any], exp: Experiment, runs: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """The nominal run's summary with the distribution of the Monte Carlo ``runs`` (summaries of run_single)."""
+    pos = np.array([r["position_error_m"] for r in runs])
+    vel = np.array([r["velocity_error_mps"] for r in runs])
     return {
         **nominal,
         "runs": exp.runs,
@@ -149,25 +117,8 @@ def _run_monte_carlo(
         "position_error_max_m": float(np.max(pos)),
         "velocity_error_median_mps": float(np.median(vel)),
         "velocity_error_max_mps": float(np.max(vel)),
-        "peak_torque_max_nm": np.max([r[2] for r in results], axis=0).tolist(),
+        "peak_torque_max_nm": np.max([r["peak_torque_nm"] for r in runs], axis=0).tolist(),
     }
-
-
-def run_experiment(
-    params: Parameters,
-    name: str,
-    *,
-    settings: OptimiserSettings | None = None,
-    latency_ticks: int = 0,
-    workers: int = 2,
-    progress: bool = False,
-) -> dict[str, Any]:
-    """Run one named experiment and return its JSON summary (SI units)."""
-    exp = params.experiment(name)
-    settings = settings or OptimiserSettings()
-    if exp.is_monte_carlo:
-        return _run_monte_carlo(params, exp, settings, latency_ticks, workers, progress)
-    return _summary(exp, _single_run(params, exp, params.robot, settings, latency_ticks))
 
 
 def run_goal(
@@ -175,168 +126,13 @@ def run_goal(
     *,
     p: Sequence[float],
     v: Sequence[float],
-    T_s: float,
+    hit_time_s: float,
     settings: OptimiserSettings | None = None,
     latency_ticks: int = 0,
 ) -> dict[str, Any]:
     """An arbitrary goal from upright at rest on the nominal plant."""
-    exp = Experiment(name="goal", p_m=np.asarray(p), v_mps=np.asarray(v), T_s=T_s, weights=params.weights, paper="user goal")
+    exp = Experiment(name="goal", p_m=np.asarray(p), v_mps=np.asarray(v), hit_time_s=hit_time_s, weights=params.weights, paper="user goal")
     dt = params.timing.firmware_period_s
-    if round(T_s / dt) < 1:
-        raise ValueError(f"--T: expected at least one firmware step ({dt} s), got {T_s} s")
-    return _summary(exp, _single_run(params, exp, params.robot, settings or OptimiserSettings(), latency_ticks))
-
-
-# ----------------------------------------------------------------- reporting
-
-def format_table(results: dict[str, dict[str, Any]]) -> str:
-    """A table like the paper's Table 3 (positions in mm, velocities in m/s)."""
-    def vec(values, scale=1.0, digits=1):
-        return "(" + ", ".join(f"{x * scale:.{digits}f}" for x in values) + ")"
-
-    header = (
-        f"{'experiment':<15} {'desired p [mm]':<22} {'reached p [mm]':<26} {'|Δp| [mm]':>10}  "
-        f"{'desired v [m/s]':<22} {'reached v [m/s]':<28} {'|Δv| [m/s]':>10}  {'peak |u| [N m]':<22} {'opt. [ms] med/max':>18}"
-    )
-    lines = [header, "-" * len(header)]
-    for name, r in results.items():
-        opt = r["optimiser_ms"]
-        lines.append(
-            f"{name:<15} {vec(r['desired_position_m'], 1e3):<22} {vec(r['reached_position_m'], 1e3, 2):<26} "
-            f"{r['position_error_m'] * 1e3:>10.3f}  {vec(r['desired_velocity_mps'], 1, 3):<22} "
-            f"{vec(r['reached_velocity_mps'], 1, 4):<28} {r['velocity_error_mps']:>10.5f}  "
-            f"{vec(r['peak_torque_nm']):<22} {opt['median']:>8.2f}/{opt['max']:<8.2f}"
-        )
-        if "position_errors_m" in r:
-            lines.append(
-                f"{'':<15} {r['runs']} plants (seed {r['seed']}): |Δp| median {r['position_error_median_m'] * 1e3:.2f} mm, "
-                f"max {r['position_error_max_m'] * 1e3:.2f} mm; |Δv| median {r['velocity_error_median_mps']:.4f} m/s, "
-                f"max {r['velocity_error_max_mps']:.4f} m/s"
-            )
-    return "\n".join(lines)
-
-
-def monte_carlo_figure(results: dict[str, dict[str, Any]], path: Path) -> Path | None:
-    """Scatter of position vs velocity error per Monte Carlo run, like the paper's Figure 11."""
-    runs = {name: r for name, r in results.items() if "position_errors_m" in r}
-    if not runs:
-        return None
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6, 4.5))
-    markers = {"montecarlo-BK": "x", "montecarlo-BKD": "+"}
-    for name, r in runs.items():
-        ax.scatter(np.array(r["position_errors_m"]) * 1e3, r["velocity_errors_mps"], marker=markers.get(name, "o"), label=name)
-    ax.set_xlabel("|p(T) − p_d| [mm]")
-    ax.set_ylabel("|v(T) − v_d| [m/s]")
-    ax.set_title("Deviating plant parameters (cf. paper Fig. 11)")
-    ax.grid(True, alpha=0.3)
-    ax.legend()
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
-
-
-# ----------------------------------------------------------------------- CLI
-
-def _parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="python -m tloc_core.experiments",
-        description=(
-            "Run the paper's experiments (Schütte & Frese, Section 8) in one process and print a table like its "
-            "Table 3: desired and reached bat position and velocity at exactly t = T, the errors, peak torque per "
-            "axis and optimiser timing. 'goal' runs an arbitrary goal instead."
-        ),
-        epilog=f"Experiments: {', '.join(EXPERIMENT_ORDER)}. Example: python -m tloc_core.experiments a c --json out.json",
-    )
-    parser.add_argument("names", nargs="*", metavar="NAME", help="experiments to run, or 'goal' (with --p --v --T)")
-    parser.add_argument("--all", action="store_true", help="run every experiment, Monte Carlo included")
-    parser.add_argument("--p", type=float, nargs=3, metavar=("X", "Y", "Z"), help="goal: bat position [m]")
-    parser.add_argument("--v", type=float, nargs=3, metavar=("X", "Y", "Z"), help="goal: bat velocity [m/s]")
-    parser.add_argument("--T", type=float, metavar="SECONDS", help="goal: time from the start [s]")
-    parser.add_argument("--json", type=Path, metavar="FILE", help='write {"experiments": {NAME: {...}}} (SI units)')
-    parser.add_argument("--params", type=Path, metavar="TOML", help="parameter file (default: the packaged reference robot)")
-    parser.add_argument("--figure", type=Path, default=Path("results/montecarlo.png"), metavar="PNG",
-                        help="Monte Carlo scatter plot (default: %(default)s)")
-    parser.add_argument("--workers", type=int, default=2, help="Monte Carlo worker processes (default: %(default)s)")
-    parser.add_argument("--latency-ms", type=int, default=0, help="optimiser latency in whole ms (default: 0)")
-    parser.add_argument("--discretisation", choices=("zoh", "euler"), default="zoh",
-                        help="exact zero-order hold, or the paper's first order I + F T_s (default: %(default)s)")
-    parser.add_argument("--forecast", choices=("nonlinear", "linear"), default="nonlinear",
-                        help="systemForecast through the nonlinear model or the previous linear models (default: %(default)s)")
-    parser.add_argument("--iterations", type=int, default=1, help="Algorithm 1 iterations per update (default: 1)")
-    parser.add_argument("--proximal-weight", type=float, default=OptimiserSettings().proximal_weight,
-                        help="weight of the proximal term on x − x* (0: off; default: %(default)s)")
-    parser.add_argument("--no-disturbance-estimate", action="store_true", help="do not estimate unmodelled torque")
-    parser.add_argument("--running-cost", choices=("per_step", "integral"), default="per_step",
-                        help="sum running costs per step (Eq. 39) or times T_s (default: %(default)s)")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
-    return parser
-
-
-def _settings(args: argparse.Namespace) -> OptimiserSettings:
-    return OptimiserSettings(
-        discretisation=args.discretisation,
-        forecast=args.forecast,
-        iterations_per_update=args.iterations,
-        proximal_weight=args.proximal_weight,
-        estimate_disturbance=not args.no_disturbance_estimate,
-        running_cost_scale=args.running_cost,
-    )
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    parser = _parser()
-    args = parser.parse_args(argv)
-    try:
-        params = load_parameters(args.params)
-        settings = _settings(args)
-    except (ValueError, OSError) as error:
-        parser.error(str(error))
-    names = list(EXPERIMENT_ORDER) if args.all else list(args.names)
-    if not names:
-        parser.error("name at least one experiment, or --all, or 'goal --p X Y Z --v X Y Z --T SECONDS'")
-    unknown = [n for n in names if n != "goal" and n not in params.experiments]
-    if unknown:
-        parser.error(f"unknown experiment(s) {unknown}; expected some of {sorted(params.experiments)} or 'goal'")
-    if "goal" in names and (args.p is None or args.v is None or args.T is None):
-        parser.error("goal needs --p X Y Z, --v X Y Z and --T SECONDS")
-    warm_up(params.robot, params.timing, settings)  # so that no update is charged for compilation
-    results: dict[str, dict[str, Any]] = {}
-    for name in names:
-        if not args.no_progress:
-            print(f"running {name} …", file=sys.stderr, flush=True)
-        try:
-            if name == "goal":
-                results[name] = run_goal(params, p=args.p, v=args.v, T_s=args.T, settings=settings, latency_ticks=args.latency_ms)
-            else:
-                results[name] = run_experiment(
-                    params, name, settings=settings, latency_ticks=args.latency_ms,
-                    workers=args.workers, progress=not args.no_progress,
-                )
-        except ValueError as error:
-            print(f"error: {name}: {error}", file=sys.stderr)
-            return 2
-    print(format_table(results))
-    figure = monte_carlo_figure(results, args.figure)
-    if figure is not None:
-        print(f"\nMonte Carlo scatter plot: {figure}")
-    if args.json is not None:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        payload = {
-            "experiments": results,
-            "settings": dataclasses.asdict(settings),
-            "machine": {"platform": platform.platform(), "processor": platform.processor(), "cpus": os.cpu_count()},
-        }
-        args.json.write_text(json.dumps(payload, indent=2))
-        print(f"results written to {args.json}")
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())
+    if round(hit_time_s / dt) < 1:
+        raise ValueError(f"--T: expected at least one firmware step ({dt} s), got {hit_time_s} s")
+    return _summary(exp, _simulate(params, exp, params.robot, settings or OptimiserSettings(), latency_ticks))

@@ -221,7 +221,7 @@ class Experiment:
         paper: section of the paper it reproduces.
         p_m: desired bat position p_d, (3,) [m].
         v_mps: desired bat velocity v_d, (3,) [m/s].
-        T_s: goal time T after the start [s].
+        hit_time_s: goal time T after the start [s].
         weights: cost weights.
         disturbance_nm: step disturbance torque added to u, (3,) [N m] (zero: none).
         disturbance_start_s: when the disturbance step starts [s].
@@ -235,7 +235,7 @@ class Experiment:
     name: str
     p_m: np.ndarray
     v_mps: np.ndarray
-    T_s: float
+    hit_time_s: float
     paper: str = ""
     weights: Weights = field(default_factory=Weights)
     disturbance_nm: np.ndarray = field(default_factory=lambda: np.zeros(3))
@@ -250,7 +250,7 @@ class Experiment:
         object.__setattr__(self, "p_m", _vector(self.p_m, 3, f"{self.name}.p_m"))
         object.__setattr__(self, "v_mps", _vector(self.v_mps, 3, f"{self.name}.v_mps"))
         object.__setattr__(self, "disturbance_nm", _vector(self.disturbance_nm, 3, f"{self.name}.disturbance_nm"))
-        object.__setattr__(self, "T_s", _positive(self.T_s, f"{self.name}.T_s"))
+        object.__setattr__(self, "hit_time_s", _positive(self.hit_time_s, f"{self.name}.hit_time_s"))
         if int(self.runs) < 1:
             raise ValueError(f"{self.name}.runs: expected at least 1, got {self.runs}")
 

@@ -105,7 +105,7 @@ def simulate(
     timing: Timing,
     p: np.ndarray,
     v: np.ndarray,
-    T_s: float,
+    hit_time_s: float,
     weights: Weights | None = None,
     settings: OptimiserSettings | None = None,
     disturbance: Disturbance | None = None,
@@ -119,7 +119,7 @@ def simulate(
         plant: the simulated robot.
         timing: firmware and optimiser periods.
         p, v: goal position (3,) [m] and velocity (3,) [m/s].
-        T_s: goal time after the start [s]; rounded to the nearest tick.
+        hit_time_s: goal time after the start [s]; rounded to the nearest tick.
         weights: cost weights (default: the paper's).
         settings: Algorithm 1 settings.
         disturbance: torque step on the plant.
@@ -127,7 +127,7 @@ def simulate(
         x0: start state, (12,).
     """
     dt = timing.firmware_period_s
-    T_tick = int(round(T_s / dt))
+    T_tick = int(round(hit_time_s / dt))
     goal = Goal(p_m=p, v_mps=v, T_tick=T_tick, weights=weights or Weights())
     optimiser = Optimiser(robot, timing, settings=settings)
     optimiser.set_goal(goal)

@@ -42,7 +42,7 @@ from protocol import messages as msg
 from tloc_core.kinematics import f_kin, frame_rotations, joint_axes
 from tloc_core.params import Robot
 
-from .recording import TICK_NS, TIMING_FIELDS
+from nodes.logs.recording import TICK_NS, TIMING_FIELDS
 
 __all__ = [
     "APPLICATION_ID",

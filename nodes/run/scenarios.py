@@ -23,11 +23,11 @@ __all__ = ["ScenarioGoal", "ScriptedDisturbance", "Scenario", "SCENARIOS", "scen
 
 @dataclass(frozen=True)
 class ScenarioGoal:
-    """Be at p_m with v_mps at T_s (absolute sim time)."""
+    """Be at p_m with v_mps at hit_time_s (absolute sim time)."""
 
     p_m: tuple[float, float, float]
     v_mps: tuple[float, float, float]
-    T_s: float
+    hit_time_s: float
     weights: Weights = field(default_factory=Weights)
 
 
@@ -49,10 +49,10 @@ class Scenario:
 
     @property
     def end_tick(self) -> int:
-        return round(max(g.T_s for g in self.goals) / self.params.timing.firmware_period_s)
+        return round(max(g.hit_time_s for g in self.goals) / self.params.timing.firmware_period_s)
 
     def goal_ticks(self) -> list[int]:
-        return [round(g.T_s / self.params.timing.firmware_period_s) for g in self.goals]
+        return [round(g.hit_time_s / self.params.timing.firmware_period_s) for g in self.goals]
 
 
 def _on_sphere(direction: tuple[float, float, float], robot: Robot) -> tuple[float, float, float]:
@@ -72,7 +72,7 @@ def _from_experiment(params: Parameters, name: str) -> Scenario:
     disturbances = ()
     if np.any(e.disturbance_nm):
         disturbances = (ScriptedDisturbance(tuple(e.disturbance_nm.tolist()), e.disturbance_start_s),)
-    goal = ScenarioGoal(tuple(e.p_m.tolist()), tuple(e.v_mps.tolist()), e.T_s, e.weights)
+    goal = ScenarioGoal(tuple(e.p_m.tolist()), tuple(e.v_mps.tolist()), e.hit_time_s, e.weights)
     return Scenario(name, f"paper Section {e.paper}", (goal,), disturbances, e.friction, params)
 
 

@@ -4,13 +4,13 @@
     rec.x[:, 0:3]                          # joint angles q [rad] at every State tick
     for o in goal_outcomes(rec): print(o.goal.id, o.position_error_m)
 
-The file is what ``nodes.recorder`` writes (layout in ``nodes.mcap_io``):
+The file is what ``nodes.recorder`` writes (layout in ``nodes.logs.mcap_file``):
 one channel per Zenoh key (``tloc/<robot>/state``, ``…/status/<node>``),
 the payloads as they were on the bus, and a metadata record ``tloc.run``.
 Channels ``<key>/rejected`` carry payloads the recorder could not decode:
 they are counted, never decoded.
 
-``nodes.mcap_io.Recording`` reads the file front to back without its
+``nodes.logs.mcap_file.RecordingFile`` reads the file front to back without its
 summary, so a recording cut short (the recorder was killed) still loads:
 what is there is used, and :attr:`Recording.truncated` and a warning say so.
 """
@@ -33,8 +33,8 @@ from protocol import messages as msg
 from protocol.messages import ProtocolError
 from tloc_core.params import Robot, default_parameters, parameters_from_dict
 
-from .mcap_io import REJECTED_SUFFIX, RUN_METADATA, TICK_NS, NotMcapError, RecordedMessage
-from .mcap_io import Recording as McapFile
+from nodes.logs.mcap_file import REJECTED_SUFFIX, RUN_METADATA, TICK_NS, NotMcapError, RecordedMessage
+from nodes.logs.mcap_file import RecordingFile
 
 __all__ = [
     "RecordingError",
@@ -290,7 +290,7 @@ def load(path: str | Path) -> Recording:
     if not path.is_file():
         raise RecordingError(f"{path}: no such file")
     try:
-        source = McapFile(path)
+        source = RecordingFile(path)
     except NotMcapError as error:
         raise RecordingError(str(error)) from None
     collected = _Collector()

@@ -18,7 +18,7 @@ import numpy as np
 from protocol import messages as msg
 from protocol.messages import Header, NodeState
 
-from .transport import Received, Rejected, Transport
+from nodes.bus.transport import Received, Rejected, Transport
 
 __all__ = [
     "Output",
@@ -170,7 +170,7 @@ def install_stop_handler() -> None:
 
 
 def node_parser(prog: str, description: str) -> argparse.ArgumentParser:
-    from .transport import add_bus_arguments
+    from nodes.bus.transport import add_bus_arguments
 
     parser = argparse.ArgumentParser(prog=prog, description=description)
     add_bus_arguments(parser)

@@ -15,7 +15,7 @@ Shared by the recorder (which writes), replay, the tests and the benchmarks
 * payloads that fail to decode go to ``<key>/rejected``, schema-less;
 * run metadata in one MCAP metadata record named ``tloc.run``.
 
-:class:`Recording` reads front to back without the summary (MCAP's index at
+:class:`RecordingFile` reads front to back without the summary (MCAP's index at
 the end of the file), so a recording whose recorder was killed reads up to
 its last complete chunk.
 """
@@ -49,7 +49,7 @@ __all__ = [
     "reroot",
     "NotMcapError",
     "RecordedMessage",
-    "Recording",
+    "RecordingFile",
 ]
 
 TICK_NS: Final = default_parameters().timing.firmware_period_ns
@@ -129,7 +129,7 @@ class RecordedMessage:
         return self.key.endswith(REJECTED_SUFFIX)
 
 
-class Recording:
+class RecordingFile:
     """A recording read front to back, record by record, without its summary.
 
     ``messages()`` yields every message up to the end of the file or the

@@ -1,0 +1,108 @@
+"""The result of a run: desired versus reached bat position and velocity at each goal's T, the table and the JSON."""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from nodes.run.monitor import EXIT_OK, RunMonitor
+from nodes.run.scenarios import Scenario
+from nodes.run.supervise import Child
+from protocol.messages import NodeState
+
+__all__ = ["goal_results", "format_results", "report"]
+
+
+def goal_results(mon: RunMonitor) -> list[dict[str, Any]]:
+    out = []
+    for g, tick in zip(mon.scenario.goals, mon.goal_ticks):
+        s = mon.states_at_goals.get(tick)
+        row: dict[str, Any] = {"hit_time_s": g.hit_time_s, "tick": tick, "desired_position_m": list(g.p_m), "desired_velocity_mps": list(g.v_mps)}
+        if s is not None:
+            row.update(
+                reached_position_m=s.bat_position.tolist(),
+                reached_velocity_mps=s.bat_velocity.tolist(),
+                position_error_m=float(np.linalg.norm(s.bat_position - np.asarray(g.p_m))),
+                velocity_error_mps=float(np.linalg.norm(s.bat_velocity - np.asarray(g.v_mps))),
+                final_state=s.x.tolist(),
+            )
+        out.append(row)
+    return out
+
+
+def format_results(rows: list[dict[str, Any]]) -> str:
+    def vec(v, scale=1.0, digits=1):
+        return "(" + ", ".join(f"{x * scale:.{digits}f}" for x in v) + ")"
+
+    lines = [f"{'goal':>4} {'T [s]':>6}  {'desired p [mm]':<24} {'reached p [mm]':<26} {'|Δp| [mm]':>9}  "
+             f"{'desired v [m/s]':<22} {'reached v [m/s]':<26} {'|Δv| [m/s]':>10}"]
+    for i, r in enumerate(rows, start=1):
+        if "reached_position_m" not in r:
+            lines.append(f"{i:>4} {r['hit_time_s']:>6.3f}  not reached: the run ended before T")
+            continue
+        lines.append(
+            f"{i:>4} {r['hit_time_s']:>6.3f}  {vec(r['desired_position_m'], 1e3):<24} {vec(r['reached_position_m'], 1e3, 2):<26} "
+            f"{r['position_error_m'] * 1e3:>9.3f}  {vec(r['desired_velocity_mps'], 1, 3):<22} "
+            f"{vec(r['reached_velocity_mps'], 1, 4):<26} {r['velocity_error_mps']:>10.5f}"
+        )
+    return "\n".join(lines)
+
+
+def report(args, sc: Scenario, mon: RunMonitor, children: dict[str, Child], code: int, interrupted: bool,
+            wall_s: float, run_dir: Path, recording: Path | None, rerun_file: Path | None) -> int:
+    if not args.no_progress:
+        print(file=sys.stderr)
+    rows = goal_results(mon)
+    print(format_results(rows))
+    rtf = mon.rtf()
+    print(f"peak |u| per axis: ({', '.join(f'{u:.1f}' for u in mon.peak_torque)}) N m"
+          + (f"; real-time factor {rtf:.2f}" if rtf else ""))
+    node_reports = {name: {"state": NodeState(s.state).name, "counters": dict(s.counters), "last_error": s.last_error}
+             for name, s in sorted(mon.status.items())}
+    for name, info in node_reports.items():
+        # Per-topic detail (keys with a dot, e.g. the recorder's "state.bytes") stays in the JSON.
+        counters = ", ".join(f"{k} {v}" for k, v in sorted(info["counters"].items()) if "." not in k)
+        print(f"  {name:<9} {info['state']:<8} {counters}" + (f"  last error: {info['last_error']}" if info["last_error"] else ""))
+    exit_codes = {name: child.returncode() for name, child in children.items()}
+    if mon.lost:
+        print(f"liveliness lost during the run: {mon.lost}")
+    reached = [r for r in rows if "reached_position_m" in r]
+    if args.json:
+        worst = max(reached, key=lambda r: r["position_error_m"]) if reached else {}
+        result = {
+            **worst,
+            "peak_torque_nm": mon.peak_torque.tolist(),
+            "goals": rows,
+            "mode": args.mode,
+            "latency_ms": args.latency_ms,
+            "real_time_factor": rtf,
+            "wall_s": wall_s,
+            "completed": mon.complete and children["plant"].returncode() == 0,
+            "interrupted": interrupted,
+            "nodes": node_reports,
+            "exit_codes": exit_codes,
+            "failed_nodes": mon.failed,
+            "rejected_by_launch": mon.rejected,
+            "recording": str(recording) if recording else None,
+            "rerun_file": str(rerun_file) if rerun_file else None,
+            "machine": {"platform": platform.platform(), "cpus": os.cpu_count()},
+        }
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps({"experiments": {sc.name: result}}, indent=2))
+        print(f"result written to {args.json}")
+    print(f"node logs: {run_dir}")
+    if recording is not None:
+        print(f"recording: {recording}  (replay: python -m nodes.replay {recording}; figures: python -m nodes.report {recording})")
+    if rerun_file is not None:
+        print(f"Rerun view: {rerun_file}  (open it with: rerun {rerun_file})")
+    if mon.failed:
+        print(f"failed nodes: {mon.failed}")
+    if code == EXIT_OK:
+        print(f"run complete: {len(reached)} of {len(rows)} goals reached in {wall_s:.1f} s")
+    return code
