@@ -179,7 +179,7 @@ def main(argv: list[str] | None = None) -> int:
 
     install_stop_handler()
     transport = ZenohTransport(bus_config_from_args(args), NODE, subscribe=("state", "gains", "status"), watch=True,
-                               spin_s=spin_seconds(args))
+                               spin_s=spin_seconds(args), realtime=args.mode == "realtime")
     state = FirmwareState(lockstep=args.mode == "lockstep", latency_ticks=args.latency_ms,
                           update_period_ticks=args.update_period_ticks, header=transport.header)
     return serve(transport, state.health, lambda: status(state),

@@ -228,9 +228,13 @@ def run_realtime(state: PlantState, transport: Transport, *, command_timeout_s: 
     A command that comes after t_k+1 makes the tick *missed*: the plant waits
     for it rather than run the tick on an older command, because the
     flexible robot under these gains does not tolerate held stale commands
-    (holding them made batting diverge within 1.5 s on this machine). The
-    firmware never waits for the optimiser in this mode, so the optimiser's
-    real compute time is real latency.
+    (holding them made batting diverge within 1.5 s on this machine). It
+    waits command_timeout_s at most: then (or at once when the firmware's
+    liveliness token goes) the firmware is lost, and every tick runs at its
+    deadline on zero torque, each counted as missed, until a command for the
+    current tick comes again — the clock keeps its 1 kHz whatever the peers
+    do. The firmware never waits for the optimiser in this mode, so the
+    optimiser's real compute time is real latency.
     """
     heartbeat = Heartbeat()
     while not state.started and not stop():  # wait for the start
@@ -249,14 +253,17 @@ def run_realtime(state: PlantState, transport: Transport, *, command_timeout_s: 
         tick = state.tick
         waited_since = time.monotonic()
         while state.tick == tick and not state.done:
-            event = transport.receive(0.05)
+            # With the firmware lost the clock does not wait for it: the tick runs at its deadline.
+            event = transport.receive(max(0.0, deadline - time.perf_counter()) if state.firmware_lost else 0.05)
             if event is None:
-                if time.monotonic() - waited_since > command_timeout_s or state.firmware_lost:
+                if state.firmware_lost and time.perf_counter() >= deadline:
+                    event = NoCommand("firmware lost")
+                elif time.monotonic() - waited_since > command_timeout_s:
                     event = NoCommand(f"none for {command_timeout_s * 1e3:.0f} ms")
                 else:
                     continue
-            if isinstance(event, Received) and event.topic == "command" and event.message.tick == tick \
-                    and time.perf_counter() > deadline:
+            if isinstance(event, NoCommand) or (isinstance(event, Received) and event.topic == "command"
+                                                and event.message.tick == tick and time.perf_counter() > deadline):
                 missed += 1
             state, outputs = step(state, event)
             if state.tick != tick:
@@ -288,7 +295,10 @@ loaded machine (three stacks on two CPUs in the test suite) an update can take h
 torque tick then would make the run differ from the reference, as it once did with 500 ms here. A dead
 firmware is seen at once through its liveliness token, so this only catches a hung one: longer than
 the firmware's own wait for the optimiser (10 s)."""
-REALTIME_COMMAND_TIMEOUT_MS = 500.0
+REALTIME_COMMAND_TIMEOUT_MS = 100.0
+"""How long a realtime plant waits for a late command before it declares the firmware lost: longer
+than the host's stalls of the plant-firmware chain (up to ~60 ms seen on this VM), short enough that
+a stopped firmware costs the clock one tenth of a second once."""
 
 SPIN_S = 100e-6
 """sleep_until sleeps to this close to the time and polls the clock for the rest: a sleep on this VM
@@ -323,7 +333,7 @@ def main(argv: list[str] | None = None) -> int:
     state_end = args.end_tick if args.end_tick is not None else sc.end_tick
     install_stop_handler()
     transport = ZenohTransport(bus_config_from_args(args), NODE, subscribe=("command", "disturbance", "clock", "status"), watch=True,
-                               spin_s=spin_seconds(args))
+                               spin_s=spin_seconds(args), realtime=args.mode == "realtime")
     state = PlantState(robot=params.robot, plant=plant, dt_ns=params.timing.firmware_period_ns, end_tick=state_end,
                        header=transport.header, update_period_ticks=params.timing.ticks_per_update)
     try:

@@ -171,16 +171,23 @@ QOS: Final[Mapping[str, QoS]] = MappingProxyType(
 """Topic suffix -> publisher QoS."""
 
 
-def publisher_options(topic: str) -> dict[str, Any]:
+REALTIME_DROPPED: Final[frozenset[str]] = frozenset({"state", "update_state", "command"})
+"""In realtime the 1 kHz samples are DROPped rather than BLOCKed when a link is congested: a sample
+that cannot go out now is worthless a tick later, and a stopped or hung peer (its socket full) must
+not hold up the plant's clock. In lockstep every sample is awaited, so there they BLOCK."""
+
+
+def publisher_options(topic: str, *, realtime: bool = False) -> dict[str, Any]:
     """Keyword arguments for ``zenoh.Session.declare_publisher`` on ``topic`` (a suffix of TOPIC_MESSAGES).
 
     The encoding ``application/protobuf;tloc.v1.<Type>`` tells Zenoh tools
-    what the payload is.
+    what the payload is. ``realtime``: see :data:`REALTIME_DROPPED`.
     """
     qos = QOS[topic]
+    congestion = zenoh.CongestionControl.DROP if realtime and topic in REALTIME_DROPPED else qos.congestion_control
     return {
         "encoding": zenoh.Encoding.APPLICATION_PROTOBUF.with_schema(PROTOBUF_TYPES[topic]),
         "priority": qos.priority,
-        "congestion_control": qos.congestion_control,
+        "congestion_control": congestion,
         "express": qos.express,
     }

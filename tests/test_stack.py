@@ -1,5 +1,7 @@
 """The distributed stack end to end: real processes, real Zenoh sessions on loopback."""
 
+import os
+import signal
 import subprocess
 import sys
 import time
@@ -123,6 +125,31 @@ def test_killing_the_firmware_mid_run(tmp_path):
     assert plant["counters"]["firmware_lost"] >= 1 and plant["counters"]["ticks_without_command"] > 0
     assert "zero torque" in plant["last_error"]
     assert plant["counters"]["ticks"] == scenario("batting").end_tick
+
+
+def test_realtime_plant_keeps_its_clock_while_the_firmware_is_stopped(tmp_path):
+    """SIGSTOP the firmware for the last 0.5 s of a realtime run: the plant ticks on at 1 kHz on zero torque,
+    counting each such tick as missed. (It used to block 50 ms per tick, and then every put to the
+    stopped peer's full socket.)"""
+    with launched(tmp_path, "--scenario", "b", "--mode", "realtime") as run:
+        pids = run.pids()
+        _wait_for(lambda: _started(run), what="the run to start")
+        time.sleep(0.3)
+        os.kill(pids["firmware"], signal.SIGSTOP)  # by PID
+        try:
+            _wait_for(lambda: "done at tick" in run.log("plant"), timeout=30.0, what="the plant to finish")
+        finally:
+            os.kill(pids["firmware"], signal.SIGCONT)
+        run.wait()
+        r = run.result()["b"]
+    plant = r["nodes"]["plant"]["counters"]
+    assert plant["ticks"] == 800
+    # Stopped from ~0.1-0.3 s of sim time to the end, less the 100 ms the plant waits before it declares
+    # the firmware lost.
+    assert 300 <= plant["ticks_without_command"] <= 700, plant
+    assert plant["missed_ticks"] >= plant["ticks_without_command"]
+    # Measured 0.62 (the 100 ms wait and a slow start of a 0.8 s run); waiting 50 ms per tick gave < 0.05.
+    assert r["real_time_factor"] > 0.4, r["real_time_factor"]
 
 
 def _bad_payloads() -> list[bytes]:

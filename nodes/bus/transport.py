@@ -133,6 +133,9 @@ class BusConfig:
             # experiment a's ~190). Over TCP a 122 kB schedule takes ~0.8 ms every time. A config
             # file, if given, decides for itself.
             config.insert_json5("transport/shared_memory/transport_optimization/enabled", "false")
+        # A DROP publisher waits this long for room in a full queue before it drops (Zenoh's default: 1 ms,
+        # which held a realtime plant whose firmware was stopped to ~500 ticks/s).
+        config.insert_json5("transport/link/tx/queue/congestion_control/drop/wait_before_drop", "50")
         if self.listen:
             config.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
         if self.connect:
@@ -239,12 +242,15 @@ class ZenohTransport(Transport):
 
     def __init__(
         self, config: BusConfig, node: str, *, subscribe: Iterable[str] = (), watch: bool = False, spin_s: float = 0.0,
-        gates: Mapping[str, Callable[[Any], bool]] | None = None,
+        gates: Mapping[str, Callable[[Any], bool]] | None = None, realtime: bool = False,
     ) -> None:
         """``gates``: topic -> predicate on the parsed protobuf message; well-formed messages it
-        refuses are dropped and counted in ``gated[topic]`` (see :func:`gate_refuses`)."""
+        refuses are dropped and counted in ``gated[topic]`` (see :func:`gate_refuses`).
+        ``realtime``: the 1 kHz samples are dropped, not blocked, on a congested link
+        (``protocol.keys.REALTIME_DROPPED``)."""
         super().__init__(config.robot, node)
         self.config = config
+        self.realtime = realtime
         # Waking a thread blocked on the inbox costs ~100 µs here; a node whose
         # reply is due within a few hundred µs may poll that long first. It
         # shortened a bare plant-firmware round trip from 0.86 to 0.55 ms but
@@ -291,7 +297,7 @@ class ZenohTransport(Transport):
     def _send(self, topic: str, payload: bytes) -> None:
         publisher = self._publishers.get(topic)
         if publisher is None:
-            publisher = self.session.declare_publisher(self.key(topic), **keys.publisher_options(topic))
+            publisher = self.session.declare_publisher(self.key(topic), **keys.publisher_options(topic, realtime=self.realtime))
             self._publishers[topic] = publisher
         publisher.put(payload)
 
