@@ -9,12 +9,13 @@ import dataclasses
 import numpy as np
 import pytest
 
-from tloc_core.params import Body, Experiment, Weights, load_parameters
+from tloc_core.params import Body, Experiment, Weights, default_parameters, load_parameters
 
 REFERENCE = {
     "gravity": 9.81,
     "pivot": (0.0, 0.0, 1.0),
     "bat_offset": (0.0, 0.0, 0.9),
+    "bat_radius": 0.2,  # reference-ball.md: the 40 cm styrofoam sphere
     "gear_ratio": 689 / 36,
     "motor_rotor_inertia": 1.36501e-4,
     "B": 0.05,
@@ -47,6 +48,7 @@ def test_robot_matches_reference(params):
     assert r.gravity_mps2 == REFERENCE["gravity"]
     np.testing.assert_array_equal(r.pivot_m, REFERENCE["pivot"])
     np.testing.assert_array_equal(r.bat_offset_m, REFERENCE["bat_offset"])
+    assert r.bat_radius_m == REFERENCE["bat_radius"]
     assert r.gear_ratio == pytest.approx(REFERENCE["gear_ratio"], rel=1e-12)
     assert r.motor_rotor_inertia_kgm2 == REFERENCE["motor_rotor_inertia"]
     np.testing.assert_array_equal(r.motor_inertia_kgm2, [REFERENCE["B"]] * 3)
@@ -114,6 +116,7 @@ def test_parameters_are_immutable(params):
         (lambda: Weights(r_tau=-1.0), "weights.r_tau"),
         (lambda: Weights(q_v=float("nan")), "weights.q_v"),
         (lambda: Body("b", 1.0, (0, 0), (1, 1, 1)), "b.com_m: expected 3 numbers"),
+        (lambda: default_parameters().robot.replace(bat_radius_m=0.0), "robot.bat_radius_m: expected a positive"),
         (lambda: Experiment("x", (0, 0, 1.9), (5, 0, 0), T_s=0.0), "x.T_s"),
         (lambda: Experiment("x", (0, 0, float("inf")), (5, 0, 0), T_s=0.3), "x.p_m: expected finite"),
     ],

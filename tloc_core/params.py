@@ -93,6 +93,7 @@ class Robot:
         gravity_mps2: g, acting along -z of the world [m/s^2].
         pivot_m: T_1^0, the pivot in world coordinates, (3,) [m].
         bat_offset_m: T_EOF^3, the bat centre in frame 3, (3,) [m].
+        bat_radius_m: radius of the bat, a sphere about the bat centre [m]; the hits happen on it.
         gear_ratio: n_G [-].
         motor_rotor_inertia_kgm2: rotor inertia on the motor side [kg m^2].
         motor_inertia_kgm2: B = n_G^2 B_motor, joint side, diagonal (3,) [kg m^2].
@@ -104,6 +105,7 @@ class Robot:
     gravity_mps2: float
     pivot_m: np.ndarray
     bat_offset_m: np.ndarray
+    bat_radius_m: float
     gear_ratio: float
     motor_rotor_inertia_kgm2: float
     motor_inertia_kgm2: np.ndarray
@@ -113,6 +115,7 @@ class Robot:
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "gravity_mps2", _positive(self.gravity_mps2, "robot.gravity_mps2"))
+        object.__setattr__(self, "bat_radius_m", _positive(self.bat_radius_m, "robot.bat_radius_m"))
         for name in ("pivot_m", "bat_offset_m", "motor_inertia_kgm2", "stiffness_nm_per_rad", "damping_nms_per_rad"):
             object.__setattr__(self, name, _vector(getattr(self, name), 3, f"robot.{name}"))
         for name in ("motor_inertia_kgm2", "stiffness_nm_per_rad"):
