@@ -157,11 +157,11 @@ def test_bat_sphere_and_rod_geometry_in_pinocchio(pin, case):
     robot, model, _ = case
     collision = pin.buildGeomFromUrdfString(model, urdf_text(robot), pin.COLLISION)
     [sphere] = collision.geometryObjects
-    assert sphere.geometry.radius == robot.bat_radius_m
+    assert sphere.geometry.radius == robot.bat_radius_m and sphere.parentJoint == model.getJointId(JOINT_NAMES[2])
     np.testing.assert_array_equal(sphere.placement.translation, robot.bat_offset_m)
     visual = pin.buildGeomFromUrdfString(model, urdf_text(robot), pin.VISUAL)
-    bat_joint = model.getJointId(JOINT_NAMES[2])
-    [rod] = [g for g in visual.geometryObjects if g.parentJoint == bat_joint and hasattr(g.geometry, "halfLength")]
+    [rod] = [g for g in visual.geometryObjects if g.parentJoint == model.getJointId(JOINT_NAMES[2])
+             and hasattr(g.geometry, "halfLength")]
     direction = robot.bat_offset_m / robot.arm_length_m
     rod_length = robot.arm_length_m - robot.bat_radius_m
     assert 2 * rod.geometry.halfLength == pytest.approx(rod_length, rel=1e-15)

@@ -22,8 +22,9 @@ does not have; tools that clamp to limits (Rerun's joint transforms do) would th
 No effort or velocity limits either, for the same reason.
 
 Geometry: the bat is a sphere of robot.bat_radius_m about the bat point, as visual and as collision
-geometry (the ball hits it); the carbon rod is a visual cylinder from the pivot to the sphere's
-surface, and the stand a visual cylinder from the floor to the pivot. The rod's and the stand's
+geometry (the ball hits it), on the massless link bat_centre (fixed to the bat: the same rigid body,
+and a frame that holds the sphere alone); the carbon rod is a visual cylinder of the bat from the
+pivot to the sphere's surface, and the stand a visual cylinder from the floor to the pivot. The rod's and the stand's
 radii are drawing choices (ROD_RADIUS_M, STAND_RADIUS_M); hip and yoke have no known shape and are
 not drawn.
 
@@ -163,9 +164,9 @@ def urdf_text(robot: Robot) -> str:
     rod_length = robot.arm_length_m - robot.bat_radius_m
     _shape(bat, "visual", xyz=direction * rod_length / 2, rpy=_z_to(direction), material="rod",
            radius=ROD_RADIUS_M, length=rod_length)
-    _shape(bat, "visual", xyz=offset, material="bat", radius=robot.bat_radius_m)
-    _shape(bat, "collision", xyz=offset, radius=robot.bat_radius_m)
-    ET.SubElement(root, "link", name=BAT_CENTRE_LINK)
+    centre = ET.SubElement(root, "link", name=BAT_CENTRE_LINK)
+    _shape(centre, "visual", xyz=np.zeros(3), material="bat", radius=robot.bat_radius_m)
+    _shape(centre, "collision", xyz=np.zeros(3), radius=robot.bat_radius_m)
     _joint(root, "bat_centre_joint", "fixed", parent, BAT_CENTRE_LINK, offset)
 
     ET.indent(root)

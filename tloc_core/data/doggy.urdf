@@ -58,19 +58,6 @@
       </geometry>
       <material name="rod" />
     </visual>
-    <visual>
-      <origin xyz="0.0 0.0 0.9" rpy="0.0 0.0 0.0" />
-      <geometry>
-        <sphere radius="0.2" />
-      </geometry>
-      <material name="bat" />
-    </visual>
-    <collision>
-      <origin xyz="0.0 0.0 0.9" rpy="0.0 0.0 0.0" />
-      <geometry>
-        <sphere radius="0.2" />
-      </geometry>
-    </collision>
   </link>
   <joint name="joint_3" type="continuous">
     <origin xyz="0.0 0.0 0.0" rpy="0.0 0.0 0.0" />
@@ -78,7 +65,21 @@
     <child link="bat" />
     <axis xyz="-1.0 0.0 0.0" />
   </joint>
-  <link name="bat_centre" />
+  <link name="bat_centre">
+    <visual>
+      <origin xyz="0.0 0.0 0.0" rpy="0.0 0.0 0.0" />
+      <geometry>
+        <sphere radius="0.2" />
+      </geometry>
+      <material name="bat" />
+    </visual>
+    <collision>
+      <origin xyz="0.0 0.0 0.0" rpy="0.0 0.0 0.0" />
+      <geometry>
+        <sphere radius="0.2" />
+      </geometry>
+    </collision>
+  </link>
   <joint name="bat_centre_joint" type="fixed">
     <origin xyz="0.0 0.0 0.9" rpy="0.0 0.0 0.0" />
     <parent link="bat" />
