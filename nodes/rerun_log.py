@@ -5,11 +5,11 @@ once, on two timelines: ``sim_time`` (a duration, from the messages' exact
 integer ns) and ``tick`` (the 1 ms firmware tick).
 
     world                     3D, z up, metres
-      robot/body              line from the floor to the pivot
-      robot/pivot             the pivot where all three joint axes meet
-      robot/arm               Transform3D per tick: pivot, rotation R_1 R_2 R_3 (q)
-      robot/arm/rod           the link from the pivot to the bat centre
-      robot/arm/bat           the 40 cm bat sphere (radius 0.2 m)
+      robot/doggy             the robot drawn from its URDF (tloc_core.urdf) by Rerun's URDF loader:
+                              stand, rod, bat sphere (see-through), each in its link's frame doggy/<link>;
+                              a static Transform3D hangs frame doggy/base on world/robot
+      robot/tf_static         the URDF's joint origins (static, from the loader)
+      robot/joints/<joint>    Transform3D per tick, doggy/<parent> -> doggy/<child> at q_i (joint_1..3)
       robot/joint_axes        the three joint axes, axis 1 blue, 2 green, 3 red
       bat_path                the bat centre's path so far
       forecast                bat positions along the latest GainSchedule.forecast
@@ -26,9 +26,11 @@ Colours follow the paper: axis 1 blue, axis 2 green, axis 3 red.
 from __future__ import annotations
 
 import argparse
+import functools
 import os
 import shutil
 import sys
+import tempfile
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -39,8 +41,9 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from protocol import messages as msg
-from tloc_core.kinematics import f_kin, frame_rotations, joint_axes
+from tloc_core.kinematics import f_kin, joint_axes
 from tloc_core.params import Robot
+from tloc_core.urdf import BAT_CENTRE_LINK, JOINT_NAMES, ROBOT_NAME, urdf_text
 
 from .recording import TICK_NS, TIMING_FIELDS
 
@@ -80,8 +83,9 @@ MARKER_COLOUR: Final = (128, 128, 128)
 PATH_COLOUR: Final = (255, 140, 0)
 FORECAST_COLOUR: Final = (0, 170, 220)
 GOAL_COLOUR: Final = (220, 0, 220)
-BAT_COLOUR: Final = (240, 240, 230, 90)  # see-through: the path and the forecast run inside the sphere
-BAT_RADIUS_M: Final = 0.2  # Doggy's head: a 40 cm styrofoam sphere
+ROBOT_ENTITY: Final = "world/robot"
+FRAME_PREFIX: Final = "doggy/"  # the URDF's link frames are doggy/base, doggy/hip, …
+JOINTS_ENTITY: Final = "world/robot/joints"
 JOINT_AXIS_LENGTH_M: Final = 0.35
 VELOCITY_ARROW_S: Final = 0.1  # the desired velocity is drawn as the displacement over 0.1 s
 PATH_SAMPLE_TICKS: Final = 5  # the bat path keeps one point per 5 ms: smooth enough, small enough
@@ -130,18 +134,33 @@ def _ticks_ns(ticks: Sequence[int] | np.ndarray) -> tuple[np.ndarray, np.ndarray
 # ------------------------------------------------------------------ static
 
 
+@functools.lru_cache(maxsize=4)
+def _urdf_tree(text: str) -> rr.urdf.UrdfTree:
+    """Rerun's URDF model of a URDF document (its loader reads files only; primitives need none after)."""
+    with tempfile.TemporaryDirectory() as folder:
+        path = Path(folder) / "doggy.urdf"
+        path.write_text(text, encoding="utf-8")
+        return rr.urdf.UrdfTree.from_file_path(path, ROBOT_ENTITY, frame_prefix=FRAME_PREFIX,
+                                               static_transform_entity_path=f"{ROBOT_ENTITY}/tf_static")
+
+
+def robot_tree(robot: Robot) -> rr.urdf.UrdfTree:
+    """The robot's URDF (tloc_core.urdf) as Rerun's URDF model, entities under ``world/robot``."""
+    return _urdf_tree(urdf_text(robot))
+
+
 def log_static_scene(rec: rr.RecordingStream, robot: Robot) -> None:
     """The parts that never move, and the series' names and colours."""
-    pivot = np.asarray(robot.pivot_m)
     rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
-    rec.log("world/robot/body", rr.LineStrips3D([[[pivot[0], pivot[1], 0.0], pivot]], radii=0.04,
-                                                colors=[90, 90, 90]), static=True)
-    rec.log("world/robot/pivot", rr.Points3D([pivot], radii=0.05, colors=[40, 40, 40]), static=True)
-    rec.log("world/robot/arm/rod", rr.LineStrips3D([[[0.0, 0.0, 0.0], robot.bat_offset_m]], radii=0.015,
-                                                   colors=[60, 60, 60]), static=True)
-    rec.log("world/robot/arm/bat", rr.Ellipsoids3D(
-        centers=[robot.bat_offset_m], half_sizes=[[BAT_RADIUS_M] * 3], colors=BAT_COLOUR,
-        fill_mode=rr.components.FillMode.TransparentFillMajorWireframe), static=True)
+    tree = robot_tree(robot)
+    tree.log_to_recording(rec)
+    # The URDF's frames form their own tree: hang its root link on world/robot's implicit frame.
+    rec.log(f"{ROBOT_ENTITY}/{ROBOT_NAME}", rr.Transform3D(
+        parent_frame=f"tf#/{ROBOT_ENTITY}", child_frame=FRAME_PREFIX + tree.root_link().name), static=True)
+    # See-through: the bat path and the forecast run inside the sphere.
+    [bat] = tree.get_visual_geometry_paths(BAT_CENTRE_LINK)
+    rec.log(bat, rr.Ellipsoids3D.from_fields(fill_mode=rr.components.FillMode.TransparentFillMajorWireframe),
+            static=True)
     for panel in PANELS:
         rec.log(panel.path, rr.SeriesLines(colors=AXIS_COLOURS, names=AXIS_NAMES), static=True)
         # No aggregation: averaging neighbouring samples when zoomed out would shorten the 1 ns lines.
@@ -170,9 +189,13 @@ def log_states(rec: rr.RecordingStream, robot: Robot, tick: np.ndarray, sim_time
             rec.send_columns(panel.path, indexes=index, columns=rr.Scalars.columns(scalars=x[:, panel.columns]))
     q = x[:, 0:3]
     n = len(q)
+    for joint in robot_tree(robot).joints():
+        if joint.name in JOINT_NAMES:  # not the fixed bat_centre joint, which the static scene holds
+            angle = q[:, JOINT_NAMES.index(joint.name)]
+            # One entity per joint: each holds one child frame, whatever a latest-at query picks.
+            rec.send_columns(f"{JOINTS_ENTITY}/{joint.name}", indexes=index,
+                             columns=joint.compute_transform_columns(angle, clamp=False))
     pivot = np.broadcast_to(robot.pivot_m, (n, 3))
-    rec.send_columns("world/robot/arm", indexes=index,
-                     columns=rr.Transform3D.columns(translation=pivot, mat3x3=frame_rotations(q)[2]))
     axes = JOINT_AXIS_LENGTH_M * joint_axes(q)  # (n, 3 joints, 3)
     rec.send_columns("world/robot/joint_axes", indexes=index, columns=rr.Arrows3D.columns(
         vectors=axes.reshape(-1, 3), origins=np.repeat(pivot, 3, axis=0),
@@ -342,7 +365,9 @@ def blueprint() -> rrb.Blueprint:
     """
     series = [rrb.TimeSeriesView(origin=p.path, name=p.title, plot_legend=rrb.PlotLegend(visible=i == 0))
               for i, p in enumerate(PANELS)]
-    scene = rrb.Spatial3DView(origin="world", name="Doggy", eye_controls=rrb.EyeControls3D(
+    # The URDF's collision sphere is the visual one again, opaque: not drawn.
+    scene = rrb.Spatial3DView(origin="world", name="Doggy", contents=[
+        "+ $origin/**", f"- /{ROBOT_ENTITY}/{ROBOT_NAME}/collision_geometries/**"], eye_controls=rrb.EyeControls3D(
         kind=rrb.Eye3DKind.Orbital, position=(1.5, -1.25, 2.0), look_target=(0.0, 0.0, 1.45), eye_up=(0.0, 0.0, 1.0)))
     left = rrb.Vertical(
         scene,

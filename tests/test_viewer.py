@@ -22,15 +22,20 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 import pytest
-
+import rerun as rr
 from rerun.chunk import RrdReader
+from scipy.spatial.transform import Rotation
 
+from nodes import rerun_log as rl
+from nodes.recording import TICK_NS
 from nodes.transport import BusConfig, PeerAlive, Received, ZenohTransport
 from protocol import keys
 from protocol import messages as msg
 
 from recordings import decoded, run_scenario, write_recording  # the shared in-process run
 from stack import ROOT, free_port
+from tloc_core.kinematics import f_kin
+from tloc_core.urdf import JOINT_NAMES
 
 POLICIES = 6  # scenario c: one policy per 50 ms update before T = 0.3 s
 
@@ -81,6 +86,74 @@ def mcap_file(tmp_path_factory) -> Path:
     return write_recording(tmp_path_factory.mktemp("rec") / "run.mcap")
 
 
+def static_components(path: Path) -> dict[str, dict[str, list]]:
+    """Entity -> component column -> values, of the static chunks of an .rrd file."""
+    out: dict[str, dict[str, list]] = {}
+    for chunk in RrdReader(path).stream():
+        if chunk.is_static:
+            batch = chunk.to_record_batch()
+            columns = out.setdefault(chunk.entity_path, {})
+            for name in batch.schema.names:
+                columns.setdefault(name, []).extend(batch.column(name).to_pylist())
+    return out
+
+
+# ------------------------------------------------------------- robot (URDF)
+
+
+def _pose(translation, quaternion_xyzw) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = Rotation.from_quat(quaternion_xyzw).as_matrix(), translation
+    return T
+
+
+def test_robot_is_drawn_from_its_urdf_and_moves_with_q(robot, rng, tmp_path):
+    """The .rrd holds the URDF loader's geometry and, per State, one joint transform per joint; chaining the
+    bridge, the joint transforms and the loader's static bat-centre joint puts the bat centre at f_kin(q)."""
+    robot = robot.replace(pivot_m=[0.1, -0.2, 1.0], bat_offset_m=[0.1, 0.05, 0.8])  # not the cached default
+    rrd = tmp_path / "robot.rrd"
+    rec = rr.RecordingStream(rl.APPLICATION_ID)
+    rec.set_sinks(rr.FileSink(rrd))
+    tick = np.arange(0, 60, 3, dtype=np.int64)
+    q = rng.uniform(-4.0, 4.0, (tick.size, 3))
+    rl.log_static_scene(rec, robot)
+    rl.log_states(rec, robot, tick, tick * TICK_NS, np.concatenate([q, np.zeros((tick.size, 9))], axis=1))
+    rec.flush()
+    rec.disconnect()
+
+    static = static_components(rrd)
+    geometry = "/world/robot/doggy/visual_geometries"
+    assert static[f"{geometry}/base/visual_0"]["Cylinders3D:lengths"] == [[pytest.approx(robot.pivot_m[2])]]
+    assert static[f"{geometry}/bat/visual_0"]["Cylinders3D:radii"] == [[pytest.approx(0.015)]]  # the rod
+    sphere = static[f"{geometry}/bat_centre/visual_0"]
+    assert sphere["Ellipsoids3D:half_sizes"] == [[[pytest.approx(robot.bat_radius_m)] * 3]]
+    assert sphere["Ellipsoids3D:fill_mode"] == [[rr.components.FillMode.TransparentFillMajorWireframe.value]]
+    assert "/world/robot/doggy/collision_geometries/sphere/bat_centre/collision_0" in static
+    bridge = static["/world/robot/doggy"]
+    assert (bridge["Transform3D:parent_frame"], bridge["Transform3D:child_frame"]) == (
+        [["tf#/world/robot"]], [["doggy/base"]])
+    joints = static["/world/robot/tf_static"]
+    [centre] = [i for i, child in enumerate(joints["Transform3D:child_frame"]) if child == ["doggy/bat_centre"]]
+    bat_centre = _pose(joints["Transform3D:translation"][centre][0], joints["Transform3D:quaternion"][centre][0])
+
+    moving = {}  # child frame -> (tick, parent frame, 4x4 pose)
+    chunks = rrd_contents(rrd)[1]
+    for row in (r for joint in JOINT_NAMES for c in chunks[f"/world/robot/joints/{joint}"]
+                for r in c.to_record_batch().to_pylist()):
+        [child], [parent] = row["Transform3D:child_frame"], row["Transform3D:parent_frame"]
+        moving.setdefault(child, []).append(
+            (row["tick"], parent, _pose(row["Transform3D:translation"][0], row["Transform3D:quaternion"][0])))
+    assert sorted(moving) == ["doggy/bat", "doggy/hip", "doggy/yoke"]
+    for rows in moving.values():
+        rows.sort(key=lambda r: r[0])
+        assert [r[0] for r in rows] == tick.tolist()
+    assert {rows[0][1] for rows in moving.values()} == {"doggy/base", "doggy/hip", "doggy/yoke"}
+    chained = np.array([a[2] @ b[2] @ c[2] @ bat_centre for a, b, c in zip(
+        moving["doggy/hip"], moving["doggy/yoke"], moving["doggy/bat"])])
+    # The .rrd holds float32: measured at most 9e-8 m off over a lever arm of about 1 m.
+    np.testing.assert_allclose(chained[:, :3, 3], f_kin(robot, q), rtol=0, atol=3e-7)
+
+
 # ---------------------------------------------------------------------- view
 
 
@@ -97,9 +170,10 @@ def test_view_saves_next_to_the_input_without_display(mcap_file):
     rows, chunks, blueprints = rrd_contents(rrd)
     states, commands = _sizes()
     assert states == 301 and blueprints == 1
-    for entity in ("/plots/q", "/plots/qd", "/plots/theta", "/plots/thetad", "/world/robot/arm",
-                   "/world/robot/joint_axes"):
+    for entity in ("/plots/q", "/plots/qd", "/plots/theta", "/plots/thetad", "/world/robot/joint_axes"):
         assert rows[entity] == states, entity
+    for joint in JOINT_NAMES:
+        assert rows[f"/world/robot/joints/{joint}"] == states, joint
     assert rows["/plots/u"] == rows["/plots/u/disturbance"] == commands
     assert rows["/world/forecast"] == rows["/plots/optimiser"] == POLICIES
     assert rows["/plots/q/updates"] == 3 * POLICIES  # one spike (3 points) per update
@@ -227,7 +301,7 @@ def test_viewer_records_a_live_run(bus, processes, tmp_path):
     states, commands = _sizes()
     assert blueprints == 1
     assert sent["state"] == states and sent["command"] == commands
-    assert rows["/plots/q"] == rows["/world/robot/arm"] == states
+    assert rows["/plots/q"] == rows["/world/robot/joints/joint_3"] == states
     assert rows["/plots/u"] == rows["/plots/u/disturbance"] == commands
     assert rows["/world/forecast"] == POLICIES and rows["/plots/q/updates"] == 3 * POLICIES
     assert rows["/world/goal"] >= 1 and rows["/status/optimiser"] == sent["status"]
