@@ -15,11 +15,10 @@ import pytest
 from tloc_core.dynamics import Model, bias_torques, gravity_torques, mass_matrix
 from tloc_core.kinematics import f_kin, kin_jacobian
 from tloc_core.params import Body
+import tloc_core.urdf as urdf_module
 from tloc_core.urdf import BAT_CENTRE_LINK, JOINT_NAMES, urdf_text
 
 ROOT = Path(__file__).resolve().parents[1]
-REGENERATE = ("python -c \"from tloc_core.urdf import urdf_text; from tloc_core.params import default_parameters; "
-              "print(urdf_text(default_parameters().robot), end='')\" > tloc_core/data/doggy.urdf")
 STATES = 20
 # Relative to the largest entry of the compared quantity. Both libraries compute in float64 from the same
 # numbers (the URDF holds them exactly): measured at most 2.9e-15 (C q̇), 5.6e-16 (M), 3.5e-16 (J).
@@ -28,7 +27,8 @@ TOLERANCE = 1e-14
 
 def test_packaged_urdf_is_the_generated_one(robot):
     packaged = resources.files("tloc_core").joinpath("data/doggy.urdf").read_text(encoding="utf-8")
-    assert packaged == urdf_text(robot), f"tloc_core/data/doggy.urdf is stale; regenerate it with: {REGENERATE}"
+    command = urdf_module.__doc__.split("repository root")[1].split(":\n\n")[1].strip()
+    assert packaged == urdf_text(robot), f"tloc_core/data/doggy.urdf is stale; regenerate it with:\n{command}"
 
 
 def test_package_data_ships_every_data_file():
