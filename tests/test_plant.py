@@ -20,7 +20,7 @@ def _reference(plant, x0, us, taus, dt):
 
 @pytest.mark.parametrize("with_friction", [False, True])
 def test_integration_error_against_fine_reference(robot, params, rng, with_friction):
-    """The default RK4 substeps over 100 ms of random held torques; the measured error is in the README."""
+    """The default RK4 substeps over 100 ms of random held torques; the measured error is in docs/model-and-verification.md."""
     plant = Plant.from_robot(robot, friction=params.friction if with_friction else None)
     dt, ticks = 1e-3, 100
     us = rng.uniform(-40, 40, (ticks, 3))

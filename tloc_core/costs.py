@@ -13,7 +13,7 @@ With x̄ = (x, 1) ∈ R¹³:
 The running costs are summed once per DP step, as Eq. 39 writes them (the
 weights' units, r_τ in (N m)⁻² and q_vib in s², make each term dimensionless per
 step). ``running_cost_scale`` lets a caller multiply them by T_s instead, turning
-the sum into the continuous integral of Eq. 11-12; the README reports what that
+the sum into the continuous integral of Eq. 11-12; docs/model-and-verification.md reports what that
 changes.
 """
 

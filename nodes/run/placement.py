@@ -27,7 +27,7 @@ def cpu_placement(spec: str) -> dict[str, set[int]]:
     (median RTF 1.42 vs 1.27, five runs each), and in realtime it computes
     while the chain runs. It now hears only the update ticks' states
     (update_state) and stays on the other CPU. Measured with
-    benchmarks/bench_stack.py: see the README.
+    benchmarks/bench_stack.py: see docs/performance.md.
     """
     if spec == "off" or not hasattr(os, "sched_getaffinity"):
         return {}
