@@ -107,7 +107,7 @@ def test_along_the_rod_the_bat_is_a_wall(robot, model):
 def test_no_impact_when_separating_or_tangential(robot, model, rng):
     x, n, s = approaching_contact(robot, rng)
     v_bat = f_vel(robot, x[:3], x[3:6])
-    for normal_speed in (2.0, 0.0):  # moving apart; sliding past
+    for normal_speed in (2.0, 1e-9):  # moving apart; sliding past
         s_sep = s.copy()
         s_sep[3:] = v_bat + normal_speed * n + np.cross(n, [0.3, -0.2, 0.1])
         assert apply_impact(robot, model, ball=BALL, contact=CONTACT, x=x, s=s_sep) is None

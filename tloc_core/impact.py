@@ -33,11 +33,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from .ball import Ball, Contact, check_ball_state
 from .checks import check_state
-from .dynamics import Model, mass_matrix
-from .kinematics import f_kin, kin_jacobian
+from .dynamics import Model, _chain, _cross, _matvec, mass_matrix
 from .params import Robot
 
 __all__ = ["Impact", "apply_impact", "effective_mass_kg"]
@@ -88,18 +88,41 @@ def _unit_normal(n: np.ndarray) -> np.ndarray:
     return n
 
 
-def _mobility(robot: Robot, model: Model, q: np.ndarray, n: np.ndarray) -> tuple[np.ndarray, float, np.ndarray]:
-    """(M⁻¹ J_pᵀ n (3,) [rad/(s N s)], 1/m_eff = nᵀ J_p M⁻¹ J_pᵀ n [1/kg], J_p (3, 3)) at q for a unit n."""
-    J = kin_jacobian(robot, q)
+@njit(cache=True)
+def _bat_kernel(q, pivot, offset, p_out, J_out):
+    """p = f_kin(q) (3,) and J_p(q) (3, 3), column i a_i × r: kinematics.f_kin and kin_jacobian, compiled."""
+    _, _, R3, a1, a2, a3 = _chain(q[0], q[1], q[2])
+    r = _matvec(R3, (offset[0], offset[1], offset[2]))
+    for i in range(3):
+        p_out[i] = pivot[i] + r[i]
+    for j, axis in enumerate((a1, a2, a3)):
+        column = _cross(axis, r)
+        for i in range(3):
+            J_out[i, j] = column[i]
+
+
+def _bat_point(robot: Robot, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(p (3,) [m], J_p (3, 3) [m/rad]) at a configuration q (3,) [rad]."""
+    q = np.array(q, dtype=float)  # a writable copy: numba specialises its kernels on read-only arrays
+    if q.shape != (3,) or not np.isfinite(q).all():
+        raise ValueError(f"q: expected 3 finite angles [rad], got {q.tolist()}")
+    p, J = np.empty(3), np.empty((3, 3))
+    _bat_kernel(q, robot.pivot_m, robot.bat_offset_m, p, J)
+    return p, J
+
+
+def _mobility(model: Model, q: np.ndarray, J: np.ndarray, n: np.ndarray) -> tuple[np.ndarray, float]:
+    """(M⁻¹ J_pᵀ n (3,) [rad/(N s²)·s], 1/m_eff = nᵀ J_p M⁻¹ J_pᵀ n [1/kg]) at q for a unit n; 0 along the rod."""
     Jt_n = J.T @ n
     Minv_Jt_n = np.linalg.solve(mass_matrix(model, q), Jt_n)
     inverse_mass = float(Jt_n @ Minv_Jt_n)  # >= 0: M is positive definite
-    return Minv_Jt_n, (0.0 if inverse_mass <= _RIGID_MOBILITY_PER_KG else inverse_mass), J
+    return Minv_Jt_n, (0.0 if inverse_mass <= _RIGID_MOBILITY_PER_KG else inverse_mass)
 
 
 def effective_mass_kg(robot: Robot, model: Model, q: np.ndarray, n: np.ndarray) -> float:
     """m_eff(q, n) [kg] for a configuration q (3,) [rad] and a unit normal n (3,); inf along the rod."""
-    _, inverse_mass, _ = _mobility(robot, model, q, _unit_normal(n))
+    _, J = _bat_point(robot, q)
+    _, inverse_mass = _mobility(model, q, J, _unit_normal(n))
     return np.inf if inverse_mass == 0.0 else 1.0 / inverse_mass
 
 
@@ -121,12 +144,12 @@ def apply_impact(
     """
     x, s = check_state(x), check_ball_state(s)
     q, qd = x[0:3], x[3:6]
-    p, b = f_kin(robot, q), s[0:3]
+    (p, J), b = _bat_point(robot, q), s[0:3]
     distance = float(np.linalg.norm(b - p))
     if distance == 0.0:
         raise ValueError("s: the ball centre is at the bat point, the contact normal is undefined")
     n = (b - p) / distance
-    Minv_Jt_n, inverse_mass, J = _mobility(robot, model, q, n)
+    Minv_Jt_n, inverse_mass = _mobility(model, q, J, n)
     v_bat = J @ qd
     v_rel = float((s[3:6] - v_bat) @ n)
     if v_rel >= 0.0:
