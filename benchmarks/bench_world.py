@@ -9,7 +9,8 @@ Situations (the reference ball, the robot upright at rest, u held):
     grazing        a ball passing 0.5 mm from the bat sphere inside the step (within the screen's
                    1.25 mm: the cubic-Hermite minimum and one trial integration show it misses)
     contact        the ball touches the bat in mid-step (root finding, impact, rest of the step)
-Each situation repeats the same step from the same state; one timing is a batch of 100 calls.
+Each situation repeats the same step from the same state; one timing is a batch of 100 calls, and
+the situations' batches take turns.
 Numba kernels are warmed up first, so compilation is not timed.
 """
 
@@ -40,16 +41,22 @@ DT = 1e-3
 BATCH = 100
 
 
-def median_us(call: Callable[[], object], repeat: int) -> float:
-    """Median over ``repeat`` batches of the time of one call [µs]."""
-    call()
-    times = []
+def medians_us(calls: dict[str, Callable[[], object]], repeat: int) -> dict[str, float]:
+    """Median over ``repeat`` batches of the time of one call [µs], for each call.
+
+    The batches of the calls take turns, so a busy neighbour on the shared host slows all of them alike
+    and the ratios stay comparable.
+    """
+    times: dict[str, list[float]] = {name: [] for name in calls}
+    for call in calls.values():
+        call()
     for _ in range(repeat):
-        t0 = time.perf_counter()
-        for _ in range(BATCH):
-            call()
-        times.append((time.perf_counter() - t0) * 1e6 / BATCH)
-    return float(np.median(times))
+        for name, call in calls.items():
+            t0 = time.perf_counter()
+            for _ in range(BATCH):
+                call()
+            times[name].append((time.perf_counter() - t0) * 1e6 / BATCH)
+    return {name: float(np.median(values)) for name, values in times.items()}
 
 
 def situations(world: World) -> dict[str, WorldState]:
@@ -98,12 +105,13 @@ def main(argv: list[str] | None = None) -> int:
     print(f"numpy {info['numpy']}, scipy {info['scipy']}, numba {info['numba']}; "
           f"medians of {args.repeat} batches of {BATCH} calls")
     x, s = states["ball far"].x, states["ball far"].ball_state
-    medians = {
-        "plant_step": median_us(lambda: plant_step(plant, x, u, None, DT), args.repeat),
-        "flight_step": median_us(lambda: flight_step(world.ball, s, DT), args.repeat),
+    calls: dict[str, Callable[[], object]] = {
+        "plant_step": lambda: plant_step(plant, x, u, None, DT),
+        "flight_step": lambda: flight_step(world.ball, s, DT),
     }
     for name, state in states.items():
-        medians[f"world_step {name}"] = median_us(lambda: world_step(world, state, u, None, DT, t_s=0.0), args.repeat)
+        calls[f"world_step {name}"] = lambda state=state: world_step(world, state, u, None, DT, t_s=0.0)
+    medians = medians_us(calls, args.repeat)
     base = medians["plant_step"]
     for name, value in medians.items():
         print(f"{name:>22}: {value:8.1f} µs  ({value / base:4.2f} × plant_step)")
