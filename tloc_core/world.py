@@ -19,7 +19,7 @@ Finding the contact (cheap unless a contact is possible):
 
 1. Screen with the end states: the relative position d(τ) = b − p leaves its chord
    d(0) + (d(Δt) − d(0)) τ/Δt by at most A Δt²/8, A a bound on ‖b̈ − p̈‖. With A = 1e4 m/s² (the bat
-   point reaches ~100 m/s² in the paper's experiments, the ball less than 40 m/s²) the ball cannot
+   point reaches ~100 m/s² in the paper's experiments, the ball ~20 m/s² at throwing speeds) the ball cannot
    touch the bat in this step when the chord passes farther than A Δt²/8 = 1.25 mm (Δt = 1 ms) from
    the bat sphere: one compiled call, no extra integration.
 2. gap(0) ≤ 0: contact at τ = 0. (A throw cannot start inside the bat, so this only follows a
@@ -28,7 +28,7 @@ Finding the contact (cheap unless a contact is possible):
 3. gap(Δt) ≤ 0: the root of gap on (0, Δt].
 4. Both ends apart, the gap falling at the start and rising at the end (ġ = (ḃ − ṗ)·n): the ball
    may graze the bat inside the step. The minimum of the cubic Hermite interpolant of gap (values
-   and rates at both ends; error ~Δt⁴ |g⁗|/384, about 1e-9 m for a 10 m/s ball) locates it; if the
+   and rates at both ends; error ~Δt⁴ |g⁗|/384, a few nm for a 10 m/s ball) locates it; if the
    true gap there is ≤ 0 the contact is the root on (0, τ_min]. Otherwise the gap is convex over
    the step (nearly straight relative motion), its minimum at an end, and there is no contact.
 
