@@ -15,6 +15,10 @@ Later protoc versions stamp their own version as the minimum runtime (and
 runtime 5.26 has no ``runtime_version`` module at all), which would break
 the project's ``protobuf>=5.26`` range. The 1.65.5 output was checked to
 import and round-trip under protobuf 5.26.1, 5.29.5, 6.33.0 and 7.37.0.
+
+The test extra installs grpcio-tools 1.86.0 instead (protoc 35.1; it requires
+protobuf >= 7.35.1, < 8, so it leaves the current runtime in place): the drift
+test only compiles the descriptor, which both protoc versions produce alike.
 """
 
 from __future__ import annotations

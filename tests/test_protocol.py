@@ -615,7 +615,7 @@ def test_mcap_round_trip_decodes_without_project_code(tmp_path: Path) -> None:
 
 
 def test_committed_tloc_pb2_matches_the_proto() -> None:
-    pytest.importorskip("grpc_tools", reason="grpcio-tools not installed: pip install --no-deps grpcio-tools==1.65.5")
+    """grpcio-tools is in the test extra: without it this fails (ImportError) rather than skip."""
     from protocol.generate import compile_file_descriptor
 
     compiled = descriptor_pb2.FileDescriptorProto.FromString(compile_file_descriptor())
