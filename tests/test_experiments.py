@@ -7,10 +7,10 @@ import sys
 import numpy as np
 import pytest
 
+from acceptance import FACTOR, MONTE_CARLO, experiment_bounds
 from tloc_core.experiments import EXPERIMENT_ORDER, run_experiment, run_goal
 
-# (position bound [m], velocity bound [m/s]) per experiment.
-BOUNDS = {"a": (0.5e-3, 0.005), "b": (0.5e-3, 0.005), "friction": (0.5e-3, 0.005), "elasticity": (1.0e-3, 0.01), "c": (1.0e-3, 0.01)}
+SINGLE = ("elasticity", "a", "b", "c", "friction")
 KEYS = {
     "desired_position_m", "desired_velocity_mps", "reached_position_m", "reached_velocity_mps",
     "position_error_m", "velocity_error_mps", "peak_torque_nm", "final_state",
@@ -19,16 +19,17 @@ KEYS = {
 
 @pytest.fixture(scope="module")
 def results(params):
-    return {name: run_experiment(params, name) for name in BOUNDS}
+    return {name: run_experiment(params, name) for name in SINGLE}
 
 
-@pytest.mark.parametrize("name", sorted(BOUNDS))
+@pytest.mark.parametrize("name", SINGLE)
 def test_acceptance_bounds(results, name):
     r = results[name]
     assert KEYS <= set(r)
-    p_bound, v_bound = BOUNDS[name]
+    p_bound, v_bound, u_bound = experiment_bounds(name)  # tests/acceptance.py: 3x measured (1.5x the torque)
     assert r["position_error_m"] <= p_bound
     assert r["velocity_error_mps"] <= v_bound
+    assert max(r["peak_torque_nm"]) <= u_bound
     assert len(r["final_state"]) == 12 and len(r["peak_torque_nm"]) == 3
     np.testing.assert_allclose(
         np.linalg.norm(np.subtract(r["reached_position_m"], r["desired_position_m"])), r["position_error_m"]
@@ -40,12 +41,15 @@ def test_more_time_needs_less_torque(results):
     assert max(results["b"]["peak_torque_nm"]) < max(results["a"]["peak_torque_nm"])
 
 
-@pytest.mark.parametrize("name, bound", [("montecarlo-BK", 5e-3), ("montecarlo-BKD", 25e-3)])
-def test_monte_carlo(params, name, bound):
+@pytest.mark.parametrize("name", sorted(MONTE_CARLO))
+def test_monte_carlo(params, name):
     r = run_experiment(params, name, workers=2)
     errors = np.array(r["position_errors_m"])
     assert len(errors) == 100 and len(r["velocity_errors_mps"]) == 100
-    assert errors.max() <= bound
+    # measured; the bounds are 3x (BKD's max, 21.7 mm, is within the paper's 25 mm of Figure 11)
+    (p_median, p_max), (v_median, v_max) = MONTE_CARLO[name]
+    assert np.median(errors) <= FACTOR * p_median and errors.max() <= FACTOR * p_max
+    assert np.median(r["velocity_errors_mps"]) <= FACTOR * v_median and max(r["velocity_errors_mps"]) <= FACTOR * v_max
     assert r["position_error_max_m"] == errors.max() and r["position_error_median_m"] == np.median(errors)
     assert len(set(errors.tolist())) > 90  # the plants really differ
 

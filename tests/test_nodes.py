@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from acceptance import assert_batting_goals
 from memory_stack import MemoryStack
 from nodes import firmware as F
 from nodes import optimiser as O
@@ -46,10 +47,9 @@ def test_batting_reaches_every_goal():
     stack = MemoryStack(sc).run()
     assert len(sc.goals) >= 8 and len(stack.states_at) == len(sc.goals)
     robot = sc.params.robot
-    for g, tick in zip(sc.goals, sc.goal_ticks()):
-        x = stack.states_at[tick]
-        assert np.linalg.norm(f_kin(robot, x[:3]) - g.p_m) < 1e-3
-        assert np.linalg.norm(f_vel(robot, x[:3], x[3:6]) - g.v_mps) < 0.01
+    reached = [stack.states_at[tick] for tick in sc.goal_ticks()]
+    assert_batting_goals([np.linalg.norm(f_kin(robot, x[:3]) - g.p_m) for g, x in zip(sc.goals, reached)],
+                         [np.linalg.norm(f_vel(robot, x[:3], x[3:6]) - g.v_mps) for g, x in zip(sc.goals, reached)])
     rests = sc.goals[1::2]
     assert all(g.v_mps == (0.0, 0.0, 0.0) and g.p_m == (0.0, 0.0, 1.9) for g in rests)
 

@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from acceptance import FACTOR
 from tloc_core.optimiser import Goal, Optimiser, OptimiserSettings
 from tloc_core.params import Weights
 from tloc_core.plant import Plant
@@ -79,21 +80,22 @@ def test_bad_goals_and_settings(robot, params):
 def test_unreachable_goal_ends_at_the_closest_reachable_point(params):
     """p off the sphere: the distance is minimised (paper Section 4.2), not an error."""
     robot = params.robot
-    for p in ([0.5, 0.5, 2.5], [1.5, 0.0, 1.0]):
+    for p, measured_m in (([0.5, 0.5, 2.5], 0.0067e-3), ([1.5, 0.0, 1.0], 0.1505e-3)):  # distance to the closest point
         r = _run(params, p, np.zeros(3), 0.5)
         d = np.asarray(p) - robot.pivot_m
         closest = robot.pivot_m + robot.arm_length_m * d / np.linalg.norm(d)
-        assert np.linalg.norm(r.reached_position - closest) < 0.5e-3
+        assert np.linalg.norm(r.reached_position - closest) < FACTOR * measured_m
 
 
-@pytest.mark.parametrize("name", ["a", "b", "elasticity"])
-def test_more_iterations_per_update_change_little(params, name):
-    """Converged: three iterations per update move the reached position by < 0.5 mm."""
+# measured: how far three iterations per update move the reached position [m], and their |Δp| [m]
+@pytest.mark.parametrize("name, moved_m, error_m", [("a", 1.1e-6, 22.0e-6), ("b", 0.4e-6, 6.3e-6), ("elasticity", 42.9e-6, 301.7e-6)])
+def test_more_iterations_per_update_change_little(params, name, moved_m, error_m):
+    """Converged: three iterations per update move the reached position by micrometres."""
     e = params.experiment(name)
     one = _run(params, e.p_m, e.v_mps, e.T_s)
     three = _run(params, e.p_m, e.v_mps, e.T_s, settings=OptimiserSettings(iterations_per_update=3))
-    assert np.linalg.norm(one.reached_position - three.reached_position) < 0.5e-3
-    assert three.position_error < 0.5e-3
+    assert np.linalg.norm(one.reached_position - three.reached_position) < FACTOR * moved_m
+    assert three.position_error < FACTOR * error_m
 
 
 def _random_goals(robot, rng, n):
@@ -111,9 +113,10 @@ def _random_goals(robot, rng, n):
 
 
 def test_random_reachable_goals(params):
-    for p, v, T in _random_goals(params.robot, np.random.default_rng(2014), 5):
+    measured_m = (0.2910e-3, 0.0714e-3, 0.0257e-3, 0.0703e-3, 0.1074e-3)  # |Δp| of each goal
+    for (p, v, T), error_m in zip(_random_goals(params.robot, np.random.default_rng(2014), 5), measured_m, strict=True):
         r = _run(params, p, v, T)
-        assert r.position_error < 2e-3, (p, v, T, r.position_error)
+        assert r.position_error < FACTOR * error_m, (p, v, T, r.position_error)
 
 
 def test_disturbance_estimate_finds_a_constant_torque(params):
@@ -121,18 +124,19 @@ def test_disturbance_estimate_finds_a_constant_torque(params):
     torque = np.array([3.0, -4.0, 2.0])
     e = params.experiment("a")
     r = _run(params, e.p_m, e.v_mps, e.T_s, disturbance=Disturbance(torque_nm=torque, start_tick=0))
-    assert r.position_error < 0.5e-3
+    assert r.position_error < FACTOR * 0.0224e-3  # measured
     # The optimiser is deterministic: fed the same measured states at the same
     # ticks, a fresh one repeats the run's updates, and its estimate can be read.
     opt = Optimiser(params.robot, params.timing)
     opt.set_goal(r.goal)
     for k in r.update_ticks[:4]:
         opt.update(r.x[k], k)
-    np.testing.assert_allclose(opt.plan.disturbance, torque, atol=0.5)
+    np.testing.assert_allclose(opt.plan.disturbance, torque, rtol=0, atol=FACTOR * 0.46e-6)  # measured: 0.46 µN m off
 
 
 def test_optimiser_latency_runs(params):
     e = params.experiment("a")
     r = _run(params, e.p_m, e.v_mps, e.T_s, latency_ticks=10)
     assert r.update_ticks[0] == 0 and r.schedules_applied[:10].max() == 0  # safe command until the first schedule is due
-    assert r.position_error < 5e-3
+    assert r.position_error < FACTOR * 0.0219e-3  # measured
+

@@ -17,6 +17,7 @@ from nodes.recording import RecordingError, goal_outcomes, load
 from nodes.scenarios import scenario
 from protocol import messages as msg
 
+from acceptance import experiment_bounds
 from recordings import ROBOT, decoded, recorder_metadata, run_scenario, write_recording
 from stack import ROOT
 
@@ -63,7 +64,8 @@ def test_goal_outcome_is_the_state_at_T(mcap_file):
     assert outcome.tick == 300
     np.testing.assert_array_equal(outcome.reached_position_m, state.bat_position)
     assert outcome.position_error_m == pytest.approx(np.linalg.norm(state.bat_position - [0.0, 0.0, 1.9]))
-    assert outcome.position_error_m < 1e-3 and outcome.velocity_error_mps < 1e-2  # the controller works
+    p_bound, v_bound, _ = experiment_bounds("c")  # the run is experiment c: 3x its measured errors
+    assert outcome.position_error_m < p_bound and outcome.velocity_error_mps < v_bound
 
 
 def test_rejected_channels_are_counted_not_decoded(tmp_path):

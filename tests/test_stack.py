@@ -9,6 +9,7 @@ import pytest
 
 from pathlib import Path
 
+from acceptance import assert_batting_goals
 from memory_stack import MemoryStack
 from nodes.mcap_io import Recording
 from nodes.scenarios import scenario
@@ -179,7 +180,7 @@ def test_goal_in_the_past_is_reported_and_ignored(tmp_path):
     opt = r["nodes"]["optimiser"]
     assert opt["counters"]["goals_rejected"] == 1
     assert "optimiser" in run.log("optimiser") and "goal 99: expected T after the current time" in run.log("optimiser")
-    assert all(g["position_error_m"] < 1e-3 for g in r["goals"])
+    assert_batting_goals([g["position_error_m"] for g in r["goals"]], [g["velocity_error_mps"] for g in r["goals"]])
 
 
 def test_disturb_command_against_a_running_stack(tmp_path):
