@@ -36,6 +36,11 @@ BATTING_POSITION_ERRORS_M = (0.0131e-3, 0.1907e-3, 0.1998e-3, 0.4007e-3, 0.1860e
 BATTING_VELOCITY_ERRORS_MPS = (0.1190e-3, 0.0271e-3, 0.3657e-3, 0.0756e-3, 0.1108e-3, 0.0350e-3, 0.1292e-3, 0.0308e-3)
 
 
+def measured(name: str, quantity: str) -> float:
+    """The measured "position_error_m" or "velocity_error_mps" of one experiment."""
+    return EXPERIMENTS[name][("position_error_m", "velocity_error_mps").index(quantity)]
+
+
 def experiment_bounds(name: str) -> tuple[float, float, float]:
     """(|Δp| [m], |Δv| [m/s], peak |u| [N m]) bounds of one experiment."""
     p, v, u = EXPERIMENTS[name]

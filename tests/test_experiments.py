@@ -1,4 +1,4 @@
-"""The paper's experiments: the acceptance bounds, and the command line."""
+"""The paper's experiments: the acceptance bounds, what each measure beyond the paper buys, and the command line."""
 
 import json
 import subprocess
@@ -7,8 +7,9 @@ import sys
 import numpy as np
 import pytest
 
-from acceptance import FACTOR, MONTE_CARLO, experiment_bounds
+from acceptance import FACTOR, MONTE_CARLO, experiment_bounds, measured
 from tloc_core.experiments import EXPERIMENT_ORDER, run_experiment, run_goal
+from tloc_core.optimiser import OptimiserSettings
 
 SINGLE = ("elasticity", "a", "b", "c", "friction")
 KEYS = {
@@ -52,6 +53,35 @@ def test_monte_carlo(params, name):
     assert np.median(r["velocity_errors_mps"]) <= FACTOR * v_median and max(r["velocity_errors_mps"]) <= FACTOR * v_max
     assert r["position_error_max_m"] == errors.max() and r["position_error_median_m"] == np.median(errors)
     assert len(set(errors.tolist())) > 90  # the plants really differ
+
+
+# What each measure beyond the paper buys (README, "What each measure bought"): the default against the
+# default with that one measure off, on the experiment where the README's table shows the effect.
+# The default must stay within 3x of its measured value (tests/acceptance.py), and the measure off must
+# be worse by at least a third of the measured ratio. Measured off with run_experiment(params, name,
+# settings=OFF[measure]).
+OFF = {
+    "disturbance estimate": OptimiserSettings(estimate_disturbance=False),
+    "proximal term": OptimiserSettings(proximal_weight=0.0),
+    "exact zero-order hold": OptimiserSettings(discretisation="euler"),  # Eq. 38 instead
+}
+
+
+@pytest.mark.parametrize(
+    "measure, name, quantity, measured_off",
+    [
+        ("disturbance estimate", "c", "velocity_error_mps", 2.06e-3),  # on: 0.164e-3 m/s, ratio 12.6
+        ("disturbance estimate", "friction", "position_error_m", 0.210e-3),  # on: 0.0066 mm, ratio 32
+        ("proximal term", "elasticity", "position_error_m", 156e-3),  # on: 0.30 mm, ratio 520: diverges without
+        ("exact zero-order hold", "a", "position_error_m", 1.13e-3),  # on: 0.021 mm, ratio 54
+        ("exact zero-order hold", "c", "velocity_error_mps", 13.7e-3),  # on: 0.164e-3 m/s, ratio 83
+    ],
+)
+def test_what_each_measure_buys(params, results, measure, name, quantity, measured_off):
+    on, off = results[name][quantity], run_experiment(params, name, settings=OFF[measure])[quantity]
+    measured_on = measured(name, quantity)
+    assert on <= FACTOR * measured_on, (measure, name, on)
+    assert off / on >= (measured_off / measured_on) / FACTOR, (measure, name, on, off)
 
 
 def test_goal_rejects_bad_time(params):

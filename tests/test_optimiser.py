@@ -4,9 +4,10 @@ import numpy as np
 import pytest
 
 from acceptance import FACTOR
+from tloc_core.kinematics import f_kin
 from tloc_core.optimiser import Goal, Optimiser, OptimiserSettings
 from tloc_core.params import Weights
-from tloc_core.plant import Plant
+from tloc_core.plant import Plant, simulate_policy
 from tloc_core.sim import Disturbance, simulate
 
 
@@ -140,3 +141,26 @@ def test_optimiser_latency_runs(params):
     assert r.update_ticks[0] == 0 and r.schedules_applied[:10].max() == 0  # safe command until the first schedule is due
     assert r.position_error < FACTOR * 0.0219e-3  # measured
 
+
+def test_nonlinear_forecast_is_where_the_policy_really_goes(params):
+    """What the nonlinear forecast buys: the linearisation points x*_n are the motion the plant makes under
+    the previous policy; the paper's linear forecast (Eq. 18-19) strays from it where the motion is large.
+
+    On elasticity (where the README's table shows the forecast's effect), the second update's forecast from
+    the measured state, against the plant (RK4, 10 substeps) driven by the first schedule from that state.
+    Measured: max |q* − q| 4.4e-8 rad (nonlinear) and 0.085 rad (linear); the bat at T 2.9 nm and 6.85 mm apart.
+    """
+    e, robot = params.experiment("elasticity"), params.robot
+    run = _run(params, e.p_m, e.v_mps, e.T_s, weights=e.weights)
+    k = run.update_ticks[1]
+    apart = {}
+    for forecast in ("nonlinear", "linear"):
+        opt = Optimiser(robot, params.timing, settings=OptimiserSettings(forecast=forecast))
+        opt.set_goal(run.goal)
+        first = opt.update(run.x[0], 0)
+        second = opt.update(run.x[k], k)
+        moved, _ = simulate_policy(Plant.from_robot(robot), run.x[k], first.gains[k:], None, params.timing.firmware_period_s)
+        bat_apart = np.linalg.norm(f_kin(robot, second.forecast[-1, :3]) - f_kin(robot, moved[-1, :3]))
+        apart[forecast] = (np.abs(second.forecast[:, :3] - moved[:, :3]).max(), bat_apart)
+    assert apart["nonlinear"][0] < FACTOR * 4.4e-8 and apart["nonlinear"][1] < FACTOR * 2.9e-9, apart
+    assert apart["linear"][0] > 0.085 / FACTOR and apart["linear"][1] > 6.85e-3 / FACTOR, apart
