@@ -9,7 +9,7 @@ import pytest
 
 from pathlib import Path
 
-from acceptance import assert_batting_goals
+from acceptance import FACTOR, assert_batting_goals
 from memory_stack import MemoryStack
 from nodes.mcap_io import Recording
 from nodes.scenarios import scenario
@@ -89,9 +89,15 @@ def test_realtime_mode_runs_and_reports_lateness(tmp_path):
     counters = r["nodes"]["plant"]["counters"]
     assert {"lateness_p50_us", "lateness_p99_us", "lateness_max_us", "missed_ticks"} <= set(counters)
     assert counters["ticks"] == 800
-    # Real compute time is real latency here, and on a loaded two-core machine ticks are missed, so
-    # accuracy is not lockstep's; but the controller acts: without it the bat would stay at rest (|Δv| = 5 m/s).
-    assert r["velocity_error_mps"] < 0.5 and r["position_error_m"] < 0.05, (r["position_error_m"], r["velocity_error_mps"])
+    # Real compute time is real latency here, yet the result hardly depends on the load: a missed tick waits
+    # for its command, and a late schedule applies from the tick it arrives with the gains from there on.
+    # Measured in 18 runs of `launch.py --scenario b --mode realtime` at load averages 2.9-9.1 (up to four
+    # busy loops beside it), 63-633 ticks missed, p99 lateness 3.3-10.4 ms: |Δp| 0.00574-0.00600 mm,
+    # |Δv| 6.68e-5-6.85e-5 m/s (lockstep: 0.00588 mm). The bounds are 3x the worst of them: far above
+    # the ±3 % that load made, far below what a regression makes (b in-process with Eq. 38 instead of
+    # the exact zero-order hold: 0.57 mm; the controller not acting at all: |Δv| = 5 m/s).
+    assert r["position_error_m"] < FACTOR * 0.00600e-3, r["position_error_m"]
+    assert r["velocity_error_mps"] < FACTOR * 0.0685e-3, r["velocity_error_mps"]
 
 
 def test_killing_the_optimiser_mid_run(tmp_path):
