@@ -15,7 +15,9 @@ from nodes.mcap_io import Recording
 from nodes.scenarios import scenario
 from nodes.transport import BusConfig, ZenohTransport
 from protocol import tloc_pb2 as pb
+from protocol import keys
 from protocol import messages as msg
+from recordings import run_scenario
 from stack import ROOT, env, launched, processes, unique_robot
 from launch import free_port
 from tloc_core.experiments import run_experiment
@@ -189,7 +191,19 @@ def test_goal_in_the_past_is_reported_and_ignored(tmp_path):
     assert_batting_goals([g["position_error_m"] for g in r["goals"]], [g["velocity_error_mps"] for g in r["goals"]])
 
 
+def _states(payloads) -> np.ndarray:
+    """x at every tick, (ticks, 12), from (key, payload) pairs of a run: the State messages on tloc/<robot>/state."""
+    states = {}
+    for key, payload in payloads:
+        if keys.parse_key(key).topic == "state":
+            m = msg.State.decode(payload)
+            states[m.tick] = m.x
+    assert sorted(states) == list(range(len(states)))
+    return np.array([states[k] for k in range(len(states))])
+
+
 def test_disturb_command_against_a_running_stack(tmp_path):
+    """The disturbance acts from the tick it names: the motion is the undisturbed run's up to it, and not after."""
     with launched(tmp_path, "--scenario", "batting") as run:
         _wait_for(lambda: _started(run), what="the run to start")
         out = subprocess.run(
@@ -202,6 +216,17 @@ def test_disturb_command_against_a_running_stack(tmp_path):
         assert run.wait() == 0, run.output
         r = run.result()["batting"]
     assert r["nodes"]["plant"]["counters"]["disturbances_received"] == 1
+    disturbed = _states((m.key, m.data) for m in Recording(r["recording"]).messages())
+    undisturbed = _states((m.key, m.payload) for m in run_scenario("batting"))  # in-process, the same node logic
+    assert disturbed.shape == undisturbed.shape == (scenario("batting").end_tick + 1, 12)
+    changed = np.flatnonzero(np.any(disturbed != undisturbed, axis=1))
+    # --at 2.0 s: the torque acts over tick 2000 (2.000-2.001 s), so State(2001) is the first to differ;
+    # from then on the motion differs.
+    np.testing.assert_array_equal(changed, np.arange(2001, len(disturbed)))
+    # Over that first millisecond the motors take the torque almost alone: Δθ̇ = τ·T_s/B (measured: within 0.5 %).
+    B = scenario("batting").params.robot.motor_inertia_kgm2
+    np.testing.assert_allclose(disturbed[2001, 9:] - undisturbed[2001, 9:], np.array([5.0, 0.0, 1.0]) * 1e-3 / B,
+                               rtol=0.01, atol=1e-6)
 
 
 def test_nodes_find_each_other_only_through_configured_endpoints(tmp_path, params):
