@@ -63,14 +63,24 @@ def test_idle_cpus_awake_says_what_it_did_and_releases_the_request():
 
 
 def test_sleep_until_returns_at_the_time_not_before():
-    lates = []
-    for _ in range(20):
+    """Measured side by side with a plain sleep to the same time, which is late by the timer's slack and wake-up.
+
+    The best of 50 each: on a loaded host a preemption only adds lateness to either (medians of 1-14 ms
+    at load averages near 12), while the best case is what the poll itself does.
+    """
+    poll, plain = [], []
+    for _ in range(50):
         t = time.perf_counter() + 0.002
         sleep_until(t)
         now = time.perf_counter()
         assert now >= t
-        lates.append(now - t)
-    assert np.median(lates) < 1e-3  # a plain sleep would already be late by its slack; the poll is not
+        poll.append(now - t)
+        t = time.perf_counter() + 0.002
+        time.sleep(t - time.perf_counter())
+        plain.append(time.perf_counter() - t)
+    # Measured (20 runs of 20 pairs, load averages 6-12): best poll 0.3-4.4 µs, best plain sleep 18-117 µs.
+    # A poll no better than a plain sleep fails.
+    assert min(poll) <= min(plain) / 4, (min(poll), min(plain))
     start = time.perf_counter()
     sleep_until(start - 1.0)  # in the past: at once
     assert time.perf_counter() - start < 0.01
@@ -133,6 +143,8 @@ def test_the_monitor_reads_the_same_result_from_the_recording_as_from_the_bus(tm
 
 
 def test_the_monitor_times_the_run_by_the_plants_status():
+    """The real-time factor spans the plant's first RUNNING Status to its Status at the end tick: checked
+    against the test's own clock readings around those two, 50 ms apart from the other Statuses."""
     sc = scenario("a")
     mon = launch.RunMonitor(sc, sc.goal_ticks(), sc.end_tick)
 
@@ -142,11 +154,18 @@ def test_the_monitor_times_the_run_by_the_plants_status():
         mon.handle(launch.Received("status", s))
 
     plant(launch.NodeState.WAITING, 0)
+    time.sleep(0.05)
     assert mon.started_wall is None
+    before_start = time.monotonic()
     plant(launch.NodeState.RUNNING, 0)
-    started = mon.started_wall
+    after_start = time.monotonic()
+    time.sleep(0.05)
     plant(launch.NodeState.RUNNING, 100)
-    assert mon.last_tick == 100 and mon.started_wall == started and mon.ended_wall is None
-    time.sleep(0.01)
+    assert mon.last_tick == 100 and mon.ended_wall is None
+    time.sleep(0.05)
+    before_end = time.monotonic()
     plant(launch.NodeState.STOPPED, sc.end_tick)
-    assert mon.ended_wall > started and 0 < mon.rtf() < sc.end_tick * 1e-3 / 0.01
+    after_end = time.monotonic()
+    # Timed from WAITING (0.15 s) or from tick 100 (0.05 s) instead of 0.10 s, the factor would be outside.
+    sim_s = sc.end_tick * sc.params.timing.firmware_period_s
+    assert sim_s / (after_end - before_start) <= mon.rtf() <= sim_s / (before_end - after_start)
