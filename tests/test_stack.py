@@ -11,12 +11,15 @@ import pytest
 
 from pathlib import Path
 
+from acceptance import FACTOR, assert_batting_goals
 from memory_stack import MemoryStack
 from nodes.logs.mcap_file import RecordingFile
 from nodes.run.scenarios import scenario
 from nodes.bus.transport import BusConfig, ZenohTransport
 from protocol import tloc_pb2 as pb
+from protocol import keys
 from protocol import messages as msg
+from recordings import run_scenario
 from stack import ROOT, env, launched, processes, unique_robot
 from nodes.run.supervise import free_port
 from nodes.experiments import run_experiment
@@ -90,9 +93,15 @@ def test_realtime_mode_runs_and_reports_lateness(tmp_path):
     counters = r["nodes"]["plant"]["counters"]
     assert {"lateness_p50_us", "lateness_p99_us", "lateness_max_us", "missed_ticks"} <= set(counters)
     assert counters["ticks"] == 800
-    # Real compute time is real latency here, and on a loaded two-core machine ticks are missed, so
-    # accuracy is not lockstep's; but the controller acts: without it the bat would stay at rest (|Δv| = 5 m/s).
-    assert r["velocity_error_mps"] < 0.5 and r["position_error_m"] < 0.05, (r["position_error_m"], r["velocity_error_mps"])
+    # Real compute time is real latency here, yet the result hardly depends on the load: a missed tick waits
+    # for its command, and a late schedule applies from the tick it arrives with the gains from there on.
+    # Measured in 18 runs of `launch.py --scenario b --mode realtime` at load averages 2.9-9.1 (up to four
+    # busy loops beside it), 63-633 ticks missed, p99 lateness 3.3-10.4 ms: |Δp| 0.00574-0.00600 mm,
+    # |Δv| 6.68e-5-6.85e-5 m/s (lockstep: 0.00588 mm). The bounds are 3x the worst of them: far above
+    # the ±3 % that load made, far below what a regression makes (b in-process with Eq. 38 instead of
+    # the exact zero-order hold: 0.57 mm; the controller not acting at all: |Δv| = 5 m/s).
+    assert r["position_error_m"] < FACTOR * 0.00600e-3, r["position_error_m"]
+    assert r["velocity_error_mps"] < FACTOR * 0.0685e-3, r["velocity_error_mps"]
 
 
 def test_killing_the_optimiser_mid_run(tmp_path):
@@ -206,10 +215,22 @@ def test_goal_in_the_past_is_reported_and_ignored(tmp_path):
     opt = r["nodes"]["optimiser"]
     assert opt["counters"]["goals_rejected"] == 1
     assert "optimiser" in run.log("optimiser") and "goal 99: expected T after the current time" in run.log("optimiser")
-    assert all(g["position_error_m"] < 1e-3 for g in r["goals"])
+    assert_batting_goals([g["position_error_m"] for g in r["goals"]], [g["velocity_error_mps"] for g in r["goals"]])
+
+
+def _states(payloads) -> np.ndarray:
+    """x at every tick, (ticks, 12), from (key, payload) pairs of a run: the State messages on tloc/<robot>/state."""
+    states = {}
+    for key, payload in payloads:
+        if keys.parse_key(key).topic == "state":
+            m = msg.State.decode(payload)
+            states[m.tick] = m.x
+    assert sorted(states) == list(range(len(states)))
+    return np.array([states[k] for k in range(len(states))])
 
 
 def test_disturb_command_against_a_running_stack(tmp_path):
+    """The disturbance acts from the tick it names: the motion is the undisturbed run's up to it, and not after."""
     with launched(tmp_path, "--scenario", "batting") as run:
         _wait_for(lambda: _started(run), what="the run to start")
         out = subprocess.run(
@@ -222,6 +243,17 @@ def test_disturb_command_against_a_running_stack(tmp_path):
         assert run.wait() == 0, run.output
         r = run.result()["batting"]
     assert r["nodes"]["plant"]["counters"]["disturbances_received"] == 1
+    disturbed = _states((m.key, m.data) for m in RecordingFile(r["recording"]).messages())
+    undisturbed = _states((m.key, m.payload) for m in run_scenario("batting"))  # in-process, the same node logic
+    assert disturbed.shape == undisturbed.shape == (scenario("batting").end_tick + 1, 12)
+    changed = np.flatnonzero(np.any(disturbed != undisturbed, axis=1))
+    # --at 2.0 s: the torque acts over tick 2000 (2.000-2.001 s), so State(2001) is the first to differ;
+    # from then on the motion differs.
+    np.testing.assert_array_equal(changed, np.arange(2001, len(disturbed)))
+    # Over that first millisecond the motors take the torque almost alone: Δθ̇ = τ·T_s/B (measured: within 0.5 %).
+    B = scenario("batting").params.robot.motor_inertia_kgm2
+    np.testing.assert_allclose(disturbed[2001, 9:] - undisturbed[2001, 9:], np.array([5.0, 0.0, 1.0]) * 1e-3 / B,
+                               rtol=0.01, atol=1e-6)
 
 
 def test_nodes_find_each_other_only_through_configured_endpoints(tmp_path, params):
