@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from tloc_core.ball import Camera, default_ball_world, flight_jacobian, flight_path, flight_rhs, flight_step
+from tloc_core.ball import (Camera, default_ball_world, flight_jacobian, flight_path, flight_rhs, flight_step,
+                            flight_transition)
 
 REFERENCE = {
     "ball": {"radius_m": 0.105, "mass_kg": 0.27, "gravity_mps2": (0, 0, -9.81), "air_density_kgpm3": 1.2,
@@ -72,12 +73,39 @@ def test_drag_only_removes_energy():
     assert np.all(np.diff(energy) < 0.0)
 
 
+@pytest.mark.parametrize("substeps", [1, 5, 40])
+def test_transition_is_the_derivative_of_the_rk4_flight(substeps):
+    """Φ against central differences of the same RK4 map; the state is flight_step's."""
+    ball = default_ball_world().ball
+    s0, dt, h = np.array([4.0, 0.5, 1.5, -6.0, -0.5, 3.0]), 0.8, 1e-6
+    s, Phi = flight_transition(ball, s0, dt, substeps=substeps)
+    np.testing.assert_allclose(s, flight_step(ball, s0, dt, substeps=substeps), rtol=0, atol=1e-14)
+    fd = np.stack([(flight_step(ball, s0 + h * e, dt, substeps=substeps)
+                    - flight_step(ball, s0 - h * e, dt, substeps=substeps)) / (2 * h) for e in np.eye(6)], 1)
+    np.testing.assert_allclose(Phi, fd, rtol=0, atol=3e-9)  # measured 1e-9: the differences' rounding
+
+
+def test_transition_backwards_inverts_and_obeys_liouville():
+    """Flying back over −dt undoes the flight and Φ(−dt) = Φ(dt)⁻¹; det Φ = exp(∫ tr ∂f/∂s dt) = exp(−4k·arc length)."""
+    ball = default_ball_world().ball
+    s0, dt = np.array([3.0, -1.2, 1.8, -4.0, 1.5, 4.5]), 0.9
+    s1, Phi = flight_transition(ball, s0, dt, substeps=900)
+    s_back, Phi_back = flight_transition(ball, s1, -dt, substeps=900)
+    np.testing.assert_allclose(s_back, s0, atol=1e-14)
+    np.testing.assert_allclose(Phi_back @ Phi, np.eye(6), atol=1e-13)
+    path = flight_path(ball, s0, 1e-4, 9000)
+    length = np.sum(np.linalg.norm(np.diff(path[:, :3], axis=0), axis=1))
+    assert np.linalg.det(Phi) == pytest.approx(math.exp(-4.0 * ball.drag_per_mass_1pm * length), rel=3e-9)  # measured 9e-10
+
+
 def test_bad_input_is_named():
     ball = default_ball_world().ball
     with pytest.raises(ValueError, match="expected shape"):
         flight_step(ball, np.zeros(5), 1e-3)
     with pytest.raises(ValueError, match="finite"):
         flight_step(ball, np.array([0, 0, np.nan, 0, 0, 0]), 1e-3)
+    with pytest.raises(ValueError, match="substeps"):
+        flight_transition(ball, np.ones(6), 1e-3, substeps=0)
     with pytest.raises(ValueError, match="camera.miss_probability"):
         Camera((0, 0, 0), 0.05, 0.0, 0.0, 1.0)
     assert default_ball_world().camera.perfect().sigma_across_m == 0.0

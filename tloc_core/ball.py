@@ -10,6 +10,12 @@ filter, is
 
     ∂f/∂s = [[0, I], [0, −k (‖ḃ‖ I + ḃ ḃᵀ / ‖ḃ‖)]].
 
+``flight_transition`` integrates the variational equation alongside the
+flight, Φ̇ = (∂f/∂s) Φ with Φ(0) = I, by the same RK4 (its stages evaluate
+the Jacobian at the flight's stage states), so Φ = ∂s(dt)/∂s(0) is the exact
+derivative of the RK4 flight map (to fourth order in the step) — the tracker's
+covariance propagation and the rebound's shooting use it.
+
 The flight ends on the ground, when the centre is at z = ground + r_b.
 ``flight_step`` integrates one step with fixed-step RK4 (compiled, so the 1 kHz
 world step and the tracker's predictions can afford it).
@@ -46,6 +52,7 @@ __all__ = [
     "flight_jacobian",
     "flight_step",
     "flight_path",
+    "flight_transition",
     "check_ball_state",
 ]
 
@@ -287,6 +294,47 @@ def _rk4(s0, g, k, dt, substeps):
 
 
 @njit(cache=True)
+def _variational_rhs(s, Phi, g, k, ds, dPhi):
+    """ṡ into ds and Φ̇ = (∂f/∂s) Φ into dPhi: the upper rows of Φ̇ are Φ's lower rows, the lower
+    rows D Φ_lower with the drag block D = −k (‖v‖ I + v vᵀ / ‖v‖) (zero at rest)."""
+    _rhs(s, g, k, ds)
+    v = s[3:]
+    speed = math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
+    for j in range(6):
+        for i in range(3):
+            dPhi[i, j] = Phi[3 + i, j]
+        if speed > 0.0:
+            vPhi = (v[0] * Phi[3, j] + v[1] * Phi[4, j] + v[2] * Phi[5, j]) / speed
+            for i in range(3):
+                dPhi[3 + i, j] = -k * (speed * Phi[3 + i, j] + v[i] * vPhi)
+        else:
+            for i in range(3):
+                dPhi[3 + i, j] = 0.0
+
+
+@njit(cache=True)
+def _rk4_variational(s0, g, k, dt, substeps):
+    s, Phi = s0.copy(), np.eye(6)
+    h = dt / substeps
+    ks, kP = np.empty((4, 6)), np.empty((4, 6, 6))
+    s_stage, Phi_stage = np.empty(6), np.empty((6, 6))
+    for _ in range(substeps):
+        _variational_rhs(s, Phi, g, k, ks[0], kP[0])
+        for stage in range(1, 4):
+            a = h if stage == 3 else 0.5 * h
+            for i in range(6):
+                s_stage[i] = s[i] + a * ks[stage - 1, i]
+                for j in range(6):
+                    Phi_stage[i, j] = Phi[i, j] + a * kP[stage - 1, i, j]
+            _variational_rhs(s_stage, Phi_stage, g, k, ks[stage], kP[stage])
+        for i in range(6):
+            s[i] += h / 6.0 * (ks[0, i] + 2.0 * ks[1, i] + 2.0 * ks[2, i] + ks[3, i])
+            for j in range(6):
+                Phi[i, j] += h / 6.0 * (kP[0, i, j] + 2.0 * kP[1, i, j] + 2.0 * kP[2, i, j] + kP[3, i, j])
+    return s, Phi
+
+
+@njit(cache=True)
 def _path(s0, g, k, dt, steps, substeps):
     out = np.empty((steps + 1, 6))
     out[0] = s0
@@ -314,3 +362,14 @@ def flight_path(ball: Ball, s0: np.ndarray, dt: float, steps: int, *, substeps: 
         raise ValueError(f"steps: expected >= 0, got {steps}")
     return _path(s0, np.ascontiguousarray(ball.gravity_mps2), ball.drag_per_mass_1pm, float(dt), int(steps),
                  int(substeps))
+
+
+def flight_transition(ball: Ball, s0: np.ndarray, dt: float, *, substeps: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """The state after dt [s] of free flight from s0 (6,) (dt may be negative) and its transition matrix
+    Φ = ∂s(dt)/∂s0 (6, 6), both by RK4 with ``substeps`` steps (the state as ``flight_step``'s, to
+    rounding). Ground not checked (see ``flight_step``).
+    """
+    s0 = check_ball_state(s0, "s0")
+    if int(substeps) < 1:
+        raise ValueError(f"substeps: expected >= 1, got {substeps}")
+    return _rk4_variational(s0, ball.gravity_mps2, ball.drag_per_mass_1pm, float(dt), int(substeps))
