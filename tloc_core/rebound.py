@@ -1,0 +1,420 @@
+"""Intercept and inverse rebound (reference-ball.md): from a ball estimate and a target to a goal (T, p, v).
+
+Notation: pivot c, workspace radius R (``robot.arm_length_m``), contact
+distance ρ = r_b + r_bat, the predicted flight b(t), ḃ(t) from the estimate s
+at t₀ (``ball.flight_path``), restitution e, ball mass m_b.
+
+Outgoing flight (the rule): v_out is the LOWEST-SPEED launch velocity from the
+contact point b(T) whose drag flight passes through the target X:
+
+    minimise ‖v₀‖²  over (v₀, τ)  subject to  b(τ; b(T), v₀) = X.
+
+For a fixed flight time τ the constraint fixes v₀(τ) (``shoot``: Newton on v₀
+with the Jacobian Φ_bv = ∂b(τ)/∂v₀ of ``ball.flight_transition``); then
+dv₀/dτ = −Φ_bv⁻¹ ḃ(τ), so the optimal τ is the root of
+
+    φ(τ) = v₀(τ)ᵀ Φ_bv⁻¹ ḃ(τ) = −½ d‖v₀‖²/dτ
+
+(without drag: v₀ ⊥ ḃ(τ), the classical minimum-speed arc; its
+τ* = √(2‖X − b₀‖/g) starts the search), found by the secant method. Tolerances:
+the flight passes within ``target_tolerance_m`` (1 µm) of X; τ is converged to
+``arc_time_tolerance_s``, where ‖v₀‖ is flat, so the speed is minimal to
+second order in that error.
+
+Inverse rebound. The impulse only changes the normal component, so
+
+    n = (v_out − ḃ(T)) / ‖v_out − ḃ(T)‖,        p = b(T) − ρ n,
+
+and p must lie on the workspace sphere: T is the FIRST t with
+‖b(t) − ρ n − c‖ = R along the predicted flight (bracketed on a grid of
+``sample_s``, refined by Newton on flight_step to ``time_tolerance_s``). The
+flight is searched from the estimate's time t₀ — or, when the ball is already
+inside the reach shell ‖b − c‖ < R + ρ (a late frame), from where it entered
+it, flown backwards, so that every frame solves for the same hit; a T before
+t₀ is then "too late". v_out depends on b(T), T on n and n
+on v_out: the fixed point n_{k+1} = N(T(n_k)) is iterated from the radial
+normal at the first entry of the ball into the reach shell (‖b − c‖ = R + ρ),
+or from a previous intercept's n. One turn moves n by a small fraction of the
+last change (T moves by ~ρ δn / (ḃ·r̂) and n by ~δb/‖X − b‖), so it converges
+linearly; it stops when ‖n_{k+1} − n_k‖ < ``normal_tolerance`` (1e-6: the
+bat point moves by ρ·1e-6 = 0.3 µm, T by about ρ·1e-6/‖ḃ‖ < 0.1 µs, the
+impulse's direction by 1e-6 rad), T being T(n) of the last n.
+
+The bat's normal speed follows from the impact law (impulse j = m_b ‖v_out − ḃ‖):
+
+    v_bat · n = ḃ(T) · n + ‖v_out − ḃ(T)‖ (1 + m_b / m_eff) / (1 + e),
+
+and v_bat must be tangent to the sphere at p (r̂ = (p − c)/R). The smallest
+such v_bat lies along t = n − (n·r̂) r̂, the projection of n on the tangent
+plane:  v_bat = (v_bat · n) t / ‖t‖²,  ‖v_bat‖ = |v_bat · n| / ‖t‖.
+
+m_eff = m_eff(q(T), n) (``impact.effective_mass_kg``). q(T) is the
+optimiser's forecast at T when given (the configuration the robot will have
+at the hit), else the least-motion inverse kinematics of p from the current
+configuration (``initial_guess.desired_joint_state``, Eq. 43-44). m_eff is
+smooth in q away from the rod direction, so as Algorithm 1 refines its
+forecast the estimate converges with it; a relative error δ in m_eff moves
+the normal speed by ‖v_out − ḃ‖ (m_b/m_eff) δ / (1 + e). How much the
+configuration matters: on eight generated throws (m_eff over 200 of them: 1–17 kg, median 1.5 kg),
+the other inverse kinematics of the same p with the hip within ±20° of the
+least-motion one change m_eff by at most 5 % and the bat's normal speed by at
+most 0.1 m/s (mostly below 0.02 m/s).
+
+Playable iff the fixed point converges to an intercept after t₀ and before
+the ball lands, n is at least ``min_radial_angle_rad`` from the radial
+direction (a head-on hit needs an infinite tangential speed), and
+‖v_bat‖ ≤ ``players.max_bat_speed_mps``.
+Pure numerics.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .ball import Ball, BallWorld, check_ball_state, flight_path, flight_step, flight_transition
+from .dynamics import Model
+from .impact import effective_mass_kg
+from .initial_guess import desired_joint_state
+from .params import Robot
+
+__all__ = ["ReboundSettings", "Arc", "Intercept", "shoot", "lowest_speed_arc", "first_reach_time",
+           "bat_velocity", "inverse_rebound"]
+
+
+@dataclass(frozen=True)
+class ReboundSettings:
+    """Search ranges and tolerances of the intercept and the outgoing flight.
+
+    Attributes:
+        horizon_s: how far ahead of the estimate the flight is searched for the intercept [s].
+        sample_s: grid on which the first crossing of the sphere is bracketed [s].
+        time_tolerance_s: the intercept time T is refined to this [s].
+        normal_tolerance: the fixed point stops when n moves less than this [-].
+        max_iterations: fixed-point turns before giving up (unplayable: did not converge).
+        target_tolerance_m: the outgoing flight passes this close to the target [m].
+        arc_time_tolerance_s: the secant on the outgoing flight time stops at this step [s].
+        arc_step_s: longest RK4 step of the outgoing flight [s].
+        min_radial_angle_rad: n closer than this to the radial direction is a head-on, unplayable hit [rad].
+    """
+
+    horizon_s: float = 2.0
+    sample_s: float = 0.005
+    time_tolerance_s: float = 1e-9
+    normal_tolerance: float = 1e-6
+    max_iterations: int = 40
+    target_tolerance_m: float = 1e-6
+    arc_time_tolerance_s: float = 1e-7
+    arc_step_s: float = 0.02
+    min_radial_angle_rad: float = math.radians(5.0)
+
+    def __post_init__(self) -> None:
+        for name in ("horizon_s", "sample_s", "time_tolerance_s", "normal_tolerance", "target_tolerance_m",
+                     "arc_time_tolerance_s", "arc_step_s", "min_radial_angle_rad"):
+            value = float(getattr(self, name))
+            if not (math.isfinite(value) and value > 0.0):
+                raise ValueError(f"ReboundSettings.{name}: expected a positive finite number, got {getattr(self, name)!r}")
+            object.__setattr__(self, name, value)
+        if int(self.max_iterations) < 1:
+            raise ValueError(f"ReboundSettings.max_iterations: expected >= 1, got {self.max_iterations!r}")
+
+
+@dataclass(frozen=True)
+class Arc:
+    """An outgoing flight: launch velocity (3,) [m/s] and the time it takes to the target [s]."""
+
+    velocity_mps: np.ndarray
+    flight_time_s: float
+
+
+def _vec3(value: np.ndarray, name: str) -> np.ndarray:
+    a = np.asarray(value, dtype=float)
+    if a.shape != (3,) or not np.isfinite(a).all():
+        raise ValueError(f"{name}: expected 3 finite numbers, got {np.asarray(value).tolist()}")
+    return a
+
+
+def _arc_substeps(tau: float, settings: ReboundSettings) -> int:
+    return max(1, math.ceil(abs(tau) / settings.arc_step_s))
+
+
+def shoot(ball: Ball, b0: np.ndarray, target_m: np.ndarray, flight_time_s: float, v_guess: np.ndarray, *,
+          settings: ReboundSettings = ReboundSettings(), max_iterations: int = 12
+          ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """The launch velocity v₀ (3,) [m/s] from b0 (3,) [m] whose flight is at target_m (3,) after flight_time_s [s].
+
+    Newton on v₀ from v_guess (3,) with the Jacobian Φ_bv; stops when the miss is below
+    ``settings.target_tolerance_m``. Returns (v₀ (3,), the state at the target (6,), Φ (6, 6)),
+    or None when it does not converge (a target out of reach in that time).
+    """
+    v = np.array(v_guess, dtype=float)
+    substeps = _arc_substeps(flight_time_s, settings)
+    for _ in range(max_iterations):
+        s, Phi = flight_transition(ball, np.concatenate([b0, v]), flight_time_s, substeps=substeps)
+        miss = s[:3] - target_m
+        if np.linalg.norm(miss) < settings.target_tolerance_m:
+            return v, s, Phi
+        v = v - np.linalg.solve(Phi[:3, 3:], miss)
+        if not np.isfinite(v).all():
+            return None
+    return None
+
+
+def lowest_speed_arc(ball: Ball, b0: np.ndarray, target_m: np.ndarray, *,
+                     settings: ReboundSettings = ReboundSettings(), guess: Arc | None = None,
+                     max_iterations: int = 30) -> Arc | None:
+    """The lowest-speed drag flight from b0 (3,) [m] through target_m (3,) [m] (module docstring); None if none is found.
+
+    ``guess`` (e.g. the previous frame's arc) starts the secant on the flight time; otherwise the
+    drag-free optimum does.
+    """
+    b0, target_m = _vec3(b0, "b0"), _vec3(target_m, "target_m")
+    delta = target_m - b0
+    g = ball.gravity_mps2
+    if guess is None:
+        tau = math.sqrt(2.0 * float(np.linalg.norm(delta)) / float(np.linalg.norm(g)))
+        v = delta / tau - 0.5 * g * tau
+    else:
+        tau, v = guess.flight_time_s, guess.velocity_mps
+
+    def phi(tau: float, v: np.ndarray) -> tuple[float, np.ndarray, np.ndarray] | None:
+        shot = shoot(ball, b0, target_m, tau, v, settings=settings)
+        if shot is None:
+            return None
+        v0, s, Phi = shot
+        dv_dtau = -np.linalg.solve(Phi[:3, 3:], s[3:])
+        return float(-(v0 @ dv_dtau)), v0, dv_dtau
+
+    first = phi(tau, v)
+    if first is None:
+        return None
+    f, v, dv = first
+    step = 1e-3 * tau
+    for _ in range(max_iterations):
+        tau_next = tau + step
+        if not tau_next > 0.0:
+            return None
+        nxt = phi(tau_next, v + dv * step)  # v₀ predicted to first order along the family
+        if nxt is None or nxt[0] == f:
+            return None
+        f_next, v_next, dv_next = nxt
+        step, tau, f, v, dv = -f_next * step / (f_next - f), tau_next, f_next, v_next, dv_next
+        # The next secant step is below the tolerance: τ is that close to the optimum, where ‖v₀‖ is flat.
+        if abs(step) < settings.arc_time_tolerance_s:
+            return Arc(v, tau)
+    return None
+
+
+def first_reach_time(ball: Ball, path: np.ndarray, t0_s: float, *, offset_m: np.ndarray, centre_m: np.ndarray,
+                     radius_m: float, settings: ReboundSettings = ReboundSettings()) -> float | None:
+    """The first t > t0_s [s] with ‖b(t) − offset − centre‖ = radius, coming from outside; None if the path never does.
+
+    ``path`` (K, 6) is the flight sampled every ``settings.sample_s`` from t0_s. The crossing is
+    bracketed on the samples and refined by Newton on ``flight_step`` from the sample before it
+    (bisection when a step leaves the bracket). Returns NaN when the path starts inside.
+    """
+    gap = np.linalg.norm(path[:, :3] - offset_m - centre_m, axis=1) - radius_m
+    if gap[0] <= 0.0:
+        return math.nan
+    inside = np.flatnonzero(gap <= 0.0)
+    if inside.size == 0:
+        return None
+    i = int(inside[0])
+    start, h = path[i - 1], settings.sample_s
+    lo, hi = 0.0, h
+    dt = h * gap[i - 1] / (gap[i - 1] - gap[i])
+    for _ in range(60):
+        s = flight_step(ball, start, dt)
+        r = s[:3] - offset_m - centre_m
+        distance = float(np.linalg.norm(r))
+        value = distance - radius_m
+        lo, hi = (dt, hi) if value > 0.0 else (lo, dt)
+        slope = float(r @ s[3:]) / distance
+        step = -value / slope if slope < 0.0 else math.inf
+        dt_next = dt + step
+        if not lo < dt_next < hi:
+            dt_next = 0.5 * (lo + hi)
+        if abs(dt_next - dt) < settings.time_tolerance_s:
+            return t0_s + (i - 1) * h + dt_next
+        dt = dt_next
+    return t0_s + (i - 1) * h + dt
+
+
+def bat_velocity(*, n: np.ndarray, radial: np.ndarray, normal_speed_mps: float) -> np.ndarray:
+    """The smallest v (3,) [m/s] tangent to the sphere (v·radial = 0) with v·n = normal_speed_mps: along n's projection."""
+    t = n - (n @ radial) * radial
+    return normal_speed_mps * t / (t @ t)
+
+
+@dataclass(frozen=True)
+class Intercept:
+    """The goal proposal of one frame: where, when and how fast the bat must be to return the ball.
+
+    Unknown quantities are NaN (e.g. everything when the flight never comes within reach).
+
+    Attributes:
+        T_s: the hit's absolute time [s].
+        p_m: bat centre at T, on the workspace sphere, (3,) [m].
+        v_mps: bat velocity at T, tangent to the sphere, (3,) [m/s].
+        n: contact normal from the bat to the ball, (3,) unit.
+        ball_m: ball centre b(T), (3,) [m].
+        ball_velocity_in_mps: ḃ(T) before the hit, (3,) [m/s].
+        ball_velocity_out_mps: v_out, the lowest-speed flight to the target, (3,) [m/s].
+        flight_time_s: how long v_out takes to the target [s].
+        effective_mass_kg: m_eff(q, n) [kg].
+        q_rad: the configuration m_eff was taken at, (3,) [rad].
+        playable: whether the robot should go for it.
+        reason: why not, when not playable (empty otherwise).
+        iterations: fixed-point turns taken.
+    """
+
+    T_s: float
+    p_m: np.ndarray
+    v_mps: np.ndarray
+    n: np.ndarray
+    ball_m: np.ndarray
+    ball_velocity_in_mps: np.ndarray
+    ball_velocity_out_mps: np.ndarray
+    flight_time_s: float
+    effective_mass_kg: float
+    q_rad: np.ndarray
+    playable: bool
+    reason: str
+    iterations: int
+
+    @property
+    def bat_speed_mps(self) -> float:
+        """‖v‖ [m/s]."""
+        return float(np.linalg.norm(self.v_mps))
+
+
+_NAN3 = np.full(3, np.nan)
+_NAN3.setflags(write=False)
+
+
+def _unplayable(reason: str, iterations: int, **known) -> Intercept:
+    fields = dict(T_s=math.nan, p_m=_NAN3, v_mps=_NAN3, n=_NAN3, ball_m=_NAN3, ball_velocity_in_mps=_NAN3,
+                  ball_velocity_out_mps=_NAN3, flight_time_s=math.nan, effective_mass_kg=math.nan, q_rad=_NAN3)
+    return Intercept(**{**fields, **known}, playable=False, reason=reason, iterations=iterations)
+
+
+def _state_at(ball: Ball, path: np.ndarray, t0_s: float, t_s: float, h: float) -> np.ndarray:
+    """The flight's state (6,) at t_s from the sampled path (K, 6) that starts at t0_s with step h."""
+    i = min(int((t_s - t0_s) / h), len(path) - 1)
+    return flight_step(ball, path[i], t_s - t0_s - i * h)
+
+
+def _incoming(ball: Ball, state: np.ndarray, time_s: float, centre: np.ndarray, shell_m: float,
+              settings: ReboundSettings) -> tuple[float, np.ndarray]:
+    """(t0 [s], path (K, 6)): the predicted flight sampled every sample_s until the ground or the horizon.
+
+    It starts at the estimate, or, for a ball already inside the reach shell ‖b − c‖ < shell_m, at the
+    last sample before it entered (flown backwards), so that a late frame solves for the same hit as
+    an earlier one; the caller then rejects a T before the estimate's time.
+    """
+    h, steps = settings.sample_s, math.ceil(settings.horizon_s / settings.sample_s)
+    path = flight_path(ball, state, h, steps)
+    landed = np.flatnonzero(path[:, 2] < ball.landing_height_m)
+    path = path[: landed[0] + 1] if landed.size else path
+    if np.linalg.norm(state[:3] - centre) > shell_m:
+        return time_s, path
+    back = flight_path(ball, state, -h, steps)
+    outside = np.flatnonzero(np.linalg.norm(back[:, :3] - centre, axis=1) > shell_m)
+    if outside.size == 0:
+        return time_s, path
+    m = int(outside[0])
+    return time_s - m * h, np.concatenate([back[m:0:-1], path])
+
+
+def inverse_rebound(state: np.ndarray, time_s: float, target_m: np.ndarray, *, world: BallWorld, robot: Robot,
+                    model: Model, q_at_T: np.ndarray | None = None, q_now: np.ndarray | None = None,
+                    previous: Intercept | None = None,
+                    settings: ReboundSettings = ReboundSettings()) -> Intercept:
+    """The intercept and the bat velocity that return a ball with state (6,) at time_s [s] to target_m (3,) [m].
+
+    Args:
+        state: ball estimate s = (b, ḃ) at time_s, (6,) [m, m/s].
+        time_s: its time [s]; the intercept T is after it.
+        target_m: where the ball shall go, (3,) [m].
+        world, robot, model: the ball game's values, the robot (pivot, arm length) and its dynamics model.
+        q_at_T: the optimiser's forecast configuration at T, (3,) [rad]; None: the least-motion
+            inverse kinematics of p from q_now.
+        q_now: the current configuration (3,) [rad] for that inverse kinematics; None: upright (0).
+        previous: the previous frame's intercept, to start the fixed point from its n and arc (if it has them).
+        settings: search ranges and tolerances.
+
+    Returns:
+        An Intercept; ``playable`` False with a reason when there is no acceptable hit.
+    """
+    state = check_ball_state(state, "state")
+    target_m = _vec3(target_m, "target_m")
+    time_s = float(time_s)
+    ball, rho = world.ball, world.ball.radius_m + world.contact.bat_radius_m
+    centre, radius, h = robot.pivot_m, robot.arm_length_m, settings.sample_s
+    t0, path = _incoming(ball, state, time_s, centre, radius + rho, settings)
+
+    def reach(offset: np.ndarray, r: float) -> float | None:
+        return first_reach_time(ball, path, t0, offset_m=offset, centre_m=centre, radius_m=r, settings=settings)
+
+    def fixed_point(n: np.ndarray, arc: Arc | None) -> Intercept:
+        T = reach(rho * n, radius)
+        for iteration in range(1, settings.max_iterations + 1):
+            if T is None or math.isnan(T):
+                why = "never meets" if T is None else "starts inside"
+                return _unplayable(f"the flight shifted by the contact normal {why} the workspace sphere", iteration)
+            s_T = _state_at(ball, path, t0, T, h)
+            arc = lowest_speed_arc(ball, s_T[:3], target_m, settings=settings, guess=arc)
+            if arc is None:
+                return _unplayable("no outgoing flight to the target was found", iteration, T_s=T, ball_m=s_T[:3])
+            delta = arc.velocity_mps - s_T[3:]
+            n_next = delta / np.linalg.norm(delta)
+            converged = float(np.linalg.norm(n_next - n)) < settings.normal_tolerance
+            n, T = n_next, reach(rho * n_next, radius)
+            if converged and T is not None and not math.isnan(T):
+                if T <= time_s:
+                    return _unplayable(f"too late: the hit was due at {T:.3f} s, before the estimate's "
+                                       f"{time_s:.3f} s", iteration)
+                return _bat(world, robot, model, T, _state_at(ball, path, t0, T, h), n, arc, q_at_T, q_now,
+                            iteration, settings)
+        return _unplayable(f"the intercept did not converge in {settings.max_iterations} turns",
+                           settings.max_iterations)
+
+    if previous is not None and math.isfinite(previous.flight_time_s):
+        warm = fixed_point(previous.n, Arc(previous.ball_velocity_out_mps, previous.flight_time_s))
+        if math.isfinite(warm.T_s) and math.isfinite(warm.flight_time_s):
+            return warm  # converged (playable or not); a failed warm start falls back to the cold one
+    T_entry = reach(np.zeros(3), radius + rho)
+    if T_entry is None or math.isnan(T_entry):
+        return _unplayable("the ball's predicted flight does not come within reach of the bat"
+                           if T_entry is None else "the ball stays inside the robot's reach shell", 0)
+    # The cold start: the radial normal where the ball enters the reach shell.
+    b_entry = _state_at(ball, path, t0, T_entry, h)[:3]
+    return fixed_point((b_entry - centre) / np.linalg.norm(b_entry - centre), None)
+
+
+def _bat(world: BallWorld, robot: Robot, model: Model, T: float, s_T: np.ndarray, n: np.ndarray, arc: Arc,
+         q_at_T: np.ndarray | None, q_now: np.ndarray | None, iterations: int, settings: ReboundSettings
+         ) -> Intercept:
+    """The bat's position, normal speed and tangential velocity at the converged intercept, and its playability."""
+    ball, v_in = world.ball, s_T[3:]
+    p = s_T[:3] - (ball.radius_m + world.contact.bat_radius_m) * n
+    radial = (p - robot.pivot_m) / np.linalg.norm(p - robot.pivot_m)
+    if q_at_T is None:
+        q_ref = np.zeros(3) if q_now is None else _vec3(q_now, "q_now")
+        q_at_T, _ = desired_joint_state(robot, p, np.zeros(3), q_ref)
+    q_at_T = _vec3(q_at_T, "q_at_T")
+    m_eff = effective_mass_kg(robot, model, q_at_T, n)
+    known = dict(T_s=T, p_m=p, n=n, ball_m=s_T[:3], ball_velocity_in_mps=v_in, ball_velocity_out_mps=arc.velocity_mps,
+                 flight_time_s=arc.flight_time_s, effective_mass_kg=m_eff, q_rad=q_at_T)
+    angle = math.acos(min(1.0, abs(float(n @ radial))))
+    if angle < settings.min_radial_angle_rad:
+        return _unplayable(f"head-on: the normal is {math.degrees(angle):.1f}° from the radial direction "
+                           f"(< {math.degrees(settings.min_radial_angle_rad):.1f}°)", iterations, **known)
+    normal_speed = float(v_in @ n + np.linalg.norm(arc.velocity_mps - v_in) * (1.0 + ball.mass_kg / m_eff)
+                         / (1.0 + world.contact.restitution))
+    v_bat = bat_velocity(n=n, radial=radial, normal_speed_mps=normal_speed)
+    speed, limit = float(np.linalg.norm(v_bat)), world.players.max_bat_speed_mps
+    reason = "" if speed <= limit else f"needs a bat speed of {speed:.2f} m/s > {limit} m/s"
+    return Intercept(**known, v_mps=v_bat, playable=not reason, reason=reason, iterations=iterations)
