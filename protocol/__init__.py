@@ -21,7 +21,7 @@ Topics (``<robot>`` is the robot name, e.g. ``doggy``; rates in sim time)::
     tloc/<robot>/gains        GainSchedule  optimiser        20 Hz (every 50 ms)
       id, first_tick, N, gains[N,3,13], forecast[N+1,12], goal_id, timing
     tloc/<robot>/goal         Goal          goal             on change
-      id, position[3], velocity[3], hit_time_ns, q_p, q_v, q_vib, r_tau
+      id, revision, position[3], velocity[3], hit_time_ns, q_p, q_v, q_vib, r_tau
     tloc/<robot>/disturbance  Disturbance   scenario/tests   on injection
       torque[3], start_ns, end_ns (None = open)
     tloc/<robot>/status/<n>   Status        every node <n>   ~1 Hz and on change

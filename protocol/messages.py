@@ -45,6 +45,7 @@ STATE_DIM: Final = 12  # x = (q, q_dot, theta, theta_dot), 3 joints each
 GAIN_COLUMNS: Final = STATE_DIM + 1  # gains act on the homogeneous state (x, 1)
 CARTESIAN_DIM: Final = 3
 
+UINT32_MAX: Final = 2**32 - 1
 UINT64_MAX: Final = 2**64 - 1
 INT64_MAX: Final = 2**63 - 1
 
@@ -600,7 +601,9 @@ class Goal(Message):
 
     The weights (all >= 0) scale the optimiser's cost terms: q_p the squared
     position error [m²], q_v the squared velocity error [(m/s)²], q_vib the
-    joint vibration, r_tau the squared torque.
+    joint vibration, r_tau the squared torque. ``revision`` counts the
+    refinements of this id (a tracker's newer predictions of the same hit):
+    a higher one replaces a lower one.
     """
 
     _PB: ClassVar = pb.Goal
@@ -615,9 +618,11 @@ class Goal(Message):
     q_v: float
     q_vib: float
     r_tau: float
+    revision: int = 0  # >= 0; 0 is the first
 
     def _validate(self) -> None:
         _set(self, "id", _uint64("Goal.id", self.id, low=1))
+        _set(self, "revision", _integer("Goal.revision", self.revision, 0, UINT32_MAX))
         _set(self, "position", _array("Goal.position", self.position, (CARTESIAN_DIM,)))
         _set(self, "velocity", _array("Goal.velocity", self.velocity, (CARTESIAN_DIM,)))
         _set(self, "hit_time_ns", _time_ns("Goal.hit_time_ns", self.hit_time_ns))
@@ -633,12 +638,14 @@ class Goal(Message):
         message.q_v = self.q_v
         message.q_vib = self.q_vib
         message.r_tau = self.r_tau
+        message.revision = self.revision
 
     @classmethod
     def _from_pb(cls, header: Header, message: Any) -> Self:
         return cls(
             header=header,
             id=message.id,
+            revision=message.revision,
             position=_unpack("Goal.position", message.position, (CARTESIAN_DIM,)),
             velocity=_unpack("Goal.velocity", message.velocity, (CARTESIAN_DIM,)),
             hit_time_ns=message.hit_time_ns,

@@ -30,7 +30,7 @@ from protocol import (
     keys,
 )
 from protocol import tloc_pb2 as pb
-from protocol.messages import INT64_MAX, UINT64_MAX, Message
+from protocol.messages import INT64_MAX, UINT32_MAX, UINT64_MAX, Message
 
 ROBOT = "doggy"
 
@@ -86,6 +86,7 @@ def _samples(extreme: bool, horizon: int = 500) -> list[Message]:
             q_v=0.0,
             q_vib=np.finfo(np.float64).max,
             r_tau=5e-324,
+            revision=UINT32_MAX if extreme else 0,
         ),
         Disturbance(
             header=header,
@@ -408,6 +409,10 @@ def _schedule(**changes: Any) -> GainSchedule:
             lambda: dataclasses.replace(SMALL[3], hit_time_ns=1.0),
             r"Goal\.hit_time_ns: expected an integer number of ns",
         ),
+        (lambda: dataclasses.replace(SMALL[3], revision=-1), r"Goal\.revision: expected 0 <= value"),
+        (lambda: dataclasses.replace(SMALL[3], revision=UINT32_MAX + 1), r"Goal\.revision: expected 0 <= value <= 4294967295"),
+        (lambda: dataclasses.replace(SMALL[3], revision=2.0), r"Goal\.revision: expected an integer, got float"),
+        (lambda: dataclasses.replace(SMALL[3], revision=True), r"Goal\.revision: expected an integer, got bool"),
         (
             lambda: Disturbance(header=_header(), torque=[0, 0, 0], start_ns=5, end_ns=5),
             r"Disturbance\.end_ns: expected > start_ns = 5",
