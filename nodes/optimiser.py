@@ -228,7 +228,7 @@ def hand_over(state: OptimiserNodeState) -> list[Output]:
         return []  # nothing noted, or the goal has been dropped since
     _plan_for(state, h.goal, h.first_tick)
     try:
-        schedule = state.optimiser.update(h.x, h.first_tick)
+        schedule = state.optimiser.update(h.x, h.first_tick, measured=False)
     except ValueError as error:
         state.health.error(log, f"hand-over at tick {h.first_tick} to goal {h.goal.id}: {error}", "update_errors")
         return [status(state)]

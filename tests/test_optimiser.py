@@ -136,3 +136,101 @@ def test_optimiser_latency_runs(params):
     r = _run(params, e.p_m, e.v_mps, e.T_s, latency_ticks=10)
     assert r.update_ticks[0] == 0 and r.schedules_applied[:10].max() == 0  # safe command until the first schedule is due
     assert r.position_error < 5e-3
+
+
+# ------------------------------------------- forecast across latency and hand-overs
+
+def _roll_as_firmware(plant, schedules, x, tick, end_tick, dt):
+    """The state at end_tick from x at tick, each tick under the latest schedule begun by then,
+    stepped by the firmware and plant functions (not the optimiser's rollout), (12,)."""
+    from tloc_core.firmware import firmware_step
+    from tloc_core.plant import plant_step
+    from tloc_core.schedule import GainSchedule
+
+    for k in range(tick, end_tick):
+        plan = max((p for p in schedules if p.first_tick <= k), key=lambda p: p.first_tick)
+        schedule = GainSchedule(schedule_id=1, first_tick=plan.first_tick, gains=plan.gains, forecast=plan.x_star)
+        u, covered = firmware_step(schedule, k, x)
+        assert covered
+        x = plant_step(plant, x, u, None, dt)
+    return x
+
+
+def _forecast_plant(optimiser):
+    return Plant(model=optimiser.model, friction=None, substeps=optimiser.settings.rollout_substeps)
+
+
+@pytest.mark.parametrize("iterations", [1, 2, 3])
+def test_with_latency_every_iteration_plans_from_where_the_running_schedule_leads(params, iterations):
+    """Update at 50 with D = 10: the robot runs the schedule of the update at 0 over ticks 50 … 59,
+    so every iteration's forecast starts at the state that schedule leads to at 60, not at x(50)."""
+    settings = OptimiserSettings(iterations_per_update=iterations, estimate_disturbance=False)
+    opt = Optimiser(params.robot, params.timing, settings=settings)
+    opt.set_goal(Goal(p_m=np.array([0, 0, 1.9]), v_mps=np.array([5.0, 0, 0]), T_tick=300, goal_id=1))
+    opt.update(np.zeros(12), 0, latency_ticks=10)
+    running, plant, dt = opt.plan, _forecast_plant(opt), params.timing.firmware_period_s
+    x50 = _roll_as_firmware(plant, [running], np.zeros(12), 10, 50, dt)  # at rest upright until 10
+    opt.update(x50, 50, latency_ticks=10)
+    expected = _roll_as_firmware(plant, [running], x50, 50, 60, dt)
+    assert opt.plan.first_tick == 60
+    np.testing.assert_allclose(opt.plan.x_star[0], expected, rtol=0, atol=1e-9)
+    assert np.linalg.norm(expected[:6] - x50[:6]) > 1e-2  # the robot moves in those 10 ms: the check can fail
+
+
+def test_after_an_off_grid_hand_over_the_next_update_plans_from_both_running_schedules(params):
+    """Goal 1 due at 305, D = 10: the update at 250 plans 260 … 305, the hand-over plans goal 2 from 305.
+    The update at 300 (first tick 310) must forecast through goal 1's schedule (300 … 304) and the
+    hand-over's (305 … 309), not restart goal 2 from x(300)."""
+    settings = OptimiserSettings(estimate_disturbance=False)
+    opt = Optimiser(params.robot, params.timing, settings=settings)
+    opt.set_goal(Goal(p_m=np.array([0, 0, 1.9]), v_mps=np.array([5.0, 0, 0]), T_tick=305, goal_id=1))
+    opt.update(np.zeros(12), 0, latency_ticks=10)
+    opt.update(opt.plan.x_star[240], 250, latency_ticks=10)
+    last = opt.plan
+    opt.set_goal(Goal(p_m=np.array([0, 0, 1.9]), v_mps=np.zeros(3), T_tick=600, goal_id=2))
+    opt.update(last.x_star[-1], 305)
+    handover = opt.plan
+    x300 = last.x_star[40]
+    opt.update(x300, 300, latency_ticks=10)
+    expected = _roll_as_firmware(_forecast_plant(opt), [last, handover], x300, 300, 310, params.timing.firmware_period_s)
+    np.testing.assert_allclose(opt.plan.x_star[0], expected, rtol=0, atol=1e-9)
+    assert np.linalg.norm(expected[:6] - x300[:6]) > 1e-2
+
+
+# --------------------------------------------------------------- a moving goal
+
+GOAL_A = dict(p_m=np.array([0.0, 0.0, 1.9]), v_mps=np.array([5.0, 0.0, 0.0]))
+
+
+def _closed_loop(params, opt, torque, end_tick, before_update):
+    """Plant (with a constant torque), firmware and ``opt`` from rest up to end_tick;
+    ``before_update[k](opt)`` runs just before the update at tick k. Returns d̂ of each update's plan."""
+    from tloc_core.firmware import firmware_step
+    from tloc_core.plant import plant_step
+
+    plant, x, estimates, schedule = Plant.from_robot(params.robot), np.zeros(12), {}, None
+    for k in range(end_tick):
+        if k % params.timing.ticks_per_update == 0:
+            before_update.get(k, lambda o: None)(opt)
+            schedule = opt.update(x, k)
+            estimates[k] = opt.plan.disturbance
+        u, _ = firmware_step(schedule, k, x)
+        x = plant_step(plant, x, u, torque, params.timing.firmware_period_s)
+    return estimates
+
+
+def test_a_hand_over_from_a_forecast_state_keeps_the_disturbance_estimate(params):
+    """The hand-over plans the next goal from the state the last schedule forecasts at T: nothing measured."""
+    import copy
+
+    torque = np.array([3.0, -4.0, 2.0])
+    opt = Optimiser(params.robot, params.timing)
+    opt.set_goal(Goal(**GOAL_A, T_tick=300, goal_id=1))
+    _closed_loop(params, opt, torque, 251, {})
+    found, at_T = opt.disturbance, opt.plan.x_star[-1]
+    opt.set_goal(Goal(p_m=np.array([0, 0, 1.9]), v_mps=np.zeros(3), T_tick=600, goal_id=2))
+    as_if_measured = copy.deepcopy(opt)
+    opt.update(at_T, 300, measured=False)
+    np.testing.assert_array_equal(opt.disturbance, found)
+    as_if_measured.update(at_T, 300)  # the forecast's departure from the new gains' rollout, taken for a torque
+    assert np.abs(as_if_measured.disturbance - found).max() > 0.1  # measured 0.35 N m

@@ -23,6 +23,16 @@ Each ``update(x, tick)`` (every 50 ms, from the measured state) does:
 The first update after a new goal uses the initial guess (Eq. 42-45) instead
 of step 1.
 
+With a latency D the schedule applies from k + D. Over ticks k … k + D − 1
+the firmware runs what it already has (at each tick the handed-out schedule
+that began last; zero torque where none covers it), so every iteration of
+the update forecasts from the state those schedules lead to at k + D
+(through the nonlinear model, whatever ``forecast`` says: this is a
+prediction of the robot, not a linearisation point).
+
+The disturbance estimate d̂ (below) is a property of the robot, not of the
+goal: it is kept across goals.
+
 Two measures beyond the paper, each switchable (OptimiserSettings):
 
 * ``proximal_weight``: a Levenberg-Marquardt style term ρ |x_n − x*_n|² on
@@ -159,6 +169,11 @@ class Plan:
     def N(self) -> int:
         return int(self.gains.shape[0])
 
+    @property
+    def end_tick(self) -> int:
+        """First tick past the plan."""
+        return self.first_tick + self.N
+
 
 @njit(cache=True)
 def _linear_forecast(A_d, B_d, gains, x0, xs, us):
@@ -202,7 +217,10 @@ class Optimiser:
         # The forecast integrates the nominal, frictionless model.
         self._forecast_plant = Plant(model=self.model, friction=None, substeps=self.settings.rollout_substeps)
         self.goal: Goal | None = None
-        self.plan: Plan | None = None
+        self.plan: Plan | None = None  # the current goal's latest plan
+        self._handed_out: list[Plan] = []  # plans the firmware may still run, by first tick
+        self._latest_tick = 0  # the latest tick planned from
+        self._disturbance = np.zeros(3)
         self._schedule_id = 0
 
     # ------------------------------------------------------------------ goals
@@ -213,15 +231,24 @@ class Optimiser:
         self.goal = goal
         self.plan = None
 
+    @property
+    def disturbance(self) -> np.ndarray:
+        """d̂, the constant unmodelled motor torque the next update starts from, (3,) [N m]."""
+        return self._disturbance.copy()
+
     # ----------------------------------------------------------------- update
-    def update(self, x_measured: np.ndarray, tick: int, *, latency_ticks: int = 0) -> GainSchedule:
+    def update(
+        self, x_measured: np.ndarray, tick: int, *, latency_ticks: int = 0, measured: bool = True
+    ) -> GainSchedule:
         """One Algorithm 1 update from the state measured at ``tick``.
 
         Args:
             x_measured: measured state x(0), (12,).
             tick: absolute firmware tick of the measurement.
             latency_ticks: the schedule applies from tick + latency_ticks (a delayed
-                optimiser plans from the state its previous policy forecasts there).
+                optimiser plans from the state the schedules it handed out lead to there).
+            measured: False when x is a forecast (a hand-over's state at the previous goal's T):
+                it holds nothing to estimate d̂ from, which is then kept.
 
         Returns:
             the gain schedule for ticks tick + latency_ticks … T − 1.
@@ -232,7 +259,8 @@ class Optimiser:
             raise ValueError("update: no goal set; call set_goal(Goal(...)) first")
         if latency_ticks < 0:
             raise ValueError(f"latency_ticks: expected >= 0, got {latency_ticks}")
-        first_tick = int(tick) + int(latency_ticks)
+        tick = int(tick)
+        first_tick = tick + int(latency_ticks)
         N = self.goal.T_tick - first_tick
         if N < 1:
             raise ValueError(
@@ -240,12 +268,17 @@ class Optimiser:
                 f"({self.timing.firmware_period_s * 1e3:g} ms), got T at tick {self.goal.T_tick}"
             )
         parts = dict(forecast_ms=0.0, linearise_ms=0.0, discretise_ms=0.0, dp_ms=0.0)
-        disturbance = self._estimate_disturbance(x, int(tick))
+        disturbance = self._estimate_disturbance(x, tick) if measured else self._disturbance
+        t0 = time.perf_counter()
+        x_first = self._state_at(first_tick, x, tick, disturbance)
+        parts["forecast_ms"] += (time.perf_counter() - t0) * 1e3
         for _ in range(self.settings.iterations_per_update):
             t0 = time.perf_counter()
-            x_star, u_star = self._forecast(x, int(tick), first_tick, N, disturbance)
+            x_star, u_star = self._forecast(x_first, first_tick, N, disturbance)
             parts["forecast_ms"] += (time.perf_counter() - t0) * 1e3
             self.plan = self._solve(first_tick, x_star, u_star, disturbance, parts)
+        self._disturbance = disturbance
+        self._hand_out(self.plan, tick)
         self._schedule_id += 1
         timings = Timings(**parts, total_ms=(time.perf_counter() - t_start) * 1e3)
         return GainSchedule(
@@ -258,24 +291,61 @@ class Optimiser:
         )
 
     # ------------------------------------------------------------ the parts
-    def _forecast(self, x: np.ndarray, tick: int, first_tick: int, N: int, disturbance: np.ndarray):
-        """systemForecast (Eq. 18-19), or the initial guess (Eq. 42-45) for a new goal.
+    def _state_at(self, first_tick: int, x: np.ndarray, tick: int, disturbance: np.ndarray) -> np.ndarray:
+        """The state at first_tick that the schedules handed out lead to from x at tick, (12,).
+
+        Over ticks tick … first_tick − 1 (the latency) the firmware runs what it
+        already has, whatever this update computes; every iteration starts there.
+        """
+        if first_tick == tick:
+            return x
+        gains = self._running_gains(tick, first_tick)
+        xs, _ = simulate_policy(self._forecast_plant, x, gains, disturbance, self.timing.firmware_period_s)
+        return xs[-1]
+
+    def _running_gains(self, start: int, end: int) -> np.ndarray:
+        """K̄ the firmware applies at ticks start … end − 1, (end − start, 3, 13).
+
+        As the firmware does: at each tick the handed-out plan that began last
+        (none covering the tick: zero gains, the safe zero torque).
+        """
+        gains = np.zeros((end - start, 3, 13))
+        plans = self._handed_out
+        for i, plan in enumerate(plans):
+            until = plans[i + 1].first_tick if i + 1 < len(plans) else end
+            lo, hi = max(start, plan.first_tick), min(end, until, plan.end_tick)
+            if lo < hi:
+                gains[lo - start : hi - start] = plan.gains[lo - plan.first_tick : hi - plan.first_tick]
+        return gains
+
+    def _hand_out(self, plan: Plan, tick: int) -> None:
+        """Note that the firmware runs ``plan`` from its first tick on (until a later-beginning one)."""
+        plans = sorted([p for p in self._handed_out if p.first_tick != plan.first_tick] + [plan],
+                       key=lambda p: p.first_tick)  # the newer wins a tie, as in the firmware
+        self._latest_tick = max(self._latest_tick, tick)
+        # No update measures a state more than two periods before the latest tick planned from (a hand-over
+        # plans from its goal's T, less than one period plus the latency ahead of the next update):
+        # drop the plans superseded before then.
+        oldest = self._latest_tick - 2 * self.timing.ticks_per_update
+        while len(plans) > 1 and plans[1].first_tick <= oldest:
+            plans.pop(0)
+        self._handed_out = plans
+
+    def _forecast(self, x_first: np.ndarray, first_tick: int, N: int, disturbance: np.ndarray):
+        """systemForecast (Eq. 18-19) of the current plan, or the initial guess (Eq. 42-45) for a new goal.
 
         Returns (x* (N + 1, 12), u* (N, 3)) for ticks first_tick … T.
         """
-        plan = self.plan
-        if plan is None or not (plan.first_tick <= tick < plan.first_tick + plan.N):
-            goal = self.goal
-            return straight_line_forecast(self.robot, self.model, x, goal.p_m, goal.v_mps, N)
-        j = tick - plan.first_tick
+        plan, goal = self.plan, self.goal
+        if plan is None or not (plan.first_tick <= first_tick < plan.end_tick):
+            return straight_line_forecast(self.robot, self.model, x_first, goal.p_m, goal.v_mps, N)
+        j = first_tick - plan.first_tick
         gains = plan.gains[j:]
         if self.settings.forecast == "linear":
-            xs, us = np.empty((gains.shape[0] + 1, 12)), np.empty((gains.shape[0], 3))
-            _linear_forecast(plan.A_d[j:], plan.B_d[j:], gains, x, xs, us)
-        else:
-            xs, us = simulate_policy(self._forecast_plant, x, gains, disturbance, self.timing.firmware_period_s)
-        skip = first_tick - tick  # latency: the new plan starts where the old policy gets to
-        return xs[skip:], us[skip:]
+            xs, us = np.empty((N + 1, 12)), np.empty((N, 3))
+            _linear_forecast(plan.A_d[j:], plan.B_d[j:], gains, x_first, xs, us)
+            return xs, us
+        return simulate_policy(self._forecast_plant, x_first, gains, disturbance, self.timing.firmware_period_s)
 
     def _solve(self, first_tick: int, x_star: np.ndarray, u_star: np.ndarray, disturbance: np.ndarray, parts) -> Plan:
         """Linearise along the forecast, discretise, linearise the final cost, run the DP."""
@@ -322,17 +392,17 @@ class Optimiser:
     def _estimate_disturbance(self, x: np.ndarray, tick: int) -> np.ndarray:
         """d̂ after comparing the measured state with what the applied policy predicts for this tick.
 
-        The prediction rolls the schedule the firmware actually ran (this plan's
-        gains, from its first state) through the nominal model with the current
-        d̂; the residual is then due to what the model lacks, and the closed-loop
-        sensitivity S maps a constant torque error onto it.
+        The prediction rolls the schedule the firmware ran last (the handed-out
+        plan that began last before this tick, from its first state) through
+        the nominal model with the d̂ it was built with; the residual is then
+        due to what the model lacks, and the closed-loop sensitivity S maps a
+        constant torque error onto it.
         """
-        plan = self.plan
-        if plan is None:
-            return np.zeros(3)
+        before = [p for p in self._handed_out if p.first_tick < tick]
+        plan = before[-1] if before else None
+        if plan is None or not self.settings.estimate_disturbance or tick - plan.first_tick > plan.N:
+            return self._disturbance
         j = tick - plan.first_tick
-        if not self.settings.estimate_disturbance or not (0 < j <= plan.N):
-            return plan.disturbance
         dt = self.timing.firmware_period_s
         predicted, _ = simulate_policy(self._forecast_plant, plan.x_star[0], plan.gains[:j], plan.disturbance, dt)
         S = _torque_sensitivity(plan.A_d[:j], plan.B_d[:j], plan.gains[:j])
@@ -342,7 +412,7 @@ class Optimiser:
         delta, *_ = np.linalg.lstsq(w[:, None] * S, w * residual, rcond=None)
         estimate = plan.disturbance + delta
         if not np.all(np.isfinite(estimate)):
-            return plan.disturbance
+            return self._disturbance
         # A constant unmodelled torque beyond what the motors could produce is not a disturbance
         # but a broken prediction (e.g. a schedule applied late): do not let it drive the plan.
         limit = self.settings.disturbance_limit_nm
