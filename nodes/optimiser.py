@@ -2,11 +2,16 @@
 
     python -m nodes.optimiser [--mode lockstep|realtime] [--latency-ms D]
 
-It keeps the goals it has received by id: a goal with a known id replaces
-that goal (a refined prediction of the same ball), new ids queue up by their
-time T. At every update tick k it plans for the earliest goal still ahead
-(T > k + D) and publishes a GainSchedule from tick k + D; with nothing to
-plan it publishes an empty schedule (N = 0) as the update's acknowledgement.
+It keeps the goals it has received by id: a higher revision of a known id
+replaces that goal (a refined prediction of the same ball), new ids queue up
+by their time T. A revision not above the one held is stale: rejected,
+logged and counted (``goals_stale``), unless it is an identical re-send. At
+every update tick k it plans for the earliest goal still ahead (T > k + D)
+and publishes a GainSchedule from tick k + D; with nothing to plan it
+publishes an empty schedule (N = 0) as the update's acknowledgement. A
+refinement of the goal being planned for warm-starts the next update from
+the optimiser's current plan (tloc_core.optimiser); a new id starts from the
+initial guess.
 It hears the plant's States on ``update_state``, which carries those of the
 update ticks only, not on the 1 kHz ``state``.
 
@@ -106,6 +111,18 @@ def status(state: OptimiserNodeState) -> Output:
 
 
 def _receive_goal(state: OptimiserNodeState, goal: msg.Goal) -> list[Output]:
+    previous = state.goals.get(goal.id)
+    if previous is not None and goal.revision <= previous.revision:
+        if _goal_key(previous) == _goal_key(goal):
+            log.debug("goal %d revision %d re-sent, unchanged", goal.id, goal.revision)
+        else:
+            state.health.error(
+                log,
+                f"goal {goal.id} revision {goal.revision}: stale, revision {previous.revision} was received "
+                "(a refinement needs a higher revision); ignored",
+                "goals_stale",
+            )
+        return [status(state)]
     now = max(state.last_tick, 0) if state.last_tick >= 0 else -1
     T = goal_tick(state, goal)
     if T <= now + state.latency_ticks:
@@ -116,16 +133,12 @@ def _receive_goal(state: OptimiserNodeState, goal: msg.Goal) -> list[Output]:
             "goals_rejected",
         )
         return [status(state)]
-    previous = state.goals.get(goal.id)
-    if previous is not None and _goal_key(previous) == _goal_key(goal):
-        log.debug("goal %d re-sent, unchanged", goal.id)
-        return [status(state)]
-    replaced = previous is not None
     state.goals[goal.id] = goal
     state.health.counters["goals_received"] += 1
     state.health.counters["goals_known"] = len(state.goals)
-    log.info("goal %d %s: p %s m, v %s m/s, T %.3f s", goal.id, "replaced" if replaced else "queued",
-             goal.position.tolist(), goal.velocity.tolist(), goal.hit_time_ns * 1e-9)
+    log.info("goal %d revision %d %s: p %s m, v %s m/s, T %.3f s", goal.id, goal.revision,
+             "queued" if previous is None else "refined", goal.position.tolist(), goal.velocity.tolist(),
+             goal.hit_time_ns * 1e-9)
     return [status(state)]
 
 
@@ -149,8 +162,9 @@ def _active_goal(state: OptimiserNodeState, tick: int) -> msg.Goal | None:
 
 
 def _goal_key(goal: msg.Goal) -> tuple:
-    """A goal's identity and content: a re-sent identical goal changes nothing, a changed one replans."""
-    return (goal.id, goal.position.tobytes(), goal.velocity.tobytes(), goal.hit_time_ns, goal.q_p, goal.q_v, goal.q_vib, goal.r_tau)
+    """A goal's identity and content: a re-sent identical goal changes nothing, a refined one replans."""
+    return (goal.id, goal.revision, goal.position.tobytes(), goal.velocity.tobytes(), goal.hit_time_ns,
+            goal.q_p, goal.q_v, goal.q_vib, goal.r_tau)
 
 
 def _acknowledge(state: OptimiserNodeState, first_tick: int, x: np.ndarray) -> msg.GainSchedule:
@@ -168,16 +182,17 @@ def _next_id(state: OptimiserNodeState) -> int:
 
 
 def _plan_for(state: OptimiserNodeState, goal: msg.Goal, tick: int) -> None:
-    """Make ``goal`` the optimiser's goal, unless it already is (then the next update warm-starts)."""
+    """Make ``goal`` the optimiser's goal, unless it already is. The next update warm-starts from the
+    optimiser's plan if the goal is the same or a refinement of the one planned for, else starts afresh."""
     key = _goal_key(goal)
     if state.planning == key:
         return
     weights = Weights(q_p=goal.q_p, q_v=goal.q_v, q_vib=goal.q_vib, r_tau=goal.r_tau)
     state.optimiser.set_goal(Goal(p_m=goal.position, v_mps=goal.velocity, T_tick=goal_tick(state, goal),
-                                  weights=weights, goal_id=goal.id))
+                                  weights=weights, goal_id=goal.id, revision=goal.revision))
     state.planning = key
     state.planned.add(goal.id)
-    log.info("planning for goal %d from tick %d", goal.id, tick)
+    log.info("planning for goal %d revision %d from tick %d", goal.id, goal.revision, tick)
 
 
 def _schedule_message(state: OptimiserNodeState, schedule, goal: msg.Goal) -> msg.GainSchedule:
@@ -224,16 +239,17 @@ def update(state: OptimiserNodeState, s: msg.State) -> list[Output]:
 def hand_over(state: OptimiserNodeState) -> list[Output]:
     """Plan the hand-over noted by the last update: the following goal from its forecast state at T."""
     h, state.handover = state.handover, None
-    if h is None or h.goal.id not in state.goals:
+    goal = None if h is None else state.goals.get(h.goal.id)  # its latest revision
+    if goal is None:
         return []  # nothing noted, or the goal has been dropped since
-    _plan_for(state, h.goal, h.first_tick)
+    _plan_for(state, goal, h.first_tick)
     try:
         schedule = state.optimiser.update(h.x, h.first_tick, measured=False)
     except ValueError as error:
-        state.health.error(log, f"hand-over at tick {h.first_tick} to goal {h.goal.id}: {error}", "update_errors")
+        state.health.error(log, f"hand-over at tick {h.first_tick} to goal {goal.id}: {error}", "update_errors")
         return [status(state)]
     state.health.counters["handovers"] += 1
-    return [("gains", _schedule_message(state, schedule, h.goal))]
+    return [("gains", _schedule_message(state, schedule, goal))]
 
 
 def step(state: OptimiserNodeState, event: Event) -> tuple[OptimiserNodeState, list[Output]]:

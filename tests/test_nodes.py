@@ -198,16 +198,16 @@ def test_plant_applies_a_disturbance_once_even_if_resent():
 
 # --------------------------------------------------------------- optimiser
 
-def _optimiser(params, lockstep=True):
+def _optimiser(params, lockstep=True, optimiser=None):
     bus = MemoryBus()
     t = bus.endpoint("optimiser", ())
-    return O.OptimiserNodeState(optimiser=Optimiser(params.robot, params.timing), timing=params.timing,
+    return O.OptimiserNodeState(optimiser=optimiser or Optimiser(params.robot, params.timing), timing=params.timing,
                                 latency_ticks=0, lockstep=lockstep, header=t.header)
 
 
-def _goal(gid, T_s, p=(0.0, 0.0, 1.9), v=(5.0, 0.0, 0.0)):
+def _goal(gid, T_s, p=(0.0, 0.0, 1.9), v=(5.0, 0.0, 0.0), revision=0):
     return msg.Goal(header=_header("goal", gid), id=gid, position=np.array(p), velocity=np.array(v),
-                    hit_time_ns=round(T_s * 1e9), q_p=5e6, q_v=5e6, q_vib=1.0, r_tau=0.01)
+                    hit_time_ns=round(T_s * 1e9), q_p=5e6, q_v=5e6, q_vib=1.0, r_tau=0.01, revision=revision)
 
 
 def test_optimiser_rejects_a_goal_in_the_past_and_keeps_running(params):
@@ -238,11 +238,51 @@ def test_optimiser_acknowledges_without_goal_and_plans_goals_in_time_order(param
     assert out == []  # not an update tick
 
 
-def test_optimiser_replaces_a_goal_with_the_same_id(params):
+def test_optimiser_keeps_the_highest_revision_of_a_goal_and_rejects_stale_ones(params):
     opt = _optimiser(params)
     O.step(opt, Received("goal", _goal(1, 0.3)))
-    O.step(opt, Received("goal", _goal(1, 0.5)))
-    assert len(opt.goals) == 1 and O.goal_tick(opt, opt.goals[1]) == 500
+    O.step(opt, Received("goal", _goal(1, 0.5, revision=2)))
+    assert len(opt.goals) == 1 and O.goal_tick(opt, opt.goals[1]) == 500 and opt.goals[1].revision == 2
+    _, out = O.step(opt, Received("goal", _goal(1, 0.4, revision=1)))
+    assert opt.health.counters["goals_stale"] == 1 and O.goal_tick(opt, opt.goals[1]) == 500
+    assert out[0][1].last_error == ("goal 1 revision 1: stale, revision 2 was received "
+                                    "(a refinement needs a higher revision); ignored")
+    O.step(opt, Received("goal", _goal(1, 0.45, revision=2)))  # the same revision with other content: stale too
+    assert opt.health.counters["goals_stale"] == 2 and O.goal_tick(opt, opt.goals[1]) == 500
+    O.step(opt, Received("goal", _goal(1, 0.5, revision=2)))  # an identical re-send is no error
+    assert opt.health.counters["goals_stale"] == 2 and opt.health.counters["goals_received"] == 2
+    O.step(opt, Received("update_state", _state(100)))
+    _, out = O.step(opt, Received("goal", _goal(1, 0.1, revision=3)))  # a refinement whose T has passed
+    assert opt.health.counters["goals_rejected"] == 1 and opt.goals[1].revision == 2
+
+
+def test_a_refinement_of_the_goal_being_planned_warm_starts_and_a_queued_one_is_replaced(params):
+    """Goal 1 refined at 50 (T 300 → 310): the update warm-starts, no initial guess. Goal 2, queued,
+    refined to T = 620: the hand-over at 310 plans that revision, from the initial guess (a new id)."""
+    from tloc_core.initial_guess import straight_line_forecast
+
+    calls = []
+
+    def counted(robot, model, x, p, v, N):
+        calls.append(N)
+        return straight_line_forecast(robot, model, x, p, v, N)
+
+    node = _optimiser(params, optimiser=Optimiser(params.robot, params.timing, initial_guess=counted))
+    O.step(node, Received("goal", _goal(1, 0.3)))
+    O.step(node, Received("goal", _goal(2, 0.6, v=(0, 0, 0))))
+    O.step(node, Received("update_state", _state(0)))
+    assert calls == [300]
+    O.step(node, Received("goal", _goal(1, 0.31, p=(0.0, 0.004, 1.9), revision=1)))
+    _, out = O.step(node, Received("update_state", _state(50)))
+    (schedule,) = [m for t, m in out if t == "gains"]
+    assert (schedule.goal_id, schedule.horizon) == (1, 260) and calls == [300]
+    O.step(node, Received("goal", _goal(2, 0.62, v=(0, 0, 0), revision=1)))
+    _, out = O.step(node, Received("update_state", _state(300)))
+    handover, last = [m for t, m in out if t == "gains"]
+    assert (handover.goal_id, handover.first_tick, handover.horizon) == (2, 310, 310) and calls == [300, 310]
+    assert (last.goal_id, last.horizon) == (1, 10)
+    _, out = O.step(node, Received("update_state", _state(350)))
+    assert [m.goal_id for t, m in out if t == "gains"] == [2] and calls == [300, 310]
 
 
 def test_unreachable_goal_is_planned_not_rejected(params):

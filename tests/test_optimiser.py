@@ -66,7 +66,7 @@ def test_bad_goals_and_settings(robot, params):
         Goal(p_m=np.array([0, np.nan, 1.9]), v_mps=np.zeros(3), T_tick=10)
     with pytest.raises(ValueError, match="Goal.v_mps"):
         Goal(p_m=np.zeros(3), v_mps=np.array([np.inf, 0, 0]), T_tick=10)
-    with pytest.raises(ValueError, match="Goal.T_tick: expected an integer tick"):
+    with pytest.raises(ValueError, match="Goal.T_tick: expected an integer"):
         Goal(p_m=np.zeros(3), v_mps=np.zeros(3), T_tick=0.3)
     with pytest.raises(ValueError, match="weights.q_p: expected a positive"):
         Weights(q_p=-1.0)
@@ -202,6 +202,70 @@ def test_after_an_off_grid_hand_over_the_next_update_plans_from_both_running_sch
 GOAL_A = dict(p_m=np.array([0.0, 0.0, 1.9]), v_mps=np.array([5.0, 0.0, 0.0]))
 
 
+def _counting_initial_guess(calls):
+    """straight_line_forecast, noting the horizon N of every call in ``calls``."""
+    from tloc_core.initial_guess import straight_line_forecast
+
+    def guess(robot, model, x, p, v, N):
+        calls.append(N)
+        return straight_line_forecast(robot, model, x, p, v, N)
+
+    return guess
+
+
+def test_a_refinement_warm_starts_and_a_new_goal_starts_from_the_initial_guess(params):
+    """Goal 1 refined at tick 50 (p 5 mm off, T 10 ms later): no initial guess; the forecast is the
+    previous gains, re-timed onto the new horizon, from the measured state. Goal 2: the initial guess."""
+    calls = []
+    settings = OptimiserSettings(estimate_disturbance=False)
+    opt = Optimiser(params.robot, params.timing, settings=settings, initial_guess=_counting_initial_guess(calls))
+    goal = Goal(**GOAL_A, T_tick=300, goal_id=1)
+    opt.set_goal(goal)
+    opt.update(np.zeros(12), 0)
+    assert calls == [300]
+    previous, plant, dt = opt.plan, _forecast_plant(opt), params.timing.firmware_period_s
+    x50 = _roll_as_firmware(plant, [previous], np.zeros(12), 0, 50, dt)
+    opt.set_goal(Goal(p_m=goal.p_m + [0.005, 0.0, 0.0], v_mps=goal.v_mps, T_tick=310, goal_id=1, revision=1))
+    s = opt.update(x50, 50)
+    assert calls == [300] and (s.goal_id, s.first_tick, s.N) == (1, 50, 260)
+    # 250 gains left for 260 steps: step n uses gain 50 + floor(250 n / 260).
+    from tloc_core.plant import simulate_policy
+
+    stretched = previous.gains[50 + (np.arange(260) * 250) // 260]
+    expected, _ = simulate_policy(plant, x50, stretched, None, dt)
+    np.testing.assert_allclose(opt.plan.x_star, expected, rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(opt.plan.x_star[0], x50)
+    opt.set_goal(Goal(p_m=np.array([0.0, 0.0, 1.9]), v_mps=np.zeros(3), T_tick=600, goal_id=2))
+    assert opt.plan is None
+    opt.update(x50, 100)
+    assert calls == [300, 500]
+
+
+def test_retimed_stretches_and_compresses_the_schedule_proportionally():
+    from tloc_core.optimiser import _retimed
+
+    np.testing.assert_array_equal(_retimed(7, 7), np.arange(7))
+    for M, N in [(250, 260), (260, 250), (3, 40), (40, 3), (1, 5)]:
+        steps = _retimed(M, N)
+        assert steps.shape == (N,) and steps[0] == 0 and steps.max() <= M - 1
+        assert np.all(np.diff(steps) >= 0)
+        np.testing.assert_array_less(np.abs(steps / M - np.arange(N) / N), 1.0 / min(M, N) + 1e-12)
+
+
+def test_a_stale_revision_is_rejected_and_keeps_the_plan(optimiser):
+    optimiser.set_goal(Goal(**GOAL_A, T_tick=300, goal_id=4, revision=2))  # the fixture's goal 4, refined
+    optimiser.update(np.zeros(12), 0)
+    plan = optimiser.plan
+    for revision in (2, 1):
+        with pytest.raises(ValueError, match=f"goal 4 revision {revision} is stale: expected a revision above 2"):
+            optimiser.set_goal(Goal(**GOAL_A, T_tick=320, goal_id=4, revision=revision))
+    assert optimiser.plan is plan and optimiser.goal.T_tick == 300
+    with pytest.raises(ValueError, match="Goal.revision: expected an integer >= 0"):
+        Goal(**GOAL_A, T_tick=300, revision=-1)
+    with pytest.raises(ValueError, match="Goal.revision: expected an integer"):
+        Goal(**GOAL_A, T_tick=300, revision=1.0)
+
+
 def _closed_loop(params, opt, torque, end_tick, before_update):
     """Plant (with a constant torque), firmware and ``opt`` from rest up to end_tick;
     ``before_update[k](opt)`` runs just before the update at tick k. Returns d̂ of each update's plan."""
@@ -217,6 +281,33 @@ def _closed_loop(params, opt, torque, end_tick, before_update):
         u, _ = firmware_step(schedule, k, x)
         x = plant_step(plant, x, u, torque, params.timing.firmware_period_s)
     return estimates
+
+
+def test_the_disturbance_estimate_is_kept_across_refinements_and_goals(params):
+    """A torque acting from tick 0: d̂ found by tick 100 stays through a refinement (150) and a new goal (300)."""
+    torque = np.array([3.0, -4.0, 2.0])
+    opt = Optimiser(params.robot, params.timing)
+    opt.set_goal(Goal(**GOAL_A, T_tick=300, goal_id=1))
+    refine = lambda o: o.set_goal(Goal(p_m=GOAL_A["p_m"] + [0, 0.004, 0], v_mps=GOAL_A["v_mps"], T_tick=300,
+                                       goal_id=1, revision=1))
+    rest = lambda o: o.set_goal(Goal(p_m=np.array([0, 0, 1.9]), v_mps=np.zeros(3), T_tick=600, goal_id=2))
+    estimates = _closed_loop(params, opt, torque, 400, {150: refine, 300: rest})
+    for k in (100, 150, 200, 250, 300, 350):  # off by at most 3.5e-4 N m (measured)
+        np.testing.assert_allclose(estimates[k], torque, rtol=0, atol=1e-3, err_msg=f"tick {k}")
+
+
+def test_forget_disturbance_drops_the_estimate_and_skips_one_estimate(params):
+    torque = np.array([3.0, -4.0, 2.0])
+    opt = Optimiser(params.robot, params.timing)
+    opt.set_goal(Goal(**GOAL_A, T_tick=400, goal_id=1))
+    forgotten = []
+    estimates = _closed_loop(params, opt, torque, 350, {200: lambda o: (o.forget_disturbance(), forgotten.append(o.disturbance))})
+    np.testing.assert_allclose(estimates[150], torque, rtol=0, atol=1e-3)
+    np.testing.assert_array_equal(forgotten[0], np.zeros(3))
+    np.testing.assert_array_equal(estimates[200], np.zeros(3))  # the residual at 200 would span the change
+    # Estimated afresh from the plan made at 200 (with d̂ = 0): off by 0.043 N m (measured), as the first estimate is.
+    np.testing.assert_allclose(estimates[250], torque, rtol=0, atol=0.15)
+    np.testing.assert_array_equal(opt.disturbance, estimates[300])
 
 
 def test_a_hand_over_from_a_forecast_state_keeps_the_disturbance_estimate(params):

@@ -30,8 +30,26 @@ the update forecasts from the state those schedules lead to at k + D
 (through the nonlinear model, whatever ``forecast`` says: this is a
 prediction of the robot, not a linearisation point).
 
+A moving goal. ``set_goal`` with the goal id being planned for and a higher
+``revision`` (a tracker's newer p, v, T for the same hit) is a refinement:
+the plan is kept, and the next update forecasts from the measured state
+with the existing gains, as any update does; only the final cost and the
+horizon change. A revision not above the current one is stale (ValueError);
+another id is a new goal (initial guess). When T moved, the M gains left
+from k + D are re-timed onto the N = T − k − D steps: step n uses gain
+⌊n M / N⌋, the whole schedule stretched or compressed, so the steep final
+gains still act at the new T and the forecast stays near the old one, where
+the linearisation was made. Extending by repeating the last gain instead
+(trimming when T came earlier) did no better when T moved by a few ms, and
+when it moved by tens of ms it broke 11 of 33 tracker-like runs
+(benchmarks/bench_refinement.py --first-T-error-ms 50 --T-step-ms 10): the final
+gain, built to null the error at T, held for even 3 steps past it drove the
+forecast to NaN.
+
 The disturbance estimate d̂ (below) is a property of the robot, not of the
-goal: it is kept across goals.
+goal: it is kept across refinements and new goals. ``forget_disturbance``
+drops it when the world changed (an impact is no constant torque), and the
+next update does not estimate, since its residual contains the change.
 
 Two measures beyond the paper, each switchable (OptimiserSettings):
 
@@ -55,7 +73,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Callable, Literal
 
 import numpy as np
 from numba import njit
@@ -71,6 +89,8 @@ from .schedule import GainSchedule, Timings
 
 __all__ = ["Goal", "OptimiserSettings", "Plan", "Optimiser", "warm_up"]
 
+InitialGuess = Callable[[Robot, Model, np.ndarray, np.ndarray, np.ndarray, int], tuple[np.ndarray, np.ndarray]]
+
 
 @dataclass(frozen=True)
 class Goal:
@@ -82,6 +102,7 @@ class Goal:
         T_tick: absolute firmware tick at which p and v are due.
         weights: cost weights.
         goal_id: id, so that schedules can name the goal they serve.
+        revision: refinement count of this goal id (a tracker's newer prediction of the same hit), >= 0.
     """
 
     p_m: np.ndarray
@@ -89,6 +110,7 @@ class Goal:
     T_tick: int
     weights: Weights = field(default_factory=Weights)
     goal_id: int = 0
+    revision: int = 0
 
     def __post_init__(self) -> None:
         for name in ("p_m", "v_mps"):
@@ -96,9 +118,13 @@ class Goal:
             if value.shape != (3,) or not np.all(np.isfinite(value)):
                 raise ValueError(f"Goal.{name}: expected 3 finite numbers, got {getattr(self, name)!r}")
             object.__setattr__(self, name, value)
-        if not isinstance(self.T_tick, (int, np.integer)):
-            raise ValueError(f"Goal.T_tick: expected an integer tick, got {self.T_tick!r}")
-        object.__setattr__(self, "T_tick", int(self.T_tick))
+        for name in ("T_tick", "revision"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+                raise ValueError(f"Goal.{name}: expected an integer, got {value!r}")
+            object.__setattr__(self, name, int(value))
+        if self.revision < 0:
+            raise ValueError(f"Goal.revision: expected an integer >= 0, got {self.revision}")
 
 
 @dataclass(frozen=True)
@@ -207,34 +233,72 @@ class Optimiser:
         robot: the controller's model of the robot (always the nominal one).
         timing: firmware and optimiser periods.
         settings: how Algorithm 1 is carried out.
+        initial_guess: the first forecast for a new goal, called as
+            ``initial_guess(robot, model, x, p, v, N) -> (x* (N + 1, 12), u* (N, 3))``.
     """
 
-    def __init__(self, robot: Robot, timing: Timing, *, settings: OptimiserSettings | None = None) -> None:
+    def __init__(
+        self,
+        robot: Robot,
+        timing: Timing,
+        *,
+        settings: OptimiserSettings | None = None,
+        initial_guess: InitialGuess = straight_line_forecast,
+    ) -> None:
         self.robot = robot
         self.timing = timing
         self.settings = settings or OptimiserSettings()
         self.model = Model.from_robot(robot)
+        self.initial_guess = initial_guess
         # The forecast integrates the nominal, frictionless model.
         self._forecast_plant = Plant(model=self.model, friction=None, substeps=self.settings.rollout_substeps)
         self.goal: Goal | None = None
-        self.plan: Plan | None = None  # the current goal's latest plan
+        self.plan: Plan | None = None  # the current goal's latest plan, which the next update warm-starts from
         self._handed_out: list[Plan] = []  # plans the firmware may still run, by first tick
         self._latest_tick = 0  # the latest tick planned from
         self._disturbance = np.zeros(3)
+        self._residual_spans_change = False
         self._schedule_id = 0
 
     # ------------------------------------------------------------------ goals
     def set_goal(self, goal: Goal) -> None:
-        """A new goal replaces the old one; the next update starts from the initial guess."""
+        """Set the goal the next updates plan for.
+
+        The same goal id with a higher revision is a refinement: the plan is
+        kept and the next update warm-starts from it. Another id is a new goal:
+        the next update starts from the initial guess.
+
+        Raises:
+            ValueError: ``goal`` is not a Goal, or it is a revision of the current
+                goal that is not newer than the one set (stale).
+        """
         if not isinstance(goal, Goal):
             raise ValueError(f"set_goal: expected a Goal, got {type(goal).__name__}")
+        current = self.goal
+        if current is not None and goal.goal_id == current.goal_id:
+            if goal.revision <= current.revision:
+                raise ValueError(
+                    f"set_goal: goal {goal.goal_id} revision {goal.revision} is stale: "
+                    f"expected a revision above {current.revision}, the one set"
+                )
+        else:
+            self.plan = None
         self.goal = goal
-        self.plan = None
 
+    # ------------------------------------------------------------ disturbance
     @property
     def disturbance(self) -> np.ndarray:
         """d̂, the constant unmodelled motor torque the next update starts from, (3,) [N m]."""
         return self._disturbance.copy()
+
+    def forget_disturbance(self) -> None:
+        """Reset d̂ to zero when the world changed (e.g. after an impact, which is not a constant torque).
+
+        The next update does not estimate: the measured state it would compare
+        with the forecast has the change in it.
+        """
+        self._disturbance = np.zeros(3)
+        self._residual_spans_change = True
 
     # ----------------------------------------------------------------- update
     def update(
@@ -334,16 +398,20 @@ class Optimiser:
     def _forecast(self, x_first: np.ndarray, first_tick: int, N: int, disturbance: np.ndarray):
         """systemForecast (Eq. 18-19) of the current plan, or the initial guess (Eq. 42-45) for a new goal.
 
+        A refinement may have moved T: the plan's remaining gains are re-timed
+        onto the new horizon (``_retimed``).
+
         Returns (x* (N + 1, 12), u* (N, 3)) for ticks first_tick … T.
         """
         plan, goal = self.plan, self.goal
         if plan is None or not (plan.first_tick <= first_tick < plan.end_tick):
-            return straight_line_forecast(self.robot, self.model, x_first, goal.p_m, goal.v_mps, N)
+            return self.initial_guess(self.robot, self.model, x_first, goal.p_m, goal.v_mps, N)
         j = first_tick - plan.first_tick
-        gains = plan.gains[j:]
+        steps = j + _retimed(plan.N - j, N)
+        gains = plan.gains[steps]
         if self.settings.forecast == "linear":
             xs, us = np.empty((N + 1, 12)), np.empty((N, 3))
-            _linear_forecast(plan.A_d[j:], plan.B_d[j:], gains, x_first, xs, us)
+            _linear_forecast(plan.A_d[steps], plan.B_d[steps], gains, x_first, xs, us)
             return xs, us
         return simulate_policy(self._forecast_plant, x_first, gains, disturbance, self.timing.firmware_period_s)
 
@@ -398,6 +466,9 @@ class Optimiser:
         due to what the model lacks, and the closed-loop sensitivity S maps a
         constant torque error onto it.
         """
+        if self._residual_spans_change:
+            self._residual_spans_change = False
+            return self._disturbance
         before = [p for p in self._handed_out if p.first_tick < tick]
         plan = before[-1] if before else None
         if plan is None or not self.settings.estimate_disturbance or tick - plan.first_tick > plan.N:
@@ -419,6 +490,16 @@ class Optimiser:
         return np.clip(estimate, -limit, limit)
 
 
+def _retimed(M: int, N: int) -> np.ndarray:
+    """Which of the M remaining plan steps serves each of the N steps to the goal time, (N,) int.
+
+    Proportional re-timing, step n ↦ ⌊n M / N⌋: the identity when T did not
+    move, else the whole remaining schedule stretched or compressed onto the
+    new horizon, so the final gains still act at the end (see the module docstring).
+    """
+    return (np.arange(N) * M) // N
+
+
 def warm_up(robot: Robot, timing: Timing, settings: OptimiserSettings | None = None) -> None:
     """Run two tiny updates and one long one so that nothing is loaded or mapped for the first time later.
 
@@ -430,10 +511,11 @@ def warm_up(robot: Robot, timing: Timing, settings: OptimiserSettings | None = N
     N = 300 took 7.0 ms instead of 4.6 (benchmarks/bench_optimiser.py machine).
     """
     optimiser = Optimiser(robot, timing, settings=settings)
-    optimiser.set_goal(Goal(p_m=np.array([0.0, 0.3, 1.85]), v_mps=np.array([0.5, 0.0, 0.0]), T_tick=20))
+    optimiser.set_goal(Goal(p_m=np.array([0.0, 0.3, 1.85]), v_mps=np.array([0.5, 0.0, 0.0]), T_tick=20, goal_id=1))
     optimiser.update(np.zeros(12), 0)
     optimiser.update(np.zeros(12), 5)
-    optimiser.set_goal(Goal(p_m=np.array([0.0, 0.3, 1.85]), v_mps=np.array([0.5, 0.0, 0.0]), T_tick=WARM_UP_HORIZON))
+    optimiser.set_goal(Goal(p_m=np.array([0.0, 0.3, 1.85]), v_mps=np.array([0.5, 0.0, 0.0]), T_tick=WARM_UP_HORIZON,
+                            goal_id=2))
     optimiser.update(np.zeros(12), 0)
 
 
