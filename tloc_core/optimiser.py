@@ -23,6 +23,34 @@ Each ``update(x, tick)`` (every 50 ms, from the measured state) does:
 The first update after a new goal uses the initial guess (Eq. 42-45) instead
 of step 1.
 
+With a latency D the schedule applies from k + D. Over ticks k … k + D − 1
+the firmware runs what it already has (at each tick the handed-out schedule
+that began last; zero torque where none covers it), so every iteration of
+the update forecasts from the state those schedules lead to at k + D
+(through the nonlinear model, whatever ``forecast`` says: this is a
+prediction of the robot, not a linearisation point).
+
+A moving goal. ``set_goal`` with the goal id being planned for and a higher
+``revision`` (a tracker's newer p, v, T for the same hit) is a refinement:
+the plan is kept, and the next update forecasts from the measured state
+with the existing gains, as any update does; only the final cost and the
+horizon change. A revision not above the current one is stale (ValueError);
+another id is a new goal (initial guess). When T moved, the M gains left
+from k + D are re-timed onto the N = T − k − D steps: step n uses gain
+⌊n M / N⌋, the whole schedule stretched or compressed, so the steep final
+gains still act at the new T and the forecast stays near the old one, where
+the linearisation was made. Extending by repeating the last gain instead
+(trimming when T came earlier) did no better when T moved by a few ms, and
+when it moved by tens of ms it broke 11 of 33 tracker-like runs
+(benchmarks/bench_refinement.py --first-T-error-ms 50 --T-step-ms 10): the final
+gain, built to null the error at T, held for even 3 steps past it drove the
+forecast to NaN.
+
+The disturbance estimate d̂ (below) is a property of the robot, not of the
+goal: it is kept across refinements and new goals. ``forget_disturbance``
+drops it when the world changed (an impact is no constant torque), and the
+next update does not estimate, since its residual contains the change.
+
 Two measures beyond the paper, each switchable (OptimiserSettings):
 
 * ``proximal_weight``: a Levenberg-Marquardt style term ρ |x_n − x*_n|² on
@@ -45,7 +73,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Callable, Literal
 
 import numpy as np
 from numba import njit
@@ -61,6 +89,8 @@ from .schedule import GainSchedule, Timings
 
 __all__ = ["Goal", "OptimiserSettings", "Plan", "Optimiser", "warm_up"]
 
+InitialGuess = Callable[[Robot, Model, np.ndarray, np.ndarray, np.ndarray, int], tuple[np.ndarray, np.ndarray]]
+
 
 @dataclass(frozen=True)
 class Goal:
@@ -72,6 +102,7 @@ class Goal:
         T_tick: absolute firmware tick at which p and v are due.
         weights: cost weights.
         goal_id: id, so that schedules can name the goal they serve.
+        revision: refinement count of this goal id (a tracker's newer prediction of the same hit), >= 0.
     """
 
     p_m: np.ndarray
@@ -79,6 +110,7 @@ class Goal:
     T_tick: int
     weights: Weights = field(default_factory=Weights)
     goal_id: int = 0
+    revision: int = 0
 
     def __post_init__(self) -> None:
         for name in ("p_m", "v_mps"):
@@ -86,9 +118,13 @@ class Goal:
             if value.shape != (3,) or not np.all(np.isfinite(value)):
                 raise ValueError(f"Goal.{name}: expected 3 finite numbers, got {getattr(self, name)!r}")
             object.__setattr__(self, name, value)
-        if not isinstance(self.T_tick, (int, np.integer)):
-            raise ValueError(f"Goal.T_tick: expected an integer tick, got {self.T_tick!r}")
-        object.__setattr__(self, "T_tick", int(self.T_tick))
+        for name in ("T_tick", "revision"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+                raise ValueError(f"Goal.{name}: expected an integer, got {value!r}")
+            object.__setattr__(self, name, int(value))
+        if self.revision < 0:
+            raise ValueError(f"Goal.revision: expected an integer >= 0, got {self.revision}")
 
 
 @dataclass(frozen=True)
@@ -159,6 +195,11 @@ class Plan:
     def N(self) -> int:
         return int(self.gains.shape[0])
 
+    @property
+    def end_tick(self) -> int:
+        """First tick past the plan."""
+        return self.first_tick + self.N
+
 
 @njit(cache=True)
 def _linear_forecast(A_d, B_d, gains, x0, xs, us):
@@ -192,36 +233,86 @@ class Optimiser:
         robot: the controller's model of the robot (always the nominal one).
         timing: firmware and optimiser periods.
         settings: how Algorithm 1 is carried out.
+        initial_guess: the first forecast for a new goal, called as
+            ``initial_guess(robot, model, x, p, v, N) -> (x* (N + 1, 12), u* (N, 3))``.
     """
 
-    def __init__(self, robot: Robot, timing: Timing, *, settings: OptimiserSettings | None = None) -> None:
+    def __init__(
+        self,
+        robot: Robot,
+        timing: Timing,
+        *,
+        settings: OptimiserSettings | None = None,
+        initial_guess: InitialGuess = straight_line_forecast,
+    ) -> None:
         self.robot = robot
         self.timing = timing
         self.settings = settings or OptimiserSettings()
         self.model = Model.from_robot(robot)
+        self.initial_guess = initial_guess
         # The forecast integrates the nominal, frictionless model.
         self._forecast_plant = Plant(model=self.model, friction=None, substeps=self.settings.rollout_substeps)
         self.goal: Goal | None = None
-        self.plan: Plan | None = None
+        self.plan: Plan | None = None  # the current goal's latest plan, which the next update warm-starts from
+        self._handed_out: list[Plan] = []  # plans the firmware may still run, by first tick
+        self._latest_tick = 0  # the latest tick planned from
+        self._disturbance = np.zeros(3)
+        self._residual_spans_change = False
         self._schedule_id = 0
 
     # ------------------------------------------------------------------ goals
     def set_goal(self, goal: Goal) -> None:
-        """A new goal replaces the old one; the next update starts from the initial guess."""
+        """Set the goal the next updates plan for.
+
+        The same goal id with a higher revision is a refinement: the plan is
+        kept and the next update warm-starts from it. Another id is a new goal:
+        the next update starts from the initial guess.
+
+        Raises:
+            ValueError: ``goal`` is not a Goal, or it is a revision of the current
+                goal that is not newer than the one set (stale).
+        """
         if not isinstance(goal, Goal):
             raise ValueError(f"set_goal: expected a Goal, got {type(goal).__name__}")
+        current = self.goal
+        if current is not None and goal.goal_id == current.goal_id:
+            if goal.revision <= current.revision:
+                raise ValueError(
+                    f"set_goal: goal {goal.goal_id} revision {goal.revision} is stale: "
+                    f"expected a revision above {current.revision}, the one set"
+                )
+        else:
+            self.plan = None
         self.goal = goal
-        self.plan = None
+
+    # ------------------------------------------------------------ disturbance
+    @property
+    def disturbance(self) -> np.ndarray:
+        """d̂, the constant unmodelled motor torque the next update starts from, (3,) [N m]."""
+        return self._disturbance.copy()
+
+    def forget_disturbance(self) -> None:
+        """Reset d̂ to zero when the world changed (e.g. after an impact, which is not a constant torque).
+
+        The next update does not estimate: the measured state it would compare
+        with the forecast has the change in it.
+        """
+        self._disturbance = np.zeros(3)
+        self._residual_spans_change = True
 
     # ----------------------------------------------------------------- update
-    def update(self, x_measured: np.ndarray, tick: int, *, latency_ticks: int = 0) -> GainSchedule:
+    def update(
+        self, x_measured: np.ndarray, tick: int, *, latency_ticks: int = 0, measured: bool = True
+    ) -> GainSchedule:
         """One Algorithm 1 update from the state measured at ``tick``.
 
         Args:
             x_measured: measured state x(0), (12,).
             tick: absolute firmware tick of the measurement.
             latency_ticks: the schedule applies from tick + latency_ticks (a delayed
-                optimiser plans from the state its previous policy forecasts there).
+                optimiser plans from the state the schedules it handed out lead to there).
+            measured: False when x is a forecast (a hand-over's state at the previous goal's T):
+                it holds nothing to estimate d̂ from, which is then kept.
 
         Returns:
             the gain schedule for ticks tick + latency_ticks … T − 1.
@@ -232,7 +323,8 @@ class Optimiser:
             raise ValueError("update: no goal set; call set_goal(Goal(...)) first")
         if latency_ticks < 0:
             raise ValueError(f"latency_ticks: expected >= 0, got {latency_ticks}")
-        first_tick = int(tick) + int(latency_ticks)
+        tick = int(tick)
+        first_tick = tick + int(latency_ticks)
         N = self.goal.T_tick - first_tick
         if N < 1:
             raise ValueError(
@@ -240,12 +332,17 @@ class Optimiser:
                 f"({self.timing.firmware_period_s * 1e3:g} ms), got T at tick {self.goal.T_tick}"
             )
         parts = dict(forecast_ms=0.0, linearise_ms=0.0, discretise_ms=0.0, dp_ms=0.0)
-        disturbance = self._estimate_disturbance(x, int(tick))
+        disturbance = self._estimate_disturbance(x, tick) if measured else self._disturbance
+        t0 = time.perf_counter()
+        x_first = self._state_at(first_tick, x, tick, disturbance)
+        parts["forecast_ms"] += (time.perf_counter() - t0) * 1e3
         for _ in range(self.settings.iterations_per_update):
             t0 = time.perf_counter()
-            x_star, u_star = self._forecast(x, int(tick), first_tick, N, disturbance)
+            x_star, u_star = self._forecast(x_first, first_tick, N, disturbance)
             parts["forecast_ms"] += (time.perf_counter() - t0) * 1e3
             self.plan = self._solve(first_tick, x_star, u_star, disturbance, parts)
+        self._disturbance = disturbance
+        self._hand_out(self.plan, tick)
         self._schedule_id += 1
         timings = Timings(**parts, total_ms=(time.perf_counter() - t_start) * 1e3)
         return GainSchedule(
@@ -258,24 +355,65 @@ class Optimiser:
         )
 
     # ------------------------------------------------------------ the parts
-    def _forecast(self, x: np.ndarray, tick: int, first_tick: int, N: int, disturbance: np.ndarray):
-        """systemForecast (Eq. 18-19), or the initial guess (Eq. 42-45) for a new goal.
+    def _state_at(self, first_tick: int, x: np.ndarray, tick: int, disturbance: np.ndarray) -> np.ndarray:
+        """The state at first_tick that the schedules handed out lead to from x at tick, (12,).
+
+        Over ticks tick … first_tick − 1 (the latency) the firmware runs what it
+        already has, whatever this update computes; every iteration starts there.
+        """
+        if first_tick == tick:
+            return x
+        gains = self._running_gains(tick, first_tick)
+        xs, _ = simulate_policy(self._forecast_plant, x, gains, disturbance, self.timing.firmware_period_s)
+        return xs[-1]
+
+    def _running_gains(self, start: int, end: int) -> np.ndarray:
+        """K̄ the firmware applies at ticks start … end − 1, (end − start, 3, 13).
+
+        As the firmware does: at each tick the handed-out plan that began last
+        (none covering the tick: zero gains, the safe zero torque).
+        """
+        gains = np.zeros((end - start, 3, 13))
+        plans = self._handed_out
+        for i, plan in enumerate(plans):
+            until = plans[i + 1].first_tick if i + 1 < len(plans) else end
+            lo, hi = max(start, plan.first_tick), min(end, until, plan.end_tick)
+            if lo < hi:
+                gains[lo - start : hi - start] = plan.gains[lo - plan.first_tick : hi - plan.first_tick]
+        return gains
+
+    def _hand_out(self, plan: Plan, tick: int) -> None:
+        """Note that the firmware runs ``plan`` from its first tick on (until a later-beginning one)."""
+        plans = sorted([p for p in self._handed_out if p.first_tick != plan.first_tick] + [plan],
+                       key=lambda p: p.first_tick)  # the newer wins a tie, as in the firmware
+        self._latest_tick = max(self._latest_tick, tick)
+        # No update measures a state more than two periods before the latest tick planned from (a hand-over
+        # plans from its goal's T, less than one period plus the latency ahead of the next update):
+        # drop the plans superseded before then.
+        oldest = self._latest_tick - 2 * self.timing.ticks_per_update
+        while len(plans) > 1 and plans[1].first_tick <= oldest:
+            plans.pop(0)
+        self._handed_out = plans
+
+    def _forecast(self, x_first: np.ndarray, first_tick: int, N: int, disturbance: np.ndarray):
+        """systemForecast (Eq. 18-19) of the current plan, or the initial guess (Eq. 42-45) for a new goal.
+
+        A refinement may have moved T: the plan's remaining gains are re-timed
+        onto the new horizon (``_retimed``).
 
         Returns (x* (N + 1, 12), u* (N, 3)) for ticks first_tick … T.
         """
-        plan = self.plan
-        if plan is None or not (plan.first_tick <= tick < plan.first_tick + plan.N):
-            goal = self.goal
-            return straight_line_forecast(self.robot, self.model, x, goal.p_m, goal.v_mps, N)
-        j = tick - plan.first_tick
-        gains = plan.gains[j:]
+        plan, goal = self.plan, self.goal
+        if plan is None or not (plan.first_tick <= first_tick < plan.end_tick):
+            return self.initial_guess(self.robot, self.model, x_first, goal.p_m, goal.v_mps, N)
+        j = first_tick - plan.first_tick
+        steps = j + _retimed(plan.N - j, N)
+        gains = plan.gains[steps]
         if self.settings.forecast == "linear":
-            xs, us = np.empty((gains.shape[0] + 1, 12)), np.empty((gains.shape[0], 3))
-            _linear_forecast(plan.A_d[j:], plan.B_d[j:], gains, x, xs, us)
-        else:
-            xs, us = simulate_policy(self._forecast_plant, x, gains, disturbance, self.timing.firmware_period_s)
-        skip = first_tick - tick  # latency: the new plan starts where the old policy gets to
-        return xs[skip:], us[skip:]
+            xs, us = np.empty((N + 1, 12)), np.empty((N, 3))
+            _linear_forecast(plan.A_d[steps], plan.B_d[steps], gains, x_first, xs, us)
+            return xs, us
+        return simulate_policy(self._forecast_plant, x_first, gains, disturbance, self.timing.firmware_period_s)
 
     def _solve(self, first_tick: int, x_star: np.ndarray, u_star: np.ndarray, disturbance: np.ndarray, parts) -> Plan:
         """Linearise along the forecast, discretise, linearise the final cost, run the DP."""
@@ -322,17 +460,20 @@ class Optimiser:
     def _estimate_disturbance(self, x: np.ndarray, tick: int) -> np.ndarray:
         """d̂ after comparing the measured state with what the applied policy predicts for this tick.
 
-        The prediction rolls the schedule the firmware actually ran (this plan's
-        gains, from its first state) through the nominal model with the current
-        d̂; the residual is then due to what the model lacks, and the closed-loop
-        sensitivity S maps a constant torque error onto it.
+        The prediction rolls the schedule the firmware ran last (the handed-out
+        plan that began last before this tick, from its first state) through
+        the nominal model with the d̂ it was built with; the residual is then
+        due to what the model lacks, and the closed-loop sensitivity S maps a
+        constant torque error onto it.
         """
-        plan = self.plan
-        if plan is None:
-            return np.zeros(3)
+        if self._residual_spans_change:
+            self._residual_spans_change = False
+            return self._disturbance
+        before = [p for p in self._handed_out if p.first_tick < tick]
+        plan = before[-1] if before else None
+        if plan is None or not self.settings.estimate_disturbance or tick - plan.first_tick > plan.N:
+            return self._disturbance
         j = tick - plan.first_tick
-        if not self.settings.estimate_disturbance or not (0 < j <= plan.N):
-            return plan.disturbance
         dt = self.timing.firmware_period_s
         predicted, _ = simulate_policy(self._forecast_plant, plan.x_star[0], plan.gains[:j], plan.disturbance, dt)
         S = _torque_sensitivity(plan.A_d[:j], plan.B_d[:j], plan.gains[:j])
@@ -342,11 +483,21 @@ class Optimiser:
         delta, *_ = np.linalg.lstsq(w[:, None] * S, w * residual, rcond=None)
         estimate = plan.disturbance + delta
         if not np.all(np.isfinite(estimate)):
-            return plan.disturbance
+            return self._disturbance
         # A constant unmodelled torque beyond what the motors could produce is not a disturbance
         # but a broken prediction (e.g. a schedule applied late): do not let it drive the plan.
         limit = self.settings.disturbance_limit_nm
         return np.clip(estimate, -limit, limit)
+
+
+def _retimed(M: int, N: int) -> np.ndarray:
+    """Which of the M remaining plan steps serves each of the N steps to the goal time, (N,) int.
+
+    Proportional re-timing, step n ↦ ⌊n M / N⌋: the identity when T did not
+    move, else the whole remaining schedule stretched or compressed onto the
+    new horizon, so the final gains still act at the end (see the module docstring).
+    """
+    return (np.arange(N) * M) // N
 
 
 def warm_up(robot: Robot, timing: Timing, settings: OptimiserSettings | None = None) -> None:
@@ -360,10 +511,11 @@ def warm_up(robot: Robot, timing: Timing, settings: OptimiserSettings | None = N
     N = 300 took 7.0 ms instead of 4.6 (benchmarks/bench_optimiser.py machine).
     """
     optimiser = Optimiser(robot, timing, settings=settings)
-    optimiser.set_goal(Goal(p_m=np.array([0.0, 0.3, 1.85]), v_mps=np.array([0.5, 0.0, 0.0]), T_tick=20))
+    optimiser.set_goal(Goal(p_m=np.array([0.0, 0.3, 1.85]), v_mps=np.array([0.5, 0.0, 0.0]), T_tick=20, goal_id=1))
     optimiser.update(np.zeros(12), 0)
     optimiser.update(np.zeros(12), 5)
-    optimiser.set_goal(Goal(p_m=np.array([0.0, 0.3, 1.85]), v_mps=np.array([0.5, 0.0, 0.0]), T_tick=WARM_UP_HORIZON))
+    optimiser.set_goal(Goal(p_m=np.array([0.0, 0.3, 1.85]), v_mps=np.array([0.5, 0.0, 0.0]), T_tick=WARM_UP_HORIZON,
+                            goal_id=2))
     optimiser.update(np.zeros(12), 0)
 
 
