@@ -3,12 +3,18 @@
     python -m nodes.experiments a b c          # some
     python -m nodes.experiments --all          # all, Monte Carlo included
     python -m nodes.experiments goal --p 0.3 0.5 1.6 --v 0 -2 0 --T 0.5
+    python -m nodes.experiments throw --release 4 0.5 1.5 --velocity -4.5 -0.5 3.5 [--camera perfect]
+    python -m nodes.experiments catch --throws 100 --seed 1 [--camera perfect] [--json FILE]
 
 Every experiment starts upright at rest and runs the in-process multi-rate loop
 (tloc_core.sim, through tloc_core.experiments) up to exactly t = T. (Importing the
 nodes package first sets one BLAS thread per process.) Monte Carlo runs its plants in parallel
 worker processes with a progress bar and writes a scatter plot like the
 paper's Figure 11.
+
+``throw`` and ``catch`` play the ball game (tloc_core.game): one given throw, or N
+generated playable throws in sequence, each from the upright rest, seeded per
+throw so that the worker processes give the same results as one process.
 """
 
 from __future__ import annotations
@@ -26,9 +32,12 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from tloc_core.ball import default_ball_world
 from tloc_core.experiments import EXPERIMENT_ORDER, monte_carlo_plants, monte_carlo_summary, run_goal, run_single
 from tloc_core.optimiser import OptimiserSettings, warm_up
-from tloc_core.params import Experiment, Parameters, Robot, load_parameters
+from tloc_core.game import Game, GameSettings, ThrowResult, catch_summary, generated_throw, make_game, play_throw, throw_rngs
+from tloc_core.params import Experiment, Parameters, Robot, default_parameters, load_parameters
+from tloc_core.throws import Throw
 
 __all__ = ["run_experiment", "main"]
 
@@ -148,7 +157,8 @@ def _parser() -> argparse.ArgumentParser:
             "Table 3: desired and reached bat position and velocity at exactly t = T, the errors, peak torque per "
             "axis and optimiser timing. 'goal' runs an arbitrary goal instead."
         ),
-        epilog=f"Experiments: {', '.join(EXPERIMENT_ORDER)}. Example: python -m nodes.experiments a c --json out.json",
+        epilog=f"Experiments: {', '.join(EXPERIMENT_ORDER)}. Example: python -m nodes.experiments a c --json out.json. "
+               "The ball game: python -m nodes.experiments throw --help, python -m nodes.experiments catch --help",
     )
     parser.add_argument("names", nargs="*", metavar="NAME", help="experiments to run, or 'goal' (with --p --v --T)")
     parser.add_argument("--all", action="store_true", help="run every experiment, Monte Carlo included")
@@ -186,7 +196,171 @@ def _settings(args: argparse.Namespace) -> OptimiserSettings:
     )
 
 
+# ------------------------------------------------------------- the ball game
+
+class _OneLineParser(argparse.ArgumentParser):
+    """A user mistake is one line on stderr and exit code 2 (no usage block)."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        print(f"{self.prog}: error: {message}", file=sys.stderr)
+        raise SystemExit(2)
+
+
+def _game_parser(command: str) -> argparse.ArgumentParser:
+    what = {"throw": "Play one throw: the camera, the tracker refining the goal every 50 ms, the hit, the return "
+                     "to rest; print where the ball went.",
+            "catch": "Play N generated playable throws in sequence (each from the upright rest) and print the "
+                     "summary: hit rate, landing error, peak torque, rest error."}[command]
+    parser = _OneLineParser(prog=f"python -m nodes.experiments {command}", description=what)
+    if command == "throw":
+        parser.add_argument("--release", type=float, nargs=3, required=True, metavar=("X", "Y", "Z"),
+                            help="release point of the ball centre [m]")
+        parser.add_argument("--velocity", type=float, nargs=3, required=True, metavar=("VX", "VY", "VZ"),
+                            help="release velocity [m/s]")
+        parser.add_argument("--target", type=float, nargs=3, metavar=("X", "Y", "Z"),
+                            help="where the ball shall go [m] (default: the release point, back to the thrower)")
+        parser.add_argument("--release-time", type=float, default=0.0, metavar="SECONDS",
+                            help="release time after the start [s] (default: %(default)s)")
+    else:
+        parser.add_argument("--throws", type=int, required=True, metavar="N", help="number of throws")
+        parser.add_argument("--workers", type=int, default=2, help="worker processes (default: %(default)s)")
+        parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--seed", type=int, default=1, help="seed of the throws and the camera (default: %(default)s)")
+    parser.add_argument("--camera", choices=("perfect", "default"), default="default",
+                        help="perfect: no noise, no misses; default: the reference stereo camera (default: %(default)s)")
+    parser.add_argument("--restart-each-refinement", action="store_true",
+                        help="send every goal revision as a new goal id: the optimiser restarts from the initial "
+                             "guess instead of warm-starting")
+    parser.add_argument("--json", type=Path, metavar="FILE", help="write the results (SI units)")
+    return parser
+
+
+_GAME: Game | None = None
+
+
+def _game(camera: str) -> Game:
+    return make_game(default_parameters(), default_ball_world(), perfect_camera=camera == "perfect")
+
+
+def _catch_init(camera: str, settings: GameSettings) -> None:
+    global _GAME
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(1)
+    warm_up(default_parameters().robot, default_parameters().timing, settings.optimiser)
+    _GAME = _game(camera)
+
+
+def _catch_task(args: tuple[int, int, GameSettings]) -> ThrowResult:
+    index, seed, settings = args
+    return play_generated(_GAME, seed=seed, index=index, settings=settings)
+
+
+def play_generated(game: Game, *, seed: int, index: int, settings: GameSettings) -> ThrowResult:
+    """Throw ``index`` of the sequence seeded ``seed``: generated and played with its own rngs."""
+    throw_rng, camera_rng = throw_rngs(seed, index)
+    throw = generated_throw(game, throw_rng, ball_id=index + 1, settings=settings)
+    return play_throw(game, throw, rng=camera_rng, settings=settings)
+
+
+def play_catch(*, throws: int, seed: int, camera: str, settings: GameSettings, workers: int,
+               progress: bool) -> list[ThrowResult]:
+    """N generated throws, in ``workers`` processes (1: in this one); the same results either way."""
+    from tqdm import tqdm
+
+    tasks = [(i, seed, settings) for i in range(throws)]
+    bar = dict(total=throws, desc="catch", disable=not progress, file=sys.stderr)
+    if workers <= 1:
+        _catch_init(camera, settings)
+        return list(tqdm(map(_catch_task, tasks), **bar))
+    context = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=_catch_init,
+                             initargs=(camera, settings)) as pool:
+        return list(tqdm(pool.map(_catch_task, tasks), **bar))
+
+
+def _fmt(value: float | None, scale: float = 1.0, digits: int = 1) -> str:
+    return "—" if value is None else f"{value * scale:.{digits}f}"
+
+
+def format_throw(r: dict[str, Any]) -> str:
+    """One throw's outcome in a few lines (mm, m/s, N m)."""
+    if not r["playable"]:
+        return f"not played: {r['reason']}; no goal sent, the robot stayed at rest"
+    vec = lambda a, s=1.0, d=2: "—" if a is None else "(" + ", ".join(f"{x * s:.{d}f}" for x in a) + ")"  # noqa: E731
+    lines = [
+        f"hit: {'yes' if r['hit'] else 'NO'} at {_fmt(r['contact_time_s'], 1, 4)} s (last revision's T "
+        f"{_fmt(r['planned_T_s'], 1, 4)} s, {r['goal_revisions']} goal revisions)",
+        f"ball at contact {vec(r['contact_ball_position_m'], 1e3, 1)} mm, velocity in "
+        f"{vec(r['ball_velocity_before_mps'])} m/s, out {vec(r['ball_velocity_after_mps'])} m/s",
+        f"bat at contact {vec(r['bat_position_at_contact_m'], 1e3, 1)} mm, velocity {vec(r['bat_velocity_at_contact_mps'])} m/s, "
+        f"normal {vec(r['contact_normal'], 1, 3)}, m_eff {_fmt(r['effective_mass_kg'], 1, 3)} kg, "
+        f"impulse {_fmt(r['impulse_ns'], 1, 3)} N s",
+        f"target {vec(r['target_m'], 1e3, 0)} mm: landing error {_fmt(r['landing_error_m'], 1e3)} mm",
+        f"peak |u| {vec(r['peak_torque_nm'], 1, 1)} N m; rest error {_fmt(r['rest_error_m'], 1e3, 3)} mm",
+    ]
+    return "\n".join(lines)
+
+
+def format_catch(summary: dict[str, Any]) -> str:
+    """The catch summary as a table (mm and N m)."""
+    rows = [("landing error [mm] (hits)", summary["landing_error_m"], 1e3, 1),
+            ("peak |u| max over axes [N m]", summary["peak_torque_nm"], 1.0, 1),
+            ("rest error [mm]", summary["rest_error_m"], 1e3, 3),
+            ("goal revisions", summary["goal_revisions"], 1.0, 0),
+            ("m_eff rel. error, first revision [%]", summary["effective_mass_relative_error_first_revision"], 100, 2),
+            ("m_eff rel. error, last revision [%]", summary["effective_mass_relative_error_last_revision"], 100, 2)]
+    header = f"{'':<38} {'median':>9} {'p95':>9} {'max':>9}"
+    lines = [f"hit rate {summary['hits']}/{summary['throws']} = {summary['hit_rate'] * 100:.1f} % "
+             f"({summary['unplayable']} not played)", header, "-" * len(header)]
+    for name, d, scale, digits in rows:
+        lines.append(f"{name:<38} {_fmt(d['median'], scale, digits):>9} {_fmt(d['p95'], scale, digits):>9} "
+                     f"{_fmt(d['max'], scale, digits):>9}")
+    lines.append("peak |u| per axis, max over throws [N m]: "
+                 + ", ".join(f"{v:.1f}" for v in summary["peak_torque_per_axis_max_nm"]))
+    return "\n".join(lines)
+
+
+def _write_json(path: Path, payload: dict[str, Any]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(payload, indent=2))
+    print(f"results written to {path}")
+
+
+def main_game(command: str, argv: Sequence[str]) -> int:
+    """``throw`` or ``catch`` (see the module docstring)."""
+    parser = _game_parser(command)
+    args = parser.parse_args(argv)
+    settings = GameSettings(warm_start=not args.restart_each_refinement)
+    common = {"camera": args.camera, "seed": args.seed, "warm_start": settings.warm_start}
+    if command == "throw":
+        try:
+            throw = Throw(1, args.release_time, np.array(args.release), np.array(args.velocity),
+                          None if args.target is None else np.array(args.target))
+            game = _game(args.camera)
+            warm_up(game.params.robot, game.params.timing, settings.optimiser)
+            result = play_throw(game, throw, rng=np.random.default_rng(args.seed), settings=settings).as_dict()
+        except ValueError as error:
+            parser.error(str(error))
+        print(format_throw(result))
+        if args.json is not None:
+            _write_json(args.json, {"throw": result, **common})
+        return 0
+    if args.throws < 1 or args.workers < 1:
+        parser.error(f"--throws and --workers: expected >= 1, got {args.throws} and {args.workers}")
+    results = play_catch(throws=args.throws, seed=args.seed, camera=args.camera, settings=settings,
+                         workers=args.workers, progress=not args.no_progress)
+    summary = catch_summary(results)
+    print(format_catch(summary))
+    if args.json is not None:
+        _write_json(args.json, {"summary": summary, "throws": [r.as_dict() for r in results], **common})
+    return 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv and argv[0] in ("throw", "catch"):
+        return main_game(argv[0], argv[1:])
     parser = _parser()
     args = parser.parse_args(argv)
     try:
