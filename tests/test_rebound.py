@@ -101,13 +101,13 @@ def test_first_reach_time_of_a_straight_line():
     offset = np.array([0.1, -0.05, 0.2])
     settings = ReboundSettings()
     path = flight_path(straight, s0, settings.sample_s, 400)
-    t = first_reach_time(straight, path, 2.0, offset_m=offset, centre_m=centre, radius_m=radius)
+    t = first_reach_time(path, 2.0, offset_m=offset, centre_m=centre, radius_m=radius)
     r, v = s0[:3] - offset - centre, s0[3:]
     a, b, c = v @ v, 2 * r @ v, r @ r - radius**2
     assert t - 2.0 == pytest.approx((-b - math.sqrt(b * b - 4 * a * c)) / (2 * a), abs=1e-9)
-    assert first_reach_time(straight, path, 0.0, offset_m=np.array([0.0, 3.0, 0.0]), centre_m=centre,
+    assert first_reach_time(path, 0.0, offset_m=np.array([0.0, 3.0, 0.0]), centre_m=centre,
                             radius_m=radius) is None
-    assert math.isnan(first_reach_time(straight, path, 0.0, offset_m=np.zeros(3), centre_m=s0[:3], radius_m=1.0))
+    assert math.isnan(first_reach_time(path, 0.0, offset_m=np.zeros(3), centre_m=s0[:3], radius_m=1.0))
 
 
 def test_bat_velocity_is_the_smallest_tangent_one():
@@ -142,10 +142,10 @@ def test_round_trip_the_impact_returns_the_ball_to_the_target(intercepts, robot,
         assert hit.effective_mass_kg == effective_mass_kg(robot, model, hit.q_rad, hit.n)
         # The impact with the planned bat velocity sends the ball off with v_out ...
         after = _twin_impact(before[3:], hit.v_mps, hit.n, hit.effective_mass_kg)
-        np.testing.assert_allclose(after, hit.ball_velocity_out_mps, atol=1e-6)  # measured 2.6e-7 m/s
+        np.testing.assert_allclose(after, hit.ball_velocity_out_mps, atol=1e-6)  # measured 1.1e-7 m/s
         # ... and its flight passes the target within the solver's tolerances.
         miss = _closest_distance(np.concatenate([before[:3], after]), target, hit.flight_time_s + 0.1)
-        assert miss < 1e-6, miss  # the arc's tolerance; measured 2.4e-7 m
+        assert miss < 1e-6, miss  # the arc's tolerance; measured 1.5e-7 m
 
 
 def test_T_is_the_first_intersection(intercepts, robot):
@@ -162,9 +162,9 @@ def test_the_fixed_point_is_one(intercepts, robot, model):
         delta = arc.velocity_mps - hit.ball_velocity_in_mps
         np.testing.assert_allclose(delta / np.linalg.norm(delta), hit.n, atol=1e-6)
         path = flight_path(BALL, np.array(s0), 0.005, 400)
-        T = first_reach_time(BALL, path, 0.0, offset_m=RHO * hit.n, centre_m=robot.pivot_m, radius_m=0.9)
+        T = first_reach_time(path, 0.0, offset_m=RHO * hit.n, centre_m=robot.pivot_m, radius_m=0.9)
         assert T == pytest.approx(hit.T_s, abs=1e-9)
-        assert 2 <= hit.iterations <= 10  # measured 4-7 from the radial start
+        assert 2 <= hit.iterations <= 6  # measured 3-4 secant turns from the radial start
 
 
 def test_warm_start_from_the_previous_intercept(intercepts, robot, model):
@@ -174,8 +174,16 @@ def test_warm_start_from_the_previous_intercept(intercepts, robot, model):
         cold = inverse_rebound(later, 0.05, np.array(s0[:3]), world=WORLD, robot=robot, model=model)
         warm = inverse_rebound(later, 0.05, np.array(s0[:3]), world=WORLD, robot=robot, model=model, previous=hit)
         assert warm.iterations == 1 < cold.iterations
-        assert warm.T_s == pytest.approx(cold.T_s, abs=1e-8)  # measured 4e-9 s
-        np.testing.assert_allclose(warm.v_mps, cold.v_mps, atol=1e-6)  # measured 2.7e-7 m/s
+        assert warm.T_s == pytest.approx(cold.T_s, abs=1e-8)  # measured 2.7e-9 s
+        np.testing.assert_allclose(warm.v_mps, cold.v_mps, atol=1e-6)  # measured 1.9e-7 m/s
+
+
+def test_a_warm_start_from_another_throws_intercept_finds_the_same_hit(intercepts, robot, model):
+    for s0, hit in zip(PLAYABLE, intercepts):
+        for other in intercepts:
+            again = inverse_rebound(np.array(s0), 0.0, np.array(s0[:3]), world=WORLD, robot=robot, model=model,
+                                    previous=other)
+            assert again.playable and again.T_s == pytest.approx(hit.T_s, abs=2e-8)  # measured 6e-9 s
 
 
 def test_a_late_estimate_inside_the_reach_shell_finds_the_same_hit(intercepts, robot, model):
@@ -185,8 +193,8 @@ def test_a_late_estimate_inside_the_reach_shell_finds_the_same_hit(intercepts, r
         inside = np.flatnonzero(np.linalg.norm(path[:, :3] - robot.pivot_m, axis=1) < 0.9 + RHO)
         late = int(inside[0]) + (round(hit.T_s / 1e-3) - int(inside[0])) // 2
         again = inverse_rebound(path[late], late * 1e-3, np.array(s0[:3]), world=WORLD, robot=robot, model=model)
-        assert again.playable and again.T_s == pytest.approx(hit.T_s, abs=1e-8)
-        np.testing.assert_allclose(again.v_mps, hit.v_mps, atol=1e-6)
+        assert again.playable and again.T_s == pytest.approx(hit.T_s, abs=1e-10)  # measured 3.5e-12 s
+        np.testing.assert_allclose(again.v_mps, hit.v_mps, atol=1e-9)  # measured 8e-11 m/s
 
 
 def test_forecast_configuration_sets_the_effective_mass(intercepts, robot, model):

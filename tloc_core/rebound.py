@@ -16,10 +16,11 @@ dv₀/dτ = −Φ_bv⁻¹ ḃ(τ), so the optimal τ is the root of
     φ(τ) = v₀(τ)ᵀ Φ_bv⁻¹ ḃ(τ) = −½ d‖v₀‖²/dτ
 
 (without drag: v₀ ⊥ ḃ(τ), the classical minimum-speed arc; its
-τ* = √(2‖X − b₀‖/g) starts the search), found by the secant method. Tolerances:
-the flight passes within ``target_tolerance_m`` (1 µm) of X; τ is converged to
-``arc_time_tolerance_s``, where ‖v₀‖ is flat, so the speed is minimal to
-second order in that error.
+τ* = √(2‖X − b₀‖/g) starts the search), found by the secant method, each
+new τ starting its Newton from v₀ carried along by dv₀/dτ. Tolerances: the
+flight passes within ``target_tolerance_m`` (1 µm) of X; the next secant step
+is below ``arc_time_tolerance_s``, where ‖v₀‖ is flat, so the speed is
+minimal to second order in that error.
 
 Inverse rebound. The impulse only changes the normal component, so
 
@@ -27,18 +28,23 @@ Inverse rebound. The impulse only changes the normal component, so
 
 and p must lie on the workspace sphere: T is the FIRST t with
 ‖b(t) − ρ n − c‖ = R along the predicted flight (bracketed on a grid of
-``sample_s``, refined by Newton on flight_step to ``time_tolerance_s``). The
+``sample_s``, refined to ``time_tolerance_s`` on the cubic Hermite
+interpolant of the samples' positions and velocities). The
 flight is searched from the estimate's time t₀ — or, when the ball is already
 inside the reach shell ‖b − c‖ < R + ρ (a late frame), from where it entered
 it, flown backwards, so that every frame solves for the same hit; a T before
-t₀ is then "too late". v_out depends on b(T), T on n and n
-on v_out: the fixed point n_{k+1} = N(T(n_k)) is iterated from the radial
-normal at the first entry of the ball into the reach shell (‖b − c‖ = R + ρ),
-or from a previous intercept's n. One turn moves n by a small fraction of the
-last change (T moves by ~ρ δn / (ḃ·r̂) and n by ~δb/‖X − b‖), so it converges
-linearly; it stops when ‖n_{k+1} − n_k‖ < ``normal_tolerance`` (1e-6: the
-bat point moves by ρ·1e-6 = 0.3 µm, T by about ρ·1e-6/‖ḃ‖ < 0.1 µs, the
-impulse's direction by 1e-6 rad), T being T(n) of the last n.
+t₀ is then "too late". v_out depends on b(T), T on n and n on v_out: with n(T) the normal
+from the arc at b(T) and T(n) the first crossing for a fixed n, the intercept
+is the fixed point T = T(n(T)). It is solved by the secant method on
+g(T) = T(n(T)) − T (the plain step T ← T(n(T)) first, and wherever the secant
+leaves the predicted path), from T(n₀) with n₀ the radial normal where the
+ball enters the reach shell ‖b − c‖ = R + ρ, or a previous intercept's n. The
+plain step alone contracts by ~ρ ‖dn/dT‖ / (ḃ·r̂), a few per cent per turn, but
+more where the ball meets the sphere at a glancing angle; the secant does not
+depend on it. It stops when |g| < ``fixed_point_tolerance_s`` (1e-7 s: the
+ball moves less than 2 µm in it); the result is T = T(n) of the last n, so p
+lies on the sphere to ``time_tolerance_s``, and n is the arc's normal at a
+b(T) within 2 µm of b(T(n)).
 
 The bat's normal speed follows from the impact law (impulse j = m_b ‖v_out − ḃ‖):
 
@@ -73,8 +79,9 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
-from .ball import Ball, BallWorld, check_ball_state, flight_path, flight_step, flight_transition
+from .ball import Ball, BallWorld, _rk4_variational, check_ball_state, flight_path, flight_step
 from .dynamics import Model
 from .impact import effective_mass_kg
 from .initial_guess import desired_joint_state
@@ -92,7 +99,7 @@ class ReboundSettings:
         horizon_s: how far ahead of the estimate the flight is searched for the intercept [s].
         sample_s: grid on which the first crossing of the sphere is bracketed [s].
         time_tolerance_s: the intercept time T is refined to this [s].
-        normal_tolerance: the fixed point stops when n moves less than this [-].
+        fixed_point_tolerance_s: the fixed point stops when T(n(T)) is this close to T [s].
         max_iterations: fixed-point turns before giving up (unplayable: did not converge).
         target_tolerance_m: the outgoing flight passes this close to the target [m].
         arc_time_tolerance_s: the secant on the outgoing flight time stops at this step [s].
@@ -103,7 +110,7 @@ class ReboundSettings:
     horizon_s: float = 2.0
     sample_s: float = 0.005
     time_tolerance_s: float = 1e-9
-    normal_tolerance: float = 1e-6
+    fixed_point_tolerance_s: float = 1e-7
     max_iterations: int = 40
     target_tolerance_m: float = 1e-6
     arc_time_tolerance_s: float = 1e-7
@@ -111,7 +118,7 @@ class ReboundSettings:
     min_radial_angle_rad: float = math.radians(5.0)
 
     def __post_init__(self) -> None:
-        for name in ("horizon_s", "sample_s", "time_tolerance_s", "normal_tolerance", "target_tolerance_m",
+        for name in ("horizon_s", "sample_s", "time_tolerance_s", "fixed_point_tolerance_s", "target_tolerance_m",
                      "arc_time_tolerance_s", "arc_step_s", "min_radial_angle_rad"):
             value = float(getattr(self, name))
             if not (math.isfinite(value) and value > 0.0):
@@ -140,26 +147,38 @@ def _arc_substeps(tau: float, settings: ReboundSettings) -> int:
     return max(1, math.ceil(abs(tau) / settings.arc_step_s))
 
 
+@njit(cache=True)
+def _shoot_kernel(b0, target, tau, v_guess, g, k, substeps, tolerance, max_iterations):
+    """Newton on v₀ for b(τ; b0, v₀) = target: (converged, v₀ (3,), state at τ (6,), Φ (6, 6))."""
+    s0 = np.empty(6)
+    s0[:3] = b0
+    v = v_guess.copy()
+    for _ in range(max_iterations):
+        s0[3:] = v
+        s, Phi = _rk4_variational(s0, g, k, tau, substeps)
+        miss = s[:3] - target
+        if math.sqrt(np.dot(miss, miss)) < tolerance:
+            return True, v, s, Phi
+        v = v - np.linalg.solve(np.ascontiguousarray(Phi[:3, 3:]), miss)
+        if not np.isfinite(v).all():
+            break
+    return False, v, s, Phi
+
+
 def shoot(ball: Ball, b0: np.ndarray, target_m: np.ndarray, flight_time_s: float, v_guess: np.ndarray, *,
           settings: ReboundSettings = ReboundSettings(), max_iterations: int = 12
           ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
     """The launch velocity v₀ (3,) [m/s] from b0 (3,) [m] whose flight is at target_m (3,) after flight_time_s [s].
 
-    Newton on v₀ from v_guess (3,) with the Jacobian Φ_bv; stops when the miss is below
-    ``settings.target_tolerance_m``. Returns (v₀ (3,), the state at the target (6,), Φ (6, 6)),
-    or None when it does not converge (a target out of reach in that time).
+    Newton on v₀ from v_guess (3,) with the Jacobian Φ_bv (compiled, on ``ball.flight_transition``'s
+    kernel); stops when the miss is below ``settings.target_tolerance_m``. Returns (v₀ (3,), the state
+    at the target (6,), Φ (6, 6)), or None when it does not converge (a target out of reach in that time).
     """
-    v = np.array(v_guess, dtype=float)
-    substeps = _arc_substeps(flight_time_s, settings)
-    for _ in range(max_iterations):
-        s, Phi = flight_transition(ball, np.concatenate([b0, v]), flight_time_s, substeps=substeps)
-        miss = s[:3] - target_m
-        if np.linalg.norm(miss) < settings.target_tolerance_m:
-            return v, s, Phi
-        v = v - np.linalg.solve(Phi[:3, 3:], miss)
-        if not np.isfinite(v).all():
-            return None
-    return None
+    ok, v, s, Phi = _shoot_kernel(_vec3(b0, "b0"), _vec3(target_m, "target_m"), float(flight_time_s),
+                                  _vec3(v_guess, "v_guess"), ball.gravity_mps2, ball.drag_per_mass_1pm,
+                                  _arc_substeps(flight_time_s, settings), settings.target_tolerance_m,
+                                  int(max_iterations))
+    return (v, s, Phi) if ok else None
 
 
 def lowest_speed_arc(ball: Ball, b0: np.ndarray, target_m: np.ndarray, *,
@@ -207,39 +226,65 @@ def lowest_speed_arc(ball: Ball, b0: np.ndarray, target_m: np.ndarray, *,
     return None
 
 
-def first_reach_time(ball: Ball, path: np.ndarray, t0_s: float, *, offset_m: np.ndarray, centre_m: np.ndarray,
-                     radius_m: float, settings: ReboundSettings = ReboundSettings()) -> float | None:
-    """The first t > t0_s [s] with ‖b(t) − offset − centre‖ = radius, coming from outside; None if the path never does.
+@njit(cache=True)
+def _hermite(p0, v0, p1, v1, h, u):
+    """The cubic through (p0, h·v0) at u = 0 and (p1, h·v1) at u = 1, and its u-derivative, at u."""
+    u2, u3 = u * u, u * u * u
+    x = (2 * u3 - 3 * u2 + 1) * p0 + (u3 - 2 * u2 + u) * h * v0 + (3 * u2 - 2 * u3) * p1 + (u3 - u2) * h * v1
+    dx = (6 * u2 - 6 * u) * p0 + (3 * u2 - 4 * u + 1) * h * v0 + (6 * u - 6 * u2) * p1 + (3 * u2 - 2 * u) * h * v1
+    return x, dx
+
+
+@njit(cache=True)
+def _first_crossing(path, shift, radius, h, tolerance):
+    """(i, dt): the first sample i inside ‖b − shift‖ <= radius and the crossing at sample i − 1 plus dt [s];
+    i = 0: inside from the start; i = −1: never inside."""
+    for i in range(path.shape[0]):
+        p1 = path[i, :3] - shift
+        d1 = math.sqrt(np.dot(p1, p1))
+        if d1 > radius:
+            continue
+        if i == 0:
+            return 0, 0.0
+        p0, v0, v1 = path[i - 1, :3] - shift, path[i - 1, 3:], path[i, 3:]
+        gap0 = math.sqrt(np.dot(p0, p0)) - radius
+        lo, hi = 0.0, 1.0
+        u = gap0 / (gap0 - (d1 - radius))
+        for _ in range(60):
+            x, dx = _hermite(p0, v0, p1, v1, h, u)
+            distance = math.sqrt(np.dot(x, x))
+            value = distance - radius
+            if value > 0.0:
+                lo = u
+            else:
+                hi = u
+            slope = np.dot(x, dx) / distance
+            u_next = u - value / slope if slope < 0.0 else -1.0
+            if not lo < u_next < hi:
+                u_next = 0.5 * (lo + hi)
+            if abs(u_next - u) * h < tolerance:
+                return i, u_next * h
+            u = u_next
+        return i, u * h
+    return -1, 0.0
+
+
+def first_reach_time(path: np.ndarray, t0_s: float, *, offset_m: np.ndarray, centre_m: np.ndarray, radius_m: float,
+                     settings: ReboundSettings = ReboundSettings()) -> float | None:
+    """The first t >= t0_s [s] with ‖b(t) − offset − centre‖ = radius, coming from outside; None if the path never
+    does, NaN if it starts inside.
 
     ``path`` (K, 6) is the flight sampled every ``settings.sample_s`` from t0_s. The crossing is
-    bracketed on the samples and refined by Newton on ``flight_step`` from the sample before it
-    (bisection when a step leaves the bracket). Returns NaN when the path starts inside.
+    bracketed on the samples and refined to ``settings.time_tolerance_s`` by Newton (bisection when a
+    step leaves the bracket) on the cubic Hermite interpolant of the bracket's positions and
+    velocities, whose error h⁴/384 · ‖d⁴b/dt⁴‖ is ~1e-11 m at h = 5 ms.
     """
-    gap = np.linalg.norm(path[:, :3] - offset_m - centre_m, axis=1) - radius_m
-    if gap[0] <= 0.0:
+    shift = np.asarray(offset_m, dtype=float) + np.asarray(centre_m, dtype=float)
+    h = settings.sample_s
+    i, dt = _first_crossing(np.ascontiguousarray(path), shift, float(radius_m), h, settings.time_tolerance_s)
+    if i == 0:
         return math.nan
-    inside = np.flatnonzero(gap <= 0.0)
-    if inside.size == 0:
-        return None
-    i = int(inside[0])
-    start, h = path[i - 1], settings.sample_s
-    lo, hi = 0.0, h
-    dt = h * gap[i - 1] / (gap[i - 1] - gap[i])
-    for _ in range(60):
-        s = flight_step(ball, start, dt)
-        r = s[:3] - offset_m - centre_m
-        distance = float(np.linalg.norm(r))
-        value = distance - radius_m
-        lo, hi = (dt, hi) if value > 0.0 else (lo, dt)
-        slope = float(r @ s[3:]) / distance
-        step = -value / slope if slope < 0.0 else math.inf
-        dt_next = dt + step
-        if not lo < dt_next < hi:
-            dt_next = 0.5 * (lo + hi)
-        if abs(dt_next - dt) < settings.time_tolerance_s:
-            return t0_s + (i - 1) * h + dt_next
-        dt = dt_next
-    return t0_s + (i - 1) * h + dt
+    return None if i < 0 else t0_s + (i - 1) * h + dt
 
 
 def bat_velocity(*, n: np.ndarray, radial: np.ndarray, normal_speed_mps: float) -> np.ndarray:
@@ -356,10 +401,10 @@ def inverse_rebound(state: np.ndarray, time_s: float, target_m: np.ndarray, *, w
     t0, path = _incoming(ball, state, time_s, centre, radius + rho, settings)
 
     def reach(offset: np.ndarray, r: float) -> float | None:
-        return first_reach_time(ball, path, t0, offset_m=offset, centre_m=centre, radius_m=r, settings=settings)
+        return first_reach_time(path, t0, offset_m=offset, centre_m=centre, radius_m=r, settings=settings)
 
     def fixed_point(n: np.ndarray, arc: Arc | None) -> Intercept:
-        T = reach(rho * n, radius)
+        T, T_last, g_last = reach(rho * n, radius), math.nan, math.nan
         for iteration in range(1, settings.max_iterations + 1):
             if T is None or math.isnan(T):
                 why = "never meets" if T is None else "starts inside"
@@ -369,15 +414,22 @@ def inverse_rebound(state: np.ndarray, time_s: float, target_m: np.ndarray, *, w
             if arc is None:
                 return _unplayable("no outgoing flight to the target was found", iteration, T_s=T, ball_m=s_T[:3])
             delta = arc.velocity_mps - s_T[3:]
-            n_next = delta / np.linalg.norm(delta)
-            converged = float(np.linalg.norm(n_next - n)) < settings.normal_tolerance
-            n, T = n_next, reach(rho * n_next, radius)
-            if converged and T is not None and not math.isnan(T):
-                if T <= time_s:
-                    return _unplayable(f"too late: the hit was due at {T:.3f} s, before the estimate's "
+            n = delta / np.linalg.norm(delta)
+            T_next = reach(rho * n, radius)
+            if T_next is None or math.isnan(T_next):
+                T = T_next
+                continue
+            g = T_next - T
+            if abs(g) < settings.fixed_point_tolerance_s:
+                if T_next <= time_s:
+                    return _unplayable(f"too late: the hit was due at {T_next:.3f} s, before the estimate's "
                                        f"{time_s:.3f} s", iteration)
-                return _bat(world, robot, model, T, _state_at(ball, path, t0, T, h), n, arc, q_at_T, q_now,
-                            iteration, settings)
+                return _bat(world, robot, model, T_next, _state_at(ball, path, t0, T_next, h), n, arc, q_at_T,
+                            q_now, iteration, settings)
+            # Secant on g(T) = T(n(T)) − T; the plain step T ← T_next where it has no slope or leaves the path.
+            secant = T - g * (T - T_last) / (g - g_last) if math.isfinite(g_last) and g != g_last else math.nan
+            T_last, g_last = T, g
+            T = secant if t0 < secant < t0 + (len(path) - 1) * h else T_next
         return _unplayable(f"the intercept did not converge in {settings.max_iterations} turns",
                            settings.max_iterations)
 

@@ -137,7 +137,7 @@ def reach_time_s(throw: Throw, *, world: BallWorld, robot: Robot,
     path = flight_path(world.ball, throw.state, h, math.ceil(settings.horizon_s / h))
     landed = np.flatnonzero(path[:, 2] < world.ball.landing_height_m)
     path = path[: landed[0] + 1] if landed.size else path
-    t = first_reach_time(world.ball, path, 0.0, offset_m=np.zeros(3), centre_m=robot.pivot_m,
+    t = first_reach_time(path, 0.0, offset_m=np.zeros(3), centre_m=robot.pivot_m,
                          radius_m=_reach_radius_m(world, robot), settings=settings)
     return None if t is None or math.isnan(t) else t
 
