@@ -14,6 +14,7 @@ TINY = {
     "bench_protocol.py": ["--repeat", "1"],
     "bench_stack.py": ["--quick"],
     "bench_record.py": ["--quick"],
+    "bench_tracker.py": ["--throws", "1", "--repeat", "1"],
 }
 
 
@@ -25,7 +26,8 @@ def test_help(script):
 
 
 @pytest.mark.timeout(600)
-@pytest.mark.parametrize("script", ["bench_optimiser.py", "bench_lqr.py", "bench_protocol.py", "bench_stack.py"])
+@pytest.mark.parametrize("script", ["bench_optimiser.py", "bench_lqr.py", "bench_protocol.py", "bench_stack.py",
+                                    "bench_tracker.py"])
 def test_tiny_run_writes_json(script, tmp_path):
     path = tmp_path / "out.json"
     out = subprocess.run([sys.executable, str(ROOT / "benchmarks" / script), *TINY[script], "--json", str(path)],
@@ -35,6 +37,9 @@ def test_tiny_run_writes_json(script, tmp_path):
     assert data and "machine" in data
     if script == "bench_optimiser.py":
         assert set(data["iteration_ms"]) == {"20", "30"} and data["plant_step_ms"] > 0
+    if script == "bench_tracker.py":
+        assert set(data["ms"]) == {"filter", "rebound_warm", "rebound_cold", "frame"} and data["frames"] > 10
+        assert all(v["p50"] > 0 for v in data["ms"].values())
     if script == "bench_stack.py":
         assert {"lockstep_rtf", "realtime_lateness_us", "missed_ticks"} <= set(data)
         assert set(data["realtime_lateness_us"]) == {"p50", "p99", "max"}

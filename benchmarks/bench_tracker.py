@@ -1,0 +1,120 @@
+"""Time of one tracker update per camera frame: the filter, and the intercept with the inverse rebound.
+
+    python benchmarks/bench_tracker.py [--throws 20] [--seed 1] [--repeat 5] [--json FILE]
+
+For generated playable throws seen by the default camera (noise, misses),
+every 50 ms frame from the release to the hit goes through
+``tracker_update``; once the track has a state, ``inverse_rebound`` solves
+the intercept from it, warm-started from the previous frame's intercept as
+the tracker node does (and, separately, from scratch). Each frame's calls are
+repeated ``--repeat`` times (they are pure) and the median is kept; the
+figures are medians and 95th percentiles over all frames. Numba kernels are
+compiled before the timing. The target is ≤ 5 ms per frame.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _machine import machine  # noqa: E402
+
+from tloc_core.ball import default_ball_world, flight_path  # noqa: E402
+from tloc_core.camera import camera_frame  # noqa: E402
+from tloc_core.dynamics import Model  # noqa: E402
+from tloc_core.params import default_parameters  # noqa: E402
+from tloc_core.rebound import inverse_rebound  # noqa: E402
+from tloc_core.throws import random_throw  # noqa: E402
+from tloc_core.tracker import tracker_update  # noqa: E402
+
+
+def _timed(fn, repeat: int):
+    """(result, median wall time [ms]) of ``repeat`` calls of the pure function fn."""
+    times = []
+    for _ in range(repeat):
+        start = time.perf_counter()
+        result = fn()
+        times.append((time.perf_counter() - start) * 1e3)
+    return result, float(np.median(times))
+
+
+def bench(throws: int, seed: int, repeat: int) -> dict[str, object]:
+    world, robot = default_ball_world(), default_parameters().robot
+    model = Model.from_robot(robot)
+    rng = np.random.default_rng(seed)
+    samples: dict[str, list[float]] = {"filter": [], "rebound_warm": [], "rebound_cold": [], "frame": []}
+    iterations: dict[str, list[int]] = {"warm": [], "cold": []}
+    for ball_id in range(throws):
+        draw = random_throw(rng, ball_id=ball_id, release_time_s=0.0, world=world, robot=robot, model=model)
+        throw, dt = draw.throw, world.camera.frame_period_s
+        frames = int(draw.intercept.T_s / dt)
+        truth = flight_path(world.ball, throw.state, dt, frames)
+        track, previous = None, None
+        for k in range(frames + 1):
+            frame = camera_frame(world.camera, truth[k, :3], time_s=k * dt, ball_id=ball_id, rng=rng)
+            (track, _), t_filter = _timed(lambda: tracker_update(track, frame, world=world), repeat)
+            if track is None or not track.initialised:
+                continue
+
+            def solve(warm_from):
+                return inverse_rebound(track.state, track.time_s, throw.target_m, world=world, robot=robot,
+                                       model=model, previous=warm_from)
+
+            warm, t_warm = _timed(lambda: solve(previous), repeat)
+            cold, t_cold = _timed(lambda: solve(None), repeat)
+            samples["filter"].append(t_filter)
+            samples["rebound_warm"].append(t_warm)
+            samples["rebound_cold"].append(t_cold)
+            samples["frame"].append(t_filter + t_warm)
+            iterations["warm"].append(warm.iterations)
+            iterations["cold"].append(cold.iterations)
+            previous = warm
+    stats = {name: {"p50": float(np.median(v)), "p95": float(np.percentile(v, 95)), "max": float(np.max(v))}
+             for name, v in samples.items()}
+    turns = {name: {"p50": float(np.median(v)), "max": int(np.max(v))} for name, v in iterations.items()}
+    return {"ms": stats, "fixed_point_turns": turns, "frames": len(samples["frame"])}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--throws", type=int, default=20, help="generated throws (default: %(default)s)")
+    parser.add_argument("--seed", type=int, default=1, help="seed of the throws and the camera (default: %(default)s)")
+    parser.add_argument("--repeat", type=int, default=5, help="timed calls per frame (default: %(default)s)")
+    parser.add_argument("--json", type=Path, metavar="FILE", help="write the figures as JSON")
+    args = parser.parse_args(argv)
+    if args.throws < 1 or args.repeat < 1:
+        parser.error("throws and repeat must be >= 1")
+    bench(1, args.seed + 1, 1)  # warm-up: numba compilation or cache load
+    info = machine()
+    print(f"machine: {info.get('cpu_model', info['processor'])}, {info['cpus']} cpus, {info['platform']}")
+    print(f"numpy {info['numpy']}, scipy {info['scipy']}, numba {info['numba']}")
+    result = bench(args.throws, args.seed, args.repeat)
+    print(f"{result['frames']} frames of {args.throws} throws, median of {args.repeat} calls each; over frames:")
+    labels = {"filter": "tracker_update", "rebound_warm": "inverse_rebound, warm start",
+              "rebound_cold": "inverse_rebound, cold start", "frame": "one frame (update + warm rebound)"}
+    for name, label in labels.items():
+        s = result["ms"][name]
+        print(f"  {label:<36} p50 {s['p50']:7.3f} ms   p95 {s['p95']:7.3f} ms   max {s['max']:7.3f} ms")
+    turns = result["fixed_point_turns"]
+    print(f"  fixed-point turns: warm p50 {turns['warm']['p50']:.0f} (max {turns['warm']['max']}), "
+          f"cold p50 {turns['cold']['p50']:.0f} (max {turns['cold']['max']})")
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps({**result, "throws": args.throws, "seed": args.seed, "repeat": args.repeat,
+                                         "machine": info}, indent=2))
+        print(f"written {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
