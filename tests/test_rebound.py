@@ -15,8 +15,9 @@ from scipy.integrate import solve_ivp
 from tloc_core.ball import Ball, default_ball_world, flight_path
 from tloc_core.impact import effective_mass_kg
 from tloc_core.kinematics import f_kin
-from tloc_core.rebound import (ReboundSettings, bat_velocity, first_reach_time, inverse_rebound, lowest_speed_arc,
-                               shoot)
+from tloc_core.rebound import (ReboundSettings, bat_velocity, first_reach_time, forecast_configuration,
+                               inverse_rebound, lowest_speed_arc, shoot)
+from tloc_core.schedule import GainSchedule
 
 WORLD = default_ball_world()
 BALL = WORLD.ball
@@ -212,6 +213,15 @@ def test_forecast_configuration_sets_the_effective_mass(intercepts, robot, model
         previous = error
     assert previous == 0.0
     np.testing.assert_array_equal(forecast.v_mps, hit.v_mps)
+
+
+def test_forecast_configuration_reads_the_schedule_at_T():
+    forecast = np.zeros((11, 12))
+    forecast[:, :3] = np.arange(11)[:, None] * [1.0, 2.0, 3.0]
+    schedule = GainSchedule(1, 100, np.zeros((10, 3, 13)), forecast)
+    np.testing.assert_array_equal(forecast_configuration(schedule, 0.1034, tick_s=1e-3), [3.0, 6.0, 9.0])
+    np.testing.assert_array_equal(forecast_configuration(schedule, 0.2, tick_s=1e-3), [10.0, 20.0, 30.0])
+    assert forecast_configuration(schedule, 0.0994, tick_s=1e-3) is None
 
 
 def _unplayable(robot, model, s0):

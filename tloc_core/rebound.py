@@ -56,7 +56,7 @@ plane:  v_bat = (v_bat · n) t / ‖t‖²,  ‖v_bat‖ = |v_bat · n| / ‖t�
 
 m_eff = m_eff(q(T), n) (``impact.effective_mass_kg``). q(T) is the
 optimiser's forecast at T when given (the configuration the robot will have
-at the hit), else the least-motion inverse kinematics of p from the current
+at the hit; ``forecast_configuration`` reads it from a GainSchedule), else the least-motion inverse kinematics of p from the current
 configuration (``initial_guess.desired_joint_state``, Eq. 43-44). m_eff is
 smooth in q away from the rod direction, so as Algorithm 1 refines its
 forecast the estimate converges with it; a relative error δ in m_eff moves
@@ -86,9 +86,10 @@ from .dynamics import Model
 from .impact import effective_mass_kg
 from .initial_guess import desired_joint_state
 from .params import Robot
+from .schedule import GainSchedule
 
 __all__ = ["ReboundSettings", "Arc", "Intercept", "shoot", "lowest_speed_arc", "first_reach_time",
-           "bat_velocity", "inverse_rebound"]
+           "bat_velocity", "inverse_rebound", "forecast_configuration"]
 
 
 @dataclass(frozen=True)
@@ -122,7 +123,8 @@ class ReboundSettings:
                      "arc_time_tolerance_s", "arc_step_s", "min_radial_angle_rad"):
             value = float(getattr(self, name))
             if not (math.isfinite(value) and value > 0.0):
-                raise ValueError(f"ReboundSettings.{name}: expected a positive finite number, got {getattr(self, name)!r}")
+                raise ValueError(f"ReboundSettings.{name}: expected a positive finite number, "
+                                 f"got {getattr(self, name)!r}")
             object.__setattr__(self, name, value)
         if int(self.max_iterations) < 1:
             raise ValueError(f"ReboundSettings.max_iterations: expected >= 1, got {self.max_iterations!r}")
@@ -165,6 +167,13 @@ def _shoot_kernel(b0, target, tau, v_guess, g, k, substeps, tolerance, max_itera
     return False, v, s, Phi
 
 
+def _shot(ball: Ball, b0: np.ndarray, target_m: np.ndarray, flight_time_s: float, v_guess: np.ndarray,
+          settings: ReboundSettings, max_iterations: int = 12) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    ok, v, s, Phi = _shoot_kernel(b0, target_m, flight_time_s, v_guess, ball.gravity_mps2, ball.drag_per_mass_1pm,
+                                  _arc_substeps(flight_time_s, settings), settings.target_tolerance_m, max_iterations)
+    return (v, s, Phi) if ok else None
+
+
 def shoot(ball: Ball, b0: np.ndarray, target_m: np.ndarray, flight_time_s: float, v_guess: np.ndarray, *,
           settings: ReboundSettings = ReboundSettings(), max_iterations: int = 12
           ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
@@ -174,17 +183,17 @@ def shoot(ball: Ball, b0: np.ndarray, target_m: np.ndarray, flight_time_s: float
     kernel); stops when the miss is below ``settings.target_tolerance_m``. Returns (v₀ (3,), the state
     at the target (6,), Φ (6, 6)), or None when it does not converge (a target out of reach in that time).
     """
-    ok, v, s, Phi = _shoot_kernel(_vec3(b0, "b0"), _vec3(target_m, "target_m"), float(flight_time_s),
-                                  _vec3(v_guess, "v_guess"), ball.gravity_mps2, ball.drag_per_mass_1pm,
-                                  _arc_substeps(flight_time_s, settings), settings.target_tolerance_m,
-                                  int(max_iterations))
-    return (v, s, Phi) if ok else None
+    tau = float(flight_time_s)
+    if not (math.isfinite(tau) and tau > 0.0):
+        raise ValueError(f"flight_time_s: expected a positive finite time, got {flight_time_s!r}")
+    return _shot(ball, _vec3(b0, "b0"), _vec3(target_m, "target_m"), tau, _vec3(v_guess, "v_guess"), settings,
+                 int(max_iterations))
 
 
 def lowest_speed_arc(ball: Ball, b0: np.ndarray, target_m: np.ndarray, *,
                      settings: ReboundSettings = ReboundSettings(), guess: Arc | None = None,
                      max_iterations: int = 30) -> Arc | None:
-    """The lowest-speed drag flight from b0 (3,) [m] through target_m (3,) [m] (module docstring); None if none is found.
+    """The lowest-speed drag flight from b0 (3,) [m] through target_m (3,) [m] (module docstring), or None.
 
     ``guess`` (e.g. the previous frame's arc) starts the secant on the flight time; otherwise the
     drag-free optimum does.
@@ -199,7 +208,7 @@ def lowest_speed_arc(ball: Ball, b0: np.ndarray, target_m: np.ndarray, *,
         tau, v = guess.flight_time_s, guess.velocity_mps
 
     def phi(tau: float, v: np.ndarray) -> tuple[float, np.ndarray, np.ndarray] | None:
-        shot = shoot(ball, b0, target_m, tau, v, settings=settings)
+        shot = _shot(ball, b0, target_m, tau, v, settings)
         if shot is None:
             return None
         v0, s, Phi = shot
@@ -271,8 +280,8 @@ def _first_crossing(path, shift, radius, h, tolerance):
 
 def first_reach_time(path: np.ndarray, t0_s: float, *, offset_m: np.ndarray, centre_m: np.ndarray, radius_m: float,
                      settings: ReboundSettings = ReboundSettings()) -> float | None:
-    """The first t >= t0_s [s] with ‖b(t) − offset − centre‖ = radius, coming from outside; None if the path never
-    does, NaN if it starts inside.
+    """The first t >= t0_s [s] with ‖b(t) − offset − centre‖ = radius, coming from outside; None if the path
+    never does, NaN if it starts inside.
 
     ``path`` (K, 6) is the flight sampled every ``settings.sample_s`` from t0_s. The crossing is
     bracketed on the samples and refined to ``settings.time_tolerance_s`` by Newton (bisection when a
@@ -288,7 +297,10 @@ def first_reach_time(path: np.ndarray, t0_s: float, *, offset_m: np.ndarray, cen
 
 
 def bat_velocity(*, n: np.ndarray, radial: np.ndarray, normal_speed_mps: float) -> np.ndarray:
-    """The smallest v (3,) [m/s] tangent to the sphere (v·radial = 0) with v·n = normal_speed_mps: along n's projection."""
+    """The smallest v (3,) [m/s] tangent to the sphere (v·radial = 0) with v·n = normal_speed_mps.
+
+    It lies along t = n − (n·radial) radial, n's projection on the tangent plane: v = (v·n) t / ‖t‖².
+    """
     t = n - (n @ radial) * radial
     return normal_speed_mps * t / (t @ t)
 
@@ -328,6 +340,16 @@ class Intercept:
     playable: bool
     reason: str
     iterations: int
+
+    def __post_init__(self) -> None:
+        for name in ("p_m", "v_mps", "n", "ball_m", "ball_velocity_in_mps", "ball_velocity_out_mps", "q_rad"):
+            value = np.array(getattr(self, name), dtype=float)
+            if value.shape != (3,):
+                raise ValueError(f"Intercept.{name}: expected shape (3,), got {value.shape}")
+            value.setflags(write=False)
+            object.__setattr__(self, name, value)
+        for name in ("T_s", "flight_time_s", "effective_mass_kg"):
+            object.__setattr__(self, name, float(getattr(self, name)))
 
     @property
     def bat_speed_mps(self) -> float:
@@ -470,3 +492,15 @@ def _bat(world: BallWorld, robot: Robot, model: Model, T: float, s_T: np.ndarray
     speed, limit = float(np.linalg.norm(v_bat)), world.players.max_bat_speed_mps
     reason = "" if speed <= limit else f"needs a bat speed of {speed:.2f} m/s > {limit} m/s"
     return Intercept(**known, v_mps=v_bat, playable=not reason, reason=reason, iterations=iterations)
+
+
+def forecast_configuration(schedule: GainSchedule, T_s: float, *, tick_s: float) -> np.ndarray | None:
+    """q (3,) [rad] of the schedule's forecast x* at the firmware tick nearest T_s [s] (ticks of tick_s [s]).
+
+    Beyond the forecast's end (a refinement moved T later) it is the last forecast state, the plan's
+    configuration at its own goal time; None when T_s is before the forecast starts.
+    """
+    index = round(float(T_s) / tick_s) - schedule.first_tick
+    if index < 0:
+        return None
+    return schedule.forecast[min(index, schedule.N), :3].copy()

@@ -94,7 +94,8 @@ class TrackerSettings:
                      "max_speed_mps", "substep_s"):
             value = float(getattr(self, name))
             if not (math.isfinite(value) and value > 0.0):
-                raise ValueError(f"TrackerSettings.{name}: expected a positive finite number, got {getattr(self, name)!r}")
+                raise ValueError(f"TrackerSettings.{name}: expected a positive finite number, "
+                                 f"got {getattr(self, name)!r}")
             object.__setattr__(self, name, value)
 
 
@@ -126,13 +127,15 @@ class Track:
 
     def __post_init__(self) -> None:
         if not self.last_seen.seen or self.last_seen.ball_id != self.ball_id:
-            raise ValueError(f"Track.last_seen: expected a frame that measured ball {self.ball_id}, got {self.last_seen}")
+            raise ValueError(f"Track.last_seen: expected a frame that measured ball {self.ball_id}, "
+                             f"got {self.last_seen}")
         if (self.state is None) != (self.covariance is None):
             raise ValueError("Track: expected both state and covariance, or neither")
         if self.state is not None:
             state, covariance = _frozen(self.state), _frozen(self.covariance)
             if state.shape != (6,) or covariance.shape != (6, 6):
-                raise ValueError(f"Track: expected state (6,) and covariance (6, 6), got {state.shape}, {covariance.shape}")
+                raise ValueError(f"Track: expected state (6,) and covariance (6, 6), "
+                                 f"got {state.shape}, {covariance.shape}")
             if not (np.isfinite(state).all() and np.isfinite(covariance).all()):
                 raise ValueError("Track: expected a finite state and covariance")
             object.__setattr__(self, "state", state)
