@@ -13,11 +13,14 @@ import pytest
 from scipy.integrate import solve_ivp
 
 from tloc_core.ball import Ball, default_ball_world, flight_path
+from tloc_core.camera import camera_frame
 from tloc_core.impact import effective_mass_kg
 from tloc_core.kinematics import f_kin
 from tloc_core.rebound import (ReboundSettings, bat_velocity, first_reach_time, forecast_configuration,
                                inverse_rebound, lowest_speed_arc, shoot)
 from tloc_core.schedule import GainSchedule
+from tloc_core.throws import random_throw
+from tloc_core.tracker import tracker_update
 
 WORLD = default_ball_world()
 BALL = WORLD.ball
@@ -213,6 +216,33 @@ def test_forecast_configuration_sets_the_effective_mass(intercepts, robot, model
         previous = error
     assert previous == 0.0
     np.testing.assert_array_equal(forecast.v_mps, hit.v_mps)
+
+
+def test_refinement_from_noisy_frames_converges_to_the_true_intercept(robot, model):
+    """The tracker's estimate at every frame, warm-started from the last intercept: T, p and v approach the
+    intercept of the true flight as frames come in (medians over 15 generated throws, default camera)."""
+    rng = np.random.default_rng(3)
+    errors = []
+    for ball_id in range(15):
+        draw = random_throw(rng, ball_id=ball_id, release_time_s=0.0, world=WORLD, robot=robot, model=model)
+        true, dt = draw.intercept, WORLD.camera.frame_period_s
+        frames = int(true.T_s / dt)
+        truth = flight_path(BALL, draw.throw.state, dt, frames)
+        track, hit, row = None, None, []
+        for k in range(frames + 1):
+            frame = camera_frame(WORLD.camera, truth[k, :3], time_s=k * dt, ball_id=ball_id, rng=rng)
+            track, _ = tracker_update(track, frame, world=WORLD)
+            if track is not None and track.initialised:
+                hit = inverse_rebound(track.state, track.time_s, draw.throw.target_m, world=WORLD, robot=robot,
+                                      model=model, previous=hit)
+                row.append((abs(hit.T_s - true.T_s), np.linalg.norm(hit.p_m - true.p_m),
+                            np.linalg.norm(hit.v_mps - true.v_mps)))
+        errors.append(row[-12:])  # aligned on the last frame before the hit
+    T, p, v = np.nanmedian(np.array(errors), axis=0).T
+    # Measured: 5.5 ms, 17 mm, 0.10 m/s twelve frames before the hit; 0.5 ms, 4 mm, 0.018 m/s at the last frame.
+    assert T[-1] < 1.5e-3 and p[-1] < 0.012 and v[-1] < 0.05
+    assert T[-3:].mean() < 0.4 * T[:3].mean() and p[-3:].mean() < 0.4 * p[:3].mean()
+    assert v[-3:].mean() < 0.4 * v[:3].mean()
 
 
 def test_forecast_configuration_reads_the_schedule_at_T():
