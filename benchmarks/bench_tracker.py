@@ -7,8 +7,10 @@ every 50 ms frame from the release to the hit goes through
 ``tracker_update``; once the track has a state, ``inverse_rebound`` solves
 the intercept from it, warm-started from the previous frame's intercept as
 the tracker node does (and, separately, from scratch). Each frame's calls are
-repeated ``--repeat`` times (they are pure) and the median is kept; the
-figures are medians and 95th percentiles over all frames. Numba kernels are
+repeated ``--repeat`` times (they are pure) and the median is kept, of the
+wall time and of the thread's CPU time (which leaves out what a busy host
+takes away); the figures are medians, 95th percentiles and maxima over all
+frames. Numba kernels are
 compiled before the timing. The target is ≤ 5 ms per frame.
 """
 
@@ -39,20 +41,25 @@ from tloc_core.tracker import tracker_update  # noqa: E402
 
 
 def _timed(fn, repeat: int):
-    """(result, median wall time [ms]) of ``repeat`` calls of the pure function fn."""
-    times = []
+    """(result, (median wall time, median CPU time of this thread) [ms]) of ``repeat`` calls of the pure fn.
+
+    The CPU time leaves out what the host's other processes took from this thread while it waited
+    for a core; the wall time is what a frame has to fit in.
+    """
+    wall, cpu = [], []
     for _ in range(repeat):
-        start = time.perf_counter()
+        start, start_cpu = time.perf_counter(), time.thread_time()
         result = fn()
-        times.append((time.perf_counter() - start) * 1e3)
-    return result, float(np.median(times))
+        wall.append((time.perf_counter() - start) * 1e3)
+        cpu.append((time.thread_time() - start_cpu) * 1e3)
+    return result, np.array([np.median(wall), np.median(cpu)])
 
 
 def bench(throws: int, seed: int, repeat: int) -> dict[str, object]:
     world, robot = default_ball_world(), default_parameters().robot
     model = Model.from_robot(robot)
     rng = np.random.default_rng(seed)
-    samples: dict[str, list[float]] = {"filter": [], "rebound_warm": [], "rebound_cold": [], "frame": []}
+    samples: dict[str, list[np.ndarray]] = {"filter": [], "rebound_warm": [], "rebound_cold": [], "frame": []}
     iterations: dict[str, list[int]] = {"warm": [], "cold": []}
     for ball_id in range(throws):
         draw = random_throw(rng, ball_id=ball_id, release_time_s=0.0, world=world, robot=robot, model=model)
@@ -75,12 +82,15 @@ def bench(throws: int, seed: int, repeat: int) -> dict[str, object]:
             samples["filter"].append(t_filter)
             samples["rebound_warm"].append(t_warm)
             samples["rebound_cold"].append(t_cold)
-            samples["frame"].append(t_filter + t_warm)
+            samples["frame"].append(t_filter + t_warm)  # (wall, CPU) pairs
             iterations["warm"].append(warm.iterations)
             iterations["cold"].append(cold.iterations)
             previous = warm
-    stats = {name: {"p50": float(np.median(v)), "p95": float(np.percentile(v, 95)), "max": float(np.max(v))}
-             for name, v in samples.items()}
+    def summary(values: np.ndarray) -> dict[str, float]:
+        return {"p50": float(np.median(values)), "p95": float(np.percentile(values, 95)), "max": float(np.max(values))}
+
+    stats = {clock: {name: summary(np.array(v)[:, column]) for name, v in samples.items()}
+             for column, clock in enumerate(("wall", "cpu"))}
     turns = {name: {"p50": float(np.median(v)), "max": int(np.max(v))} for name, v in iterations.items()}
     return {"ms": stats, "fixed_point_turns": turns, "frames": len(samples["frame"])}
 
@@ -102,9 +112,11 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{result['frames']} frames of {args.throws} throws, median of {args.repeat} calls each; over frames:")
     labels = {"filter": "tracker_update", "rebound_warm": "inverse_rebound, warm start",
               "rebound_cold": "inverse_rebound, cold start", "frame": "one frame (update + warm rebound)"}
-    for name, label in labels.items():
-        s = result["ms"][name]
-        print(f"  {label:<36} p50 {s['p50']:7.3f} ms   p95 {s['p95']:7.3f} ms   max {s['max']:7.3f} ms")
+    for clock in ("wall", "cpu"):
+        print(f" {clock} time:")
+        for name, label in labels.items():
+            s = result["ms"][clock][name]
+            print(f"  {label:<36} p50 {s['p50']:7.3f} ms   p95 {s['p95']:7.3f} ms   max {s['max']:7.3f} ms")
     turns = result["fixed_point_turns"]
     print(f"  fixed-point turns: warm p50 {turns['warm']['p50']:.0f} (max {turns['warm']['max']}), "
           f"cold p50 {turns['cold']['p50']:.0f} (max {turns['cold']['max']})")

@@ -38,8 +38,9 @@ def test_tiny_run_writes_json(script, tmp_path):
     if script == "bench_optimiser.py":
         assert set(data["iteration_ms"]) == {"20", "30"} and data["plant_step_ms"] > 0
     if script == "bench_tracker.py":
-        assert set(data["ms"]) == {"filter", "rebound_warm", "rebound_cold", "frame"} and data["frames"] > 10
-        assert all(v["p50"] > 0 for v in data["ms"].values())
+        assert set(data["ms"]) == {"wall", "cpu"} and data["frames"] > 10
+        assert set(data["ms"]["cpu"]) == {"filter", "rebound_warm", "rebound_cold", "frame"}
+        assert all(v["p50"] > 0 for clock in data["ms"].values() for v in clock.values())
     if script == "bench_stack.py":
         assert {"lockstep_rtf", "realtime_lateness_us", "missed_ticks"} <= set(data)
         assert set(data["realtime_lateness_us"]) == {"p50", "p99", "max"}
