@@ -211,8 +211,8 @@ def _two_point_state(world: BallWorld, first: CameraFrame, second: CameraFrame,
     return np.concatenate([z2, v]), 0.5 * (P + P.T)
 
 
-def _started(frame: CameraFrame, reason: str) -> tuple[Track, TrackOutcome]:
-    return Track(frame.ball_id, frame.time_s, frame, 1), TrackOutcome("started", reason)
+def _started(frame: CameraFrame, reason: str, mahalanobis2: float = math.nan) -> tuple[Track, TrackOutcome]:
+    return Track(frame.ball_id, frame.time_s, frame, 1), TrackOutcome("started", reason, mahalanobis2)
 
 
 def _kalman(track: Track, frame: CameraFrame, world: BallWorld,
@@ -224,8 +224,7 @@ def _kalman(track: Track, frame: CameraFrame, world: BallWorld,
     S = P[:3, :3] + R
     d2 = float(y @ np.linalg.solve(S, y))
     if d2 > settings.gate_mahalanobis2:
-        track, outcome = _started(frame, f"inconsistent with the track: d² = {d2:.1f} > {settings.gate_mahalanobis2}")
-        return track, TrackOutcome(outcome.event, outcome.reason, d2)
+        return _started(frame, f"inconsistent with the track: d² = {d2:.1f} > {settings.gate_mahalanobis2}", d2)
     K = np.linalg.solve(S, P[:3, :]).T  # P Hᵀ S⁻¹, S symmetric
     I_KH = np.eye(6)
     I_KH[:, :3] -= K
