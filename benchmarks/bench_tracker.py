@@ -1,17 +1,17 @@
-"""Time of one tracker update per camera frame: the filter, and the intercept with the inverse rebound.
+"""Time of one tracker frame: the filter, and the intercept with the inverse rebound.
 
     python benchmarks/bench_tracker.py [--throws 20] [--seed 1] [--repeat 5] [--json FILE]
 
 For generated playable throws seen by the default camera (noise, misses),
-every 50 ms frame from the release to the hit goes through
-``tracker_update``; once the track has a state, ``inverse_rebound`` solves
-the intercept from it, warm-started from the previous frame's intercept as
-the tracker node does (and, separately, from scratch). Each frame's calls are
-repeated ``--repeat`` times (they are pure) and the median is kept, of the
-wall time and of the thread's CPU time (which leaves out what a busy host
-takes away); the figures are medians, 95th percentiles and maxima over all
-frames. Numba kernels are
-compiled before the timing. The target is ≤ 5 ms per frame.
+every 50 ms frame from the release to the hit goes through ``tracker_step``
+(the filter, then, once the track has a state, the inverse rebound
+warm-started from the previous frame's intercept, as in the game and the
+tracker node); the filter alone and the inverse rebound from scratch are
+timed beside it. Each call is repeated ``--repeat`` times (they are pure) and
+the median is kept, of the wall time and of the thread's CPU time (which
+leaves out what a busy host takes away); the figures are medians, 95th
+percentiles and maxima over the frames that produced an intercept. Numba
+kernels are compiled before the timing. The target is ≤ 5 ms per frame.
 """
 
 from __future__ import annotations
@@ -37,7 +37,7 @@ from tloc_core.dynamics import Model  # noqa: E402
 from tloc_core.params import default_parameters  # noqa: E402
 from tloc_core.rebound import inverse_rebound  # noqa: E402
 from tloc_core.throws import random_throw  # noqa: E402
-from tloc_core.tracker import tracker_update  # noqa: E402
+from tloc_core.tracker import TrackerState, tracker_step, tracker_update  # noqa: E402
 
 
 def _timed(fn, repeat: int):
@@ -59,33 +59,29 @@ def bench(throws: int, seed: int, repeat: int) -> dict[str, object]:
     world, robot = default_ball_world(), default_parameters().robot
     model = Model.from_robot(robot)
     rng = np.random.default_rng(seed)
-    samples: dict[str, list[np.ndarray]] = {"filter": [], "rebound_warm": [], "rebound_cold": [], "frame": []}
+    samples: dict[str, list[np.ndarray]] = {"filter": [], "rebound_cold": [], "frame": []}
     iterations: dict[str, list[int]] = {"warm": [], "cold": []}
     for ball_id in range(throws):
         draw = random_throw(rng, ball_id=ball_id, release_time_s=0.0, world=world, robot=robot, model=model)
         throw, dt = draw.throw, world.camera.frame_period_s
         frames = int(draw.intercept.T_s / dt)
         truth = flight_path(world.ball, throw.state, dt, frames)
-        track, previous = None, None
+        state = TrackerState()
         for k in range(frames + 1):
             frame = camera_frame(world.camera, truth[k, :3], time_s=k * dt, ball_id=ball_id, rng=rng)
-            (track, _), t_filter = _timed(lambda: tracker_update(track, frame, world=world), repeat)
-            if track is None or not track.initialised:
+            _, t_filter = _timed(lambda: tracker_update(state.track, frame, world=world), repeat)
+            (state, _, hit), t_frame = _timed(lambda: tracker_step(state, frame, target_m=throw.target_m, world=world,
+                                                                   robot=robot, model=model), repeat)
+            if hit is None:
                 continue
-
-            def solve(warm_from):
-                return inverse_rebound(track.state, track.time_s, throw.target_m, world=world, robot=robot,
-                                       model=model, previous=warm_from)
-
-            warm, t_warm = _timed(lambda: solve(previous), repeat)
-            cold, t_cold = _timed(lambda: solve(None), repeat)
-            samples["filter"].append(t_filter)
-            samples["rebound_warm"].append(t_warm)
+            cold, t_cold = _timed(lambda: inverse_rebound(state.track.state, state.track.time_s, throw.target_m,
+                                                          world=world, robot=robot, model=model), repeat)
+            samples["filter"].append(t_filter)  # (wall, CPU) pairs
             samples["rebound_cold"].append(t_cold)
-            samples["frame"].append(t_filter + t_warm)  # (wall, CPU) pairs
-            iterations["warm"].append(warm.iterations)
+            samples["frame"].append(t_frame)
+            iterations["warm"].append(hit.iterations)
             iterations["cold"].append(cold.iterations)
-            previous = warm
+
     def summary(values: np.ndarray) -> dict[str, float]:
         return {"p50": float(np.median(values)), "p95": float(np.percentile(values, 95)), "max": float(np.max(values))}
 
@@ -110,8 +106,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"numpy {info['numpy']}, scipy {info['scipy']}, numba {info['numba']}")
     result = bench(args.throws, args.seed, args.repeat)
     print(f"{result['frames']} frames of {args.throws} throws, median of {args.repeat} calls each; over frames:")
-    labels = {"filter": "tracker_update", "rebound_warm": "inverse_rebound, warm start",
-              "rebound_cold": "inverse_rebound, cold start", "frame": "one frame (update + warm rebound)"}
+    labels = {"filter": "tracker_update (the filter)", "rebound_cold": "inverse_rebound from scratch",
+              "frame": "tracker_step (one frame, warm start)"}
     for clock in ("wall", "cpu"):
         print(f" {clock} time:")
         for name, label in labels.items():

@@ -39,7 +39,7 @@ def test_tiny_run_writes_json(script, tmp_path):
         assert set(data["iteration_ms"]) == {"20", "30"} and data["plant_step_ms"] > 0
     if script == "bench_tracker.py":
         assert set(data["ms"]) == {"wall", "cpu"} and data["frames"] > 10
-        assert set(data["ms"]["cpu"]) == {"filter", "rebound_warm", "rebound_cold", "frame"}
+        assert set(data["ms"]["cpu"]) == {"filter", "rebound_cold", "frame"}
         assert all(v["p50"] > 0 for clock in data["ms"].values() for v in clock.values())
     if script == "bench_stack.py":
         assert {"lockstep_rtf", "realtime_lateness_us", "missed_ticks"} <= set(data)

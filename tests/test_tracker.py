@@ -9,7 +9,11 @@ from scipy.stats import chi2
 
 from tloc_core.ball import default_ball_world, flight_path
 from tloc_core.camera import CameraFrame, camera_frame, measurement_covariance
-from tloc_core.tracker import TrackerSettings, track_prediction, tracker_update
+from tloc_core.impact import effective_mass_kg
+from tloc_core.rebound import inverse_rebound
+from tloc_core.schedule import GainSchedule
+from tloc_core.throws import random_throw
+from tloc_core.tracker import TrackerSettings, TrackerState, track_prediction, tracker_step, tracker_update
 
 WORLD = default_ball_world()
 PERFECT = dataclasses.replace(WORLD, camera=WORLD.camera.perfect())
@@ -173,3 +177,64 @@ def test_gate_is_the_chi2_quantile_and_settings_are_checked():
     with pytest.raises(ValueError, match="no state yet"):
         track_prediction(tracker_update(None, CameraFrame(0.0, 0, [3.0, 0.0, 1.5]), world=WORLD)[0], 0.1,
                          world=WORLD)
+
+
+@pytest.fixture(scope="module")
+def generated(robot, model):
+    return random_throw(np.random.default_rng(5), ball_id=4, release_time_s=0.0, world=WORLD, robot=robot,
+                        model=model)
+
+
+def _step_through(draw, robot, model, frames, **kw):
+    state, out = TrackerState(), []
+    truth = flight_path(WORLD.ball, draw.throw.state, FRAME, frames)
+    rng = np.random.default_rng(8)
+    for k in range(frames):
+        frame = camera_frame(WORLD.camera, truth[k, :3], time_s=k * FRAME, ball_id=draw.throw.ball_id, rng=rng)
+        state, outcome, hit = tracker_step(state, frame, target_m=draw.throw.target_m, world=WORLD, robot=robot,
+                                           model=model, **kw)
+        out.append((state, outcome, hit))
+    return out
+
+
+def test_tracker_step_is_the_filter_then_the_warm_started_inverse_rebound(generated, robot, model):
+    frames = int(generated.intercept.T_s / FRAME)
+    steps = _step_through(generated, robot, model, frames)
+    assert steps[0][2] is None and steps[0][0].intercept is None  # one measurement: no state yet
+    previous = None
+    for state, outcome, hit in steps[1:]:
+        assert hit is state.intercept
+        again = inverse_rebound(state.track.state, state.track.time_s, generated.throw.target_m, world=WORLD,
+                                robot=robot, model=model, previous=previous)
+        np.testing.assert_array_equal([hit.T_s, *hit.v_mps], [again.T_s, *again.v_mps])  # NaN where unplayable
+        assert hit.reason == again.reason
+        previous = hit
+    last = steps[-1][2]
+    assert last.playable and abs(last.T_s - generated.intercept.T_s) < 3e-3
+
+
+def test_tracker_step_keeps_the_state_on_a_rejected_frame_and_forgets_on_a_new_ball(generated, robot, model):
+    state = _step_through(generated, robot, model, 5)[-1][0]
+    kept, outcome, hit = tracker_step(state, CameraFrame(0.0, 4, [3.0, 0.0, 1.5]), target_m=generated.throw.target_m,
+                                      world=WORLD, robot=robot, model=model)
+    assert kept is state and outcome.event == "rejected" and hit is None
+    new, outcome, hit = tracker_step(state, CameraFrame(0.3, 5, [3.0, 0.0, 1.5]), target_m=generated.throw.target_m,
+                                     world=WORLD, robot=robot, model=model)
+    assert outcome.event == "started" and hit is None and new.intercept is None and new.track.ball_id == 5
+
+
+def test_tracker_step_takes_the_effective_mass_at_the_forecast(generated, robot, model):
+    """With a schedule, q(T) is its forecast at the previous intercept's T (here a made-up plan)."""
+    forecast = np.zeros((1501, 12))
+    forecast[:, :3] = np.linspace(0.0, 1.0, 1501)[:, None] * [0.3, 0.8, -0.2]
+    schedule = GainSchedule(0, 0, np.zeros((1500, 3, 13)), forecast)
+    steps = _step_through(generated, robot, model, 10, forecast=schedule, tick_s=1e-3)
+    checked = 0
+    for (before, _, _), (_, _, hit) in zip(steps[1:], steps[2:]):
+        if not hit.playable or not before.intercept.playable:
+            continue
+        q = forecast[round(before.intercept.T_s / 1e-3), :3]
+        np.testing.assert_array_equal(hit.q_rad, q)
+        assert hit.effective_mass_kg == effective_mass_kg(robot, model, q, hit.n)
+        checked += 1
+    assert checked >= 5

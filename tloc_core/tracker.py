@@ -41,6 +41,12 @@ Track management, for a frame with ball id i at time t:
     — this is also what happens after the hit, when the ball leaves on a new flight;
   * a missed frame: predict only.
 
+``tracker_step`` is the whole per-frame work of the task layer, shared by the
+in-process game and the tracker node: the filter, then, while the track has a
+state, ``rebound.inverse_rebound`` from it — warm-started from the previous
+frame's intercept of the same track, with m_eff at the optimiser's forecast
+q at that intercept's T when a GainSchedule is given.
+
 Pure numerics; frozen dataclasses.
 """
 
@@ -53,8 +59,13 @@ import numpy as np
 
 from .ball import BallWorld, flight_transition
 from .camera import CameraFrame, measurement_covariance
+from .dynamics import Model
+from .params import Robot
+from .rebound import Intercept, ReboundSettings, forecast_configuration, inverse_rebound
+from .schedule import GainSchedule
 
-__all__ = ["TrackerSettings", "Track", "TrackOutcome", "EVENTS", "tracker_update", "track_prediction"]
+__all__ = ["TrackerSettings", "Track", "TrackOutcome", "EVENTS", "tracker_update", "track_prediction",
+           "TrackerState", "tracker_step"]
 
 #: What ``tracker_update`` did with a frame (``TrackOutcome.event``).
 EVENTS = (
@@ -281,3 +292,43 @@ def tracker_update(track: Track | None, frame: CameraFrame, *, world: BallWorld,
     if gap > settings.max_gap_s:
         return _started(frame, f"no measurement for {gap:.3f} s > {settings.max_gap_s} s")
     return _measured(track, frame, world, settings)
+
+
+@dataclass(frozen=True)
+class TrackerState:
+    """What the tracker keeps between frames.
+
+    Attributes:
+        track: the current track, or None.
+        intercept: the last frame's intercept of that track (the next frame's warm start), or None.
+    """
+
+    track: Track | None = None
+    intercept: Intercept | None = None
+
+
+def tracker_step(state: TrackerState, frame: CameraFrame, *, target_m: np.ndarray, world: BallWorld, robot: Robot,
+                 model: Model, forecast: GainSchedule | None = None, tick_s: float = 1e-3,
+                 settings: TrackerSettings = TrackerSettings(),
+                 rebound_settings: ReboundSettings = ReboundSettings()) -> tuple[TrackerState, TrackOutcome,
+                                                                                  Intercept | None]:
+    """One camera frame through the task layer: (new state, the filter's outcome, this frame's intercept or None).
+
+    The intercept is None when the frame is rejected (the state is returned unchanged) or the track has
+    no state yet; a new or lost track forgets the previous intercept. ``forecast`` (the optimiser's
+    latest schedule, indexed by firmware ticks of ``tick_s`` [s], ``Timing.firmware_period_s``)
+    supplies q(T) for m_eff at the previous intercept's T; without it, or before a first intercept,
+    the inverse kinematics of p from upright does.
+    """
+    track, outcome = tracker_update(state.track, frame, world=world, settings=settings)
+    if outcome.event == "rejected":
+        return state, outcome, None
+    if track is None or not track.initialised:
+        return TrackerState(track, None), outcome, None
+    previous = state.intercept if outcome.event in ("updated", "predicted") else None
+    q_at_T = None
+    if forecast is not None and previous is not None and math.isfinite(previous.T_s):
+        q_at_T = forecast_configuration(forecast, previous.T_s, tick_s=tick_s)
+    intercept = inverse_rebound(track.state, track.time_s, target_m, world=world, robot=robot, model=model,
+                                q_at_T=q_at_T, previous=previous, settings=rebound_settings)
+    return TrackerState(track, intercept), outcome, intercept
