@@ -41,6 +41,12 @@ Track management, for a frame with ball id i at time t:
     — this is also what happens after the hit, when the ball leaves on a new flight;
   * a missed frame: predict only.
 
+``tracker_step`` is the whole per-frame work of the task layer, shared by the
+in-process game and the tracker node: the filter, then, while the track has a
+state, ``rebound.inverse_rebound`` from it — warm-started from the previous
+frame's intercept of the same track, with m_eff at the optimiser's forecast
+q at that intercept's T when a GainSchedule is given.
+
 Pure numerics; frozen dataclasses.
 """
 
@@ -53,8 +59,13 @@ import numpy as np
 
 from .ball import BallWorld, flight_transition
 from .camera import CameraFrame, measurement_covariance
+from .dynamics import Model
+from .params import Robot
+from .rebound import Intercept, ReboundSettings, forecast_configuration, inverse_rebound
+from .schedule import GainSchedule
 
-__all__ = ["TrackerSettings", "Track", "TrackOutcome", "EVENTS", "tracker_update", "track_prediction"]
+__all__ = ["TrackerSettings", "Track", "TrackOutcome", "EVENTS", "tracker_update", "track_prediction",
+           "TrackerState", "tracker_step"]
 
 #: What ``tracker_update`` did with a frame (``TrackOutcome.event``).
 EVENTS = (
@@ -94,7 +105,8 @@ class TrackerSettings:
                      "max_speed_mps", "substep_s"):
             value = float(getattr(self, name))
             if not (math.isfinite(value) and value > 0.0):
-                raise ValueError(f"TrackerSettings.{name}: expected a positive finite number, got {getattr(self, name)!r}")
+                raise ValueError(f"TrackerSettings.{name}: expected a positive finite number, "
+                                 f"got {getattr(self, name)!r}")
             object.__setattr__(self, name, value)
 
 
@@ -126,13 +138,15 @@ class Track:
 
     def __post_init__(self) -> None:
         if not self.last_seen.seen or self.last_seen.ball_id != self.ball_id:
-            raise ValueError(f"Track.last_seen: expected a frame that measured ball {self.ball_id}, got {self.last_seen}")
+            raise ValueError(f"Track.last_seen: expected a frame that measured ball {self.ball_id}, "
+                             f"got {self.last_seen}")
         if (self.state is None) != (self.covariance is None):
             raise ValueError("Track: expected both state and covariance, or neither")
         if self.state is not None:
             state, covariance = _frozen(self.state), _frozen(self.covariance)
             if state.shape != (6,) or covariance.shape != (6, 6):
-                raise ValueError(f"Track: expected state (6,) and covariance (6, 6), got {state.shape}, {covariance.shape}")
+                raise ValueError(f"Track: expected state (6,) and covariance (6, 6), "
+                                 f"got {state.shape}, {covariance.shape}")
             if not (np.isfinite(state).all() and np.isfinite(covariance).all()):
                 raise ValueError("Track: expected a finite state and covariance")
             object.__setattr__(self, "state", state)
@@ -208,8 +222,8 @@ def _two_point_state(world: BallWorld, first: CameraFrame, second: CameraFrame,
     return np.concatenate([z2, v]), 0.5 * (P + P.T)
 
 
-def _started(frame: CameraFrame, reason: str) -> tuple[Track, TrackOutcome]:
-    return Track(frame.ball_id, frame.time_s, frame, 1), TrackOutcome("started", reason)
+def _started(frame: CameraFrame, reason: str, mahalanobis2: float = math.nan) -> tuple[Track, TrackOutcome]:
+    return Track(frame.ball_id, frame.time_s, frame, 1), TrackOutcome("started", reason, mahalanobis2)
 
 
 def _kalman(track: Track, frame: CameraFrame, world: BallWorld,
@@ -221,8 +235,7 @@ def _kalman(track: Track, frame: CameraFrame, world: BallWorld,
     S = P[:3, :3] + R
     d2 = float(y @ np.linalg.solve(S, y))
     if d2 > settings.gate_mahalanobis2:
-        track, outcome = _started(frame, f"inconsistent with the track: d² = {d2:.1f} > {settings.gate_mahalanobis2}")
-        return track, TrackOutcome(outcome.event, outcome.reason, d2)
+        return _started(frame, f"inconsistent with the track: d² = {d2:.1f} > {settings.gate_mahalanobis2}", d2)
     K = np.linalg.solve(S, P[:3, :]).T  # P Hᵀ S⁻¹, S symmetric
     I_KH = np.eye(6)
     I_KH[:, :3] -= K
@@ -279,3 +292,43 @@ def tracker_update(track: Track | None, frame: CameraFrame, *, world: BallWorld,
     if gap > settings.max_gap_s:
         return _started(frame, f"no measurement for {gap:.3f} s > {settings.max_gap_s} s")
     return _measured(track, frame, world, settings)
+
+
+@dataclass(frozen=True)
+class TrackerState:
+    """What the tracker keeps between frames.
+
+    Attributes:
+        track: the current track, or None.
+        intercept: the last frame's intercept of that track (the next frame's warm start), or None.
+    """
+
+    track: Track | None = None
+    intercept: Intercept | None = None
+
+
+def tracker_step(state: TrackerState, frame: CameraFrame, *, target_m: np.ndarray, world: BallWorld, robot: Robot,
+                 model: Model, forecast: GainSchedule | None = None, tick_s: float = 1e-3,
+                 settings: TrackerSettings = TrackerSettings(),
+                 rebound_settings: ReboundSettings = ReboundSettings()) -> tuple[TrackerState, TrackOutcome,
+                                                                                  Intercept | None]:
+    """One camera frame through the task layer: (new state, the filter's outcome, this frame's intercept or None).
+
+    The intercept is None when the frame is rejected (the state is returned unchanged) or the track has
+    no state yet; a new or lost track forgets the previous intercept. ``forecast`` (the optimiser's
+    latest schedule, indexed by firmware ticks of ``tick_s`` [s], ``Timing.firmware_period_s``)
+    supplies q(T) for m_eff at the previous intercept's T; without it, or before a first intercept,
+    the inverse kinematics of p from upright does.
+    """
+    track, outcome = tracker_update(state.track, frame, world=world, settings=settings)
+    if outcome.event == "rejected":
+        return state, outcome, None
+    if track is None or not track.initialised:
+        return TrackerState(track, None), outcome, None
+    previous = state.intercept if outcome.event in ("updated", "predicted") else None
+    q_at_T = None
+    if forecast is not None and previous is not None and math.isfinite(previous.T_s):
+        q_at_T = forecast_configuration(forecast, previous.T_s, tick_s=tick_s)
+    intercept = inverse_rebound(track.state, track.time_s, target_m, world=world, robot=robot, model=model,
+                                q_at_T=q_at_T, previous=previous, settings=rebound_settings)
+    return TrackerState(track, intercept), outcome, intercept
