@@ -325,3 +325,37 @@ def test_a_hand_over_from_a_forecast_state_keeps_the_disturbance_estimate(params
     np.testing.assert_array_equal(opt.disturbance, found)
     as_if_measured.update(at_T, 300)  # the forecast's departure from the new gains' rollout, taken for a torque
     assert np.abs(as_if_measured.disturbance - found).max() > 0.1  # measured 0.35 N m
+
+
+def test_simulate_plays_goal_events(params):
+    e = params.experiment("a")
+    plain = _run(params, e.p_m, e.v_mps, e.T_s)
+    # A new id at tick 0 replaces the (p, v, T_s) goal before the first update: the same run, to the bit.
+    elsewhere = _run(params, [0.3, 0.0, 1.5], np.zeros(3), 0.6,
+                     goal_events=[(0, Goal(p_m=e.p_m, v_mps=e.v_mps, T_tick=300, goal_id=1))])
+    np.testing.assert_array_equal(elsewhere.x, plain.x)
+    # Refinements of goal 0 every 50 ms, the last 8 ms later and 6 mm off: the run ends at the last T, there.
+    final = Goal(p_m=e.p_m + [0, 0.006, 0], v_mps=e.v_mps, T_tick=308, revision=5)
+    events = [(50 * i, Goal(p_m=e.p_m + [0, 0.0012 * i, 0], v_mps=e.v_mps, T_tick=300 + 2 * i, revision=i))
+              for i in range(1, 5)] + [(250, final)]
+    refined = _run(params, e.p_m, e.v_mps, e.T_s, goal_events=events)
+    assert refined.goal is final and refined.x.shape == (309, 12) and refined.update_ticks == list(range(0, 301, 50))
+    assert refined.position_error < 0.6e-3 and refined.velocity_error < 0.6e-3  # measured 0.20 mm, 0.18 mm/s
+
+
+@pytest.mark.parametrize(
+    "events, message",
+    [
+        ([(25, Goal(**GOAL_A, T_tick=300))], r"goal_events\[0\]: expected an update tick \(a multiple of 50\) after -1, got 25"),
+        ([(100, Goal(**GOAL_A, T_tick=300, revision=1)), (50, Goal(**GOAL_A, T_tick=300, revision=2))],
+         r"goal_events\[1\]: expected an update tick .* after 100, got 50"),
+        ([(200, Goal(**GOAL_A, T_tick=200, revision=1))], r"goal_events\[0\]: expected T after the first tick planned at tick 200"),
+        ([(0, "goal")], r"goal_events\[0\]: expected a pair \(tick, Goal\), got \(0, 'goal'\)"),
+        ([Goal(**GOAL_A, T_tick=300)], r"goal_events\[0\]: expected a pair \(tick, Goal\)"),
+        ([(50, Goal(**GOAL_A, T_tick=300, revision=0))], "goal 0 revision 0 is stale"),
+    ],
+)
+def test_simulate_rejects_bad_goal_events(params, events, message):
+    e = params.experiment("a")
+    with pytest.raises(ValueError, match=message):
+        _run(params, e.p_m, e.v_mps, e.T_s, goal_events=events)

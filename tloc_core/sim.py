@@ -10,10 +10,17 @@ One loop over integer firmware ticks k (never summed float periods):
 The distributed stack runs exactly these three functions in separate processes.
 With zero latency the optimiser's compute time does not exist in simulated
 time, as in the paper's Simulink model.
+
+Goal events (tick, Goal), e.g. a tracker's refinements, are set on the
+optimiser at their update tick, just before its update there: the same goal
+id with a higher revision refines the goal (the update warm-starts), another
+id is a new goal (initial guess). The run lasts until the T of the goal in
+force at the end, the last event's goal.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -59,7 +66,7 @@ class SimResult:
         update_ticks: ticks at which the optimiser ran.
         timings: one Timings per update.
         schedules_applied: per tick, the id of the schedule the firmware used (0: none).
-        goal: the goal.
+        goal: the goal in force at the end (its T ends the run).
         dt: firmware period [s].
     """
 
@@ -111,8 +118,9 @@ def simulate(
     disturbance: Disturbance | None = None,
     latency_ticks: int = 0,
     x0: np.ndarray | None = None,
+    goal_events: Sequence[tuple[int, Goal]] = (),
 ) -> SimResult:
-    """Run one goal from x0 (default: upright at rest) to T and return the trajectory.
+    """Run a goal from x0 (default: upright at rest) to T and return the trajectory.
 
     Args:
         robot: the controller's (nominal) model.
@@ -125,10 +133,14 @@ def simulate(
         disturbance: torque step on the plant.
         latency_ticks: optimiser delay; a schedule built from x_k applies from k + latency.
         x0: start state, (12,).
+        goal_events: (tick, Goal) pairs, ticks increasing update ticks: each goal is set on the
+            optimiser before the update at its tick. The goal (p, v, T_s) has id 0 and revision 0;
+            an event at tick 0 refines or replaces it before the first update.
     """
     dt = timing.firmware_period_s
-    T_tick = int(round(T_s / dt))
-    goal = Goal(p_m=p, v_mps=v, T_tick=T_tick, weights=weights or Weights())
+    goal = Goal(p_m=p, v_mps=v, T_tick=int(round(T_s / dt)), weights=weights or Weights())
+    events = _checked_events(goal_events, timing.ticks_per_update, latency_ticks)
+    T_tick = events[-1][1].T_tick if events else goal.T_tick
     optimiser = Optimiser(robot, timing, settings=settings)
     optimiser.set_goal(goal)
     x = np.zeros(12) if x0 is None else np.asarray(x0, dtype=float).copy()
@@ -139,7 +151,9 @@ def simulate(
     pending: list[GainSchedule] = []
     update_ticks, timings = [], []
     for k in range(T_tick):
-        if k % timing.ticks_per_update == 0 and k + latency_ticks < T_tick:
+        if events and events[0][0] == k:
+            optimiser.set_goal(events.pop(0)[1])
+        if k % timing.ticks_per_update == 0 and k + latency_ticks < optimiser.goal.T_tick:
             schedule = optimiser.update(x, k, latency_ticks=latency_ticks)
             pending.append(schedule)
             update_ticks.append(k)
@@ -155,5 +169,29 @@ def simulate(
         xs[k + 1], us[k] = x, u
     return SimResult(
         x=xs, u=us, tau_dist=taus, update_ticks=update_ticks, timings=timings,
-        schedules_applied=applied, goal=goal, dt=dt, robot=robot,
+        schedules_applied=applied, goal=optimiser.goal, dt=dt, robot=robot,
     )
+
+
+def _checked_events(
+    goal_events: Sequence[tuple[int, Goal]], ticks_per_update: int, latency_ticks: int
+) -> list[tuple[int, Goal]]:
+    """The events as a list, or a ValueError naming the first that is not (update tick, Goal) in tick order
+    with T after the first tick its update plans for."""
+    events, previous = [], -1
+    for i, event in enumerate(goal_events):
+        tick, goal = event if isinstance(event, tuple) and len(event) == 2 else (None, event)
+        if isinstance(tick, bool) or not isinstance(tick, (int, np.integer)) or not isinstance(goal, Goal):
+            raise ValueError(f"goal_events[{i}]: expected a pair (tick, Goal), got {event!r}")
+        if tick <= previous or tick % ticks_per_update != 0:
+            raise ValueError(
+                f"goal_events[{i}]: expected an update tick (a multiple of {ticks_per_update}) after {previous}, got {tick}"
+            )
+        if goal.T_tick <= tick + latency_ticks:
+            raise ValueError(
+                f"goal_events[{i}]: expected T after the first tick planned at tick {tick} ({tick + latency_ticks}), "
+                f"got T at tick {goal.T_tick}"
+            )
+        events.append((int(tick), goal))
+        previous = int(tick)
+    return events
