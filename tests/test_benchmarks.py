@@ -14,6 +14,7 @@ TINY = {
     "bench_protocol.py": ["--repeat", "1"],
     "bench_stack.py": ["--quick"],
     "bench_record.py": ["--quick"],
+    "bench_refinement.py": ["--seeds", "1", "--random-goals", "0"],
 }
 
 
@@ -25,7 +26,8 @@ def test_help(script):
 
 
 @pytest.mark.timeout(600)
-@pytest.mark.parametrize("script", ["bench_optimiser.py", "bench_lqr.py", "bench_protocol.py", "bench_stack.py"])
+@pytest.mark.parametrize("script", ["bench_optimiser.py", "bench_lqr.py", "bench_protocol.py", "bench_stack.py",
+                                    "bench_refinement.py"])
 def test_tiny_run_writes_json(script, tmp_path):
     path = tmp_path / "out.json"
     out = subprocess.run([sys.executable, str(ROOT / "benchmarks" / script), *TINY[script], "--json", str(path)],
@@ -35,6 +37,8 @@ def test_tiny_run_writes_json(script, tmp_path):
     assert data and "machine" in data
     if script == "bench_optimiser.py":
         assert set(data["iteration_ms"]) == {"20", "30"} and data["plant_step_ms"] > 0
+    if script == "bench_refinement.py":
+        assert len(data["runs"]) == 3 and set(data["summary"]) == {"warm", "restart"}
     if script == "bench_stack.py":
         assert {"lockstep_rtf", "realtime_lateness_us", "missed_ticks"} <= set(data)
         assert set(data["realtime_lateness_us"]) == {"p50", "p99", "max"}

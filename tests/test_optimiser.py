@@ -327,6 +327,23 @@ def test_a_hand_over_from_a_forecast_state_keeps_the_disturbance_estimate(params
     assert np.abs(as_if_measured.disturbance - found).max() > 0.1  # measured 0.35 N m
 
 
+def test_warm_start_follows_a_moving_goal_better_than_restarting(params):
+    """Tracker-like refinements every 50 ms (benchmarks/bench_refinement.py); on 6 goals the warm start's
+    median errors at T measured 0.16 mm and 0.23 mm/s, restarting at every frame 0.44 mm and 1.96 mm/s."""
+    import sys
+
+    from stack import ROOT
+
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    import bench_refinement
+
+    s = bench_refinement.summary(bench_refinement.compare(params, seeds=1, random_goals=3))
+    warm, restart = s["warm"], s["restart"]
+    assert warm["position_error_m"]["median"] < 0.5e-3 and warm["velocity_error_mps"]["median"] < 0.7e-3
+    assert restart["position_error_m"]["median"] > 2.0 * warm["position_error_m"]["median"]
+    assert restart["velocity_error_mps"]["median"] > 3.0 * warm["velocity_error_mps"]["median"]
+
+
 def test_simulate_plays_goal_events(params):
     e = params.experiment("a")
     plain = _run(params, e.p_m, e.v_mps, e.T_s)
