@@ -4,8 +4,9 @@
 
 It keeps the goals it has received by id: a higher revision of a known id
 replaces that goal (a refined prediction of the same ball), new ids queue up
-by their time T. A revision not above the one held is stale: rejected,
-logged and counted (``goals_stale``), unless it is an identical re-send. At
+by their time T. A revision not above the one held (queued, or the
+optimiser's goal, even once its T has passed) is stale: rejected, logged and
+counted (``goals_stale``), unless it is an identical re-send. At
 every update tick k it plans for the earliest goal still ahead (T > k + D)
 and publishes a GainSchedule from tick k + D; with nothing to plan it
 publishes an empty schedule (N = 0) as the update's acknowledgement. A
@@ -112,13 +113,14 @@ def status(state: OptimiserNodeState) -> Output:
 
 def _receive_goal(state: OptimiserNodeState, goal: msg.Goal) -> list[Output]:
     previous = state.goals.get(goal.id)
-    if previous is not None and goal.revision <= previous.revision:
-        if _goal_key(previous) == _goal_key(goal):
+    held = _held_revision(state, goal.id)
+    if held is not None and goal.revision <= held:
+        if previous is not None and _goal_key(previous) == _goal_key(goal):
             log.debug("goal %d revision %d re-sent, unchanged", goal.id, goal.revision)
         else:
             state.health.error(
                 log,
-                f"goal {goal.id} revision {goal.revision}: stale, revision {previous.revision} was received "
+                f"goal {goal.id} revision {goal.revision}: stale, revision {held} was received "
                 "(a refinement needs a higher revision); ignored",
                 "goals_stale",
             )
@@ -140,6 +142,14 @@ def _receive_goal(state: OptimiserNodeState, goal: msg.Goal) -> list[Output]:
              "queued" if previous is None else "refined", goal.position.tolist(), goal.velocity.tolist(),
              goal.hit_time_ns * 1e-9)
     return [status(state)]
+
+
+def _held_revision(state: OptimiserNodeState, goal_id: int) -> int | None:
+    """The revision of ``goal_id`` held: queued, or else the optimiser's goal (its T may have passed); None if neither."""
+    if goal_id in state.goals:
+        return state.goals[goal_id].revision
+    current = state.optimiser.goal
+    return current.revision if current is not None and current.goal_id == goal_id else None
 
 
 def _earliest_goal_after(state: OptimiserNodeState, tick: int) -> msg.Goal | None:
@@ -222,9 +232,9 @@ def update(state: OptimiserNodeState, s: msg.State) -> list[Output]:
     if goal is None:
         state.health.state = NodeState.WAITING
         return [("gains", _acknowledge(state, first_tick, s.x))]
-    _plan_for(state, goal, k)
     state.health.state = NodeState.RUNNING
     try:
+        _plan_for(state, goal, k)
         schedule = state.optimiser.update(s.x, k, latency_ticks=state.latency_ticks)
     except ValueError as error:
         state.health.error(log, f"update at tick {k} for goal {goal.id}: {error}", "update_errors")
@@ -242,8 +252,8 @@ def hand_over(state: OptimiserNodeState) -> list[Output]:
     goal = None if h is None else state.goals.get(h.goal.id)  # its latest revision
     if goal is None:
         return []  # nothing noted, or the goal has been dropped since
-    _plan_for(state, goal, h.first_tick)
     try:
+        _plan_for(state, goal, h.first_tick)
         schedule = state.optimiser.update(h.x, h.first_tick, measured=False)
     except ValueError as error:
         state.health.error(log, f"hand-over at tick {h.first_tick} to goal {goal.id}: {error}", "update_errors")

@@ -256,6 +256,19 @@ def test_optimiser_keeps_the_highest_revision_of_a_goal_and_rejects_stale_ones(p
     assert opt.health.counters["goals_rejected"] == 1 and opt.goals[1].revision == 2
 
 
+def test_optimiser_rejects_a_goal_id_reused_at_a_lower_revision_after_its_goal_ended(params):
+    opt = _optimiser(params)
+    O.step(opt, Received("goal", _goal(1, 0.1, revision=3)))
+    O.step(opt, Received("update_state", _state(0)))
+    O.step(opt, Received("update_state", _state(100)))  # goal 1 is over and dropped; the optimiser still has it
+    _, out = O.step(opt, Received("goal", _goal(1, 0.4)))
+    assert opt.health.counters["goals_stale"] == 1 and 1 not in opt.goals
+    assert out[0][1].last_error.startswith("goal 1 revision 0: stale, revision 3 was received")
+    O.step(opt, Received("goal", _goal(2, 0.5)))
+    _, out = O.step(opt, Received("update_state", _state(150)))
+    assert [m.goal_id for t, m in out if t == "gains"] == [2] and not opt.health.counters["update_errors"]
+
+
 def test_a_refinement_of_the_goal_being_planned_warm_starts_and_a_queued_one_is_replaced(params):
     """Goal 1 refined at 50 (T 300 → 310): the update warm-starts, no initial guess. Goal 2, queued,
     refined to T = 620: the hand-over at 310 plans that revision, from the initial guess (a new id)."""
