@@ -24,6 +24,15 @@ Topics (``<robot>`` is the robot name, e.g. ``doggy``; rates in sim time)::
       id, revision, position[3], velocity[3], hit_time_ns, q_p, q_v, q_vib, r_tau
     tloc/<robot>/disturbance  Disturbance   scenario/tests   on injection
       torque[3], start_ns, end_ns (None = open)
+    tloc/<robot>/throw        Throw         goal (thrower)   per throw, before tick 0
+      ball_id, release_time_ns, release_position[3], release_velocity[3], target[3]
+    tloc/<robot>/camera       BallObservation plant          20 Hz (update ticks of a ball game)
+      tick, sim_time_ns, ball_id (0 = none), position[3] when seen
+    tloc/<robot>/ball         BallEstimate  tracker          one per camera frame
+      tick, ball_id, state[6] + covariance[6,6] when tracked, playable, hit_time_ns, hit_position[3],
+      hit_velocity[3], effective_mass, reason, goal_id, revision
+    tloc/<robot>/impact       Impact        plant            per hit
+      ball_id, contact_time_ns, normal[3], impulse, inverse_effective_mass, ball/bat position and velocity
     tloc/<robot>/status/<n>   Status        every node <n>   ~1 Hz and on change
       node, state, counters{str: uint64}, last_error, sim_time_ns
 
@@ -49,6 +58,7 @@ Units::
 from . import keys
 from .keys import PREFIX, PROTOBUF_TYPES, QOS, TOPIC_MESSAGES, QoS, Topic, all_topics, parse_key, publisher_options
 from .messages import (
+    BALL_STATE_DIM,
     CARTESIAN_DIM,
     GAIN_COLUMNS,
     MESSAGE_ENCODING,
@@ -57,22 +67,31 @@ from .messages import (
     SCHEMA_ENCODING,
     SCHEMA_VERSION,
     STATE_DIM,
+    BallEstimate,
+    BallObservation,
     Clock,
     Command,
     Disturbance,
     GainSchedule,
     Goal,
     Header,
+    Impact,
     Message,
     NodeState,
     OptimiserTiming,
     ProtocolError,
     State,
     Status,
+    Throw,
     validate_name,
 )
 
 __all__ = [
+    "BALL_STATE_DIM",
+    "BallEstimate",
+    "BallObservation",
+    "Impact",
+    "Throw",
     "CARTESIAN_DIM",
     "GAIN_COLUMNS",
     "MESSAGE_ENCODING",

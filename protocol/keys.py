@@ -15,15 +15,19 @@ from typing import Any, Final, NamedTuple
 import zenoh
 
 from .messages import (
+    BallEstimate,
+    BallObservation,
     Clock,
     Command,
     Disturbance,
     GainSchedule,
     Goal,
+    Impact,
     Message,
     ProtocolError,
     State,
     Status,
+    Throw,
     validate_name,
 )
 
@@ -39,6 +43,10 @@ TOPIC_MESSAGES: Final[Mapping[str, type[Message]]] = MappingProxyType(
         "disturbance": Disturbance,
         "clock": Clock,
         "status": Status,  # one key per node: tloc/<robot>/status/<node>
+        "throw": Throw,
+        "camera": BallObservation,
+        "ball": BallEstimate,
+        "impact": Impact,
     }
 )
 """Topic suffix -> message class, so a recorder can decode any tloc key."""
@@ -97,6 +105,26 @@ def clock(robot: str) -> str:
 def status(robot: str, node: str) -> str:
     """``tloc/<robot>/status/<node>``: :class:`Status` of one node."""
     return _key(robot, f"status/{validate_name(node, 'node name')}")
+
+
+def throw(robot: str) -> str:
+    """``tloc/<robot>/throw``: :class:`Throw` from the thrower (the goal node), per throw, before tick 0."""
+    return _key(robot, "throw")
+
+
+def camera(robot: str) -> str:
+    """``tloc/<robot>/camera``: :class:`BallObservation` from the plant, at every update tick of a ball game."""
+    return _key(robot, "camera")
+
+
+def ball(robot: str) -> str:
+    """``tloc/<robot>/ball``: :class:`BallEstimate` from the tracker, one per camera frame."""
+    return _key(robot, "ball")
+
+
+def impact(robot: str) -> str:
+    """``tloc/<robot>/impact``: :class:`Impact` from the plant, per hit."""
+    return _key(robot, "impact")
 
 
 def all_topics(robot: str) -> str:
@@ -165,6 +193,12 @@ QOS: Final[Mapping[str, QoS]] = MappingProxyType(
         "gains": _CONTROL,
         "goal": _CONTROL,
         "disturbance": _CONTROL,
+        # The ball game's topics are on the control lane too: in lockstep the optimiser waits for the
+        # tracker's BallEstimate, and the goal revisions sent just before it must not overtake it.
+        "throw": _CONTROL,
+        "camera": _CONTROL,
+        "ball": _CONTROL,
+        "impact": _CONTROL,
         "status": _HEALTH,
     }
 )

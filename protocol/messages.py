@@ -788,5 +788,249 @@ def _counters(value: object) -> dict[str, int]:
     return {key: _uint64(f"Status.counters[{key!r}]", count) for key, count in value.items()}
 
 
-MESSAGE_TYPES: Final[tuple[type[Message], ...]] = (State, Command, GainSchedule, Goal, Disturbance, Clock, Status)
+# ------------------------------------------------------------------ the ball game
+
+
+BALL_STATE_DIM: Final = 6  # (b, b_dot): ball centre [m] and velocity [m/s]
+
+
+def _optional(message_name: str, name: str, value: object, count: int, present: bool, why: str) -> np.ndarray | None:
+    """A read-only (count,) vector when ``present``, else None; ``why`` says when it must be there."""
+    if not present:
+        if value is not None:
+            raise ProtocolError(f"{message_name}.{name}: expected None {why}, got {type(value).__name__}")
+        return None
+    if value is None:
+        raise ProtocolError(f"{message_name}.{name}: expected {count} values {why}, got None")
+    return _array(f"{message_name}.{name}", value, (count,))
+
+
+def _optional_pb(message_name: str, name: str, values: Sequence[float], count: int, present: bool,
+                 why: str) -> np.ndarray | None:
+    """A decoded optional vector: ``count`` values when ``present``, none otherwise."""
+    expected = count if present else 0
+    if len(values) != expected:
+        raise ProtocolError(f"{message_name}.{name}: expected {expected} values {why}, got {len(values)}")
+    return np.asarray(values, dtype=np.float64) if present else None
+
+
+def _fill_optional(target: Any, value: np.ndarray | None) -> None:
+    if value is not None:
+        target.extend(value.reshape(-1).tolist())
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class Throw(Message):
+    """A ball released by the thrower at ``release_time_ns`` from ``release_position`` [m] with
+    ``release_velocity`` [m/s], to be played back to ``target`` [m] (world frame)."""
+
+    _PB: ClassVar = pb.Throw
+    _TYPE: ClassVar = pb.MESSAGE_TYPE_THROW
+
+    header: Header
+    ball_id: int  # >= 1, a new one per throw
+    release_time_ns: int
+    release_position: np.ndarray  # (3,) [m]
+    release_velocity: np.ndarray  # (3,) [m/s]
+    target: np.ndarray  # (3,) [m]
+
+    def _validate(self) -> None:
+        _set(self, "ball_id", _uint64("Throw.ball_id", self.ball_id, low=1))
+        _set(self, "release_time_ns", _time_ns("Throw.release_time_ns", self.release_time_ns))
+        for name in ("release_position", "release_velocity", "target"):
+            _set(self, name, _array(f"Throw.{name}", getattr(self, name), (CARTESIAN_DIM,)))
+
+    def _fill(self, message: Any) -> None:
+        message.ball_id = self.ball_id
+        message.release_time_ns = self.release_time_ns
+        message.release_position.extend(self.release_position.tolist())
+        message.release_velocity.extend(self.release_velocity.tolist())
+        message.target.extend(self.target.tolist())
+
+    @classmethod
+    def _from_pb(cls, header: Header, message: Any) -> Self:
+        return cls(header=header, ball_id=message.ball_id, release_time_ns=message.release_time_ns,
+                   **{name: _unpack(f"Throw.{name}", getattr(message, name), (CARTESIAN_DIM,))
+                      for name in ("release_position", "release_velocity", "target")})
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class BallObservation(Message):
+    """One camera frame at an update tick: the measured ball centre [m], or None (a miss, or no ball:
+    ``ball_id`` 0, a frame that only keeps the lockstep order)."""
+
+    _PB: ClassVar = pb.BallObservation
+    _TYPE: ClassVar = pb.MESSAGE_TYPE_BALL_OBSERVATION
+
+    header: Header
+    tick: int
+    sim_time_ns: int
+    ball_id: int  # 0 = no ball in flight
+    position: np.ndarray | None = None  # (3,) [m] when the frame saw the ball
+
+    def _validate(self) -> None:
+        _set(self, "tick", _uint64("BallObservation.tick", self.tick))
+        _set(self, "sim_time_ns", _time_ns("BallObservation.sim_time_ns", self.sim_time_ns))
+        _set(self, "ball_id", _uint64("BallObservation.ball_id", self.ball_id))
+        if self.ball_id == 0 and self.position is not None:
+            raise ProtocolError("BallObservation.position: expected None without a ball (ball_id 0)")
+        _set(self, "position", None if self.position is None else
+             _array("BallObservation.position", self.position, (CARTESIAN_DIM,)))
+
+    @property
+    def seen(self) -> bool:
+        return self.position is not None
+
+    def _fill(self, message: Any) -> None:
+        message.tick = self.tick
+        message.sim_time_ns = self.sim_time_ns
+        message.ball_id = self.ball_id
+        message.seen = self.seen
+        _fill_optional(message.position, self.position)
+
+    @classmethod
+    def _from_pb(cls, header: Header, message: Any) -> Self:
+        position = _optional_pb("BallObservation", "position", message.position, CARTESIAN_DIM, message.seen,
+                                "when seen" if message.seen else "when not seen")
+        return cls(header=header, tick=message.tick, sim_time_ns=message.sim_time_ns, ball_id=message.ball_id,
+                   position=position)
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class BallEstimate(Message):
+    """The tracker's answer to the camera frame of ``tick``: the ball estimate (b [m], ḃ [m/s]) and its
+    6×6 covariance when tracked; the predicted intercept (T, bat p [m], v [m/s], m_eff [kg]) when
+    playable; ``reason`` why no goal revision was sent ("" when one was: ``goal_id``, ``revision``)."""
+
+    _PB: ClassVar = pb.BallEstimate
+    _TYPE: ClassVar = pb.MESSAGE_TYPE_BALL_ESTIMATE
+
+    header: Header
+    tick: int
+    sim_time_ns: int
+    ball_id: int
+    state: np.ndarray | None = None  # (6,)
+    covariance: np.ndarray | None = None  # (6, 6)
+    playable: bool = False
+    hit_time_ns: int = 0
+    hit_position: np.ndarray | None = None  # (3,) [m]
+    hit_velocity: np.ndarray | None = None  # (3,) [m/s]
+    effective_mass: float = 0.0  # [kg]
+    reason: str = ""
+    goal_id: int = 0
+    revision: int = 0
+
+    def _validate(self) -> None:
+        name = "BallEstimate"
+        _set(self, "tick", _uint64(f"{name}.tick", self.tick))
+        _set(self, "sim_time_ns", _time_ns(f"{name}.sim_time_ns", self.sim_time_ns))
+        _set(self, "ball_id", _uint64(f"{name}.ball_id", self.ball_id))
+        tracked = self.state is not None
+        _set(self, "state", _optional(name, "state", self.state, BALL_STATE_DIM, tracked, "with a track"))
+        covariance = None if self.covariance is None else _float_array(f"{name}.covariance", self.covariance)
+        if tracked and covariance is None:
+            raise ProtocolError(f"{name}.covariance: expected a (6, 6) covariance with a state, got None")
+        if not tracked and covariance is not None:
+            raise ProtocolError(f"{name}.covariance: expected None without a state")
+        _set(self, "covariance", None if covariance is None else
+             _frozen(f"{name}.covariance", covariance, (BALL_STATE_DIM, BALL_STATE_DIM)))
+        if not isinstance(self.playable, bool):
+            raise ProtocolError(f"{name}.playable: expected a bool, got {type(self.playable).__name__}")
+        why = "when playable" if self.playable else "unless playable"
+        _set(self, "hit_time_ns", _time_ns(f"{name}.hit_time_ns", self.hit_time_ns))
+        _set(self, "hit_position", _optional(name, "hit_position", self.hit_position, CARTESIAN_DIM, self.playable, why))
+        _set(self, "hit_velocity", _optional(name, "hit_velocity", self.hit_velocity, CARTESIAN_DIM, self.playable, why))
+        _set(self, "effective_mass", _real(f"{name}.effective_mass", self.effective_mass, low=0.0))
+        if not isinstance(self.reason, str):
+            raise ProtocolError(f"{name}.reason: expected a str, got {type(self.reason).__name__}")
+        _set(self, "goal_id", _uint64(f"{name}.goal_id", self.goal_id))
+        _set(self, "revision", _integer(f"{name}.revision", self.revision, 0, UINT32_MAX))
+
+    def _fill(self, message: Any) -> None:
+        message.tick = self.tick
+        message.sim_time_ns = self.sim_time_ns
+        message.ball_id = self.ball_id
+        _fill_optional(message.state, self.state)
+        _fill_optional(message.covariance, self.covariance)
+        message.playable = self.playable
+        message.hit_time_ns = self.hit_time_ns
+        _fill_optional(message.hit_position, self.hit_position)
+        _fill_optional(message.hit_velocity, self.hit_velocity)
+        message.effective_mass = self.effective_mass
+        message.reason = self.reason
+        message.goal_id = self.goal_id
+        message.revision = self.revision
+
+    @classmethod
+    def _from_pb(cls, header: Header, message: Any) -> Self:
+        name, tracked, playable = "BallEstimate", len(message.state) > 0, message.playable
+        state = _optional_pb(name, "state", message.state, BALL_STATE_DIM, tracked, "with a track")
+        covariance = _optional_pb(name, "covariance", message.covariance, BALL_STATE_DIM**2, tracked,
+                                  "with a state" if tracked else "without a state")
+        why = "when playable" if playable else "unless playable"
+        return cls(header=header, tick=message.tick, sim_time_ns=message.sim_time_ns, ball_id=message.ball_id,
+                   state=state, covariance=None if covariance is None else covariance.reshape(6, 6),
+                   playable=playable, hit_time_ns=message.hit_time_ns,
+                   hit_position=_optional_pb(name, "hit_position", message.hit_position, CARTESIAN_DIM, playable, why),
+                   hit_velocity=_optional_pb(name, "hit_velocity", message.hit_velocity, CARTESIAN_DIM, playable, why),
+                   effective_mass=message.effective_mass, reason=message.reason, goal_id=message.goal_id,
+                   revision=message.revision)
+
+
+_IMPACT_VECTORS: Final = ("normal", "ball_position", "ball_velocity_before", "ball_velocity_after", "bat_position",
+                          "bat_velocity_before", "bat_velocity_after")
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class Impact(Message):
+    """A ball–bat impact at ``contact_time_ns``: normal n (bat point to ball centre), impulse j on the ball
+    along n [N s], 1/m_eff [1/kg] (0 when n is along the rod: m_eff infinite), ball and bat position [m]
+    and velocity before and after [m/s]."""
+
+    _PB: ClassVar = pb.Impact
+    _TYPE: ClassVar = pb.MESSAGE_TYPE_IMPACT
+
+    header: Header
+    ball_id: int
+    contact_time_ns: int
+    normal: np.ndarray
+    impulse: float  # [N s]
+    inverse_effective_mass: float  # [1/kg]
+    ball_position: np.ndarray
+    ball_velocity_before: np.ndarray
+    ball_velocity_after: np.ndarray
+    bat_position: np.ndarray
+    bat_velocity_before: np.ndarray
+    bat_velocity_after: np.ndarray
+
+    def _validate(self) -> None:
+        _set(self, "ball_id", _uint64("Impact.ball_id", self.ball_id, low=1))
+        _set(self, "contact_time_ns", _time_ns("Impact.contact_time_ns", self.contact_time_ns))
+        for name in _IMPACT_VECTORS:
+            _set(self, name, _array(f"Impact.{name}", getattr(self, name), (CARTESIAN_DIM,)))
+        _set(self, "impulse", _real("Impact.impulse", self.impulse, low=0.0))
+        _set(self, "inverse_effective_mass", _real("Impact.inverse_effective_mass", self.inverse_effective_mass, low=0.0))
+
+    @property
+    def effective_mass_kg(self) -> float:
+        return math.inf if self.inverse_effective_mass == 0.0 else 1.0 / self.inverse_effective_mass
+
+    def _fill(self, message: Any) -> None:
+        message.ball_id = self.ball_id
+        message.contact_time_ns = self.contact_time_ns
+        message.impulse = self.impulse
+        message.inverse_effective_mass = self.inverse_effective_mass
+        for name in _IMPACT_VECTORS:
+            getattr(message, name).extend(getattr(self, name).tolist())
+
+    @classmethod
+    def _from_pb(cls, header: Header, message: Any) -> Self:
+        return cls(header=header, ball_id=message.ball_id, contact_time_ns=message.contact_time_ns,
+                   impulse=message.impulse, inverse_effective_mass=message.inverse_effective_mass,
+                   **{name: _unpack(f"Impact.{name}", getattr(message, name), (CARTESIAN_DIM,))
+                      for name in _IMPACT_VECTORS})
+
+
+MESSAGE_TYPES: Final[tuple[type[Message], ...]] = (State, Command, GainSchedule, Goal, Disturbance, Clock, Status,
+                                                    Throw, BallObservation, BallEstimate, Impact)
 """Every message class, in tloc.v1.MessageType order."""

@@ -16,17 +16,21 @@ from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 
 import protocol
 from protocol import (
+    BallEstimate,
+    BallObservation,
     Clock,
     Command,
     Disturbance,
     GainSchedule,
     Goal,
     Header,
+    Impact,
     NodeState,
     OptimiserTiming,
     ProtocolError,
     State,
     Status,
+    Throw,
     keys,
 )
 from protocol import tloc_pb2 as pb
@@ -103,12 +107,30 @@ def _samples(extreme: bool, horizon: int = 500) -> list[Message]:
             counters={"deadline_misses": big, "messages_sent": 3, "ünïcode": 1} if extreme else {},
             last_error="solver diverged: ‖x‖ = ∞" if extreme else "",
         ),
+        Throw(header=header, ball_id=big or 1, release_time_ns=time, release_position=_awkward(rng, (3,)),
+              release_velocity=_awkward(rng, (3,)), target=_awkward(rng, (3,))),
+        BallObservation(header=header, tick=big, sim_time_ns=time, ball_id=big,
+                        position=_awkward(rng, (3,)) if extreme else None),
+        BallEstimate(header=header, tick=big, sim_time_ns=time, ball_id=big,
+                     state=_awkward(rng, (6,)) if extreme else None,
+                     covariance=_awkward(rng, (6, 6)) if extreme else None, playable=extreme, hit_time_ns=time,
+                     hit_position=_awkward(rng, (3,)) if extreme else None,
+                     hit_velocity=_awkward(rng, (3,)) if extreme else None,
+                     effective_mass=np.finfo(np.float64).max if extreme else 0.0,
+                     reason="" if extreme else "unplayable: n radial ‖·‖", goal_id=big,
+                     revision=UINT32_MAX if extreme else 0),
+        Impact(header=header, ball_id=big or 1, contact_time_ns=time, impulse=1.0 / 3 if extreme else 0.0,
+               inverse_effective_mass=0.0 if extreme else 5e-324,
+               **{name: _awkward(rng, (3,)) for name in ("normal", "ball_position", "ball_velocity_before",
+                                                          "ball_velocity_after", "bat_position",
+                                                          "bat_velocity_before", "bat_velocity_after")}),
     ]
 
 
 SAMPLES = _samples(True) + _samples(False)
 SMALL = _samples(True, horizon=2)  # for per-byte loops over whole payloads
-IDS = [f"{type(m).__name__}-{'max' if i < 7 else 'zero'}" for i, m in enumerate(SAMPLES)]
+KINDS = len(protocol.MESSAGE_TYPES)
+IDS = [f"{type(m).__name__}-{'max' if i < KINDS else 'zero'}" for i, m in enumerate(SAMPLES)]
 
 
 def _mutated(message: Message, change: Callable[[Any], None]) -> bytes:
@@ -208,7 +230,7 @@ def test_decode_rejects_empty_payload(cls: type[Message]) -> None:
         cls.decode(b"")
 
 
-@pytest.mark.parametrize("message", SAMPLES[:7], ids=IDS[:7])
+@pytest.mark.parametrize("message", SAMPLES[:KINDS], ids=IDS[:KINDS])
 @pytest.mark.parametrize("version", [0, 2, 2**32 - 1])
 def test_decode_rejects_other_schema_versions(message: Message, version: int) -> None:
     data = _mutated(message, lambda raw: setattr(raw.header, "schema_version", version))
@@ -423,6 +445,21 @@ def _schedule(**changes: Any) -> GainSchedule:
         (lambda: dataclasses.replace(SMALL[6], counters={"n": -1}), r"Status\.counters\['n'\]: expected 0 <= value"),
         (lambda: dataclasses.replace(SMALL[6], node="a b"), r"Status\.node: 'a b' contains ' '"),
         (lambda: Header(robot="doggy", publisher="plant", sequence=-1), r"Header\.sequence: expected 0 <= value"),
+        (lambda: dataclasses.replace(SMALL[7], ball_id=0), r"Throw\.ball_id: expected 1 <= value"),
+        (lambda: dataclasses.replace(SMALL[7], release_velocity=[0, math.nan, 0]),
+         r"Throw\.release_velocity: expected finite values, got nan at index \[1\]"),
+        (lambda: dataclasses.replace(SMALL[8], ball_id=0), r"BallObservation\.position: expected None without a ball"),
+        (lambda: dataclasses.replace(SMALL[8], position=[0, 0]), r"BallObservation\.position: expected shape \(3,\)"),
+        (lambda: dataclasses.replace(SMALL[9], covariance=None), r"BallEstimate\.covariance: expected a \(6, 6\) covariance"),
+        (lambda: dataclasses.replace(SMALL[9], state=None), r"BallEstimate\.covariance: expected None without a state"),
+        (lambda: dataclasses.replace(SMALL[9], covariance=np.zeros(36)), r"BallEstimate\.covariance: expected shape \(6, 6\)"),
+        (lambda: dataclasses.replace(SMALL[9], playable=False), r"BallEstimate\.hit_position: expected None unless playable"),
+        (lambda: dataclasses.replace(SMALL[9], hit_velocity=None), r"BallEstimate\.hit_velocity: expected 3 values when playable"),
+        (lambda: dataclasses.replace(SMALL[9], playable=1), r"BallEstimate\.playable: expected a bool"),
+        (lambda: dataclasses.replace(SMALL[9], effective_mass=math.inf), r"BallEstimate\.effective_mass: expected a finite"),
+        (lambda: dataclasses.replace(SMALL[10], impulse=-1.0), r"Impact\.impulse: expected a float >= 0"),
+        (lambda: dataclasses.replace(SMALL[10], inverse_effective_mass=-1e-3),
+         r"Impact\.inverse_effective_mass: expected a float >= 0"),
     ],
 )
 def test_construction_validates(build: Callable[[], object], pattern: str) -> None:
@@ -446,6 +483,10 @@ def _all_keys(robot: str) -> list[str]:
         keys.disturbance(robot),
         keys.clock(robot),
         keys.status(robot, "plant"),
+        keys.throw(robot),
+        keys.camera(robot),
+        keys.ball(robot),
+        keys.impact(robot),
     ]
 
 
@@ -458,6 +499,10 @@ def test_keys_are_namespaced_by_robot() -> None:
         "tloc/doggy/disturbance",
         "tloc/doggy/clock",
         "tloc/doggy/status/plant",
+        "tloc/doggy/throw",
+        "tloc/doggy/camera",
+        "tloc/doggy/ball",
+        "tloc/doggy/impact",
     ]
     assert keys.all_topics("doggy") == "tloc/doggy/**"
 
@@ -558,8 +603,8 @@ def _assert_matches(raw: Any, message: Message) -> None:
             assert np.array(got).tobytes() == value.ravel().tobytes()
         elif dataclasses.is_dataclass(value):
             assert {f.name: getattr(got, f.name) for f in dataclasses.fields(value)} == dataclasses.asdict(value)
-        elif value is None:
-            assert not raw.HasField(field.name)
+        elif value is None:  # an absent optional field, or an empty repeated one
+            assert len(got) == 0 if hasattr(got, "__len__") else not raw.HasField(field.name)
         elif isinstance(value, dict):
             assert dict(got) == dict(value)
         else:
@@ -596,7 +641,7 @@ def test_mcap_round_trip_decodes_without_project_code(tmp_path: Path) -> None:
     with path.open("wb") as stream:
         writer = Writer(stream)
         writer.start()
-        for log_time, message in enumerate(SAMPLES[:7]):
+        for log_time, message in enumerate(SAMPLES[:KINDS]):
             cls = type(message)
             schema_id = writer.register_schema(
                 name=cls.protobuf_type(), encoding=protocol.SCHEMA_ENCODING, data=cls.file_descriptor_set()
@@ -610,8 +655,8 @@ def test_mcap_round_trip_decodes_without_project_code(tmp_path: Path) -> None:
 
     with path.open("rb") as stream:
         read = list(make_reader(stream, decoder_factories=[DecoderFactory()]).iter_decoded_messages())
-    assert len(read) == 7
-    for (schema, channel, record, decoded), message in zip(read, SAMPLES[:7], strict=True):
+    assert len(read) == KINDS
+    for (schema, channel, record, decoded), message in zip(read, SAMPLES[:KINDS], strict=True):
         assert schema.encoding == "protobuf" and channel.message_encoding == "protobuf"
         assert keys.parse_key(channel.topic).message_class is type(message)
         assert type(decoded) is not type(message)._PB  # built from the file's schema, not our module
