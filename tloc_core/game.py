@@ -53,13 +53,13 @@ Pure numerics: no I/O, no printing.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Sequence
 
 import numpy as np
 
-from .ball import BallWorld, flight_path, flight_step
-from .camera import camera_frame
+from .ball import Ball, BallWorld, flight_path, flight_step
+from .camera import CameraFrame, camera_frame
 from .dynamics import Model
 from .firmware import firmware_step
 from .initial_guess import straight_line_forecast
@@ -70,10 +70,12 @@ from .plant import Plant
 from .rebound import Intercept, ReboundSettings, inverse_rebound
 from .schedule import GainSchedule
 from .throws import Throw, check_throw, random_throw
-from .tracker import Track, TrackerSettings, tracker_update
+from .impact import Impact
+from .tracker import Track, TrackerSettings, TrackOutcome, tracker_update
 from .world import BallPhase, World, WorldState, throw_ball, world_step
 
-__all__ = ["Game", "GameSettings", "Revision", "ThrowResult", "make_game", "goal_from_intercept",
+__all__ = ["Game", "GameSettings", "Revision", "ThrowResult", "TaskState", "task_frame", "rest_goal", "release_tick_of",
+           "landing_error_m", "make_game", "goal_from_intercept",
            "closest_approach_m", "play_throw", "generated_throw", "throw_rngs", "catch_summary"]
 
 _LANDING_SAMPLE_S = 1e-3
@@ -264,15 +266,16 @@ def closest_approach_m(path_m: np.ndarray, point_m: np.ndarray) -> float:
     return float(np.min(np.linalg.norm(closest - point_m, axis=1)))
 
 
-def _landing_error_m(world: World, impact, target_m: np.ndarray) -> float:
-    """The post-contact flight from the impact, sampled every 1 ms until the ground: its closest approach."""
+def landing_error_m(ball: Ball, impact: Impact, target_m: np.ndarray) -> float:
+    """The landing error [m]: the post-contact flight from the impact, sampled every 1 ms until the
+    ground, its closest approach to target_m (3,) [m]."""
     s = np.concatenate([impact.ball_position_m, impact.ball_velocity_after_mps])
-    path = flight_path(world.ball, s, _LANDING_SAMPLE_S, round(_LANDING_HORIZON_S / _LANDING_SAMPLE_S))
-    below = np.flatnonzero(path[:, 2] < world.ball.landing_height_m)
+    path = flight_path(ball, s, _LANDING_SAMPLE_S, round(_LANDING_HORIZON_S / _LANDING_SAMPLE_S))
+    below = np.flatnonzero(path[:, 2] < ball.landing_height_m)
     if below.size:
         i = int(below[0])
         # The last segment ends on the ground, interpolated linearly between the samples around it.
-        z0, z1, h = path[i - 1, 2], path[i, 2], world.ball.landing_height_m
+        z0, z1, h = path[i - 1, 2], path[i, 2], ball.landing_height_m
         end = path[i - 1, :3] + (path[i, :3] - path[i - 1, :3]) * (z0 - h) / (z0 - z1)
         points = np.vstack([path[:i, :3], end])
     else:
@@ -298,6 +301,82 @@ class _Firmware:
         return firmware_step(self.active, tick, x)[0]
 
 
+# ------------------------------------------------------------------ one camera frame (steps 2-3)
+
+@dataclass(frozen=True)
+class TaskState:
+    """What the task layer keeps from frame to frame over one throw (steps 2-3 of the module docstring).
+
+    Attributes:
+        track: the tracker's current track, or None.
+        intercept: the last playable intercept sent (the next frame's fixed point starts there), or None.
+        revisions: the goals sent for the hit, in order.
+        hit_id: the id the optimiser knows the hit goal by, None before the first goal.
+        next_goal_id: the id the next new goal gets (a restart's revision, or the rest goal).
+        reason: why the last frame that sent no goal sent none.
+    """
+
+    track: Track | None = None
+    intercept: Intercept | None = None
+    revisions: tuple[Revision, ...] = ()
+    hit_id: int | None = None
+    next_goal_id: int = 1
+    reason: str = "no camera frame measured the ball"
+
+
+def task_frame(task: TaskState, frame: CameraFrame, *, game: Game, target_m: np.ndarray, tick: int,
+               q_now: np.ndarray, q_at_T: np.ndarray | None, settings: GameSettings = GameSettings()
+               ) -> tuple[TaskState, Goal | None, TrackOutcome]:
+    """One camera frame of the task layer: the tracker, then the inverse rebound and the goal revision.
+
+    Args:
+        task: what the task layer holds before the frame.
+        frame: the camera frame taken at ``tick``.
+        target_m: where the ball shall go, (3,) [m].
+        tick: the update tick of the frame (t = tick Δt).
+        q_now: the measured configuration at ``tick``, (3,) [rad] (m_eff before the first schedule).
+        q_at_T: q(T) of the optimiser's latest hit schedule (its x*_N), (3,) [rad], or None before one.
+
+    Returns:
+        (the task state after the frame, the hit goal to send or None, the tracker's outcome). The goal
+        is the first one (a new id) or the next revision of the hit; with ``settings.warm_start`` False
+        every revision is a new id at revision 0.
+    """
+    dt = game.params.timing.firmware_period_s
+    track, outcome = tracker_update(task.track, frame, world=game.ball_world, settings=settings.tracker)
+    task = replace(task, track=track)
+    if track is None or not track.initialised or track.time_s != frame.time_s:
+        return task, None, outcome
+    found = inverse_rebound(track.state, track.time_s, target_m, world=game.ball_world, robot=game.params.robot,
+                            model=game.model, q_at_T=q_at_T, q_now=q_now, previous=task.intercept,
+                            settings=settings.rebound)
+    if not found.playable:
+        return replace(task, reason=found.reason), None, outcome
+    if round(found.T_s / dt) <= tick:
+        return replace(task, reason=f"too late: the hit at {found.T_s:.3f} s is not after this frame"), None, outcome
+    new_id = task.hit_id is None or not settings.warm_start
+    hit_id = task.next_goal_id if new_id else task.hit_id
+    revision = len(task.revisions)
+    goal = goal_from_intercept(found, tick=tick, dt=dt, goal_id=hit_id, revision=revision if settings.warm_start else 0,
+                               weights=game.params.weights)
+    sent = Revision(tick, revision, found.T_s, goal.T_tick, found.p_m, found.v_mps, found.effective_mass_kg,
+                    q_at_T is not None)
+    return replace(task, intercept=found, revisions=task.revisions + (sent,), hit_id=hit_id,
+                   next_goal_id=task.next_goal_id + new_id), goal, outcome
+
+
+def rest_goal(game: Game, task: TaskState, *, hit_T_tick: int, settings: GameSettings = GameSettings()) -> Goal:
+    """The goal after the hit: upright at rest, due ``rest_after_hit_s`` after the hit goal's tick, the next id."""
+    dt = game.params.timing.firmware_period_s
+    return Goal(p_m=game.rest_position_m, v_mps=np.zeros(3), T_tick=hit_T_tick + round(settings.rest_after_hit_s / dt),
+                weights=game.params.weights, goal_id=task.next_goal_id)
+
+
+def release_tick_of(throw: Throw, dt: float) -> int:
+    """The first tick at or after the throw's release: the world holds the ball from there, flown to it."""
+    return math.ceil(throw.release_time_s / dt - 1e-9)
+
+
 # ------------------------------------------------------------------ one throw
 
 def play_throw(game: Game, throw: Throw, *, rng: np.random.Generator,
@@ -315,25 +394,19 @@ def play_throw(game: Game, throw: Throw, *, rng: np.random.Generator,
         raise ValueError(f"Throw.ball_id: expected >= 1 in a game (0 means no ball), got {throw.ball_id}")
     optimiser = Optimiser(robot, params.timing, settings=settings.optimiser, initial_guess=game.initial_guess)
     firmware = _Firmware()
-    release_tick = math.ceil(throw.release_time_s / dt - 1e-9)
+    release_tick = release_tick_of(throw, dt)
     state = WorldState(x=np.zeros(12))
-    track: Track | None = None
-    revisions: list[Revision] = []
-    intercept: Intercept | None = None  # the last playable one: the next frame's fixed point starts there
-    reason = "no camera frame measured the ball"
+    task = TaskState()
     hit_schedule: GainSchedule | None = None
-    hit_goal: Goal | None = None
     rest_tick: int | None = None
     handed_over = False
-    optimiser_ids = iter(range(1, 1 << 30))  # goal ids as the optimiser sees them
-    hit_id: int | None = None
     forget = False
     frames = frames_seen = 0
     peak = np.zeros(3)
     end_tick = release_tick + round((ball_world.players.reach_time_s[1] + settings.rebound.horizon_s) / dt)
     k = 0
     while k < (end_tick if rest_tick is None else rest_tick):
-        if hit_goal is None and state.phase is BallPhase.LANDED:
+        if not task.revisions and state.phase is BallPhase.LANDED:
             break  # nothing was sent and the ball is down: the robot stayed at rest
         if k == release_tick:
             s = flight_step(world.ball, throw.state, k * dt - throw.release_time_s)
@@ -344,27 +417,11 @@ def play_throw(game: Game, throw: Throw, *, rng: np.random.Generator,
                 frame = camera_frame(ball_world.camera, state.ball_state[:3], time_s=k * dt, ball_id=state.ball_id,
                                      rng=rng)
                 frames, frames_seen = frames + 1, frames_seen + frame.seen
-                track, _ = tracker_update(track, frame, world=ball_world, settings=settings.tracker)
-                if track is not None and track.initialised and track.time_s == k * dt:
-                    q_T = None if hit_schedule is None else hit_schedule.forecast[-1, :3]
-                    found = inverse_rebound(track.state, track.time_s, throw.target_m, world=ball_world, robot=robot,
-                                            model=game.model, q_at_T=q_T, q_now=state.x[:3], previous=intercept,
-                                            settings=settings.rebound)
-                    if found.playable and round(found.T_s / dt) > k:
-                        intercept = found
-                        revision = len(revisions)
-                        if hit_id is None or not settings.warm_start:
-                            hit_id = next(optimiser_ids)
-                        hit_goal = goal_from_intercept(found, tick=k, dt=dt, goal_id=hit_id,
-                                                       revision=revision if settings.warm_start else 0,
-                                                       weights=params.weights)
-                        optimiser.set_goal(hit_goal)
-                        revisions.append(Revision(k, revision, found.T_s, hit_goal.T_tick, found.p_m, found.v_mps,
-                                                  found.effective_mass_kg, q_T is not None))
-                    elif not found.playable:
-                        reason = found.reason
-                    else:
-                        reason = f"too late: the hit at {found.T_s:.3f} s is not after this frame"
+                q_T = None if hit_schedule is None else hit_schedule.forecast[-1, :3]
+                task, hit_goal, _ = task_frame(task, frame, game=game, target_m=throw.target_m, tick=k,
+                                               q_now=state.x[:3], q_at_T=q_T, settings=settings)
+                if hit_goal is not None:
+                    optimiser.set_goal(hit_goal)
             # 4. optimiser update (and the hand-over to the rest goal at the hit goal's last update)
             goal = optimiser.goal
             if goal is not None and goal.T_tick > k:
@@ -376,9 +433,8 @@ def play_throw(game: Game, throw: Throw, *, rng: np.random.Generator,
                 if not handed_over:
                     hit_schedule = schedule
                 if not handed_over and goal.T_tick < k + period:
-                    rest_tick = goal.T_tick + round(settings.rest_after_hit_s / dt)
-                    rest = Goal(p_m=game.rest_position_m, v_mps=np.zeros(3), T_tick=rest_tick, weights=params.weights,
-                                goal_id=next(optimiser_ids))
+                    rest = rest_goal(game, task, hit_T_tick=goal.T_tick, settings=settings)
+                    rest_tick = rest.T_tick
                     optimiser.set_goal(rest)
                     firmware.hand(optimiser.update(schedule.forecast[-1], goal.T_tick, measured=False))
                     handed_over = True
@@ -389,10 +445,10 @@ def play_throw(game: Game, throw: Throw, *, rng: np.random.Generator,
         forget = forget or (state.impact is not None and not hit_before)
         k += 1
     impact = state.impact
-    landing = None if impact is None else _landing_error_m(world, impact, throw.target_m)
+    landing = None if impact is None else landing_error_m(world.ball, impact, throw.target_m)
     rest_error = float(np.linalg.norm(f_kin(robot, state.x[:3]) - game.rest_position_m))
-    return ThrowResult(throw=throw, playable=bool(revisions), reason="" if revisions else reason,
-                       revisions=tuple(revisions), impact=impact, contact_time_s=state.contact_time_s,
+    return ThrowResult(throw=throw, playable=bool(task.revisions), reason="" if task.revisions else task.reason,
+                       revisions=task.revisions, impact=impact, contact_time_s=state.contact_time_s,
                        landing_error_m=landing, peak_torque_nm=peak, rest_error_m=rest_error, end_tick=k,
                        frames=frames, frames_seen=frames_seen)
 
