@@ -7,6 +7,11 @@ publishes every goal of the scenario (id 1, 2, …, T absolute) and its
 disturbances, re-sends until the optimiser and the plant acknowledge them on
 Status, and then publishes Clock(tick = 0), which starts the plant. Goals are
 all known before tick 0, so a lockstep run is deterministic.
+
+In a ball game it is also the thrower: it publishes the scenario's throws
+(``Throw``) and starts the clock only once the plant (``throws_received``)
+and the tracker (``throws_known``) have them all; the hits' goals are then
+the tracker's business.
 """
 
 from __future__ import annotations
@@ -23,7 +28,7 @@ from protocol import messages as msg
 from protocol.messages import Header
 
 from nodes.bus.node import Output, StopRequested, install_stop_handler, node_parser, setup_logging
-from nodes.run.scenarios import SCENARIOS, Scenario, scenario
+from nodes.run.scenarios import Scenario, add_scenario_arguments, scenario_from_args
 from nodes.bus.transport import Event, PeerAlive, Received, Transport
 
 log = logging.getLogger("tloc.goal")
@@ -38,6 +43,14 @@ def goal_messages(sc: Scenario, header: Callable[[str], Header]) -> list[msg.Goa
                  hit_time_ns=round(g.hit_time_s * 1e9), q_p=g.weights.q_p, q_v=g.weights.q_v,
                  q_vib=g.weights.q_vib, r_tau=g.weights.r_tau)
         for i, g in enumerate(sc.goals, start=1)
+    ]
+
+
+def throw_messages(sc: Scenario, header: Callable[[str], Header]) -> list[msg.Throw]:
+    return [
+        msg.Throw(header=header("throw"), ball_id=t.ball_id, release_time_ns=round(t.release_time_s * 1e9),
+                  release_position=t.release_m, release_velocity=t.velocity_mps, target=t.target_m)
+        for t in sc.throws
     ]
 
 
@@ -59,6 +72,7 @@ class GoalState:
     goals_acknowledged: bool = False
     disturbances_acknowledged: bool = False
     firmware_sees_optimiser: bool = False
+    throws_acknowledged: dict[str, bool] = field(default_factory=dict)
     sent: bool = False
     started: bool = False
     outbox: list[Output] = field(default_factory=list)
@@ -66,17 +80,24 @@ class GoalState:
     def __post_init__(self) -> None:
         # Built once: a re-send carries the same sequence numbers, so receivers can tell it is one.
         self.outbox = ([("goal", g) for g in goal_messages(self.scenario, self.header)]
-                       + [("disturbance", d) for d in disturbance_messages(self.scenario, self.header)])
+                       + [("disturbance", d) for d in disturbance_messages(self.scenario, self.header)]
+                       + [("throw", t) for t in throw_messages(self.scenario, self.header)])
+
+    @property
+    def peers(self) -> tuple[str, ...]:
+        return (*PEERS, "tracker") if self.scenario.ball_game else PEERS
 
     @property
     def ready(self) -> bool:
-        return self.alive >= set(PEERS)
+        return self.alive >= set(self.peers)
 
     @property
     def acknowledged(self) -> bool:
         """Everyone has what tick 0 needs (goals, disturbances, a firmware that will wait for the optimiser),
         and hears the peers it depends on."""
-        return self.goals_acknowledged and self.disturbances_acknowledged and self.firmware_sees_optimiser
+        throws = not self.scenario.ball_game or (self.throws_acknowledged.get("plant", False)
+                                                  and self.throws_acknowledged.get("tracker", False))
+        return self.goals_acknowledged and self.disturbances_acknowledged and self.firmware_sees_optimiser and throws
 
 
 def send_all(state: GoalState) -> list[Output]:
@@ -101,6 +122,9 @@ def step(state: GoalState, event: Event) -> tuple[GoalState, list[Output]]:
         if s.node == "plant":
             state.disturbances_acknowledged = (
                 s.counters.get("disturbances_received", 0) >= len(state.scenario.disturbances) and heard("firmware"))
+        if s.node in ("plant", "tracker") and state.scenario.ball_game:
+            counter = "throws_received" if s.node == "plant" else "throws_known"
+            state.throws_acknowledged[s.node] = s.counters.get(counter, 0) >= len(state.scenario.throws)
         if s.node == "firmware":
             state.firmware_sees_optimiser = bool(s.counters.get("optimiser_alive", 0)) and heard("plant", "optimiser")
         if s.node == "plant" and s.state == msg.NodeState.RUNNING:
@@ -115,7 +139,7 @@ def run(state: GoalState, transport: Transport, *, timeout_s: float, resend_s: f
     while not state.started:
         now = time.monotonic()
         if now - start > timeout_s:
-            missing = sorted(set(PEERS) - state.alive)
+            missing = sorted(set(state.peers) - state.alive)
             log.error("scenario not started within %.0f s (missing peers: %s, goals acknowledged: %s, disturbances: %s)",
                       timeout_s, missing or "none", state.goals_acknowledged, state.disturbances_acknowledged)
             return False
@@ -130,14 +154,14 @@ def run(state: GoalState, transport: Transport, *, timeout_s: float, resend_s: f
             last_send = now
         for topic, message in outputs:
             transport.publish(topic, message)
-    log.info("scenario %s started: %d goals, %d disturbances", state.scenario.name, len(state.scenario.goals),
-             len(state.scenario.disturbances))
+    log.info("scenario %s started: %d goals, %d disturbances, %d throws", state.scenario.name,
+             len(state.scenario.goals), len(state.scenario.disturbances), len(state.scenario.throws))
     return True
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = node_parser("python -m nodes.goal", __doc__.split("\n\n")[0])
-    parser.add_argument("--scenario", default="a", choices=SCENARIOS, help="what to play (default: %(default)s)")
+    add_scenario_arguments(parser)
     parser.add_argument("--timeout-s", type=float, default=120.0, help="give up if the stack is not up by then (default: %(default)s)")
     args = parser.parse_args(argv)
     setup_logging(NODE, args.log_level)
@@ -145,7 +169,7 @@ def main(argv: list[str] | None = None) -> int:
 
     install_stop_handler()
     transport = ZenohTransport(bus_config_from_args(args), NODE, subscribe=("status",), watch=True)
-    state = GoalState(scenario=scenario(args.scenario), header=transport.header)
+    state = GoalState(scenario=scenario_from_args(parser, args), header=transport.header)
     try:
         transport.announce()
         ok = run(state, transport, timeout_s=args.timeout_s)

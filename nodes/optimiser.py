@@ -26,6 +26,13 @@ after a hit. In lockstep it is published before the update's own schedule,
 so the firmware, waiting for that answer, has it before it goes on
 (deterministic); in realtime after it, so it does not delay it.
 
+In a ball game (``--tracker``) the goals come from the tracker, refined at
+every camera frame. In lockstep the optimiser then plans an update tick only
+once the tracker has answered that tick's frame (its ``BallEstimate``, sent
+after any goal revision), so a run is deterministic; in realtime it plans at
+once with the goals it has. After an ``Impact`` it forgets the disturbance
+estimate before its next update: an impact is no constant torque.
+
 Bad goals (T not after the current time, NaN — the latter never get past
 decoding) are reported on Status and ignored; an unreachable p is not an
 error: the distance is minimised, as the paper says. Updates that take
@@ -82,6 +89,10 @@ class OptimiserNodeState:
         last_tick: latest state tick seen (on update_state: at most one update period behind).
         next_update_tick: realtime: the next update is due at the first state from here.
         handover: the hand-over still to plan after this update, if any.
+        await_tracker: lockstep ball game: plan an update tick only once the tracker answered its frame.
+        tracked: update ticks whose frame the tracker has answered (await_tracker).
+        held: the State of an update tick waiting for the tracker's answer.
+        forget: an impact happened since the last update: forget the disturbance estimate first.
     """
 
     optimiser: Optimiser
@@ -96,6 +107,10 @@ class OptimiserNodeState:
     next_update_tick: int = 0
     handover: HandOver | None = None
     health: NodeHealth = field(default_factory=lambda: NodeHealth(NODE, NodeState.WAITING))
+    await_tracker: bool = False
+    tracked: set[int] = field(default_factory=set)
+    held: msg.State | None = None
+    forget: bool = False
 
     @property
     def period(self) -> int:
@@ -235,6 +250,9 @@ def update(state: OptimiserNodeState, s: msg.State) -> list[Output]:
     state.health.state = NodeState.RUNNING
     try:
         _plan_for(state, goal, k)
+        if state.forget:
+            state.optimiser.forget_disturbance()
+            state.forget = False
         schedule = state.optimiser.update(s.x, k, latency_ticks=state.latency_ticks)
     except ValueError as error:
         state.health.error(log, f"update at tick {k} for goal {goal.id}: {error}", "update_errors")
@@ -271,16 +289,36 @@ def step(state: OptimiserNodeState, event: Event) -> tuple[OptimiserNodeState, l
     m = event.message
     if event.topic == "goal":
         return state, _receive_goal(state, m)
+    if event.topic == "impact":
+        state.forget = True
+        state.health.counters["impacts"] += 1
+        return state, []
+    if event.topic == "ball":
+        state.tracked.add(m.tick)
+        if state.held is not None and state.held.tick in state.tracked:
+            held, state.held = state.held, None
+            return state, _update_at(state, held)
+        return state, []
     if event.topic == "update_state":
         state.last_tick = max(state.last_tick, m.tick)
         if not update_due(state, m.tick):
             return state, []
-        state.next_update_tick = (m.tick // state.period + 1) * state.period
-        outputs = update(state, m)
-        if state.lockstep and state.handover is not None:
-            outputs = hand_over(state) + outputs  # before this update's answer: the firmware waits for that
-        return state, outputs
+        if state.await_tracker and state.lockstep and m.tick not in state.tracked:
+            state.held = m  # the tracker's answer to this tick's frame is on its way
+            state.health.counters["tracker_waits"] += 1
+            return state, []
+        return state, _update_at(state, m)
     return state, []
+
+
+def _update_at(state: OptimiserNodeState, m: msg.State) -> list[Output]:
+    """The update for State(k) (and, in lockstep, the hand-over it notes, published before its answer)."""
+    state.tracked = {t for t in state.tracked if t > m.tick}
+    state.next_update_tick = (m.tick // state.period + 1) * state.period
+    outputs = update(state, m)
+    if state.lockstep and state.handover is not None:
+        outputs = hand_over(state) + outputs  # before this update's answer: the firmware waits for that
+    return outputs
 
 
 def update_due(state: OptimiserNodeState, tick: int) -> bool:
@@ -311,6 +349,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--latency-ms", type=int, default=0, help="schedules built from State(k) apply from k + this (default: 0)")
     parser.add_argument("--iterations", type=int, default=1, help="Algorithm 1 iterations per update (default: 1)")
     parser.add_argument("--no-disturbance-estimate", action="store_true", help="do not estimate unmodelled torque")
+    parser.add_argument("--tracker", action="store_true",
+                        help="a ball game: in lockstep, plan each update tick once the tracker has answered its frame")
     args = parser.parse_args(argv)
     setup_logging(NODE, args.log_level)
     from nodes.bus.transport import ZenohTransport, bus_config_from_args
@@ -318,9 +358,10 @@ def main(argv: list[str] | None = None) -> int:
     params = default_parameters()
     settings = OptimiserSettings(iterations_per_update=args.iterations, estimate_disturbance=not args.no_disturbance_estimate)
     install_stop_handler()
-    transport = ZenohTransport(bus_config_from_args(args), NODE, subscribe=("update_state", "goal", "status"))
+    transport = ZenohTransport(bus_config_from_args(args), NODE, subscribe=("update_state", "goal", "status", "ball", "impact"))
     state = OptimiserNodeState(optimiser=Optimiser(params.robot, params.timing, settings=settings), timing=params.timing,
-                               latency_ticks=args.latency_ms, lockstep=args.mode == "lockstep", header=transport.header)
+                               latency_ticks=args.latency_ms, lockstep=args.mode == "lockstep", header=transport.header,
+                               await_tracker=args.tracker)
     return serve(transport, state.health, lambda: status(state), lambda: run(state, transport), log,
                  warm_up=lambda: warm_up(params.robot, params.timing, settings))
 

@@ -9,6 +9,18 @@ the wall clock at 1 kHz with the latest command. The State of every
 optimiser update tick (a multiple of 50) also goes out on ``update_state``,
 for the optimiser, which plans from those alone.
 
+In a ball game (``--scenario catch``) the plant simulates the whole world:
+robot and ball together (``tloc_core.world.world_step``: contact found inside
+the 1 ms step, the impact on ball and links; bit-identical to plant_step
+without a ball), the throws it heard on ``throw`` released at their tick, a
+camera frame (``BallObservation``) at every update tick right after that
+tick's State (ball id 0 when no ball flies unhit, so that the tracker answers
+every update tick), and an ``Impact`` when the bat hits. Each ball's camera
+draws from its own seeded rng (``tloc_core.game.throw_rngs(seed, id − 1)``),
+as the in-process game's do. A throw that is not physically possible (below
+the ground, a release or target inside the robot's reach), released in the
+past or with an old ball id is rejected and counted (``throws_rejected``).
+
 A plant that hears no command — the firmware's liveliness token is gone, or
 no Command for ``--command-timeout-ms`` — applies zero torque, reports it on
 Status and runs on to the end.
@@ -27,10 +39,16 @@ import numpy as np
 
 from protocol import messages as msg
 from protocol.messages import Header, NodeState
+from tloc_core.ball import BallWorld, flight_step
+from tloc_core.camera import camera_frame
 from tloc_core.checks import all_finite
 from tloc_core.firmware import SAFE_COMMAND
+from tloc_core.game import release_tick_of, throw_rngs
+from tloc_core.impact import Impact
 from tloc_core.params import Robot
 from tloc_core.plant import Plant, bat_motion, plant_step
+from tloc_core.throws import Throw, check_throw
+from tloc_core.world import BallPhase, World, WorldState, throw_ball, world_step
 
 from nodes.bus.node import (
     Heartbeat, housekeeping, NodeHealth, Output, StopRequested, add_clock_arguments, install_stop_handler, node_parser, setup_logging,
@@ -51,6 +69,31 @@ class NoCommand:
 
 
 @dataclass
+class BallGame:
+    """The plant's side of a ball game: the world, its camera and the throws to come.
+
+    Attributes:
+        world: robot and ball, stepped together.
+        ball_world: the ball game's values; its camera measures.
+        seed: the camera rngs' seed (ball b draws from ``throw_rngs(seed, b - 1)[1]``).
+        now: the world at the current tick (its x is the plant's x).
+        throws: accepted throws not yet released, by ball id.
+        rngs: the camera rng of each ball released.
+    """
+
+    world: World
+    ball_world: BallWorld
+    seed: int
+    now: WorldState = field(default_factory=lambda: WorldState(x=np.zeros(12)))
+    throws: dict[int, Throw] = field(default_factory=dict)
+    rngs: dict[int, np.random.Generator] = field(default_factory=dict)
+
+    @property
+    def last_ball_id(self) -> int:
+        return max([self.now.ball_id, *self.throws])
+
+
+@dataclass
 class PlantState:
     """Everything the plant node knows.
 
@@ -67,6 +110,7 @@ class PlantState:
         started: the clock has started.
         firmware_lost: no commands are coming; advance with zero torque.
         disturbances: received disturbances (added to u while active).
+        game: the ball game, or None (the robot alone, on plant_step).
     """
 
     robot: Robot
@@ -82,6 +126,7 @@ class PlantState:
     firmware_lost: bool = False
     disturbances: list[msg.Disturbance] = field(default_factory=list)
     health: NodeHealth = field(default_factory=lambda: NodeHealth(NODE, NodeState.WAITING))
+    game: BallGame | None = None
 
     @property
     def sim_time_ns(self) -> int:
@@ -106,15 +151,103 @@ def state_message(state: PlantState) -> msg.State:
 
 
 def state_outputs(state: PlantState) -> list[Output]:
-    """State(k), and at update ticks the same State again on ``update_state`` (its own header and sequence)."""
+    """State(k), and at update ticks the same State again on ``update_state`` (its own header and sequence)
+    and, in a ball game, the camera frame of tick k."""
+    if state.game is not None:
+        _release(state)
     measured = state_message(state)
     outputs: list[Output] = [("state", measured)]
     if state.tick % state.update_period_ticks == 0:
         outputs.append(("update_state", replace(measured, header=state.header("update_state"))))
+        if state.game is not None:
+            outputs.append(("camera", _camera_message(state)))
     return outputs
 
 
-MEASUREMENTS = frozenset({"state", "update_state"})
+def _release(state: PlantState) -> None:
+    """Put the throw due at this tick into the world, flown from its release to the tick (as the game does)."""
+    game, dt = state.game, state.dt_ns * 1e-9
+    due = [b for b, t in game.throws.items() if release_tick_of(t, dt) == state.tick]
+    for ball_id in sorted(due):
+        throw = game.throws.pop(ball_id)
+        s = flight_step(game.world.ball, throw.state, state.tick * dt - throw.release_time_s)
+        try:
+            game.now = throw_ball(game.world, replace(game.now, x=state.x), ball_id=ball_id, ball_state=s)
+        except ValueError as error:  # e.g. released into the bat where the robot happens to be
+            state.health.error(log, f"throw of ball {ball_id} at tick {state.tick}: {error}; not released",
+                               "throws_rejected")
+            continue
+        game.rngs[ball_id] = throw_rngs(game.seed, ball_id - 1)[1]
+        state.health.counters["throws_released"] += 1
+        log.info("ball %d released at tick %d", ball_id, state.tick)
+
+
+def _camera_message(state: PlantState) -> msg.BallObservation:
+    """The camera frame of this tick: the measured ball while it flies unhit, else a frame without a ball."""
+    game, now = state.game, state.game.now
+    header, t_ns = state.header("camera"), state.sim_time_ns
+    if now.phase is not BallPhase.FLYING:
+        return msg.BallObservation(header=header, tick=state.tick, sim_time_ns=t_ns, ball_id=0)
+    frame = camera_frame(game.ball_world.camera, now.ball_state[:3], time_s=state.tick * state.dt_ns * 1e-9,
+                         ball_id=now.ball_id, rng=game.rngs[now.ball_id])
+    state.health.counters["camera_frames"] += 1
+    return msg.BallObservation(header=header, tick=state.tick, sim_time_ns=t_ns, ball_id=now.ball_id,
+                               position=frame.position_m)
+
+
+def impact_message(header: Header, ball_id: int, contact_time_s: float, impact: Impact) -> msg.Impact:
+    return msg.Impact(header=header, ball_id=ball_id, contact_time_ns=round(contact_time_s * 1e9), normal=impact.normal,
+                      impulse=impact.impulse_ns, inverse_effective_mass=1.0 / impact.effective_mass_kg,
+                      ball_position=impact.ball_position_m, ball_velocity_before=impact.ball_velocity_before_mps,
+                      ball_velocity_after=impact.ball_velocity_after_mps, bat_position=impact.bat_position_m,
+                      bat_velocity_before=impact.bat_velocity_before_mps,
+                      bat_velocity_after=impact.bat_velocity_after_mps)
+
+
+def _step_world(state: PlantState, u: np.ndarray, tau: np.ndarray | None, dt: float) -> tuple[np.ndarray, list[Output]]:
+    """One world step from the current tick: the robot's next x, and the Impact if the bat hit the ball."""
+    game = state.game
+    before = replace(game.now, x=state.x)
+    game.now = world_step(game.world, before, u, tau, dt, t_s=state.tick * dt)
+    if game.now.impact is None or before.impact is not None:
+        return game.now.x, []
+    state.health.counters["impacts"] += 1
+    log.info("ball %d hit at %.6f s", game.now.ball_id, game.now.contact_time_s)
+    return game.now.x, [("impact", impact_message(state.header("impact"), game.now.ball_id, game.now.contact_time_s,
+                                                  game.now.impact))]
+
+
+def receive_throw(state: PlantState, m: msg.Throw) -> list[Output]:
+    """Accept a throw for the world, or reject it (counted, the plant runs on)."""
+    game = state.game
+    if game is None:
+        state.health.error(log, f"throw of ball {m.ball_id}: this run is no ball game; ignored", "throws_rejected")
+        return [status(state)]
+    if m.ball_id in game.throws:
+        return [status(state)]  # a re-send of one we have
+    throw = throw_from_message(m)
+    try:
+        check_throw(throw, world=game.ball_world, robot=state.robot)
+        if m.ball_id <= game.last_ball_id:
+            raise ValueError(f"Throw.ball_id: expected a new ball id above {game.last_ball_id}, got {m.ball_id}")
+        if state.started and release_tick_of(throw, state.dt_ns * 1e-9) <= state.tick:
+            raise ValueError(f"Throw.release_time_ns: expected after the current tick {state.tick}, "
+                             f"got {m.release_time_ns} ns")
+    except ValueError as error:
+        state.health.error(log, f"throw rejected: {error}", "throws_rejected")
+        return [status(state)]
+    game.throws[m.ball_id] = throw
+    state.health.counters["throws_received"] += 1
+    return [status(state)]
+
+
+def throw_from_message(m: msg.Throw) -> Throw:
+    """The tloc_core throw a Throw message carries (release time from its integer ns)."""
+    return Throw(ball_id=m.ball_id, release_time_s=m.release_time_ns * 1e-9, release_m=m.release_position,
+                 velocity_mps=m.release_velocity, target_m=m.target)
+
+
+MEASUREMENTS = frozenset({"state", "update_state", "camera"})
 """The topics of State(k): in realtime they go out at t_k, the rest as soon as it is ready."""
 
 
@@ -125,7 +258,10 @@ def status(state: PlantState) -> Output:
 def _advance(state: PlantState, u: np.ndarray) -> list[Output]:
     """Integrate one tick with u held and publish the new State (and Status at the end)."""
     dt = state.dt_ns * 1e-9
-    x = plant_step(state.plant, state.x, u, disturbance_torque(state), dt)
+    if state.game is None:
+        x, events = plant_step(state.plant, state.x, u, disturbance_torque(state), dt), []
+    else:
+        x, events = _step_world(state, u, disturbance_torque(state), dt)
     if not all_finite(x):
         # The robot has been driven to infinity (e.g. torques of 1e9 N m): nothing left to simulate.
         state.done = True
@@ -136,7 +272,7 @@ def _advance(state: PlantState, u: np.ndarray) -> list[Output]:
     state.x = x
     state.tick += 1
     state.health.counters["ticks"] += 1
-    outputs = state_outputs(state)
+    outputs = events + state_outputs(state)
     if state.tick >= state.end_tick:
         state.done = True
         state.health.state = NodeState.STOPPED
@@ -180,6 +316,8 @@ def step(state: PlantState, event: Event | NoCommand) -> tuple[PlantState, list[
         log.info("disturbance %s N m from %.3f s%s", m.torque.tolist(), m.start_ns * 1e-9,
                  "" if m.end_ns is None else f" to {m.end_ns * 1e-9:.3f} s")
         return state, [status(state)]
+    if event.topic == "throw":
+        return state, receive_throw(state, m)
     if event.topic == "command":
         if not state.waiting_for_command or m.tick != state.tick:
             c["stale_commands"] += 1
@@ -289,6 +427,15 @@ def run_realtime(state: PlantState, transport: Transport, *, command_timeout_s: 
     }
 
 
+def ball_game(sc, plant: Plant) -> BallGame:
+    """The world of a ball-game scenario: the default ball world with the scenario's camera, on ``plant``."""
+    from tloc_core.ball import default_ball_world
+    from tloc_core.game import make_game
+
+    game = make_game(sc.params, default_ball_world(), perfect_camera=sc.camera == "perfect", plant=plant)
+    return BallGame(world=game.world, ball_world=game.ball_world, seed=sc.seed)
+
+
 LOCKSTEP_COMMAND_TIMEOUT_MS = 15_000.0
 """In lockstep a command may be late for good reasons: the firmware waits for the optimiser, and on a
 loaded machine (three stacks on two CPUs in the test suite) an update can take hundreds of ms; a zero
@@ -314,10 +461,10 @@ def sleep_until(t: float) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from nodes.run.scenarios import SCENARIOS, plant_for, scenario
+    from nodes.run.scenarios import add_scenario_arguments, plant_for, scenario_from_args
 
     parser = node_parser("python -m nodes.plant", __doc__.split("\n\n")[0])
-    parser.add_argument("--scenario", default="a", choices=sorted(SCENARIOS), help="sets the plant extras (friction) and the end tick")
+    add_scenario_arguments(parser)  # the plant extras (friction), the end tick, a ball game's camera and seed
     add_clock_arguments(parser, spin=True)
     parser.add_argument("--end-tick", type=int, help="last tick (default: the scenario's end)")
     parser.add_argument("--command-timeout-ms", type=float,
@@ -327,15 +474,16 @@ def main(argv: list[str] | None = None) -> int:
     setup_logging(NODE, args.log_level)
     from nodes.bus.transport import ZenohTransport, bus_config_from_args
 
-    sc = scenario(args.scenario)
+    sc = scenario_from_args(parser, args)
     params = sc.params
     robot, plant = plant_for(sc)
     state_end = args.end_tick if args.end_tick is not None else sc.end_tick
     install_stop_handler()
-    transport = ZenohTransport(bus_config_from_args(args), NODE, subscribe=("command", "disturbance", "clock", "status"), watch=True,
+    transport = ZenohTransport(bus_config_from_args(args), NODE, subscribe=("command", "disturbance", "clock", "status", "throw"), watch=True,
                                spin_s=spin_seconds(args), realtime=args.mode == "realtime")
     state = PlantState(robot=params.robot, plant=plant, dt_ns=params.timing.firmware_period_ns, end_tick=state_end,
-                       header=transport.header, update_period_ticks=params.timing.ticks_per_update)
+                       header=transport.header, update_period_ticks=params.timing.ticks_per_update,
+                       game=ball_game(sc, plant) if sc.ball_game else None)
     try:
         plant_step(plant, state.x, np.zeros(3), None, 1e-3)  # compile before announcing 'ready'
         settle_after_warm_up()

@@ -15,6 +15,7 @@ from nodes import firmware as F
 from nodes import goal as G
 from nodes import optimiser as O
 from nodes import plant as P
+from nodes import tracker as T
 from nodes.run.scenarios import Scenario, plant_for
 from nodes.bus.transport import MemoryBus, MemoryTransport, PeerAlive
 from tloc_core.optimiser import Optimiser, OptimiserSettings
@@ -30,30 +31,40 @@ class MemoryStack:
 
     def __post_init__(self) -> None:
         sc, params = self.scenario, self.scenario.params
-        self.tp = self.bus.endpoint("plant", ("command", "disturbance", "clock", "status"))
+        self.tp = self.bus.endpoint("plant", ("command", "disturbance", "clock", "status", "throw"))
         self.tf = self.bus.endpoint("firmware", ("state", "gains", "status"))
-        self.to = self.bus.endpoint("optimiser", ("update_state", "goal", "status"))
+        self.to = self.bus.endpoint("optimiser", ("update_state", "goal", "status", "ball", "impact"))
         self.tg = self.bus.endpoint("goal", ("status",))
         robot, plant = plant_for(sc)
         self.plant = P.PlantState(robot=robot, plant=plant, dt_ns=params.timing.firmware_period_ns,
-                                  end_tick=sc.end_tick, header=self.tp.header)
+                                  end_tick=sc.end_tick, header=self.tp.header,
+                                  game=P.ball_game(sc, plant) if sc.ball_game else None)
         self.firmware = F.FirmwareState(lockstep=True, latency_ticks=self.latency_ticks,
                                         update_period_ticks=params.timing.ticks_per_update, header=self.tf.header)
         self.optimiser = O.OptimiserNodeState(
             optimiser=Optimiser(params.robot, params.timing, settings=self.settings), timing=params.timing,
-            latency_ticks=self.latency_ticks, lockstep=True, header=self.to.header)
+            latency_ticks=self.latency_ticks, lockstep=True, header=self.to.header, await_tracker=sc.ball_game)
         self.goal = G.GoalState(scenario=sc, header=self.tg.header)
         self.nodes: list[tuple[MemoryTransport, object, object]] = [
             (self.tp, P.step, self.plant), (self.tf, F.step, self.firmware),
             (self.to, O.step, self.optimiser), (self.tg, G.step, self.goal),
         ]
+        announced = [(self.tp, P.status(self.plant)), (self.tf, F.status(self.firmware)),
+                     (self.to, O.status(self.optimiser))]
+        peers = ["plant", "firmware", "optimiser"]
+        if sc.ball_game:
+            self.tt = self.bus.endpoint("tracker", ("throw", "camera", "update_state", "gains", "status"))
+            self.tracker = T.make_state(lockstep=True, latency_ticks=self.latency_ticks, header=self.tt.header)
+            self.nodes.append((self.tt, T.step, self.tracker))
+            announced.append((self.tt, T.status(self.tracker)))
+            peers.append("tracker")
         # Each node announces itself with a Status, as nodes.bus.node.serve does.
-        for transport, state in ((self.tp, self.plant), (self.tf, self.firmware), (self.to, self.optimiser)):
-            transport.publish(*{P.PlantState: P.status, F.FirmwareState: F.status, O.OptimiserNodeState: O.status}[type(state)](state))
+        for transport, output in announced:
+            transport.publish(*output)
         # Liveliness: the firmware watches the optimiser, the goal node watches everyone.
         for transport, node_step, state in self.nodes:
             if transport.node in ("firmware", "goal"):
-                for peer in ("plant", "firmware", "optimiser"):
+                for peer in peers:
                     self._handle(transport, node_step, state, PeerAlive(peer))
 
     @staticmethod

@@ -6,6 +6,15 @@ last goal's T). ``batting`` is the paper's intended use (Section 8.5): four
 hits, each followed by a return to the upright rest with zero velocity.
 Goal times lie on the 50 ms update grid so that the next goal is planned at
 the very tick the previous one is due.
+
+``catch`` is the ball game (Sections 1.2, 7): N seeded playable throws
+(``tloc_core.game.generated_throw``, throw i from ``throw_rngs(seed, i)``,
+ball id i + 1), one per slot of ``CATCH_SLOT_S``, released at the slot's
+start plus the throw's own phase. A slot holds the longest throw the game
+plays (release, the players' latest reach time and the intercept horizon,
+then the rest goal's 0.5 s). Its goals are not the hits (the tracker makes
+those from the camera) but a rest goal at the end of every slot but the
+last, so the robot is held upright between throws.
 """
 
 from __future__ import annotations
@@ -15,10 +24,16 @@ from functools import cache
 
 import numpy as np
 
+import math
+
 from tloc_core.params import Parameters, Robot, Weights, default_parameters
 from tloc_core.plant import Plant
+from tloc_core.throws import Throw
 
-__all__ = ["ScenarioGoal", "ScriptedDisturbance", "Scenario", "SCENARIOS", "scenario", "plant_for"]
+__all__ = ["ScenarioGoal", "ScriptedDisturbance", "Scenario", "SCENARIOS", "CAMERAS", "CATCH_SLOT_S", "scenario",
+           "plant_for", "catch_scenario", "add_scenario_arguments", "scenario_from_args", "scenario_arguments"]
+
+CAMERAS = ("default", "perfect")
 
 
 @dataclass(frozen=True)
@@ -46,10 +61,20 @@ class Scenario:
     disturbances: tuple[ScriptedDisturbance, ...] = ()
     friction: bool = False
     params: Parameters = field(default_factory=default_parameters, repr=False)
+    throws: tuple[Throw, ...] = ()
+    camera: str = "default"
+    seed: int = 0
+    duration_s: float | None = None  # the run's length; default: the last goal's T
 
     @property
     def end_tick(self) -> int:
-        return round(max(g.hit_time_s for g in self.goals) / self.params.timing.firmware_period_s)
+        end_s = self.duration_s if self.duration_s is not None else max(g.hit_time_s for g in self.goals)
+        return round(end_s / self.params.timing.firmware_period_s)
+
+    @property
+    def ball_game(self) -> bool:
+        """Whether balls are thrown: the plant then simulates the world and its camera, and a tracker plays."""
+        return bool(self.throws)
 
     def goal_ticks(self) -> list[int]:
         return [round(g.hit_time_s / self.params.timing.firmware_period_s) for g in self.goals]
@@ -105,14 +130,83 @@ def _scenarios() -> dict[str, Scenario]:
     return out
 
 
-SCENARIOS = ("a", "b", "c", "elasticity", "friction", "batting")
+SCENARIOS = ("a", "b", "c", "elasticity", "friction", "batting", "catch")
 
 
-def scenario(name: str) -> Scenario:
+def _catch_slot_s() -> float:
+    from tloc_core.ball import default_ball_world
+    from tloc_core.game import GameSettings
+    from tloc_core.rebound import ReboundSettings
+
+    params, settings = default_parameters(), GameSettings()
+    longest = (default_ball_world().players.reach_time_s[1] + ReboundSettings().horizon_s
+               + settings.rest_after_hit_s + params.timing.optimiser_period_s)
+    period = params.timing.optimiser_period_s
+    return math.ceil(longest / period - 1e-9) * period
+
+
+CATCH_SLOT_S = round(_catch_slot_s(), 3)
+"""One throw's slot in a catch scenario [s], a multiple of the 50 ms update period."""
+
+
+@cache
+def catch_scenario(throws: int = 1, seed: int = 0, camera: str = "default") -> Scenario:
+    """``throws`` generated playable throws, seeded ``seed``, one per slot (module docstring)."""
+    from dataclasses import replace
+
+    from tloc_core.ball import default_ball_world
+    from tloc_core.game import generated_throw, make_game, throw_rngs
+
+    if isinstance(throws, bool) or not isinstance(throws, int) or throws < 1:
+        raise ValueError(f"--throws: expected an integer >= 1, got {throws!r}")
+    if camera not in CAMERAS:
+        raise ValueError(f"--camera: expected one of {list(CAMERAS)}, got {camera!r}")
+    params = default_parameters()
+    game = make_game(params, default_ball_world(), perfect_camera=camera == "perfect")
+    drawn = []
+    for i in range(throws):
+        throw = generated_throw(game, throw_rngs(seed, i)[0], ball_id=i + 1)
+        # On the integer-ns grid of the wire, so that the stack and an in-process replay fly the same ball.
+        release_ns = round((i * CATCH_SLOT_S + throw.release_time_s) * 1e9)
+        drawn.append(replace(throw, release_time_s=release_ns * 1e-9))
+    rest = (0.0, 0.0, float(params.robot.pivot_m[2] + params.robot.arm_length_m))
+    holds = tuple(ScenarioGoal(rest, (0.0, 0.0, 0.0), round((i + 1) * CATCH_SLOT_S, 3), params.weights)
+                  for i in range(throws - 1))
+    return Scenario("catch", f"the ball game: {throws} generated throw(s), seed {seed}, {camera} camera", holds,
+                    params=params, throws=tuple(drawn), camera=camera, seed=seed,
+                    duration_s=round(throws * CATCH_SLOT_S, 3))
+
+
+def scenario(name: str, *, throws: int = 1, seed: int = 0, camera: str = "default") -> Scenario:
+    """A scenario by name; ``throws``, ``seed`` and ``camera`` make the ``catch`` one."""
+    if name == "catch":
+        return catch_scenario(throws, seed, camera)
     try:
         return _scenarios()[name]
     except KeyError:
         raise ValueError(f"unknown scenario {name!r}; expected one of {list(SCENARIOS)}") from None
+
+
+def add_scenario_arguments(parser) -> None:
+    """--scenario, and the catch scenario's --throws, --seed and --camera."""
+    parser.add_argument("--scenario", default="a", choices=SCENARIOS, help="what to play (default: %(default)s)")
+    parser.add_argument("--throws", type=int, default=1, help="catch: how many generated throws (default: %(default)s)")
+    parser.add_argument("--seed", type=int, default=0, help="catch: the throws' and the camera's seed (default: %(default)s)")
+    parser.add_argument("--camera", default="default", choices=CAMERAS,
+                        help="catch: the stereo camera of reference-ball.md, or a perfect one (default: %(default)s)")
+
+
+def scenario_from_args(parser, args) -> Scenario:
+    """The scenario the arguments name; a bad value is the parser's error (one line, exit code 2)."""
+    try:
+        return scenario(args.scenario, throws=args.throws, seed=args.seed, camera=args.camera)
+    except ValueError as error:
+        parser.error(str(error))
+
+
+def scenario_arguments(args) -> list[str]:
+    """The command-line arguments that give a node the same scenario."""
+    return ["--scenario", args.scenario, "--throws", str(args.throws), "--seed", str(args.seed), "--camera", args.camera]
 
 
 def plant_for(sc: Scenario) -> tuple[Robot, Plant]:

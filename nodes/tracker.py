@@ -1,0 +1,303 @@
+"""The tracker node: camera frames -> ball estimate -> intercept -> goal revisions (the computer's task layer).
+
+    python -m nodes.tracker [--mode lockstep|realtime] [--latency-ms D]
+
+Every camera frame (``BallObservation``, from the plant at each update tick
+of a ball game) goes through ``tloc_core.game.task_frame``, the very function
+the in-process game calls: the tracker (EKF on the drag flight), then the
+inverse rebound from the estimate to the throw's target. A playable intercept
+whose T is ahead becomes a goal: the first as a new goal id, then the same id
+with the next revision (new p, v, T) at every frame; with each revision of
+the hit the rest goal after it (upright, zero velocity, due 0.5 s after the
+hit's T) is sent again at the same revision, so the optimiser can hand over to
+it at the hit's last update as it does between any two goals. Goal ids:
+1 000 000 · ball id + 1 for the hit and + 2 for the rest (the scenario's own
+goals have the ids below). Once the hit's T has come the ball's frames change
+nothing (the game takes none after the hand-over).
+
+m_eff is taken at q(T) of the optimiser's latest schedule for the hit
+(``GainSchedule.forecast[-1]``), before the first one at the inverse
+kinematics from the measured configuration of the frame's tick (the plant's
+``update_state``).
+
+Every frame gets exactly one answer on ``ball`` (``BallEstimate``): the
+estimate, the intercept and the goal revision sent, or why none was. It is
+the acknowledgement the optimiser waits for in lockstep before it plans the
+frame's tick, published after the goals, so that a lockstep run is
+deterministic. The tracker itself, in lockstep, answers the frame of tick k
+only once it has the optimiser's answer for the update at k − 50 (whose
+forecast gives q(T)) and the State of tick k.
+
+Bad input is answered, counted on Status and changes nothing: a throw that
+is not physically possible (``throws_rejected``), a frame of an unknown or an
+older ball, or from the past (``frames_rejected``).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from protocol import messages as msg
+from protocol.messages import Header, NodeState
+from tloc_core.camera import CameraFrame
+from tloc_core.game import Game, GameSettings, TaskState, rest_goal, task_frame
+from tloc_core.optimiser import Goal
+from tloc_core.throws import Throw, check_throw
+
+from nodes.bus.node import (
+    Heartbeat, housekeeping, NodeHealth, Output, add_clock_arguments, install_stop_handler, node_parser, serve, setup_logging,
+    status_message,
+)
+from nodes.bus.transport import Event, Received, Transport
+
+log = logging.getLogger("tloc.tracker")
+
+NODE = "tracker"
+GOAL_IDS_PER_BALL = 1_000_000
+"""A ball's goals have ids GOAL_IDS_PER_BALL · ball id + 1 (the hit) and + 2 (the rest after it)."""
+
+
+@dataclass
+class TrackerNodeState:
+    """What the tracker node holds.
+
+    Attributes:
+        game: the game's make-up (robot, ball world, model); only its pure task layer is used here.
+        settings: the game's settings (tracker, rebound, rest time).
+        lockstep: answer a frame only once the optimiser has answered the previous update (deterministic).
+        latency_ticks: D: the optimiser's schedule for the update at k starts at k + D.
+        header: next header for a topic.
+        throws: the throws heard, by ball id (their targets).
+        ball_id: the ball the task state belongs to (0: none yet).
+        task: the task layer's state for that ball.
+        frames: frames received, not yet answered, by tick.
+        configurations: measured q (3,) of recent update ticks [rad].
+        answered: update ticks the optimiser has answered.
+        q_at_T: q(T) of the optimiser's latest schedule for the hit, (3,) [rad], or None.
+        last_frame_tick: the latest frame answered.
+    """
+
+    game: Game
+    settings: GameSettings
+    lockstep: bool
+    latency_ticks: int
+    header: Callable[[str], Header]
+    throws: dict[int, Throw] = field(default_factory=dict)
+    ball_id: int = 0
+    task: TaskState = field(default_factory=TaskState)
+    frames: dict[int, msg.BallObservation] = field(default_factory=dict)
+    configurations: dict[int, np.ndarray] = field(default_factory=dict)
+    answered: set[int] = field(default_factory=set)
+    q_at_T: np.ndarray | None = None
+    last_frame_tick: int = -1
+    sim_time_ns: int = 0
+    health: NodeHealth = field(default_factory=lambda: NodeHealth(NODE, NodeState.RUNNING))
+
+    @property
+    def period(self) -> int:
+        return self.game.params.timing.ticks_per_update
+
+    @property
+    def dt_ns(self) -> int:
+        return self.game.params.timing.firmware_period_ns
+
+
+def status(state: TrackerNodeState) -> Output:
+    return ("status", status_message(state.health, state.header("status"), state.sim_time_ns))
+
+
+def goal_message(state: TrackerNodeState, goal: Goal) -> msg.Goal:
+    w = goal.weights
+    return msg.Goal(header=state.header("goal"), id=goal.goal_id, revision=goal.revision, position=goal.p_m,
+                    velocity=goal.v_mps, hit_time_ns=goal.T_tick * state.dt_ns, q_p=w.q_p, q_v=w.q_v, q_vib=w.q_vib,
+                    r_tau=w.r_tau)
+
+
+def receive_throw(state: TrackerNodeState, m: msg.Throw) -> list[Output]:
+    from nodes.plant import throw_from_message
+
+    if m.ball_id in state.throws:
+        return [status(state)]  # a re-send
+    try:
+        throw = check_throw(throw_from_message(m), world=state.game.ball_world, robot=state.game.params.robot)
+    except ValueError as error:
+        state.health.error(log, f"throw rejected: {error}", "throws_rejected")
+        return [status(state)]
+    state.throws[m.ball_id] = throw
+    state.health.counters["throws_known"] = len(state.throws)
+    return [status(state)]
+
+
+def _answer(state: TrackerNodeState, frame: msg.BallObservation, *, reason: str, goal: Goal | None = None
+            ) -> msg.BallEstimate:
+    """The BallEstimate of one frame: the track's estimate, and the intercept behind ``goal`` if one was sent."""
+    track = state.task.track if frame.ball_id and frame.ball_id == state.ball_id else None
+    tracked = track is not None and track.initialised
+    found = state.task.intercept if goal is not None else None
+    return msg.BallEstimate(
+        header=state.header("ball"), tick=frame.tick, sim_time_ns=frame.sim_time_ns, ball_id=frame.ball_id,
+        state=track.state if tracked else None, covariance=track.covariance if tracked else None,
+        playable=found is not None, hit_time_ns=round(found.T_s * 1e9) if found is not None else 0,
+        hit_position=None if found is None else found.p_m, hit_velocity=None if found is None else found.v_mps,
+        effective_mass=0.0 if found is None else found.effective_mass_kg, reason=reason,
+        goal_id=0 if goal is None else goal.goal_id, revision=0 if goal is None else goal.revision)
+
+
+def _reject(state: TrackerNodeState, frame: msg.BallObservation, why: str) -> list[Output]:
+    state.health.error(log, f"camera frame of tick {frame.tick}: {why}; ignored", "frames_rejected")
+    return [status(state)]
+
+
+def answer_frame(state: TrackerNodeState, frame: msg.BallObservation) -> list[Output]:
+    """One frame through the task layer: the goal revisions (if any), then the frame's BallEstimate."""
+    k = frame.tick
+    state.last_frame_tick = k
+    state.sim_time_ns = frame.sim_time_ns
+    state.health.counters["frames"] += 1
+    if frame.ball_id == 0:
+        return [("ball", _answer(state, frame, reason="no ball in flight"))]
+    if frame.ball_id != state.ball_id:  # a new ball (older ones were rejected on arrival): a new task
+        state.ball_id, state.task, state.q_at_T = frame.ball_id, TaskState(
+            next_goal_id=GOAL_IDS_PER_BALL * frame.ball_id + 1), None
+    revisions = state.task.revisions
+    if revisions and revisions[-1].T_tick <= k:
+        return [("ball", _answer(state, frame, reason="the hit's time has come"))]
+    q_now = state.configurations.get(k)
+    if q_now is None:  # realtime: the latest configuration heard
+        q_now = state.configurations[max(state.configurations)] if state.configurations else np.zeros(3)
+    dt = state.dt_ns * 1e-9
+    camera = CameraFrame(k * dt, frame.ball_id, frame.position)
+    state.task, goal, outcome = task_frame(state.task, camera, game=state.game,
+                                           target_m=state.throws[frame.ball_id].target_m, tick=k, q_now=q_now,
+                                           q_at_T=state.q_at_T, settings=state.settings)
+    if outcome.event == "rejected":
+        state.health.error(log, f"camera frame of tick {k}: the tracker rejected it ({outcome.reason})",
+                           "frames_rejected")
+    if goal is None:
+        return [("ball", _answer(state, frame, reason=state.task.reason if outcome.event != "rejected"
+                                 else outcome.reason))]
+    state.health.counters["revisions"] += 1
+    rest = rest_goal(state.game, state.task, hit_T_tick=goal.T_tick, settings=state.settings)
+    rest = Goal(p_m=rest.p_m, v_mps=rest.v_mps, T_tick=rest.T_tick, weights=rest.weights, goal_id=rest.goal_id,
+                revision=goal.revision)
+    return [("goal", goal_message(state, goal)), ("goal", goal_message(state, rest)),
+            ("ball", _answer(state, frame, reason="", goal=goal))]
+
+
+def _ready(state: TrackerNodeState, tick: int) -> bool:
+    """Lockstep: the frame of ``tick`` is answered once the State of that tick and the optimiser's answer
+    for the update before it are in (realtime: at once)."""
+    if not state.lockstep:
+        return True
+    return tick in state.configurations and (tick < state.period or tick - state.period in state.answered)
+
+
+def _answer_ready(state: TrackerNodeState) -> list[Output]:
+    outputs: list[Output] = []
+    while state.frames:
+        tick = min(state.frames)
+        if not _ready(state, tick):
+            break
+        outputs += answer_frame(state, state.frames.pop(tick))
+        for old in [t for t in state.configurations if t < tick - 4 * state.period]:
+            del state.configurations[old]
+        state.answered = {t for t in state.answered if t >= tick - 2 * state.period}
+    return outputs
+
+
+def receive_frame(state: TrackerNodeState, frame: msg.BallObservation) -> list[Output]:
+    if frame.tick <= state.last_frame_tick or frame.tick in state.frames:
+        return _reject(state, frame, f"from the past (tick {state.last_frame_tick} is answered)"
+                       if frame.tick <= state.last_frame_tick else "a second frame for this tick")
+    if frame.ball_id and frame.ball_id < state.ball_id:
+        return _reject(state, frame, f"ball {frame.ball_id} is older than the ball in play ({state.ball_id})")
+    if frame.ball_id and frame.ball_id not in state.throws:
+        return _reject(state, frame, f"ball {frame.ball_id} was never thrown")
+    state.frames[frame.tick] = frame
+    return _answer_ready(state)
+
+
+def step(state: TrackerNodeState, event: Event) -> tuple[TrackerNodeState, list[Output]]:
+    """The tracker's reaction to one event (updates ``state`` in place and returns it)."""
+    if (done := housekeeping(state.health, event, lambda: status(state), log)) is not None:
+        return state, done
+    if not isinstance(event, Received):
+        return state, []
+    m = event.message
+    if event.topic == "throw":
+        return state, receive_throw(state, m)
+    if event.topic == "camera":
+        return state, receive_frame(state, m)
+    if event.topic == "update_state":
+        state.configurations[m.tick] = np.array(m.x[:3])
+        return state, _answer_ready(state)
+    if event.topic == "gains":
+        update_tick = m.first_tick - state.latency_ticks
+        if update_tick >= 0 and update_tick % state.period == 0:  # a hand-over never starts on this grid
+            state.answered.add(update_tick)
+        if m.horizon > 0 and state.task.hit_id is not None and m.goal_id == state.task.hit_id:
+            state.q_at_T = np.array(m.forecast[-1, :3])
+        return state, _answer_ready(state)
+    return state, []
+
+
+def run(state: TrackerNodeState, transport: Transport) -> None:
+    heartbeat = Heartbeat()
+    while True:
+        event = transport.receive(0.05)
+        if event is None:
+            if heartbeat.due():
+                transport.publish(*status(state))
+            continue
+        state, outputs = step(state, event)
+        for topic, message in outputs:
+            transport.publish(topic, message)
+
+
+def make_state(*, lockstep: bool, latency_ticks: int, header: Callable[[str], Header],
+               settings: GameSettings = GameSettings()) -> TrackerNodeState:
+    """The tracker node's state on the default robot and ball world (the camera is the plant's business)."""
+    from tloc_core.ball import default_ball_world
+    from tloc_core.game import make_game
+    from tloc_core.params import default_parameters
+
+    return TrackerNodeState(game=make_game(default_parameters(), default_ball_world()), settings=settings,
+                            lockstep=lockstep, latency_ticks=latency_ticks, header=header)
+
+
+def warm_up(state: TrackerNodeState) -> None:
+    """Compile the tracker's and the rebound's kernels on a throw before announcing 'ready'."""
+    from tloc_core.game import generated_throw, throw_rngs
+    from tloc_core.ball import flight_step
+
+    throw = generated_throw(state.game, throw_rngs(0, 0)[0], ball_id=1)
+    task = TaskState()
+    for i in range(3):
+        s = flight_step(state.game.ball_world.ball, throw.state, 0.05 * i)
+        task, _, _ = task_frame(task, CameraFrame(throw.release_time_s + 0.05 * i, 1, s[:3]), game=state.game,
+                                target_m=throw.target_m, tick=i * state.period, q_now=np.zeros(3), q_at_T=None,
+                                settings=state.settings)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = node_parser("python -m nodes.tracker", __doc__.split("\n\n")[0])
+    add_clock_arguments(parser)
+    parser.add_argument("--latency-ms", type=int, default=0, help="the optimiser's latency D (default: 0)")
+    args = parser.parse_args(argv)
+    setup_logging(NODE, args.log_level)
+    from nodes.bus.transport import ZenohTransport, bus_config_from_args
+
+    install_stop_handler()
+    transport = ZenohTransport(bus_config_from_args(args), NODE,
+                               subscribe=("throw", "camera", "update_state", "gains", "status"))
+    state = make_state(lockstep=args.mode == "lockstep", latency_ticks=args.latency_ms, header=transport.header)
+    return serve(transport, state.health, lambda: status(state), lambda: run(state, transport), log,
+                 warm_up=lambda: warm_up(state))
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
