@@ -39,7 +39,7 @@ from nodes.run.monitor import (EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK, NODES, Ru
                                follow, wait_alive)
 from nodes.run.placement import cpu_placement, format_placement, idle_cpus_awake  # noqa: E402
 from nodes.run.results import report  # noqa: E402
-from nodes.run.scenarios import SCENARIOS, scenario  # noqa: E402
+from nodes.run.scenarios import CAMERAS, SCENARIOS, scenario_arguments, scenario_from_args  # noqa: E402
 from nodes.run.supervise import CONTROL_NODES, OBSERVER_NICE, Child, free_port, lower_own_priority  # noqa: E402
 
 
@@ -52,7 +52,12 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                 "python -m nodes.disturb --torque 10 0 2 --at 0.054 --connect <the endpoint launch prints>."),
     )
     parser.add_argument("--scenario", default="a", choices=SCENARIOS,
-                        help="a, b, c, elasticity, friction (the paper's Section 8) or batting (8.5) (default: %(default)s)")
+                        help="a, b, c, elasticity, friction (the paper's Section 8), batting (8.5) or catch (the ball "
+                             "game: --throws generated throws) (default: %(default)s)")
+    parser.add_argument("--throws", type=int, default=1, help="catch: how many generated throws (default: %(default)s)")
+    parser.add_argument("--seed", type=int, default=0, help="catch: the throws' and the camera's seed (default: %(default)s)")
+    parser.add_argument("--camera", default="default", choices=CAMERAS,
+                        help="catch: the stereo camera of reference-ball.md, or a perfect one (default: %(default)s)")
     parser.add_argument("--mode", default="lockstep", choices=("lockstep", "realtime"),
                         help="lockstep: deterministic, as fast as the machine allows; realtime: 1 kHz wall clock (default: %(default)s)")
     parser.add_argument("--latency-ms", type=int,
@@ -94,6 +99,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         args.latency_ms = 10 if args.mode == "realtime" else 0
     if args.latency_ms < 0:
         parser.error(f"--latency-ms: expected >= 0, got {args.latency_ms}")
+    args.sc = scenario_from_args(parser, args)
     return args
 
 
@@ -106,12 +112,17 @@ def node_commands(args: argparse.Namespace, bus: BusConfig, endpoint: str,
     common = child_bus.as_args()
     mode = ["--mode", args.mode]
     py = [sys.executable, "-m"]
-    return {
-        "plant": [*py, "nodes.plant", *common, *mode, "--scenario", args.scenario],
-        "firmware": [*py, "nodes.firmware", *common, *mode, "--latency-ms", str(args.latency_ms)],
-        "optimiser": [*py, "nodes.optimiser", *common, *mode, "--latency-ms", str(args.latency_ms)],
-        "goal": [*py, "nodes.goal", *common, "--scenario", args.scenario],
+    latency = ["--latency-ms", str(args.latency_ms)]
+    game = args.sc.ball_game
+    commands = {
+        "plant": [*py, "nodes.plant", *common, *mode, *scenario_arguments(args)],
+        "firmware": [*py, "nodes.firmware", *common, *mode, *latency],
+        "optimiser": [*py, "nodes.optimiser", *common, *mode, *latency, *(["--tracker"] if game else [])],
+        "goal": [*py, "nodes.goal", *common, *scenario_arguments(args)],
     }
+    if game:
+        commands["tracker"] = [*py, "nodes.tracker", *common, *mode, *latency]
+    return commands
 
 
 def observer_commands(args: argparse.Namespace, bus: BusConfig, endpoint: str, endpoints: dict[str, str],
@@ -138,7 +149,7 @@ def _recording_path(recorder: Child) -> Path:
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
-    sc = scenario(args.scenario)
+    sc = args.sc
     port = args.port or free_port()
     listen = tuple(args.listen or (f"tcp/127.0.0.1:{port}",))
     bus = BusConfig(robot=args.robot, listen=listen, connect=tuple(args.connect or ()), config_file=args.zenoh_config)
@@ -163,7 +174,7 @@ def main(argv: list[str] | None = None) -> int:
 
     mon = RunMonitor(sc, sc.goal_ticks(), sc.end_tick)
     # With a recording the result is read from it at the end; only without one does launch follow the 1 kHz topics.
-    live = ("status",) if "recorder" in observers else ("state", "command", "status")
+    live = ("status",) if "recorder" in observers else (*mon.topics, "status")
     transport = ZenohTransport(bus, "launch", subscribe=live, watch=True, gates={t: g for t, g in mon.gates().items() if t in live})
     print(f"tloc: scenario {sc.name} ({sc.description}), {args.mode}, robot {args.robot!r}; bus endpoint {endpoint}")
     print(f"      node logs in {run_dir}")
@@ -182,7 +193,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"      CPUs: {format_placement(placement)}; idle CPUs awake: "
               f"{awake.enter_context(idle_cpus_awake(args.hold_cpus_awake))}")
         # Observers first, alive before anything else starts, so that they miss nothing.
-        for name in (*observers, *NODES):
+        for name in (*observers, *[n for n in (*NODES, "tracker") if n in children]):
             children[name].start(env)
             # Who is who, for tests and people that want to stop or kill one node.
             (run_dir / "pids.json").write_text(json.dumps({n: c.process.pid for n, c in children.items() if c.process}))
@@ -202,8 +213,9 @@ def main(argv: list[str] | None = None) -> int:
         print("\ninterrupted: stopping the nodes …", file=sys.stderr)
         code = EXIT_INTERRUPTED
     finally:
-        for name in ("goal", "firmware", "optimiser", "plant"):  # the firmware first: it watches the optimiser
-            children[name].stop()
+        for name in ("goal", "firmware", "optimiser", "tracker", "plant"):  # the firmware first: it watches the optimiser
+            if name in children:
+                children[name].stop()
         drain(mon, transport, 0.3)
         for name in ("viewer", "recorder"):  # last: they record everyone's final Status; finishing files takes a moment
             if name in children:

@@ -28,10 +28,12 @@ so the firmware, waiting for that answer, has it before it goes on
 
 In a ball game (``--tracker``) the goals come from the tracker, refined at
 every camera frame. In lockstep the optimiser then plans an update tick only
-once the tracker has answered that tick's frame (its ``BallEstimate``, sent
-after any goal revision), so a run is deterministic; in realtime it plans at
-once with the goals it has. After an ``Impact`` it forgets the disturbance
-estimate before its next update: an impact is no constant torque.
+once it has the tracker's answer to that tick's frame (``BallEstimate``) and
+every goal revision that answer names (they travel on another key, and
+Zenoh keeps the order per key only), so a run is deterministic; in realtime
+it plans at once with the goals it has. When a BallEstimate's impact count
+rises it forgets the disturbance estimate before its next update: an impact
+is no constant torque.
 
 Bad goals (T not after the current time, NaN — the latter never get past
 decoding) are reported on Status and ignored; an unreachable p is not an
@@ -90,9 +92,12 @@ class OptimiserNodeState:
         next_update_tick: realtime: the next update is due at the first state from here.
         handover: the hand-over still to plan after this update, if any.
         await_tracker: lockstep ball game: plan an update tick only once the tracker answered its frame.
-        tracked: update ticks whose frame the tracker has answered (await_tracker).
+        tracked: the tracker's answers by update tick (await_tracker).
         held: the State of an update tick waiting for the tracker's answer.
+        impacts: the impact count last heard from the tracker.
         forget: an impact happened since the last update: forget the disturbance estimate first.
+        refused: the highest revision of each goal id rejected (stale, or T not ahead): an answer naming
+            it is complete all the same.
     """
 
     optimiser: Optimiser
@@ -108,9 +113,11 @@ class OptimiserNodeState:
     handover: HandOver | None = None
     health: NodeHealth = field(default_factory=lambda: NodeHealth(NODE, NodeState.WAITING))
     await_tracker: bool = False
-    tracked: set[int] = field(default_factory=set)
+    tracked: dict[int, msg.BallEstimate] = field(default_factory=dict)
     held: msg.State | None = None
+    impacts: int = 0
     forget: bool = False
+    refused: dict[int, int] = field(default_factory=dict)  # id -> highest revision rejected
 
     @property
     def period(self) -> int:
@@ -139,6 +146,7 @@ def _receive_goal(state: OptimiserNodeState, goal: msg.Goal) -> list[Output]:
                 "(a refinement needs a higher revision); ignored",
                 "goals_stale",
             )
+        _refuse(state, goal)
         return [status(state)]
     now = max(state.last_tick, 0) if state.last_tick >= 0 else -1
     T = goal_tick(state, goal)
@@ -149,6 +157,7 @@ def _receive_goal(state: OptimiserNodeState, goal: msg.Goal) -> list[Output]:
             f"{f' + latency {state.latency_ticks} ms' if state.latency_ticks else ''}, got T = {goal.hit_time_ns * 1e-9:.3f} s; ignored",
             "goals_rejected",
         )
+        _refuse(state, goal)
         return [status(state)]
     state.goals[goal.id] = goal
     state.health.counters["goals_received"] += 1
@@ -157,6 +166,10 @@ def _receive_goal(state: OptimiserNodeState, goal: msg.Goal) -> list[Output]:
              "queued" if previous is None else "refined", goal.position.tolist(), goal.velocity.tolist(),
              goal.hit_time_ns * 1e-9)
     return [status(state)]
+
+
+def _refuse(state: OptimiserNodeState, goal: msg.Goal) -> None:
+    state.refused[goal.id] = max(goal.revision, state.refused.get(goal.id, -1))
 
 
 def _held_revision(state: OptimiserNodeState, goal_id: int) -> int | None:
@@ -287,33 +300,44 @@ def step(state: OptimiserNodeState, event: Event) -> tuple[OptimiserNodeState, l
     if not isinstance(event, Received):
         return state, []
     m = event.message
+    outputs: list[Output] = []
     if event.topic == "goal":
-        return state, _receive_goal(state, m)
-    if event.topic == "impact":
-        state.forget = True
-        state.health.counters["impacts"] += 1
-        return state, []
+        outputs = _receive_goal(state, m)
     if event.topic == "ball":
-        state.tracked.add(m.tick)
-        if state.held is not None and state.held.tick in state.tracked:
-            held, state.held = state.held, None
-            return state, _update_at(state, held)
-        return state, []
+        state.tracked[m.tick] = m
+        if m.impacts > state.impacts:
+            state.impacts, state.forget = m.impacts, True
+            state.health.counters["impacts"] = m.impacts
     if event.topic == "update_state":
         state.last_tick = max(state.last_tick, m.tick)
         if not update_due(state, m.tick):
             return state, []
-        if state.await_tracker and state.lockstep and m.tick not in state.tracked:
-            state.held = m  # the tracker's answer to this tick's frame is on its way
+        if state.await_tracker and state.lockstep and not _tracker_answered(state, m.tick):
+            state.held = m  # the tracker's answer to this tick's frame (or a goal it names) is on its way
             state.health.counters["tracker_waits"] += 1
             return state, []
         return state, _update_at(state, m)
-    return state, []
+    if event.topic in ("ball", "goal") and state.held is not None and _tracker_answered(state, state.held.tick):
+        held, state.held = state.held, None
+        return state, outputs + _update_at(state, held)
+    return state, outputs
+
+
+def _tracker_answered(state: OptimiserNodeState, tick: int) -> bool:
+    """Whether the tracker's answer to the frame of ``tick`` and every goal revision it names are in."""
+    answer = state.tracked.get(tick)
+    if answer is None:
+        return False
+    def known(goal_id: int) -> int:
+        held = _held_revision(state, goal_id)
+        return max(-1 if held is None else held, state.refused.get(goal_id, -1))
+
+    return all(known(goal_id) >= answer.revision for goal_id in answer.goals)
 
 
 def _update_at(state: OptimiserNodeState, m: msg.State) -> list[Output]:
     """The update for State(k) (and, in lockstep, the hand-over it notes, published before its answer)."""
-    state.tracked = {t for t in state.tracked if t > m.tick}
+    state.tracked = {t: a for t, a in state.tracked.items() if t > m.tick}
     state.next_update_tick = (m.tick // state.period + 1) * state.period
     outputs = update(state, m)
     if state.lockstep and state.handover is not None:
@@ -358,7 +382,7 @@ def main(argv: list[str] | None = None) -> int:
     params = default_parameters()
     settings = OptimiserSettings(iterations_per_update=args.iterations, estimate_disturbance=not args.no_disturbance_estimate)
     install_stop_handler()
-    transport = ZenohTransport(bus_config_from_args(args), NODE, subscribe=("update_state", "goal", "status", "ball", "impact"))
+    transport = ZenohTransport(bus_config_from_args(args), NODE, subscribe=("update_state", "goal", "status", "ball"))
     state = OptimiserNodeState(optimiser=Optimiser(params.robot, params.timing, settings=settings), timing=params.timing,
                                latency_ticks=args.latency_ms, lockstep=args.mode == "lockstep", header=transport.header,
                                await_tracker=args.tracker)

@@ -186,13 +186,14 @@ def _camera_message(state: PlantState) -> msg.BallObservation:
     """The camera frame of this tick: the measured ball while it flies unhit, else a frame without a ball."""
     game, now = state.game, state.game.now
     header, t_ns = state.header("camera"), state.sim_time_ns
+    impacts = state.health.counters["impacts"]
     if now.phase is not BallPhase.FLYING:
-        return msg.BallObservation(header=header, tick=state.tick, sim_time_ns=t_ns, ball_id=0)
+        return msg.BallObservation(header=header, tick=state.tick, sim_time_ns=t_ns, ball_id=0, impacts=impacts)
     frame = camera_frame(game.ball_world.camera, now.ball_state[:3], time_s=state.tick * state.dt_ns * 1e-9,
                          ball_id=now.ball_id, rng=game.rngs[now.ball_id])
     state.health.counters["camera_frames"] += 1
     return msg.BallObservation(header=header, tick=state.tick, sim_time_ns=t_ns, ball_id=now.ball_id,
-                               position=frame.position_m)
+                               position=frame.position_m, impacts=impacts)
 
 
 def impact_message(header: Header, ball_id: int, contact_time_s: float, impact: Impact) -> msg.Impact:

@@ -21,9 +21,11 @@ kinematics from the measured configuration of the frame's tick (the plant's
 ``update_state``).
 
 Every frame gets exactly one answer on ``ball`` (``BallEstimate``): the
-estimate, the intercept and the goal revision sent, or why none was. It is
-the acknowledgement the optimiser waits for in lockstep before it plans the
-frame's tick, published after the goals, so that a lockstep run is
+estimate, the intercept and the goals sent (ids and revision), or why none
+were, and the frame's impact count. It is the acknowledgement the optimiser
+waits for in lockstep before it plans the frame's tick, together with the
+goals it names (Zenoh keeps the order per key, not across keys: a goal may
+come after the estimate published after it), so that a lockstep run is
 deterministic. The tracker itself, in lockstep, answers the frame of tick k
 only once it has the optimiser's answer for the update at k − 50 (whose
 forecast gives q(T)) and the State of tick k.
@@ -132,19 +134,20 @@ def receive_throw(state: TrackerNodeState, m: msg.Throw) -> list[Output]:
     return [status(state)]
 
 
-def _answer(state: TrackerNodeState, frame: msg.BallObservation, *, reason: str, goal: Goal | None = None
-            ) -> msg.BallEstimate:
+def _answer(state: TrackerNodeState, frame: msg.BallObservation, *, reason: str, goal: Goal | None = None,
+            rest: Goal | None = None) -> msg.BallEstimate:
     """The BallEstimate of one frame: the track's estimate, and the intercept behind ``goal`` if one was sent."""
     track = state.task.track if frame.ball_id and frame.ball_id == state.ball_id else None
     tracked = track is not None and track.initialised
     found = state.task.intercept if goal is not None else None
     return msg.BallEstimate(
-        header=state.header("ball"), tick=frame.tick, sim_time_ns=frame.sim_time_ns, ball_id=frame.ball_id,
+        header=state.header("ball"), tick=frame.tick, ball_id=frame.ball_id, impacts=frame.impacts,
         state=track.state if tracked else None, covariance=track.covariance if tracked else None,
         playable=found is not None, hit_time_ns=round(found.T_s * 1e9) if found is not None else 0,
         hit_position=None if found is None else found.p_m, hit_velocity=None if found is None else found.v_mps,
         effective_mass=0.0 if found is None else found.effective_mass_kg, reason=reason,
-        goal_id=0 if goal is None else goal.goal_id, revision=0 if goal is None else goal.revision)
+        goal_id=0 if goal is None else goal.goal_id, revision=0 if goal is None else goal.revision,
+        rest_goal_id=0 if rest is None else rest.goal_id)
 
 
 def _reject(state: TrackerNodeState, frame: msg.BallObservation, why: str) -> list[Output]:
@@ -185,7 +188,7 @@ def answer_frame(state: TrackerNodeState, frame: msg.BallObservation) -> list[Ou
     rest = Goal(p_m=rest.p_m, v_mps=rest.v_mps, T_tick=rest.T_tick, weights=rest.weights, goal_id=rest.goal_id,
                 revision=goal.revision)
     return [("goal", goal_message(state, goal)), ("goal", goal_message(state, rest)),
-            ("ball", _answer(state, frame, reason="", goal=goal))]
+            ("ball", _answer(state, frame, reason="", goal=goal, rest=rest))]
 
 
 def _ready(state: TrackerNodeState, tick: int) -> bool:

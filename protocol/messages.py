@@ -867,6 +867,7 @@ class BallObservation(Message):
     sim_time_ns: int
     ball_id: int  # 0 = no ball in flight
     position: np.ndarray | None = None  # (3,) [m] when the frame saw the ball
+    impacts: int = 0  # ball-bat impacts in the world so far
 
     def _validate(self) -> None:
         _set(self, "tick", _uint64("BallObservation.tick", self.tick))
@@ -876,6 +877,7 @@ class BallObservation(Message):
             raise ProtocolError("BallObservation.position: expected None without a ball (ball_id 0)")
         _set(self, "position", None if self.position is None else
              _array("BallObservation.position", self.position, (CARTESIAN_DIM,)))
+        _set(self, "impacts", _uint64("BallObservation.impacts", self.impacts))
 
     @property
     def seen(self) -> bool:
@@ -887,27 +889,29 @@ class BallObservation(Message):
         message.ball_id = self.ball_id
         message.seen = self.seen
         _fill_optional(message.position, self.position)
+        message.impacts = self.impacts
 
     @classmethod
     def _from_pb(cls, header: Header, message: Any) -> Self:
         position = _optional_pb("BallObservation", "position", message.position, CARTESIAN_DIM, message.seen,
                                 "when seen" if message.seen else "when not seen")
         return cls(header=header, tick=message.tick, sim_time_ns=message.sim_time_ns, ball_id=message.ball_id,
-                   position=position)
+                   position=position, impacts=message.impacts)
 
 
 @dataclass(frozen=True, kw_only=True, eq=False)
 class BallEstimate(Message):
     """The tracker's answer to the camera frame of ``tick``: the ball estimate (b [m], ḃ [m/s]) and its
     6×6 covariance when tracked; the predicted intercept (T, bat p [m], v [m/s], m_eff [kg]) when
-    playable; ``reason`` why no goal revision was sent ("" when one was: ``goal_id``, ``revision``)."""
+    playable; ``reason`` why no goal revision was sent ("" when one was: ``goal_id`` and ``rest_goal_id``
+    at ``revision``); ``impacts``, the frame's impact count, passed on so that the optimiser learns of a
+    hit in the same handshake."""
 
     _PB: ClassVar = pb.BallEstimate
     _TYPE: ClassVar = pb.MESSAGE_TYPE_BALL_ESTIMATE
 
     header: Header
     tick: int
-    sim_time_ns: int
     ball_id: int
     state: np.ndarray | None = None  # (6,)
     covariance: np.ndarray | None = None  # (6, 6)
@@ -919,11 +923,12 @@ class BallEstimate(Message):
     reason: str = ""
     goal_id: int = 0
     revision: int = 0
+    rest_goal_id: int = 0
+    impacts: int = 0
 
     def _validate(self) -> None:
         name = "BallEstimate"
         _set(self, "tick", _uint64(f"{name}.tick", self.tick))
-        _set(self, "sim_time_ns", _time_ns(f"{name}.sim_time_ns", self.sim_time_ns))
         _set(self, "ball_id", _uint64(f"{name}.ball_id", self.ball_id))
         tracked = self.state is not None
         _set(self, "state", _optional(name, "state", self.state, BALL_STATE_DIM, tracked, "with a track"))
@@ -945,10 +950,16 @@ class BallEstimate(Message):
             raise ProtocolError(f"{name}.reason: expected a str, got {type(self.reason).__name__}")
         _set(self, "goal_id", _uint64(f"{name}.goal_id", self.goal_id))
         _set(self, "revision", _integer(f"{name}.revision", self.revision, 0, UINT32_MAX))
+        _set(self, "rest_goal_id", _uint64(f"{name}.rest_goal_id", self.rest_goal_id))
+        _set(self, "impacts", _uint64(f"{name}.impacts", self.impacts))
+
+    @property
+    def goals(self) -> tuple[int, ...]:
+        """The ids of the goals sent for this frame (at ``revision``)."""
+        return tuple(i for i in (self.goal_id, self.rest_goal_id) if i)
 
     def _fill(self, message: Any) -> None:
         message.tick = self.tick
-        message.sim_time_ns = self.sim_time_ns
         message.ball_id = self.ball_id
         _fill_optional(message.state, self.state)
         _fill_optional(message.covariance, self.covariance)
@@ -960,6 +971,8 @@ class BallEstimate(Message):
         message.reason = self.reason
         message.goal_id = self.goal_id
         message.revision = self.revision
+        message.rest_goal_id = self.rest_goal_id
+        message.impacts = self.impacts
 
     @classmethod
     def _from_pb(cls, header: Header, message: Any) -> Self:
@@ -968,13 +981,12 @@ class BallEstimate(Message):
         covariance = _optional_pb(name, "covariance", message.covariance, BALL_STATE_DIM**2, tracked,
                                   "with a state" if tracked else "without a state")
         why = "when playable" if playable else "unless playable"
-        return cls(header=header, tick=message.tick, sim_time_ns=message.sim_time_ns, ball_id=message.ball_id,
-                   state=state, covariance=None if covariance is None else covariance.reshape(6, 6),
+        return cls(header=header, tick=message.tick, ball_id=message.ball_id, state=state, covariance=None if covariance is None else covariance.reshape(6, 6),
                    playable=playable, hit_time_ns=message.hit_time_ns,
                    hit_position=_optional_pb(name, "hit_position", message.hit_position, CARTESIAN_DIM, playable, why),
                    hit_velocity=_optional_pb(name, "hit_velocity", message.hit_velocity, CARTESIAN_DIM, playable, why),
                    effective_mass=message.effective_mass, reason=message.reason, goal_id=message.goal_id,
-                   revision=message.revision)
+                   revision=message.revision, rest_goal_id=message.rest_goal_id, impacts=message.impacts)
 
 
 _IMPACT_VECTORS: Final = ("normal", "ball_position", "ball_velocity_before", "ball_velocity_after", "bat_position",

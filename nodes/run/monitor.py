@@ -11,6 +11,7 @@ from typing import Any
 import numpy as np
 
 from nodes.bus.transport import PeerAlive, PeerLost, Received, Rejected, ZenohTransport
+from nodes.run.catch import TOPICS as BALL_GAME_TOPICS, CatchLog
 from nodes.logs.mcap_file import RecordingFile
 from nodes.run.scenarios import Scenario
 from nodes.run.supervise import Child
@@ -41,6 +42,16 @@ class RunMonitor:
     started_wall: float | None = None
     ended_wall: float | None = None
     failed: list[str] = field(default_factory=list)
+    catch: CatchLog | None = None  # a ball game's messages, for its per-throw result
+
+    def __post_init__(self) -> None:
+        if self.scenario.ball_game and self.catch is None:
+            self.catch = CatchLog(dt_ns=self.scenario.params.timing.firmware_period_ns)
+
+    @property
+    def topics(self) -> tuple[str, ...]:
+        """The topics the result is made of."""
+        return ("state", "command", *(BALL_GAME_TOPICS if self.catch is not None else ()))
 
     def handle(self, event) -> None:
         if isinstance(event, PeerAlive):
@@ -71,7 +82,9 @@ class RunMonitor:
             self.ended_wall = now
 
     def take(self, topic: str, message) -> None:
-        """A State or Command for the result: from the bus, or read back from the recording."""
+        """A message for the result (State, Command, a ball game's): from the bus, or read back from the recording."""
+        if self.catch is not None:
+            self.catch.take(topic, message)
         if topic == "state" and message.tick in self.goal_ticks:
             self.states_at_goals[message.tick] = message
         elif topic == "command" and message.tick < self.end_tick:
@@ -83,7 +96,7 @@ class RunMonitor:
         Launch then needs no subscription to the 1 kHz topics during the run: every subscriber session
         costs the publishing plant or firmware a serialisation and a loopback write per message.
         """
-        wanted = {keys.state(robot): "state", keys.command(robot): "command"}
+        wanted = {getattr(keys, topic)(robot): topic for topic in self.topics}
         for item in RecordingFile(path).messages():
             topic = wanted.get(item.key)
             if topic is None:
@@ -97,6 +110,8 @@ class RunMonitor:
         """What launch needs of the 1 kHz topics when it follows them live (no recording): the states of
         goal ticks and commands that raise the peak torque; the rest never wakes it."""
         goal_ticks = set(self.goal_ticks)
+        if self.catch is not None:
+            return {}  # every state and command is part of some throw's result
         return {
             "state": lambda m: m.tick in goal_ticks,
             "command": lambda m: m.tick < self.end_tick and bool(np.any(np.abs(m.torque) > self.peak_torque)),

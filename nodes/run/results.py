@@ -59,7 +59,17 @@ def report(args, sc: Scenario, mon: RunMonitor, children: dict[str, Child], code
     if not args.no_progress:
         print(file=sys.stderr)
     rows = goal_results(mon)
-    print(format_results(rows))
+    game = None
+    if mon.catch is not None:
+        from nodes.experiments import format_catch, format_throw
+        from nodes.run.catch import catch_result
+
+        game = catch_result(sc, mon.catch)
+        for i, r in enumerate(game["throws"], start=1):
+            print(f"throw {i}: " + format_throw(r).replace("\n", "\n         "))
+        print(format_catch(game["summary"]))
+    if rows:
+        print(format_results(rows))
     rtf = mon.rtf()
     print(f"peak |u| per axis: ({', '.join(f'{u:.1f}' for u in mon.peak_torque)}) N m"
           + (f"; real-time factor {rtf:.2f}" if rtf else ""))
@@ -92,6 +102,7 @@ def report(args, sc: Scenario, mon: RunMonitor, children: dict[str, Child], code
             "recording": str(recording) if recording else None,
             "rerun_file": str(rerun_file) if rerun_file else None,
             "machine": {"platform": platform.platform(), "cpus": os.cpu_count()},
+            **(game or {}),
         }
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps({"experiments": {sc.name: result}}, indent=2))

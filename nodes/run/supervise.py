@@ -26,7 +26,7 @@ def _die_with_parent() -> None:
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
 
 
-CONTROL_NODES = ("plant", "firmware", "optimiser")
+CONTROL_NODES = ("plant", "firmware", "optimiser", "tracker")
 OBSERVER_NICE = 10
 """Niceness added to the children outside the control loop (recorder, viewer, goal): they may lag a
 few ms behind, the optimiser sharing their CPU in realtime may not. With equal niceness an update of
