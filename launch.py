@@ -121,7 +121,7 @@ def node_commands(args: argparse.Namespace, bus: BusConfig, endpoint: str,
         "goal": [*py, "nodes.goal", *common, *scenario_arguments(args)],
     }
     if game:
-        commands["tracker"] = [*py, "nodes.tracker", *common, *mode, *latency]
+        commands["tracker"] = [*py, "nodes.tracker", *common, *mode, *latency, "--camera", args.camera]
     return commands
 
 

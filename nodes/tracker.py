@@ -15,7 +15,8 @@ it at the hit's last update as it does between any two goals. Goal ids:
 goals have the ids below). Once the hit's T has come the ball's frames change
 nothing (the game takes none after the hand-over).
 
-m_eff is taken at q(T) of the optimiser's latest schedule for the hit
+The filter assumes the plant's camera (``--camera``): its noise model is the
+measurement covariance R. m_eff is taken at q(T) of the optimiser's latest schedule for the hit
 (``GainSchedule.forecast[-1]``), before the first one at the inverse
 kinematics from the measured configuration of the frame's tick (the plant's
 ``update_state``).
@@ -261,14 +262,16 @@ def run(state: TrackerNodeState, transport: Transport) -> None:
             transport.publish(topic, message)
 
 
-def make_state(*, lockstep: bool, latency_ticks: int, header: Callable[[str], Header],
+def make_state(*, lockstep: bool, latency_ticks: int, header: Callable[[str], Header], camera: str = "default",
                settings: GameSettings = GameSettings()) -> TrackerNodeState:
-    """The tracker node's state on the default robot and ball world (the camera is the plant's business)."""
+    """The tracker node's state on the default robot and ball world; ``camera`` ("default" or "perfect") is
+    the camera whose noise model the filter assumes (the plant's)."""
     from tloc_core.ball import default_ball_world
     from tloc_core.game import make_game
     from tloc_core.params import default_parameters
 
-    return TrackerNodeState(game=make_game(default_parameters(), default_ball_world()), settings=settings,
+    game = make_game(default_parameters(), default_ball_world(), perfect_camera=camera == "perfect")
+    return TrackerNodeState(game=game, settings=settings,
                             lockstep=lockstep, latency_ticks=latency_ticks, header=header)
 
 
@@ -290,6 +293,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = node_parser("python -m nodes.tracker", __doc__.split("\n\n")[0])
     add_clock_arguments(parser)
     parser.add_argument("--latency-ms", type=int, default=0, help="the optimiser's latency D (default: 0)")
+    parser.add_argument("--camera", default="default", choices=("default", "perfect"),
+                        help="the camera whose noise the filter assumes: the plant's (default: %(default)s)")
     args = parser.parse_args(argv)
     setup_logging(NODE, args.log_level)
     from nodes.bus.transport import ZenohTransport, bus_config_from_args
@@ -297,7 +302,8 @@ def main(argv: list[str] | None = None) -> int:
     install_stop_handler()
     transport = ZenohTransport(bus_config_from_args(args), NODE,
                                subscribe=("throw", "camera", "update_state", "gains", "status"))
-    state = make_state(lockstep=args.mode == "lockstep", latency_ticks=args.latency_ms, header=transport.header)
+    state = make_state(lockstep=args.mode == "lockstep", latency_ticks=args.latency_ms, header=transport.header,
+                       camera=args.camera)
     return serve(transport, state.health, lambda: status(state), lambda: run(state, transport), log,
                  warm_up=lambda: warm_up(state))
 

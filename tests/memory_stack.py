@@ -54,7 +54,8 @@ class MemoryStack:
         peers = ["plant", "firmware", "optimiser"]
         if sc.ball_game:
             self.tt = self.bus.endpoint("tracker", ("throw", "camera", "update_state", "gains", "status"))
-            self.tracker = T.make_state(lockstep=True, latency_ticks=self.latency_ticks, header=self.tt.header)
+            self.tracker = T.make_state(lockstep=True, latency_ticks=self.latency_ticks, header=self.tt.header,
+                                        camera=sc.camera)
             self.nodes.append((self.tt, T.step, self.tracker))
             announced.append((self.tt, T.status(self.tracker)))
             peers.append("tracker")

@@ -1,0 +1,206 @@
+"""The ball game as nodes: plant (world + camera), tracker, optimiser handshake, thrower — on the in-memory bus.
+
+The in-process game (tloc_core.game.play_throw) is the reference: the nodes call the same pure functions in
+the same order, so a lockstep throw through them is the same arithmetic, and bad input must change nothing.
+"""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from memory_stack import MemoryStack
+from nodes import optimiser as O
+from nodes import plant as P
+from nodes import tracker as T
+from nodes.bus.transport import MemoryBus, Received
+from nodes.run.catch import TOPICS, CatchLog, throw_results
+from nodes.run.scenarios import CATCH_SLOT_S, catch_scenario, plant_for
+from protocol import messages as msg
+from tloc_core.ball import default_ball_world
+from tloc_core.game import make_game, play_throw, throw_rngs
+from tloc_core.optimiser import Optimiser
+
+pytestmark = pytest.mark.timeout(600)
+
+
+def _header(publisher="tester", sequence=0):
+    return msg.Header(robot="doggy", publisher=publisher, sequence=sequence)
+
+
+def _throw_message(throw, **changes):
+    fields = dict(header=_header("goal", throw.ball_id), ball_id=throw.ball_id,
+                  release_time_ns=round(throw.release_time_s * 1e9), release_position=throw.release_m,
+                  release_velocity=throw.velocity_mps, target=throw.target_m)
+    return msg.Throw(**(fields | changes))
+
+
+def _game_result(sc, index=0):
+    game = make_game(sc.params, default_ball_world(), perfect_camera=sc.camera == "perfect")
+    return play_throw(game, sc.throws[index], rng=throw_rngs(sc.seed, index)[1])
+
+
+def _stack_results(stack: MemoryStack, listener) -> list:
+    log = CatchLog(dt_ns=stack.scenario.params.timing.firmware_period_ns)
+    while (event := listener.receive(0)) is not None:
+        if isinstance(event, Received):
+            log.take(event.topic, event.message)
+    return throw_results(stack.scenario, log)
+
+
+def _assert_same_throw(got, expected, atol):
+    """Every JSON key of the issue equal to ``atol`` (times went through integer ns on the wire)."""
+    a, b = got.as_dict(), expected.as_dict()
+    assert a.keys() == b.keys()
+    for key in a:
+        if a[key] is None or isinstance(a[key], (bool, str)):
+            assert a[key] == b[key], key
+        else:
+            np.testing.assert_allclose(a[key], b[key], rtol=0, atol=atol, err_msg=key)
+
+
+@pytest.mark.parametrize(("seed", "camera"), [(1, "default"), (3, "perfect")])
+def test_a_lockstep_throw_through_the_nodes_is_the_in_process_game(seed, camera):
+    """Plant, firmware, optimiser, tracker and thrower on the in-memory bus against play_throw: the world's
+    impact is bit for bit the game's, and every reported key within 1 ns rounding of the wire's times."""
+    sc = catch_scenario(1, seed, camera)
+    stack = MemoryStack(sc)
+    listener = stack.bus.endpoint("launch", ("state", "command", *TOPICS))
+    stack.run()
+    expected = _game_result(sc)
+    assert expected.hit and len(expected.revisions) > 5  # a real game: hit after many refinements
+    now = stack.plant.game.now
+    assert now.contact_time_s == expected.contact_time_s
+    np.testing.assert_array_equal(now.impact.ball_velocity_after_mps, expected.impact.ball_velocity_after_mps)
+    (got,) = _stack_results(stack, listener)
+    _assert_same_throw(got, expected, atol=1e-9)
+    c = stack.optimiser.health.counters
+    assert c["impacts"] == 1 and c["handovers"] == 1 and c["tracker_waits"] > 0
+    assert stack.tracker.health.counters["revisions"] == len(expected.revisions)
+
+
+def test_bad_input_is_rejected_counted_and_changes_nothing():
+    """Before the run: a payload with NaN, a throw released below the ground, one whose target is inside the
+    robot, one with a ball id already thrown, and camera frames of a ball never thrown. Each is rejected and
+    counted on Status; the run still plays the throw exactly as the game does."""
+    sc = catch_scenario(1, 1, "default")
+    throw = sc.throws[0]
+    stack = MemoryStack(sc)
+    listener = stack.bus.endpoint("launch", ("state", "command", *TOPICS))
+    tester = stack.bus.endpoint("tester")
+    nan = _throw_message(throw, ball_id=9)._PB.FromString(_throw_message(throw, ball_id=9).encode())
+    nan.release_velocity[1] = float("nan")
+    stack.bus.inject("throw", nan.SerializeToString())
+    tester.publish("throw", _throw_message(throw, ball_id=7, release_position=np.array([4.0, 0.0, -0.5])))
+    tester.publish("throw", _throw_message(throw, ball_id=8, target=np.array([0.2, 0.0, 1.5])))
+    tester.publish("camera", msg.BallObservation(header=_header(), tick=0, sim_time_ns=0, ball_id=5,
+                                                 position=np.array([4.0, 0.0, 1.5])))
+    stack.run()
+    for node in (stack.plant, stack.tracker):
+        c = node.health.counters
+        assert c["rejected"] == 1 and c["throws_rejected"] == 2, (node.health.node, dict(c))
+    assert stack.tracker.health.counters["frames_rejected"] == 1
+    (got,) = _stack_results(stack, listener)
+    _assert_same_throw(got, _game_result(sc), atol=1e-9)
+
+
+def _tracker(sc):
+    bus = MemoryBus()
+    state = T.make_state(lockstep=True, latency_ticks=0, header=bus.endpoint("tracker").header)
+    T.step(state, Received("throw", _throw_message(sc.throws[0])))
+    return state
+
+
+def _frame(tick, ball_id, position=(4.0, 0.0, 1.5), sequence=0):
+    return msg.BallObservation(header=_header("plant", sequence), tick=tick, sim_time_ns=tick * 1_000_000,
+                               ball_id=ball_id, position=None if position is None else np.array(position))
+
+
+def test_tracker_rejects_frames_from_the_past_of_an_older_ball_and_of_an_unknown_one():
+    sc = catch_scenario(2, 1, "default")
+    state = _tracker(sc)
+    T.step(state, Received("throw", _throw_message(sc.throws[1])))
+    T.step(state, Received("update_state", msg.State(header=_header("plant"), tick=0, sim_time_ns=0, x=np.zeros(12),
+                                                     bat_position=np.zeros(3), bat_velocity=np.zeros(3))))
+    _, out = T.step(state, Received("camera", _frame(0, 2)))
+    answers = [m for t, m in out if t == "ball"]
+    assert len(answers) == 1 and answers[0].tick == 0 and answers[0].ball_id == 2  # answered: a new track
+    for frame, why in ((_frame(0, 2, sequence=1), "from the past"), (_frame(50, 1), "older than the ball in play"),
+                       (_frame(50, 6), "was never thrown")):
+        _, out = T.step(state, Received("camera", frame))
+        assert [t for t, _ in out] == ["status"] and why in state.health.last_error
+    assert state.health.counters["frames_rejected"] == 3 and state.health.counters["frames"] == 1
+
+
+def test_tracker_answers_a_frame_only_after_the_optimisers_previous_answer_in_lockstep():
+    sc = catch_scenario(1, 1, "default")
+    state = _tracker(sc)
+    for tick in (0, 50):
+        T.step(state, Received("update_state", msg.State(header=_header("plant", tick), tick=tick,
+                                                         sim_time_ns=tick * 1_000_000, x=np.zeros(12),
+                                                         bat_position=np.zeros(3), bat_velocity=np.zeros(3))))
+    _, out = T.step(state, Received("camera", _frame(50, 0, position=None)))
+    assert out == []  # the optimiser has not answered the update at 0: its forecast may be on its way
+    ack = msg.GainSchedule(header=_header("optimiser"), id=1, first_tick=0, gains=np.zeros((0, 3, 13)),
+                           forecast=np.zeros((1, 12)), goal_id=0,
+                           timing=msg.OptimiserTiming(forecast_ms=0, linearise_ms=0, discretise_ms=0, dp_ms=0,
+                                                      total_ms=0))
+    _, out = T.step(state, Received("gains", ack))
+    assert [(t, m.tick, m.reason) for t, m in out] == [("ball", 50, "no ball in flight")]
+
+
+def test_optimiser_plans_an_update_tick_only_once_it_has_the_trackers_answer_and_the_goals_it_names(params):
+    bus = MemoryBus()
+    opt = O.OptimiserNodeState(optimiser=Optimiser(params.robot, params.timing), timing=params.timing,
+                               latency_ticks=0, lockstep=True, header=bus.endpoint("optimiser").header,
+                               await_tracker=True)
+    state = msg.State(header=_header("plant"), tick=100, sim_time_ns=100_000_000, x=np.zeros(12),
+                      bat_position=np.zeros(3), bat_velocity=np.zeros(3))
+    goal = msg.Goal(header=_header("tracker"), id=1_000_001, position=np.array([0.3, 0.0, 1.85]),
+                    velocity=np.array([1.0, 0.0, 0.0]), hit_time_ns=500_000_000, q_p=5e6, q_v=5e6, q_vib=1.0,
+                    r_tau=0.01)
+    answer = msg.BallEstimate(header=_header("tracker"), tick=100, ball_id=1, goal_id=1_000_001, revision=0,
+                              impacts=0)
+    _, out = O.step(opt, Received("update_state", state))
+    assert out == [] and opt.held is not None
+    _, out = O.step(opt, Received("ball", answer))  # the goal it names has not come yet
+    assert not [m for t, m in out if t == "gains"]
+    _, out = O.step(opt, Received("goal", goal))
+    schedules = [m for t, m in out if t == "gains"]
+    assert len(schedules) == 1 and schedules[0].goal_id == 1_000_001 and schedules[0].first_tick == 100
+
+
+def test_a_refinement_whose_T_has_passed_is_rejected_and_the_plan_kept(params):
+    bus = MemoryBus()
+    opt = O.OptimiserNodeState(optimiser=Optimiser(params.robot, params.timing), timing=params.timing,
+                               latency_ticks=0, lockstep=True, header=bus.endpoint("optimiser").header)
+    goal = msg.Goal(header=_header("tracker"), id=3, position=np.array([0.3, 0.0, 1.85]),
+                    velocity=np.array([1.0, 0.0, 0.0]), hit_time_ns=500_000_000, q_p=5e6, q_v=5e6, q_vib=1.0,
+                    r_tau=0.01)
+    O.step(opt, Received("goal", goal))
+    O.step(opt, Received("update_state", msg.State(header=_header("plant"), tick=200, sim_time_ns=200_000_000,
+                                                   x=np.zeros(12), bat_position=np.zeros(3),
+                                                   bat_velocity=np.zeros(3))))
+    late = dataclasses.replace(goal, revision=1, hit_time_ns=150_000_000)
+    O.step(opt, Received("goal", late))
+    assert opt.health.counters["goals_rejected"] == 1 and "expected T after the current time" in opt.health.last_error
+    assert opt.goals[3].revision == 0 and opt.refused[3] == 1
+
+
+def test_plant_rejects_a_throw_released_in_the_past_or_with_an_old_ball_id():
+    sc = catch_scenario(1, 1, "default")
+    bus = MemoryBus()
+    robot, plant = plant_for(sc)
+    state = P.PlantState(robot=robot, plant=plant, dt_ns=1_000_000, end_tick=sc.end_tick,
+                         header=bus.endpoint("plant").header, game=P.ball_game(sc, plant))
+    P.step(state, Received("throw", _throw_message(sc.throws[0])))
+    P.step(state, Received("clock", msg.Clock(header=_header("goal"), tick=0, sim_time_ns=0)))
+    for _ in range(60):
+        P.step(state, Received("command", msg.Command(header=_header("firmware"), tick=state.tick,
+                                                        torque=np.zeros(3), gain_schedule_id=0)))
+    assert state.game.now.ball_id == 1  # released at its tick
+    P.step(state, Received("throw", _throw_message(sc.throws[0], ball_id=2, release_time_ns=10_000_000)))
+    assert "expected after the current tick 60" in state.health.last_error
+    P.step(state, Received("throw", _throw_message(sc.throws[0], ball_id=1, release_time_ns=round(CATCH_SLOT_S * 1e9))))
+    assert state.health.counters["throws_rejected"] == 2 and "expected a new ball id above 1" in state.health.last_error
+    assert state.tick == 60 and not state.done  # and it runs on
