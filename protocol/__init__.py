@@ -27,10 +27,10 @@ Topics (``<robot>`` is the robot name, e.g. ``doggy``; rates in sim time)::
     tloc/<robot>/throw        Throw         goal (thrower)   per throw, before tick 0
       ball_id, release_time_ns, release_position[3], release_velocity[3], target[3]
     tloc/<robot>/camera       BallObservation plant          20 Hz (update ticks of a ball game)
-      tick, sim_time_ns, ball_id (0 = none), position[3] when seen
+      tick, sim_time_ns, ball_id (0 = none), position[3] when seen, impacts
     tloc/<robot>/ball         BallEstimate  tracker          one per camera frame
       tick, ball_id, state[6] + covariance[6,6] when tracked, playable, hit_time_ns, hit_position[3],
-      hit_velocity[3], effective_mass, reason, goal_id, revision
+      hit_velocity[3], effective_mass, reason, goal_id, revision, rest_goal_id, impacts
     tloc/<robot>/impact       Impact        plant            per hit
       ball_id, contact_time_ns, normal[3], impulse, inverse_effective_mass, ball/bat position and velocity
     tloc/<robot>/status/<n>   Status        every node <n>   ~1 Hz and on change

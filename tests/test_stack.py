@@ -70,6 +70,56 @@ def test_lockstep_stack_equals_in_process_simulation(tmp_path, params, name):
     Path(got["recording"]).unlink()
 
 
+def _catch_throw(seed: int) -> dict:
+    """The in-process game's JSON of throw 0 of the catch scenario seeded ``seed`` (default camera)."""
+    from nodes.run.scenarios import catch_scenario
+    from tloc_core.ball import default_ball_world
+    from tloc_core.game import make_game, play_throw, throw_rngs
+
+    sc = catch_scenario(1, seed, "default")
+    return play_throw(make_game(sc.params, default_ball_world()), sc.throws[0], rng=throw_rngs(seed, 0)[1]).as_dict()
+
+
+def test_lockstep_catch_equals_the_in_process_game(tmp_path):
+    """One generated throw as processes (plant with world and camera, firmware, optimiser, tracker, thrower,
+    recorder) against tloc_core.game.play_throw: every JSON key of the issue to 1e-9 (times crossed the wire
+    as integer ns), and the ball game's messages are in the recording."""
+    with launched(tmp_path, "--scenario", "catch", "--throws", "1", "--seed", "1") as run:
+        assert run.wait() == 0, run.output
+        got = run.result()["catch"]
+    expected = _catch_throw(1)
+    (throw,) = got["throws"]
+    assert expected["hit"] and throw["hit"] and throw["goal_revisions"] == expected["goal_revisions"] > 5
+    for key, value in expected.items():
+        if value is None or isinstance(value, (bool, str)):
+            assert throw[key] == value, key
+        else:
+            np.testing.assert_allclose(throw[key], value, rtol=0, atol=1e-9, err_msg=key)
+    assert got["summary"]["hit_rate"] == 1.0 and got["completed"] and got["failed_nodes"] == []
+    counts = {}
+    for m in RecordingFile(got["recording"]).messages():
+        topic = m.key.rsplit("/", 1)[-1]
+        counts[topic] = counts.get(topic, 0) + 1
+    assert counts["throw"] == 1 and counts["impact"] == 1 and counts["camera"] == counts["ball"] == 75 + 1
+    Path(got["recording"]).unlink()
+
+
+def test_realtime_catch_hits(tmp_path):
+    """The ball game in realtime, the optimiser's real compute time as latency: the throw is hit close to
+    where lockstep hits it. Measured in two runs (seed 1, load averages 8-17): contact 7.8 and 17.2 µs
+    before lockstep's, landing errors 312.8 and 327.5 mm (lockstep 314.0), rest errors 0.128 and 0.129 mm
+    (lockstep 0.072); the bounds are 3x the larger gap and error."""
+    with launched(tmp_path, "--scenario", "catch", "--throws", "1", "--seed", "1", "--mode", "realtime",
+                  "--no-record") as run:
+        assert run.wait() == 0, run.output
+        (throw,) = run.result()["catch"]["throws"]
+    lockstep = _catch_throw(1)
+    assert throw["hit"], throw
+    assert abs(throw["contact_time_s"] - lockstep["contact_time_s"]) < FACTOR * 17.2e-6, throw["contact_time_s"]
+    assert abs(throw["landing_error_m"] - lockstep["landing_error_m"]) < FACTOR * 13.5e-3, throw["landing_error_m"]
+    assert throw["rest_error_m"] < FACTOR * 0.129e-3, throw["rest_error_m"]
+
+
 def test_two_robots_on_one_network_never_hear_each_other(tmp_path, params):
     """Two stacks at once; the second connects to the first's endpoint too, so they share one Zenoh network."""
     with launched(tmp_path, "--scenario", "a") as first:
@@ -289,7 +339,8 @@ def test_nodes_find_each_other_only_through_configured_endpoints(tmp_path, param
     np.testing.assert_allclose(states[-1].x, run_experiment(params, "a")["final_state"], atol=1e-9, rtol=0)
 
 
-@pytest.mark.parametrize("module", ["launch.py", "nodes.plant", "nodes.firmware", "nodes.optimiser", "nodes.goal", "nodes.disturb"])
+@pytest.mark.parametrize("module", ["launch.py", "nodes.plant", "nodes.firmware", "nodes.optimiser", "nodes.goal", "nodes.disturb",
+                                    "nodes.tracker"])
 def test_help(module):
     argv = [sys.executable, module] if module.endswith(".py") else [sys.executable, "-m", module]
     out = subprocess.run([*argv, "--help"], cwd=ROOT, env=env(), capture_output=True, text=True, timeout=60)
@@ -302,6 +353,8 @@ def test_help(module):
     [
         (["--latency-ms", "-1"], "--latency-ms: expected >= 0"),
         (["--scenario", "z"], "invalid choice"),
+        (["--scenario", "catch", "--throws", "0"], "--throws: expected an integer >= 1, got 0"),
+        (["--scenario", "catch", "--camera", "blurry"], "invalid choice"),
     ],
 )
 def test_launch_bad_arguments(args, message):
