@@ -25,10 +25,16 @@ At an update tick (k mod 50 = 0) the order is fixed, and a distributed run repro
    hit goal's T comes before the next update (its last update), the rest goal follows as a hand-over,
    as in the optimiser node: the rest goal (upright, zero velocity, due ``rest_after_hit_s`` after the
    hit's T, the next goal id) is planned from the state the hit schedule forecasts at T and applies
-   from T, so the firmware never falls back to zero torque at the hit.
+   from T, so the firmware never falls back to zero torque at the hit. A T on the update grid needs
+   no hand-over: at that tick the rest goal is planned from the measured state. Frames stop once the
+   hit is handed over or due.
 
 At every tick the firmware applies the latest-beginning schedule that has begun (u = K̄_k (x_k, 1),
-zero torque where none covers the tick), and the world steps.
+zero torque where none covers the tick), and the world steps. An impact ends the hit goal: its
+schedule no longer applies, and until the rest schedule begins (at T) the firmware commands zero
+torque. The hit schedule's last gains are the steepest (they null the error at T); applied to the
+state just after the impact, whose link velocities jumped by M⁻¹J_pᵀ n j, they asked for 7840 N m in
+one throw of 100 (seed 1, default camera) where coasting the 1–2 ms to T needs none.
 
 Goal time on the tick grid. The intercept's T is continuous; the goal's tick is T_k = round(T / Δt) and
 its position p + v (T_k Δt − T), so that the bat, moving at v through p, passes p at T itself (to
@@ -91,6 +97,8 @@ class GameSettings:
         optimiser: Algorithm 1 settings (one iteration per update, as the paper).
         tracker: the ball filter's tuning.
         rebound: the intercept's search ranges and tolerances.
+        refinement_max_bat_speed_mps: once a throw is taken on (bat speed <= the players' limit), a
+            refinement needing up to this bat speed is still sent [m/s].
     """
 
     warm_start: bool = True
@@ -98,6 +106,7 @@ class GameSettings:
     optimiser: OptimiserSettings = field(default_factory=OptimiserSettings)
     tracker: TrackerSettings = field(default_factory=TrackerSettings)
     rebound: ReboundSettings = field(default_factory=ReboundSettings)
+    refinement_max_bat_speed_mps: float = 8.0
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.rest_after_hit_s) and self.rest_after_hit_s > 0.0):
@@ -180,6 +189,10 @@ class ThrowResult:
         rest_error_m: ‖f_kin(q) − p_rest‖ at the run's end (the rest goal's T) [m].
         end_tick: the run's last tick.
         frames: camera frames taken; frames_seen: of those, the ones that measured the ball.
+        declined: (tick, reason) of each frame whose intercept was not sent (unplayable or too late).
+        x: robot state at ticks 0 … end_tick, (end_tick + 1, 12); u: the command at ticks 0 … end_tick − 1,
+            (end_tick, 3) [N m].
+        ball: the ball state at ticks 0 … end_tick, (end_tick + 1, 6), NaN before the release.
     """
 
     throw: Throw
@@ -194,6 +207,10 @@ class ThrowResult:
     end_tick: int
     frames: int
     frames_seen: int
+    declined: tuple[tuple[int, str], ...]
+    x: np.ndarray = field(repr=False)
+    u: np.ndarray = field(repr=False)
+    ball: np.ndarray = field(repr=False)
 
     @property
     def hit(self) -> bool:
@@ -226,6 +243,7 @@ class ThrowResult:
             "playable": self.playable,
             "reason": self.reason,
             "effective_mass_estimates_kg": [r.effective_mass_kg for r in self.revisions],
+            "declined_frames": [{"time_s": tick * 1e-3, "reason": why} for tick, why in self.declined],
             "release_m": vec(self.throw.release_m),
             "release_velocity_mps": vec(self.throw.velocity_mps),
             "release_time_s": self.throw.release_time_s,
@@ -238,12 +256,14 @@ def goal_from_intercept(intercept: Intercept, *, tick: int, dt: float, goal_id: 
                         weights: Weights) -> Goal:
     """The optimiser's goal for an intercept sent at ``tick``: T_k = round(T / dt), p shifted by v (T_k dt − T).
 
+    Whether the intercept is worth playing is the caller's decision (the game's: ``_declined``).
+
     Raises:
-        ValueError: the intercept is not playable, or its T is not after ``tick`` (a refinement whose
-            T is past cannot be planned for).
+        ValueError: the intercept has no bat position and velocity (no hit was found), or its T is not
+            after ``tick`` (a refinement whose T is past cannot be planned for).
     """
-    if not intercept.playable:
-        raise ValueError(f"intercept: not playable ({intercept.reason}); no goal")
+    if not (np.isfinite(intercept.p_m).all() and np.isfinite(intercept.v_mps).all()):
+        raise ValueError(f"intercept: no bat position and velocity ({intercept.reason}); no goal")
     T_tick = round(intercept.T_s / dt)
     if T_tick <= tick:
         raise ValueError(f"intercept.T_s: expected a hit after the current tick {tick} ({tick * dt:.3f} s), "
@@ -292,10 +312,56 @@ class _Firmware:
         self.pending = sorted([s for s in self.pending if s.first_tick != schedule.first_tick] + [schedule],
                               key=lambda s: s.first_tick)
 
+    def end_goal(self, goal_id: int) -> None:
+        """The goal is over (its ball was hit): its schedule no longer applies."""
+        if self.active is not None and self.active.goal_id == goal_id:
+            self.active = None
+
     def command(self, tick: int, x: np.ndarray) -> np.ndarray:
         while self.pending and self.pending[0].first_tick <= tick:
             self.active = self.pending.pop(0)
         return firmware_step(self.active, tick, x)[0]
+
+
+def _intercept(game: Game, track: Track, throw: Throw, *, q_at_T: np.ndarray | None, q_now: np.ndarray,
+               previous: Intercept | None, settings: GameSettings) -> Intercept:
+    """The frame's intercept, its fixed point started from the previous one; if that gives no playable
+    hit, from the cold start too: a noisy early estimate may have put the previous one on another
+    branch of the fixed point (another side of the sphere), where the warm start would keep it."""
+    def solve(start: Intercept | None) -> Intercept:
+        return inverse_rebound(track.state, track.time_s, throw.target_m, world=game.ball_world,
+                               robot=game.params.robot, model=game.model, q_at_T=q_at_T, q_now=q_now,
+                               previous=start, settings=settings.rebound)
+
+    found = solve(previous)
+    if found.playable or previous is None:
+        return found
+    cold = solve(None)
+    return cold if cold.playable else found
+
+
+def _declined(found: Intercept, *, tick: int, dt: float, committed: bool, settings: GameSettings) -> str:
+    """Why the frame's intercept sends no goal ("" if it does).
+
+    A throw is taken on when its intercept is playable. Once taken on, a refinement whose only fault is
+    a bat speed above the playability limit is still sent, up to ``refinement_max_bat_speed_mps``: a
+    noisy estimate of a throw near the limit must not freeze the robot on a stale goal.
+    """
+    over_speed = (not found.playable and bool(np.isfinite(found.v_mps).all())
+                  and found.bat_speed_mps <= settings.refinement_max_bat_speed_mps)
+    if not (found.playable or (committed and over_speed)):
+        return found.reason
+    if round(found.T_s / dt) <= tick:
+        return f"too late: the hit at {found.T_s:.3f} s is not after this frame"
+    return ""
+
+
+def _set_rest_goal(game: Game, optimiser: Optimiser, hit: Goal, goal_id: int, settings: GameSettings) -> int:
+    """Make the rest goal (upright, zero velocity, due rest_after_hit_s after the hit) the optimiser's; its tick."""
+    tick = hit.T_tick + round(settings.rest_after_hit_s / game.params.timing.firmware_period_s)
+    optimiser.set_goal(Goal(p_m=game.rest_position_m, v_mps=np.zeros(3), T_tick=tick, weights=game.params.weights,
+                            goal_id=goal_id))
+    return tick
 
 
 # ------------------------------------------------------------------ one throw
@@ -319,6 +385,7 @@ def play_throw(game: Game, throw: Throw, *, rng: np.random.Generator,
     state = WorldState(x=np.zeros(12))
     track: Track | None = None
     revisions: list[Revision] = []
+    declined: list[tuple[int, str]] = []  # (tick, why) of the frames whose intercept sent no goal
     intercept: Intercept | None = None  # the last playable one: the next frame's fixed point starts there
     reason = "no camera frame measured the ball"
     hit_schedule: GainSchedule | None = None
@@ -329,7 +396,7 @@ def play_throw(game: Game, throw: Throw, *, rng: np.random.Generator,
     hit_id: int | None = None
     forget = False
     frames = frames_seen = 0
-    peak = np.zeros(3)
+    xs, us, balls = [state.x], [], [np.full(6, np.nan)]
     end_tick = release_tick + round((ball_world.players.reach_time_s[1] + settings.rebound.horizon_s) / dt)
     k = 0
     while k < (end_tick if rest_tick is None else rest_tick):
@@ -340,17 +407,17 @@ def play_throw(game: Game, throw: Throw, *, rng: np.random.Generator,
             state = throw_ball(world, state, ball_id=throw.ball_id, ball_state=s)
         if k % period == 0:
             # 1. camera frame, 2. tracker, 3. goal revision (module docstring)
-            if state.phase is BallPhase.FLYING and not handed_over:
+            if state.phase is BallPhase.FLYING and not handed_over and (hit_goal is None or hit_goal.T_tick > k):
                 frame = camera_frame(ball_world.camera, state.ball_state[:3], time_s=k * dt, ball_id=state.ball_id,
                                      rng=rng)
                 frames, frames_seen = frames + 1, frames_seen + frame.seen
                 track, _ = tracker_update(track, frame, world=ball_world, settings=settings.tracker)
                 if track is not None and track.initialised and track.time_s == k * dt:
                     q_T = None if hit_schedule is None else hit_schedule.forecast[-1, :3]
-                    found = inverse_rebound(track.state, track.time_s, throw.target_m, world=ball_world, robot=robot,
-                                            model=game.model, q_at_T=q_T, q_now=state.x[:3], previous=intercept,
-                                            settings=settings.rebound)
-                    if found.playable and round(found.T_s / dt) > k:
+                    found = _intercept(game, track, throw, q_at_T=q_T, q_now=state.x[:3], previous=intercept,
+                                       settings=settings)
+                    why = _declined(found, tick=k, dt=dt, committed=hit_goal is not None, settings=settings)
+                    if not why:
                         intercept = found
                         revision = len(revisions)
                         if hit_id is None or not settings.warm_start:
@@ -361,11 +428,14 @@ def play_throw(game: Game, throw: Throw, *, rng: np.random.Generator,
                         optimiser.set_goal(hit_goal)
                         revisions.append(Revision(k, revision, found.T_s, hit_goal.T_tick, found.p_m, found.v_mps,
                                                   found.effective_mass_kg, q_T is not None))
-                    elif not found.playable:
-                        reason = found.reason
                     else:
-                        reason = f"too late: the hit at {found.T_s:.3f} s is not after this frame"
-            # 4. optimiser update (and the hand-over to the rest goal at the hit goal's last update)
+                        reason = why
+                        declined.append((k, why))
+            # 4. optimiser update (and the rest goal once the hit is due)
+            if hit_goal is not None and not handed_over and hit_goal.T_tick <= k:
+                # T on this update tick: the rest goal is planned from the measured state, as any new goal.
+                rest_tick = _set_rest_goal(game, optimiser, hit_goal, next(optimiser_ids), settings)
+                handed_over = True
             goal = optimiser.goal
             if goal is not None and goal.T_tick > k:
                 if forget:
@@ -376,25 +446,31 @@ def play_throw(game: Game, throw: Throw, *, rng: np.random.Generator,
                 if not handed_over:
                     hit_schedule = schedule
                 if not handed_over and goal.T_tick < k + period:
-                    rest_tick = goal.T_tick + round(settings.rest_after_hit_s / dt)
-                    rest = Goal(p_m=game.rest_position_m, v_mps=np.zeros(3), T_tick=rest_tick, weights=params.weights,
-                                goal_id=next(optimiser_ids))
-                    optimiser.set_goal(rest)
+                    # Its last update: the hand-over, from the state the schedule forecasts at T.
+                    rest_tick = _set_rest_goal(game, optimiser, goal, next(optimiser_ids), settings)
                     firmware.hand(optimiser.update(schedule.forecast[-1], goal.T_tick, measured=False))
                     handed_over = True
         u = firmware.command(k, state.x)
-        np.maximum(peak, np.abs(u), out=peak)
         hit_before = state.impact is not None
         state = world_step(world, state, u, None, dt, t_s=k * dt)
-        forget = forget or (state.impact is not None and not hit_before)
+        xs.append(state.x)
+        us.append(u)
+        balls.append(np.full(6, np.nan) if state.ball_state is None else state.ball_state)
+        if state.impact is not None and not hit_before:
+            forget = True
+            if hit_goal is not None:
+                firmware.end_goal(hit_goal.goal_id)
         k += 1
     impact = state.impact
     landing = None if impact is None else _landing_error_m(world, impact, throw.target_m)
     rest_error = float(np.linalg.norm(f_kin(robot, state.x[:3]) - game.rest_position_m))
+    u = np.array(us).reshape(-1, 3)
     return ThrowResult(throw=throw, playable=bool(revisions), reason="" if revisions else reason,
                        revisions=tuple(revisions), impact=impact, contact_time_s=state.contact_time_s,
-                       landing_error_m=landing, peak_torque_nm=peak, rest_error_m=rest_error, end_tick=k,
-                       frames=frames, frames_seen=frames_seen)
+                       landing_error_m=landing, peak_torque_nm=np.max(np.abs(u), axis=0, initial=0.0),
+                       rest_error_m=rest_error, end_tick=k, frames=frames, frames_seen=frames_seen,
+                       declined=tuple(declined), x=np.array(xs),
+                       u=u, ball=np.array(balls))
 
 
 # ------------------------------------------------------------------ sequences
