@@ -231,6 +231,8 @@ def _game_parser(command: str) -> argparse.ArgumentParser:
     parser.add_argument("--restart-each-refinement", action="store_true",
                         help="send every goal revision as a new goal id: the optimiser restarts from the initial "
                              "guess instead of warm-starting")
+    parser.add_argument("--min-refinement-lead-ms", type=float, default=GameSettings().min_refinement_lead_s * 1e3,
+                        help="no refinement whose T is less than this ahead [ms] (default: %(default)s)")
     parser.add_argument("--json", type=Path, metavar="FILE", help="write the results (SI units)")
     return parser
 
@@ -331,7 +333,11 @@ def main_game(command: str, argv: Sequence[str]) -> int:
     """``throw`` or ``catch`` (see the module docstring)."""
     parser = _game_parser(command)
     args = parser.parse_args(argv)
-    settings = GameSettings(warm_start=not args.restart_each_refinement)
+    try:
+        settings = GameSettings(warm_start=not args.restart_each_refinement,
+                                min_refinement_lead_s=args.min_refinement_lead_ms * 1e-3)
+    except ValueError as error:
+        parser.error(str(error))
     common = {"camera": args.camera, "seed": args.seed, "warm_start": settings.warm_start}
     if command == "throw":
         try:

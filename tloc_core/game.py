@@ -97,6 +97,11 @@ class GameSettings:
         optimiser: Algorithm 1 settings (one iteration per update, as the paper).
         tracker: the ball filter's tuning.
         rebound: the intercept's search ranges and tolerances.
+        min_refinement_lead_s: a refinement whose T is less than this ahead is not sent: the robot keeps the
+            previous revision. A goal moved shortly before T is chased by the steepest final gains: on 100
+            default-camera throws (seed 1) the largest peak torque was 915 N m with no such limit (a revision
+            2 ms before T), 308 N m with 20 or 30 ms, 79 N m with 45 ms, at a landing error median of 42,
+            44 and 53 mm (docs/model-and-verification.md, "The ball game") [s].
         refinement_max_bat_speed_mps: once a throw is taken on (bat speed <= the players' limit), a
             refinement needing up to this bat speed is still sent [m/s].
     """
@@ -107,10 +112,17 @@ class GameSettings:
     tracker: TrackerSettings = field(default_factory=TrackerSettings)
     rebound: ReboundSettings = field(default_factory=ReboundSettings)
     refinement_max_bat_speed_mps: float = 8.0
+    min_refinement_lead_s: float = 0.045
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.rest_after_hit_s) and self.rest_after_hit_s > 0.0):
             raise ValueError(f"GameSettings.rest_after_hit_s: expected a positive time, got {self.rest_after_hit_s!r}")
+        if not (math.isfinite(self.min_refinement_lead_s) and self.min_refinement_lead_s >= 0.0):
+            raise ValueError(f"GameSettings.min_refinement_lead_s: expected a time >= 0, "
+                             f"got {self.min_refinement_lead_s!r}")
+        if not self.refinement_max_bat_speed_mps > 0.0:
+            raise ValueError(f"GameSettings.refinement_max_bat_speed_mps: expected a positive speed, "
+                             f"got {self.refinement_max_bat_speed_mps!r}")
 
 
 @dataclass(frozen=True)
@@ -353,6 +365,9 @@ def _declined(found: Intercept, *, tick: int, dt: float, committed: bool, settin
         return found.reason
     if round(found.T_s / dt) <= tick:
         return f"too late: the hit at {found.T_s:.3f} s is not after this frame"
+    if committed and found.T_s - tick * dt < settings.min_refinement_lead_s:
+        return (f"too late to refine: the hit at {found.T_s:.3f} s is less than "
+                f"{settings.min_refinement_lead_s * 1e3:.0f} ms ahead")
     return ""
 
 
