@@ -309,6 +309,8 @@ def format_catch(summary: dict[str, Any]) -> str:
     rows = [("landing error [mm] (hits)", summary["landing_error_m"], 1e3, 1),
             ("peak |u| max over axes [N m]", summary["peak_torque_nm"], 1.0, 1),
             ("rest error [mm]", summary["rest_error_m"], 1e3, 3),
+            ("bat position error at contact [mm]", summary["bat_position_error_m"], 1e3, 2),
+            ("bat velocity error at contact [m/s]", summary["bat_velocity_error_mps"], 1.0, 3),
             ("goal revisions", summary["goal_revisions"], 1.0, 0),
             ("m_eff rel. error, first revision [%]", summary["effective_mass_relative_error_first_revision"], 100, 2),
             ("m_eff rel. error, last revision [%]", summary["effective_mass_relative_error_last_revision"], 100, 2)]

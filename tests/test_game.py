@@ -59,6 +59,13 @@ def test_a_perfect_camera_throw_is_hit_and_returned_to_the_thrower(perfect_throw
     # The impact the world recorded is where the last revision put the bat, within a few mm.
     assert np.linalg.norm(r.impact.bat_position_m - r.revisions[-1].p_m) < 5e-3
     assert r.rest_error_m < 1e-3  # measured 0.05 mm at the rest goal's T
+    # The controller's errors at contact against the last revision: measured 0.46 mm and 0.0018 m/s.
+    position_error, velocity_error = r.bat_errors()
+    assert position_error < 1.5e-3 and velocity_error < 0.006
+    # m_eff converges with the forecast: the first revision's (inverse kinematics) is 0.7 % off the m_eff at
+    # contact, the last one's (the optimiser's forecast at T) 0.01 %.
+    estimates = [rv.effective_mass_kg / r.impact.effective_mass_kg - 1.0 for rv in r.revisions]
+    assert abs(estimates[-1]) < 1e-3 < abs(estimates[0])
     assert np.max(r.peak_torque_nm) < 120.0  # measured 37 N m
 
 

@@ -228,9 +228,19 @@ class ThrowResult:
     def hit(self) -> bool:
         return self.impact is not None
 
+    def bat_errors(self) -> tuple[float, float] | None:
+        """The controller's errors at contact against the last revision, or None without a hit:
+        (‖p_bat − (p + v (t_c − T))‖ [m], ‖v_bat − v‖ [m/s]), the planned bat moved on to the contact time."""
+        if self.impact is None or not self.revisions:
+            return None
+        last = self.revisions[-1]
+        planned = last.p_m + last.v_mps * (self.contact_time_s - last.T_s)
+        return (float(np.linalg.norm(self.impact.bat_position_m - planned)),
+                float(np.linalg.norm(self.impact.bat_velocity_before_mps - last.v_mps)))
+
     def as_dict(self) -> dict[str, Any]:
         """The issue's JSON keys (SI), plus the throw, the reason and the m_eff estimates per revision."""
-        imp, last = self.impact, (self.revisions[-1] if self.revisions else None)
+        imp, last, errors = self.impact, (self.revisions[-1] if self.revisions else None), self.bat_errors()
 
         def vec(a):
             return None if a is None else np.asarray(a, dtype=float).tolist()
@@ -252,6 +262,10 @@ class ThrowResult:
             "landing_error_m": self.landing_error_m,
             "peak_torque_nm": vec(self.peak_torque_nm),
             "rest_error_m": self.rest_error_m,
+            "planned_p_m": None if last is None else vec(last.p_m),
+            "planned_v_mps": None if last is None else vec(last.v_mps),
+            "bat_position_error_m": None if errors is None else errors[0],
+            "bat_velocity_error_mps": None if errors is None else errors[1],
             "playable": self.playable,
             "reason": self.reason,
             "effective_mass_estimates_kg": [r.effective_mass_kg for r in self.revisions],
@@ -515,7 +529,7 @@ def _distribution(values: Sequence[float]) -> dict[str, float | None]:
 
 def catch_summary(results: Sequence[ThrowResult]) -> dict[str, Any]:
     """hit_rate, landing_error_m (over hits) and peak torque (max over axes, per throw) median/p95/max,
-    rest_error_m max, and how the m_eff estimate converges (relative error to the m_eff at contact
+    rest_error_m, the bat's errors at contact against the last revision (``ThrowResult.bat_errors``), and how the m_eff estimate converges (relative error to the m_eff at contact
     of the first and of the last revision, median/p95/max over hits)."""
     hits = [r for r in results if r.hit]
     first = [abs(r.revisions[0].effective_mass_kg / r.impact.effective_mass_kg - 1.0) for r in hits if r.revisions]
@@ -529,6 +543,8 @@ def catch_summary(results: Sequence[ThrowResult]) -> dict[str, Any]:
         "peak_torque_per_axis_max_nm": np.max([r.peak_torque_nm for r in results], axis=0).tolist()
         if results else None,
         "rest_error_m": _distribution([r.rest_error_m for r in results]),
+        "bat_position_error_m": _distribution([r.bat_errors()[0] for r in hits]),
+        "bat_velocity_error_mps": _distribution([r.bat_errors()[1] for r in hits]),
         "goal_revisions": _distribution([len(r.revisions) for r in results]),
         "effective_mass_relative_error_first_revision": _distribution(first),
         "effective_mass_relative_error_last_revision": _distribution(last),
