@@ -37,7 +37,7 @@ from tloc_core.experiments import EXPERIMENT_ORDER, monte_carlo_plants, monte_ca
 from tloc_core.optimiser import OptimiserSettings, warm_up
 from tloc_core.game import Game, GameSettings, ThrowResult, catch_summary, generated_throw, make_game, play_throw, throw_rngs
 from tloc_core.params import Experiment, Parameters, Robot, default_parameters, load_parameters
-from tloc_core.throws import Throw
+from tloc_core.throws import Throw, check_throw
 
 __all__ = ["run_experiment", "main"]
 
@@ -346,6 +346,7 @@ def main_game(command: str, argv: Sequence[str]) -> int:
             throw = Throw(1, args.release_time, np.array(args.release), np.array(args.velocity),
                           None if args.target is None else np.array(args.target))
             game = _game(args.camera)
+            check_throw(throw, world=game.ball_world, robot=game.params.robot)  # before compiling anything
             warm_up(game.params.robot, game.params.timing, settings.optimiser)
             result = play_throw(game, throw, rng=np.random.default_rng(args.seed), settings=settings).as_dict()
         except ValueError as error:

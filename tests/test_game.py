@@ -168,6 +168,34 @@ def test_small_default_camera_catch(params):
         assert np.linalg.norm(f_kin(params.robot, r.x[-1, :3]) - game.rest_position_m) == pytest.approx(r.rest_error_m)
 
 
+def _catch(params, throws, *, perfect):
+    game = make_game(params, BALL_WORLD, perfect_camera=perfect)
+    results = []
+    for i in range(throws):
+        throw_rng, camera_rng = throw_rngs(1, i)
+        results.append(play_throw(game, generated_throw(game, throw_rng, ball_id=i + 1), rng=camera_rng))
+    return catch_summary(results), results
+
+
+@pytest.mark.slow
+def test_acceptance_perfect_camera_20_throws(params):
+    # Measured (seed 1): 20/20 hit, landing error median 4.9 mm, max 21.7 mm; peak 57.6 N m; rest 0.30 mm.
+    s, results = _catch(params, 20, perfect=True)
+    assert s["hits"] == 20
+    assert s["landing_error_m"]["max"] <= 0.05  # the bound
+    assert s["landing_error_m"]["median"] < 0.015
+    assert s["peak_torque_nm"]["max"] < 160.0 and s["rest_error_m"]["max"] < 1e-3
+
+
+@pytest.mark.slow
+def test_acceptance_default_camera_100_throws(params):
+    # Measured (seed 1): 100/100 hit; landing error median 52.7 mm, p95 137 mm; peak 79 N m; rest 0.30 mm.
+    s, _ = _catch(params, 100, perfect=False)
+    assert s["hit_rate"] >= 0.98  # the bounds
+    assert s["landing_error_m"]["median"] <= 0.15 and s["landing_error_m"]["p95"] <= 0.40
+    assert s["peak_torque_nm"]["max"] < 240.0 and s["rest_error_m"]["max"] < 1e-3
+
+
 def _cli(*args, timeout=300):
     return subprocess.run([sys.executable, "-m", "nodes.experiments", *args], capture_output=True, text=True,
                           timeout=timeout)
