@@ -80,6 +80,16 @@ def test_lowest_speed_arc_passes_the_target_and_is_the_slowest():
     assert abs(v_plus @ v_plus - v_minus @ v_minus) / 2e-3 < 1e-5 * speed**2  # measured 3.4e-6
 
 
+def test_launch_velocity_along_the_family_of_flight_times():
+    """dv₀/dτ = −Φ_bv⁻¹ ḃ(τ), the derivative the arc's optimality condition uses, against central differences."""
+    b0, target, tau, d = np.array([0.6, 0.1, 2.0]), np.array([4.0, -0.8, 1.5]), 0.81, 1e-5  # 41 RK4 steps at ±d
+    v, s, Phi = shoot(BALL, b0, target, tau, np.zeros(3), settings=ReboundSettings(target_tolerance_m=1e-12))
+    v_plus, v_minus = (shoot(BALL, b0, target, tau + e, v, settings=ReboundSettings(target_tolerance_m=1e-12))[0]
+                       for e in (d, -d))
+    fd = (v_plus - v_minus) / (2 * d)
+    np.testing.assert_allclose(-np.linalg.solve(Phi[:3, 3:], s[3:]), fd, atol=5e-8)  # measured 1.5e-8 m/s²
+
+
 def test_lowest_speed_arc_without_drag_is_the_classical_one():
     """No drag: v² = g (Δz + √(D² + Δz²)) and the launch and arrival velocities are perpendicular."""
     vacuum = dataclasses.replace(BALL, air_density_kgpm3=1e-12)
