@@ -37,7 +37,7 @@ from tloc_core.experiments import EXPERIMENT_ORDER, monte_carlo_plants, monte_ca
 from tloc_core.optimiser import OptimiserSettings, warm_up
 from tloc_core.game import Game, GameSettings, ThrowResult, catch_summary, generated_throw, make_game, play_throw, throw_rngs
 from tloc_core.params import Experiment, Parameters, Robot, default_parameters, load_parameters
-from tloc_core.throws import Throw
+from tloc_core.throws import Throw, check_throw
 
 __all__ = ["run_experiment", "main"]
 
@@ -231,6 +231,8 @@ def _game_parser(command: str) -> argparse.ArgumentParser:
     parser.add_argument("--restart-each-refinement", action="store_true",
                         help="send every goal revision as a new goal id: the optimiser restarts from the initial "
                              "guess instead of warm-starting")
+    parser.add_argument("--min-refinement-lead-ms", type=float, default=GameSettings().min_refinement_lead_s * 1e3,
+                        help="no refinement whose T is less than this ahead [ms] (default: %(default)s)")
     parser.add_argument("--json", type=Path, metavar="FILE", help="write the results (SI units)")
     return parser
 
@@ -307,6 +309,8 @@ def format_catch(summary: dict[str, Any]) -> str:
     rows = [("landing error [mm] (hits)", summary["landing_error_m"], 1e3, 1),
             ("peak |u| max over axes [N m]", summary["peak_torque_nm"], 1.0, 1),
             ("rest error [mm]", summary["rest_error_m"], 1e3, 3),
+            ("bat position error at contact [mm]", summary["bat_position_error_m"], 1e3, 2),
+            ("bat velocity error at contact [m/s]", summary["bat_velocity_error_mps"], 1.0, 3),
             ("goal revisions", summary["goal_revisions"], 1.0, 0),
             ("m_eff rel. error, first revision [%]", summary["effective_mass_relative_error_first_revision"], 100, 2),
             ("m_eff rel. error, last revision [%]", summary["effective_mass_relative_error_last_revision"], 100, 2)]
@@ -331,13 +335,18 @@ def main_game(command: str, argv: Sequence[str]) -> int:
     """``throw`` or ``catch`` (see the module docstring)."""
     parser = _game_parser(command)
     args = parser.parse_args(argv)
-    settings = GameSettings(warm_start=not args.restart_each_refinement)
+    try:
+        settings = GameSettings(warm_start=not args.restart_each_refinement,
+                                min_refinement_lead_s=args.min_refinement_lead_ms * 1e-3)
+    except ValueError as error:
+        parser.error(str(error))
     common = {"camera": args.camera, "seed": args.seed, "warm_start": settings.warm_start}
     if command == "throw":
         try:
             throw = Throw(1, args.release_time, np.array(args.release), np.array(args.velocity),
                           None if args.target is None else np.array(args.target))
             game = _game(args.camera)
+            check_throw(throw, world=game.ball_world, robot=game.params.robot)  # before compiling anything
             warm_up(game.params.robot, game.params.timing, settings.optimiser)
             result = play_throw(game, throw, rng=np.random.default_rng(args.seed), settings=settings).as_dict()
         except ValueError as error:

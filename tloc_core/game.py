@@ -25,10 +25,16 @@ At an update tick (k mod 50 = 0) the order is fixed, and a distributed run repro
    hit goal's T comes before the next update (its last update), the rest goal follows as a hand-over,
    as in the optimiser node: the rest goal (upright, zero velocity, due ``rest_after_hit_s`` after the
    hit's T, the next goal id) is planned from the state the hit schedule forecasts at T and applies
-   from T, so the firmware never falls back to zero torque at the hit.
+   from T, so the firmware never falls back to zero torque at the hit. A T on the update grid needs
+   no hand-over: at that tick the rest goal is planned from the measured state. Frames stop once the
+   hit is handed over or due.
 
 At every tick the firmware applies the latest-beginning schedule that has begun (u = K̄_k (x_k, 1),
-zero torque where none covers the tick), and the world steps.
+zero torque where none covers the tick), and the world steps. An impact ends the hit goal: its
+schedule no longer applies, and until the rest schedule begins (at T) the firmware commands zero
+torque. The hit schedule's last gains are the steepest (they null the error at T); applied to the
+state just after the impact, whose link velocities jumped by M⁻¹J_pᵀ n j, they asked for 7840 N m in
+one throw of 100 (seed 1, default camera) where coasting the 1–2 ms to T needs none.
 
 Goal time on the tick grid. The intercept's T is continuous; the goal's tick is T_k = round(T / Δt) and
 its position p + v (T_k Δt − T), so that the bat, moving at v through p, passes p at T itself (to
@@ -93,6 +99,13 @@ class GameSettings:
         optimiser: Algorithm 1 settings (one iteration per update, as the paper).
         tracker: the ball filter's tuning.
         rebound: the intercept's search ranges and tolerances.
+        min_refinement_lead_s: a refinement whose T is less than this ahead is not sent: the robot keeps the
+            previous revision. A goal moved shortly before T is chased by the steepest final gains: on 100
+            default-camera throws (seed 1) the largest peak torque was 915 N m with no such limit (a revision
+            2 ms before T), 308 N m with 20 or 30 ms, 79 N m with 45 ms, at a landing error median of 42,
+            44 and 53 mm (docs/model-and-verification.md, "The ball game") [s].
+        refinement_max_bat_speed_mps: once a throw is taken on (bat speed <= the players' limit), a
+            refinement needing up to this bat speed is still sent [m/s].
     """
 
     warm_start: bool = True
@@ -100,10 +113,18 @@ class GameSettings:
     optimiser: OptimiserSettings = field(default_factory=OptimiserSettings)
     tracker: TrackerSettings = field(default_factory=TrackerSettings)
     rebound: ReboundSettings = field(default_factory=ReboundSettings)
+    refinement_max_bat_speed_mps: float = 8.0
+    min_refinement_lead_s: float = 0.045
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.rest_after_hit_s) and self.rest_after_hit_s > 0.0):
             raise ValueError(f"GameSettings.rest_after_hit_s: expected a positive time, got {self.rest_after_hit_s!r}")
+        if not (math.isfinite(self.min_refinement_lead_s) and self.min_refinement_lead_s >= 0.0):
+            raise ValueError(f"GameSettings.min_refinement_lead_s: expected a time >= 0, "
+                             f"got {self.min_refinement_lead_s!r}")
+        if not self.refinement_max_bat_speed_mps > 0.0:
+            raise ValueError(f"GameSettings.refinement_max_bat_speed_mps: expected a positive speed, "
+                             f"got {self.refinement_max_bat_speed_mps!r}")
 
 
 @dataclass(frozen=True)
@@ -182,6 +203,10 @@ class ThrowResult:
         rest_error_m: ‖f_kin(q) − p_rest‖ at the run's end (the rest goal's T) [m].
         end_tick: the run's last tick.
         frames: camera frames taken; frames_seen: of those, the ones that measured the ball.
+        declined: (tick, reason) of each frame whose intercept was not sent (unplayable or too late).
+        x: robot state at ticks 0 … end_tick, (end_tick + 1, 12); u: the command at ticks 0 … end_tick − 1,
+            (end_tick, 3) [N m].
+        ball: the ball state at ticks 0 … end_tick, (end_tick + 1, 6), NaN before the release.
     """
 
     throw: Throw
@@ -196,14 +221,28 @@ class ThrowResult:
     end_tick: int
     frames: int
     frames_seen: int
+    declined: tuple[tuple[int, str], ...]
+    x: np.ndarray = field(repr=False)
+    u: np.ndarray = field(repr=False)
+    ball: np.ndarray = field(repr=False)
 
     @property
     def hit(self) -> bool:
         return self.impact is not None
 
+    def bat_errors(self) -> tuple[float, float] | None:
+        """The controller's errors at contact against the last revision, or None without a hit:
+        (‖p_bat − (p + v (t_c − T))‖ [m], ‖v_bat − v‖ [m/s]), the planned bat moved on to the contact time."""
+        if self.impact is None or not self.revisions:
+            return None
+        last = self.revisions[-1]
+        planned = last.p_m + last.v_mps * (self.contact_time_s - last.T_s)
+        return (float(np.linalg.norm(self.impact.bat_position_m - planned)),
+                float(np.linalg.norm(self.impact.bat_velocity_before_mps - last.v_mps)))
+
     def as_dict(self) -> dict[str, Any]:
         """The issue's JSON keys (SI), plus the throw, the reason and the m_eff estimates per revision."""
-        imp, last = self.impact, (self.revisions[-1] if self.revisions else None)
+        imp, last, errors = self.impact, (self.revisions[-1] if self.revisions else None), self.bat_errors()
 
         def vec(a):
             return None if a is None else np.asarray(a, dtype=float).tolist()
@@ -225,9 +264,14 @@ class ThrowResult:
             "landing_error_m": self.landing_error_m,
             "peak_torque_nm": vec(self.peak_torque_nm),
             "rest_error_m": self.rest_error_m,
+            "planned_p_m": None if last is None else vec(last.p_m),
+            "planned_v_mps": None if last is None else vec(last.v_mps),
+            "bat_position_error_m": None if errors is None else errors[0],
+            "bat_velocity_error_mps": None if errors is None else errors[1],
             "playable": self.playable,
             "reason": self.reason,
             "effective_mass_estimates_kg": [r.effective_mass_kg for r in self.revisions],
+            "declined_frames": [{"time_s": tick * 1e-3, "reason": why} for tick, why in self.declined],
             "release_m": vec(self.throw.release_m),
             "release_velocity_mps": vec(self.throw.velocity_mps),
             "release_time_s": self.throw.release_time_s,
@@ -240,12 +284,14 @@ def goal_from_intercept(intercept: Intercept, *, tick: int, dt: float, goal_id: 
                         weights: Weights) -> Goal:
     """The optimiser's goal for an intercept sent at ``tick``: T_k = round(T / dt), p shifted by v (T_k dt − T).
 
+    Whether the intercept is worth playing is the caller's decision (the game's: ``_declined``).
+
     Raises:
-        ValueError: the intercept is not playable, or its T is not after ``tick`` (a refinement whose
-            T is past cannot be planned for).
+        ValueError: the intercept has no bat position and velocity (no hit was found), or its T is not
+            after ``tick`` (a refinement whose T is past cannot be planned for).
     """
-    if not intercept.playable:
-        raise ValueError(f"intercept: not playable ({intercept.reason}); no goal")
+    if not (np.isfinite(intercept.p_m).all() and np.isfinite(intercept.v_mps).all()):
+        raise ValueError(f"intercept: no bat position and velocity ({intercept.reason}); no goal")
     T_tick = round(intercept.T_s / dt)
     if T_tick <= tick:
         raise ValueError(f"intercept.T_s: expected a hit after the current tick {tick} ({tick * dt:.3f} s), "
@@ -295,10 +341,51 @@ class _Firmware:
         self.pending = sorted([s for s in self.pending if s.first_tick != schedule.first_tick] + [schedule],
                               key=lambda s: s.first_tick)
 
+    def end_goal(self, goal_id: int) -> None:
+        """The goal is over (its ball was hit): its schedule no longer applies."""
+        if self.active is not None and self.active.goal_id == goal_id:
+            self.active = None
+
     def command(self, tick: int, x: np.ndarray) -> np.ndarray:
         while self.pending and self.pending[0].first_tick <= tick:
             self.active = self.pending.pop(0)
         return firmware_step(self.active, tick, x)[0]
+
+
+def _intercept(game: Game, track: Track, target_m: np.ndarray, *, q_at_T: np.ndarray | None, q_now: np.ndarray,
+               previous: Intercept | None, settings: GameSettings) -> Intercept:
+    """The frame's intercept, its fixed point started from the previous one; if that gives no playable
+    hit, from the cold start too: a noisy early estimate may have put the previous one on another
+    branch of the fixed point (another side of the sphere), where the warm start would keep it."""
+    def solve(start: Intercept | None) -> Intercept:
+        return inverse_rebound(track.state, track.time_s, target_m, world=game.ball_world,
+                               robot=game.params.robot, model=game.model, q_at_T=q_at_T, q_now=q_now,
+                               previous=start, settings=settings.rebound)
+
+    found = solve(previous)
+    if found.playable or previous is None:
+        return found
+    cold = solve(None)
+    return cold if cold.playable else found
+
+
+def _declined(found: Intercept, *, tick: int, dt: float, committed: bool, settings: GameSettings) -> str:
+    """Why the frame's intercept sends no goal ("" if it does).
+
+    A throw is taken on when its intercept is playable. Once taken on, a refinement whose only fault is
+    a bat speed above the playability limit is still sent, up to ``refinement_max_bat_speed_mps``: a
+    noisy estimate of a throw near the limit must not freeze the robot on a stale goal.
+    """
+    over_speed = (not found.playable and bool(np.isfinite(found.v_mps).all())
+                  and found.bat_speed_mps <= settings.refinement_max_bat_speed_mps)
+    if not (found.playable or (committed and over_speed)):
+        return found.reason
+    if round(found.T_s / dt) <= tick:
+        return f"too late: the hit at {found.T_s:.3f} s is not after this frame"
+    if committed and found.T_s - tick * dt < settings.min_refinement_lead_s:
+        return (f"too late to refine: the hit at {found.T_s:.3f} s is less than "
+                f"{settings.min_refinement_lead_s * 1e3:.0f} ms ahead")
+    return ""
 
 
 # ------------------------------------------------------------------ one camera frame (steps 2-3)
@@ -309,11 +396,12 @@ class TaskState:
 
     Attributes:
         track: the tracker's current track, or None.
-        intercept: the last playable intercept sent (the next frame's fixed point starts there), or None.
+        intercept: the last intercept sent (the next frame's fixed point starts there), or None.
         revisions: the goals sent for the hit, in order.
         hit_id: the id the optimiser knows the hit goal by, None before the first goal.
         next_goal_id: the id the next new goal gets (a restart's revision, or the rest goal).
         reason: why the last frame that sent no goal sent none.
+        declined: (tick, reason) of each frame whose intercept was not sent.
     """
 
     track: Track | None = None
@@ -322,12 +410,13 @@ class TaskState:
     hit_id: int | None = None
     next_goal_id: int = 1
     reason: str = "no camera frame measured the ball"
+    declined: tuple[tuple[int, str], ...] = ()
 
 
 def task_frame(task: TaskState, frame: CameraFrame, *, game: Game, target_m: np.ndarray, tick: int,
                q_now: np.ndarray, q_at_T: np.ndarray | None, settings: GameSettings = GameSettings()
                ) -> tuple[TaskState, Goal | None, TrackOutcome]:
-    """One camera frame of the task layer: the tracker, then the inverse rebound and the goal revision.
+    """One camera frame of the task layer: the tracker, then the intercept and the goal revision.
 
     Args:
         task: what the task layer holds before the frame.
@@ -347,13 +436,11 @@ def task_frame(task: TaskState, frame: CameraFrame, *, game: Game, target_m: np.
     task = replace(task, track=track)
     if track is None or not track.initialised or track.time_s != frame.time_s:
         return task, None, outcome
-    found = inverse_rebound(track.state, track.time_s, target_m, world=game.ball_world, robot=game.params.robot,
-                            model=game.model, q_at_T=q_at_T, q_now=q_now, previous=task.intercept,
-                            settings=settings.rebound)
-    if not found.playable:
-        return replace(task, reason=found.reason), None, outcome
-    if round(found.T_s / dt) <= tick:
-        return replace(task, reason=f"too late: the hit at {found.T_s:.3f} s is not after this frame"), None, outcome
+    found = _intercept(game, track, target_m, q_at_T=q_at_T, q_now=q_now, previous=task.intercept,
+                       settings=settings)
+    why = _declined(found, tick=tick, dt=dt, committed=bool(task.revisions), settings=settings)
+    if why:
+        return replace(task, reason=why, declined=task.declined + ((tick, why),)), None, outcome
     new_id = task.hit_id is None or not settings.warm_start
     hit_id = task.next_goal_id if new_id else task.hit_id
     revision = len(task.revisions)
@@ -398,31 +485,38 @@ def play_throw(game: Game, throw: Throw, *, rng: np.random.Generator,
     state = WorldState(x=np.zeros(12))
     task = TaskState()
     hit_schedule: GainSchedule | None = None
+    hit_goal: Goal | None = None
     rest_tick: int | None = None
     handed_over = False
     forget = False
     frames = frames_seen = 0
-    peak = np.zeros(3)
+    xs, us, balls = [state.x], [], [np.full(6, np.nan)]
     end_tick = release_tick + round((ball_world.players.reach_time_s[1] + settings.rebound.horizon_s) / dt)
     k = 0
     while k < (end_tick if rest_tick is None else rest_tick):
-        if not task.revisions and state.phase is BallPhase.LANDED:
+        if hit_goal is None and state.phase is BallPhase.LANDED:
             break  # nothing was sent and the ball is down: the robot stayed at rest
         if k == release_tick:
             s = flight_step(world.ball, throw.state, k * dt - throw.release_time_s)
             state = throw_ball(world, state, ball_id=throw.ball_id, ball_state=s)
         if k % period == 0:
             # 1. camera frame, 2. tracker, 3. goal revision (module docstring)
-            if state.phase is BallPhase.FLYING and not handed_over:
+            if state.phase is BallPhase.FLYING and not handed_over and (hit_goal is None or hit_goal.T_tick > k):
                 frame = camera_frame(ball_world.camera, state.ball_state[:3], time_s=k * dt, ball_id=state.ball_id,
                                      rng=rng)
                 frames, frames_seen = frames + 1, frames_seen + frame.seen
                 q_T = None if hit_schedule is None else hit_schedule.forecast[-1, :3]
-                task, hit_goal, _ = task_frame(task, frame, game=game, target_m=throw.target_m, tick=k,
-                                               q_now=state.x[:3], q_at_T=q_T, settings=settings)
-                if hit_goal is not None:
+                task, sent, _ = task_frame(task, frame, game=game, target_m=throw.target_m, tick=k,
+                                           q_now=state.x[:3], q_at_T=q_T, settings=settings)
+                if sent is not None:
+                    hit_goal = sent
                     optimiser.set_goal(hit_goal)
-            # 4. optimiser update (and the hand-over to the rest goal at the hit goal's last update)
+            # 4. optimiser update (and the rest goal once the hit is due)
+            if hit_goal is not None and not handed_over and hit_goal.T_tick <= k:
+                # T on this update tick: the rest goal is planned from the measured state, as any new goal.
+                rest = rest_goal(game, task, hit_T_tick=hit_goal.T_tick, settings=settings)
+                optimiser.set_goal(rest)
+                rest_tick, handed_over = rest.T_tick, True
             goal = optimiser.goal
             if goal is not None and goal.T_tick > k:
                 if forget:
@@ -433,24 +527,33 @@ def play_throw(game: Game, throw: Throw, *, rng: np.random.Generator,
                 if not handed_over:
                     hit_schedule = schedule
                 if not handed_over and goal.T_tick < k + period:
+                    # Its last update: the hand-over, from the state the schedule forecasts at T.
                     rest = rest_goal(game, task, hit_T_tick=goal.T_tick, settings=settings)
-                    rest_tick = rest.T_tick
                     optimiser.set_goal(rest)
+                    rest_tick = rest.T_tick
                     firmware.hand(optimiser.update(schedule.forecast[-1], goal.T_tick, measured=False))
                     handed_over = True
         u = firmware.command(k, state.x)
-        np.maximum(peak, np.abs(u), out=peak)
         hit_before = state.impact is not None
         state = world_step(world, state, u, None, dt, t_s=k * dt)
-        forget = forget or (state.impact is not None and not hit_before)
+        xs.append(state.x)
+        us.append(u)
+        balls.append(np.full(6, np.nan) if state.ball_state is None else state.ball_state)
+        if state.impact is not None and not hit_before:
+            forget = True
+            if hit_goal is not None:
+                firmware.end_goal(hit_goal.goal_id)
         k += 1
     impact = state.impact
     landing = None if impact is None else landing_error_m(world.ball, impact, throw.target_m)
     rest_error = float(np.linalg.norm(f_kin(robot, state.x[:3]) - game.rest_position_m))
+    u = np.array(us).reshape(-1, 3)
     return ThrowResult(throw=throw, playable=bool(task.revisions), reason="" if task.revisions else task.reason,
                        revisions=task.revisions, impact=impact, contact_time_s=state.contact_time_s,
-                       landing_error_m=landing, peak_torque_nm=peak, rest_error_m=rest_error, end_tick=k,
-                       frames=frames, frames_seen=frames_seen)
+                       landing_error_m=landing, peak_torque_nm=np.max(np.abs(u), axis=0, initial=0.0),
+                       rest_error_m=rest_error, end_tick=k, frames=frames, frames_seen=frames_seen,
+                       declined=task.declined, x=np.array(xs),
+                       u=u, ball=np.array(balls))
 
 
 # ------------------------------------------------------------------ sequences
@@ -480,7 +583,7 @@ def _distribution(values: Sequence[float]) -> dict[str, float | None]:
 
 def catch_summary(results: Sequence[ThrowResult]) -> dict[str, Any]:
     """hit_rate, landing_error_m (over hits) and peak torque (max over axes, per throw) median/p95/max,
-    rest_error_m max, and how the m_eff estimate converges (relative error to the m_eff at contact
+    rest_error_m, the bat's errors at contact against the last revision (``ThrowResult.bat_errors``), and how the m_eff estimate converges (relative error to the m_eff at contact
     of the first and of the last revision, median/p95/max over hits)."""
     hits = [r for r in results if r.hit]
     first = [abs(r.revisions[0].effective_mass_kg / r.impact.effective_mass_kg - 1.0) for r in hits if r.revisions]
@@ -494,6 +597,8 @@ def catch_summary(results: Sequence[ThrowResult]) -> dict[str, Any]:
         "peak_torque_per_axis_max_nm": np.max([r.peak_torque_nm for r in results], axis=0).tolist()
         if results else None,
         "rest_error_m": _distribution([r.rest_error_m for r in results]),
+        "bat_position_error_m": _distribution([r.bat_errors()[0] for r in hits]),
+        "bat_velocity_error_mps": _distribution([r.bat_errors()[1] for r in hits]),
         "goal_revisions": _distribution([len(r.revisions) for r in results]),
         "effective_mass_relative_error_first_revision": _distribution(first),
         "effective_mass_relative_error_last_revision": _distribution(last),
