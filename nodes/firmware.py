@@ -12,6 +12,12 @@ that tick — a schedule with first_tick = k, or an empty acknowledgement —
 unless the optimiser's liveliness token is gone (then it goes on with the
 last schedule, and says so on Status). Realtime: it never waits; a schedule
 applies from the tick at which it arrives.
+
+A hit's schedule (``ends_at_impact``, a tracker's goal) is dropped at the
+first State whose impact count has risen: the goal is over, and the
+schedule's last, steepest gains applied to the state just after the impact
+(the link velocities jumped) would ask for huge torques. Until the next
+schedule begins the firmware commands zero torque, as the in-process game's.
 """
 
 from __future__ import annotations
@@ -65,6 +71,8 @@ class FirmwareState:
     answered: set[int] = field(default_factory=set)
     waiting: msg.State | None = None
     optimiser_alive: bool = False
+    hits: set[int] = field(default_factory=set)  # ids of the schedules that end at an impact
+    impacts: int = 0  # the impact count of the latest State
     sim_time_ns: int = 0
     health: NodeHealth = field(default_factory=lambda: NodeHealth(NODE, NodeState.RUNNING))
 
@@ -79,7 +87,13 @@ def _schedule(m: msg.GainSchedule) -> GainSchedule:
 
 
 def command(state: FirmwareState, s: msg.State) -> list[Output]:
-    """Command(k) for State(k): promote the schedules due by k, then u = K̄ₖ·(xₖ, 1)."""
+    """Command(k) for State(k): drop a hit's schedule if the ball was hit, promote the schedules due by k,
+    then u = K̄ₖ·(xₖ, 1)."""
+    if s.impacts > state.impacts:
+        state.impacts = s.impacts
+        if state.active is not None and state.active.schedule_id in state.hits:
+            state.active = None
+            state.health.counters["schedules_ended_at_impact"] += 1
     while state.pending and state.pending[0][0] <= s.tick:
         _, _, state.active = state.pending.pop(0)
     u, covered = firmware_step(state.active, s.tick, s.x)
@@ -124,6 +138,8 @@ def step(state: FirmwareState, event: Event) -> tuple[FirmwareState, list[Output
     if event.topic == "gains":
         c["schedules"] += 1
         state.answered.add(m.first_tick)
+        if m.ends_at_impact:
+            state.hits.add(m.id)
         if m.horizon > 0:
             insort(state.pending, (m.first_tick, m.id, _schedule(m)), key=lambda item: (item[0], item[1]))
         else:

@@ -246,7 +246,7 @@ def _schedule_message(state: OptimiserNodeState, schedule, goal: msg.Goal) -> ms
     c["update_us_max"] = max(c["update_us_max"], int(t.total_ms * 1e3))
     return msg.GainSchedule(
         header=state.header("gains"), id=_next_id(state), first_tick=schedule.first_tick,
-        gains=schedule.gains, forecast=schedule.forecast, goal_id=goal.id,
+        gains=schedule.gains, forecast=schedule.forecast, goal_id=goal.id, ends_at_impact=goal.ends_at_impact,
         timing=msg.OptimiserTiming(forecast_ms=t.forecast_ms, linearise_ms=t.linearise_ms,
                                    discretise_ms=t.discretise_ms, dp_ms=t.dp_ms, total_ms=t.total_ms),
     )

@@ -62,6 +62,12 @@ log = logging.getLogger("tloc.tracker")
 NODE = "tracker"
 GOAL_IDS_PER_BALL = 1_000_000
 """A ball's goals have ids GOAL_IDS_PER_BALL · ball id + 1 (the hit) and + 2 (the rest after it)."""
+NO_BALL = "no ball in flight"
+HIT_DUE = "the hit's time has come"
+NO_ESTIMATE = "the track has no estimate for this frame yet"
+NOT_DECLINED = (NO_BALL, HIT_DUE, NO_ESTIMATE)
+"""BallEstimate reasons that are not an intercept declined (every other non-empty reason is the game's
+``_declined`` reason, or the tracker's rejection of the frame, prefixed "rejected: ")."""
 
 
 @dataclass
@@ -113,11 +119,12 @@ def status(state: TrackerNodeState) -> Output:
     return ("status", status_message(state.health, state.header("status"), state.sim_time_ns))
 
 
-def goal_message(state: TrackerNodeState, goal: Goal) -> msg.Goal:
+def goal_message(state: TrackerNodeState, goal: Goal, *, hit: bool) -> msg.Goal:
+    """The Goal message of a goal; a ``hit`` ends at the impact (the firmware drops its schedule then)."""
     w = goal.weights
     return msg.Goal(header=state.header("goal"), id=goal.goal_id, revision=goal.revision, position=goal.p_m,
                     velocity=goal.v_mps, hit_time_ns=goal.T_tick * state.dt_ns, q_p=w.q_p, q_v=w.q_v, q_vib=w.q_vib,
-                    r_tau=w.r_tau)
+                    r_tau=w.r_tau, ends_at_impact=hit)
 
 
 def receive_throw(state: TrackerNodeState, m: msg.Throw) -> list[Output]:
@@ -163,18 +170,19 @@ def answer_frame(state: TrackerNodeState, frame: msg.BallObservation) -> list[Ou
     state.sim_time_ns = frame.sim_time_ns
     state.health.counters["frames"] += 1
     if frame.ball_id == 0:
-        return [("ball", _answer(state, frame, reason="no ball in flight"))]
+        return [("ball", _answer(state, frame, reason=NO_BALL))]
     if frame.ball_id != state.ball_id:  # a new ball (older ones were rejected on arrival): a new task
         state.ball_id, state.task, state.q_at_T = frame.ball_id, TaskState(
             next_goal_id=GOAL_IDS_PER_BALL * frame.ball_id + 1), None
     revisions = state.task.revisions
     if revisions and revisions[-1].T_tick <= k:
-        return [("ball", _answer(state, frame, reason="the hit's time has come"))]
+        return [("ball", _answer(state, frame, reason=HIT_DUE))]
     q_now = state.configurations.get(k)
     if q_now is None:  # realtime: the latest configuration heard
         q_now = state.configurations[max(state.configurations)] if state.configurations else np.zeros(3)
     dt = state.dt_ns * 1e-9
     camera = CameraFrame(k * dt, frame.ball_id, frame.position)
+    declined = len(state.task.declined)
     state.task, goal, outcome = task_frame(state.task, camera, game=state.game,
                                            target_m=state.throws[frame.ball_id].target_m, tick=k, q_now=q_now,
                                            q_at_T=state.q_at_T, settings=state.settings)
@@ -182,13 +190,14 @@ def answer_frame(state: TrackerNodeState, frame: msg.BallObservation) -> list[Ou
         state.health.error(log, f"camera frame of tick {k}: the tracker rejected it ({outcome.reason})",
                            "frames_rejected")
     if goal is None:
-        return [("ball", _answer(state, frame, reason=state.task.reason if outcome.event != "rejected"
-                                 else outcome.reason))]
+        reason = (f"rejected: {outcome.reason}" if outcome.event == "rejected" else
+                  state.task.declined[-1][1] if len(state.task.declined) > declined else NO_ESTIMATE)
+        return [("ball", _answer(state, frame, reason=reason))]
     state.health.counters["revisions"] += 1
     rest = rest_goal(state.game, state.task, hit_T_tick=goal.T_tick, settings=state.settings)
     rest = Goal(p_m=rest.p_m, v_mps=rest.v_mps, T_tick=rest.T_tick, weights=rest.weights, goal_id=rest.goal_id,
                 revision=goal.revision)
-    return [("goal", goal_message(state, goal)), ("goal", goal_message(state, rest)),
+    return [("goal", goal_message(state, goal, hit=True)), ("goal", goal_message(state, rest, hit=False)),
             ("ball", _answer(state, frame, reason="", goal=goal, rest=rest))]
 
 

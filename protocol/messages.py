@@ -424,13 +424,15 @@ class State(Message):
     x: np.ndarray  # (12,)
     bat_position: np.ndarray  # (3,) [m]
     bat_velocity: np.ndarray  # (3,) [m/s]
+    impacts: int = 0  # ball-bat impacts in the world so far
 
     def _validate(self) -> None:
         tick, sim_time_ns = _uint64("State.tick", self.tick), _time_ns("State.sim_time_ns", self.sim_time_ns)
         x, p, v = _vectors("State", (("x", self.x, STATE_DIM), ("bat_position", self.bat_position, CARTESIAN_DIM),
                                      ("bat_velocity", self.bat_velocity, CARTESIAN_DIM)))
         # As _set, in one call: a State is built every 1 ms.
-        self.__dict__.update(tick=tick, sim_time_ns=sim_time_ns, x=x, bat_position=p, bat_velocity=v)
+        impacts = self.impacts if type(self.impacts) is int and self.impacts >= 0 else _uint64("State.impacts", self.impacts)
+        self.__dict__.update(tick=tick, sim_time_ns=sim_time_ns, x=x, bat_position=p, bat_velocity=v, impacts=impacts)
 
     def _fill(self, message: Any) -> None:
         message.tick = self.tick
@@ -438,13 +440,14 @@ class State(Message):
         message.x.extend(self.x.tolist())  # tolist: ~2x faster than extending from numpy
         message.bat_position.extend(self.bat_position.tolist())
         message.bat_velocity.extend(self.bat_velocity.tolist())
+        message.impacts = self.impacts
 
     @classmethod
     def _from_pb(cls, header: Header, message: Any) -> Self:
         x, p, v = _packed("State", (("x", message.x, STATE_DIM), ("bat_position", message.bat_position, CARTESIAN_DIM),
                                     ("bat_velocity", message.bat_velocity, CARTESIAN_DIM)))
         return _decoded(cls, header=header, tick=message.tick, sim_time_ns=_time_ns("State.sim_time_ns", message.sim_time_ns),
-                        x=x, bat_position=p, bat_velocity=v)
+                        x=x, bat_position=p, bat_velocity=v, impacts=message.impacts)
 
 
 @dataclass(frozen=True, kw_only=True, eq=False)
@@ -515,6 +518,7 @@ class GainSchedule(Message):
     forecast: np.ndarray  # (N + 1, 12), units as State.x
     goal_id: int  # Goal.id aimed at; 0 = none
     timing: OptimiserTiming
+    ends_at_impact: bool = False  # a hit's schedule: dropped by the firmware when the ball is hit
 
     def _validate(self) -> None:
         _set(self, "id", _uint64("GainSchedule.id", self.id, low=1))
@@ -528,6 +532,8 @@ class GainSchedule(Message):
         _set(self, "goal_id", _uint64("GainSchedule.goal_id", self.goal_id))
         if not isinstance(self.timing, OptimiserTiming):
             raise ProtocolError(f"GainSchedule.timing: expected OptimiserTiming, got {type(self.timing).__name__}")
+        if not isinstance(self.ends_at_impact, bool):
+            raise ProtocolError(f"GainSchedule.ends_at_impact: expected a bool, got {type(self.ends_at_impact).__name__}")
 
     @property
     def horizon(self) -> int:
@@ -553,6 +559,7 @@ class GainSchedule(Message):
         message.goal_id = self.goal_id
         for field in dataclasses.fields(self.timing):
             setattr(message.timing, field.name, getattr(self.timing, field.name))
+        message.ends_at_impact = self.ends_at_impact
 
     @classmethod
     def _from_pb(cls, header: Header, message: Any) -> Self:
@@ -570,7 +577,8 @@ class GainSchedule(Message):
             f"(N+1)*{STATE_DIM} = {math.prod(forecast_shape)} values for N={n}"), forecast_shape)
         timing = OptimiserTiming(**{field.name: getattr(message.timing, field.name) for field in dataclasses.fields(OptimiserTiming)})
         return _decoded(cls, header=header, id=schedule_id, first_tick=message.first_tick,
-                        gains=gains, forecast=forecast, goal_id=message.goal_id, timing=timing)
+                        gains=gains, forecast=forecast, goal_id=message.goal_id, timing=timing,
+                        ends_at_impact=message.ends_at_impact)
 
 
 _GAINS_FIELD: Final = pb.GainSchedule.DESCRIPTOR.fields_by_name["gains"].number
@@ -619,9 +627,12 @@ class Goal(Message):
     q_vib: float
     r_tau: float
     revision: int = 0  # >= 0; 0 is the first
+    ends_at_impact: bool = False  # a hit: the goal is over when the ball is hit
 
     def _validate(self) -> None:
         _set(self, "id", _uint64("Goal.id", self.id, low=1))
+        if not isinstance(self.ends_at_impact, bool):
+            raise ProtocolError(f"Goal.ends_at_impact: expected a bool, got {type(self.ends_at_impact).__name__}")
         _set(self, "revision", _integer("Goal.revision", self.revision, 0, UINT32_MAX))
         _set(self, "position", _array("Goal.position", self.position, (CARTESIAN_DIM,)))
         _set(self, "velocity", _array("Goal.velocity", self.velocity, (CARTESIAN_DIM,)))
@@ -639,6 +650,7 @@ class Goal(Message):
         message.q_vib = self.q_vib
         message.r_tau = self.r_tau
         message.revision = self.revision
+        message.ends_at_impact = self.ends_at_impact
 
     @classmethod
     def _from_pb(cls, header: Header, message: Any) -> Self:
@@ -653,6 +665,7 @@ class Goal(Message):
             q_v=message.q_v,
             q_vib=message.q_vib,
             r_tau=message.r_tau,
+            ends_at_impact=message.ends_at_impact,
         )
 
 

@@ -48,18 +48,23 @@ def _stack_results(stack: MemoryStack, listener) -> list:
     return throw_results(stack.scenario, log)
 
 
-def _assert_same_throw(got, expected, atol):
-    """Every JSON key of the issue equal to ``atol`` (times went through integer ns on the wire)."""
-    a, b = got.as_dict(), expected.as_dict()
+WIRE_TIME_S = 1e-9
+"""Times cross the wire as integer ns: the contact time and T are each within ½ ns of the game's."""
+
+
+def assert_same_throw(a: dict, b: dict) -> None:
+    """Every JSON key of ``ThrowResult.as_dict`` equal to 1e-9, but for what the ns rounding of times moves:
+    the planned bat moved to the contact time (bat_position_error_m) by up to 1 ns × the bat speed (< 10 m/s)."""
     assert a.keys() == b.keys()
     for key in a:
-        if a[key] is None or isinstance(a[key], (bool, str)):
+        if a[key] is None or isinstance(a[key], (bool, str)) or key == "declined_frames":
             assert a[key] == b[key], key
         else:
+            atol = WIRE_TIME_S * 10.0 if key == "bat_position_error_m" else 1e-9
             np.testing.assert_allclose(a[key], b[key], rtol=0, atol=atol, err_msg=key)
 
 
-@pytest.mark.parametrize(("seed", "camera"), [(1, "default"), (3, "perfect")])
+@pytest.mark.parametrize(("seed", "camera"), [(1, "default"), (3, "perfect"), (2, "default")])
 def test_a_lockstep_throw_through_the_nodes_is_the_in_process_game(seed, camera):
     """Plant, firmware, optimiser, tracker and thrower on the in-memory bus against play_throw: the world's
     impact is bit for bit the game's, and every reported key within 1 ns rounding of the wire's times."""
@@ -73,10 +78,13 @@ def test_a_lockstep_throw_through_the_nodes_is_the_in_process_game(seed, camera)
     assert now.contact_time_s == expected.contact_time_s
     np.testing.assert_array_equal(now.impact.ball_velocity_after_mps, expected.impact.ball_velocity_after_mps)
     (got,) = _stack_results(stack, listener)
-    _assert_same_throw(got, expected, atol=1e-9)
+    assert_same_throw(got.as_dict(), expected.as_dict())
     c = stack.optimiser.health.counters
     assert c["impacts"] == 1 and c["handovers"] == 1 and c["tracker_waits"] > 0
     assert stack.tracker.health.counters["revisions"] == len(expected.revisions)
+    # Hit before T: the hit's schedule is dropped at the impact (as in the game); after T the rest's runs.
+    before_T = expected.contact_time_s < expected.revisions[-1].T_tick * sc.params.timing.firmware_period_s
+    assert stack.firmware.health.counters["schedules_ended_at_impact"] == before_T
 
 
 def test_bad_input_is_rejected_counted_and_changes_nothing():
@@ -101,7 +109,7 @@ def test_bad_input_is_rejected_counted_and_changes_nothing():
         assert c["rejected"] == 1 and c["throws_rejected"] == 2, (node.health.node, dict(c))
     assert stack.tracker.health.counters["frames_rejected"] == 1
     (got,) = _stack_results(stack, listener)
-    _assert_same_throw(got, _game_result(sc), atol=1e-9)
+    assert_same_throw(got.as_dict(), _game_result(sc).as_dict())
 
 
 def _tracker(sc):

@@ -69,6 +69,7 @@ def _samples(extreme: bool, horizon: int = 500) -> list[Message]:
             x=_awkward(rng, (12,)),
             bat_position=_awkward(rng, (3,)),
             bat_velocity=_awkward(rng, (3,)),
+            impacts=big,
         ),
         Command(header=header, tick=big, torque=_awkward(rng, (3,)), gain_schedule_id=big),
         GainSchedule(
@@ -79,6 +80,7 @@ def _samples(extreme: bool, horizon: int = 500) -> list[Message]:
             forecast=_awkward(rng, (horizon + 1, 12)),
             goal_id=big,
             timing=timing,
+            ends_at_impact=extreme,
         ),
         Goal(
             header=header,
@@ -91,6 +93,7 @@ def _samples(extreme: bool, horizon: int = 500) -> list[Message]:
             q_vib=np.finfo(np.float64).max,
             r_tau=5e-324,
             revision=UINT32_MAX if extreme else 0,
+            ends_at_impact=extreme,
         ),
         Disturbance(
             header=header,
@@ -199,7 +202,7 @@ def test_gain_schedule_encodes_the_bytes_protobuf_writes(horizon: int, extreme: 
     reference = pb.GainSchedule(
         id=schedule.id, first_tick=schedule.first_tick, horizon=schedule.horizon,
         gains=schedule.gains.ravel().tolist(), forecast=schedule.forecast.ravel().tolist(), goal_id=schedule.goal_id,
-        timing=pb.OptimiserTiming(**dataclasses.asdict(schedule.timing)),
+        timing=pb.OptimiserTiming(**dataclasses.asdict(schedule.timing)), ends_at_impact=schedule.ends_at_impact,
         header=pb.Header(schema_version=protocol.SCHEMA_VERSION, type=pb.MESSAGE_TYPE_GAIN_SCHEDULE,
                          sequence=header.sequence, robot=header.robot, publisher=header.publisher),
     )

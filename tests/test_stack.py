@@ -13,6 +13,7 @@ from pathlib import Path
 
 from acceptance import FACTOR, assert_batting_goals
 from memory_stack import MemoryStack
+from test_game_nodes import assert_same_throw
 from nodes.logs.mcap_file import RecordingFile
 from nodes.run.scenarios import scenario
 from nodes.bus.transport import BusConfig, ZenohTransport
@@ -90,11 +91,7 @@ def test_lockstep_catch_equals_the_in_process_game(tmp_path):
     expected = _catch_throw(1)
     (throw,) = got["throws"]
     assert expected["hit"] and throw["hit"] and throw["goal_revisions"] == expected["goal_revisions"] > 5
-    for key, value in expected.items():
-        if value is None or isinstance(value, (bool, str)):
-            assert throw[key] == value, key
-        else:
-            np.testing.assert_allclose(throw[key], value, rtol=0, atol=1e-9, err_msg=key)
+    assert_same_throw(throw, expected)
     assert got["summary"]["hit_rate"] == 1.0 and got["completed"] and got["failed_nodes"] == []
     counts = {}
     for m in RecordingFile(got["recording"]).messages():

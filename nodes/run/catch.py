@@ -9,7 +9,9 @@ tracker's BallEstimates and goals, and the commands and states, and rebuilds eac
 * impact, contact time: the plant's Impact (the link velocity jump is not on the wire: NaN);
 * landing error: ``game.landing_error_m`` on the Impact's ball position and outgoing velocity;
 * peak torque: max |u| over the commands of the throw's slot up to its rest goal's T (the game's run);
-* rest error: ‖p(T_rest) − p_rest‖ from the State at the rest goal's T (the latest revision's).
+* rest error: ‖p(T_rest) − p_rest‖ from the State at the rest goal's T (the latest revision's);
+* declined frames: the BallEstimates whose reason is an intercept declined;
+* x, u: the States and Commands of the throw's ticks; the ball's state is not on the wire (NaN).
 """
 
 from __future__ import annotations
@@ -26,7 +28,7 @@ from tloc_core.game import Revision, ThrowResult, catch_summary, landing_error_m
 from tloc_core.impact import Impact
 
 from nodes.run.scenarios import CATCH_SLOT_S, Scenario
-from nodes.tracker import GOAL_IDS_PER_BALL
+from nodes.tracker import GOAL_IDS_PER_BALL, NOT_DECLINED
 
 __all__ = ["CatchLog", "throw_results", "catch_result"]
 
@@ -45,13 +47,15 @@ class CatchLog:
     frames: Counter = field(default_factory=Counter)
     frames_seen: Counter = field(default_factory=Counter)
     bat_positions: dict[int, np.ndarray] = field(default_factory=dict)
+    states: dict[int, np.ndarray] = field(default_factory=dict)
     torques: dict[int, np.ndarray] = field(default_factory=dict)
 
     def take(self, topic: str, m: msg.Message) -> None:
         if topic == "state":
             self.bat_positions[m.tick] = m.bat_position
+            self.states[m.tick] = m.x
         elif topic == "command":
-            self.torques[m.tick] = np.abs(m.torque)
+            self.torques[m.tick] = m.torque
         elif topic == "camera" and m.ball_id:
             self.frames[m.ball_id] += 1
             self.frames_seen[m.ball_id] += m.seen
@@ -96,16 +100,21 @@ def throw_results(sc: Scenario, log: CatchLog) -> list[ThrowResult]:
         impact = None if m is None else _impact(m)
         rest = log.rest_goals.get(b)
         end = i * slot_ticks + slot_ticks if rest is None else round(rest.hit_time_ns / log.dt_ns)
-        window = [u for k, u in log.torques.items() if i * slot_ticks <= k < end]
+        start = i * slot_ticks
+        u = np.array([log.torques[k] for k in range(start, end) if k in log.torques]).reshape(-1, 3)
+        x = np.array([log.states[k] for k in range(start, end + 1) if k in log.states]).reshape(-1, 12)
         p_end = log.bat_positions.get(end)
-        reason = next((e.reason for e in reversed(estimates) if e.reason), "no camera frame measured the ball")
+        declined = tuple((e.tick, e.reason) for e in estimates
+                         if e.reason and e.reason not in NOT_DECLINED and not e.reason.startswith("rejected"))
+        reason = declined[-1][1] if declined else "no camera frame measured the ball"
         results.append(ThrowResult(
             throw=throw, playable=bool(revisions), reason="" if revisions else reason, revisions=revisions,
             impact=impact, contact_time_s=None if m is None else m.contact_time_ns * 1e-9,
             landing_error_m=None if impact is None else landing_error_m(ball, impact, throw.target_m),
-            peak_torque_nm=np.max(window, axis=0) if window else np.zeros(3),
+            peak_torque_nm=np.max(np.abs(u), axis=0, initial=0.0),
             rest_error_m=float("nan") if p_end is None else float(np.linalg.norm(p_end - rest_position)),
-            end_tick=end, frames=log.frames[b], frames_seen=log.frames_seen[b]))
+            end_tick=end, frames=log.frames[b], frames_seen=log.frames_seen[b], declined=declined,
+            x=x, u=u, ball=np.full((len(x), 6), np.nan)))
     return results
 
 
