@@ -217,8 +217,6 @@ def main(argv: list[str] | None = None) -> int:
             mon.take_recording(recording, args.robot)
         except NotMcapError as error:
             print(f"cannot read the result from the recording: {error}", file=sys.stderr)
-    if code == EXIT_OK and not mon.complete:
-        code = EXIT_FAILED  # a goal's state is missing
     rerun_file = stem.with_suffix(".rrd") if "viewer" in children and stem.with_suffix(".rrd").exists() else None
     return report(args, sc, mon, children, code, interrupted, time.monotonic() - t_launch, run_dir, recording, rerun_file)
 

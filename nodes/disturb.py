@@ -3,7 +3,9 @@
     python -m nodes.disturb --torque 10 0 2 --at 0.054 [--until 0.2] --connect tcp/127.0.0.1:7447
 
 Publishes one Disturbance on tloc/<robot>/disturbance and waits until the
-plant acknowledges it on Status (its disturbances_received counter grows).
+plant acknowledges it on Status (its counter ``disturbances_from.<publisher>``).
+Each process publishes as ``disturb-<random hex>``: the plant tells a re-send
+(same publisher and sequence, applied once) from another injector's disturbance.
 The torque is added to u on the plant's motor equation while
 at <= t < until (sim time); a start already in the past acts from the
 plant's next tick. launch.py prints the endpoint to connect to.
@@ -14,6 +16,7 @@ from __future__ import annotations
 
 import logging
 import math
+import secrets
 import time
 
 import numpy as np
@@ -46,25 +49,24 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--timeout-s", type=float, default=10.0, help="wait this long for the plant's acknowledgement")
     args = parser.parse_args(argv)
     setup_logging("disturb", args.log_level)
-    transport = ZenohTransport(bus_config_from_args(args), "disturb", subscribe=("status",))
+    transport = ZenohTransport(bus_config_from_args(args), f"disturb-{secrets.token_hex(8)}", subscribe=("status",))
+    acknowledged = f"disturbances_from.{transport.node}"
     try:
         try:
             message = disturbance(args.torque, args.at, args.until, transport.header("disturbance"))
         except ValueError as error:
             parser.error(str(error))
-        seen: int | None = None
+        seen = False
         deadline = time.monotonic() + args.timeout_s
         sent_at = -math.inf
         while time.monotonic() < deadline:
             event = transport.receive(0.1)
             if isinstance(event, Received) and event.message.node == "plant":
-                count = event.message.counters.get("disturbances_received", 0)
-                if seen is not None and count > seen:
+                if event.message.counters.get(acknowledged, 0):
                     log.info("plant acknowledged the disturbance at sim time %.3f s", event.message.sim_time_ns * 1e-9)
                     return 0
-                if seen is None:
-                    seen = count
-            if seen is not None and time.monotonic() - sent_at > 2.0:
+                seen = True
+            if seen and time.monotonic() - sent_at > 2.0:
                 transport.publish("disturbance", message)  # once the plant is seen; again if unacknowledged
                 sent_at = time.monotonic()
         log.error("no acknowledgement from a plant of robot %r within %.0f s: is the stack running, and is --connect right?",

@@ -54,6 +54,7 @@ class FirmwareState:
         answered: update ticks the optimiser has answered (schedule or acknowledgement).
         waiting: the State held while waiting for the optimiser.
         optimiser_alive: whether the optimiser's liveliness token is present.
+        scheduled: a schedule has covered a tick already (safe commands from then on are counted apart).
     """
 
     lockstep: bool
@@ -65,6 +66,7 @@ class FirmwareState:
     answered: set[int] = field(default_factory=set)
     waiting: msg.State | None = None
     optimiser_alive: bool = False
+    scheduled: bool = False
     sim_time_ns: int = 0
     health: NodeHealth = field(default_factory=lambda: NodeHealth(NODE, NodeState.RUNNING))
 
@@ -87,6 +89,11 @@ def command(state: FirmwareState, s: msg.State) -> list[Output]:
     c["commands"] += 1
     if not covered:
         c["safe_commands"] += 1
+        if state.scheduled:
+            # Expected only before the first schedule applies (and on the end tick, past the last goal):
+            # any other is a tick on which the robot was left without control.
+            c["safe_commands_after_schedule"] += 1
+    state.scheduled |= covered
     state.answered.discard(s.tick)
     state.sim_time_ns = s.sim_time_ns
     out: list[Output] = [(

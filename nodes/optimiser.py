@@ -177,6 +177,7 @@ def _plan_for(state: OptimiserNodeState, goal: msg.Goal, tick: int) -> None:
                                   weights=weights, goal_id=goal.id))
     state.planning = key
     state.planned.add(goal.id)
+    state.health.counters["goals_planned"] = len(state.planned)
     log.info("planning for goal %d from tick %d", goal.id, tick)
 
 

@@ -66,6 +66,7 @@ class PlantState:
         x: state at tick k, (12,).
         started: the clock has started.
         firmware_lost: no commands are coming; advance with zero torque.
+        scheduled: a command from a gain schedule has come (a safe one from then on is counted).
         disturbances: received disturbances (added to u while active).
     """
 
@@ -80,6 +81,7 @@ class PlantState:
     started: bool = False
     done: bool = False
     firmware_lost: bool = False
+    scheduled: bool = False
     disturbances: list[msg.Disturbance] = field(default_factory=list)
     health: NodeHealth = field(default_factory=lambda: NodeHealth(NODE, NodeState.WAITING))
 
@@ -177,6 +179,7 @@ def step(state: PlantState, event: Event | NoCommand) -> tuple[PlantState, list[
             return state, [status(state)]  # a re-send of one we have: acknowledge again, apply once
         state.disturbances.append(m)
         c["disturbances_received"] += 1
+        c[f"disturbances_from.{m.header.publisher}"] += 1  # each injector's acknowledgement (nodes.disturb)
         log.info("disturbance %s N m from %.3f s%s", m.torque.tolist(), m.start_ns * 1e-9,
                  "" if m.end_ns is None else f" to {m.end_ns * 1e-9:.3f} s")
         return state, [status(state)]
@@ -185,6 +188,10 @@ def step(state: PlantState, event: Event | NoCommand) -> tuple[PlantState, list[
             c["stale_commands"] += 1
             return state, []
         c["commands"] += 1
+        if m.gain_schedule_id:
+            state.scheduled = True
+        elif state.scheduled:
+            c["unscheduled_commands"] += 1  # the firmware had no schedule for this tick: safe torque, no control
         if state.firmware_lost:
             log.info("commands are back at tick %d", state.tick)
             state.firmware_lost = False

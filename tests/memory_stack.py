@@ -26,7 +26,8 @@ class MemoryStack:
     latency_ticks: int = 0
     settings: OptimiserSettings | None = None
     bus: MemoryBus = field(default_factory=MemoryBus)
-    states_at: dict[int, np.ndarray] = field(default_factory=dict)
+    states_at: dict[int, np.ndarray] = field(default_factory=dict)  # x at the goal ticks
+    trajectory: dict[int, np.ndarray] = field(default_factory=dict)  # x at every tick
 
     def __post_init__(self) -> None:
         sc, params = self.scenario, self.scenario.params
@@ -72,6 +73,7 @@ class MemoryStack:
                 while (event := transport.receive(0)) is not None:
                     progressed = True
                     self._handle(transport, node_step, state, event)
+                self.trajectory[self.plant.tick] = self.plant.x.copy()
                 if self.plant.tick in goal_ticks:
                     self.states_at[self.plant.tick] = self.plant.x.copy()
             if not progressed:

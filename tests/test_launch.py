@@ -153,3 +153,43 @@ def test_the_monitor_times_the_run_by_the_plants_status():
     time.sleep(0.01)
     plant(msg.NodeState.STOPPED, sc.end_tick)
     assert mon.ended_wall > started and 0 < mon.rtf() < sc.end_tick * 1e-3 / 0.01
+
+
+def _status(node: str, counters: dict[str, int], state=msg.NodeState.STOPPED, last_error: str = "") -> Received:
+    header = msg.Header(robot=ROBOT, publisher=node, sequence=10**6)
+    return Received("status", msg.Status(header=header, node=node, state=state, counters=counters,
+                                         last_error=last_error, sim_time_ns=0))
+
+
+def test_a_run_is_complete_only_if_every_goal_was_planned_and_reached_under_control():
+    """A clean run (the node logic in memory) has no failure; each way of going wrong is one reason."""
+    sc = scenario("c")
+
+    def monitor() -> RunMonitor:
+        mon = RunMonitor(sc, sc.goal_ticks(), sc.end_tick)
+        for r in run_scenario("c"):
+            topic = keys.parse_key(r.key)
+            mon.handle(Received(topic.topic, topic.message_class.decode(r.payload)))
+        return mon
+
+    clean = monitor()
+    assert clean.failures() == [] and clean.status["optimiser"].counters["goals_planned"] == 1
+    plant, optimiser = dict(clean.status["plant"].counters), dict(clean.status["optimiser"].counters)
+    cases = [
+        ("plant", {**plant, "ticks_without_command": 7, "firmware_lost": 1},
+         "the plant applied zero torque on 7 ticks without a command (firmware lost 1 times)"),
+        ("plant", {**plant, "unscheduled_commands": 3},
+         "the firmware held safe (zero-torque) commands on 3 ticks after the first schedule (the plant's unscheduled_commands)"),
+        ("optimiser", {**optimiser, "goals_missed": 2}, "the optimiser missed 2 goals (its last error: why)"),
+        ("optimiser", {**optimiser, "goals_rejected": 1}, "the optimiser rejected 1 goal (its last error: why)"),
+        ("optimiser", {**optimiser, "goals_planned": 0}, "the optimiser planned 0 of 1 goals"),
+    ]
+    for node, counters, reason in cases:
+        mon = monitor()
+        mon.handle(_status(node, counters, last_error="why"))
+        assert mon.failures() == [reason]
+    mon = monitor()
+    mon.handle(_status("firmware", {}, msg.NodeState.FAILED, "broken"))
+    del mon.states_at_goals[sc.goal_ticks()[0]]
+    assert mon.failures() == ["node firmware reported FAILED: broken",
+                              "goal 1 (T = 0.300 s) not reached: no State at T (the plant got to tick 300 of 300)"]

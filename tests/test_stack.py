@@ -5,6 +5,7 @@ import signal
 import subprocess
 import sys
 import time
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -13,7 +14,7 @@ from pathlib import Path
 
 from memory_stack import MemoryStack
 from nodes.logs.mcap_file import RecordingFile
-from nodes.run.scenarios import scenario
+from nodes.run.scenarios import ScriptedDisturbance, scenario
 from nodes.bus.transport import BusConfig, ZenohTransport
 from protocol import tloc_pb2 as pb
 from protocol import messages as msg
@@ -56,7 +57,7 @@ def test_lockstep_stack_equals_in_process_simulation(tmp_path, params, name):
     nodes = got["nodes"]
     assert nodes["plant"]["counters"]["ticks"] == 300 and nodes["plant"]["counters"].get("stale_commands", 0) == 0
     assert nodes["optimiser"]["counters"]["updates"] == 6
-    assert got["completed"] and got["failed_nodes"] == []
+    assert got["completed"] and got["failed_nodes"] == [] and got["failures"] == []
     # launch recorded the run by default: every state and command is in the file, in sequence.
     recording = RecordingFile(got["recording"])
     sequences = {}
@@ -107,8 +108,13 @@ def test_killing_the_optimiser_mid_run(tmp_path):
     assert r["failed_nodes"] == ["optimiser"]
     fw = r["nodes"]["firmware"]
     assert fw["counters"]["optimiser_lost"] == 1 and "optimiser lost" in fw["last_error"]
-    assert r["nodes"]["plant"]["counters"]["ticks"] == scenario("batting").end_tick  # the run completed
-    assert "optimiser" in run.output
+    plant = r["nodes"]["plant"]["counters"]
+    assert plant["ticks"] == scenario("batting").end_tick  # the run went on to its end
+    # ... but the last schedule ended at its goal's T, and from then on the robot had no control.
+    assert plant["unscheduled_commands"] > 2000, plant
+    assert "run FAILED: node optimiser exited with code -9" in run.output
+    assert f"run FAILED: the firmware held safe (zero-torque) commands on {plant['unscheduled_commands']} ticks" in run.output
+    assert "run complete" not in run.output and not r["completed"]
 
 
 def test_killing_the_firmware_mid_run(tmp_path):
@@ -125,6 +131,9 @@ def test_killing_the_firmware_mid_run(tmp_path):
     assert plant["counters"]["firmware_lost"] >= 1 and plant["counters"]["ticks_without_command"] > 0
     assert "zero torque" in plant["last_error"]
     assert plant["counters"]["ticks"] == scenario("batting").end_tick
+    assert "run FAILED: node firmware exited with code -9" in run.output
+    assert f"run FAILED: the plant applied zero torque on {plant['counters']['ticks_without_command']} ticks" in run.output
+    assert "run complete" not in run.output
 
 
 def test_realtime_plant_keeps_its_clock_while_the_firmware_is_stopped(tmp_path):
@@ -140,10 +149,15 @@ def test_realtime_plant_keeps_its_clock_while_the_firmware_is_stopped(tmp_path):
             _wait_for(lambda: "done at tick" in run.log("plant"), timeout=30.0, what="the plant to finish")
         finally:
             os.kill(pids["firmware"], signal.SIGCONT)
-        run.wait()
+        code = run.wait()
         r = run.result()["b"]
     plant = r["nodes"]["plant"]["counters"]
     assert plant["ticks"] == 800
+    # Every node is alive and exits 0, yet the robot went without control: the run failed, and says why.
+    assert code == 1 and r["failed_nodes"] == [], run.output
+    assert r["failures"] == [f"the plant applied zero torque on {plant['ticks_without_command']} ticks without a "
+                             f"command (firmware lost {plant['firmware_lost']} times)"], run.output
+    assert "run complete" not in run.output
     # Stopped from ~0.1-0.3 s of sim time to the end, less the 100 ms the plant waits before it declares
     # the firmware lost.
     assert 300 <= plant["ticks_without_command"] <= 700, plant
@@ -201,27 +215,50 @@ def test_goal_in_the_past_is_reported_and_ignored(tmp_path):
             time.sleep(0.5)
         finally:
             tester.close()
-        assert run.wait() == 0, run.output
+        code = run.wait()
         r = run.result()["batting"]
     opt = r["nodes"]["optimiser"]
     assert opt["counters"]["goals_rejected"] == 1
-    assert "optimiser" in run.log("optimiser") and "goal 99: expected T after the current time" in run.log("optimiser")
-    assert all(g["position_error_m"] < 1e-3 for g in r["goals"])
+    assert "goal 99: expected T after the current time" in run.log("optimiser")
+    assert all(g["position_error_m"] < 1e-3 for g in r["goals"])  # the scenario's own goals were reached
+    # A goal sent to the run was not met: the run failed, and the one line says which and why.
+    assert code == 1, run.output
+    assert r["failures"] == [f"the optimiser rejected 1 goal (its last error: {opt['last_error']})"]
+    assert "run FAILED: the optimiser rejected 1 goal (its last error: goal 99: expected T" in run.output
 
 
-def test_disturb_command_against_a_running_stack(tmp_path):
+def _disturb(run, torque, at_s, until_s) -> list[str]:
+    return [sys.executable, "-m", "nodes.disturb", "--torque", *map(str, torque), "--at", str(at_s), "--until", str(until_s),
+            "--robot", run.robot, "--connect", run.endpoint, "--listen", f"tcp/127.0.0.1:{free_port()}"]
+
+
+def test_two_disturb_commands_against_a_running_stack_both_act_from_their_tick(tmp_path):
+    """Two injectors at once: each is acknowledged, each is applied, and the motion leaves the run without it
+    exactly at its tick (every disturb process used to publish as ("disturb", 0): the second was taken
+    for a re-send of the first and dropped)."""
+    first, second = ((5.0, 0.0, 1.0), 2.0, 2.1), ((0.0, -4.0, 2.0), 2.5, 2.6)
     with launched(tmp_path, "--scenario", "batting") as run:
         _wait_for(lambda: _started(run), what="the run to start")
-        out = subprocess.run(
-            [sys.executable, "-m", "nodes.disturb", "--torque", "5", "0", "1", "--at", "2.0", "--until", "2.1",
-             "--robot", run.robot, "--connect", run.endpoint, "--listen", f"tcp/127.0.0.1:{free_port()}"],
-            cwd=ROOT, env=env(), capture_output=True, text=True, timeout=60,
-        )
-        assert out.returncode == 0, out.stdout + out.stderr
-        assert "acknowledged" in out.stderr
+        with processes(_disturb(run, *first), _disturb(run, *second)) as injectors:
+            outputs = [p.communicate(timeout=60)[0] for p in injectors]
+            assert [p.returncode for p in injectors] == [0, 0], outputs
+        assert all("acknowledged" in out for out in outputs), outputs
         assert run.wait() == 0, run.output
         r = run.result()["batting"]
-    assert r["nodes"]["plant"]["counters"]["disturbances_received"] == 1
+    plant = r["nodes"]["plant"]["counters"]
+    assert plant["disturbances_received"] == 2
+    assert len([k for k in plant if k.startswith("disturbances_from.disturb-")]) == 2  # two identities
+    recorded = {m.tick: m.x for m in (msg.State.decode(item.data) for item in RecordingFile(r["recording"]).messages()
+                                      if item.key == f"tloc/{run.robot}/state")}
+    sc = scenario("batting")
+
+    def first_difference(*disturbances) -> int:
+        reference = MemoryStack(replace(sc, disturbances=tuple(ScriptedDisturbance(*d) for d in disturbances))).run()
+        return next(t for t in sorted(recorded) if not np.allclose(recorded[t], reference.trajectory[t], atol=1e-9, rtol=0))
+
+    assert first_difference() == 2001  # the first acts from tick 2000 on: State(2001) is the first it moves
+    assert first_difference(first) == 2501  # with the first alone the run is the same up to the second's tick
+    Path(r["recording"]).unlink()
 
 
 def test_nodes_find_each_other_only_through_configured_endpoints(tmp_path, params):

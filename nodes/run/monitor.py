@@ -41,6 +41,7 @@ class RunMonitor:
     started_wall: float | None = None
     ended_wall: float | None = None
     failed: list[str] = field(default_factory=list)
+    problems: list[str] = field(default_factory=list)
 
     def handle(self, event) -> None:
         if isinstance(event, PeerAlive):
@@ -104,7 +105,53 @@ class RunMonitor:
 
     @property
     def complete(self) -> bool:
+        """Every goal's state at its T is known (whether the run went right: :meth:`failures`)."""
         return all(t in self.states_at_goals for t in self.goal_ticks)
+
+    def failures(self) -> list[str]:
+        """Why the run went wrong, one sentence per reason; empty: every goal was planned and reached
+        under control (no zero-torque tick of the plant, no safe command after the first schedule)."""
+        reasons = list(self.problems)
+        reasons += [f"node {name} lost its liveliness during the run" for name in self.lost if name not in self.failed]
+        reasons += [f"node {name} reported FAILED: {s.last_error}" for name, s in sorted(self.status.items())
+                    if s.state == NodeState.FAILED and name not in self.failed]
+        reasons += self._plant_failures() + self._optimiser_failures()
+        missing = [f"{i} (T = {g.hit_time_s:.3f} s)" for i, (g, tick) in
+                   enumerate(zip(self.scenario.goals, self.goal_ticks), start=1) if tick not in self.states_at_goals]
+        if missing:
+            reasons.append(f"goal{'s' if len(missing) > 1 else ''} {', '.join(missing)} not reached: no State at T "
+                           f"(the plant got to tick {self.last_tick} of {self.end_tick})")
+        return reasons
+
+    def _counters(self, node: str) -> dict[str, int]:
+        return dict(self.status[node].counters) if node in self.status else {}
+
+    def _plant_failures(self) -> list[str]:
+        """Ticks the robot went without control, as the plant counted them (it applies every command)."""
+        if "plant" not in self.status:
+            return ["no Status from the plant"]
+        c = self._counters("plant")
+        reasons = []
+        if c.get("ticks_without_command", 0) or c.get("firmware_lost", 0):
+            reasons.append(f"the plant applied zero torque on {c.get('ticks_without_command', 0)} ticks without a "
+                           f"command (firmware lost {c.get('firmware_lost', 0)} times)")
+        if c.get("unscheduled_commands", 0):
+            reasons.append(f"the firmware held safe (zero-torque) commands on {c['unscheduled_commands']} ticks after "
+                           "the first schedule (the plant's unscheduled_commands)")
+        return reasons
+
+    def _optimiser_failures(self) -> list[str]:
+        if "optimiser" not in self.status:
+            return ["no Status from the optimiser: whether every goal was planned is unknown"]
+        c = self._counters("optimiser")
+        last = self.status["optimiser"].last_error
+        reasons = [f"the optimiser {what} {c[name]} goal{'s' if c[name] > 1 else ''} (its last error: {last})"
+                   for name, what in (("goals_rejected", "rejected"), ("goals_missed", "missed")) if c.get(name, 0)]
+        if c.get("update_errors", 0):
+            reasons.append(f"the optimiser failed {c['update_errors']} updates (its last error: {last})")
+        if c.get("goals_planned", 0) < len(self.goal_ticks):
+            reasons.append(f"the optimiser planned {c.get('goals_planned', 0)} of {len(self.goal_ticks)} goals")
+        return reasons
 
     def rtf(self) -> float | None:
         if self.started_wall is None or self.ended_wall is None or self.ended_wall <= self.started_wall:
@@ -117,6 +164,7 @@ def wait_alive(name: str, mon: RunMonitor, transport: ZenohTransport, child: Chi
     deadline = time.monotonic() + timeout_s
     while name not in mon.alive:
         if child.returncode() is not None or time.monotonic() > deadline:
+            mon.problems.append(f"the {name} did not come up within {timeout_s:.0f} s (its log: {child.log_path})")
             print(f"the {name} did not come up within {timeout_s:.0f} s; its log ends:\n{child.tail()}", file=sys.stderr)
             return False
         event = transport.receive(0.05)
@@ -151,6 +199,7 @@ def follow(args, mon: RunMonitor, transport: ZenohTransport, children: dict[str,
                 drain(mon, transport, 0.3)
                 return EXIT_OK if not failed else EXIT_FAILED  # and if the result is complete: checked at the end
             failed.append(name)
+            mon.problems.append(f"node {name} exited with code {rc} (its log: {child.log_path})")
             print(f"\nnode {name} exited with code {rc}; its log ends:\n{child.tail()}", file=sys.stderr)
             if name in ("plant", "goal"):
                 return EXIT_FAILED  # nothing can go on without them
@@ -159,10 +208,10 @@ def follow(args, mon: RunMonitor, transport: ZenohTransport, children: dict[str,
         if mon.started_wall is None:
             if now - t_launch > args.start_timeout_s:
                 missing = sorted(needed - mon.alive)
-                print(f"the stack did not start within {args.start_timeout_s:.0f} s (not alive: {missing or 'none'})", file=sys.stderr)
+                mon.problems.append(f"the stack did not start within {args.start_timeout_s:.0f} s (not alive: {missing or 'none'})")
                 return EXIT_FAILED
         elif now - mon.started_wall > args.run_timeout_s:
-            print(f"the run did not end within {args.run_timeout_s:.0f} s (at tick {mon.last_tick})", file=sys.stderr)
+            mon.problems.append(f"the run did not end within {args.run_timeout_s:.0f} s (at tick {mon.last_tick})")
             return EXIT_FAILED
         if not args.no_progress and now - last_print > 1.0 and mon.started_wall is not None and mon.last_tick > 0:
             last_print = now

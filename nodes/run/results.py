@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from nodes.run.monitor import EXIT_OK, RunMonitor
+from nodes.run.monitor import EXIT_FAILED, EXIT_OK, RunMonitor
 from nodes.run.scenarios import Scenario
 from nodes.run.supervise import Child
 from protocol.messages import NodeState
@@ -73,6 +73,9 @@ def report(args, sc: Scenario, mon: RunMonitor, children: dict[str, Child], code
     if mon.lost:
         print(f"liveliness lost during the run: {mon.lost}")
     reached = [r for r in rows if "reached_position_m" in r]
+    failures = [] if interrupted else mon.failures()
+    if failures and code == EXIT_OK:
+        code = EXIT_FAILED
     if args.json:
         worst = max(reached, key=lambda r: r["position_error_m"]) if reached else {}
         result = {
@@ -83,7 +86,8 @@ def report(args, sc: Scenario, mon: RunMonitor, children: dict[str, Child], code
             "latency_ms": args.latency_ms,
             "real_time_factor": rtf,
             "wall_s": wall_s,
-            "completed": mon.complete and children["plant"].returncode() == 0,
+            "completed": not failures and not interrupted,
+            "failures": failures,
             "interrupted": interrupted,
             "nodes": node_reports,
             "exit_codes": exit_codes,
@@ -101,8 +105,8 @@ def report(args, sc: Scenario, mon: RunMonitor, children: dict[str, Child], code
         print(f"recording: {recording}  (replay: python -m nodes.replay {recording}; figures: python -m nodes.report {recording})")
     if rerun_file is not None:
         print(f"Rerun view: {rerun_file}  (open it with: rerun {rerun_file})")
-    if mon.failed:
-        print(f"failed nodes: {mon.failed}")
+    for reason in failures:
+        print(f"run FAILED: {reason}")
     if code == EXIT_OK:
         print(f"run complete: {len(reached)} of {len(rows)} goals reached in {wall_s:.1f} s")
     return code
