@@ -33,7 +33,9 @@ ROOT = Path(__file__).resolve().parent
 sys.path.insert(0, str(ROOT))
 
 import nodes  # noqa: E402,F401  (first: one BLAS thread and one Zenoh runtime thread, before numpy and zenoh load)
+from nodes.bus.node import UsageParser  # noqa: E402
 from nodes.bus.transport import BusConfig, ZenohTransport  # noqa: E402
+from nodes.run.arguments import check as check_arguments  # noqa: E402
 from nodes.logs.mcap_file import NotMcapError  # noqa: E402
 from nodes.run.monitor import (EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK, NODES, RunMonitor, drain,  # noqa: E402
                                follow, wait_alive)
@@ -44,7 +46,7 @@ from nodes.run.supervise import CONTROL_NODES, OBSERVER_NICE, Child, free_port, 
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(
+    parser = UsageParser(
         prog="python launch.py",
         description=__doc__.split("\n\n")[0] + " Every node is its own process; they talk over Eclipse Zenoh.",
         epilog=("Nodes on other hosts: start them with python -m nodes.<name> --connect tcp/<this host>:<port>, "
@@ -92,8 +94,10 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         parser.error(str(error))
     if args.latency_ms is None:
         args.latency_ms = 10 if args.mode == "realtime" else 0
-    if args.latency_ms < 0:
-        parser.error(f"--latency-ms: expected >= 0, got {args.latency_ms}")
+    try:
+        check_arguments(args, scenario(args.scenario))
+    except ValueError as error:
+        parser.error(str(error))
     return args
 
 
@@ -202,6 +206,7 @@ def main(argv: list[str] | None = None) -> int:
         print("\ninterrupted: stopping the nodes …", file=sys.stderr)
         code = EXIT_INTERRUPTED
     finally:
+        mon.stopping = True
         for name in ("goal", "firmware", "optimiser", "plant"):  # the firmware first: it watches the optimiser
             children[name].stop()
         drain(mon, transport, 0.3)

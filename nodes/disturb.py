@@ -14,6 +14,7 @@ plant's next tick. launch.py prints the endpoint to connect to.
 from __future__ import annotations
 
 
+import dataclasses
 import logging
 import math
 import secrets
@@ -22,6 +23,8 @@ import time
 import numpy as np
 
 from protocol import messages as msg
+from protocol.messages import ProtocolError
+from tloc_core.params import default_parameters
 
 from nodes.bus.node import check_finite_vector, node_parser, setup_logging
 from nodes.bus.transport import Received, ZenohTransport, bus_config_from_args
@@ -29,15 +32,27 @@ from nodes.bus.transport import Received, ZenohTransport, bus_config_from_args
 log = logging.getLogger("tloc.disturb")
 
 
-def disturbance(torque: list[float], at_s: float, until_s: float | None, header: msg.Header) -> msg.Disturbance:
+MAX_TIME_S = 1e6
+"""Latest --at/--until accepted [s of sim time]: 11 days, far past any run, and well inside the
+protocol's int64 ns (9.2e9 s)."""
+
+
+def disturbance(torque: list[float], at_s: float, until_s: float | None, header: msg.Header,
+                *, max_torque_nm: float) -> msg.Disturbance:
     """The message, or a ValueError saying what was wrong with the input."""
     torque_nm = check_finite_vector(np.asarray(torque, dtype=float), 3, "--torque")
-    if not (math.isfinite(at_s) and at_s >= 0):
-        raise ValueError(f"--at: expected a finite time >= 0 s, got {at_s}")
-    if until_s is not None and not (math.isfinite(until_s) and until_s > at_s):
-        raise ValueError(f"--until: expected a finite time after --at = {at_s} s, got {until_s}")
-    return msg.Disturbance(header=header, torque=torque_nm, start_ns=round(at_s * 1e9),
-                           end_ns=None if until_s is None else round(until_s * 1e9))
+    if np.any(np.abs(torque_nm) > max_torque_nm):
+        raise ValueError(f"--torque: expected at most {max_torque_nm:g} N m per axis (robot.max_disturbance_nm), "
+                         f"got {torque_nm.tolist()}")
+    if not (math.isfinite(at_s) and 0 <= at_s <= MAX_TIME_S):
+        raise ValueError(f"--at: expected a time in [0, {MAX_TIME_S:g}] s, got {at_s}")
+    if until_s is not None and not (math.isfinite(until_s) and at_s < until_s <= MAX_TIME_S):
+        raise ValueError(f"--until: expected a time after --at = {at_s} s and at most {MAX_TIME_S:g} s, got {until_s}")
+    try:
+        return msg.Disturbance(header=header, torque=torque_nm, start_ns=round(at_s * 1e9),
+                               end_ns=None if until_s is None else round(until_s * 1e9))
+    except ProtocolError as error:
+        raise ValueError(str(error)) from None
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -48,14 +63,20 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--until", type=float, metavar="SECONDS", help="sim time it ends [s] (default: never)")
     parser.add_argument("--timeout-s", type=float, default=10.0, help="wait this long for the plant's acknowledgement")
     args = parser.parse_args(argv)
-    setup_logging("disturb", args.log_level)
-    transport = ZenohTransport(bus_config_from_args(args), f"disturb-{secrets.token_hex(8)}", subscribe=("status",))
-    acknowledged = f"disturbances_from.{transport.node}"
+    name = f"disturb-{secrets.token_hex(8)}"
     try:
-        try:
-            message = disturbance(args.torque, args.at, args.until, transport.header("disturbance"))
-        except ValueError as error:
-            parser.error(str(error))
+        if not (math.isfinite(args.timeout_s) and args.timeout_s > 0):
+            raise ValueError(f"--timeout-s: expected a positive number of seconds, got {args.timeout_s}")
+        # Checked before the session opens: a mistake costs no Zenoh start-up and leaves nothing behind.
+        message = disturbance(args.torque, args.at, args.until, msg.Header(robot=args.robot, publisher=name, sequence=0),
+                              max_torque_nm=default_parameters().robot.max_disturbance_nm)
+    except ValueError as error:
+        parser.error(str(error))
+    setup_logging("disturb", args.log_level)
+    transport = ZenohTransport(bus_config_from_args(args), name, subscribe=("status",))
+    acknowledged = f"disturbances_from.{name}"
+    try:
+        message = dataclasses.replace(message, header=transport.header("disturbance"))
         seen = False
         deadline = time.monotonic() + args.timeout_s
         sent_at = -math.inf

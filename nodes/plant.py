@@ -174,6 +174,12 @@ def step(state: PlantState, event: Event | NoCommand) -> tuple[PlantState, list[
         log.info("clock started; running to tick %d", state.end_tick)
         return state, [*state_outputs(state), status(state)]
     if event.topic == "disturbance":
+        limit = state.robot.max_disturbance_nm
+        if np.any(np.abs(m.torque) > limit):
+            state.health.error(log, f"disturbance from {m.header.publisher}: expected |torque| <= {limit:g} N m per "
+                                    f"axis (robot.max_disturbance_nm), got {m.torque.tolist()}; ignored",
+                               "disturbances_rejected")
+            return state, [status(state)]
         if any(d.header.publisher == m.header.publisher and d.header.sequence == m.header.sequence
                for d in state.disturbances):
             return state, [status(state)]  # a re-send of one we have: acknowledge again, apply once

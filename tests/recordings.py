@@ -203,3 +203,18 @@ def decoded(topic: str) -> list:
     """The run's messages on one topic ("state", "status": every node's), decoded here (independently of nodes.logs.recording)."""
     cls = keys.TOPIC_MESSAGES[topic]
     return [cls.decode(r.payload) for r in run_scenario() if keys.parse_key(r.key).topic == topic]
+
+
+def write_foreign_mcap(path: Path) -> Path:
+    """A valid MCAP file of someone else's: one JSON channel, no tloc key."""
+    from mcap.writer import Writer
+
+    with path.open("wb") as stream:
+        writer = Writer(stream)
+        writer.start()
+        schema = writer.register_schema("pose", "jsonschema", b"{}")
+        channel = writer.register_channel("/camera/pose", "json", schema)
+        for i in range(3):
+            writer.add_message(channel, log_time=i, data=b'{"x": 1}', publish_time=i)
+        writer.finish()
+    return path

@@ -194,6 +194,22 @@ def test_plant_applies_a_disturbance_once_even_if_resent():
     P.step(ps, Received("disturbance", d))
     assert len(ps.disturbances) == 1 and ps.health.counters["disturbances_received"] == 1
     np.testing.assert_array_equal(P.disturbance_torque(ps), [10.0, 0, 2])
+    other = msg.Disturbance(header=_header("disturb-2", 3), torque=np.array([1.0, 0, 0]), start_ns=0, end_ns=None)
+    P.step(ps, Received("disturbance", other))  # another injector, same sequence: not a re-send
+    np.testing.assert_array_equal(P.disturbance_torque(ps), [11.0, 0, 2])
+    assert ps.health.counters["disturbances_from.disturb"] == ps.health.counters["disturbances_from.disturb-2"] == 1
+
+
+def test_plant_refuses_a_disturbance_beyond_the_configured_limit():
+    ps = _plant()
+    limit = ps.robot.max_disturbance_nm
+    P.step(ps, Received("disturbance", msg.Disturbance(header=_header("disturb", 0), torque=np.array([0, -1.01 * limit, 0]),
+                                                       start_ns=0)))
+    assert ps.disturbances == [] and ps.health.counters["disturbances_rejected"] == 1
+    assert "expected |torque| <= 1000 N m per axis (robot.max_disturbance_nm)" in ps.health.last_error
+    P.step(ps, Received("disturbance", msg.Disturbance(header=_header("disturb", 1), torque=np.array([0, -limit, 0]),
+                                                       start_ns=0)))
+    assert len(ps.disturbances) == 1  # the limit itself is allowed
 
 
 # --------------------------------------------------------------- optimiser

@@ -17,7 +17,7 @@ from nodes.logs.recording import RecordingError, goal_outcomes, load
 from nodes.run.scenarios import scenario
 from protocol import messages as msg
 
-from recordings import ROBOT, decoded, recorder_metadata, run_scenario, write_recording
+from recordings import ROBOT, decoded, recorder_metadata, run_scenario, write_foreign_mcap, write_recording
 from stack import ROOT
 
 
@@ -173,4 +173,12 @@ def test_report_cli_bad_input_exits_2(tmp_path):
     assert result.returncode == 2 and "not an MCAP file" in result.stderr
     result = run_cli(str(tmp_path / "absent.mcap"))
     assert result.returncode == 2 and "no such file" in result.stderr
+    result = run_cli(str(tmp_path))
+    assert result.returncode == 2 and result.stderr == f"error: {tmp_path}: a directory; expected an MCAP file " \
+        "(recordings/<UTC time>-<scenario>.mcap)\n"
+    foreign = write_foreign_mcap(tmp_path / "camera.mcap")  # used to give an empty report and exit 0
+    result = run_cli(str(foreign), "--out", str(tmp_path / "out"))
+    assert result.returncode == 2 and result.stderr.count("\n") == 1, result.stderr
+    assert "expected a tloc recording (channels tloc/<robot>/...), got an MCAP file without a tloc message " \
+           "(its channels: /camera/pose)" in result.stderr
     assert not (tmp_path / "out").exists()

@@ -2,6 +2,7 @@
 
 import os
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -307,17 +308,81 @@ def test_help(module):
     [
         (["--latency-ms", "-1"], "--latency-ms: expected >= 0"),
         (["--scenario", "z"], "invalid choice"),
+        (["--robot", "a/*"], "--robot: 'a/*' contains '/'"),
     ],
 )
 def test_launch_bad_arguments(args, message):
     out = subprocess.run([sys.executable, "launch.py", *args], cwd=ROOT, env=env(), capture_output=True, text=True, timeout=60)
     assert out.returncode == 2 and message in out.stderr
+    assert out.stderr.count("\n") == 1 and "Traceback" not in out.stderr and out.stdout == "", out.stderr
 
 
-def test_disturb_bad_input():
-    out = subprocess.run([sys.executable, "-m", "nodes.disturb", "--torque", "nan", "0", "0", "--robot", unique_robot()],
+def _usage_error(capsys, *args: str) -> str:
+    """launch's checks in process (the same parse_args the command line runs): exit code 2, one line on stderr."""
+    import launch
+
+    with pytest.raises(SystemExit) as exit_:
+        launch.parse_args(list(args))
+    err = capsys.readouterr().err
+    assert exit_.value.code == 2 and err.count("\n") == 1, err
+    return err
+
+
+def test_launch_refuses_every_argument_it_cannot_run_with_before_it_starts(tmp_path, capsys):
+    a_file, a_dir = tmp_path / "file", tmp_path / "dir"
+    a_file.write_text("x")
+    a_dir.mkdir()
+    bad_config = tmp_path / "zenoh.json5"
+    bad_config.write_text("{ mode: ")
+    ok = ["--recordings", str(tmp_path / "rec")]
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        cases = [
+            (["--zenoh-config", str(tmp_path / "absent.json5")], "--zenoh-config: expected a Zenoh JSON5 config file"),
+            (["--zenoh-config", str(bad_config)], "not a configuration Zenoh can read"),
+            (["--port", "99999"], "--port: expected 0 (a free one) to 65535, got 99999"),
+            (["--port", "-1"], "--port: expected 0 (a free one) to 65535, got -1"),
+            (["--port", str(port)], f"--port: cannot listen on 127.0.0.1:{port}: Address already in use"),
+            (["--listen", f"tcp/127.0.0.1:{port}"], f"--listen: cannot listen on 127.0.0.1:{port}"),
+            (["--connect", "127.0.0.1:7447"], "--connect: expected an endpoint <tcp|udp|tls|quic|ws>/<host>:<port>"),
+            (["--connect", "tcp/127.0.0.1:0"], "--connect: expected a port in 1..65535"),
+            (["--listen", "tcp/localhost"], "--listen: expected an endpoint"),
+            (["--robot", "a/*"], "--robot: 'a/*' contains '/'"),
+            (["--recordings", str(a_file)], "--recordings: expected a writable directory, got"),
+            (["--recordings", "/proc"], "--recordings: expected a writable directory, got '/proc'"),  # not even root writes there
+            ([*ok, "--run-dir", str(a_file / "logs")], "--run-dir: expected a writable directory"),
+            ([*ok, "--json", str(a_dir)], "--json: expected a writable file"),
+            ([*ok, "--json", "/proc/result.json"], "--json: expected a writable file"),
+            (["--start-timeout-s", "-1"], "--start-timeout-s: expected a positive number of seconds, got -1.0"),
+            (["--run-timeout-s", "nan"], "--run-timeout-s: expected a positive number of seconds, got nan"),
+            (["--latency-ms", "300"], "--latency-ms: expected less than the earliest goal's T = 300 ms of scenario a"),
+            (["--scenario", "batting", "--latency-ms", "400"], "earliest goal's T = 400 ms of scenario batting"),
+        ]
+        for args, message in cases:
+            assert message in _usage_error(capsys, *args), args
+    assert not (a_dir / "result.json").exists() and a_file.read_text() == "x"  # the checks leave nothing behind
+    import launch
+
+    assert launch.parse_args([*ok, "--json", str(tmp_path / "r.json"), "--latency-ms", "299"]).latency_ms == 299
+    assert not (tmp_path / "r.json").exists()
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--torque", "nan", "0", "0"], "--torque: expected 3 finite numbers"),
+        (["--torque", "1e308", "0", "0"], "--torque: expected at most 1000 N m per axis (robot.max_disturbance_nm)"),
+        (["--torque", "1", "0", "0", "--at", "1e308"], "--at: expected a time in [0, 1e+06] s, got 1e+308"),  # was an OverflowError
+        (["--torque", "1", "0", "0", "--at", "1", "--until", "0.5"], "--until: expected a time after --at = 1.0 s"),
+        (["--torque", "1", "0", "0", "--connect", "localhost:7447"], "argument --connect: expected an endpoint"),
+    ],
+)
+def test_disturb_bad_input(args, message):
+    out = subprocess.run([sys.executable, "-m", "nodes.disturb", *args, "--robot", unique_robot()],
                          cwd=ROOT, env=env(), capture_output=True, text=True, timeout=60)
-    assert out.returncode == 2 and "--torque: expected 3 finite numbers" in out.stderr
+    assert out.returncode == 2 and message in out.stderr and out.stderr.count("\n") == 1, out.stderr
 
 
 def test_launch_with_live_viewer_saves_a_complete_rerun_file(tmp_path):

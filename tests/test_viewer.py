@@ -31,7 +31,7 @@ from nodes.logs.recording import TICK_NS
 from nodes.views import rerun_log as rl
 from protocol import keys
 
-from recordings import decoded, run_scenario, write_recording  # the shared in-process run
+from recordings import decoded, run_scenario, write_foreign_mcap, write_recording  # the shared in-process run
 from stack import ROOT, free_port
 from tloc_core.kinematics import f_kin
 from tloc_core.urdf import JOINT_NAMES
@@ -199,6 +199,12 @@ def test_view_bad_input_exits_2(tmp_path):
     assert not text.with_suffix(".rrd").exists()
     result = run_module("nodes.view", str(tmp_path / "absent.mcap"))
     assert result.returncode == 2 and "no such file" in result.stderr
+    result = run_module("nodes.view", str(tmp_path))
+    assert result.returncode == 2 and "a directory; expected an MCAP file" in result.stderr
+    foreign = write_foreign_mcap(tmp_path / "camera.mcap")
+    result = run_module("nodes.view", str(foreign))
+    assert result.returncode == 2 and "without a tloc message" in result.stderr and result.stderr.count("\n") == 1
+    assert not foreign.with_suffix(".rrd").exists()
 
 
 def test_spawn_without_display_is_refused(mcap_file):

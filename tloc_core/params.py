@@ -99,6 +99,8 @@ class Robot:
         motor_inertia_kgm2: B = n_G^2 B_motor, joint side, diagonal (3,) [kg m^2].
         stiffness_nm_per_rad: K, diagonal (3,) [N m/rad].
         damping_nms_per_rad: D, diagonal (3,) [N m s/rad].
+        max_disturbance_nm: largest external torque per axis a run accepts [N m] (not a property of the
+            hardware: a bound that keeps the simulation meaningful).
         bodies: hip, yoke, bat.
     """
 
@@ -111,11 +113,13 @@ class Robot:
     motor_inertia_kgm2: np.ndarray
     stiffness_nm_per_rad: np.ndarray
     damping_nms_per_rad: np.ndarray
+    max_disturbance_nm: float
     bodies: tuple[Body, Body, Body]
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "gravity_mps2", _positive(self.gravity_mps2, "robot.gravity_mps2"))
         object.__setattr__(self, "bat_radius_m", _positive(self.bat_radius_m, "robot.bat_radius_m"))
+        object.__setattr__(self, "max_disturbance_nm", _positive(self.max_disturbance_nm, "robot.max_disturbance_nm"))
         for name in ("pivot_m", "bat_offset_m", "motor_inertia_kgm2", "stiffness_nm_per_rad", "damping_nms_per_rad"):
             object.__setattr__(self, name, _vector(getattr(self, name), 3, f"robot.{name}"))
         for name in ("motor_inertia_kgm2", "stiffness_nm_per_rad"):

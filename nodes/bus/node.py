@@ -28,6 +28,7 @@ __all__ = [
     "install_stop_handler",
     "StopRequested",
     "node_parser",
+    "UsageParser",
     "check_finite_vector",
     "Heartbeat",
     "housekeeping",
@@ -169,10 +170,17 @@ def install_stop_handler() -> None:
     signal.signal(signal.SIGINT, _stop)
 
 
+class UsageParser(argparse.ArgumentParser):
+    """argparse whose errors are one line on stderr and exit code 2: no usage block, never a traceback."""
+
+    def error(self, message: str):  # type: ignore[override]
+        self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
+
+
 def node_parser(prog: str, description: str) -> argparse.ArgumentParser:
     from nodes.bus.transport import add_bus_arguments
 
-    parser = argparse.ArgumentParser(prog=prog, description=description)
+    parser = UsageParser(prog=prog, description=description)
     add_bus_arguments(parser)
     parser.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
     return parser

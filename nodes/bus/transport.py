@@ -31,6 +31,7 @@ import argparse
 import json
 import logging
 import queue
+import re
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -54,6 +55,13 @@ __all__ = [
     "MemoryBus",
     "alive_key",
     "add_bus_arguments",
+    "check_endpoint",
+    "check_zenoh_config",
+    "argument_type",
+    "ROBOT_NAME",
+    "LISTEN_ENDPOINT",
+    "CONNECT_ENDPOINT",
+    "ZENOH_CONFIG",
     "bus_config_from_args",
 ]
 
@@ -154,14 +162,66 @@ class BusConfig:
         return args
 
 
+_ENDPOINT = re.compile(r"(?P<proto>tcp|udp|tls|quic|ws)/(?P<host>\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9.-]+):(?P<port>[0-9]{1,5})"
+                       r"(?:[?#].*)?")
+_UNIX_ENDPOINT = re.compile(r"unixsock-stream/.+")
+
+
+def check_endpoint(endpoint: str, *, listen: bool) -> str:
+    """``endpoint`` if it is a Zenoh locator ``<proto>/<host>:<port>`` (or ``unixsock-stream/<path>``),
+    else ValueError. Port 0 (any free one) only where it listens: a connection needs a real port."""
+    match = _ENDPOINT.fullmatch(endpoint)
+    if match is None:
+        if _UNIX_ENDPOINT.fullmatch(endpoint):
+            return endpoint
+        raise ValueError(f"expected an endpoint <tcp|udp|tls|quic|ws>/<host>:<port> (e.g. tcp/127.0.0.1:7447) or "
+                         f"unixsock-stream/<path>, got {endpoint!r}")
+    port = int(match["port"])
+    if not (0 if listen else 1) <= port <= 65535:
+        raise ValueError(f"expected a port in {0 if listen else 1}..65535 in {endpoint!r}, got {port}")
+    return endpoint
+
+
+def check_zenoh_config(path: Path) -> Path:
+    """``path`` if Zenoh reads it as a configuration, else ValueError saying why, on one line."""
+    if not path.is_file():
+        raise ValueError(f"expected a Zenoh JSON5 config file, got {str(path)!r}: "
+                         f"{'a directory' if path.is_dir() else 'no such file'}")
+    try:
+        zenoh.Config.from_file(str(path))
+    except Exception as error:  # noqa: BLE001  zenoh raises its own ZError for anything it cannot read
+        reason = re.sub(r" at \S+\.rs:\d+\.?", "", " ".join(str(error).split()))  # without Zenoh's source locations
+        raise ValueError(f"{path}: not a configuration Zenoh can read ({reason[:300]})") from None
+    return path
+
+
+def argument_type(check: Callable[[str], Any], name: str) -> Callable[[str], Any]:
+    """An argparse ``type`` from a check that raises ValueError: its message becomes argparse's one-line error."""
+    def convert(text: str) -> Any:
+        try:
+            return check(text)
+        except ValueError as error:
+            raise argparse.ArgumentTypeError(str(error)) from None
+
+    convert.__name__ = name
+    return convert
+
+
+ROBOT_NAME = argument_type(keys.validate_name, "robot name")
+LISTEN_ENDPOINT = argument_type(partial(check_endpoint, listen=True), "endpoint")
+CONNECT_ENDPOINT = argument_type(partial(check_endpoint, listen=False), "endpoint")
+ZENOH_CONFIG = argument_type(lambda text: check_zenoh_config(Path(text)), "Zenoh config")
+
+
 def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
     group = parser.add_argument_group("bus (Eclipse Zenoh, peer mode, multicast scouting off)")
-    group.add_argument("--robot", default="doggy", help="robot name; keys are tloc/<robot>/... (default: %(default)s)")
-    group.add_argument("--listen", action="append", metavar="ENDPOINT",
+    group.add_argument("--robot", default="doggy", type=ROBOT_NAME,
+                       help="robot name; keys are tloc/<robot>/... (default: %(default)s)")
+    group.add_argument("--listen", action="append", metavar="ENDPOINT", type=LISTEN_ENDPOINT,
                        help="endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable; default: tcp/127.0.0.1:0)")
-    group.add_argument("--connect", action="append", metavar="ENDPOINT",
+    group.add_argument("--connect", action="append", metavar="ENDPOINT", type=CONNECT_ENDPOINT,
                        help="peer or router endpoint to connect to, e.g. tcp/192.168.1.5:7447 (repeatable)")
-    group.add_argument("--zenoh-config", type=Path, metavar="FILE", help="Zenoh JSON5 config file to start from")
+    group.add_argument("--zenoh-config", type=ZENOH_CONFIG, metavar="FILE", help="Zenoh JSON5 config file to start from")
 
 
 def bus_config_from_args(args: argparse.Namespace) -> BusConfig:

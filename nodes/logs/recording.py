@@ -54,7 +54,7 @@ TIMING_FIELDS: Final = tuple(f.name for f in dataclasses.fields(msg.OptimiserTim
 """Columns of :attr:`Recording.timing_ms`: forecast_ms, linearise_ms, discretise_ms, dp_ms, total_ms."""
 
 class RecordingError(Exception):
-    """The file cannot be read as a tloc recording: missing, unreadable or not MCAP."""
+    """The file cannot be read as a tloc recording: missing, a directory, unreadable, not MCAP, or no tloc message in it."""
 
 
 @dataclass(frozen=True)
@@ -285,8 +285,11 @@ class _Collector:
 
 
 def load(path: str | Path) -> Recording:
-    """Read a tloc MCAP file; RecordingError if it is missing or not MCAP, a warning if it is cut short."""
+    """Read a tloc MCAP file; RecordingError if it is missing, a directory, not MCAP or holds no tloc
+    message; a warning if it is cut short."""
     path = Path(path)
+    if path.is_dir():
+        raise RecordingError(f"{path}: a directory; expected an MCAP file (recordings/<UTC time>-<scenario>.mcap)")
     if not path.is_file():
         raise RecordingError(f"{path}: no such file")
     try:
@@ -296,6 +299,10 @@ def load(path: str | Path) -> Recording:
     collected = _Collector()
     for item in source.messages():
         collected.add(item)
+    if not any(collected.decoded.values()):
+        channels = ", ".join(sorted(collected.messages)[:5]) or "none"
+        raise RecordingError(f"{path}: expected a tloc recording (channels tloc/<robot>/...), got an MCAP file "
+                             f"without a tloc message (its channels: {channels})")
     cut_short = None if source.complete else source.problem or "no footer"
     notes = _notes(path, collected, cut_short)
     for note in notes:

@@ -42,13 +42,14 @@ class RunMonitor:
     ended_wall: float | None = None
     failed: list[str] = field(default_factory=list)
     problems: list[str] = field(default_factory=list)
+    stopping: bool = False  # launch is stopping the children: a token that goes now is no failure
 
     def handle(self, event) -> None:
         if isinstance(event, PeerAlive):
             self.alive.add(event.node)
         elif isinstance(event, PeerLost):
             self.alive.discard(event.node)
-            if self.started_wall is not None and self.ended_wall is None and event.node != "goal":
+            if self.started_wall is not None and self.ended_wall is None and not self.stopping and event.node != "goal":
                 self.lost.append(event.node)  # during the run; the goal node leaves once it has started it
         elif isinstance(event, Rejected):
             self.rejected += 1
