@@ -42,7 +42,8 @@ from nodes.run.monitor import (EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK, NODES, Ru
 from nodes.run.placement import cpu_placement, format_placement, idle_cpus_awake  # noqa: E402
 from nodes.run.results import report  # noqa: E402
 from nodes.run.scenarios import SCENARIOS, scenario  # noqa: E402
-from nodes.run.supervise import CONTROL_NODES, OBSERVER_NICE, Child, free_port, lower_own_priority  # noqa: E402
+from nodes.run.supervise import (CONTROL_NODES, OBSERVER_NICE, Child, claim_stem, free_port,  # noqa: E402
+                                 lower_own_priority)
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -74,7 +75,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                         help="also run the live Rerun viewer node, saving recordings/<UTC time>-<scenario>.rrd (open it with: rerun FILE)")
     parser.add_argument("--recordings", type=Path, default=ROOT / "recordings", metavar="DIR",
                         help="where the .mcap (and .rrd) go (default: recordings/ of this checkout)")
-    parser.add_argument("--run-dir", type=Path, help="where node logs go (default: <recordings>/<UTC time>-<scenario>-logs)")
+    parser.add_argument("--run-dir", type=Path, help="where node logs go (default: <recordings>/<UTC time>-<scenario>-logs, with -1, -2, … if another run took it)")
     parser.add_argument("--start-timeout-s", type=float, default=180.0,
                         help="give up if the nodes are not all alive by then (first run compiles; default: %(default)s)")
     parser.add_argument("--run-timeout-s", type=float, default=600.0, help="give up if the run has not ended by then (default: %(default)s)")
@@ -148,13 +149,12 @@ def main(argv: list[str] | None = None) -> int:
     bus = BusConfig(robot=args.robot, listen=listen, connect=tuple(args.connect or ()), config_file=args.zenoh_config)
     endpoint = listen[0].replace("0.0.0.0", "127.0.0.1")
     stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%dT%H%M%SZ")
-    args.recordings.mkdir(parents=True, exist_ok=True)
-    run_dir = args.run_dir or args.recordings / f"{stamp}-{sc.name}-logs"
+    stem = claim_stem(args.recordings, f"{stamp}-{sc.name}", logs=args.run_dir is None)
+    run_dir = args.run_dir or Path(f"{stem}-logs")
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
     observers = [name for name, on in (("recorder", args.record), ("viewer", args.viewer)) if on]
     observer_endpoints = {name: f"tcp/127.0.0.1:{free_port()}" for name in observers}
-    stem = args.recordings / f"{stamp}-{sc.name}"
     commands = {**observer_commands(args, bus, endpoint, observer_endpoints, stem),
                 **node_commands(args, bus, endpoint, tuple(observer_endpoints.values()))}
     placement = args.placement
@@ -166,8 +166,12 @@ def main(argv: list[str] | None = None) -> int:
     recording: Path | None = None
 
     mon = RunMonitor(sc, sc.goal_ticks(), sc.end_tick)
-    # With a recording the result is read from it at the end; only without one does launch follow the 1 kHz topics.
-    live = ("status",) if "recorder" in observers else ("state", "command", "status")
+    # With a recording the result is read from it at the end; only without one does launch follow the 1 kHz
+    # topics. The states at the goal ticks (on the 50 ms update grid: also on the 20 Hz update_state) are
+    # followed live either way, so that a failed recording does not take the result with it.
+    on_grid = all(t % sc.params.timing.ticks_per_update == 0 for t in sc.goal_ticks())
+    live = (("status", "update_state" if on_grid else "state") if "recorder" in observers
+            else ("state", "command", "status"))
     transport = ZenohTransport(bus, "launch", subscribe=live, watch=True, gates={t: g for t, g in mon.gates().items() if t in live})
     print(f"tloc: scenario {sc.name} ({sc.description}), {args.mode}, robot {args.robot!r}; bus endpoint {endpoint}")
     print(f"      node logs in {run_dir}")

@@ -19,6 +19,7 @@ tloc/<robot>/status/recorder about once a second (and is recorded too).
 from __future__ import annotations
 
 
+import contextlib
 import datetime as _dt
 import importlib.metadata
 import importlib.resources
@@ -66,8 +67,12 @@ class McapRecorder:
 
     Attributes:
         health: counters for Status: totals and per topic suffix
-            ("state.messages", "state.bytes", "status/plant.rejected", …).
+            ("state.messages", "state.bytes", "status/plant.rejected", …), and ``unwritten``: messages
+            received but not in the file (a write failed, or they came after the shutdown drain).
         sim_time_ns: the latest sim time seen [ns].
+        failed: why the file cannot be written any more ("" while it can). The first OSError (a full
+            disk, a vanished directory) ends the writing; the node stays up, says FAILED on Status and
+            counts what it could not write, so that launch can say what happened to the recording.
     """
 
     def __init__(self, stream: BinaryIO, *, compression: CompressionType = CompressionType.ZSTD,
@@ -76,6 +81,8 @@ class McapRecorder:
         """Start the file (header, then ``metadata`` as a "tloc.run" record) and flush it to the OS."""
         self.health = NodeHealth(NODE)
         self.sim_time_ns = 0
+        self.failed = ""
+        self._name = str(getattr(stream, "name", "the recording"))
         self._writer = Writer(stream, chunk_size=chunk_bytes, compression=compression)
         self._flush_interval_s = flush_interval_s
         self._clock = clock
@@ -87,7 +94,18 @@ class McapRecorder:
         self._writer.flush()
 
     def record(self, key: str, payload: bytes, log_time_ns: int) -> None:
-        """Write one payload received on ``key`` at ``log_time_ns`` [Unix ns]; never raises on bad input."""
+        """Write one payload received on ``key`` at ``log_time_ns`` [Unix ns]; never raises on bad input,
+        nor on a failed write (see ``failed``)."""
+        if self.failed:
+            self.health.counters["unwritten"] += 1
+            return
+        try:
+            self._record(key, payload, log_time_ns)
+        except OSError as error:
+            self._fail(error)
+            self.health.counters["unwritten"] += 1
+
+    def _record(self, key: str, payload: bytes, log_time_ns: int) -> None:
         channel, cls = self._channel(key)
         message = _decode(cls, payload) if cls is not None else "not a tloc key"
         suffix = topic_suffix(key) or key
@@ -111,17 +129,34 @@ class McapRecorder:
 
     def maybe_flush(self) -> bool:
         """Close and flush the open chunk if its first message is FLUSH_INTERVAL_S old; True if it did."""
-        if self._oldest_unflushed is None or self._clock() - self._oldest_unflushed < self._flush_interval_s:
+        if self.failed or self._oldest_unflushed is None or self._clock() - self._oldest_unflushed < self._flush_interval_s:
             return False
-        self._writer.flush()
+        try:
+            self._writer.flush()
+        except OSError as error:
+            self._fail(error)
+            return False
         self._oldest_unflushed = None
         self.health.counters["flushes"] += 1
         return True
 
     def finish(self) -> None:
-        """Write the last chunk, the summary and the index (the stream stays open)."""
-        self._writer.finish()
+        """Write the last chunk, the summary and the index (the stream stays open); after a failed write,
+        nothing (the file ends at its last complete chunk)."""
+        if self.failed:
+            return
+        try:
+            self._writer.finish()
+        except OSError as error:
+            self._fail(error)
         self._oldest_unflushed = None
+
+    def _fail(self, error: OSError) -> None:
+        """The first failed write: from here on messages are counted as unwritten, not written."""
+        self.failed = f"cannot write the recording {self._name}: {error.strerror or error}"
+        self.health.state = NodeState.FAILED
+        self.health.error(log, f"{self.failed}; it ends at its last complete chunk, later messages are counted "
+                               "as unwritten", "write_errors")
 
     def _write(self, channel: int, payload: bytes, log_time: int, publish_time: int, sequence: int) -> None:
         if self._oldest_unflushed is None:
@@ -266,22 +301,34 @@ def drain(recorder: McapRecorder, inbox: Inbox, quiet_s: float = 0.2, limit_s: f
 
 
 def shut_down(recorder: McapRecorder | None, inbox: Inbox, transport: Transport,
-              subscriber: zenoh.Subscriber | None) -> None:
-    """Stopping: final Status (recorded too), what is in flight, then the summary; the file stays valid."""
+              subscriber: zenoh.Subscriber | None, *, limit_s: float = 2.0) -> None:
+    """Stopping: final Status (recorded too), what is in flight, then the summary; the file stays valid.
+
+    Each of the two drains gives up after ``limit_s`` [s]; what is still in the inbox then is counted as
+    unwritten, logged, and reported on one more Status (not recorded: the subscription is gone), which
+    launch prints.
+    """
     for s in STOP_SIGNALS:  # a second Ctrl-C must not cut the summary in half; launch SIGKILLs if it takes too long
         signal.signal(s, signal.SIG_IGN)
     try:
         if recorder is not None:
-            recorder.health.state = NodeState.STOPPED
+            if recorder.health.state != NodeState.FAILED:
+                recorder.health.state = NodeState.STOPPED
             publish_status(recorder, transport)
-            drain(recorder, inbox)
+            drain(recorder, inbox, limit_s=limit_s)
         if subscriber is not None:
             subscriber.undeclare()
         if recorder is not None:
-            drain(recorder, inbox, quiet_s=0.0)
+            drain(recorder, inbox, quiet_s=0.0, limit_s=limit_s)
+            c = recorder.health.counters
+            if left := inbox.qsize():
+                c["unwritten"] += left
+                recorder.health.error(log, f"{left} messages still arrived when the shutdown drain gave up after "
+                                           f"{limit_s:g} s + {limit_s:g} s: not written", "drain_timeouts")
             recorder.finish()
-            log.info("finished: %d messages, %d bytes, %d rejected", recorder.health.counters["messages"],
-                     recorder.health.counters["bytes"], recorder.health.counters["rejected"])
+            log.info("finished: %d messages, %d bytes, %d rejected, %d unwritten", c["messages"], c["bytes"],
+                     c["rejected"], c["unwritten"])
+            publish_status(recorder, transport)
     finally:
         transport.close()
 
@@ -313,11 +360,11 @@ def main(argv: list[str] | None = None) -> int:
         with deferred_stop():
             try:
                 path, stream = create_file(args.file or default_path(args.out, args.scenario))
+                recorder = McapRecorder(stream, compression=COMPRESSION[args.compression],
+                                        metadata=run_metadata(args.scenario, config.robot, args.compression))
             except OSError as error:
                 log.error("cannot create the recording: expected a writable file, got %s", error)
                 return 1
-            recorder = McapRecorder(stream, compression=COMPRESSION[args.compression],
-                                    metadata=run_metadata(args.scenario, config.robot, args.compression))
         # Zenoh's threads call this: enqueue and return, the loop does the work.
         subscriber = transport.session.declare_subscriber(
             keys.all_topics(config.robot),
@@ -333,8 +380,9 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         shut_down(recorder, inbox, transport, subscriber)
         if stream is not None:
-            stream.close()
-    return 0
+            with contextlib.suppress(OSError):  # what a failed write left in the buffer cannot be written either
+                stream.close()
+    return 1 if recorder is None or recorder.failed else 0
 
 
 if __name__ == "__main__":

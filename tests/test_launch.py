@@ -193,3 +193,16 @@ def test_a_run_is_complete_only_if_every_goal_was_planned_and_reached_under_cont
     del mon.states_at_goals[sc.goal_ticks()[0]]
     assert mon.failures() == ["node firmware reported FAILED: broken",
                               "goal 1 (T = 0.300 s) not reached: no State at T (the plant got to tick 300 of 300)"]
+
+
+def test_two_runs_started_in_the_same_second_get_a_folder_each(tmp_path):
+    """launch names a run's files by its start second and scenario; a second run in that second (or one whose
+    recording or Rerun file is there) gets the next suffix, and its own log folder."""
+    from nodes.run.supervise import claim_stem
+
+    stems = [claim_stem(tmp_path, "20260101T000000Z-a", logs=True) for _ in range(3)]
+    assert [s.name for s in stems] == ["20260101T000000Z-a", "20260101T000000Z-a-1", "20260101T000000Z-a-2"]
+    assert all(Path(f"{s}-logs").is_dir() for s in stems)
+    (tmp_path / "20260101T000001Z-b.mcap").write_bytes(b"")
+    assert claim_stem(tmp_path, "20260101T000001Z-b", logs=False).name == "20260101T000001Z-b-1"
+    assert not Path(f"{tmp_path}/20260101T000001Z-b-1-logs").exists()  # with --run-dir no folder is made

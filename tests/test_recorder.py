@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import datetime as dt
+import errno
+import io
+import queue
 import subprocess
 import sys
 import time
@@ -15,7 +18,9 @@ from mcap.reader import NonSeekingReader, make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
 from nodes.logs.mcap_file import RUN_METADATA, RecordingFile, topic_suffix
-from nodes.recorder import McapRecorder, create_file, default_path, run_metadata
+from nodes.bus.transport import MemoryBus
+from nodes.recorder import McapRecorder, create_file, default_path, run_metadata, shut_down
+from protocol.messages import NodeState
 from protocol import keys
 from protocol.messages import State
 from stack import ROOT, unique_robot
@@ -70,6 +75,51 @@ def test_layout_bytes_sequences_and_times(tmp_path):
     c = recorder.health.counters
     assert (c["messages"], c["rejected"], c["state.messages"], c["state.rejected"], c["nonsense.rejected"]) == (5, 2, 1, 1, 1)
     assert c["state.bytes"] == len(samples[0][1].encode())
+
+
+def test_shutdown_drain_that_gives_up_counts_logs_and_reports_what_it_did_not_write(tmp_path, caplog):
+    bus = MemoryBus("doggy")
+    launch = bus.endpoint("launch", ("status",))
+    with (tmp_path / "drain.mcap").open("wb") as f:
+        recorder = McapRecorder(f)
+        inbox: queue.SimpleQueue = queue.SimpleQueue()
+        payload = state(1).encode()
+        for _ in range(100_000):  # a backlog the recorder cannot write in 2 x 20 ms (~10 µs a message)
+            inbox.put(("tloc/doggy/state", payload, time.time_ns()))
+        shut_down(recorder, inbox, bus.endpoint("recorder"), None, limit_s=0.02)
+    c = recorder.health.counters
+    assert c["unwritten"] > 50_000 and c["messages"] + c["unwritten"] == 100_000 and c["drain_timeouts"] == 1
+    assert f"{c['unwritten']} messages still arrived when the shutdown drain gave up after 0.02 s + 0.02 s" in caplog.text
+    statuses = [event.message for event in iter(lambda: launch.receive(0), None)]
+    assert statuses[-1].counters["unwritten"] == c["unwritten"] and statuses[-1].state == NodeState.STOPPED
+    written = RecordingFile(tmp_path / "drain.mcap")
+    assert len(list(written.messages())) == c["messages"] and written.complete  # what was written is a finished file
+
+
+def test_a_failed_write_is_counted_and_said_and_the_recorder_goes_on(tmp_path):
+    class FullDisk(io.BytesIO):
+        name = "/full/run.mcap"
+
+        def __init__(self) -> None:
+            super().__init__()
+            self.full = False
+
+        def write(self, data) -> int:
+            if self.full:
+                raise OSError(errno.ENOSPC, "No space left on device")
+            return super().write(data)
+
+    stream = FullDisk()
+    recorder = McapRecorder(stream, chunk_bytes=1)  # every message closes a chunk: each one is a write
+    recorder.record("tloc/doggy/state", state(1).encode(), 1)
+    stream.full = True
+    for tick in (2, 3, 4):
+        recorder.record("tloc/doggy/state", state(tick).encode(), tick)
+    recorder.finish()
+    c = recorder.health.counters
+    assert (c["messages"], c["unwritten"], c["write_errors"]) == (1, 3, 1)
+    assert recorder.health.state == NodeState.FAILED
+    assert recorder.failed == "cannot write the recording /full/run.mcap: No space left on device"
 
 
 @pytest.mark.parametrize("compression", ["zstd", "lz4", "none"])

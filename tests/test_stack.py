@@ -1,5 +1,6 @@
 """The distributed stack end to end: real processes, real Zenoh sessions on loopback."""
 
+import contextlib
 import os
 import signal
 import socket
@@ -396,3 +397,37 @@ def test_launch_with_live_viewer_saves_a_complete_rerun_file(tmp_path):
     assert blueprints == 1
     Path(r["rerun_file"]).unlink()
     Path(r["recording"]).unlink()
+
+
+@contextlib.contextmanager
+def _small_disk(path: Path, size: str):
+    """A tmpfs of ``size`` at ``path`` (needs root and mount; skips otherwise), unmounted on the way out."""
+    path.mkdir()
+    done = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(path)], capture_output=True, text=True)
+    if done.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here: {done.stderr.strip()}")
+    try:
+        yield path
+    finally:
+        subprocess.run(["umount", "-l", str(path)], check=True)
+
+
+def test_a_full_disk_fails_the_recording_not_the_run_and_says_where(tmp_path):
+    """The recording runs out of space mid-run: the recorder says so on Status and goes on counting what it cannot
+    write; launch keeps the result (it follows the goal-tick states live) and names the file and the cause. It
+    used to die with a traceback at close, and launch blamed the run ("ended before T")."""
+    with _small_disk(tmp_path / "small", "64k") as small, launched(tmp_path, "--scenario", "a", "--recordings", str(small)) as run:
+        code = run.wait()
+        r = run.result()["a"]
+        size = Path(r["recording"]).stat().st_size
+    assert code == 1, run.output
+    recorder = r["nodes"]["recorder"]
+    assert recorder["state"] == "FAILED" and recorder["counters"]["write_errors"] == 1
+    assert recorder["counters"]["unwritten"] > 0 and r["exit_codes"]["recorder"] == 1
+    assert r["failures"] == [f"the recording is incomplete: {recorder['counters']['unwritten']} messages not written "
+                             f"(cannot write the recording {r['recording']}: No space left on device; it ends at its "
+                             "last complete chunk, later messages are counted as unwritten)"], run.output
+    assert "Traceback" not in run.log("recorder") and size <= 64 * 1024
+    # The run itself went right, and its result is the lockstep one.
+    np.testing.assert_allclose(r["final_state"], run_experiment(scenario("a").params, "a")["final_state"], atol=1e-9, rtol=0)
+    assert r["peak_torque_nm"] is None and "peak |u| per axis: unknown (the recording is incomplete)" in run.output

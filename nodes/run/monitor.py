@@ -74,7 +74,7 @@ class RunMonitor:
 
     def take(self, topic: str, message) -> None:
         """A State or Command for the result: from the bus, or read back from the recording."""
-        if topic == "state" and message.tick in self.goal_ticks:
+        if topic in ("state", "update_state") and message.tick in self.goal_ticks:
             self.states_at_goals[message.tick] = message
         elif topic == "command" and message.tick < self.end_tick:
             self.peak_torque = np.maximum(self.peak_torque, np.abs(message.torque))
@@ -101,6 +101,7 @@ class RunMonitor:
         goal_ticks = set(self.goal_ticks)
         return {
             "state": lambda m: m.tick in goal_ticks,
+            "update_state": lambda m: m.tick in goal_ticks,
             "command": lambda m: m.tick < self.end_tick and bool(np.any(np.abs(m.torque) > self.peak_torque)),
         }
 
@@ -115,8 +116,8 @@ class RunMonitor:
         reasons = list(self.problems)
         reasons += [f"node {name} lost its liveliness during the run" for name in self.lost if name not in self.failed]
         reasons += [f"node {name} reported FAILED: {s.last_error}" for name, s in sorted(self.status.items())
-                    if s.state == NodeState.FAILED and name not in self.failed]
-        reasons += self._plant_failures() + self._optimiser_failures()
+                    if s.state == NodeState.FAILED and name not in self.failed and name != "recorder"]
+        reasons += self._plant_failures() + self._optimiser_failures() + self._recorder_failures()
         missing = [f"{i} (T = {g.hit_time_s:.3f} s)" for i, (g, tick) in
                    enumerate(zip(self.scenario.goals, self.goal_ticks), start=1) if tick not in self.states_at_goals]
         if missing:
@@ -140,6 +141,18 @@ class RunMonitor:
             reasons.append(f"the firmware held safe (zero-torque) commands on {c['unscheduled_commands']} ticks after "
                            "the first schedule (the plant's unscheduled_commands)")
         return reasons
+
+    @property
+    def recording_incomplete(self) -> bool:
+        return bool(self._recorder_failures())
+
+    def _recorder_failures(self) -> list[str]:
+        """A recording that misses messages of the run (the result is then the one launch followed live)."""
+        recorder = self.status.get("recorder")
+        if recorder is None or not (recorder.state == NodeState.FAILED or recorder.counters.get("unwritten", 0)):
+            return []
+        return [f"the recording is incomplete: {recorder.counters.get('unwritten', 0)} messages not written "
+                f"({recorder.last_error})"]
 
     def _optimiser_failures(self) -> list[str]:
         if "optimiser" not in self.status:

@@ -61,7 +61,10 @@ def report(args, sc: Scenario, mon: RunMonitor, children: dict[str, Child], code
     rows = goal_results(mon)
     print(format_results(rows))
     rtf = mon.rtf()
-    print(f"peak |u| per axis: ({', '.join(f'{u:.1f}' for u in mon.peak_torque)}) N m"
+    # The commands come from the recording: from an incomplete one the peak would be a guess.
+    peak = None if recording is not None and mon.recording_incomplete else mon.peak_torque
+    print(("peak |u| per axis: unknown (the recording is incomplete)" if peak is None else
+           f"peak |u| per axis: ({', '.join(f'{u:.1f}' for u in peak)}) N m")
           + (f"; real-time factor {rtf:.2f}" if rtf else ""))
     node_reports = {name: {"state": NodeState(s.state).name, "counters": dict(s.counters), "last_error": s.last_error}
              for name, s in sorted(mon.status.items())}
@@ -80,7 +83,7 @@ def report(args, sc: Scenario, mon: RunMonitor, children: dict[str, Child], code
         worst = max(reached, key=lambda r: r["position_error_m"]) if reached else {}
         result = {
             **worst,
-            "peak_torque_nm": mon.peak_torque.tolist(),
+            "peak_torque_nm": None if peak is None else peak.tolist(),
             "goals": rows,
             "mode": args.mode,
             "latency_ms": args.latency_ms,

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import os
 import random
 import signal
@@ -11,7 +12,8 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-__all__ = ["ROOT", "CONTROL_NODES", "OBSERVER_NICE", "Child", "stop_process", "free_port", "lower_own_priority"]
+__all__ = ["ROOT", "CONTROL_NODES", "OBSERVER_NICE", "Child", "stop_process", "claim_stem", "free_port",
+           "lower_own_priority"]
 
 ROOT = Path(__file__).resolve().parents[2]
 """The checkout: children run with it as their working directory."""
@@ -59,6 +61,28 @@ def stop_process(process: subprocess.Popen, timeout: float = 5.0) -> None:
     except subprocess.TimeoutExpired:
         process.kill()
         process.wait(timeout)
+
+
+def claim_stem(directory: Path, name: str, *, logs: bool) -> Path:
+    """The path stem of one run's files: ``directory/name``, or ``name-1``, ``-2``, … if taken.
+
+    Taken: its ``.mcap`` or ``.rrd`` exists, or (``logs``) its log folder ``<stem>-logs`` does. With
+    ``logs`` the folder is created here, exclusively: two launches in the same second with the same
+    scenario get one folder each (the recorder suffixes its file the same way, nodes.recorder.create_file).
+    """
+    directory.mkdir(parents=True, exist_ok=True)
+    for n in itertools.count():
+        stem = directory / (name if n == 0 else f"{name}-{n}")
+        if stem.with_suffix(".mcap").exists() or stem.with_suffix(".rrd").exists():
+            continue
+        if not logs:
+            return stem
+        try:
+            Path(f"{stem}-logs").mkdir()
+        except FileExistsError:
+            continue
+        return stem
+    raise AssertionError("unreachable")
 
 
 def free_port() -> int:
