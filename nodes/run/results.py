@@ -54,6 +54,18 @@ def format_results(rows: list[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
+def _write_json(path: Path, document: dict[str, Any]) -> str | None:
+    """Write the result; why it could not be written, or None. (launch checked the path before the run,
+    nodes/run/arguments.py; a disk can still fill up meanwhile.)"""
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(document, indent=2))
+    except OSError as error:
+        return f"cannot write the result to {path}: {error.strerror or error}"
+    print(f"result written to {path}")
+    return None
+
+
 def report(args, sc: Scenario, mon: RunMonitor, children: dict[str, Child], code: int, interrupted: bool,
             wall_s: float, run_dir: Path, recording: Path | None, rerun_file: Path | None) -> int:
     if not args.no_progress:
@@ -72,17 +84,13 @@ def report(args, sc: Scenario, mon: RunMonitor, children: dict[str, Child], code
         # Per-topic detail (keys with a dot, e.g. the recorder's "state.bytes") stays in the JSON.
         counters = ", ".join(f"{k} {v}" for k, v in sorted(info["counters"].items()) if "." not in k)
         print(f"  {name:<9} {info['state']:<8} {counters}" + (f"  last error: {info['last_error']}" if info["last_error"] else ""))
-    exit_codes = {name: child.returncode() for name, child in children.items()}
-    if mon.lost:
-        print(f"liveliness lost during the run: {mon.lost}")
     reached = [r for r in rows if "reached_position_m" in r]
     failures = [] if interrupted else mon.failures()
     if failures and code == EXIT_OK:
         code = EXIT_FAILED
     if args.json:
-        worst = max(reached, key=lambda r: r["position_error_m"]) if reached else {}
         result = {
-            **worst,
+            **(max(reached, key=lambda r: r["position_error_m"]) if reached else {}),
             "peak_torque_nm": None if peak is None else peak.tolist(),
             "goals": rows,
             "mode": args.mode,
@@ -93,16 +101,16 @@ def report(args, sc: Scenario, mon: RunMonitor, children: dict[str, Child], code
             "failures": failures,
             "interrupted": interrupted,
             "nodes": node_reports,
-            "exit_codes": exit_codes,
+            "exit_codes": {name: child.returncode() for name, child in children.items()},
             "failed_nodes": mon.failed,
             "rejected_by_launch": mon.rejected,
             "recording": str(recording) if recording else None,
             "rerun_file": str(rerun_file) if rerun_file else None,
             "machine": {"platform": platform.platform(), "cpus": os.cpu_count()},
         }
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps({"experiments": {sc.name: result}}, indent=2))
-        print(f"result written to {args.json}")
+        if (problem := _write_json(args.json, {"experiments": {sc.name: result}})) is not None:
+            failures.append(problem)
+            code = EXIT_FAILED if code == EXIT_OK else code
     print(f"node logs: {run_dir}")
     if recording is not None:
         print(f"recording: {recording}  (replay: python -m nodes.replay {recording}; figures: python -m nodes.report {recording})")
