@@ -26,7 +26,7 @@ from protocol import messages as msg
 from protocol.messages import ProtocolError
 from tloc_core.params import default_parameters
 
-from nodes.bus.node import check_finite_vector, node_parser, setup_logging
+from nodes.bus.node import POSITIVE, check_finite_vector, node_parser, setup_logging
 from nodes.bus.transport import Received, ZenohTransport, bus_config_from_args
 
 log = logging.getLogger("tloc.disturb")
@@ -61,12 +61,10 @@ def main(argv: list[str] | None = None) -> int:
                         help="torque per axis, added to u on the motor side [N m]")
     parser.add_argument("--at", type=float, default=0.0, metavar="SECONDS", help="sim time it starts [s] (default: 0 = now)")
     parser.add_argument("--until", type=float, metavar="SECONDS", help="sim time it ends [s] (default: never)")
-    parser.add_argument("--timeout-s", type=float, default=10.0, help="wait this long for the plant's acknowledgement")
+    parser.add_argument("--timeout-s", type=POSITIVE, default=10.0, help="wait this long for the plant's acknowledgement")
     args = parser.parse_args(argv)
     name = f"disturb-{secrets.token_hex(8)}"
     try:
-        if not (math.isfinite(args.timeout_s) and args.timeout_s > 0):
-            raise ValueError(f"--timeout-s: expected a positive number of seconds, got {args.timeout_s}")
         # Checked before the session opens: a mistake costs no Zenoh start-up and leaves nothing behind.
         message = disturbance(args.torque, args.at, args.until, msg.Header(robot=args.robot, publisher=name, sequence=0),
                               max_torque_nm=default_parameters().robot.max_disturbance_nm)

@@ -30,7 +30,7 @@ from tloc_core.firmware import firmware_step
 from tloc_core.schedule import GainSchedule
 
 from nodes.bus.node import (
-    Heartbeat, housekeeping, NodeHealth, Output, add_clock_arguments, install_stop_handler, node_parser, serve, setup_logging,
+    POSITIVE, Heartbeat, housekeeping, NodeHealth, Output, add_clock_arguments, install_stop_handler, node_parser, serve, setup_logging,
     spin_seconds, status_message,
 )
 from nodes.bus.transport import Event, PeerAlive, PeerLost, Received, Transport
@@ -178,7 +178,7 @@ def main(argv: list[str] | None = None) -> int:
     add_clock_arguments(parser, spin=True)
     parser.add_argument("--latency-ms", type=int, default=0, help="optimiser latency D in whole ms (default: 0)")
     parser.add_argument("--update-period-ticks", type=int, default=50, help="ticks between optimiser updates (default: 50)")
-    parser.add_argument("--optimiser-timeout-s", type=float, default=10.0,
+    parser.add_argument("--optimiser-timeout-s", type=POSITIVE, default=10.0,
                         help="lockstep: longest wait for the optimiser's answer before going on (default: %(default)s)")
     args = parser.parse_args(argv)
     setup_logging(NODE, args.log_level)

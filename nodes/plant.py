@@ -33,7 +33,7 @@ from tloc_core.params import Robot
 from tloc_core.plant import Plant, bat_motion, plant_step
 
 from nodes.bus.node import (
-    Heartbeat, housekeeping, NodeHealth, Output, StopRequested, add_clock_arguments, install_stop_handler, node_parser, setup_logging,
+    POSITIVE, Heartbeat, housekeeping, NodeHealth, Output, StopRequested, add_clock_arguments, install_stop_handler, node_parser, setup_logging,
     settle_after_warm_up, spin_seconds, status_message,
 )
 from nodes.bus.transport import Event, PeerLost, Received, Transport
@@ -333,7 +333,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--scenario", default="a", choices=sorted(SCENARIOS), help="sets the plant extras (friction) and the end tick")
     add_clock_arguments(parser, spin=True)
     parser.add_argument("--end-tick", type=int, help="last tick (default: the scenario's end)")
-    parser.add_argument("--command-timeout-ms", type=float,
+    parser.add_argument("--command-timeout-ms", type=POSITIVE,
                         help="no command for this long [wall ms] while the firmware is alive: zero torque (default: "
                              f"{LOCKSTEP_COMMAND_TIMEOUT_MS:.0f} in lockstep, {REALTIME_COMMAND_TIMEOUT_MS:.0f} in realtime)")
     args = parser.parse_args(argv)

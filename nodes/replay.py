@@ -50,7 +50,7 @@ import zenoh
 from protocol import keys
 from protocol.messages import Clock, Command, GainSchedule, Message, ProtocolError, State
 
-from nodes.bus.node import StopRequested, install_stop_handler, node_parser, setup_logging
+from nodes.bus.node import POSITIVE, StopRequested, install_stop_handler, node_parser, setup_logging
 from nodes.logs.mcap_file import NotMcapError, RecordedMessage, RecordingFile, RUN_METADATA, reroot, sim_time_ns, topic_suffix
 from nodes.bus.transport import PeerLost, Received, Transport, alive_key
 
@@ -358,7 +358,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--loop", action="store_true", help="start again at the end, until stopped")
     parser.add_argument("--verify", action="store_true",
                         help="stand in for plant and optimiser against a live firmware; compare its commands with the recorded ones")
-    parser.add_argument("--timeout-s", type=float, default=30.0,
+    parser.add_argument("--timeout-s", type=POSITIVE, default=30.0,
                         help="--verify: longest wait for the firmware's liveliness and for each of its commands (default: %(default)s)")
     args = parser.parse_args(argv)
     args.topics = tuple(t for t in (args.topics or "").split(",") if t)

@@ -17,7 +17,7 @@ from pathlib import Path
 from memory_stack import MemoryStack
 from nodes.logs.mcap_file import RecordingFile
 from nodes.run.scenarios import ScriptedDisturbance, scenario
-from nodes.bus.transport import BusConfig, ZenohTransport
+from nodes.bus.transport import BusConfig, Received, ZenohTransport
 from protocol import tloc_pb2 as pb
 from protocol import messages as msg
 from stack import ROOT, env, launched, processes, unique_robot
@@ -205,28 +205,44 @@ def test_bad_messages_to_every_topic_of_a_running_stack(tmp_path):
         np.testing.assert_allclose(goal["final_state"], reference.states_at[goal["tick"]], atol=1e-9, rtol=0)
 
 
-def test_goal_in_the_past_is_reported_and_ignored(tmp_path):
+def _goal(tester, goal_id: int, tick: int) -> msg.Goal:
+    return msg.Goal(header=tester.header("goal"), id=goal_id, position=np.array([0.3, 0.0, 1.85]), velocity=np.zeros(3),
+                    hit_time_ns=tick * 1_000_000, q_p=5e6, q_v=5e6, q_vib=1.0, r_tau=0.01)
+
+
+def test_goals_sent_to_a_running_stack_that_cannot_be_met_fail_the_run(tmp_path):
+    """A goal in the past is rejected; one due before the next update (accepted, never planned) is missed. The
+    scenario's own goals are still reached, but two goals sent to the run were not met: exit code 1, a line each."""
     with launched(tmp_path, "--scenario", "batting") as run:
         _wait_for(lambda: _started(run), what="the run to start")
-        tester = _bus(run)
+        tester = ZenohTransport(BusConfig(robot=run.robot, listen=(f"tcp/127.0.0.1:{free_port()}",),
+                                          connect=(run.endpoint,)), "tester", subscribe=("update_state",))
         try:
-            goal = msg.Goal(header=tester.header("goal"), id=99, position=np.array([0.3, 0.0, 1.85]),
-                            velocity=np.zeros(3), hit_time_ns=1_000_000, q_p=5e6, q_v=5e6, q_vib=1.0, r_tau=0.01)
-            time.sleep(0.5)
-            tester.publish("goal", goal)
+            def update_state(after_tick: int) -> int:
+                while not isinstance(event := tester.receive(10.0), Received) or event.message.tick < after_tick:
+                    pass
+                return event.message.tick
+
+            update_state(0)  # connected: what the tester publishes now reaches the optimiser
+            tester.publish("goal", _goal(tester, 99, 1))
+            # Lockstep: the plant cannot pass update tick u before the optimiser has answered it, so a goal due
+            # at u + 49, sent when State(u) is out, reaches the optimiser before its update at u + 50 drops it.
+            tester.publish("goal", _goal(tester, 98, update_state(1000) + 49))
             time.sleep(0.5)
         finally:
             tester.close()
         code = run.wait()
         r = run.result()["batting"]
     opt = r["nodes"]["optimiser"]
-    assert opt["counters"]["goals_rejected"] == 1
+    assert opt["counters"]["goals_rejected"] == 1 and opt["counters"]["goals_missed"] == 1, opt
     assert "goal 99: expected T after the current time" in run.log("optimiser")
     assert all(g["position_error_m"] < 1e-3 for g in r["goals"])  # the scenario's own goals were reached
-    # A goal sent to the run was not met: the run failed, and the one line says which and why.
     assert code == 1, run.output
-    assert r["failures"] == [f"the optimiser rejected 1 goal (its last error: {opt['last_error']})"]
-    assert "run FAILED: the optimiser rejected 1 goal (its last error: goal 99: expected T" in run.output
+    last = opt["last_error"]
+    assert r["failures"] == [f"the optimiser rejected 1 goal (its last error: {last})",
+                             f"the optimiser missed 1 goal (its last error: {last})"], run.output
+    assert last.startswith("goal 98: its time T = ") and "passed before it could be planned for" in last
+    assert "run FAILED: the optimiser missed 1 goal" in run.output and "run complete" not in run.output
 
 
 def _disturb(run, torque, at_s, until_s) -> list[str]:
@@ -318,6 +334,20 @@ def test_launch_bad_arguments(args, message):
     assert out.stderr.count("\n") == 1 and "Traceback" not in out.stderr and out.stdout == "", out.stderr
 
 
+@pytest.mark.parametrize(
+    "module, args, message",
+    [
+        ("nodes.plant", ["--command-timeout-ms", "-5"], "argument --command-timeout-ms: expected a positive number, got -5"),
+        ("nodes.firmware", ["--robot", "a/*"], "argument --robot: robot name: 'a/*' contains '/'"),
+        ("nodes.optimiser", ["--zenoh-config", "/nonexistent.json5"], "argument --zenoh-config: expected a Zenoh JSON5 config"),
+        ("nodes.recorder", ["--listen", "tcp/127.0.0.1:99999"], "argument --listen: expected a port in 0..65535"),
+    ],
+)
+def test_node_bad_arguments(module, args, message):
+    out = subprocess.run([sys.executable, "-m", module, *args], cwd=ROOT, env=env(), capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2 and message in out.stderr and out.stderr.count("\n") == 1, out.stderr
+
+
 def _usage_error(capsys, *args: str) -> str:
     """launch's checks in process (the same parse_args the command line runs): exit code 2, one line on stderr."""
     import launch
@@ -378,6 +408,7 @@ def test_launch_refuses_every_argument_it_cannot_run_with_before_it_starts(tmp_p
         (["--torque", "1", "0", "0", "--at", "1e308"], "--at: expected a time in [0, 1e+06] s, got 1e+308"),  # was an OverflowError
         (["--torque", "1", "0", "0", "--at", "1", "--until", "0.5"], "--until: expected a time after --at = 1.0 s"),
         (["--torque", "1", "0", "0", "--connect", "localhost:7447"], "argument --connect: expected an endpoint"),
+        (["--torque", "1", "0", "0", "--timeout-s", "nan"], "argument --timeout-s: expected a positive number, got nan"),
     ],
 )
 def test_disturb_bad_input(args, message):

@@ -18,7 +18,7 @@ import numpy as np
 from protocol import messages as msg
 from protocol.messages import Header, NodeState
 
-from nodes.bus.transport import Received, Rejected, Transport
+from nodes.bus.transport import Received, Rejected, Transport, argument_type
 
 __all__ = [
     "Output",
@@ -29,6 +29,7 @@ __all__ = [
     "StopRequested",
     "node_parser",
     "UsageParser",
+    "POSITIVE",
     "check_finite_vector",
     "Heartbeat",
     "housekeeping",
@@ -168,6 +169,17 @@ def install_stop_handler() -> None:
 
     signal.signal(signal.SIGTERM, _stop)
     signal.signal(signal.SIGINT, _stop)
+
+
+def _positive(text: str) -> float:
+    value = float(text)
+    if not (np.isfinite(value) and value > 0):
+        raise ValueError(f"expected a positive number, got {text}")
+    return value
+
+
+POSITIVE = argument_type(_positive, "positive number")
+"""argparse ``type`` of a duration or a limit: finite and > 0 (a NaN or negative timeout is a usage error)."""
 
 
 class UsageParser(argparse.ArgumentParser):
