@@ -177,7 +177,7 @@ def test_a_run_is_complete_only_if_every_goal_was_planned_and_reached_under_cont
     plant, optimiser = dict(clean.status["plant"].counters), dict(clean.status["optimiser"].counters)
     cases = [
         ("plant", {**plant, "ticks_without_command": 7, "firmware_lost": 1},
-         "the plant applied zero torque on 7 ticks without a command (firmware lost 1 times)"),
+         "the plant applied zero torque on 7 ticks without a command (it lost the firmware 1 time)"),
         ("plant", {**plant, "unscheduled_commands": 3},
          "the firmware held safe (zero-torque) commands on 3 ticks after the first schedule (the plant's unscheduled_commands)"),
         ("optimiser", {**optimiser, "goals_missed": 2}, "the optimiser missed 2 goals (its last error: why)"),

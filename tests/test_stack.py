@@ -158,7 +158,7 @@ def test_realtime_plant_keeps_its_clock_while_the_firmware_is_stopped(tmp_path):
     # Every node is alive and exits 0, yet the robot went without control: the run failed, and says why.
     assert code == 1 and r["failed_nodes"] == [], run.output
     assert r["failures"] == [f"the plant applied zero torque on {plant['ticks_without_command']} ticks without a "
-                             f"command (firmware lost {plant['firmware_lost']} times)"], run.output
+                             "command (it lost the firmware 1 time)"], run.output
     assert "run complete" not in run.output
     # Stopped from ~0.1-0.3 s of sim time to the end, less the 100 ms the plant waits before it declares
     # the firmware lost.

@@ -117,7 +117,9 @@ class RunMonitor:
         reasons += [f"node {name} lost its liveliness during the run" for name in self.lost if name not in self.failed]
         reasons += [f"node {name} reported FAILED: {s.last_error}" for name, s in sorted(self.status.items())
                     if s.state == NodeState.FAILED and name not in self.failed and name != "recorder"]
-        reasons += self._plant_failures() + self._optimiser_failures() + self._recorder_failures()
+        if self.started_wall is not None:  # a run that never started has its reason in problems already
+            reasons += self._plant_failures() + self._optimiser_failures()
+        reasons += self._recorder_failures()
         missing = [f"{i} (T = {g.hit_time_s:.3f} s)" for i, (g, tick) in
                    enumerate(zip(self.scenario.goals, self.goal_ticks), start=1) if tick not in self.states_at_goals]
         if missing:
@@ -135,8 +137,9 @@ class RunMonitor:
         c = self._counters("plant")
         reasons = []
         if c.get("ticks_without_command", 0) or c.get("firmware_lost", 0):
+            lost = c.get("firmware_lost", 0)
             reasons.append(f"the plant applied zero torque on {c.get('ticks_without_command', 0)} ticks without a "
-                           f"command (firmware lost {c.get('firmware_lost', 0)} times)")
+                           f"command (it lost the firmware {lost} time{'' if lost == 1 else 's'})")
         if c.get("unscheduled_commands", 0):
             reasons.append(f"the firmware held safe (zero-torque) commands on {c['unscheduled_commands']} ticks after "
                            "the first schedule (the plant's unscheduled_commands)")
