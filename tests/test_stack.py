@@ -216,25 +216,27 @@ def test_goals_sent_to_a_running_stack_that_cannot_be_met_fail_the_run(tmp_path)
     with launched(tmp_path, "--scenario", "batting") as run:
         _wait_for(lambda: _started(run), what="the run to start")
         tester = ZenohTransport(BusConfig(robot=run.robot, listen=(f"tcp/127.0.0.1:{free_port()}",),
-                                          connect=(run.endpoint,)), "tester", subscribe=("update_state",))
+                                          connect=(run.endpoint,)), "tester", subscribe=("gains",))
         try:
-            def update_state(after_tick: int) -> int:
-                while not isinstance(event := tester.receive(10.0), Received) or event.message.tick < after_tick:
+            def answered(after_tick: int) -> int:
+                """The update tick u of the optimiser's next answer (a schedule from u) from ``after_tick`` on."""
+                while not isinstance(event := tester.receive(10.0), Received) or event.message.first_tick < after_tick:
                     pass
-                return event.message.tick
+                return event.message.first_tick
 
-            update_state(0)  # connected: what the tester publishes now reaches the optimiser
+            answered(0)
+            time.sleep(0.5)  # the optimiser hears the tester (its subscription has reached the tester's session)
             tester.publish("goal", _goal(tester, 99, 1))
-            # Lockstep: the plant cannot pass update tick u before the optimiser has answered it, so a goal due
-            # at u + 49, sent when State(u) is out, reaches the optimiser before its update at u + 50 drops it.
-            tester.publish("goal", _goal(tester, 98, update_state(1000) + 49))
+            # Lockstep: the optimiser has answered update u, so a goal due at u + 49 is ahead of it (accepted), and
+            # the plant needs 50 more ticks (> 50 ms) before the update at u + 50 finds the goal's T passed.
+            tester.publish("goal", _goal(tester, 98, answered(1000) + 49))
             time.sleep(0.5)
         finally:
             tester.close()
         code = run.wait()
         r = run.result()["batting"]
     opt = r["nodes"]["optimiser"]
-    assert opt["counters"]["goals_rejected"] == 1 and opt["counters"]["goals_missed"] == 1, opt
+    assert (opt["counters"].get("goals_rejected"), opt["counters"].get("goals_missed")) == (1, 1), opt
     assert "goal 99: expected T after the current time" in run.log("optimiser")
     assert all(g["position_error_m"] < 1e-3 for g in r["goals"])  # the scenario's own goals were reached
     assert code == 1, run.output
