@@ -30,7 +30,7 @@ from tloc_core.firmware import firmware_step
 from tloc_core.schedule import GainSchedule
 
 from nodes.bus.node import (
-    Heartbeat, housekeeping, NodeHealth, Output, add_clock_arguments, install_stop_handler, node_parser, serve, setup_logging,
+    POSITIVE, Heartbeat, housekeeping, NodeHealth, Output, add_clock_arguments, install_stop_handler, node_parser, serve, setup_logging,
     spin_seconds, status_message,
 )
 from nodes.bus.transport import Event, PeerAlive, PeerLost, Received, Transport
@@ -54,6 +54,7 @@ class FirmwareState:
         answered: update ticks the optimiser has answered (schedule or acknowledgement).
         waiting: the State held while waiting for the optimiser.
         optimiser_alive: whether the optimiser's liveliness token is present.
+        scheduled: a schedule has covered a tick already (safe commands from then on are counted apart).
     """
 
     lockstep: bool
@@ -65,6 +66,7 @@ class FirmwareState:
     answered: set[int] = field(default_factory=set)
     waiting: msg.State | None = None
     optimiser_alive: bool = False
+    scheduled: bool = False
     sim_time_ns: int = 0
     health: NodeHealth = field(default_factory=lambda: NodeHealth(NODE, NodeState.RUNNING))
 
@@ -87,6 +89,11 @@ def command(state: FirmwareState, s: msg.State) -> list[Output]:
     c["commands"] += 1
     if not covered:
         c["safe_commands"] += 1
+        if state.scheduled:
+            # Expected only before the first schedule applies (and on the end tick, past the last goal):
+            # any other is a tick on which the robot was left without control.
+            c["safe_commands_after_schedule"] += 1
+    state.scheduled |= covered
     state.answered.discard(s.tick)
     state.sim_time_ns = s.sim_time_ns
     out: list[Output] = [(
@@ -171,7 +178,7 @@ def main(argv: list[str] | None = None) -> int:
     add_clock_arguments(parser, spin=True)
     parser.add_argument("--latency-ms", type=int, default=0, help="optimiser latency D in whole ms (default: 0)")
     parser.add_argument("--update-period-ticks", type=int, default=50, help="ticks between optimiser updates (default: 50)")
-    parser.add_argument("--optimiser-timeout-s", type=float, default=10.0,
+    parser.add_argument("--optimiser-timeout-s", type=POSITIVE, default=10.0,
                         help="lockstep: longest wait for the optimiser's answer before going on (default: %(default)s)")
     args = parser.parse_args(argv)
     setup_logging(NODE, args.log_level)

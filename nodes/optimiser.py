@@ -202,6 +202,7 @@ def _plan_for(state: OptimiserNodeState, goal: msg.Goal, tick: int) -> None:
                                   weights=weights, goal_id=goal.id, revision=goal.revision))
     state.planning = key
     state.planned.add(goal.id)
+    state.health.counters["goals_planned"] = len(state.planned)
     log.info("planning for goal %d revision %d from tick %d", goal.id, goal.revision, tick)
 
 

@@ -33,7 +33,7 @@ from tloc_core.params import Robot
 from tloc_core.plant import Plant, bat_motion, plant_step
 
 from nodes.bus.node import (
-    Heartbeat, housekeeping, NodeHealth, Output, StopRequested, add_clock_arguments, install_stop_handler, node_parser, setup_logging,
+    POSITIVE, Heartbeat, housekeeping, NodeHealth, Output, StopRequested, add_clock_arguments, install_stop_handler, node_parser, setup_logging,
     settle_after_warm_up, spin_seconds, status_message,
 )
 from nodes.bus.transport import Event, PeerLost, Received, Transport
@@ -66,6 +66,7 @@ class PlantState:
         x: state at tick k, (12,).
         started: the clock has started.
         firmware_lost: no commands are coming; advance with zero torque.
+        scheduled: a command from a gain schedule has come (a safe one from then on is counted).
         disturbances: received disturbances (added to u while active).
     """
 
@@ -80,6 +81,7 @@ class PlantState:
     started: bool = False
     done: bool = False
     firmware_lost: bool = False
+    scheduled: bool = False
     disturbances: list[msg.Disturbance] = field(default_factory=list)
     health: NodeHealth = field(default_factory=lambda: NodeHealth(NODE, NodeState.WAITING))
 
@@ -172,11 +174,18 @@ def step(state: PlantState, event: Event | NoCommand) -> tuple[PlantState, list[
         log.info("clock started; running to tick %d", state.end_tick)
         return state, [*state_outputs(state), status(state)]
     if event.topic == "disturbance":
+        limit = state.robot.max_disturbance_nm
+        if np.any(np.abs(m.torque) > limit):
+            state.health.error(log, f"disturbance from {m.header.publisher}: expected |torque| <= {limit:g} N m per "
+                                    f"axis (robot.max_disturbance_nm), got {m.torque.tolist()}; ignored",
+                               "disturbances_rejected")
+            return state, [status(state)]
         if any(d.header.publisher == m.header.publisher and d.header.sequence == m.header.sequence
                for d in state.disturbances):
             return state, [status(state)]  # a re-send of one we have: acknowledge again, apply once
         state.disturbances.append(m)
         c["disturbances_received"] += 1
+        c[f"disturbances_from.{m.header.publisher}"] += 1  # each injector's acknowledgement (nodes.disturb)
         log.info("disturbance %s N m from %.3f s%s", m.torque.tolist(), m.start_ns * 1e-9,
                  "" if m.end_ns is None else f" to {m.end_ns * 1e-9:.3f} s")
         return state, [status(state)]
@@ -185,6 +194,10 @@ def step(state: PlantState, event: Event | NoCommand) -> tuple[PlantState, list[
             c["stale_commands"] += 1
             return state, []
         c["commands"] += 1
+        if m.gain_schedule_id:
+            state.scheduled = True
+        elif state.scheduled:
+            c["unscheduled_commands"] += 1  # the firmware had no schedule for this tick: safe torque, no control
         if state.firmware_lost:
             log.info("commands are back at tick %d", state.tick)
             state.firmware_lost = False
@@ -320,7 +333,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--scenario", default="a", choices=sorted(SCENARIOS), help="sets the plant extras (friction) and the end tick")
     add_clock_arguments(parser, spin=True)
     parser.add_argument("--end-tick", type=int, help="last tick (default: the scenario's end)")
-    parser.add_argument("--command-timeout-ms", type=float,
+    parser.add_argument("--command-timeout-ms", type=POSITIVE,
                         help="no command for this long [wall ms] while the firmware is alive: zero torque (default: "
                              f"{LOCKSTEP_COMMAND_TIMEOUT_MS:.0f} in lockstep, {REALTIME_COMMAND_TIMEOUT_MS:.0f} in realtime)")
     args = parser.parse_args(argv)

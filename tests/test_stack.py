@@ -1,10 +1,13 @@
 """The distributed stack end to end: real processes, real Zenoh sessions on loopback."""
 
+import contextlib
 import os
 import signal
+import socket
 import subprocess
 import sys
 import time
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -14,12 +17,10 @@ from pathlib import Path
 from acceptance import FACTOR, assert_batting_goals
 from memory_stack import MemoryStack
 from nodes.logs.mcap_file import RecordingFile
-from nodes.run.scenarios import scenario
-from nodes.bus.transport import BusConfig, ZenohTransport
+from nodes.run.scenarios import ScriptedDisturbance, scenario
+from nodes.bus.transport import BusConfig, Received, ZenohTransport
 from protocol import tloc_pb2 as pb
-from protocol import keys
 from protocol import messages as msg
-from recordings import run_scenario
 from stack import ROOT, env, launched, processes, unique_robot
 from nodes.run.supervise import free_port
 from nodes.experiments import run_experiment
@@ -59,7 +60,7 @@ def test_lockstep_stack_equals_in_process_simulation(tmp_path, params, name):
     nodes = got["nodes"]
     assert nodes["plant"]["counters"]["ticks"] == 300 and nodes["plant"]["counters"].get("stale_commands", 0) == 0
     assert nodes["optimiser"]["counters"]["updates"] == 6
-    assert got["completed"] and got["failed_nodes"] == []
+    assert got["completed"] and got["failed_nodes"] == [] and got["failures"] == []
     # launch recorded the run by default: every state and command is in the file, in sequence.
     recording = RecordingFile(got["recording"])
     sequences = {}
@@ -116,8 +117,13 @@ def test_killing_the_optimiser_mid_run(tmp_path):
     assert r["failed_nodes"] == ["optimiser"]
     fw = r["nodes"]["firmware"]
     assert fw["counters"]["optimiser_lost"] == 1 and "optimiser lost" in fw["last_error"]
-    assert r["nodes"]["plant"]["counters"]["ticks"] == scenario("batting").end_tick  # the run completed
-    assert "optimiser" in run.output
+    plant = r["nodes"]["plant"]["counters"]
+    assert plant["ticks"] == scenario("batting").end_tick  # the run went on to its end
+    # ... but the last schedule ended at its goal's T, and from then on the robot had no control.
+    assert plant["unscheduled_commands"] > 2000, plant
+    assert "run FAILED: node optimiser exited with code -9" in run.output
+    assert f"run FAILED: the firmware held safe (zero-torque) commands on {plant['unscheduled_commands']} ticks" in run.output
+    assert "run complete" not in run.output and not r["completed"]
 
 
 def test_killing_the_firmware_mid_run(tmp_path):
@@ -134,6 +140,9 @@ def test_killing_the_firmware_mid_run(tmp_path):
     assert plant["counters"]["firmware_lost"] >= 1 and plant["counters"]["ticks_without_command"] > 0
     assert "zero torque" in plant["last_error"]
     assert plant["counters"]["ticks"] == scenario("batting").end_tick
+    assert "run FAILED: node firmware exited with code -9" in run.output
+    assert f"run FAILED: the plant applied zero torque on {plant['counters']['ticks_without_command']} ticks" in run.output
+    assert "run complete" not in run.output
 
 
 def test_realtime_plant_keeps_its_clock_while_the_firmware_is_stopped(tmp_path):
@@ -149,16 +158,22 @@ def test_realtime_plant_keeps_its_clock_while_the_firmware_is_stopped(tmp_path):
             _wait_for(lambda: "done at tick" in run.log("plant"), timeout=30.0, what="the plant to finish")
         finally:
             os.kill(pids["firmware"], signal.SIGCONT)
-        run.wait()
+        code = run.wait()
         r = run.result()["b"]
     plant = r["nodes"]["plant"]["counters"]
     assert plant["ticks"] == 800
-    # Stopped from ~0.1-0.3 s of sim time to the end, less the 100 ms the plant waits before it declares
-    # the firmware lost.
-    assert 300 <= plant["ticks_without_command"] <= 700, plant
+    # Every node is alive and exits 0, yet the robot went without control: the run failed, and says why.
+    assert code == 1 and r["failed_nodes"] == [], run.output
+    assert r["failures"] == [f"the plant applied zero torque on {plant['ticks_without_command']} ticks without a "
+                             "command (it lost the firmware 1 time)"], run.output
+    assert "run complete" not in run.output
+    # Stopped from ~0.3 s of sim time to the end, less the 100 ms the plant waits before it declares the
+    # firmware lost: 400-600 measured; under heavy load host stalls of the firmware add some (731 seen).
+    assert 300 <= plant["ticks_without_command"] <= 800, plant
     assert plant["missed_ticks"] >= plant["ticks_without_command"]
-    # Measured 0.62 (the 100 ms wait and a slow start of a 0.8 s run); waiting 50 ms per tick gave < 0.05.
-    assert r["real_time_factor"] > 0.4, r["real_time_factor"]
+    # Measured 0.62 alone and 0.35 at a load average of 15 on 2 cores (the 100 ms wait and a slow start of a
+    # 0.8 s run); waiting 50 ms per tick gave < 0.05.
+    assert r["real_time_factor"] > 0.2, r["real_time_factor"]
 
 
 def _bad_payloads() -> list[bytes]:
@@ -198,62 +213,80 @@ def test_bad_messages_to_every_topic_of_a_running_stack(tmp_path):
         np.testing.assert_allclose(goal["final_state"], reference.states_at[goal["tick"]], atol=1e-9, rtol=0)
 
 
-def test_goal_in_the_past_is_reported_and_ignored(tmp_path):
+def _goal(tester, goal_id: int, tick: int) -> msg.Goal:
+    return msg.Goal(header=tester.header("goal"), id=goal_id, position=np.array([0.3, 0.0, 1.85]), velocity=np.zeros(3),
+                    hit_time_ns=tick * 1_000_000, q_p=5e6, q_v=5e6, q_vib=1.0, r_tau=0.01)
+
+
+def test_goals_sent_to_a_running_stack_that_cannot_be_met_fail_the_run(tmp_path):
+    """A goal in the past is rejected; one due before the next update (accepted, never planned) is missed. The
+    scenario's own goals are still reached, but two goals sent to the run were not met: exit code 1, a line each."""
     with launched(tmp_path, "--scenario", "batting") as run:
         _wait_for(lambda: _started(run), what="the run to start")
-        tester = _bus(run)
+        tester = ZenohTransport(BusConfig(robot=run.robot, listen=(f"tcp/127.0.0.1:{free_port()}",),
+                                          connect=(run.endpoint,)), "tester", subscribe=("gains",))
         try:
-            goal = msg.Goal(header=tester.header("goal"), id=99, position=np.array([0.3, 0.0, 1.85]),
-                            velocity=np.zeros(3), hit_time_ns=1_000_000, q_p=5e6, q_v=5e6, q_vib=1.0, r_tau=0.01)
-            time.sleep(0.5)
-            tester.publish("goal", goal)
+            def answered(after_tick: int) -> int:
+                """The update tick u of the optimiser's next answer (a schedule from u) from ``after_tick`` on."""
+                while not isinstance(event := tester.receive(10.0), Received) or event.message.first_tick < after_tick:
+                    pass
+                return event.message.first_tick
+
+            answered(0)
+            time.sleep(0.5)  # the optimiser hears the tester (its subscription has reached the tester's session)
+            tester.publish("goal", _goal(tester, 99, 1))
+            # Lockstep: the optimiser has answered update u, so a goal due at u + 49 is ahead of it (accepted), and
+            # the plant needs 50 more ticks (> 50 ms) before the update at u + 50 finds the goal's T passed.
+            tester.publish("goal", _goal(tester, 98, answered(1000) + 49))
             time.sleep(0.5)
         finally:
             tester.close()
-        assert run.wait() == 0, run.output
+        code = run.wait()
         r = run.result()["batting"]
     opt = r["nodes"]["optimiser"]
-    assert opt["counters"]["goals_rejected"] == 1
-    assert "optimiser" in run.log("optimiser") and "goal 99: expected T after the current time" in run.log("optimiser")
+    assert (opt["counters"].get("goals_rejected"), opt["counters"].get("goals_missed")) == (1, 1), opt
+    assert "goal 99: expected T after the current time" in run.log("optimiser")
     assert_batting_goals([g["position_error_m"] for g in r["goals"]], [g["velocity_error_mps"] for g in r["goals"]])
+    assert code == 1, run.output
+    last = opt["last_error"]
+    assert r["failures"] == [f"the optimiser rejected 1 goal (its last error: {last})",
+                             f"the optimiser missed 1 goal (its last error: {last})"], run.output
+    assert last.startswith("goal 98: its time T = ") and "passed before it could be planned for" in last
+    assert "run FAILED: the optimiser missed 1 goal" in run.output and "run complete" not in run.output
 
 
-def _states(payloads) -> np.ndarray:
-    """x at every tick, (ticks, 12), from (key, payload) pairs of a run: the State messages on tloc/<robot>/state."""
-    states = {}
-    for key, payload in payloads:
-        if keys.parse_key(key).topic == "state":
-            m = msg.State.decode(payload)
-            states[m.tick] = m.x
-    assert sorted(states) == list(range(len(states)))
-    return np.array([states[k] for k in range(len(states))])
+def _disturb(run, torque, at_s, until_s) -> list[str]:
+    return [sys.executable, "-m", "nodes.disturb", "--torque", *map(str, torque), "--at", str(at_s), "--until", str(until_s),
+            "--robot", run.robot, "--connect", run.endpoint, "--listen", f"tcp/127.0.0.1:{free_port()}"]
 
 
-def test_disturb_command_against_a_running_stack(tmp_path):
-    """The disturbance acts from the tick it names: the motion is the undisturbed run's up to it, and not after."""
+def test_two_disturb_commands_against_a_running_stack_both_act_from_their_tick(tmp_path):
+    """Two injectors at once: each is acknowledged, each is applied, and the motion leaves the run without it
+    exactly at its tick (every disturb process used to publish as ("disturb", 0): the second was taken
+    for a re-send of the first and dropped)."""
+    first, second = ((5.0, 0.0, 1.0), 2.0, 2.1), ((0.0, -4.0, 2.0), 2.5, 2.6)
     with launched(tmp_path, "--scenario", "batting") as run:
         _wait_for(lambda: _started(run), what="the run to start")
-        out = subprocess.run(
-            [sys.executable, "-m", "nodes.disturb", "--torque", "5", "0", "1", "--at", "2.0", "--until", "2.1",
-             "--robot", run.robot, "--connect", run.endpoint, "--listen", f"tcp/127.0.0.1:{free_port()}"],
-            cwd=ROOT, env=env(), capture_output=True, text=True, timeout=60,
-        )
-        assert out.returncode == 0, out.stdout + out.stderr
-        assert "acknowledged" in out.stderr
+        with processes(_disturb(run, *first), _disturb(run, *second)) as injectors:
+            outputs = [p.communicate(timeout=60)[0] for p in injectors]
+            assert [p.returncode for p in injectors] == [0, 0], outputs
+        assert all("acknowledged" in out for out in outputs), outputs
         assert run.wait() == 0, run.output
         r = run.result()["batting"]
-    assert r["nodes"]["plant"]["counters"]["disturbances_received"] == 1
-    disturbed = _states((m.key, m.data) for m in RecordingFile(r["recording"]).messages())
-    undisturbed = _states((m.key, m.payload) for m in run_scenario("batting"))  # in-process, the same node logic
-    assert disturbed.shape == undisturbed.shape == (scenario("batting").end_tick + 1, 12)
-    changed = np.flatnonzero(np.any(disturbed != undisturbed, axis=1))
-    # --at 2.0 s: the torque acts over tick 2000 (2.000-2.001 s), so State(2001) is the first to differ;
-    # from then on the motion differs.
-    np.testing.assert_array_equal(changed, np.arange(2001, len(disturbed)))
-    # Over that first millisecond the motors take the torque almost alone: Δθ̇ = τ·T_s/B (measured: within 0.5 %).
-    B = scenario("batting").params.robot.motor_inertia_kgm2
-    np.testing.assert_allclose(disturbed[2001, 9:] - undisturbed[2001, 9:], np.array([5.0, 0.0, 1.0]) * 1e-3 / B,
-                               rtol=0.01, atol=1e-6)
+    plant = r["nodes"]["plant"]["counters"]
+    assert plant["disturbances_received"] == 2
+    assert len([k for k in plant if k.startswith("disturbances_from.disturb-")]) == 2  # two identities
+    recorded = {m.tick: m.x for m in (msg.State.decode(item.data) for item in RecordingFile(r["recording"]).messages()
+                                      if item.key == f"tloc/{run.robot}/state")}
+    sc = scenario("batting")
+
+    def first_difference(*disturbances) -> int:
+        reference = MemoryStack(replace(sc, disturbances=tuple(ScriptedDisturbance(*d) for d in disturbances))).run()
+        return next(t for t in sorted(recorded) if not np.allclose(recorded[t], reference.trajectory[t], atol=1e-9, rtol=0))
+
+    assert first_difference() == 2001  # the first acts from tick 2000 on: State(2001) is the first it moves
+    assert first_difference(first) == 2501  # with the first alone the run is the same up to the second's tick
+    Path(r["recording"]).unlink()
 
 
 def test_nodes_find_each_other_only_through_configured_endpoints(tmp_path, params):
@@ -302,17 +335,96 @@ def test_help(module):
     [
         (["--latency-ms", "-1"], "--latency-ms: expected >= 0"),
         (["--scenario", "z"], "invalid choice"),
+        (["--robot", "a/*"], "--robot: 'a/*' contains '/'"),
     ],
 )
 def test_launch_bad_arguments(args, message):
     out = subprocess.run([sys.executable, "launch.py", *args], cwd=ROOT, env=env(), capture_output=True, text=True, timeout=60)
     assert out.returncode == 2 and message in out.stderr
+    assert out.stderr.count("\n") == 1 and "Traceback" not in out.stderr and out.stdout == "", out.stderr
 
 
-def test_disturb_bad_input():
-    out = subprocess.run([sys.executable, "-m", "nodes.disturb", "--torque", "nan", "0", "0", "--robot", unique_robot()],
+@pytest.mark.parametrize(
+    "module, args, message",
+    [
+        ("nodes.plant", ["--command-timeout-ms", "-5"], "argument --command-timeout-ms: expected a positive number, got -5"),
+        ("nodes.firmware", ["--robot", "a/*"], "argument --robot: robot name: 'a/*' contains '/'"),
+        ("nodes.optimiser", ["--zenoh-config", "/nonexistent.json5"], "argument --zenoh-config: expected a Zenoh JSON5 config"),
+        ("nodes.recorder", ["--listen", "tcp/127.0.0.1:99999"], "argument --listen: expected a port in 0..65535"),
+    ],
+)
+def test_node_bad_arguments(module, args, message):
+    out = subprocess.run([sys.executable, "-m", module, *args], cwd=ROOT, env=env(), capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2 and message in out.stderr and out.stderr.count("\n") == 1, out.stderr
+
+
+def _usage_error(capsys, *args: str) -> str:
+    """launch's checks in process (the same parse_args the command line runs): exit code 2, one line on stderr."""
+    import launch
+
+    with pytest.raises(SystemExit) as exit_:
+        launch.parse_args(list(args))
+    err = capsys.readouterr().err
+    assert exit_.value.code == 2 and err.count("\n") == 1, err
+    return err
+
+
+def test_launch_refuses_every_argument_it_cannot_run_with_before_it_starts(tmp_path, capsys):
+    a_file, a_dir = tmp_path / "file", tmp_path / "dir"
+    a_file.write_text("x")
+    a_dir.mkdir()
+    bad_config = tmp_path / "zenoh.json5"
+    bad_config.write_text("{ mode: ")
+    ok = ["--recordings", str(tmp_path / "rec")]
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        cases = [
+            (["--zenoh-config", str(tmp_path / "absent.json5")], "--zenoh-config: expected a Zenoh JSON5 config file"),
+            (["--zenoh-config", str(bad_config)], "not a configuration Zenoh can read"),
+            (["--port", "99999"], "--port: expected 0 (a free one) to 65535, got 99999"),
+            (["--port", "-1"], "--port: expected 0 (a free one) to 65535, got -1"),
+            (["--port", str(port)], f"--port: cannot listen on 127.0.0.1:{port}: Address already in use"),
+            (["--listen", f"tcp/127.0.0.1:{port}"], f"--listen: cannot listen on 127.0.0.1:{port}"),
+            (["--connect", "127.0.0.1:7447"], "--connect: expected an endpoint <tcp|udp|tls|quic|ws>/<host>:<port>"),
+            (["--connect", "tcp/127.0.0.1:0"], "--connect: expected a port in 1..65535"),
+            (["--listen", "tcp/localhost"], "--listen: expected an endpoint"),
+            (["--robot", "a/*"], "--robot: 'a/*' contains '/'"),
+            (["--recordings", str(a_file)], "--recordings: expected a writable directory, got"),
+            (["--recordings", "/proc"], "--recordings: expected a writable directory, got '/proc'"),  # not even root writes there
+            ([*ok, "--run-dir", str(a_file / "logs")], "--run-dir: expected a writable directory"),
+            ([*ok, "--json", str(a_dir)], "--json: expected a writable file"),
+            ([*ok, "--json", "/proc/result.json"], "--json: expected a writable file"),
+            (["--start-timeout-s", "-1"], "--start-timeout-s: expected a positive number of seconds, got -1.0"),
+            (["--run-timeout-s", "nan"], "--run-timeout-s: expected a positive number of seconds, got nan"),
+            (["--latency-ms", "300"], "--latency-ms: expected less than the earliest goal's T = 300 ms of scenario a"),
+            (["--scenario", "batting", "--latency-ms", "400"], "earliest goal's T = 400 ms of scenario batting"),
+        ]
+        for args, message in cases:
+            assert message in _usage_error(capsys, *args), args
+    assert not (a_dir / "result.json").exists() and a_file.read_text() == "x"  # the checks leave nothing behind
+    import launch
+
+    assert launch.parse_args([*ok, "--json", str(tmp_path / "r.json"), "--latency-ms", "299"]).latency_ms == 299
+    assert not (tmp_path / "r.json").exists()
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--torque", "nan", "0", "0"], "--torque: expected 3 finite numbers"),
+        (["--torque", "1e308", "0", "0"], "--torque: expected at most 1000 N m per axis (robot.max_disturbance_nm)"),
+        (["--torque", "1", "0", "0", "--at", "1e308"], "--at: expected a time in [0, 1e+06] s, got 1e+308"),  # was an OverflowError
+        (["--torque", "1", "0", "0", "--at", "1", "--until", "0.5"], "--until: expected a time after --at = 1.0 s"),
+        (["--torque", "1", "0", "0", "--connect", "localhost:7447"], "argument --connect: expected an endpoint"),
+        (["--torque", "1", "0", "0", "--timeout-s", "nan"], "argument --timeout-s: expected a positive number, got nan"),
+    ],
+)
+def test_disturb_bad_input(args, message):
+    out = subprocess.run([sys.executable, "-m", "nodes.disturb", *args, "--robot", unique_robot()],
                          cwd=ROOT, env=env(), capture_output=True, text=True, timeout=60)
-    assert out.returncode == 2 and "--torque: expected 3 finite numbers" in out.stderr
+    assert out.returncode == 2 and message in out.stderr and out.stderr.count("\n") == 1, out.stderr
 
 
 def test_launch_with_live_viewer_saves_a_complete_rerun_file(tmp_path):
@@ -326,3 +438,37 @@ def test_launch_with_live_viewer_saves_a_complete_rerun_file(tmp_path):
     assert blueprints == 1
     Path(r["rerun_file"]).unlink()
     Path(r["recording"]).unlink()
+
+
+@contextlib.contextmanager
+def _small_disk(path: Path, size: str):
+    """A tmpfs of ``size`` at ``path`` (needs root and mount; skips otherwise), unmounted on the way out."""
+    path.mkdir()
+    done = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(path)], capture_output=True, text=True)
+    if done.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here: {done.stderr.strip()}")
+    try:
+        yield path
+    finally:
+        subprocess.run(["umount", "-l", str(path)], check=True)
+
+
+def test_a_full_disk_fails_the_recording_not_the_run_and_says_where(tmp_path):
+    """The recording runs out of space mid-run: the recorder says so on Status and goes on counting what it cannot
+    write; launch keeps the result (it follows the goal-tick states live) and names the file and the cause. It
+    used to die with a traceback at close, and launch blamed the run ("ended before T")."""
+    with _small_disk(tmp_path / "small", "64k") as small, launched(tmp_path, "--scenario", "a", "--recordings", str(small)) as run:
+        code = run.wait()
+        r = run.result()["a"]
+        size = Path(r["recording"]).stat().st_size
+    assert code == 1, run.output
+    recorder = r["nodes"]["recorder"]
+    assert recorder["state"] == "FAILED" and recorder["counters"]["write_errors"] == 1
+    assert recorder["counters"]["unwritten"] > 0 and r["exit_codes"]["recorder"] == 1
+    assert r["failures"] == [f"the recording is incomplete: {recorder['counters']['unwritten']} messages not written "
+                             f"(cannot write the recording {r['recording']}: No space left on device; it ends at its "
+                             "last complete chunk, later messages are counted as unwritten)"], run.output
+    assert "Traceback" not in run.log("recorder") and size <= 64 * 1024
+    # The run itself went right, and its result is the lockstep one.
+    np.testing.assert_allclose(r["final_state"], run_experiment(scenario("a").params, "a")["final_state"], atol=1e-9, rtol=0)
+    assert r["peak_torque_nm"] is None and "peak |u| per axis: unknown (the recording is incomplete)" in run.output

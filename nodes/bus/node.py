@@ -18,7 +18,7 @@ import numpy as np
 from protocol import messages as msg
 from protocol.messages import Header, NodeState
 
-from nodes.bus.transport import Received, Rejected, Transport
+from nodes.bus.transport import Received, Rejected, Transport, argument_type
 
 __all__ = [
     "Output",
@@ -28,6 +28,8 @@ __all__ = [
     "install_stop_handler",
     "StopRequested",
     "node_parser",
+    "UsageParser",
+    "POSITIVE",
     "check_finite_vector",
     "Heartbeat",
     "housekeeping",
@@ -169,10 +171,28 @@ def install_stop_handler() -> None:
     signal.signal(signal.SIGINT, _stop)
 
 
+def _positive(text: str) -> float:
+    value = float(text)
+    if not (np.isfinite(value) and value > 0):
+        raise ValueError(f"expected a positive number, got {text}")
+    return value
+
+
+POSITIVE = argument_type(_positive, "positive number")
+"""argparse ``type`` of a duration or a limit: finite and > 0 (a NaN or negative timeout is a usage error)."""
+
+
+class UsageParser(argparse.ArgumentParser):
+    """argparse whose errors are one line on stderr and exit code 2: no usage block, never a traceback."""
+
+    def error(self, message: str):  # type: ignore[override]
+        self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
+
+
 def node_parser(prog: str, description: str) -> argparse.ArgumentParser:
     from nodes.bus.transport import add_bus_arguments
 
-    parser = argparse.ArgumentParser(prog=prog, description=description)
+    parser = UsageParser(prog=prog, description=description)
     add_bus_arguments(parser)
     parser.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
     return parser

@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from nodes.run.monitor import EXIT_OK, RunMonitor
+from nodes.run.monitor import EXIT_FAILED, EXIT_OK, RunMonitor
 from nodes.run.scenarios import Scenario
 from nodes.run.supervise import Child
 from protocol.messages import NodeState
@@ -54,6 +54,18 @@ def format_results(rows: list[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
+def _write_json(path: Path, document: dict[str, Any]) -> str | None:
+    """Write the result; why it could not be written, or None. (launch checked the path before the run,
+    nodes/run/arguments.py; a disk can still fill up meanwhile.)"""
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(document, indent=2))
+    except OSError as error:
+        return f"cannot write the result to {path}: {error.strerror or error}"
+    print(f"result written to {path}")
+    return None
+
+
 def report(args, sc: Scenario, mon: RunMonitor, children: dict[str, Child], code: int, interrupted: bool,
             wall_s: float, run_dir: Path, recording: Path | None, rerun_file: Path | None) -> int:
     if not args.no_progress:
@@ -61,7 +73,10 @@ def report(args, sc: Scenario, mon: RunMonitor, children: dict[str, Child], code
     rows = goal_results(mon)
     print(format_results(rows))
     rtf = mon.rtf()
-    print(f"peak |u| per axis: ({', '.join(f'{u:.1f}' for u in mon.peak_torque)}) N m"
+    # The commands come from the recording: from an incomplete one the peak would be a guess.
+    peak = None if recording is not None and mon.recording_incomplete else mon.peak_torque
+    print(("peak |u| per axis: unknown (the recording is incomplete)" if peak is None else
+           f"peak |u| per axis: ({', '.join(f'{u:.1f}' for u in peak)}) N m")
           + (f"; real-time factor {rtf:.2f}" if rtf else ""))
     node_reports = {name: {"state": NodeState(s.state).name, "counters": dict(s.counters), "last_error": s.last_error}
              for name, s in sorted(mon.status.items())}
@@ -69,40 +84,40 @@ def report(args, sc: Scenario, mon: RunMonitor, children: dict[str, Child], code
         # Per-topic detail (keys with a dot, e.g. the recorder's "state.bytes") stays in the JSON.
         counters = ", ".join(f"{k} {v}" for k, v in sorted(info["counters"].items()) if "." not in k)
         print(f"  {name:<9} {info['state']:<8} {counters}" + (f"  last error: {info['last_error']}" if info["last_error"] else ""))
-    exit_codes = {name: child.returncode() for name, child in children.items()}
-    if mon.lost:
-        print(f"liveliness lost during the run: {mon.lost}")
     reached = [r for r in rows if "reached_position_m" in r]
+    failures = [] if interrupted else mon.failures()
+    if failures and code == EXIT_OK:
+        code = EXIT_FAILED
     if args.json:
-        worst = max(reached, key=lambda r: r["position_error_m"]) if reached else {}
         result = {
-            **worst,
-            "peak_torque_nm": mon.peak_torque.tolist(),
+            **(max(reached, key=lambda r: r["position_error_m"]) if reached else {}),
+            "peak_torque_nm": None if peak is None else peak.tolist(),
             "goals": rows,
             "mode": args.mode,
             "latency_ms": args.latency_ms,
             "real_time_factor": rtf,
             "wall_s": wall_s,
-            "completed": mon.complete and children["plant"].returncode() == 0,
+            "completed": not failures and not interrupted,
+            "failures": failures,
             "interrupted": interrupted,
             "nodes": node_reports,
-            "exit_codes": exit_codes,
+            "exit_codes": {name: child.returncode() for name, child in children.items()},
             "failed_nodes": mon.failed,
             "rejected_by_launch": mon.rejected,
             "recording": str(recording) if recording else None,
             "rerun_file": str(rerun_file) if rerun_file else None,
             "machine": {"platform": platform.platform(), "cpus": os.cpu_count()},
         }
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps({"experiments": {sc.name: result}}, indent=2))
-        print(f"result written to {args.json}")
+        if (problem := _write_json(args.json, {"experiments": {sc.name: result}})) is not None:
+            failures.append(problem)
+            code = EXIT_FAILED if code == EXIT_OK else code
     print(f"node logs: {run_dir}")
     if recording is not None:
         print(f"recording: {recording}  (replay: python -m nodes.replay {recording}; figures: python -m nodes.report {recording})")
     if rerun_file is not None:
         print(f"Rerun view: {rerun_file}  (open it with: rerun {rerun_file})")
-    if mon.failed:
-        print(f"failed nodes: {mon.failed}")
+    for reason in failures:
+        print(f"run FAILED: {reason}")
     if code == EXIT_OK:
         print(f"run complete: {len(reached)} of {len(rows)} goals reached in {wall_s:.1f} s")
     return code
