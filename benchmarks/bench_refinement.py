@@ -44,7 +44,7 @@ SHRINK_PER_FRAME = 0.5
 
 def goals(params: Parameters, n_random: int, seed: int = 2014) -> list[tuple[np.ndarray, np.ndarray, float]]:
     """(p (3,) [m], v (3,) [m/s], T [s]): experiments a, b, elasticity, then n_random seeded reachable goals."""
-    out = [(e.p_m, e.v_mps, e.T_s) for e in map(params.experiment, ("a", "b", "elasticity"))]
+    out = [(e.p_m, e.v_mps, e.hit_time_s) for e in map(params.experiment, ("a", "b", "elasticity"))]
     robot, rng = params.robot, np.random.default_rng(seed)
     while len(out) < 3 + n_random:
         d = rng.normal(size=3)
@@ -87,7 +87,7 @@ def refinements(
 
 
 def run(params: Parameters, p, v, T_s: float, events, latency_ticks: int = 0) -> SimResult:
-    return simulate(robot=params.robot, plant=Plant.from_robot(params.robot), timing=params.timing, p=p, v=v, T_s=T_s,
+    return simulate(robot=params.robot, plant=Plant.from_robot(params.robot), timing=params.timing, p=p, v=v, hit_time_s=T_s,
                     goal_events=events, latency_ticks=latency_ticks)
 
 

@@ -27,7 +27,7 @@ import numpy as np
 from protocol import messages as msg
 from protocol.messages import Header
 
-from nodes.bus.node import Output, StopRequested, install_stop_handler, node_parser, setup_logging
+from nodes.bus.node import POSITIVE, Output, StopRequested, install_stop_handler, node_parser, setup_logging
 from nodes.run.scenarios import Scenario, add_scenario_arguments, scenario_from_args
 from nodes.bus.transport import Event, PeerAlive, Received, Transport
 
@@ -162,7 +162,7 @@ def run(state: GoalState, transport: Transport, *, timeout_s: float, resend_s: f
 def main(argv: list[str] | None = None) -> int:
     parser = node_parser("python -m nodes.goal", __doc__.split("\n\n")[0])
     add_scenario_arguments(parser)
-    parser.add_argument("--timeout-s", type=float, default=120.0, help="give up if the stack is not up by then (default: %(default)s)")
+    parser.add_argument("--timeout-s", type=POSITIVE, default=120.0, help="give up if the stack is not up by then (default: %(default)s)")
     args = parser.parse_args(argv)
     setup_logging(NODE, args.log_level)
     from nodes.bus.transport import ZenohTransport, bus_config_from_args

@@ -15,8 +15,8 @@ TINY = {
     "bench_stack.py": ["--quick"],
     "bench_record.py": ["--quick"],
     "bench_world.py": ["--repeat", "2"],
-    "bench_tracker.py": ["--throws", "1", "--repeat", "1"],
     "bench_refinement.py": ["--seeds", "1", "--random-goals", "0"],
+    "bench_tracker.py": ["--throws", "1", "--repeat", "1"],
 }
 
 
@@ -29,7 +29,8 @@ def test_help(script):
 
 @pytest.mark.timeout(600)
 @pytest.mark.parametrize("script", ["bench_optimiser.py", "bench_lqr.py", "bench_protocol.py", "bench_stack.py",
-                                    "bench_world.py", "bench_tracker.py", "bench_refinement.py"])
+                                    "bench_world.py", "bench_refinement.py",
+                                    "bench_tracker.py"])
 def test_tiny_run_writes_json(script, tmp_path):
     path = tmp_path / "out.json"
     out = subprocess.run([sys.executable, str(ROOT / "benchmarks" / script), *TINY[script], "--json", str(path)],
@@ -41,12 +42,12 @@ def test_tiny_run_writes_json(script, tmp_path):
         assert set(data["iteration_ms"]) == {"20", "30"} and data["plant_step_ms"] > 0
     if script == "bench_world.py":
         assert {"plant_step", "world_step no ball", "world_step contact"} <= set(data["median_us"])
+    if script == "bench_refinement.py":
+        assert len(data["runs"]) == 3 and set(data["summary"]) == {"warm", "restart"}
     if script == "bench_tracker.py":
         assert set(data["ms"]) == {"wall", "cpu"} and data["frames"] > 10
         assert set(data["ms"]["cpu"]) == {"filter", "rebound_cold", "frame"}
         assert all(v["p50"] > 0 for clock in data["ms"].values() for v in clock.values())
-    if script == "bench_refinement.py":
-        assert len(data["runs"]) == 3 and set(data["summary"]) == {"warm", "restart"}
     if script == "bench_stack.py":
         assert {"lockstep_rtf", "realtime_lateness_us", "missed_ticks"} <= set(data)
         assert set(data["realtime_lateness_us"]) == {"p50", "p99", "max"}

@@ -374,8 +374,8 @@ def test_warm_start_follows_a_moving_goal_better_than_restarting(params):
 
 def test_simulate_plays_goal_events(params):
     e = params.experiment("a")
-    plain = _run(params, e.p_m, e.v_mps, e.T_s)
-    # A new id at tick 0 replaces the (p, v, T_s) goal before the first update: the same run, to the bit.
+    plain = _run(params, e.p_m, e.v_mps, e.hit_time_s)
+    # A new id at tick 0 replaces the (p, v, hit_time_s) goal before the first update: the same run, to the bit.
     elsewhere = _run(params, [0.3, 0.0, 1.5], np.zeros(3), 0.6,
                      goal_events=[(0, Goal(p_m=e.p_m, v_mps=e.v_mps, T_tick=300, goal_id=1))])
     np.testing.assert_array_equal(elsewhere.x, plain.x)
@@ -383,7 +383,7 @@ def test_simulate_plays_goal_events(params):
     final = Goal(p_m=e.p_m + [0, 0.006, 0], v_mps=e.v_mps, T_tick=308, revision=5)
     events = [(50 * i, Goal(p_m=e.p_m + [0, 0.0012 * i, 0], v_mps=e.v_mps, T_tick=300 + 2 * i, revision=i))
               for i in range(1, 5)] + [(250, final)]
-    refined = _run(params, e.p_m, e.v_mps, e.T_s, goal_events=events)
+    refined = _run(params, e.p_m, e.v_mps, e.hit_time_s, goal_events=events)
     assert refined.goal is final and refined.x.shape == (309, 12) and refined.update_ticks == list(range(0, 301, 50))
     assert refined.position_error < 0.6e-3 and refined.velocity_error < 0.6e-3  # measured 0.20 mm, 0.18 mm/s
 
@@ -403,4 +403,4 @@ def test_simulate_plays_goal_events(params):
 def test_simulate_rejects_bad_goal_events(params, events, message):
     e = params.experiment("a")
     with pytest.raises(ValueError, match=message):
-        _run(params, e.p_m, e.v_mps, e.T_s, goal_events=events)
+        _run(params, e.p_m, e.v_mps, e.hit_time_s, goal_events=events)

@@ -13,8 +13,8 @@ ball id i + 1), one per slot of ``CATCH_SLOT_S``, released at the slot's
 start plus the throw's own phase. A slot holds the longest throw the game
 plays (release, the players' latest reach time and the intercept horizon,
 then the rest goal's 0.5 s). Its goals are not the hits (the tracker makes
-those from the camera) but a rest goal at the end of every slot but the
-last, so the robot is held upright between throws.
+those from the camera) but a rest goal at the end of every slot, so the
+robot is held upright between throws and to the end of the run.
 """
 
 from __future__ import annotations
@@ -171,7 +171,7 @@ def catch_scenario(throws: int = 1, seed: int = 0, camera: str = "default") -> S
         drawn.append(replace(throw, release_time_s=release_ns * 1e-9))
     rest = (0.0, 0.0, float(params.robot.pivot_m[2] + params.robot.arm_length_m))
     holds = tuple(ScenarioGoal(rest, (0.0, 0.0, 0.0), round((i + 1) * CATCH_SLOT_S, 3), params.weights)
-                  for i in range(throws - 1))
+                  for i in range(throws))
     return Scenario("catch", f"the ball game: {throws} generated throw(s), seed {seed}, {camera} camera", holds,
                     params=params, throws=tuple(drawn), camera=camera, seed=seed,
                     duration_s=round(throws * CATCH_SLOT_S, 3))
