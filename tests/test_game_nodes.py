@@ -80,7 +80,7 @@ def test_a_lockstep_throw_through_the_nodes_is_the_in_process_game(seed, camera)
     (got,) = _stack_results(stack, listener)
     assert_same_throw(got.as_dict(), expected.as_dict())
     c = stack.optimiser.health.counters
-    assert c["impacts"] == 1 and c["handovers"] == 1 and c["tracker_waits"] > 0
+    assert c["impacts"] == 1 and c["handovers"] >= 1 and c["tracker_waits"] > 0  # hit to rest (and rest to hold)
     assert stack.tracker.health.counters["revisions"] == len(expected.revisions)
     # Hit before T: the hit's schedule is dropped at the impact (as in the game); after T the rest's runs.
     before_T = expected.contact_time_s < expected.revisions[-1].T_tick * sc.params.timing.firmware_period_s
