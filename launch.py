@@ -41,7 +41,7 @@ from nodes.run.monitor import (EXIT_FAILED, EXIT_INTERRUPTED, NODES, RunMonitor,
                                follow, wait_alive)
 from nodes.run.placement import cpu_placement, format_placement, idle_cpus_awake  # noqa: E402
 from nodes.run.results import report  # noqa: E402
-from nodes.run.scenarios import CAMERAS, SCENARIOS, scenario_arguments, scenario_from_args  # noqa: E402
+from nodes.run.scenarios import SCENARIOS, add_ball_game_arguments, scenario_arguments, scenario_from_args  # noqa: E402
 from nodes.run.supervise import (CONTROL_NODES, OBSERVER_NICE, Child, claim_stem, free_port,  # noqa: E402
                                  lower_own_priority)
 
@@ -55,12 +55,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                 "python -m nodes.disturb --torque 10 0 2 --at 0.054 --connect <the endpoint launch prints>."),
     )
     parser.add_argument("--scenario", default="a", choices=SCENARIOS,
-                        help="a, b, c, elasticity, friction (the paper's Section 8), batting (8.5) or catch (the ball "
-                             "game: --throws generated throws) (default: %(default)s)")
-    parser.add_argument("--throws", type=int, default=1, help="catch: how many generated throws (default: %(default)s)")
-    parser.add_argument("--seed", type=int, default=0, help="catch: the throws' and the camera's seed (default: %(default)s)")
-    parser.add_argument("--camera", default="default", choices=CAMERAS,
-                        help="catch: the stereo camera of reference-ball.md, or a perfect one (default: %(default)s)")
+                        help="a, b, c, elasticity, friction (the paper's Section 8), batting (8.5), catch (the ball "
+                             "game: --throws generated throws) or throw (one: --release, --velocity) (default: %(default)s)")
+    add_ball_game_arguments(parser)
     parser.add_argument("--mode", default="lockstep", choices=("lockstep", "realtime"),
                         help="lockstep: deterministic, as fast as the machine allows; realtime: 1 kHz wall clock (default: %(default)s)")
     parser.add_argument("--latency-ms", type=int,

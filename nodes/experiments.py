@@ -348,7 +348,8 @@ def main_game(command: str, argv: Sequence[str]) -> int:
             game = _game(args.camera)
             check_throw(throw, world=game.ball_world, robot=game.params.robot)  # before compiling anything
             warm_up(game.params.robot, game.params.timing, settings.optimiser)
-            result = play_throw(game, throw, rng=np.random.default_rng(args.seed), settings=settings).as_dict()
+            # The camera draws as throw 0 of a catch seeded --seed does, and the stack's `throw` scenario.
+            result = play_throw(game, throw, rng=throw_rngs(args.seed, 0)[1], settings=settings).as_dict()
         except ValueError as error:
             parser.error(str(error))
         print(format_throw(result))

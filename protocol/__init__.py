@@ -13,15 +13,15 @@ Topics (``<robot>`` is the robot name, e.g. ``doggy``; rates in sim time)::
     tloc/<robot>/clock        Clock         clock master     1 kHz
       tick, sim_time_ns
     tloc/<robot>/state        State         plant            1 kHz
-      tick, sim_time_ns, x[12], bat_position[3], bat_velocity[3]
+      tick, sim_time_ns, x[12], bat_position[3], bat_velocity[3], impacts
     tloc/<robot>/update_state State         plant            20 Hz (update ticks)
       the State of every optimiser update tick again, for the optimiser
     tloc/<robot>/command      Command       firmware         1 kHz
       tick, torque[3], gain_schedule_id
     tloc/<robot>/gains        GainSchedule  optimiser        20 Hz (every 50 ms)
-      id, first_tick, N, gains[N,3,13], forecast[N+1,12], goal_id, timing
+      id, first_tick, N, gains[N,3,13], forecast[N+1,12], goal_id, timing, ends_at_impact
     tloc/<robot>/goal         Goal          goal             on change
-      id, revision, position[3], velocity[3], hit_time_ns, q_p, q_v, q_vib, r_tau
+      id, revision, position[3], velocity[3], hit_time_ns, q_p, q_v, q_vib, r_tau, ends_at_impact
     tloc/<robot>/disturbance  Disturbance   scenario/tests   on injection
       torque[3], start_ns, end_ns (None = open)
     tloc/<robot>/throw        Throw         goal (thrower)   per throw, before tick 0

@@ -55,7 +55,7 @@ def test_batting_reaches_every_goal():
 
 
 def test_scenarios_are_the_papers():
-    assert set(SCENARIOS) == {"a", "b", "c", "elasticity", "friction", "batting", "catch"}
+    assert set(SCENARIOS) == {"a", "b", "c", "elasticity", "friction", "batting", "catch", "throw"}
     assert scenario("c").disturbances[0].torque_nm == (10.0, 0.0, 2.0)
     assert scenario("friction").friction and not scenario("a").friction
     with pytest.raises(ValueError, match="unknown scenario 'x'"):

@@ -385,6 +385,13 @@ def test_help(module):
         (["--scenario", "z"], "invalid choice"),
         (["--scenario", "catch", "--throws", "0"], "--throws: expected an integer >= 1, got 0"),
         (["--scenario", "catch", "--camera", "blurry"], "invalid choice"),
+        (["--scenario", "throw", "--release", "3.9", "-0.6", "-1", "--velocity", "-3.4", "0.9", "6.2"],
+         "Throw.release_m: the ball's centre at z = -1.0 m is below the ground"),
+        (["--scenario", "throw", "--release", "3.9", "-0.6", "1.2", "--velocity", "-3.4", "nan", "6.2"],
+         "Throw.velocity_mps: expected 3 finite numbers"),
+        (["--scenario", "throw", "--release", "3.9", "-0.6", "1.2", "--velocity", "-3.4", "0.9", "6.2",
+          "--target", "0.2", "0", "1.5"], "Throw.target_m: [0.2, 0.0, 1.5] is inside the robot's reach"),
+        (["--scenario", "throw"], "--scenario throw: expected --release X Y Z and --velocity VX VY VZ"),
         (["--robot", "a/*"], "--robot: 'a/*' contains '/'"),
     ],
 )
