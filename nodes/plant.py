@@ -441,6 +441,14 @@ def run_realtime(state: PlantState, transport: Transport, *, command_timeout_s: 
     }
 
 
+def warm_up_world(world: World) -> None:
+    """Compile the world's contact and impact kernels: a ball 1 mm off the upright bat, flying into it."""
+    x = np.zeros(12)
+    reach, bat = world.reach_m, world.robot.pivot_m + np.array([0.0, 0.0, world.robot.arm_length_m])
+    ball = np.concatenate([bat + np.array([reach + 1e-3, 0.0, 0.0]), [-5.0, 0.0, 0.0]])
+    world_step(world, throw_ball(world, WorldState(x=x), ball_id=1, ball_state=ball), np.zeros(3), None, 1e-3, t_s=0.0)
+
+
 def ball_game(sc, plant: Plant) -> BallGame:
     """The world of a ball-game scenario: the default ball world with the scenario's camera, on ``plant``."""
     from tloc_core.ball import default_ball_world
@@ -500,6 +508,8 @@ def main(argv: list[str] | None = None) -> int:
                        game=ball_game(sc, plant) if sc.ball_game else None)
     try:
         plant_step(plant, state.x, np.zeros(3), None, 1e-3)  # compile before announcing 'ready'
+        if state.game is not None:
+            warm_up_world(state.game.world)
         settle_after_warm_up()
         transport.announce()
         transport.publish("status", status_message(state.health, state.header("status"), 0))
