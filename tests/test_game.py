@@ -95,8 +95,6 @@ def test_goal_revisions_every_frame_with_warm_starts(perfect_throw, params):
     assert np.all(np.diff(ticks) == period)
     assert ticks[-1] + period >= r.revisions[-1].T_tick - GameSettings().min_refinement_lead_s * 1e3
     assert [rv.revision for rv in r.revisions] == list(range(len(r.revisions)))
-    # m_eff from the forecast once there is one, i.e. from the second revision on.
-    assert [rv.forecast_q for rv in r.revisions] == [False] + [True] * (len(r.revisions) - 1)
     # Warm start: the initial guess runs once for the hit goal and once for the rest goal, not per revision.
     assert len(r.revisions) > 10 and guess_calls == 2
 

@@ -10,16 +10,20 @@ At an update tick (k mod 50 = 0) the order is fixed, and a distributed run repro
 
 1. camera frame: the ball centre measured at t = k Δt (``camera.camera_frame``, the game's seeded rng),
    while the ball flies unhit and the hit is still ahead (no frame before the release);
-2. tracker: ``tracker.tracker_update`` with that frame;
-3. goal revision: on an initialised track, the inverse rebound (``rebound.inverse_rebound``) from the
-   estimate to the target gives the Intercept (T, p, v, n, m_eff). If it is playable and T lies after
-   tick k, the hit goal is sent: the first as a new goal id, then the same id with the next revision
-   (new p, v, T) at every frame while the robot already moves. An unplayable intercept sends nothing:
-   before the first goal the robot stays at rest, afterwards it keeps following the last goal.
-   m_eff is taken at q(T) of the optimiser's latest forecast (the last hit schedule's x*_N, the
-   configuration the plan reaches at T); before the first schedule, at the least-motion inverse
-   kinematics of p from the current q. As the iterations converge the forecast, and with it m_eff,
-   converges (the result reports the estimate at every revision and the true m_eff at contact);
+2. tracker: ``tracker.tracker_step`` (the function the tracker node shares): the filter takes the frame,
+   and on an initialised track the inverse rebound (``rebound.inverse_rebound``, warm-started from the
+   track's last intercept) gives the Intercept (T, p, v, n, m_eff) to the target. m_eff is taken at
+   q(T) of the optimiser's latest hit schedule's forecast (``rebound.forecast_configuration`` at the
+   previous intercept's T, the configuration the plan reaches there); before the first schedule, at
+   the least-motion inverse kinematics of p from upright. As the iterations converge the forecast, m_eff
+   converges with it (the result keeps the estimate of every revision; the impact has the true one);
+3. goal revision (``refinement_declined``): if the intercept is playable and T lies after tick k, the
+   hit goal is sent: the first as a new goal id, then the same id with the next revision (new p, v, T)
+   at every frame while the robot already moves. Nothing is sent for an unplayable intercept (before
+   the first goal the robot stays at rest, afterwards it keeps the last goal), nor for a refinement
+   whose T is less than ``min_refinement_lead_s`` ahead; once a throw is taken on, a refinement whose
+   only fault is a bat speed above the players' limit is still sent, up to
+   ``refinement_max_bat_speed_mps``;
 4. optimiser update: after an impact since the last update, ``forget_disturbance`` first (an impact is
    no constant torque); then one Algorithm 1 iteration from the measured state x_k, latency 0. When the
    hit goal's T comes before the next update (its last update), the rest goal follows as a hand-over,
@@ -73,13 +77,13 @@ from .kinematics import f_kin
 from .optimiser import Goal, InitialGuess, Optimiser, OptimiserSettings
 from .params import Parameters, Weights
 from .plant import Plant
-from .rebound import Intercept, ReboundSettings, inverse_rebound
+from .rebound import Intercept, ReboundSettings
 from .schedule import GainSchedule
 from .throws import Throw, check_throw, random_throw
-from .tracker import Track, TrackerSettings, tracker_update
+from .tracker import TrackerSettings, TrackerState, tracker_step
 from .world import BallPhase, World, WorldState, throw_ball, world_step
 
-__all__ = ["Game", "GameSettings", "Revision", "ThrowResult", "make_game", "goal_from_intercept",
+__all__ = ["Game", "GameSettings", "Revision", "ThrowResult", "make_game", "goal_from_intercept", "refinement_declined",
            "closest_approach_m", "play_throw", "generated_throw", "throw_rngs", "catch_summary"]
 
 _LANDING_SAMPLE_S = 1e-3
@@ -172,7 +176,6 @@ class Revision:
         T_s: the intercept's hit time [s]; T_tick the goal's tick.
         p_m, v_mps: the intercept's bat position and velocity at T_s, (3,) [m, m/s].
         effective_mass_kg: the m_eff estimate the bat's normal speed was computed with [kg].
-        forecast_q: whether m_eff was taken at the optimiser's forecast (else at the inverse kinematics).
     """
 
     tick: int
@@ -182,7 +185,6 @@ class Revision:
     p_m: np.ndarray
     v_mps: np.ndarray
     effective_mass_kg: float
-    forecast_q: bool
 
 
 @dataclass(frozen=True)
@@ -349,24 +351,7 @@ class _Firmware:
         return firmware_step(self.active, tick, x)[0]
 
 
-def _intercept(game: Game, track: Track, throw: Throw, *, q_at_T: np.ndarray | None, q_now: np.ndarray,
-               previous: Intercept | None, settings: GameSettings) -> Intercept:
-    """The frame's intercept, its fixed point started from the previous one; if that gives no playable
-    hit, from the cold start too: a noisy early estimate may have put the previous one on another
-    branch of the fixed point (another side of the sphere), where the warm start would keep it."""
-    def solve(start: Intercept | None) -> Intercept:
-        return inverse_rebound(track.state, track.time_s, throw.target_m, world=game.ball_world,
-                               robot=game.params.robot, model=game.model, q_at_T=q_at_T, q_now=q_now,
-                               previous=start, settings=settings.rebound)
-
-    found = solve(previous)
-    if found.playable or previous is None:
-        return found
-    cold = solve(None)
-    return cold if cold.playable else found
-
-
-def _declined(found: Intercept, *, tick: int, dt: float, committed: bool, settings: GameSettings) -> str:
+def refinement_declined(found: Intercept, *, tick: int, dt: float, committed: bool, settings: GameSettings) -> str:
     """Why the frame's intercept sends no goal ("" if it does).
 
     A throw is taken on when its intercept is playable. Once taken on, a refinement whose only fault is
@@ -412,10 +397,9 @@ def play_throw(game: Game, throw: Throw, *, rng: np.random.Generator,
     firmware = _Firmware()
     release_tick = math.ceil(throw.release_time_s / dt - 1e-9)
     state = WorldState(x=np.zeros(12))
-    track: Track | None = None
+    tracker = TrackerState()
     revisions: list[Revision] = []
     declined: list[tuple[int, str]] = []  # (tick, why) of the frames whose intercept sent no goal
-    intercept: Intercept | None = None  # the last playable one: the next frame's fixed point starts there
     reason = "no camera frame measured the ball"
     hit_schedule: GainSchedule | None = None
     hit_goal: Goal | None = None
@@ -440,14 +424,13 @@ def play_throw(game: Game, throw: Throw, *, rng: np.random.Generator,
                 frame = camera_frame(ball_world.camera, state.ball_state[:3], time_s=k * dt, ball_id=state.ball_id,
                                      rng=rng)
                 frames, frames_seen = frames + 1, frames_seen + frame.seen
-                track, _ = tracker_update(track, frame, world=ball_world, settings=settings.tracker)
-                if track is not None and track.initialised and track.time_s == k * dt:
-                    q_T = None if hit_schedule is None else hit_schedule.forecast[-1, :3]
-                    found = _intercept(game, track, throw, q_at_T=q_T, q_now=state.x[:3], previous=intercept,
-                                       settings=settings)
-                    why = _declined(found, tick=k, dt=dt, committed=hit_goal is not None, settings=settings)
+                tracker, _, found = tracker_step(tracker, frame, target_m=throw.target_m, world=ball_world,
+                                                 robot=robot, model=game.model, forecast=hit_schedule, tick_s=dt,
+                                                 settings=settings.tracker, rebound_settings=settings.rebound)
+                if found is not None:
+                    why = refinement_declined(found, tick=k, dt=dt, committed=hit_goal is not None,
+                                              settings=settings)
                     if not why:
-                        intercept = found
                         revision = len(revisions)
                         if hit_id is None or not settings.warm_start:
                             hit_id = next(optimiser_ids)
@@ -456,7 +439,7 @@ def play_throw(game: Game, throw: Throw, *, rng: np.random.Generator,
                                                        weights=params.weights)
                         optimiser.set_goal(hit_goal)
                         revisions.append(Revision(k, revision, found.T_s, hit_goal.T_tick, found.p_m, found.v_mps,
-                                                  found.effective_mass_kg, q_T is not None))
+                                                  found.effective_mass_kg))
                     else:
                         reason = why
                         declined.append((k, why))
