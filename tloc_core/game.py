@@ -72,6 +72,7 @@ from .ball import BallWorld, flight_path, flight_step
 from .camera import camera_frame
 from .dynamics import Model
 from .firmware import firmware_step
+from .impact import Impact
 from .initial_guess import straight_line_forecast
 from .kinematics import f_kin
 from .optimiser import Goal, InitialGuess, Optimiser, OptimiserSettings
@@ -213,7 +214,7 @@ class ThrowResult:
     playable: bool
     reason: str
     revisions: tuple[Revision, ...]
-    impact: Any
+    impact: Impact | None
     contact_time_s: float | None
     landing_error_m: float | None
     peak_torque_nm: np.ndarray
@@ -302,17 +303,16 @@ def goal_from_intercept(intercept: Intercept, *, tick: int, dt: float, goal_id: 
 
 def closest_approach_m(path_m: np.ndarray, point_m: np.ndarray) -> float:
     """Smallest distance [m] between the polyline path_m (K, 3) and point_m (3,), over its segments."""
+    if len(path_m) == 1:
+        return float(np.linalg.norm(path_m[0] - point_m))
     a, b = path_m[:-1], path_m[1:]
     d = b - a
     dd = np.einsum("ij,ij->i", d, d)
     sigma = np.clip(np.einsum("ij,ij->i", point_m - a, d) / np.where(dd > 0.0, dd, 1.0), 0.0, 1.0)
-    closest = a + sigma[:, None] * d
-    if len(path_m) == 1:
-        closest = path_m
-    return float(np.min(np.linalg.norm(closest - point_m, axis=1)))
+    return float(np.min(np.linalg.norm(a + sigma[:, None] * d - point_m, axis=1)))
 
 
-def _landing_error_m(world: World, impact, target_m: np.ndarray) -> float:
+def _landing_error_m(world: World, impact: Impact, target_m: np.ndarray) -> float:
     """The post-contact flight from the impact, sampled every 1 ms until the ground: its closest approach."""
     s = np.concatenate([impact.ball_position_m, impact.ball_velocity_after_mps])
     path = flight_path(world.ball, s, _LANDING_SAMPLE_S, round(_LANDING_HORIZON_S / _LANDING_SAMPLE_S))
@@ -370,15 +370,101 @@ def refinement_declined(found: Intercept, *, tick: int, dt: float, committed: bo
     return ""
 
 
-def _set_rest_goal(game: Game, optimiser: Optimiser, hit: Goal, goal_id: int, settings: GameSettings) -> int:
-    """Make the rest goal (upright, zero velocity, due rest_after_hit_s after the hit) the optimiser's; its tick."""
-    tick = hit.T_tick + round(settings.rest_after_hit_s / game.params.timing.firmware_period_s)
-    optimiser.set_goal(Goal(p_m=game.rest_position_m, v_mps=np.zeros(3), T_tick=tick, weights=game.params.weights,
-                            goal_id=goal_id))
-    return tick
-
-
 # ------------------------------------------------------------------ one throw
+
+class _Run:
+    """The mutable state of one throw's run, one method per step of the update tick (module docstring)."""
+
+    def __init__(self, game: Game, throw: Throw, rng: np.random.Generator, settings: GameSettings) -> None:
+        self.game, self.throw, self.rng, self.settings = game, throw, rng, settings
+        params = game.params
+        self.dt, self.period = params.timing.firmware_period_s, params.timing.ticks_per_update
+        self.optimiser = Optimiser(params.robot, params.timing, settings=settings.optimiser,
+                                   initial_guess=game.initial_guess)
+        self.firmware = _Firmware()
+        self.state = WorldState(x=np.zeros(12))
+        self.tracker = TrackerState()
+        self.revisions: list[Revision] = []
+        self.declined: list[tuple[int, str]] = []  # (tick, why) of the frames whose intercept sent no goal
+        self.reason = "no camera frame measured the ball"
+        self.hit_schedule: GainSchedule | None = None  # the latest schedule for the hit: q(T) for m_eff
+        self.hit_goal: Goal | None = None
+        self.hit_id: int | None = None
+        self.rest_tick: int | None = None
+        self.handed_over = False  # the rest goal is the optimiser's
+        self.forget = False  # an impact since the last update
+        self.optimiser_ids = iter(range(1, 1 << 30))  # goal ids as the optimiser sees them
+        self.frames = self.frames_seen = 0
+
+    def frame(self, k: int) -> None:
+        """1. the camera frame, 2. tracker_step, 3. the goal revision, if the hit is still ahead."""
+        state, hit = self.state, self.hit_goal
+        if state.phase is not BallPhase.FLYING or self.handed_over or (hit is not None and hit.T_tick <= k):
+            return
+        game, settings, dt = self.game, self.settings, self.dt
+        frame = camera_frame(game.ball_world.camera, state.ball_state[:3], time_s=k * dt, ball_id=state.ball_id,
+                             rng=self.rng)
+        self.frames, self.frames_seen = self.frames + 1, self.frames_seen + frame.seen
+        self.tracker, _, found = tracker_step(self.tracker, frame, target_m=self.throw.target_m,
+                                              world=game.ball_world, robot=game.params.robot, model=game.model,
+                                              forecast=self.hit_schedule, tick_s=dt, settings=settings.tracker,
+                                              rebound_settings=settings.rebound)
+        if found is None:
+            return
+        why = refinement_declined(found, tick=k, dt=dt, committed=hit is not None, settings=settings)
+        if why:
+            self.reason = why
+            self.declined.append((k, why))
+            return
+        revision = len(self.revisions)
+        if self.hit_id is None or not settings.warm_start:
+            self.hit_id = next(self.optimiser_ids)
+        self.hit_goal = goal_from_intercept(found, tick=k, dt=dt, goal_id=self.hit_id,
+                                            revision=revision if settings.warm_start else 0,
+                                            weights=game.params.weights)
+        self.optimiser.set_goal(self.hit_goal)
+        self.revisions.append(Revision(k, revision, found.T_s, self.hit_goal.T_tick, found.p_m, found.v_mps,
+                                       found.effective_mass_kg))
+
+    def update(self, k: int) -> None:
+        """4. the optimiser update, and the rest goal once the hit is due (hand-over at its last update)."""
+        optimiser, hit = self.optimiser, self.hit_goal
+        if hit is not None and not self.handed_over and hit.T_tick <= k:
+            # T on this update tick: the rest goal is planned from the measured state, as any new goal.
+            self._rest(hit)
+        goal = optimiser.goal
+        if goal is None or goal.T_tick <= k:
+            return
+        if self.forget:
+            optimiser.forget_disturbance()
+            self.forget = False
+        schedule = optimiser.update(self.state.x, k)
+        self.firmware.hand(schedule)
+        if not self.handed_over:
+            self.hit_schedule = schedule
+            if goal.T_tick < k + self.period:
+                # Its last update: the hand-over, from the state the schedule forecasts at T.
+                self._rest(goal)
+                self.firmware.hand(optimiser.update(schedule.forecast[-1], goal.T_tick, measured=False))
+
+    def _rest(self, hit: Goal) -> None:
+        """Make the rest goal (upright, zero velocity, due rest_after_hit_s after the hit) the optimiser's."""
+        self.rest_tick = hit.T_tick + round(self.settings.rest_after_hit_s / self.dt)
+        self.optimiser.set_goal(Goal(p_m=self.game.rest_position_m, v_mps=np.zeros(3), T_tick=self.rest_tick,
+                                     weights=self.game.params.weights, goal_id=next(self.optimiser_ids)))
+        self.handed_over = True
+
+    def step(self, k: int) -> np.ndarray:
+        """The firmware's command and the world step over [k, k + 1); returns u (3,) [N m]."""
+        u = self.firmware.command(k, self.state.x)
+        hit_before = self.state.impact is not None
+        self.state = world_step(self.game.world, self.state, u, None, self.dt, t_s=k * self.dt)
+        if self.state.impact is not None and not hit_before:
+            self.forget = True
+            if self.hit_goal is not None:
+                self.firmware.end_goal(self.hit_goal.goal_id)
+        return u
+
 
 def play_throw(game: Game, throw: Throw, *, rng: np.random.Generator,
                settings: GameSettings = GameSettings()) -> ThrowResult:
@@ -388,101 +474,38 @@ def play_throw(game: Game, throw: Throw, *, rng: np.random.Generator,
         ValueError: the throw is not physically possible (``throws.check_throw``: NaN, below the
             ground, a release or target inside the robot's reach) or has ball id 0.
     """
-    params, world, ball_world = game.params, game.world, game.ball_world
-    robot, dt, period = params.robot, params.timing.firmware_period_s, params.timing.ticks_per_update
-    throw = check_throw(throw, world=ball_world, robot=robot)
+    world, robot, dt = game.world, game.params.robot, game.params.timing.firmware_period_s
+    throw = check_throw(throw, world=game.ball_world, robot=robot)
     if throw.ball_id < 1:
         raise ValueError(f"Throw.ball_id: expected >= 1 in a game (0 means no ball), got {throw.ball_id}")
-    optimiser = Optimiser(robot, params.timing, settings=settings.optimiser, initial_guess=game.initial_guess)
-    firmware = _Firmware()
+    run = _Run(game, throw, rng, settings)
     release_tick = math.ceil(throw.release_time_s / dt - 1e-9)
-    state = WorldState(x=np.zeros(12))
-    tracker = TrackerState()
-    revisions: list[Revision] = []
-    declined: list[tuple[int, str]] = []  # (tick, why) of the frames whose intercept sent no goal
-    reason = "no camera frame measured the ball"
-    hit_schedule: GainSchedule | None = None
-    hit_goal: Goal | None = None
-    rest_tick: int | None = None
-    handed_over = False
-    optimiser_ids = iter(range(1, 1 << 30))  # goal ids as the optimiser sees them
-    hit_id: int | None = None
-    forget = False
-    frames = frames_seen = 0
-    xs, us, balls = [state.x], [], [np.full(6, np.nan)]
-    end_tick = release_tick + round((ball_world.players.reach_time_s[1] + settings.rebound.horizon_s) / dt)
+    end_tick = release_tick + round((game.ball_world.players.reach_time_s[1] + settings.rebound.horizon_s) / dt)
+    xs, us, balls = [run.state.x], [], [np.full(6, np.nan)]
     k = 0
-    while k < (end_tick if rest_tick is None else rest_tick):
-        if hit_goal is None and state.phase is BallPhase.LANDED:
+    while k < (end_tick if run.rest_tick is None else run.rest_tick):
+        if run.hit_goal is None and run.state.phase is BallPhase.LANDED:
             break  # nothing was sent and the ball is down: the robot stayed at rest
         if k == release_tick:
             s = flight_step(world.ball, throw.state, k * dt - throw.release_time_s)
-            state = throw_ball(world, state, ball_id=throw.ball_id, ball_state=s)
-        if k % period == 0:
-            # 1. camera frame, 2. tracker, 3. goal revision (module docstring)
-            if state.phase is BallPhase.FLYING and not handed_over and (hit_goal is None or hit_goal.T_tick > k):
-                frame = camera_frame(ball_world.camera, state.ball_state[:3], time_s=k * dt, ball_id=state.ball_id,
-                                     rng=rng)
-                frames, frames_seen = frames + 1, frames_seen + frame.seen
-                tracker, _, found = tracker_step(tracker, frame, target_m=throw.target_m, world=ball_world,
-                                                 robot=robot, model=game.model, forecast=hit_schedule, tick_s=dt,
-                                                 settings=settings.tracker, rebound_settings=settings.rebound)
-                if found is not None:
-                    why = refinement_declined(found, tick=k, dt=dt, committed=hit_goal is not None,
-                                              settings=settings)
-                    if not why:
-                        revision = len(revisions)
-                        if hit_id is None or not settings.warm_start:
-                            hit_id = next(optimiser_ids)
-                        hit_goal = goal_from_intercept(found, tick=k, dt=dt, goal_id=hit_id,
-                                                       revision=revision if settings.warm_start else 0,
-                                                       weights=params.weights)
-                        optimiser.set_goal(hit_goal)
-                        revisions.append(Revision(k, revision, found.T_s, hit_goal.T_tick, found.p_m, found.v_mps,
-                                                  found.effective_mass_kg))
-                    else:
-                        reason = why
-                        declined.append((k, why))
-            # 4. optimiser update (and the rest goal once the hit is due)
-            if hit_goal is not None and not handed_over and hit_goal.T_tick <= k:
-                # T on this update tick: the rest goal is planned from the measured state, as any new goal.
-                rest_tick = _set_rest_goal(game, optimiser, hit_goal, next(optimiser_ids), settings)
-                handed_over = True
-            goal = optimiser.goal
-            if goal is not None and goal.T_tick > k:
-                if forget:
-                    optimiser.forget_disturbance()
-                    forget = False
-                schedule = optimiser.update(state.x, k)
-                firmware.hand(schedule)
-                if not handed_over:
-                    hit_schedule = schedule
-                if not handed_over and goal.T_tick < k + period:
-                    # Its last update: the hand-over, from the state the schedule forecasts at T.
-                    rest_tick = _set_rest_goal(game, optimiser, goal, next(optimiser_ids), settings)
-                    firmware.hand(optimiser.update(schedule.forecast[-1], goal.T_tick, measured=False))
-                    handed_over = True
-        u = firmware.command(k, state.x)
-        hit_before = state.impact is not None
-        state = world_step(world, state, u, None, dt, t_s=k * dt)
-        xs.append(state.x)
-        us.append(u)
-        balls.append(np.full(6, np.nan) if state.ball_state is None else state.ball_state)
-        if state.impact is not None and not hit_before:
-            forget = True
-            if hit_goal is not None:
-                firmware.end_goal(hit_goal.goal_id)
+            run.state = throw_ball(world, run.state, ball_id=throw.ball_id, ball_state=s)
+        if k % run.period == 0:
+            run.frame(k)
+            run.update(k)
+        us.append(run.step(k))
+        xs.append(run.state.x)
+        balls.append(np.full(6, np.nan) if run.state.ball_state is None else run.state.ball_state)
         k += 1
-    impact = state.impact
-    landing = None if impact is None else _landing_error_m(world, impact, throw.target_m)
-    rest_error = float(np.linalg.norm(f_kin(robot, state.x[:3]) - game.rest_position_m))
+    state, impact = run.state, run.state.impact
     u = np.array(us).reshape(-1, 3)
-    return ThrowResult(throw=throw, playable=bool(revisions), reason="" if revisions else reason,
-                       revisions=tuple(revisions), impact=impact, contact_time_s=state.contact_time_s,
-                       landing_error_m=landing, peak_torque_nm=np.max(np.abs(u), axis=0, initial=0.0),
-                       rest_error_m=rest_error, end_tick=k, frames=frames, frames_seen=frames_seen,
-                       declined=tuple(declined), x=np.array(xs),
-                       u=u, ball=np.array(balls))
+    return ThrowResult(
+        throw=throw, playable=bool(run.revisions), reason="" if run.revisions else run.reason,
+        revisions=tuple(run.revisions), impact=impact, contact_time_s=state.contact_time_s,
+        landing_error_m=None if impact is None else _landing_error_m(world, impact, throw.target_m),
+        peak_torque_nm=np.max(np.abs(u), axis=0, initial=0.0),
+        rest_error_m=float(np.linalg.norm(f_kin(robot, state.x[:3]) - game.rest_position_m)), end_tick=k,
+        frames=run.frames, frames_seen=run.frames_seen, declined=tuple(run.declined), x=np.array(xs), u=u,
+        ball=np.array(balls))
 
 
 # ------------------------------------------------------------------ sequences
