@@ -104,9 +104,9 @@ class GameSettings:
         rebound: the intercept's search ranges and tolerances.
         min_refinement_lead_s: a refinement whose T is less than this ahead is not sent: the robot keeps the
             previous revision. A goal moved shortly before T is chased by the steepest final gains: on 100
-            default-camera throws (seed 1) the largest peak torque was 915 N m with no such limit (a revision
-            2 ms before T), 308 N m with 20 or 30 ms, 79 N m with 45 ms, at a landing error median of 42,
-            44 and 53 mm (docs/model-and-verification.md, "The ball game") [s].
+            default-camera throws (seed 1), with 0 / 20 / 30 / 45 ms the largest peak torque was
+            915 / 308 / 308 / 79 N m and the landing error median 43 / 42 / 44 / 53 mm
+            (docs/model-and-verification.md, "The ball game") [s].
         refinement_max_bat_speed_mps: once a throw is taken on (bat speed <= the players' limit), a
             refinement needing up to this bat speed is still sent [m/s].
     """
@@ -535,9 +535,11 @@ def _distribution(values: Sequence[float]) -> dict[str, float | None]:
 
 def catch_summary(results: Sequence[ThrowResult]) -> dict[str, Any]:
     """hit_rate, landing_error_m (over hits) and peak torque (max over axes, per throw) median/p95/max,
-    rest_error_m, the bat's errors at contact against the last revision (``ThrowResult.bat_errors``), and how the m_eff estimate converges (relative error to the m_eff at contact
-    of the first and of the last revision, median/p95/max over hits)."""
+    rest_error_m, the bat's errors at contact against the last revision (``ThrowResult.bat_errors``),
+    and how the m_eff estimate converges (relative error to the m_eff at contact of the first and of
+    the last revision, median/p95/max over hits)."""
     hits = [r for r in results if r.hit]
+    bat = [e for e in (r.bat_errors() for r in hits) if e is not None]
     first = [abs(r.revisions[0].effective_mass_kg / r.impact.effective_mass_kg - 1.0) for r in hits if r.revisions]
     last = [abs(r.revisions[-1].effective_mass_kg / r.impact.effective_mass_kg - 1.0) for r in hits if r.revisions]
     return {
@@ -549,8 +551,8 @@ def catch_summary(results: Sequence[ThrowResult]) -> dict[str, Any]:
         "peak_torque_per_axis_max_nm": np.max([r.peak_torque_nm for r in results], axis=0).tolist()
         if results else None,
         "rest_error_m": _distribution([r.rest_error_m for r in results]),
-        "bat_position_error_m": _distribution([r.bat_errors()[0] for r in hits]),
-        "bat_velocity_error_mps": _distribution([r.bat_errors()[1] for r in hits]),
+        "bat_position_error_m": _distribution([e[0] for e in bat]),
+        "bat_velocity_error_mps": _distribution([e[1] for e in bat]),
         "goal_revisions": _distribution([len(r.revisions) for r in results]),
         "effective_mass_relative_error_first_revision": _distribution(first),
         "effective_mass_relative_error_last_revision": _distribution(last),
