@@ -14,12 +14,9 @@ TINY = {
     "bench_protocol.py": ["--repeat", "1"],
     "bench_stack.py": ["--quick"],
     "bench_record.py": ["--quick"],
-<<<<<<< HEAD
     "bench_world.py": ["--repeat", "2"],
     "bench_tracker.py": ["--throws", "1", "--repeat", "1"],
-=======
     "bench_refinement.py": ["--seeds", "1", "--random-goals", "0"],
->>>>>>> movinggoal
 }
 
 
@@ -32,11 +29,7 @@ def test_help(script):
 
 @pytest.mark.timeout(600)
 @pytest.mark.parametrize("script", ["bench_optimiser.py", "bench_lqr.py", "bench_protocol.py", "bench_stack.py",
-<<<<<<< HEAD
-                                    "bench_world.py", "bench_tracker.py"])
-=======
-                                    "bench_refinement.py"])
->>>>>>> movinggoal
+                                    "bench_world.py", "bench_tracker.py", "bench_refinement.py"])
 def test_tiny_run_writes_json(script, tmp_path):
     path = tmp_path / "out.json"
     out = subprocess.run([sys.executable, str(ROOT / "benchmarks" / script), *TINY[script], "--json", str(path)],
@@ -46,17 +39,14 @@ def test_tiny_run_writes_json(script, tmp_path):
     assert data and "machine" in data
     if script == "bench_optimiser.py":
         assert set(data["iteration_ms"]) == {"20", "30"} and data["plant_step_ms"] > 0
-<<<<<<< HEAD
     if script == "bench_world.py":
         assert {"plant_step", "world_step no ball", "world_step contact"} <= set(data["median_us"])
     if script == "bench_tracker.py":
         assert set(data["ms"]) == {"wall", "cpu"} and data["frames"] > 10
         assert set(data["ms"]["cpu"]) == {"filter", "rebound_cold", "frame"}
         assert all(v["p50"] > 0 for clock in data["ms"].values() for v in clock.values())
-=======
     if script == "bench_refinement.py":
         assert len(data["runs"]) == 3 and set(data["summary"]) == {"warm", "restart"}
->>>>>>> movinggoal
     if script == "bench_stack.py":
         assert {"lockstep_rtf", "realtime_lateness_us", "missed_ticks"} <= set(data)
         assert set(data["realtime_lateness_us"]) == {"p50", "p99", "max"}
