@@ -31,6 +31,7 @@ from __future__ import annotations
 import nodes.bus.node  # noqa: F401  (sets the BLAS thread limits before numpy loads)
 
 import logging
+import math
 import time
 from dataclasses import dataclass, field, replace
 from typing import Callable
@@ -43,7 +44,7 @@ from tloc_core.ball import BallWorld, flight_step
 from tloc_core.camera import camera_frame
 from tloc_core.checks import all_finite
 from tloc_core.firmware import SAFE_COMMAND
-from tloc_core.game import release_tick_of, throw_rngs
+from tloc_core.game import throw_rngs
 from tloc_core.impact import Impact
 from tloc_core.params import Robot
 from tloc_core.plant import Plant, bat_motion, plant_step
@@ -164,6 +165,11 @@ def state_outputs(state: PlantState) -> list[Output]:
         if state.game is not None:
             outputs.append(("camera", _camera_message(state)))
     return outputs
+
+
+def release_tick_of(throw: Throw, dt: float) -> int:
+    """The first tick at or after the throw's release, where the world takes the ball (as game.play_throw)."""
+    return math.ceil(throw.release_time_s / dt - 1e-9)
 
 
 def _release(state: PlantState) -> None:

@@ -3,11 +3,12 @@
     python -m nodes.tracker [--mode lockstep|realtime] [--latency-ms D]
 
 Every camera frame (``BallObservation``, from the plant at each update tick
-of a ball game) goes through ``tloc_core.game.task_frame``, the very function
-the in-process game calls: the tracker (EKF on the drag flight), then the
-inverse rebound from the estimate to the throw's target. A playable intercept
-whose T is ahead becomes a goal: the first as a new goal id, then the same id
-with the next revision (new p, v, T) at every frame; with each revision of
+of a ball game) goes through the functions the in-process game calls, in its
+order: ``tloc_core.tracker.tracker_step`` (the EKF on the drag flight, then
+the inverse rebound from the estimate to the throw's target), then
+``tloc_core.game.refinement_declined`` and ``goal_from_intercept``. An
+intercept worth playing becomes a goal: the first as a new goal id, then the
+same id with the next revision (new p, v, T) at every frame; with each revision of
 the hit the rest goal after it (upright, zero velocity, due 0.5 s after the
 hit's T) is sent again at the same revision, so the optimiser can hand over to
 it at the hit's last update as it does between any two goals. Goal ids:
@@ -16,10 +17,9 @@ goals have the ids below). Once the hit's T has come the ball's frames change
 nothing (the game takes none after the hand-over).
 
 The filter assumes the plant's camera (``--camera``): its noise model is the
-measurement covariance R. m_eff is taken at q(T) of the optimiser's latest schedule for the hit
-(``GainSchedule.forecast[-1]``), before the first one at the inverse
-kinematics from the measured configuration of the frame's tick (the plant's
-``update_state``).
+measurement covariance R. m_eff is taken at q(T) of the optimiser's latest schedule for the hit (its
+forecast at the previous intercept's T), before the first one at the inverse
+kinematics of p from upright.
 
 Every frame gets exactly one answer on ``ball`` (``BallEstimate``): the
 estimate, the intercept and the goals sent (ids and revision), or why none
@@ -29,7 +29,7 @@ goals it names (Zenoh keeps the order per key, not across keys: a goal may
 come after the estimate published after it), so that a lockstep run is
 deterministic. The tracker itself, in lockstep, answers the frame of tick k
 only once it has the optimiser's answer for the update at k − 50 (whose
-forecast gives q(T)) and the State of tick k.
+forecast gives q(T)).
 
 Bad input is answered, counted on Status and changes nothing: a throw that
 is not physically possible (``throws_rejected``), a frame of an unknown or an
@@ -47,9 +47,11 @@ import numpy as np
 from protocol import messages as msg
 from protocol.messages import Header, NodeState
 from tloc_core.camera import CameraFrame
-from tloc_core.game import Game, GameSettings, TaskState, rest_goal, task_frame
+from tloc_core.game import Game, GameSettings, goal_from_intercept, refinement_declined
 from tloc_core.optimiser import Goal
+from tloc_core.schedule import GainSchedule
 from tloc_core.throws import Throw, check_throw
+from tloc_core.tracker import TrackerState, tracker_step
 
 from nodes.bus.node import (
     Heartbeat, housekeeping, NodeHealth, Output, add_clock_arguments, install_stop_handler, node_parser, serve, setup_logging,
@@ -81,12 +83,12 @@ class TrackerNodeState:
         latency_ticks: D: the optimiser's schedule for the update at k starts at k + D.
         header: next header for a topic.
         throws: the throws heard, by ball id (their targets).
-        ball_id: the ball the task state belongs to (0: none yet).
-        task: the task layer's state for that ball.
+        ball_id: the ball the per-ball fields below belong to (0: none yet).
+        tracker: the filter's track and the last intercept of that ball.
+        revisions: the number of hit revisions sent for it; hit_T_tick the last one's goal tick.
+        hit_schedule: the optimiser's latest schedule for its hit (q(T) for m_eff), or None.
         frames: frames received, not yet answered, by tick.
-        configurations: measured q (3,) of recent update ticks [rad].
         answered: update ticks the optimiser has answered.
-        q_at_T: q(T) of the optimiser's latest schedule for the hit, (3,) [rad], or None.
         last_frame_tick: the latest frame answered.
     """
 
@@ -97,11 +99,12 @@ class TrackerNodeState:
     header: Callable[[str], Header]
     throws: dict[int, Throw] = field(default_factory=dict)
     ball_id: int = 0
-    task: TaskState = field(default_factory=TaskState)
+    tracker: TrackerState = field(default_factory=TrackerState)
+    revisions: int = 0
+    hit_T_tick: int = 0
+    hit_schedule: GainSchedule | None = None
     frames: dict[int, msg.BallObservation] = field(default_factory=dict)
-    configurations: dict[int, np.ndarray] = field(default_factory=dict)
     answered: set[int] = field(default_factory=set)
-    q_at_T: np.ndarray | None = None
     last_frame_tick: int = -1
     sim_time_ns: int = 0
     health: NodeHealth = field(default_factory=lambda: NodeHealth(NODE, NodeState.RUNNING))
@@ -113,6 +116,10 @@ class TrackerNodeState:
     @property
     def dt_ns(self) -> int:
         return self.game.params.timing.firmware_period_ns
+
+    @property
+    def hit_id(self) -> int:
+        return GOAL_IDS_PER_BALL * self.ball_id + 1
 
 
 def status(state: TrackerNodeState) -> Output:
@@ -142,20 +149,21 @@ def receive_throw(state: TrackerNodeState, m: msg.Throw) -> list[Output]:
     return [status(state)]
 
 
-def _answer(state: TrackerNodeState, frame: msg.BallObservation, *, reason: str, goal: Goal | None = None,
-            rest: Goal | None = None) -> msg.BallEstimate:
-    """The BallEstimate of one frame: the track's estimate, and the intercept behind ``goal`` if one was sent."""
-    track = state.task.track if frame.ball_id and frame.ball_id == state.ball_id else None
+def _answer(state: TrackerNodeState, frame: msg.BallObservation, *, reason: str, found=None,
+            goals: tuple[Goal, ...] = ()) -> msg.BallEstimate:
+    """The BallEstimate of one frame: the track's estimate, and the intercept ``found`` behind ``goals``
+    (the hit and the rest after it) if they were sent."""
+    track = state.tracker.track if frame.ball_id and frame.ball_id == state.ball_id else None
     tracked = track is not None and track.initialised
-    found = state.task.intercept if goal is not None else None
+    sent = found if goals else None
     return msg.BallEstimate(
         header=state.header("ball"), tick=frame.tick, ball_id=frame.ball_id, impacts=frame.impacts,
         state=track.state if tracked else None, covariance=track.covariance if tracked else None,
-        playable=found is not None, hit_time_ns=round(found.T_s * 1e9) if found is not None else 0,
-        hit_position=None if found is None else found.p_m, hit_velocity=None if found is None else found.v_mps,
-        effective_mass=0.0 if found is None else found.effective_mass_kg, reason=reason,
-        goal_id=0 if goal is None else goal.goal_id, revision=0 if goal is None else goal.revision,
-        rest_goal_id=0 if rest is None else rest.goal_id)
+        playable=sent is not None, hit_time_ns=round(sent.T_s * 1e9) if sent is not None else 0,
+        hit_position=None if sent is None else sent.p_m, hit_velocity=None if sent is None else sent.v_mps,
+        effective_mass=0.0 if sent is None else sent.effective_mass_kg, reason=reason,
+        goal_id=goals[0].goal_id if goals else 0, revision=goals[0].revision if goals else 0,
+        rest_goal_id=goals[1].goal_id if goals else 0)
 
 
 def _reject(state: TrackerNodeState, frame: msg.BallObservation, why: str) -> list[Output]:
@@ -164,49 +172,47 @@ def _reject(state: TrackerNodeState, frame: msg.BallObservation, why: str) -> li
 
 
 def answer_frame(state: TrackerNodeState, frame: msg.BallObservation) -> list[Output]:
-    """One frame through the task layer: the goal revisions (if any), then the frame's BallEstimate."""
-    k = frame.tick
+    """One frame through the task layer (as the game's frame step): the goal revisions, if any, then the
+    frame's BallEstimate."""
+    k, game, settings = frame.tick, state.game, state.settings
     state.last_frame_tick = k
     state.sim_time_ns = frame.sim_time_ns
     state.health.counters["frames"] += 1
     if frame.ball_id == 0:
         return [("ball", _answer(state, frame, reason=NO_BALL))]
-    if frame.ball_id != state.ball_id:  # a new ball (older ones were rejected on arrival): a new task
-        state.ball_id, state.task, state.q_at_T = frame.ball_id, TaskState(
-            next_goal_id=GOAL_IDS_PER_BALL * frame.ball_id + 1), None
-    revisions = state.task.revisions
-    if revisions and revisions[-1].T_tick <= k:
+    if frame.ball_id != state.ball_id:  # a new ball (older ones were rejected on arrival): start afresh
+        state.ball_id, state.tracker, state.revisions, state.hit_schedule = frame.ball_id, TrackerState(), 0, None
+    if state.revisions and state.hit_T_tick <= k:
         return [("ball", _answer(state, frame, reason=HIT_DUE))]
-    q_now = state.configurations.get(k)
-    if q_now is None:  # realtime: the latest configuration heard
-        q_now = state.configurations[max(state.configurations)] if state.configurations else np.zeros(3)
-    dt = state.dt_ns * 1e-9
+    dt = game.params.timing.firmware_period_s
     camera = CameraFrame(k * dt, frame.ball_id, frame.position)
-    declined = len(state.task.declined)
-    state.task, goal, outcome = task_frame(state.task, camera, game=state.game,
-                                           target_m=state.throws[frame.ball_id].target_m, tick=k, q_now=q_now,
-                                           q_at_T=state.q_at_T, settings=state.settings)
+    state.tracker, outcome, found = tracker_step(
+        state.tracker, camera, target_m=state.throws[frame.ball_id].target_m, world=game.ball_world,
+        robot=game.params.robot, model=game.model, forecast=state.hit_schedule, tick_s=dt,
+        settings=settings.tracker, rebound_settings=settings.rebound)
     if outcome.event == "rejected":
         state.health.error(log, f"camera frame of tick {k}: the tracker rejected it ({outcome.reason})",
                            "frames_rejected")
-    if goal is None:
-        reason = (f"rejected: {outcome.reason}" if outcome.event == "rejected" else
-                  state.task.declined[-1][1] if len(state.task.declined) > declined else NO_ESTIMATE)
-        return [("ball", _answer(state, frame, reason=reason))]
+        return [("ball", _answer(state, frame, reason=f"rejected: {outcome.reason}"))]
+    if found is None:
+        return [("ball", _answer(state, frame, reason=NO_ESTIMATE))]
+    why = refinement_declined(found, tick=k, dt=dt, committed=state.revisions > 0, settings=settings)
+    if why:
+        return [("ball", _answer(state, frame, reason=why))]
+    hit = goal_from_intercept(found, tick=k, dt=dt, goal_id=state.hit_id, revision=state.revisions,
+                              weights=game.params.weights)
+    rest = Goal(p_m=game.rest_position_m, v_mps=np.zeros(3), T_tick=hit.T_tick + round(settings.rest_after_hit_s / dt),
+                weights=game.params.weights, goal_id=state.hit_id + 1, revision=state.revisions)
+    state.revisions, state.hit_T_tick = state.revisions + 1, hit.T_tick
     state.health.counters["revisions"] += 1
-    rest = rest_goal(state.game, state.task, hit_T_tick=goal.T_tick, settings=state.settings)
-    rest = Goal(p_m=rest.p_m, v_mps=rest.v_mps, T_tick=rest.T_tick, weights=rest.weights, goal_id=rest.goal_id,
-                revision=goal.revision)
-    return [("goal", goal_message(state, goal, hit=True)), ("goal", goal_message(state, rest, hit=False)),
-            ("ball", _answer(state, frame, reason="", goal=goal, rest=rest))]
+    return [("goal", goal_message(state, hit, hit=True)), ("goal", goal_message(state, rest, hit=False)),
+            ("ball", _answer(state, frame, reason="", found=found, goals=(hit, rest)))]
 
 
 def _ready(state: TrackerNodeState, tick: int) -> bool:
-    """Lockstep: the frame of ``tick`` is answered once the State of that tick and the optimiser's answer
-    for the update before it are in (realtime: at once)."""
-    if not state.lockstep:
-        return True
-    return tick in state.configurations and (tick < state.period or tick - state.period in state.answered)
+    """Lockstep: the frame of ``tick`` is answered once the optimiser's answer for the update before it is
+    in (realtime: at once)."""
+    return not state.lockstep or tick < state.period or tick - state.period in state.answered
 
 
 def _answer_ready(state: TrackerNodeState) -> list[Output]:
@@ -216,8 +222,6 @@ def _answer_ready(state: TrackerNodeState) -> list[Output]:
         if not _ready(state, tick):
             break
         outputs += answer_frame(state, state.frames.pop(tick))
-        for old in [t for t in state.configurations if t < tick - 4 * state.period]:
-            del state.configurations[old]
         state.answered = {t for t in state.answered if t >= tick - 2 * state.period}
     return outputs
 
@@ -245,15 +249,13 @@ def step(state: TrackerNodeState, event: Event) -> tuple[TrackerNodeState, list[
         return state, receive_throw(state, m)
     if event.topic == "camera":
         return state, receive_frame(state, m)
-    if event.topic == "update_state":
-        state.configurations[m.tick] = np.array(m.x[:3])
-        return state, _answer_ready(state)
     if event.topic == "gains":
         update_tick = m.first_tick - state.latency_ticks
         if update_tick >= 0 and update_tick % state.period == 0:  # a hand-over never starts on this grid
             state.answered.add(update_tick)
-        if m.horizon > 0 and state.task.hit_id is not None and m.goal_id == state.task.hit_id:
-            state.q_at_T = np.array(m.forecast[-1, :3])
+        if m.horizon > 0 and state.revisions and m.goal_id == state.hit_id:
+            state.hit_schedule = GainSchedule(schedule_id=m.id, first_tick=m.first_tick, gains=m.gains,
+                                              forecast=m.forecast, goal_id=m.goal_id)
         return state, _answer_ready(state)
     return state, []
 
@@ -286,16 +288,17 @@ def make_state(*, lockstep: bool, latency_ticks: int, header: Callable[[str], He
 
 def warm_up(state: TrackerNodeState) -> None:
     """Compile the tracker's and the rebound's kernels on a throw before announcing 'ready'."""
-    from tloc_core.game import generated_throw, throw_rngs
     from tloc_core.ball import flight_step
+    from tloc_core.game import generated_throw, throw_rngs
 
-    throw = generated_throw(state.game, throw_rngs(0, 0)[0], ball_id=1)
-    task = TaskState()
+    game, settings = state.game, state.settings
+    throw = generated_throw(game, throw_rngs(0, 0)[0], ball_id=1)
+    tracker = TrackerState()
     for i in range(3):
-        s = flight_step(state.game.ball_world.ball, throw.state, 0.05 * i)
-        task, _, _ = task_frame(task, CameraFrame(throw.release_time_s + 0.05 * i, 1, s[:3]), game=state.game,
-                                target_m=throw.target_m, tick=i * state.period, q_now=np.zeros(3), q_at_T=None,
-                                settings=state.settings)
+        b = flight_step(game.ball_world.ball, throw.state, 0.05 * i)[:3]
+        tracker, _, _ = tracker_step(tracker, CameraFrame(0.05 * i, 1, b), target_m=throw.target_m,
+                                     world=game.ball_world, robot=game.params.robot, model=game.model,
+                                     settings=settings.tracker, rebound_settings=settings.rebound)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -310,7 +313,7 @@ def main(argv: list[str] | None = None) -> int:
 
     install_stop_handler()
     transport = ZenohTransport(bus_config_from_args(args), NODE,
-                               subscribe=("throw", "camera", "update_state", "gains", "status"))
+                               subscribe=("throw", "camera", "gains", "status"))
     state = make_state(lockstep=args.mode == "lockstep", latency_ticks=args.latency_ms, header=transport.header,
                        camera=args.camera)
     return serve(transport, state.health, lambda: status(state), lambda: run(state, transport), log,

@@ -54,7 +54,7 @@ class MemoryStack:
                      (self.to, O.status(self.optimiser))]
         peers = ["plant", "firmware", "optimiser"]
         if sc.ball_game:
-            self.tt = self.bus.endpoint("tracker", ("throw", "camera", "update_state", "gains", "status"))
+            self.tt = self.bus.endpoint("tracker", ("throw", "camera", "gains", "status"))
             self.tracker = T.make_state(lockstep=True, latency_ticks=self.latency_ticks, header=self.tt.header,
                                         camera=sc.camera)
             self.nodes.append((self.tt, T.step, self.tracker))

@@ -10,16 +10,20 @@ At an update tick (k mod 50 = 0) the order is fixed, and a distributed run repro
 
 1. camera frame: the ball centre measured at t = k Δt (``camera.camera_frame``, the game's seeded rng),
    while the ball flies unhit and the hit is still ahead (no frame before the release);
-2. tracker: ``tracker.tracker_update`` with that frame;
-3. goal revision: on an initialised track, the inverse rebound (``rebound.inverse_rebound``) from the
-   estimate to the target gives the Intercept (T, p, v, n, m_eff). If it is playable and T lies after
-   tick k, the hit goal is sent: the first as a new goal id, then the same id with the next revision
-   (new p, v, T) at every frame while the robot already moves. An unplayable intercept sends nothing:
-   before the first goal the robot stays at rest, afterwards it keeps following the last goal.
-   m_eff is taken at q(T) of the optimiser's latest forecast (the last hit schedule's x*_N, the
-   configuration the plan reaches at T); before the first schedule, at the least-motion inverse
-   kinematics of p from the current q. As the iterations converge the forecast, and with it m_eff,
-   converges (the result reports the estimate at every revision and the true m_eff at contact);
+2. tracker: ``tracker.tracker_step`` (the function the tracker node shares): the filter takes the frame,
+   and on an initialised track the inverse rebound (``rebound.inverse_rebound``, warm-started from the
+   track's last intercept) gives the Intercept (T, p, v, n, m_eff) to the target. m_eff is taken at
+   q(T) of the optimiser's latest hit schedule's forecast (``rebound.forecast_configuration`` at the
+   previous intercept's T, the configuration the plan reaches there); before the first schedule, at
+   the least-motion inverse kinematics of p from upright. As the iterations converge the forecast, m_eff
+   converges with it (the result keeps the estimate of every revision; the impact has the true one);
+3. goal revision (``refinement_declined``): if the intercept is playable and T lies after tick k, the
+   hit goal is sent: the first as a new goal id, then the same id with the next revision (new p, v, T)
+   at every frame while the robot already moves. Nothing is sent for an unplayable intercept (before
+   the first goal the robot stays at rest, afterwards it keeps the last goal), nor for a refinement
+   whose T is less than ``min_refinement_lead_s`` ahead; once a throw is taken on, a refinement whose
+   only fault is a bat speed above the players' limit is still sent, up to
+   ``refinement_max_bat_speed_mps``;
 4. optimiser update: after an impact since the last update, ``forget_disturbance`` first (an impact is
    no constant torque); then one Algorithm 1 iteration from the measured state x_k, latency 0. When the
    hit goal's T comes before the next update (its last update), the rest goal follows as a hand-over,
@@ -59,29 +63,29 @@ Pure numerics: no I/O, no printing.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Any, Sequence
 
 import numpy as np
 
-from .ball import Ball, BallWorld, flight_path, flight_step
-from .camera import CameraFrame, camera_frame
+from .ball import BallWorld, flight_path, flight_step
+from .camera import camera_frame
 from .dynamics import Model
 from .firmware import firmware_step
+from .impact import Impact
 from .initial_guess import straight_line_forecast
 from .kinematics import f_kin
 from .optimiser import Goal, InitialGuess, Optimiser, OptimiserSettings
 from .params import Parameters, Weights
 from .plant import Plant
-from .rebound import Intercept, ReboundSettings, inverse_rebound
+from .rebound import Intercept, ReboundSettings
 from .schedule import GainSchedule
 from .throws import Throw, check_throw, random_throw
-from .impact import Impact
-from .tracker import Track, TrackerSettings, TrackOutcome, tracker_update
+from .tracker import TrackerSettings, TrackerState, tracker_step
 from .world import BallPhase, World, WorldState, throw_ball, world_step
 
-__all__ = ["Game", "GameSettings", "Revision", "ThrowResult", "TaskState", "task_frame", "rest_goal", "release_tick_of",
-           "landing_error_m", "make_game", "goal_from_intercept",
+__all__ = ["Game", "GameSettings", "Revision", "ThrowResult", "make_game", "goal_from_intercept", "refinement_declined",
+           "landing_error_m",
            "closest_approach_m", "play_throw", "generated_throw", "throw_rngs", "catch_summary"]
 
 _LANDING_SAMPLE_S = 1e-3
@@ -101,9 +105,9 @@ class GameSettings:
         rebound: the intercept's search ranges and tolerances.
         min_refinement_lead_s: a refinement whose T is less than this ahead is not sent: the robot keeps the
             previous revision. A goal moved shortly before T is chased by the steepest final gains: on 100
-            default-camera throws (seed 1) the largest peak torque was 915 N m with no such limit (a revision
-            2 ms before T), 308 N m with 20 or 30 ms, 79 N m with 45 ms, at a landing error median of 42,
-            44 and 53 mm (docs/model-and-verification.md, "The ball game") [s].
+            default-camera throws (seed 1), with 0 / 20 / 30 / 45 ms the largest peak torque was
+            915 / 308 / 308 / 79 N m and the landing error median 43 / 42 / 44 / 53 mm
+            (docs/model-and-verification.md, "The ball game") [s].
         refinement_max_bat_speed_mps: once a throw is taken on (bat speed <= the players' limit), a
             refinement needing up to this bat speed is still sent [m/s].
     """
@@ -174,7 +178,6 @@ class Revision:
         T_s: the intercept's hit time [s]; T_tick the goal's tick.
         p_m, v_mps: the intercept's bat position and velocity at T_s, (3,) [m, m/s].
         effective_mass_kg: the m_eff estimate the bat's normal speed was computed with [kg].
-        forecast_q: whether m_eff was taken at the optimiser's forecast (else at the inverse kinematics).
     """
 
     tick: int
@@ -184,7 +187,6 @@ class Revision:
     p_m: np.ndarray
     v_mps: np.ndarray
     effective_mass_kg: float
-    forecast_q: bool
 
 
 @dataclass(frozen=True)
@@ -213,7 +215,7 @@ class ThrowResult:
     playable: bool
     reason: str
     revisions: tuple[Revision, ...]
-    impact: Any
+    impact: Impact | None
     contact_time_s: float | None
     landing_error_m: float | None
     peak_torque_nm: np.ndarray
@@ -302,26 +304,24 @@ def goal_from_intercept(intercept: Intercept, *, tick: int, dt: float, goal_id: 
 
 def closest_approach_m(path_m: np.ndarray, point_m: np.ndarray) -> float:
     """Smallest distance [m] between the polyline path_m (K, 3) and point_m (3,), over its segments."""
+    if len(path_m) == 1:
+        return float(np.linalg.norm(path_m[0] - point_m))
     a, b = path_m[:-1], path_m[1:]
     d = b - a
     dd = np.einsum("ij,ij->i", d, d)
     sigma = np.clip(np.einsum("ij,ij->i", point_m - a, d) / np.where(dd > 0.0, dd, 1.0), 0.0, 1.0)
-    closest = a + sigma[:, None] * d
-    if len(path_m) == 1:
-        closest = path_m
-    return float(np.min(np.linalg.norm(closest - point_m, axis=1)))
+    return float(np.min(np.linalg.norm(a + sigma[:, None] * d - point_m, axis=1)))
 
 
-def landing_error_m(ball: Ball, impact: Impact, target_m: np.ndarray) -> float:
-    """The landing error [m]: the post-contact flight from the impact, sampled every 1 ms until the
-    ground, its closest approach to target_m (3,) [m]."""
+def landing_error_m(world: World, impact: Impact, target_m: np.ndarray) -> float:
+    """The post-contact flight from the impact, sampled every 1 ms until the ground: its closest approach."""
     s = np.concatenate([impact.ball_position_m, impact.ball_velocity_after_mps])
-    path = flight_path(ball, s, _LANDING_SAMPLE_S, round(_LANDING_HORIZON_S / _LANDING_SAMPLE_S))
-    below = np.flatnonzero(path[:, 2] < ball.landing_height_m)
+    path = flight_path(world.ball, s, _LANDING_SAMPLE_S, round(_LANDING_HORIZON_S / _LANDING_SAMPLE_S))
+    below = np.flatnonzero(path[:, 2] < world.ball.landing_height_m)
     if below.size:
         i = int(below[0])
         # The last segment ends on the ground, interpolated linearly between the samples around it.
-        z0, z1, h = path[i - 1, 2], path[i, 2], ball.landing_height_m
+        z0, z1, h = path[i - 1, 2], path[i, 2], world.ball.landing_height_m
         end = path[i - 1, :3] + (path[i, :3] - path[i - 1, :3]) * (z0 - h) / (z0 - z1)
         points = np.vstack([path[:i, :3], end])
     else:
@@ -352,24 +352,7 @@ class _Firmware:
         return firmware_step(self.active, tick, x)[0]
 
 
-def _intercept(game: Game, track: Track, target_m: np.ndarray, *, q_at_T: np.ndarray | None, q_now: np.ndarray,
-               previous: Intercept | None, settings: GameSettings) -> Intercept:
-    """The frame's intercept, its fixed point started from the previous one; if that gives no playable
-    hit, from the cold start too: a noisy early estimate may have put the previous one on another
-    branch of the fixed point (another side of the sphere), where the warm start would keep it."""
-    def solve(start: Intercept | None) -> Intercept:
-        return inverse_rebound(track.state, track.time_s, target_m, world=game.ball_world,
-                               robot=game.params.robot, model=game.model, q_at_T=q_at_T, q_now=q_now,
-                               previous=start, settings=settings.rebound)
-
-    found = solve(previous)
-    if found.playable or previous is None:
-        return found
-    cold = solve(None)
-    return cold if cold.playable else found
-
-
-def _declined(found: Intercept, *, tick: int, dt: float, committed: bool, settings: GameSettings) -> str:
+def refinement_declined(found: Intercept, *, tick: int, dt: float, committed: bool, settings: GameSettings) -> str:
     """Why the frame's intercept sends no goal ("" if it does).
 
     A throw is taken on when its intercept is playable. Once taken on, a refinement whose only fault is
@@ -388,83 +371,101 @@ def _declined(found: Intercept, *, tick: int, dt: float, committed: bool, settin
     return ""
 
 
-# ------------------------------------------------------------------ one camera frame (steps 2-3)
-
-@dataclass(frozen=True)
-class TaskState:
-    """What the task layer keeps from frame to frame over one throw (steps 2-3 of the module docstring).
-
-    Attributes:
-        track: the tracker's current track, or None.
-        intercept: the last intercept sent (the next frame's fixed point starts there), or None.
-        revisions: the goals sent for the hit, in order.
-        hit_id: the id the optimiser knows the hit goal by, None before the first goal.
-        next_goal_id: the id the next new goal gets (a restart's revision, or the rest goal).
-        reason: why the last frame that sent no goal sent none.
-        declined: (tick, reason) of each frame whose intercept was not sent.
-    """
-
-    track: Track | None = None
-    intercept: Intercept | None = None
-    revisions: tuple[Revision, ...] = ()
-    hit_id: int | None = None
-    next_goal_id: int = 1
-    reason: str = "no camera frame measured the ball"
-    declined: tuple[tuple[int, str], ...] = ()
-
-
-def task_frame(task: TaskState, frame: CameraFrame, *, game: Game, target_m: np.ndarray, tick: int,
-               q_now: np.ndarray, q_at_T: np.ndarray | None, settings: GameSettings = GameSettings()
-               ) -> tuple[TaskState, Goal | None, TrackOutcome]:
-    """One camera frame of the task layer: the tracker, then the intercept and the goal revision.
-
-    Args:
-        task: what the task layer holds before the frame.
-        frame: the camera frame taken at ``tick``.
-        target_m: where the ball shall go, (3,) [m].
-        tick: the update tick of the frame (t = tick Δt).
-        q_now: the measured configuration at ``tick``, (3,) [rad] (m_eff before the first schedule).
-        q_at_T: q(T) of the optimiser's latest hit schedule (its x*_N), (3,) [rad], or None before one.
-
-    Returns:
-        (the task state after the frame, the hit goal to send or None, the tracker's outcome). The goal
-        is the first one (a new id) or the next revision of the hit; with ``settings.warm_start`` False
-        every revision is a new id at revision 0.
-    """
-    dt = game.params.timing.firmware_period_s
-    track, outcome = tracker_update(task.track, frame, world=game.ball_world, settings=settings.tracker)
-    task = replace(task, track=track)
-    if track is None or not track.initialised or track.time_s != frame.time_s:
-        return task, None, outcome
-    found = _intercept(game, track, target_m, q_at_T=q_at_T, q_now=q_now, previous=task.intercept,
-                       settings=settings)
-    why = _declined(found, tick=tick, dt=dt, committed=bool(task.revisions), settings=settings)
-    if why:
-        return replace(task, reason=why, declined=task.declined + ((tick, why),)), None, outcome
-    new_id = task.hit_id is None or not settings.warm_start
-    hit_id = task.next_goal_id if new_id else task.hit_id
-    revision = len(task.revisions)
-    goal = goal_from_intercept(found, tick=tick, dt=dt, goal_id=hit_id, revision=revision if settings.warm_start else 0,
-                               weights=game.params.weights)
-    sent = Revision(tick, revision, found.T_s, goal.T_tick, found.p_m, found.v_mps, found.effective_mass_kg,
-                    q_at_T is not None)
-    return replace(task, intercept=found, revisions=task.revisions + (sent,), hit_id=hit_id,
-                   next_goal_id=task.next_goal_id + new_id), goal, outcome
-
-
-def rest_goal(game: Game, task: TaskState, *, hit_T_tick: int, settings: GameSettings = GameSettings()) -> Goal:
-    """The goal after the hit: upright at rest, due ``rest_after_hit_s`` after the hit goal's tick, the next id."""
-    dt = game.params.timing.firmware_period_s
-    return Goal(p_m=game.rest_position_m, v_mps=np.zeros(3), T_tick=hit_T_tick + round(settings.rest_after_hit_s / dt),
-                weights=game.params.weights, goal_id=task.next_goal_id)
-
-
-def release_tick_of(throw: Throw, dt: float) -> int:
-    """The first tick at or after the throw's release: the world holds the ball from there, flown to it."""
-    return math.ceil(throw.release_time_s / dt - 1e-9)
-
-
 # ------------------------------------------------------------------ one throw
+
+class _Run:
+    """The mutable state of one throw's run, one method per step of the update tick (module docstring)."""
+
+    def __init__(self, game: Game, throw: Throw, rng: np.random.Generator, settings: GameSettings) -> None:
+        self.game, self.throw, self.rng, self.settings = game, throw, rng, settings
+        params = game.params
+        self.dt, self.period = params.timing.firmware_period_s, params.timing.ticks_per_update
+        self.optimiser = Optimiser(params.robot, params.timing, settings=settings.optimiser,
+                                   initial_guess=game.initial_guess)
+        self.firmware = _Firmware()
+        self.state = WorldState(x=np.zeros(12))
+        self.tracker = TrackerState()
+        self.revisions: list[Revision] = []
+        self.declined: list[tuple[int, str]] = []  # (tick, why) of the frames whose intercept sent no goal
+        self.reason = "no camera frame measured the ball"
+        self.hit_schedule: GainSchedule | None = None  # the latest schedule for the hit: q(T) for m_eff
+        self.hit_goal: Goal | None = None
+        self.hit_id: int | None = None
+        self.rest_tick: int | None = None
+        self.handed_over = False  # the rest goal is the optimiser's
+        self.forget = False  # an impact since the last update
+        self.optimiser_ids = iter(range(1, 1 << 30))  # goal ids as the optimiser sees them
+        self.frames = self.frames_seen = 0
+
+    def frame(self, k: int) -> None:
+        """1. the camera frame, 2. tracker_step, 3. the goal revision, if the hit is still ahead."""
+        state, hit = self.state, self.hit_goal
+        if state.phase is not BallPhase.FLYING or self.handed_over or (hit is not None and hit.T_tick <= k):
+            return
+        game, settings, dt = self.game, self.settings, self.dt
+        frame = camera_frame(game.ball_world.camera, state.ball_state[:3], time_s=k * dt, ball_id=state.ball_id,
+                             rng=self.rng)
+        self.frames, self.frames_seen = self.frames + 1, self.frames_seen + frame.seen
+        self.tracker, _, found = tracker_step(self.tracker, frame, target_m=self.throw.target_m,
+                                              world=game.ball_world, robot=game.params.robot, model=game.model,
+                                              forecast=self.hit_schedule, tick_s=dt, settings=settings.tracker,
+                                              rebound_settings=settings.rebound)
+        if found is None:
+            return
+        why = refinement_declined(found, tick=k, dt=dt, committed=hit is not None, settings=settings)
+        if why:
+            self.reason = why
+            self.declined.append((k, why))
+            return
+        revision = len(self.revisions)
+        if self.hit_id is None or not settings.warm_start:
+            self.hit_id = next(self.optimiser_ids)
+        self.hit_goal = goal_from_intercept(found, tick=k, dt=dt, goal_id=self.hit_id,
+                                            revision=revision if settings.warm_start else 0,
+                                            weights=game.params.weights)
+        self.optimiser.set_goal(self.hit_goal)
+        self.revisions.append(Revision(k, revision, found.T_s, self.hit_goal.T_tick, found.p_m, found.v_mps,
+                                       found.effective_mass_kg))
+
+    def update(self, k: int) -> None:
+        """4. the optimiser update, and the rest goal once the hit is due (hand-over at its last update)."""
+        optimiser, hit = self.optimiser, self.hit_goal
+        if hit is not None and not self.handed_over and hit.T_tick <= k:
+            # T on this update tick: the rest goal is planned from the measured state, as any new goal.
+            self._rest(hit)
+        goal = optimiser.goal
+        if goal is None or goal.T_tick <= k:
+            return
+        if self.forget:
+            optimiser.forget_disturbance()
+            self.forget = False
+        schedule = optimiser.update(self.state.x, k)
+        self.firmware.hand(schedule)
+        if not self.handed_over:
+            self.hit_schedule = schedule
+            if goal.T_tick < k + self.period:
+                # Its last update: the hand-over, from the state the schedule forecasts at T.
+                self._rest(goal)
+                self.firmware.hand(optimiser.update(schedule.forecast[-1], goal.T_tick, measured=False))
+
+    def _rest(self, hit: Goal) -> None:
+        """Make the rest goal (upright, zero velocity, due rest_after_hit_s after the hit) the optimiser's."""
+        self.rest_tick = hit.T_tick + round(self.settings.rest_after_hit_s / self.dt)
+        self.optimiser.set_goal(Goal(p_m=self.game.rest_position_m, v_mps=np.zeros(3), T_tick=self.rest_tick,
+                                     weights=self.game.params.weights, goal_id=next(self.optimiser_ids)))
+        self.handed_over = True
+
+    def step(self, k: int) -> np.ndarray:
+        """The firmware's command and the world step over [k, k + 1); returns u (3,) [N m]."""
+        u = self.firmware.command(k, self.state.x)
+        hit_before = self.state.impact is not None
+        self.state = world_step(self.game.world, self.state, u, None, self.dt, t_s=k * self.dt)
+        if self.state.impact is not None and not hit_before:
+            self.forget = True
+            if self.hit_goal is not None:
+                self.firmware.end_goal(self.hit_goal.goal_id)
+        return u
+
 
 def play_throw(game: Game, throw: Throw, *, rng: np.random.Generator,
                settings: GameSettings = GameSettings()) -> ThrowResult:
@@ -474,86 +475,38 @@ def play_throw(game: Game, throw: Throw, *, rng: np.random.Generator,
         ValueError: the throw is not physically possible (``throws.check_throw``: NaN, below the
             ground, a release or target inside the robot's reach) or has ball id 0.
     """
-    params, world, ball_world = game.params, game.world, game.ball_world
-    robot, dt, period = params.robot, params.timing.firmware_period_s, params.timing.ticks_per_update
-    throw = check_throw(throw, world=ball_world, robot=robot)
+    world, robot, dt = game.world, game.params.robot, game.params.timing.firmware_period_s
+    throw = check_throw(throw, world=game.ball_world, robot=robot)
     if throw.ball_id < 1:
         raise ValueError(f"Throw.ball_id: expected >= 1 in a game (0 means no ball), got {throw.ball_id}")
-    optimiser = Optimiser(robot, params.timing, settings=settings.optimiser, initial_guess=game.initial_guess)
-    firmware = _Firmware()
-    release_tick = release_tick_of(throw, dt)
-    state = WorldState(x=np.zeros(12))
-    task = TaskState()
-    hit_schedule: GainSchedule | None = None
-    hit_goal: Goal | None = None
-    rest_tick: int | None = None
-    handed_over = False
-    forget = False
-    frames = frames_seen = 0
-    xs, us, balls = [state.x], [], [np.full(6, np.nan)]
-    end_tick = release_tick + round((ball_world.players.reach_time_s[1] + settings.rebound.horizon_s) / dt)
+    run = _Run(game, throw, rng, settings)
+    release_tick = math.ceil(throw.release_time_s / dt - 1e-9)
+    end_tick = release_tick + round((game.ball_world.players.reach_time_s[1] + settings.rebound.horizon_s) / dt)
+    xs, us, balls = [run.state.x], [], [np.full(6, np.nan)]
     k = 0
-    while k < (end_tick if rest_tick is None else rest_tick):
-        if hit_goal is None and state.phase is BallPhase.LANDED:
+    while k < (end_tick if run.rest_tick is None else run.rest_tick):
+        if run.hit_goal is None and run.state.phase is BallPhase.LANDED:
             break  # nothing was sent and the ball is down: the robot stayed at rest
         if k == release_tick:
             s = flight_step(world.ball, throw.state, k * dt - throw.release_time_s)
-            state = throw_ball(world, state, ball_id=throw.ball_id, ball_state=s)
-        if k % period == 0:
-            # 1. camera frame, 2. tracker, 3. goal revision (module docstring)
-            if state.phase is BallPhase.FLYING and not handed_over and (hit_goal is None or hit_goal.T_tick > k):
-                frame = camera_frame(ball_world.camera, state.ball_state[:3], time_s=k * dt, ball_id=state.ball_id,
-                                     rng=rng)
-                frames, frames_seen = frames + 1, frames_seen + frame.seen
-                q_T = None if hit_schedule is None else hit_schedule.forecast[-1, :3]
-                task, sent, _ = task_frame(task, frame, game=game, target_m=throw.target_m, tick=k,
-                                           q_now=state.x[:3], q_at_T=q_T, settings=settings)
-                if sent is not None:
-                    hit_goal = sent
-                    optimiser.set_goal(hit_goal)
-            # 4. optimiser update (and the rest goal once the hit is due)
-            if hit_goal is not None and not handed_over and hit_goal.T_tick <= k:
-                # T on this update tick: the rest goal is planned from the measured state, as any new goal.
-                rest = rest_goal(game, task, hit_T_tick=hit_goal.T_tick, settings=settings)
-                optimiser.set_goal(rest)
-                rest_tick, handed_over = rest.T_tick, True
-            goal = optimiser.goal
-            if goal is not None and goal.T_tick > k:
-                if forget:
-                    optimiser.forget_disturbance()
-                    forget = False
-                schedule = optimiser.update(state.x, k)
-                firmware.hand(schedule)
-                if not handed_over:
-                    hit_schedule = schedule
-                if not handed_over and goal.T_tick < k + period:
-                    # Its last update: the hand-over, from the state the schedule forecasts at T.
-                    rest = rest_goal(game, task, hit_T_tick=goal.T_tick, settings=settings)
-                    optimiser.set_goal(rest)
-                    rest_tick = rest.T_tick
-                    firmware.hand(optimiser.update(schedule.forecast[-1], goal.T_tick, measured=False))
-                    handed_over = True
-        u = firmware.command(k, state.x)
-        hit_before = state.impact is not None
-        state = world_step(world, state, u, None, dt, t_s=k * dt)
-        xs.append(state.x)
-        us.append(u)
-        balls.append(np.full(6, np.nan) if state.ball_state is None else state.ball_state)
-        if state.impact is not None and not hit_before:
-            forget = True
-            if hit_goal is not None:
-                firmware.end_goal(hit_goal.goal_id)
+            run.state = throw_ball(world, run.state, ball_id=throw.ball_id, ball_state=s)
+        if k % run.period == 0:
+            run.frame(k)
+            run.update(k)
+        us.append(run.step(k))
+        xs.append(run.state.x)
+        balls.append(np.full(6, np.nan) if run.state.ball_state is None else run.state.ball_state)
         k += 1
-    impact = state.impact
-    landing = None if impact is None else landing_error_m(world.ball, impact, throw.target_m)
-    rest_error = float(np.linalg.norm(f_kin(robot, state.x[:3]) - game.rest_position_m))
+    state, impact = run.state, run.state.impact
     u = np.array(us).reshape(-1, 3)
-    return ThrowResult(throw=throw, playable=bool(task.revisions), reason="" if task.revisions else task.reason,
-                       revisions=task.revisions, impact=impact, contact_time_s=state.contact_time_s,
-                       landing_error_m=landing, peak_torque_nm=np.max(np.abs(u), axis=0, initial=0.0),
-                       rest_error_m=rest_error, end_tick=k, frames=frames, frames_seen=frames_seen,
-                       declined=task.declined, x=np.array(xs),
-                       u=u, ball=np.array(balls))
+    return ThrowResult(
+        throw=throw, playable=bool(run.revisions), reason="" if run.revisions else run.reason,
+        revisions=tuple(run.revisions), impact=impact, contact_time_s=state.contact_time_s,
+        landing_error_m=None if impact is None else landing_error_m(world, impact, throw.target_m),
+        peak_torque_nm=np.max(np.abs(u), axis=0, initial=0.0),
+        rest_error_m=float(np.linalg.norm(f_kin(robot, state.x[:3]) - game.rest_position_m)), end_tick=k,
+        frames=run.frames, frames_seen=run.frames_seen, declined=tuple(run.declined), x=np.array(xs), u=u,
+        ball=np.array(balls))
 
 
 # ------------------------------------------------------------------ sequences
@@ -583,9 +536,11 @@ def _distribution(values: Sequence[float]) -> dict[str, float | None]:
 
 def catch_summary(results: Sequence[ThrowResult]) -> dict[str, Any]:
     """hit_rate, landing_error_m (over hits) and peak torque (max over axes, per throw) median/p95/max,
-    rest_error_m, the bat's errors at contact against the last revision (``ThrowResult.bat_errors``), and how the m_eff estimate converges (relative error to the m_eff at contact
-    of the first and of the last revision, median/p95/max over hits)."""
+    rest_error_m, the bat's errors at contact against the last revision (``ThrowResult.bat_errors``),
+    and how the m_eff estimate converges (relative error to the m_eff at contact of the first and of
+    the last revision, median/p95/max over hits)."""
     hits = [r for r in results if r.hit]
+    bat = [e for e in (r.bat_errors() for r in hits) if e is not None]
     first = [abs(r.revisions[0].effective_mass_kg / r.impact.effective_mass_kg - 1.0) for r in hits if r.revisions]
     last = [abs(r.revisions[-1].effective_mass_kg / r.impact.effective_mass_kg - 1.0) for r in hits if r.revisions]
     return {
@@ -597,8 +552,8 @@ def catch_summary(results: Sequence[ThrowResult]) -> dict[str, Any]:
         "peak_torque_per_axis_max_nm": np.max([r.peak_torque_nm for r in results], axis=0).tolist()
         if results else None,
         "rest_error_m": _distribution([r.rest_error_m for r in results]),
-        "bat_position_error_m": _distribution([r.bat_errors()[0] for r in hits]),
-        "bat_velocity_error_mps": _distribution([r.bat_errors()[1] for r in hits]),
+        "bat_position_error_m": _distribution([e[0] for e in bat]),
+        "bat_velocity_error_mps": _distribution([e[1] for e in bat]),
         "goal_revisions": _distribution([len(r.revisions) for r in results]),
         "effective_mass_relative_error_first_revision": _distribution(first),
         "effective_mass_relative_error_last_revision": _distribution(last),

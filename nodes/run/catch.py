@@ -24,7 +24,7 @@ import numpy as np
 
 from protocol import messages as msg
 from tloc_core.ball import default_ball_world
-from tloc_core.game import Revision, ThrowResult, catch_summary, landing_error_m
+from tloc_core.game import Revision, ThrowResult, catch_summary, landing_error_m, make_game
 from tloc_core.impact import Impact
 
 from nodes.run.scenarios import CATCH_SLOT_S, Scenario
@@ -78,17 +78,16 @@ def _impact(m: msg.Impact) -> Impact:
 
 
 def _revisions(estimates: list[msg.BallEstimate], dt_ns: int) -> tuple[Revision, ...]:
-    """The revisions sent, in order. ``forecast_q``: every revision after the first had the optimiser's
-    hit schedule of the update before it (lockstep); the first had none."""
+    """The revisions sent, in order."""
     return tuple(Revision(tick=e.tick, revision=e.revision, T_s=e.hit_time_ns * 1e-9,
                           T_tick=round(e.hit_time_ns / dt_ns), p_m=e.hit_position, v_mps=e.hit_velocity,
-                          effective_mass_kg=e.effective_mass, forecast_q=e.revision > 0)
+                          effective_mass_kg=e.effective_mass)
                  for e in estimates if e.goal_id)
 
 
 def throw_results(sc: Scenario, log: CatchLog) -> list[ThrowResult]:
     """One ThrowResult per throw of the scenario, from the run's messages."""
-    ball = default_ball_world().ball
+    world = make_game(sc.params, default_ball_world()).world
     rest_position = sc.params.robot.pivot_m + np.array([0.0, 0.0, sc.params.robot.arm_length_m])
     slot_ticks = round(CATCH_SLOT_S * 1e9 / log.dt_ns)
     results = []
@@ -110,7 +109,7 @@ def throw_results(sc: Scenario, log: CatchLog) -> list[ThrowResult]:
         results.append(ThrowResult(
             throw=throw, playable=bool(revisions), reason="" if revisions else reason, revisions=revisions,
             impact=impact, contact_time_s=None if m is None else m.contact_time_ns * 1e-9,
-            landing_error_m=None if impact is None else landing_error_m(ball, impact, throw.target_m),
+            landing_error_m=None if impact is None else landing_error_m(world, impact, throw.target_m),
             peak_torque_nm=np.max(np.abs(u), axis=0, initial=0.0),
             rest_error_m=float("nan") if p_end is None else float(np.linalg.norm(p_end - rest_position)),
             end_tick=end, frames=log.frames[b], frames_seen=log.frames_seen[b], declined=declined,
