@@ -9,6 +9,7 @@ import dataclasses
 import numpy as np
 import pytest
 
+from acceptance import FACTOR
 from memory_stack import MemoryStack
 from nodes import optimiser as O
 from nodes import plant as P
@@ -212,3 +213,29 @@ def test_plant_rejects_a_throw_released_in_the_past_or_with_an_old_ball_id():
     P.step(state, Received("throw", _throw_message(sc.throws[0], ball_id=1, release_time_ns=round(CATCH_SLOT_S * 1e9))))
     assert state.health.counters["throws_rejected"] == 2 and "expected a new ball id above 1" in state.health.last_error
     assert state.tick == 60 and not state.done  # and it runs on
+
+
+def test_a_catch_sequence_plays_every_throw_and_holds_the_robot_between_them():
+    """Two throws in two slots: the first is the game's; the second starts from the hold at the first
+    slot's end instead of the exact rest, so it is the game's from rest only nearly. Measured (seed 1):
+    contact 4.8e-8 s, landing error 0.043 mm, peak torque 0.066 N m apart, the bat 0.36 µm off the rest
+    at the end; the bounds are 3x that."""
+    sc = catch_scenario(2, 1, "default")
+    stack = MemoryStack(sc)
+    listener = stack.bus.endpoint("launch", ("state", "command", *TOPICS))
+    stack.run()
+    first, second = _stack_results(stack, listener)
+    assert_same_throw(first.as_dict(), _game_result(sc, 0).as_dict())
+    throw = sc.throws[1]
+    game = make_game(sc.params, default_ball_world())
+    from_rest = play_throw(game, dataclasses.replace(throw, release_time_s=throw.release_time_s - CATCH_SLOT_S),
+                           rng=throw_rngs(1, 1)[1])
+    assert second.hit and from_rest.hit
+    assert abs(second.contact_time_s - CATCH_SLOT_S - from_rest.contact_time_s) < FACTOR * 4.8e-8
+    assert abs(second.landing_error_m - from_rest.landing_error_m) < FACTOR * 0.043e-3
+    assert abs(second.peak_torque_nm.max() - from_rest.peak_torque_nm.max()) < FACTOR * 0.066
+    # At the end of the second slot, held upright by its rest goal (q1 turns the upright bat about itself).
+    from tloc_core.kinematics import f_kin
+
+    held = np.linalg.norm(f_kin(sc.params.robot, stack.plant.x[:3]) - game.rest_position_m)
+    assert held < FACTOR * 0.363e-6 and stack.optimiser.health.counters["impacts"] == 2, held
