@@ -35,11 +35,11 @@ sys.path.insert(0, str(ROOT))
 import nodes  # noqa: E402,F401  (first: one BLAS thread and one Zenoh runtime thread, before numpy and zenoh load)
 from nodes.bus.transport import BusConfig, ZenohTransport  # noqa: E402
 from nodes.logs.mcap_file import NotMcapError  # noqa: E402
-from nodes.run.monitor import (EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK, NODES, RunMonitor, drain,  # noqa: E402
+from nodes.run.monitor import (EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE, NODES, RunMonitor, drain,  # noqa: E402
                                follow, wait_alive)
 from nodes.run.placement import cpu_placement, format_placement, idle_cpus_awake  # noqa: E402
 from nodes.run.results import report  # noqa: E402
-from nodes.run.scenarios import SCENARIOS, scenario  # noqa: E402
+from nodes.run.scenarios import ScenarioError, load_scenario, scenario_names  # noqa: E402
 from nodes.run.supervise import CONTROL_NODES, OBSERVER_NICE, Child, free_port, lower_own_priority  # noqa: E402
 
 
@@ -51,8 +51,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                 "or give --zenoh-config with a router's endpoint. Inject a disturbance into a running stack with "
                 "python -m nodes.disturb --torque 10 0 2 --at 0.054 --connect <the endpoint launch prints>."),
     )
-    parser.add_argument("--scenario", default="a", choices=SCENARIOS,
-                        help="a, b, c, elasticity, friction (the paper's Section 8) or batting (8.5) (default: %(default)s)")
+    parser.add_argument("--scenario", default="a", metavar="NAME|FILE",
+                        help=f"scenarios/NAME.toml ({', '.join(scenario_names())}) or a scenario file (default: %(default)s)")
     parser.add_argument("--mode", default="lockstep", choices=("lockstep", "realtime"),
                         help="lockstep: deterministic, as fast as the machine allows; realtime: 1 kHz wall clock (default: %(default)s)")
     parser.add_argument("--latency-ms", type=int,
@@ -107,15 +107,15 @@ def node_commands(args: argparse.Namespace, bus: BusConfig, endpoint: str,
     mode = ["--mode", args.mode]
     py = [sys.executable, "-m"]
     return {
-        "plant": [*py, "nodes.plant", *common, *mode, "--scenario", args.scenario],
+        "plant": [*py, "nodes.plant", *common, *mode, "--scenario", str(args.scenario)],
         "firmware": [*py, "nodes.firmware", *common, *mode, "--latency-ms", str(args.latency_ms)],
         "optimiser": [*py, "nodes.optimiser", *common, *mode, "--latency-ms", str(args.latency_ms)],
-        "goal": [*py, "nodes.goal", *common, "--scenario", args.scenario],
+        "goal": [*py, "nodes.goal", *common, "--scenario", str(args.scenario)],
     }
 
 
 def observer_commands(args: argparse.Namespace, bus: BusConfig, endpoint: str, endpoints: dict[str, str],
-                      stem: Path) -> dict[str, list[str]]:
+                      stem: Path, name: str) -> dict[str, list[str]]:
     """The recorder (MCAP) and the live viewer (Rerun .rrd), each listening on its own endpoint."""
     def common(name: str) -> list[str]:
         return BusConfig(robot=args.robot, listen=(endpoints[name],), connect=(endpoint, *bus.connect),
@@ -123,7 +123,7 @@ def observer_commands(args: argparse.Namespace, bus: BusConfig, endpoint: str, e
 
     commands = {}
     if "recorder" in endpoints:
-        commands["recorder"] = [sys.executable, "-m", "nodes.recorder", *common("recorder"), "--scenario", args.scenario,
+        commands["recorder"] = [sys.executable, "-m", "nodes.recorder", *common("recorder"), "--scenario", name,
                                 "--file", str(stem.with_suffix(".mcap"))]
     if "viewer" in endpoints:
         commands["viewer"] = [sys.executable, "-m", "nodes.viewer", *common("viewer"), "--save", str(stem.with_suffix(".rrd"))]
@@ -138,7 +138,11 @@ def _recording_path(recorder: Child) -> Path:
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
-    sc = scenario(args.scenario)
+    try:
+        sc = load_scenario(args.scenario)
+    except ScenarioError as error:
+        print(f"launch.py: error: {error}", file=sys.stderr)
+        return EXIT_USAGE
     port = args.port or free_port()
     listen = tuple(args.listen or (f"tcp/127.0.0.1:{port}",))
     bus = BusConfig(robot=args.robot, listen=listen, connect=tuple(args.connect or ()), config_file=args.zenoh_config)
@@ -151,7 +155,7 @@ def main(argv: list[str] | None = None) -> int:
     observers = [name for name, on in (("recorder", args.record), ("viewer", args.viewer)) if on]
     observer_endpoints = {name: f"tcp/127.0.0.1:{free_port()}" for name in observers}
     stem = args.recordings / f"{stamp}-{sc.name}"
-    commands = {**observer_commands(args, bus, endpoint, observer_endpoints, stem),
+    commands = {**observer_commands(args, bus, endpoint, observer_endpoints, stem, sc.name),
                 **node_commands(args, bus, endpoint, tuple(observer_endpoints.values()))}
     placement = args.placement
     children = {name: Child(name, argv_, run_dir / f"{name}.log", cpus=placement.get(name, placement.get("rest")),

@@ -2,9 +2,11 @@
 
     python -m nodes.experiments a b c          # some
     python -m nodes.experiments --all          # all, Monte Carlo included
+    python -m nodes.experiments my.toml        # a scenario file of one goal
     python -m nodes.experiments goal --p 0.3 0.5 1.6 --v 0 -2 0 --T 0.5
 
-Every experiment starts upright at rest and runs the in-process multi-rate loop
+An experiment is a scenario file (scenarios/NAME.toml, or a path), the same
+files launch.py plays on the distributed stack. Every experiment starts upright at rest and runs the in-process multi-rate loop
 (tloc_core.sim, through tloc_core.experiments) up to exactly t = T. (Importing the
 nodes package first sets one BLAS thread per process.) Monte Carlo runs its plants in parallel
 worker processes with a progress bar and writes a scatter plot like the
@@ -20,15 +22,19 @@ import multiprocessing
 import os
 import platform
 import sys
+import textwrap
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
 
-from tloc_core.experiments import EXPERIMENT_ORDER, monte_carlo_plants, monte_carlo_summary, run_goal, run_single
+from nodes.run.scenarios import PARAMS_HELP, add_override_arguments, load_scenario, with_overrides
+from tloc_core.experiments import (EXPERIMENT_ORDER, check_in_process, goal_scenario, monte_carlo_plants,
+                                   monte_carlo_summary, run_single)
 from tloc_core.optimiser import OptimiserSettings, warm_up
-from tloc_core.params import Experiment, Parameters, Robot, load_parameters
+from tloc_core.params import Parameters, Robot, default_parameters, load_parameters
+from tloc_core.scenario import Scenario
 
 __all__ = ["run_experiment", "main"]
 
@@ -43,44 +49,35 @@ def _worker_init(params: Parameters, settings: OptimiserSettings) -> None:
     warm_up(params.robot, params.timing, settings)
 
 
-def _monte_carlo_task(args: tuple[Parameters, str, Robot, OptimiserSettings, int]) -> dict[str, Any]:
-    params, name, plant_robot, settings, latency = args
-    return run_single(params, name, plant_robot=plant_robot, settings=settings, latency_ticks=latency)
+def _monte_carlo_task(args: tuple[Scenario, Robot]) -> dict[str, Any]:
+    sc, plant_robot = args
+    return run_single(sc, plant_robot=plant_robot)
 
 
-def _run_monte_carlo(
-    params: Parameters, exp: Experiment, settings: OptimiserSettings, latency: int, workers: int, progress: bool
-) -> dict[str, Any]:
+def _run_monte_carlo(sc: Scenario, plant_robot: Robot, workers: int, progress: bool) -> dict[str, Any]:
     from tqdm import tqdm
 
-    tasks = [(params, exp.name, robot, settings, latency) for robot in monte_carlo_plants(params, exp)]
+    tasks = [(sc, robot) for robot in monte_carlo_plants(plant_robot, sc.monte_carlo)]
     context = multiprocessing.get_context("spawn")  # fresh interpreters: no forked numba/BLAS state
     with ProcessPoolExecutor(
-        max_workers=workers, mp_context=context, initializer=_worker_init, initargs=(params, settings)
+        max_workers=workers, mp_context=context, initializer=_worker_init, initargs=(sc.params, sc.settings)
     ) as pool:
         runs = list(
-            tqdm(pool.map(_monte_carlo_task, tasks), total=len(tasks), desc=exp.name, disable=not progress, file=sys.stderr)
+            tqdm(pool.map(_monte_carlo_task, tasks), total=len(tasks), desc=sc.name, disable=not progress, file=sys.stderr)
         )
     # The nominal run gives the table row; the distribution is reported beside it.
-    nominal = run_single(params, exp.name, settings=settings, latency_ticks=latency)
-    return monte_carlo_summary(nominal, exp, runs)
+    nominal = run_single(sc, plant_robot=plant_robot)
+    return monte_carlo_summary(nominal, sc.monte_carlo, runs)
 
 
-def run_experiment(
-    params: Parameters,
-    name: str,
-    *,
-    settings: OptimiserSettings | None = None,
-    latency_ticks: int = 0,
-    workers: int = 2,
-    progress: bool = False,
-) -> dict[str, Any]:
-    """Run one named experiment (a Monte Carlo one in ``workers`` processes) and return its JSON summary."""
-    exp = params.experiment(name)
-    settings = settings or OptimiserSettings()
-    if exp.is_monte_carlo:
-        return _run_monte_carlo(params, exp, settings, latency_ticks, workers, progress)
-    return run_single(params, name, settings=settings, latency_ticks=latency_ticks)
+def run_experiment(sc: Scenario, *, plant_robot: Robot | None = None, workers: int = 2,
+                   progress: bool = False) -> dict[str, Any]:
+    """Run one scenario of one goal in-process on ``plant_robot`` (default: the nominal robot; a Monte Carlo
+    scenario's plants deviate from it, in ``workers`` processes) and return its JSON summary."""
+    plant_robot = plant_robot or sc.params.robot
+    if sc.monte_carlo is not None:
+        return _run_monte_carlo(sc, plant_robot, workers, progress)
+    return run_single(sc, plant_robot=plant_robot)
 
 
 # ----------------------------------------------------------------- reporting
@@ -140,84 +137,70 @@ def monte_carlo_figure(results: dict[str, dict[str, Any]], path: Path) -> Path |
 
 # ----------------------------------------------------------------------- CLI
 
+class _HelpFormatter(argparse.HelpFormatter):
+    """Wraps text without breaking scenario names such as montecarlo-BKD at their hyphen."""
+
+    def _fill_text(self, text: str, width: int, indent: str) -> str:
+        return textwrap.fill(" ".join(text.split()), width, initial_indent=indent, subsequent_indent=indent,
+                             break_on_hyphens=False)
+
+
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m nodes.experiments",
+        formatter_class=_HelpFormatter,
         description=(
             "Run the paper's experiments (Schütte & Frese, Section 8) in one process and print a table like its "
             "Table 3: desired and reached bat position and velocity at exactly t = T, the errors, peak torque per "
             "axis and optimiser timing. 'goal' runs an arbitrary goal instead."
         ),
-        epilog=f"Experiments: {', '.join(EXPERIMENT_ORDER)}. Example: python -m nodes.experiments a c --json out.json",
+        epilog=(f"Experiments (--all): {', '.join(EXPERIMENT_ORDER)}; every scenario in scenarios/ with one goal "
+                f"runs here. Example: python -m nodes.experiments a c --json out.json"),
     )
-    parser.add_argument("names", nargs="*", metavar="NAME", help="experiments to run, or 'goal' (with --p --v --T)")
+    parser.add_argument("names", nargs="*", metavar="NAME",
+                        help="scenarios to run (scenarios/NAME.toml or a .toml path, one goal each), or 'goal' (with --p --v --T)")
     parser.add_argument("--all", action="store_true", help="run every experiment, Monte Carlo included")
     parser.add_argument("--p", type=float, nargs=3, metavar=("X", "Y", "Z"), help="goal: bat position [m]")
     parser.add_argument("--v", type=float, nargs=3, metavar=("X", "Y", "Z"), help="goal: bat velocity [m/s]")
     parser.add_argument("--T", type=float, metavar="SECONDS", help="goal: time from the start [s]")
     parser.add_argument("--json", type=Path, metavar="FILE", help='write {"experiments": {NAME: {...}}} (SI units)')
-    parser.add_argument("--params", type=Path, metavar="TOML", help="parameter file (default: the packaged reference robot)")
+    parser.add_argument("--params", type=Path, metavar="TOML", help=PARAMS_HELP)
     parser.add_argument("--figure", type=Path, default=Path("results/montecarlo.png"), metavar="PNG",
                         help="Monte Carlo scatter plot (default: %(default)s)")
     parser.add_argument("--workers", type=int, default=2, help="Monte Carlo worker processes (default: %(default)s)")
-    parser.add_argument("--latency-ms", type=int, default=0, help="optimiser latency in whole ms (default: 0)")
-    parser.add_argument("--discretisation", choices=("zoh", "euler"), default="zoh",
-                        help="exact zero-order hold, or the paper's first order I + F T_s (default: %(default)s)")
-    parser.add_argument("--forecast", choices=("nonlinear", "linear"), default="nonlinear",
-                        help="systemForecast through the nonlinear model or the previous linear models (default: %(default)s)")
-    parser.add_argument("--iterations", type=int, default=1, help="Algorithm 1 iterations per update (default: 1)")
-    parser.add_argument("--proximal-weight", type=float, default=OptimiserSettings().proximal_weight,
-                        help="weight of the proximal term on x − x* (0: off; default: %(default)s)")
-    parser.add_argument("--no-disturbance-estimate", action="store_true", help="do not estimate unmodelled torque")
-    parser.add_argument("--running-cost", choices=("per_step", "integral"), default="per_step",
-                        help="sum running costs per step (Eq. 39) or times T_s (default: %(default)s)")
+    add_override_arguments(parser)
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     return parser
 
 
-def _settings(args: argparse.Namespace) -> OptimiserSettings:
-    return OptimiserSettings(
-        discretisation=args.discretisation,
-        forecast=args.forecast,
-        iterations_per_update=args.iterations,
-        proximal_weight=args.proximal_weight,
-        estimate_disturbance=not args.no_disturbance_estimate,
-        running_cost_scale=args.running_cost,
-    )
+def _scenario(name: str, params: Parameters, args: argparse.Namespace) -> Scenario:
+    if name == "goal":
+        return goal_scenario(params, p=args.p, v=args.v, hit_time_s=args.T)
+    return load_scenario(name, params)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = _parser()
     args = parser.parse_args(argv)
-    try:
-        params = load_parameters(args.params)
-        settings = _settings(args)
-    except (ValueError, OSError) as error:
-        parser.error(str(error))
     names = list(EXPERIMENT_ORDER) if args.all else list(args.names)
     if not names:
         parser.error("name at least one experiment, or --all, or 'goal --p X Y Z --v X Y Z --T SECONDS'")
-    unknown = [n for n in names if n != "goal" and n not in params.experiments]
-    if unknown:
-        parser.error(f"unknown experiment(s) {unknown}; expected some of {sorted(params.experiments)} or 'goal'")
     if "goal" in names and (args.p is None or args.v is None or args.T is None):
         parser.error("goal needs --p X Y Z, --v X Y Z and --T SECONDS")
-    warm_up(params.robot, params.timing, settings)  # so that no update is charged for compilation
+    params = default_parameters()
+    try:
+        plant_robot = load_parameters(args.params).robot if args.params else params.robot
+        scenarios = [with_overrides(_scenario(name, params, args), args) for name in names]
+        for sc in scenarios:
+            check_in_process(sc)
+    except (ValueError, OSError) as error:
+        parser.error(str(error))
     results: dict[str, dict[str, Any]] = {}
-    for name in names:
+    for sc in scenarios:
+        warm_up(params.robot, params.timing, sc.settings)  # so that no update is charged for compilation
         if not args.no_progress:
-            print(f"running {name} …", file=sys.stderr, flush=True)
-        try:
-            if name == "goal":
-                results[name] = run_goal(params, p=args.p, v=args.v, hit_time_s=args.T, settings=settings, latency_ticks=args.latency_ms)
-            else:
-                results[name] = run_experiment(
-                    params, name, settings=settings, latency_ticks=args.latency_ms,
-                    workers=args.workers, progress=not args.no_progress,
-                )
-        except ValueError as error:
-            print(f"error: {name}: {error}", file=sys.stderr)
-            return 2
+            print(f"running {sc.name} …", file=sys.stderr, flush=True)
+        results[sc.name] = run_experiment(sc, plant_robot=plant_robot, workers=args.workers, progress=not args.no_progress)
     print(format_table(results))
     figure = monte_carlo_figure(results, args.figure)
     if figure is not None:
@@ -226,7 +209,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         payload = {
             "experiments": results,
-            "settings": dataclasses.asdict(settings),
+            "settings": {sc.name: dataclasses.asdict(sc.settings) for sc in scenarios},
             "machine": {"platform": platform.platform(), "processor": platform.processor(), "cpus": os.cpu_count()},
         }
         args.json.write_text(json.dumps(payload, indent=2))

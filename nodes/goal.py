@@ -23,7 +23,7 @@ from protocol import messages as msg
 from protocol.messages import Header
 
 from nodes.bus.node import Output, StopRequested, install_stop_handler, node_parser, setup_logging
-from nodes.run.scenarios import SCENARIOS, Scenario, scenario
+from nodes.run.scenarios import Scenario, load_scenario
 from nodes.bus.transport import Event, PeerAlive, Received, Transport
 
 log = logging.getLogger("tloc.goal")
@@ -137,7 +137,7 @@ def run(state: GoalState, transport: Transport, *, timeout_s: float, resend_s: f
 
 def main(argv: list[str] | None = None) -> int:
     parser = node_parser("python -m nodes.goal", __doc__.split("\n\n")[0])
-    parser.add_argument("--scenario", default="a", choices=SCENARIOS, help="what to play (default: %(default)s)")
+    parser.add_argument("--scenario", default="a", help="what to play: scenarios/NAME.toml or a file (default: %(default)s)")
     parser.add_argument("--timeout-s", type=float, default=120.0, help="give up if the stack is not up by then (default: %(default)s)")
     args = parser.parse_args(argv)
     setup_logging(NODE, args.log_level)
@@ -145,7 +145,7 @@ def main(argv: list[str] | None = None) -> int:
 
     install_stop_handler()
     transport = ZenohTransport(bus_config_from_args(args), NODE, subscribe=("status",), watch=True)
-    state = GoalState(scenario=scenario(args.scenario), header=transport.header)
+    state = GoalState(scenario=load_scenario(args.scenario), header=transport.header)
     try:
         transport.announce()
         ok = run(state, transport, timeout_s=args.timeout_s)

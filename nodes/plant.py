@@ -304,10 +304,10 @@ def sleep_until(t: float) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from nodes.run.scenarios import SCENARIOS, plant_for, scenario
+    from nodes.run.scenarios import load_scenario, plant_for
 
     parser = node_parser("python -m nodes.plant", __doc__.split("\n\n")[0])
-    parser.add_argument("--scenario", default="a", choices=sorted(SCENARIOS), help="sets the plant extras (friction) and the end tick")
+    parser.add_argument("--scenario", default="a", help="sets the plant extras (friction) and the end tick")
     add_clock_arguments(parser, spin=True)
     parser.add_argument("--end-tick", type=int, help="last tick (default: the scenario's end)")
     parser.add_argument("--command-timeout-ms", type=float,
@@ -317,7 +317,7 @@ def main(argv: list[str] | None = None) -> int:
     setup_logging(NODE, args.log_level)
     from nodes.bus.transport import ZenohTransport, bus_config_from_args
 
-    sc = scenario(args.scenario)
+    sc = load_scenario(args.scenario)
     params = sc.params
     robot, plant = plant_for(sc)
     state_end = args.end_tick if args.end_tick is not None else sc.end_tick

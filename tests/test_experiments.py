@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from nodes.experiments import run_experiment
-from tloc_core.experiments import EXPERIMENT_ORDER, run_goal
+from nodes.run.scenarios import scenario
+from tloc_core.experiments import EXPERIMENT_ORDER, goal_scenario
 
 # (position bound [m], velocity bound [m/s]) per experiment.
 BOUNDS = {"a": (0.5e-3, 0.005), "b": (0.5e-3, 0.005), "friction": (0.5e-3, 0.005), "elasticity": (1.0e-3, 0.01), "c": (1.0e-3, 0.01)}
@@ -20,7 +21,7 @@ KEYS = {
 
 @pytest.fixture(scope="module")
 def results(params):
-    return {name: run_experiment(params, name) for name in BOUNDS}
+    return {name: run_experiment(scenario(name)) for name in BOUNDS}
 
 
 @pytest.mark.parametrize("name", sorted(BOUNDS))
@@ -43,7 +44,7 @@ def test_more_time_needs_less_torque(results):
 
 @pytest.mark.parametrize("name, bound", [("montecarlo-BK", 5e-3), ("montecarlo-BKD", 25e-3)])
 def test_monte_carlo(params, name, bound):
-    r = run_experiment(params, name, workers=2)
+    r = run_experiment(scenario(name), workers=2)
     errors = np.array(r["position_errors_m"])
     assert len(errors) == 100 and len(r["velocity_errors_mps"]) == 100
     assert errors.max() <= bound
@@ -53,7 +54,7 @@ def test_monte_carlo(params, name, bound):
 
 def test_goal_rejects_bad_time(params):
     with pytest.raises(ValueError, match="at least one firmware step"):
-        run_goal(params, p=[0, 0, 1.9], v=[0, 0, 0], hit_time_s=0.0002)
+        goal_scenario(params, p=[0, 0, 1.9], v=[0, 0, 0], hit_time_s=0.0002)
 
 
 def _cli(*args, timeout=300):
@@ -83,7 +84,7 @@ def test_cli_runs_experiment_and_goal_with_json(tmp_path):
 @pytest.mark.parametrize(
     "args, message",
     [
-        (["nonsense"], "unknown experiment"),
+        (["nonsense"], "unknown scenario 'nonsense'"),
         ([], "name at least one experiment"),
         (["goal", "--p", "0", "0", "1.9"], "goal needs --p"),
         (["goal", "--p", "0", "0", "1.9", "--v", "0", "0", "0", "--T", "-1"], "hit_time_s"),

@@ -1,5 +1,7 @@
 """Node logic through the in-memory transport: no sessions, real encode/decode."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -7,7 +9,7 @@ from memory_stack import MemoryStack
 from nodes import firmware as F
 from nodes import optimiser as O
 from nodes import plant as P
-from nodes.run.scenarios import SCENARIOS, plant_for, scenario
+from nodes.run.scenarios import plant_for, scenario
 from nodes.bus.transport import MemoryBus, PeerAlive, PeerLost, Received, Rejected
 from protocol import keys
 from protocol import messages as msg
@@ -36,7 +38,7 @@ def _schedule(first_tick, N=60, value=1.0, sid=1):
 def test_lockstep_stack_equals_in_process_simulation(params, name):
     """Same functions, same arithmetic: the node logic reproduces tloc_core.sim bit for bit."""
     stack = MemoryStack(scenario(name)).run()
-    expected = run_experiment(params, name)
+    expected = run_experiment(scenario(name))
     T = scenario(name).goal_ticks()[0]
     np.testing.assert_array_equal(stack.states_at[T], expected["final_state"])
 
@@ -53,16 +55,6 @@ def test_batting_reaches_every_goal():
     rests = sc.goals[1::2]
     assert all(g.v_mps == (0.0, 0.0, 0.0) and g.p_m == (0.0, 0.0, 1.9) for g in rests)
 
-
-def test_scenarios_are_the_papers():
-    assert set(SCENARIOS) == {"a", "b", "c", "elasticity", "friction", "batting"}
-    assert scenario("c").disturbances[0].torque_nm == (10.0, 0.0, 2.0)
-    assert scenario("friction").friction and not scenario("a").friction
-    with pytest.raises(ValueError, match="unknown scenario 'x'"):
-        scenario("x")
-
-
-# ------------------------------------------------------------------ firmware
 
 def _firmware(lockstep=True, latency=0):
     bus = MemoryBus()
@@ -316,7 +308,7 @@ def test_disturbance_estimate_is_clipped(params):
 def test_lockstep_with_latency_equals_in_process_simulation(params):
     """A schedule built from State(k) applies from k + D in both; the runs agree to the last bit."""
     stack = MemoryStack(scenario("c"), latency_ticks=7).run()
-    expected = run_experiment(params, "c", latency_ticks=7)
+    expected = run_experiment(dataclasses.replace(scenario("c"), latency_ms=7))
     np.testing.assert_array_equal(stack.states_at[300], expected["final_state"])
 
 

@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from nodes.run.scenarios import scenario
 from tloc_core.optimiser import Goal, Optimiser, OptimiserSettings
 from tloc_core.params import Weights
 from tloc_core.plant import Plant
@@ -89,7 +90,7 @@ def test_unreachable_goal_ends_at_the_closest_reachable_point(params):
 @pytest.mark.parametrize("name", ["a", "b", "elasticity"])
 def test_more_iterations_per_update_change_little(params, name):
     """Converged: three iterations per update move the reached position by < 0.5 mm."""
-    e = params.experiment(name)
+    e = scenario(name).goals[0]
     one = _run(params, e.p_m, e.v_mps, e.hit_time_s)
     three = _run(params, e.p_m, e.v_mps, e.hit_time_s, settings=OptimiserSettings(iterations_per_update=3))
     assert np.linalg.norm(one.reached_position - three.reached_position) < 0.5e-3
@@ -119,7 +120,7 @@ def test_random_reachable_goals(params):
 def test_disturbance_estimate_finds_a_constant_torque(params):
     """A torque present from the start is recovered from the measured motion."""
     torque = np.array([3.0, -4.0, 2.0])
-    e = params.experiment("a")
+    e = scenario("a").goals[0]
     r = _run(params, e.p_m, e.v_mps, e.hit_time_s, disturbance=Disturbance(torque_nm=torque, start_tick=0))
     assert r.position_error < 0.5e-3
     # The optimiser is deterministic: fed the same measured states at the same
@@ -132,7 +133,7 @@ def test_disturbance_estimate_finds_a_constant_torque(params):
 
 
 def test_optimiser_latency_runs(params):
-    e = params.experiment("a")
+    e = scenario("a").goals[0]
     r = _run(params, e.p_m, e.v_mps, e.hit_time_s, latency_ticks=10)
     assert r.update_ticks[0] == 0 and r.schedules_applied[:10].max() == 0  # safe command until the first schedule is due
     assert r.position_error < 5e-3

@@ -9,7 +9,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from tloc_core.params import Body, Experiment, Weights, load_parameters
+from tloc_core.params import Body, Weights, load_parameters
 
 REFERENCE = {
     "gravity": 9.81,
@@ -30,15 +30,6 @@ REFERENCE = {
     "friction": (5.0, 4.0, 0.1, 0.01),
     "firmware_period": 0.001,
     "optimiser_period": 0.050,
-    "experiments": {
-        "elasticity": ((0.45, 0.636, 1.45), (0.0, -1.0, 1.414), 0.5),
-        "a": ((0, 0, 1.9), (5, 0, 0), 0.3),
-        "b": ((0, 0, 1.9), (5, 0, 0), 0.8),
-        "c": ((0, 0, 1.9), (5, 0, 0), 0.3),
-        "friction": ((0, 0, 1.9), (5, 0, 0), 0.3),
-        "montecarlo-BK": ((0, 0, 1.9), (5, 0, 0), 0.3),
-        "montecarlo-BKD": ((0, 0, 1.9), (5, 0, 0), 0.3),
-    },
 }
 
 
@@ -75,7 +66,7 @@ def test_bat_body_is_rod_plus_sphere():
     assert 0.4 * sphere_m * sphere_r**2 == pytest.approx(0.0144)
 
 
-def test_weights_timing_friction_experiments(params):
+def test_weights_timing_friction(params):
     w = params.weights
     assert (w.q_p, w.q_v, w.q_vib, w.r_tau) == REFERENCE["weights"]
     f = params.friction
@@ -83,21 +74,6 @@ def test_weights_timing_friction_experiments(params):
     assert params.timing.firmware_period_s == REFERENCE["firmware_period"]
     assert params.timing.optimiser_period_s == REFERENCE["optimiser_period"]
     assert params.timing.ticks_per_update == 50
-    assert set(params.experiments) == set(REFERENCE["experiments"])
-    for name, (p, v, T) in REFERENCE["experiments"].items():
-        e = params.experiment(name)
-        np.testing.assert_array_equal(e.p_m, p)
-        np.testing.assert_array_equal(e.v_mps, v)
-        assert e.hit_time_s == T
-        assert e.weights == Weights(*REFERENCE["weights"])
-    c = params.experiment("c")
-    np.testing.assert_array_equal(c.disturbance_nm, (10, 0, 2))
-    assert c.disturbance_start_s == 0.054
-    assert params.experiment("friction").friction
-    bk, bkd = params.experiment("montecarlo-BK"), params.experiment("montecarlo-BKD")
-    assert bk.runs == bkd.runs == 100
-    assert bk.inertia_stiffness_spread == bkd.inertia_stiffness_spread == 0.10
-    assert bk.damping_max_fraction_of_stiffness == 0.0 and bkd.damping_max_fraction_of_stiffness == 0.10
 
 
 def test_parameters_are_immutable(params):
@@ -114,8 +90,6 @@ def test_parameters_are_immutable(params):
         (lambda: Weights(r_tau=-1.0), "weights.r_tau"),
         (lambda: Weights(q_v=float("nan")), "weights.q_v"),
         (lambda: Body("b", 1.0, (0, 0), (1, 1, 1)), "b.com_m: expected 3 numbers"),
-        (lambda: Experiment("x", (0, 0, 1.9), (5, 0, 0), hit_time_s=0.0), "x.hit_time_s"),
-        (lambda: Experiment("x", (0, 0, float("inf")), (5, 0, 0), hit_time_s=0.3), "x.p_m: expected finite"),
     ],
 )
 def test_bad_parameters_are_rejected(make, message):
@@ -123,13 +97,11 @@ def test_bad_parameters_are_rejected(make, message):
         make()
 
 
-def test_unknown_experiment_and_keys(params, tmp_path):
-    with pytest.raises(ValueError, match="unknown experiment 'z'"):
-        params.experiment("z")
-    text = (tmp_path / "p.toml")
+def test_a_parameter_file_with_experiments_points_at_scenarios(tmp_path):
     from importlib import resources
 
     base = resources.files("tloc_core").joinpath("data/doggy.toml").read_text()
-    text.write_text(base + "\n[experiments.bad]\np_m = [0, 0, 1.9]\nv_mps = [0, 0, 0]\nhit_time_s = 0.3\nspeed = 3\n")
-    with pytest.raises(ValueError, match=r"experiments.bad: unknown keys \['speed'\]"):
-        load_parameters(text)
+    path = tmp_path / "p.toml"
+    path.write_text(base + "\n[experiments.bad]\np_m = [0, 0, 1.9]\n")
+    with pytest.raises(ValueError, match=r"experiments: unknown section; .*scenarios/\*.toml"):
+        load_parameters(path)

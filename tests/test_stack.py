@@ -47,7 +47,7 @@ def test_lockstep_stack_equals_in_process_simulation(tmp_path, params, name):
     with launched(tmp_path, "--scenario", name) as run:
         assert run.wait() == 0, run.output
         got = run.result()[name]
-    expected = run_experiment(params, name)
+    expected = run_experiment(scenario(name))
     np.testing.assert_allclose(got["final_state"], expected["final_state"], rtol=0, atol=1e-9)
     np.testing.assert_allclose(got["reached_position_m"], expected["reached_position_m"], rtol=0, atol=1e-9)
     np.testing.assert_allclose(got["reached_velocity_mps"], expected["reached_velocity_mps"], rtol=0, atol=1e-9)
@@ -72,8 +72,8 @@ def test_two_robots_on_one_network_never_hear_each_other(tmp_path, params):
             assert first.wait() == 0, first.output
             assert second.wait() == 0, second.output
             a, c = first.result()["a"], second.result()["c"]
-    np.testing.assert_allclose(a["final_state"], run_experiment(params, "a")["final_state"], atol=1e-9, rtol=0)
-    np.testing.assert_allclose(c["final_state"], run_experiment(params, "c")["final_state"], atol=1e-9, rtol=0)
+    np.testing.assert_allclose(a["final_state"], run_experiment(scenario("a"))["final_state"], atol=1e-9, rtol=0)
+    np.testing.assert_allclose(c["final_state"], run_experiment(scenario("c"))["final_state"], atol=1e-9, rtol=0)
     for r in (a, c):
         counters = r["nodes"]["plant"]["counters"]
         assert counters["commands"] == 300 and counters.get("stale_commands", 0) == 0
@@ -227,7 +227,7 @@ def test_nodes_find_each_other_only_through_configured_endpoints(tmp_path, param
         stranger.close()
         listener.close()
     assert [s.tick for s in states] == list(range(301))
-    np.testing.assert_allclose(states[-1].x, run_experiment(params, "a")["final_state"], atol=1e-9, rtol=0)
+    np.testing.assert_allclose(states[-1].x, run_experiment(scenario("a"))["final_state"], atol=1e-9, rtol=0)
 
 
 @pytest.mark.parametrize("module", ["launch.py", "nodes.plant", "nodes.firmware", "nodes.optimiser", "nodes.goal", "nodes.disturb"])
@@ -242,7 +242,7 @@ def test_help(module):
     "args, message",
     [
         (["--latency-ms", "-1"], "--latency-ms: expected >= 0"),
-        (["--scenario", "z"], "invalid choice"),
+        (["--scenario", "z"], "unknown scenario 'z'"),
     ],
 )
 def test_launch_bad_arguments(args, message):

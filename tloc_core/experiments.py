@@ -1,9 +1,11 @@
 """The paper's experiments (Section 8) as in-process runs, summarised in SI units like its Table 3.
 
-Every experiment starts upright at rest and runs the in-process multi-rate
-loop (``tloc_core.sim``) up to exactly t = T. A Monte Carlo experiment's
-plants deviate from the nominal robot (``monte_carlo_plants``); running them
-in parallel and the command line are ``nodes.experiments``'.
+An experiment is a scenario (``tloc_core.scenario``) of one goal and at most
+one disturbance. It starts upright at rest and runs the in-process multi-rate
+loop (``tloc_core.sim``) up to exactly t = T, with the scenario's optimiser
+settings and latency D. A Monte Carlo scenario's plants deviate from the
+nominal robot (``monte_carlo_plants``); running them in parallel and the
+command line are ``nodes.experiments``'.
 
 Pure numerics.
 """
@@ -14,47 +16,57 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from .optimiser import OptimiserSettings
-from .params import Experiment, Parameters, Robot
+from .params import Parameters, Robot
 from .plant import Plant, perturbed_robot
+from .scenario import MonteCarlo, Scenario, ScenarioGoal
 from .sim import Disturbance, SimResult, simulate
 
-__all__ = ["EXPERIMENT_ORDER", "run_single", "run_goal", "monte_carlo_plants", "monte_carlo_summary"]
+__all__ = ["EXPERIMENT_ORDER", "check_in_process", "run_single", "goal_scenario", "monte_carlo_plants", "monte_carlo_summary"]
 
 EXPERIMENT_ORDER = ("elasticity", "a", "b", "c", "friction", "montecarlo-BK", "montecarlo-BKD")
 
 
-def _disturbance(exp: Experiment, dt: float) -> Disturbance | None:
-    if not np.any(exp.disturbance_nm):
+def check_in_process(sc: Scenario) -> None:
+    """Raise ValueError unless the in-process loop can run ``sc`` (one goal, at most one disturbance)."""
+    if len(sc.goals) != 1 or len(sc.disturbances) > 1:
+        raise ValueError(f"{sc.name}: in-process runs take one goal and at most one disturbance, got "
+                         f"{len(sc.goals)} goals and {len(sc.disturbances)} disturbances (run it with launch.py)")
+
+
+def _disturbance(sc: Scenario) -> Disturbance | None:
+    if not sc.disturbances:
         return None
-    return Disturbance(torque_nm=exp.disturbance_nm, start_tick=int(round(exp.disturbance_start_s / dt)))
+    d, dt = sc.disturbances[0], sc.params.timing.firmware_period_s
+    return Disturbance(torque_nm=np.asarray(d.torque_nm), start_tick=int(round(d.start_s / dt)),
+                       end_tick=None if d.end_s is None else int(round(d.end_s / dt)))
 
 
-def _simulate(
-    params: Parameters, exp: Experiment, plant_robot: Robot, settings: OptimiserSettings, latency_ticks: int
-) -> SimResult:
-    plant = Plant.from_robot(plant_robot, friction=params.friction if exp.friction else None)
+def _simulate(sc: Scenario, plant_robot: Robot) -> SimResult:
+    check_in_process(sc)
+    params, goal = sc.params, sc.goals[0]
+    plant = Plant.from_robot(plant_robot, friction=params.friction if sc.friction else None)
     return simulate(
         robot=params.robot,
         plant=plant,
         timing=params.timing,
-        p=exp.p_m,
-        v=exp.v_mps,
-        hit_time_s=exp.hit_time_s,
-        weights=exp.weights,
-        settings=settings,
-        disturbance=_disturbance(exp, params.timing.firmware_period_s),
-        latency_ticks=latency_ticks,
+        p=np.asarray(goal.p_m),
+        v=np.asarray(goal.v_mps),
+        hit_time_s=goal.hit_time_s,
+        weights=goal.weights,
+        settings=sc.settings,
+        disturbance=_disturbance(sc),
+        latency_ticks=sc.latency_ms or 0,
     )
 
 
-def _summary(exp: Experiment, result: SimResult) -> dict[str, Any]:
+def _summary(sc: Scenario, result: SimResult) -> dict[str, Any]:
     total = np.array([t.total_ms for t in result.timings])
+    goal = sc.goals[0]
     return {
-        "paper": exp.paper,
-        "hit_time_s": exp.hit_time_s,
-        "desired_position_m": exp.p_m.tolist(),
-        "desired_velocity_mps": exp.v_mps.tolist(),
+        "paper": sc.paper,
+        "hit_time_s": goal.hit_time_s,
+        "desired_position_m": list(goal.p_m),
+        "desired_velocity_mps": list(goal.v_mps),
         "reached_position_m": result.reached_position.tolist(),
         "reached_velocity_mps": result.reached_velocity.tolist(),
         "position_error_m": result.position_error,
@@ -73,44 +85,33 @@ def _summary(exp: Experiment, result: SimResult) -> dict[str, Any]:
     }
 
 
-def monte_carlo_plants(params: Parameters, exp: Experiment) -> list[Robot]:
-    """The experiment's plants: B and K per axis uniform in ±spread, D uniform in [0, fraction·K] (seeded)."""
-    rng = np.random.default_rng(exp.seed)
-    robot = params.robot
+def monte_carlo_plants(robot: Robot, mc: MonteCarlo) -> list[Robot]:
+    """The deviating plants: B and K per axis uniform in ±spread, D uniform in [0, fraction·K] (seeded)."""
+    rng = np.random.default_rng(mc.seed)
     plants = []
-    for _ in range(exp.runs):
-        s = exp.inertia_stiffness_spread
+    for _ in range(mc.runs):
+        s = mc.inertia_stiffness_spread
         B_scale = rng.uniform(1.0 - s, 1.0 + s, 3)
         K_scale = rng.uniform(1.0 - s, 1.0 + s, 3)
         K = robot.stiffness_nm_per_rad * K_scale
-        D = rng.uniform(0.0, 1.0, 3) * exp.damping_max_fraction_of_stiffness * K
+        D = rng.uniform(0.0, 1.0, 3) * mc.damping_max_fraction_of_stiffness * K
         plants.append(perturbed_robot(robot, B_scale=B_scale, K_scale=K_scale, D=D))
     return plants
 
 
-
-def run_single(
-    params: Parameters,
-    name: str,
-    *,
-    plant_robot: Robot | None = None,
-    settings: OptimiserSettings | None = None,
-    latency_ticks: int = 0,
-) -> dict[str, Any]:
-    """One run of a named experiment on ``plant_robot`` (default: the nominal robot); its JSON summary."""
-    exp = params.experiment(name)
-    result = _simulate(params, exp, plant_robot or params.robot, settings or OptimiserSettings(), latency_ticks)
-    return _summary(exp, result)
+def run_single(sc: Scenario, *, plant_robot: Robot | None = None) -> dict[str, Any]:
+    """One run of a one-goal scenario on ``plant_robot`` (default: the nominal robot); its JSON summary."""
+    return _summary(sc, _simulate(sc, plant_robot or sc.params.robot))
 
 
-def monte_carlo_summary(nominal: dict[str, Any], exp: Experiment, runs: Sequence[dict[str, Any]]) -> dict[str, Any]:
+def monte_carlo_summary(nominal: dict[str, Any], mc: MonteCarlo, runs: Sequence[dict[str, Any]]) -> dict[str, Any]:
     """The nominal run's summary with the distribution of the Monte Carlo ``runs`` (summaries of run_single)."""
     pos = np.array([r["position_error_m"] for r in runs])
     vel = np.array([r["velocity_error_mps"] for r in runs])
     return {
         **nominal,
-        "runs": exp.runs,
-        "seed": exp.seed,
+        "runs": mc.runs,
+        "seed": mc.seed,
         "position_errors_m": pos.tolist(),
         "velocity_errors_mps": vel.tolist(),
         "position_error_median_m": float(np.median(pos)),
@@ -121,18 +122,10 @@ def monte_carlo_summary(nominal: dict[str, Any], exp: Experiment, runs: Sequence
     }
 
 
-def run_goal(
-    params: Parameters,
-    *,
-    p: Sequence[float],
-    v: Sequence[float],
-    hit_time_s: float,
-    settings: OptimiserSettings | None = None,
-    latency_ticks: int = 0,
-) -> dict[str, Any]:
-    """An arbitrary goal from upright at rest on the nominal plant."""
-    exp = Experiment(name="goal", p_m=np.asarray(p), v_mps=np.asarray(v), hit_time_s=hit_time_s, weights=params.weights, paper="user goal")
+def goal_scenario(params: Parameters, *, p: Sequence[float], v: Sequence[float], hit_time_s: float) -> Scenario:
+    """A user's goal from upright at rest on the nominal plant, with the robot's weights."""
     dt = params.timing.firmware_period_s
     if round(hit_time_s / dt) < 1:
-        raise ValueError(f"--T: expected at least one firmware step ({dt} s), got {hit_time_s} s")
-    return _summary(exp, _simulate(params, exp, params.robot, settings or OptimiserSettings(), latency_ticks))
+        raise ValueError(f"hit_time_s: expected at least one firmware step ({dt} s), got {hit_time_s} s")
+    goal = ScenarioGoal(tuple(map(float, p)), tuple(map(float, v)), float(hit_time_s), params.weights)
+    return Scenario("goal", "user goal", (goal,), params=params, paper="user goal")

@@ -1,4 +1,4 @@
-"""Parameters of the robot, the cost weights and the paper's experiments.
+"""Parameters of the robot, the default cost weights, the loop timing and the friction model.
 
 Everything is loaded from a TOML file (``tloc_core/data/doggy.toml`` by default)
 into frozen dataclasses. Units are SI and stated per field; joint-side
@@ -7,7 +7,8 @@ ratio, Eq. 6-7).
 
 Arrays inside the frozen dataclasses are read-only copies so that a parameter
 object can be shared between the controller and the plant without one of them
-changing the other's robot by accident.
+changing the other's robot by accident. What a run asks of the robot (goals,
+the paper's experiments) is a scenario: ``tloc_core.scenario``, ``scenarios/``.
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import tomllib
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -28,7 +29,6 @@ __all__ = [
     "Weights",
     "Friction",
     "Timing",
-    "Experiment",
     "Parameters",
     "load_parameters",
     "default_parameters",
@@ -211,95 +211,32 @@ class Timing:
 
 
 @dataclass(frozen=True)
-class Experiment:
-    """One of the paper's experiments (Section 8), or a user's goal.
-
-    The start is always upright at rest (q = θ = 0, q̇ = θ̇ = 0).
-
-    Attributes:
-        name: e.g. "a".
-        paper: section of the paper it reproduces.
-        p_m: desired bat position p_d, (3,) [m].
-        v_mps: desired bat velocity v_d, (3,) [m/s].
-        hit_time_s: goal time T after the start [s].
-        weights: cost weights.
-        disturbance_nm: step disturbance torque added to u, (3,) [N m] (zero: none).
-        disturbance_start_s: when the disturbance step starts [s].
-        friction: whether the plant has motor-side friction.
-        runs: Monte Carlo plants (1: a single nominal run).
-        seed: seed of the Monte Carlo parameter draws.
-        inertia_stiffness_spread: each B and K entry uniform in ±spread of nominal [-].
-        damping_max_fraction_of_stiffness: each D entry uniform in [0, fraction·K] [s].
-    """
-
-    name: str
-    p_m: np.ndarray
-    v_mps: np.ndarray
-    hit_time_s: float
-    paper: str = ""
-    weights: Weights = field(default_factory=Weights)
-    disturbance_nm: np.ndarray = field(default_factory=lambda: np.zeros(3))
-    disturbance_start_s: float = 0.0
-    friction: bool = False
-    runs: int = 1
-    seed: int = 0
-    inertia_stiffness_spread: float = 0.0
-    damping_max_fraction_of_stiffness: float = 0.0
-
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "p_m", _vector(self.p_m, 3, f"{self.name}.p_m"))
-        object.__setattr__(self, "v_mps", _vector(self.v_mps, 3, f"{self.name}.v_mps"))
-        object.__setattr__(self, "disturbance_nm", _vector(self.disturbance_nm, 3, f"{self.name}.disturbance_nm"))
-        object.__setattr__(self, "hit_time_s", _positive(self.hit_time_s, f"{self.name}.hit_time_s"))
-        if int(self.runs) < 1:
-            raise ValueError(f"{self.name}.runs: expected at least 1, got {self.runs}")
-
-    @property
-    def is_monte_carlo(self) -> bool:
-        return self.runs > 1
-
-
-@dataclass(frozen=True)
 class Parameters:
-    """Everything a run needs: the nominal robot, loop timing, weights, friction, experiments."""
+    """The robot file: the nominal robot, loop timing, default weights, friction."""
 
     robot: Robot
     timing: Timing
     weights: Weights
     friction: Friction
-    experiments: dict[str, Experiment]
-
-    def experiment(self, name: str) -> Experiment:
-        try:
-            return self.experiments[name]
-        except KeyError:
-            raise ValueError(f"unknown experiment {name!r}; expected one of {sorted(self.experiments)}") from None
 
 
-def _experiment(name: str, table: dict[str, Any], weights: Weights) -> Experiment:
-    table = dict(table)
-    known = {f.name for f in dataclasses.fields(Experiment)}
-    unknown = set(table) - known
-    if unknown:
-        raise ValueError(f"experiments.{name}: unknown keys {sorted(unknown)}; expected some of {sorted(known)}")
-    if "weights" in table:
-        table["weights"] = Weights(**{**dataclasses.asdict(weights), **table["weights"]})
-    return Experiment(name=name, weights=table.pop("weights", weights), **table)
+_SECTIONS = ("robot", "timing", "weights", "friction")
 
 
 def parameters_from_dict(data: dict[str, Any]) -> Parameters:
     """Build Parameters from the TOML's table layout (see tloc_core/data/doggy.toml)."""
+    if unknown := sorted(set(data) - set(_SECTIONS)):
+        raise ValueError(f"{unknown[0]}: unknown section; expected some of {list(_SECTIONS)} (goals and experiments "
+                         "are scenarios: scenarios/*.toml)")
     robot_table = dict(data["robot"])
     bodies = tuple(Body(**b) for b in robot_table.pop("bodies"))
     robot = Robot(bodies=bodies, **robot_table)  # type: ignore[arg-type]
     weights = Weights(**data.get("weights", {}))
-    experiments = {name: _experiment(name, table, weights) for name, table in data.get("experiments", {}).items()}
     return Parameters(
         robot=robot,
         timing=Timing(**data.get("timing", {})),
         weights=weights,
         friction=Friction(**data.get("friction", {})),
-        experiments=experiments,
     )
 
 
