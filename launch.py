@@ -4,6 +4,7 @@
     python launch.py                          # scenario a, lockstep, embedded Zenoh peers on loopback
     python launch.py --scenario batting --json result.json
     python launch.py --scenario c --mode realtime
+    python launch.py --scenario my.toml --params perturbed.toml
 
 Every node (plant, firmware, optimiser, goal) runs as its own process and
 talks over Eclipse Zenoh in peer mode: launch listens on one loopback
@@ -39,7 +40,9 @@ from nodes.run.monitor import (EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK, EXIT_USAG
                                follow, wait_alive)
 from nodes.run.placement import cpu_placement, format_placement, idle_cpus_awake  # noqa: E402
 from nodes.run.results import report  # noqa: E402
-from nodes.run.scenarios import ScenarioError, load_scenario, scenario_names  # noqa: E402
+from nodes.run.config import CONFIG_FILE, RunConfig, RunConfigError, config_key, resolve  # noqa: E402
+from nodes.run.scenarios import (PARAMS_HELP, add_override_arguments, load_scenario, scenario_names,  # noqa: E402
+                                 with_overrides)
 from nodes.run.supervise import CONTROL_NODES, OBSERVER_NICE, Child, free_port, lower_own_priority  # noqa: E402
 
 
@@ -53,12 +56,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     )
     parser.add_argument("--scenario", default="a", metavar="NAME|FILE",
                         help=f"scenarios/NAME.toml ({', '.join(scenario_names())}) or a scenario file (default: %(default)s)")
-    parser.add_argument("--mode", default="lockstep", choices=("lockstep", "realtime"),
-                        help="lockstep: deterministic, as fast as the machine allows; realtime: 1 kHz wall clock (default: %(default)s)")
-    parser.add_argument("--latency-ms", type=int,
-                        help="a schedule built from the state at t applies from t + this; in lockstep a simulated delay "
-                             "(default 0), in realtime the optimiser's planning budget: it plans from where the running "
-                             "policy will have brought the robot by then, so a schedule that arrives in time fits (default 10)")
+    parser.add_argument("--params", type=Path, metavar="FILE", help=PARAMS_HELP)
+    add_override_arguments(parser)
     parser.add_argument("--robot", default="doggy", help="robot name; all keys are tloc/<robot>/... (default: %(default)s)")
     parser.add_argument("--port", type=int, default=0, help="loopback port launch listens on (default: a free one)")
     parser.add_argument("--listen", action="append", metavar="ENDPOINT",
@@ -90,28 +89,24 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         args.placement = cpu_placement(args.cpus)
     except ValueError as error:
         parser.error(str(error))
-    if args.latency_ms is None:
-        args.latency_ms = 10 if args.mode == "realtime" else 0
-    if args.latency_ms < 0:
-        parser.error(f"--latency-ms: expected >= 0, got {args.latency_ms}")
+    try:
+        sc = with_overrides(load_scenario(args.scenario), args)
+        stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%dT%H%M%SZ")
+        # The run id names the log folder and the recording; the nodes have it from the configuration.
+        args.config = resolve(sc, robot=args.robot, plant_params_path=args.params, run_id=f"{stamp}-{sc.name}")
+    except (ValueError, RunConfigError) as error:
+        parser.exit(EXIT_USAGE, f"{parser.prog}: error: {error}\n")
     return args
 
 
-def node_commands(args: argparse.Namespace, bus: BusConfig, endpoint: str,
+def node_commands(args: argparse.Namespace, bus: BusConfig, endpoint: str, config_file: Path,
                   observer_endpoints: tuple[str, ...] = ()) -> dict[str, list[str]]:
     # Every node connects to the observers (recorder, viewer) directly: reached only through
     # gossip, an observer would miss what a node publishes in its first milliseconds.
     child_bus = BusConfig(robot=args.robot, listen=("tcp/127.0.0.1:0",),
                           connect=(endpoint, *observer_endpoints, *bus.connect), config_file=args.zenoh_config)
-    common = child_bus.as_args()
-    mode = ["--mode", args.mode]
-    py = [sys.executable, "-m"]
-    return {
-        "plant": [*py, "nodes.plant", *common, *mode, "--scenario", str(args.scenario)],
-        "firmware": [*py, "nodes.firmware", *common, *mode, "--latency-ms", str(args.latency_ms)],
-        "optimiser": [*py, "nodes.optimiser", *common, *mode, "--latency-ms", str(args.latency_ms)],
-        "goal": [*py, "nodes.goal", *common, "--scenario", str(args.scenario)],
-    }
+    common = [*child_bus.as_args(), "--config", str(config_file)]
+    return {name: [sys.executable, "-m", f"nodes.{name}", *common] for name in NODES}
 
 
 def observer_commands(args: argparse.Namespace, bus: BusConfig, endpoint: str, endpoints: dict[str, str],
@@ -136,27 +131,32 @@ def _recording_path(recorder: Child) -> Path:
     return Path(next(line for line in lines if line.startswith("recording to ")).removeprefix("recording to "))
 
 
+def serve_config(transport: ZenohTransport, config: RunConfig):
+    """Answer ``tloc/<robot>/config`` with the run configuration (nodes started with only --connect ask it)."""
+    payload = config.to_json().encode()
+    return transport.session.declare_queryable(config_key(config.robot), lambda query: query.reply(query.key_expr, payload))
+
+
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
-    try:
-        sc = load_scenario(args.scenario)
-    except ScenarioError as error:
-        print(f"launch.py: error: {error}", file=sys.stderr)
-        return EXIT_USAGE
+    config: RunConfig = args.config
+    sc = config.scenario
     port = args.port or free_port()
     listen = tuple(args.listen or (f"tcp/127.0.0.1:{port}",))
     bus = BusConfig(robot=args.robot, listen=listen, connect=tuple(args.connect or ()), config_file=args.zenoh_config)
     endpoint = listen[0].replace("0.0.0.0", "127.0.0.1")
-    stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%dT%H%M%SZ")
     args.recordings.mkdir(parents=True, exist_ok=True)
-    run_dir = args.run_dir or args.recordings / f"{stamp}-{sc.name}-logs"
+    run_dir = args.run_dir or args.recordings / f"{config.run_id}-logs"
+    run_dir.mkdir(parents=True, exist_ok=True)
+    config_file = run_dir / CONFIG_FILE
+    config_file.write_text(config.to_json())
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
     observers = [name for name, on in (("recorder", args.record), ("viewer", args.viewer)) if on]
     observer_endpoints = {name: f"tcp/127.0.0.1:{free_port()}" for name in observers}
-    stem = args.recordings / f"{stamp}-{sc.name}"
+    stem = args.recordings / config.run_id
     commands = {**observer_commands(args, bus, endpoint, observer_endpoints, stem, sc.name),
-                **node_commands(args, bus, endpoint, tuple(observer_endpoints.values()))}
+                **node_commands(args, bus, endpoint, config_file, tuple(observer_endpoints.values()))}
     placement = args.placement
     children = {name: Child(name, argv_, run_dir / f"{name}.log", cpus=placement.get(name, placement.get("rest")),
                             nice=0 if name in CONTROL_NODES else OBSERVER_NICE)
@@ -169,8 +169,10 @@ def main(argv: list[str] | None = None) -> int:
     # With a recording the result is read from it at the end; only without one does launch follow the 1 kHz topics.
     live = ("status",) if "recorder" in observers else ("state", "command", "status")
     transport = ZenohTransport(bus, "launch", subscribe=live, watch=True, gates={t: g for t, g in mon.gates().items() if t in live})
-    print(f"tloc: scenario {sc.name} ({sc.description}), {args.mode}, robot {args.robot!r}; bus endpoint {endpoint}")
-    print(f"      node logs in {run_dir}")
+    queryable = serve_config(transport, config)
+    print(f"tloc: scenario {sc.name} ({sc.description}), {config.mode}, latency {config.latency_ms} ms, robot "
+          f"{config.robot!r}; bus endpoint {endpoint}")
+    print(f"      node logs and the run configuration ({CONFIG_FILE}) in {run_dir}")
     code = EXIT_FAILED
     interrupted = False
     t_launch = time.monotonic()
@@ -213,6 +215,7 @@ def main(argv: list[str] | None = None) -> int:
             if name in children:
                 children[name].stop(timeout=15.0)
         drain(mon, transport, 0.3)
+        queryable.undeclare()
         transport.close()
         awake.close()
         signal.signal(signal.SIGINT, previous_sigint)

@@ -194,7 +194,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         for sc in scenarios:
             check_in_process(sc)
     except (ValueError, OSError) as error:
-        parser.error(str(error))
+        parser.exit(2, f"{parser.prog}: error: {error}\n")
     results: dict[str, dict[str, Any]] = {}
     for sc in scenarios:
         warm_up(params.robot, params.timing, sc.settings)  # so that no update is charged for compilation

@@ -1,6 +1,9 @@
 """The firmware node: every tick, u = K̄ₖ·(xₖ, 1) from the latest gain schedule. Nothing else.
 
-    python -m nodes.firmware [--mode lockstep|realtime] [--latency-ms D]
+    python -m nodes.firmware --config FILE | --connect ENDPOINT
+
+(launch starts it with --config <run dir>/run-config.json; on another host ``--connect ENDPOINT``
+suffices: the run configuration — mode, latency, settings, robot — comes from the bus.)
 
 It imports nothing from the optimiser: it knows gain schedules, not how they
 are made. Without a schedule covering the tick (none yet, or past its last
@@ -30,8 +33,8 @@ from tloc_core.firmware import firmware_step
 from tloc_core.schedule import GainSchedule
 
 from nodes.bus.node import (
-    Heartbeat, housekeeping, NodeHealth, Output, add_clock_arguments, install_stop_handler, node_parser, serve, setup_logging,
-    spin_seconds, status_message,
+    Heartbeat, housekeeping, NodeHealth, Output, add_spin_argument, configured, install_stop_handler, node_parser, serve,
+    setup_logging, spin_seconds, status_message,
 )
 from nodes.bus.transport import Event, PeerAlive, PeerLost, Received, Transport
 
@@ -167,21 +170,20 @@ def run(state: FirmwareState, transport: Transport, *, optimiser_timeout_s: floa
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = node_parser("python -m nodes.firmware", __doc__.split("\n\n")[0])
-    add_clock_arguments(parser, spin=True)
-    parser.add_argument("--latency-ms", type=int, default=0, help="optimiser latency D in whole ms (default: 0)")
-    parser.add_argument("--update-period-ticks", type=int, default=50, help="ticks between optimiser updates (default: 50)")
+    parser = node_parser("python -m nodes.firmware", __doc__.split("\n\n")[0], run_config=True)
+    add_spin_argument(parser)
     parser.add_argument("--optimiser-timeout-s", type=float, default=10.0,
                         help="lockstep: longest wait for the optimiser's answer before going on (default: %(default)s)")
     args = parser.parse_args(argv)
     setup_logging(NODE, args.log_level)
-    from nodes.bus.transport import ZenohTransport, bus_config_from_args
+    from nodes.bus.transport import ZenohTransport
 
+    config, bus = configured(parser, args)
     install_stop_handler()
-    transport = ZenohTransport(bus_config_from_args(args), NODE, subscribe=("state", "gains", "status"), watch=True,
-                               spin_s=spin_seconds(args))
-    state = FirmwareState(lockstep=args.mode == "lockstep", latency_ticks=args.latency_ms,
-                          update_period_ticks=args.update_period_ticks, header=transport.header)
+    transport = ZenohTransport(bus, NODE, subscribe=("state", "gains", "status"), watch=True,
+                               spin_s=spin_seconds(args, config.mode))
+    state = FirmwareState(lockstep=config.mode == "lockstep", latency_ticks=config.latency_ms,
+                          update_period_ticks=config.params.timing.ticks_per_update, header=transport.header)
     return serve(transport, state.health, lambda: status(state),
                  lambda: run(state, transport, optimiser_timeout_s=args.optimiser_timeout_s), log,
                  warm_up=lambda: firmware_step(None, 0, np.zeros(12)))

@@ -1,6 +1,6 @@
 """The goal node: plays a scenario's goals (and scripted disturbances), then starts the clock.
 
-    python -m nodes.goal --scenario batting
+    python -m nodes.goal --config FILE | --connect ENDPOINT
 
 It waits until plant, firmware and optimiser are alive (liveliness tokens),
 publishes every goal of the scenario (id 1, 2, …, T absolute) and its
@@ -22,8 +22,8 @@ import numpy as np
 from protocol import messages as msg
 from protocol.messages import Header
 
-from nodes.bus.node import Output, StopRequested, install_stop_handler, node_parser, setup_logging
-from nodes.run.scenarios import Scenario, load_scenario
+from nodes.bus.node import Output, StopRequested, configured, install_stop_handler, node_parser, setup_logging
+from nodes.run.scenarios import Scenario
 from nodes.bus.transport import Event, PeerAlive, Received, Transport
 
 log = logging.getLogger("tloc.goal")
@@ -136,16 +136,16 @@ def run(state: GoalState, transport: Transport, *, timeout_s: float, resend_s: f
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = node_parser("python -m nodes.goal", __doc__.split("\n\n")[0])
-    parser.add_argument("--scenario", default="a", help="what to play: scenarios/NAME.toml or a file (default: %(default)s)")
+    parser = node_parser("python -m nodes.goal", __doc__.split("\n\n")[0], run_config=True)
     parser.add_argument("--timeout-s", type=float, default=120.0, help="give up if the stack is not up by then (default: %(default)s)")
     args = parser.parse_args(argv)
     setup_logging(NODE, args.log_level)
-    from nodes.bus.transport import ZenohTransport, bus_config_from_args
+    from nodes.bus.transport import ZenohTransport
 
+    config, bus = configured(parser, args)
     install_stop_handler()
-    transport = ZenohTransport(bus_config_from_args(args), NODE, subscribe=("status",), watch=True)
-    state = GoalState(scenario=load_scenario(args.scenario), header=transport.header)
+    transport = ZenohTransport(bus, NODE, subscribe=("status",), watch=True)
+    state = GoalState(scenario=config.scenario, header=transport.header)
     try:
         transport.announce()
         ok = run(state, transport, timeout_s=args.timeout_s)

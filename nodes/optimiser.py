@@ -1,6 +1,9 @@
 """The optimiser node: one Algorithm 1 iteration every 50 ms from the measured state.
 
-    python -m nodes.optimiser [--mode lockstep|realtime] [--latency-ms D]
+    python -m nodes.optimiser --config FILE | --connect ENDPOINT
+
+(launch starts it with --config <run dir>/run-config.json; on another host ``--connect ENDPOINT``
+suffices: the run configuration — mode, latency, settings, robot — comes from the bus.)
 
 It keeps the goals it has received by id: a goal with a known id replaces
 that goal (a refined prediction of the same ball), new ids queue up by their
@@ -36,11 +39,11 @@ import numpy as np
 
 from protocol import messages as msg
 from protocol.messages import Header, NodeState
-from tloc_core.optimiser import Goal, Optimiser, OptimiserSettings, warm_up
-from tloc_core.params import Timing, Weights, default_parameters
+from tloc_core.optimiser import Goal, Optimiser, warm_up
+from tloc_core.params import Timing, Weights
 
 from nodes.bus.node import (
-    Heartbeat, housekeeping, NodeHealth, Output, add_clock_arguments, install_stop_handler, node_parser, serve, setup_logging,
+    Heartbeat, housekeeping, NodeHealth, Output, configured, install_stop_handler, node_parser, serve, setup_logging,
     status_message,
 )
 from nodes.bus.transport import Event, Received, Transport
@@ -280,21 +283,17 @@ def run(state: OptimiserNodeState, transport: Transport) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = node_parser("python -m nodes.optimiser", __doc__.split("\n\n")[0])
-    add_clock_arguments(parser)
-    parser.add_argument("--latency-ms", type=int, default=0, help="schedules built from State(k) apply from k + this (default: 0)")
-    parser.add_argument("--iterations", type=int, default=1, help="Algorithm 1 iterations per update (default: 1)")
-    parser.add_argument("--no-disturbance-estimate", action="store_true", help="do not estimate unmodelled torque")
+    parser = node_parser("python -m nodes.optimiser", __doc__.split("\n\n")[0], run_config=True)
     args = parser.parse_args(argv)
     setup_logging(NODE, args.log_level)
-    from nodes.bus.transport import ZenohTransport, bus_config_from_args
+    from nodes.bus.transport import ZenohTransport
 
-    params = default_parameters()
-    settings = OptimiserSettings(iterations_per_update=args.iterations, estimate_disturbance=not args.no_disturbance_estimate)
+    config, bus = configured(parser, args)
+    params, settings = config.params, config.settings
     install_stop_handler()
-    transport = ZenohTransport(bus_config_from_args(args), NODE, subscribe=("update_state", "goal", "status"))
+    transport = ZenohTransport(bus, NODE, subscribe=("update_state", "goal", "status"))
     state = OptimiserNodeState(optimiser=Optimiser(params.robot, params.timing, settings=settings), timing=params.timing,
-                               latency_ticks=args.latency_ms, lockstep=args.mode == "lockstep", header=transport.header)
+                               latency_ticks=config.latency_ms, lockstep=config.mode == "lockstep", header=transport.header)
     return serve(transport, state.health, lambda: status(state), lambda: run(state, transport), log,
                  warm_up=lambda: warm_up(params.robot, params.timing, settings))
 

@@ -1,6 +1,9 @@
 """The plant node: the nonlinear flexible-joint robot, one State per 1 ms tick.
 
-    python -m nodes.plant --scenario a [--mode lockstep|realtime] [--end-tick N]
+    python -m nodes.plant --config FILE | --connect ENDPOINT [--end-tick N]
+
+(launch starts it with --config <run dir>/run-config.json; on another host ``--connect ENDPOINT``
+suffices: the run configuration — mode, latency, settings, robot — comes from the bus.)
 
 Lockstep (default): the plant is the clock. It publishes State(k) and waits
 for Command(k), integrates [t_k, t_k+1) with u held, and publishes State(k+1).
@@ -33,7 +36,7 @@ from tloc_core.params import Robot
 from tloc_core.plant import Plant, bat_motion, plant_step
 
 from nodes.bus.node import (
-    Heartbeat, housekeeping, NodeHealth, Output, StopRequested, add_clock_arguments, install_stop_handler, node_parser, setup_logging,
+    Heartbeat, housekeeping, NodeHealth, Output, StopRequested, add_spin_argument, configured, install_stop_handler, node_parser, setup_logging,
     settle_after_warm_up, spin_seconds, status_message,
 )
 from nodes.bus.transport import Event, PeerLost, Received, Transport
@@ -304,27 +307,26 @@ def sleep_until(t: float) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from nodes.run.scenarios import load_scenario, plant_for
+    from nodes.run.scenarios import plant_for
 
-    parser = node_parser("python -m nodes.plant", __doc__.split("\n\n")[0])
-    parser.add_argument("--scenario", default="a", help="sets the plant extras (friction) and the end tick")
-    add_clock_arguments(parser, spin=True)
+    parser = node_parser("python -m nodes.plant", __doc__.split("\n\n")[0], run_config=True)
+    add_spin_argument(parser)
     parser.add_argument("--end-tick", type=int, help="last tick (default: the scenario's end)")
     parser.add_argument("--command-timeout-ms", type=float,
                         help="no command for this long [wall ms] while the firmware is alive: zero torque (default: "
                              f"{LOCKSTEP_COMMAND_TIMEOUT_MS:.0f} in lockstep, {REALTIME_COMMAND_TIMEOUT_MS:.0f} in realtime)")
     args = parser.parse_args(argv)
     setup_logging(NODE, args.log_level)
-    from nodes.bus.transport import ZenohTransport, bus_config_from_args
+    from nodes.bus.transport import ZenohTransport
 
-    sc = load_scenario(args.scenario)
-    params = sc.params
-    robot, plant = plant_for(sc)
+    config, bus = configured(parser, args)
+    sc, params, mode = config.scenario, config.params, config.mode
+    robot, plant = plant_for(sc, config.plant_params())
     state_end = args.end_tick if args.end_tick is not None else sc.end_tick
     install_stop_handler()
-    transport = ZenohTransport(bus_config_from_args(args), NODE, subscribe=("command", "disturbance", "clock", "status"), watch=True,
-                               spin_s=spin_seconds(args))
-    state = PlantState(robot=params.robot, plant=plant, dt_ns=params.timing.firmware_period_ns, end_tick=state_end,
+    transport = ZenohTransport(bus, NODE, subscribe=("command", "disturbance", "clock", "status"), watch=True,
+                               spin_s=spin_seconds(args, mode))
+    state = PlantState(robot=robot, plant=plant, dt_ns=params.timing.firmware_period_ns, end_tick=state_end,
                        header=transport.header, update_period_ticks=params.timing.ticks_per_update)
     try:
         plant_step(plant, state.x, np.zeros(3), None, 1e-3)  # compile before announcing 'ready'
@@ -332,8 +334,8 @@ def main(argv: list[str] | None = None) -> int:
         transport.announce()
         transport.publish("status", status_message(state.health, state.header("status"), 0))
         timeout = (args.command_timeout_ms if args.command_timeout_ms is not None else
-                   LOCKSTEP_COMMAND_TIMEOUT_MS if args.mode == "lockstep" else REALTIME_COMMAND_TIMEOUT_MS) * 1e-3
-        if args.mode == "lockstep":
+                   LOCKSTEP_COMMAND_TIMEOUT_MS if mode == "lockstep" else REALTIME_COMMAND_TIMEOUT_MS) * 1e-3
+        if mode == "lockstep":
             run_lockstep(state, transport, command_timeout_s=timeout, stop=lambda: False)
         else:
             stats = run_realtime(state, transport, command_timeout_s=timeout, stop=lambda: False)

@@ -36,6 +36,18 @@ def env() -> dict[str, str]:
     return e
 
 
+def run_config_file(tmp: Path, robot: str, scenario: str = "a", **overrides) -> Path:
+    """A run configuration, as launch writes it, for nodes started without launch (``overrides``: Scenario fields)."""
+    import dataclasses
+
+    from nodes.run.config import resolve
+    from nodes.run.scenarios import scenario as named
+
+    path = tmp / f"{robot}-run-config.json"
+    path.write_text(resolve(dataclasses.replace(named(scenario), **overrides), robot=robot).to_json())
+    return path
+
+
 def kill_pid(pid: int) -> None:
     try:
         os.kill(pid, signal.SIGKILL)

@@ -19,7 +19,7 @@ from nodes.recorder import McapRecorder
 from nodes.replay import ClockTick, Payload, Selection, paced, replay_items, verify_plan
 from protocol import keys
 from protocol.messages import Clock, Command, Header, Message, State
-from stack import ROOT, processes, unique_robot
+from stack import ROOT, processes, run_config_file, unique_robot
 from recordings import FakeClock, bus_session, command, gains, goal, record_lockstep_run, state, status
 
 pytestmark = pytest.mark.timeout(300)
@@ -218,8 +218,8 @@ def test_loop_starts_again_until_stopped(tmp_path):
 
 # ------------------------------------------------------------------ --verify
 
-def firmware_argv(robot: str, endpoint: str) -> list[str]:
-    return [sys.executable, "-m", "nodes.firmware", "--robot", robot, "--listen", endpoint]
+def firmware_argv(config: Path, endpoint: str) -> list[str]:
+    return [sys.executable, "-m", "nodes.firmware", "--config", str(config), "--listen", endpoint]
 
 
 def tamper(source: Path, target: Path, tick: int) -> None:
@@ -241,7 +241,7 @@ def tamper(source: Path, target: Path, tick: int) -> None:
 def verify_against_fresh_firmware(recording: Path) -> subprocess.CompletedProcess:
     robot = unique_robot()  # a new bus: its own robot name and port
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    with processes(firmware_argv(robot, endpoint)):
+    with processes(firmware_argv(run_config_file(recording.parent, robot, "c"), endpoint)):
         return replay_cli(str(recording), "--verify", "--robot", robot, "--connect", endpoint, timeout_s=180)
 
 

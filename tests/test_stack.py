@@ -11,11 +11,12 @@ from pathlib import Path
 
 from memory_stack import MemoryStack
 from nodes.logs.mcap_file import RecordingFile
+from nodes.run.config import load_run_config
 from nodes.run.scenarios import scenario
 from nodes.bus.transport import BusConfig, ZenohTransport
 from protocol import tloc_pb2 as pb
 from protocol import messages as msg
-from stack import ROOT, env, launched, processes, unique_robot
+from stack import ROOT, env, launched, processes, run_config_file, unique_robot
 from nodes.run.supervise import free_port
 from nodes.experiments import run_experiment
 
@@ -86,6 +87,9 @@ def test_realtime_mode_runs_and_reports_lateness(tmp_path):
         assert code == 0, run.output
         r = run.result()["b"]
     counters = r["nodes"]["plant"]["counters"]
+    # Every node read mode and latency from the one file launch wrote: realtime's default latency is 10 ms.
+    config = load_run_config(run.run_dir / "run-config.json")
+    assert (config.mode, config.latency_ms, r["mode"], r["latency_ms"]) == ("realtime", 10, "realtime", 10)
     assert {"lateness_p50_us", "lateness_p99_us", "lateness_max_us", "missed_ticks"} <= set(counters)
     assert counters["ticks"] == 800
     # Real compute time is real latency here, and on a loaded two-core machine ticks are missed, so
@@ -200,17 +204,12 @@ def test_disturb_command_against_a_running_stack(tmp_path):
 def test_nodes_find_each_other_only_through_configured_endpoints(tmp_path, params):
     """No launch: four node processes told one endpoint (the test's session); a session without it hears nothing."""
     robot, hub = unique_robot(), free_port()
-    py = [sys.executable, "-m"]
+    config = run_config_file(tmp_path, robot, "a")
 
     def join():
-        return ["--robot", robot, "--connect", f"tcp/127.0.0.1:{hub}", "--listen", f"tcp/127.0.0.1:{free_port()}"]
+        return ["--config", str(config), "--connect", f"tcp/127.0.0.1:{hub}", "--listen", f"tcp/127.0.0.1:{free_port()}"]
 
-    argvs = [
-        [*py, "nodes.plant", *join(), "--scenario", "a"],
-        [*py, "nodes.firmware", *join()],
-        [*py, "nodes.optimiser", *join()],
-        [*py, "nodes.goal", *join(), "--scenario", "a"],
-    ]
+    argvs = [[sys.executable, "-m", f"nodes.{name}", *join()] for name in ("plant", "firmware", "optimiser", "goal")]
     listener = ZenohTransport(BusConfig(robot=robot, listen=(f"tcp/127.0.0.1:{hub}",)), "listener", subscribe=("state",))
     stranger = ZenohTransport(BusConfig(robot=robot, listen=(f"tcp/127.0.0.1:{free_port()}",)), "stranger", subscribe=("state",))
     try:

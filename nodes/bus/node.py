@@ -31,7 +31,8 @@ __all__ = [
     "check_finite_vector",
     "Heartbeat",
     "housekeeping",
-    "add_clock_arguments",
+    "add_spin_argument",
+    "configured",
     "spin_seconds",
     "serve",
     "settle_after_warm_up",
@@ -41,8 +42,6 @@ __all__ = [
 
 Output = tuple[str, msg.Message]
 """(topic suffix, message) a step wants published."""
-
-CLOCK_MODES = ("lockstep", "realtime")
 
 
 @dataclass
@@ -169,25 +168,40 @@ def install_stop_handler() -> None:
     signal.signal(signal.SIGINT, _stop)
 
 
-def node_parser(prog: str, description: str) -> argparse.ArgumentParser:
+def node_parser(prog: str, description: str, *, run_config: bool = False) -> argparse.ArgumentParser:
+    """The options every node has; ``run_config``: a node of a run (plant, firmware, optimiser, goal), which takes
+    the run configuration (--config FILE, or from the bus)."""
     from nodes.bus.transport import add_bus_arguments
 
     parser = argparse.ArgumentParser(prog=prog, description=description)
-    add_bus_arguments(parser)
+    add_bus_arguments(parser, robot_from_config=run_config)
+    if run_config:
+        from nodes.run.config import add_config_arguments
+
+        add_config_arguments(parser)
     parser.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
     return parser
 
 
-def add_clock_arguments(parser: argparse.ArgumentParser, *, spin: bool = False) -> None:
-    """--mode (lockstep or realtime), and for the nodes on the lockstep chain --spin-us."""
-    parser.add_argument("--mode", default="lockstep", choices=CLOCK_MODES, help="clock mode (default: %(default)s)")
-    if spin:
-        parser.add_argument("--spin-us", type=float, default=0.0,
-                            help="lockstep: poll this long for the reply before blocking (0: always block; default: %(default)s)")
+def add_spin_argument(parser: argparse.ArgumentParser) -> None:
+    """--spin-us, for the nodes on the lockstep chain."""
+    parser.add_argument("--spin-us", type=float, default=0.0,
+                        help="lockstep: poll this long for the reply before blocking (0: always block; default: %(default)s)")
 
 
-def spin_seconds(args: argparse.Namespace) -> float:
-    return args.spin_us * 1e-6 if args.mode == "lockstep" else 0.0
+def spin_seconds(args: argparse.Namespace, mode: str) -> float:
+    return args.spin_us * 1e-6 if mode == "lockstep" else 0.0
+
+
+def configured(parser: argparse.ArgumentParser, args: argparse.Namespace):
+    """The run configuration and bus of a node of a run (see nodes.run.config.node_config); a configuration
+    that cannot be had is one line on stderr and exit code 2."""
+    from nodes.run.config import RunConfigError, node_config
+
+    try:
+        return node_config(args)
+    except RunConfigError as error:
+        parser.exit(2, f"{parser.prog}: error: {error}\n")
 
 
 def settle_after_warm_up() -> None:

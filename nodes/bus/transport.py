@@ -151,9 +151,18 @@ class BusConfig:
         return args
 
 
-def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
+DEFAULT_ROBOT = "doggy"
+
+
+def add_bus_arguments(parser: argparse.ArgumentParser, *, robot_from_config: bool = False) -> None:
+    """--robot, --listen, --connect, --zenoh-config. ``robot_from_config``: a node of a run, whose robot is
+    the run configuration's (--robot then only checks it)."""
     group = parser.add_argument_group("bus (Eclipse Zenoh, peer mode, multicast scouting off)")
-    group.add_argument("--robot", default="doggy", help="robot name; keys are tloc/<robot>/... (default: %(default)s)")
+    if robot_from_config:
+        group.add_argument("--robot", help="robot name; keys are tloc/<robot>/... (default: the run configuration's; "
+                                           "given, it must be the configuration's)")
+    else:
+        group.add_argument("--robot", default=DEFAULT_ROBOT, help="robot name; keys are tloc/<robot>/... (default: %(default)s)")
     group.add_argument("--listen", action="append", metavar="ENDPOINT",
                        help="endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable; default: tcp/127.0.0.1:0)")
     group.add_argument("--connect", action="append", metavar="ENDPOINT",
@@ -163,7 +172,7 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
 
 def bus_config_from_args(args: argparse.Namespace) -> BusConfig:
     return BusConfig(
-        robot=args.robot,
+        robot=args.robot or DEFAULT_ROBOT,
         listen=tuple(args.listen or ("tcp/127.0.0.1:0",)),
         connect=tuple(args.connect or ()),
         config_file=args.zenoh_config,
