@@ -14,6 +14,14 @@ is needed, multicast scouting is off. launch waits until all nodes are alive
 stops every child at the end or on Ctrl-C, and prints desired versus reached
 bat position and velocity at each goal time T.
 
+Several hosts: ``--listen tcp/0.0.0.0:7447 --without optimiser`` starts
+every node but the optimiser, with every process listening on this host's
+interfaces (not only loopback), serves the run configuration on
+``tloc/<robot>/config`` and prints the command for the other host
+(``python -m nodes.optimiser --connect tcp/<address>:7447``); the run starts
+once every role is present. Zenoh's peers need no router for this. A second
+node of a role (plant, firmware, optimiser, goal) on the bus fails the run.
+
 Exit codes: 0 the run completed; 1 a node failed or the run did not
 complete; 2 bad command line; 130 interrupted.
 """
@@ -34,6 +42,7 @@ ROOT = Path(__file__).resolve().parent
 sys.path.insert(0, str(ROOT))
 
 import nodes  # noqa: E402,F401  (first: one BLAS thread and one Zenoh runtime thread, before numpy and zenoh load)
+from nodes.bus.addresses import LOOPBACK_LISTEN, beyond_loopback, reachable_endpoints  # noqa: E402
 from nodes.bus.transport import BusConfig, ZenohTransport  # noqa: E402
 from nodes.logs.mcap_file import NotMcapError  # noqa: E402
 from nodes.run.monitor import (EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE, NODES, RunMonitor, drain,  # noqa: E402
@@ -50,9 +59,11 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(
         prog="python launch.py",
         description=__doc__.split("\n\n")[0] + " Every node is its own process; they talk over Eclipse Zenoh.",
-        epilog=("Nodes on other hosts: start them with python -m nodes.<name> --connect tcp/<this host>:<port>, "
-                "or give --zenoh-config with a router's endpoint. Inject a disturbance into a running stack with "
-                "python -m nodes.disturb --torque 10 0 2 --at 0.054 --connect <the endpoint launch prints>."),
+        epilog=("Several hosts, peer to peer (no router): python launch.py --listen tcp/0.0.0.0:7447 --without optimiser "
+                "here, and on the other host the command launch prints, python -m nodes.optimiser --connect "
+                "tcp/<this host's address>:7447; the node takes the run configuration from the bus. Inject a "
+                "disturbance into a running stack with python -m nodes.disturb --torque 10 0 2 --at 0.054 "
+                "--connect <the endpoint launch prints>."),
     )
     parser.add_argument("--scenario", default="a", metavar="NAME|FILE",
                         help=f"scenarios/NAME.toml ({', '.join(scenario_names())}) or a scenario file (default: %(default)s)")
@@ -61,8 +72,14 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--robot", default="doggy", help="robot name; all keys are tloc/<robot>/... (default: %(default)s)")
     parser.add_argument("--port", type=int, default=0, help="loopback port launch listens on (default: a free one)")
     parser.add_argument("--listen", action="append", metavar="ENDPOINT",
-                        help="endpoint(s) launch listens on instead of tcp/127.0.0.1:<port> (e.g. tcp/0.0.0.0:7447 for other hosts)")
+                        help="endpoint(s) launch listens on instead of tcp/127.0.0.1:<port>: for other hosts "
+                             "tcp/0.0.0.0:7447 (every interface) or tcp/<this host's address>:7447; the nodes then "
+                             "listen on those interfaces too, so that peers on other hosts reach them")
     parser.add_argument("--connect", action="append", metavar="ENDPOINT", help="extra peer/router endpoint(s) every process connects to")
+    parser.add_argument("--without", nargs="+", default=[], choices=NODES, metavar="NODE",
+                        help=f"start every node but these ({', '.join(NODES)}): they join from another host with "
+                             "python -m nodes.NODE --connect ENDPOINT (launch prints the command, waits for them to "
+                             "join, and starts the run when every role is present)")
     parser.add_argument("--zenoh-config", type=Path, metavar="FILE", help="Zenoh JSON5 config every process starts from")
     parser.add_argument("--json", type=Path, metavar="FILE", help="write the result (experiments' keys plus per-node counters)")
     parser.add_argument("--record", action=argparse.BooleanOptionalAction, default=True,
@@ -101,20 +118,25 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
 
 def node_commands(args: argparse.Namespace, bus: BusConfig, endpoint: str, config_file: Path,
                   observer_endpoints: tuple[str, ...] = ()) -> dict[str, list[str]]:
+    """The nodes launch starts (all but --without's), on the run configuration's file."""
     # Every node connects to the observers (recorder, viewer) directly: reached only through
     # gossip, an observer would miss what a node publishes in its first milliseconds.
-    child_bus = BusConfig(robot=args.robot, listen=("tcp/127.0.0.1:0",),
+    child_bus = BusConfig(robot=args.robot, listen=beyond_loopback(bus.listen) or (LOOPBACK_LISTEN,),
                           connect=(endpoint, *observer_endpoints, *bus.connect), config_file=args.zenoh_config)
     common = [*child_bus.as_args(), "--config", str(config_file)]
-    return {name: [sys.executable, "-m", f"nodes.{name}", *common] for name in NODES}
+    # The goal node waits for the others as long as launch does (nodes joining from other hosts take a while).
+    extra = {"goal": ["--timeout-s", str(args.start_timeout_s)]}
+    return {name: [sys.executable, "-m", f"nodes.{name}", *common, *extra.get(name, [])]
+            for name in NODES if name not in args.without}
 
 
 def observer_commands(args: argparse.Namespace, bus: BusConfig, endpoint: str, endpoints: dict[str, str],
                       stem: Path, name: str) -> dict[str, list[str]]:
     """The recorder (MCAP) and the live viewer (Rerun .rrd), each listening on its own endpoint."""
     def common(name: str) -> list[str]:
-        return BusConfig(robot=args.robot, listen=(endpoints[name],), connect=(endpoint, *bus.connect),
-                         config_file=args.zenoh_config).as_args()
+        # Local nodes connect to the loopback endpoint; nodes on other hosts reach it through gossip.
+        return BusConfig(robot=args.robot, listen=(endpoints[name], *beyond_loopback(bus.listen)),
+                         connect=(endpoint, *bus.connect), config_file=args.zenoh_config).as_args()
 
     commands = {}
     if "recorder" in endpoints:
@@ -170,8 +192,9 @@ def main(argv: list[str] | None = None) -> int:
     live = ("status",) if "recorder" in observers else ("state", "command", "status")
     transport = ZenohTransport(bus, "launch", subscribe=live, watch=True, gates={t: g for t, g in mon.gates().items() if t in live})
     queryable = serve_config(transport, config)
+    remote = reachable_endpoints(listen) if beyond_loopback(listen) else [endpoint]
     print(f"tloc: scenario {sc.name} ({sc.description}), {config.mode}, latency {config.latency_ms} ms, robot "
-          f"{config.robot!r}; bus endpoint {endpoint}")
+          f"{config.robot!r}; bus endpoint {' '.join(remote)}")
     print(f"      node logs and the run configuration ({CONFIG_FILE}) in {run_dir}")
     code = EXIT_FAILED
     interrupted = False
@@ -189,6 +212,8 @@ def main(argv: list[str] | None = None) -> int:
               f"{awake.enter_context(idle_cpus_awake(args.hold_cpus_awake))}")
         # Observers first, alive before anything else starts, so that they miss nothing.
         for name in (*observers, *NODES):
+            if name not in children:  # --without: it joins from elsewhere
+                continue
             children[name].start(env)
             # Who is who, for tests and people that want to stop or kill one node.
             (run_dir / "pids.json").write_text(json.dumps({n: c.process.pid for n, c in children.items() if c.process}))
@@ -202,6 +227,10 @@ def main(argv: list[str] | None = None) -> int:
                     print(f"      Rerun view saved to {stem.with_suffix('.rrd')} at the end")
         else:
             lower_own_priority(OBSERVER_NICE)  # launch watches, like the recorder; every child has started
+            for name in args.without:
+                print(f"      waiting for the {name} to join; on its host run:\n"
+                      f"          python -m nodes.{name} --connect {remote[0]}"
+                      + (f"\n      (or --connect any of {' '.join(remote[1:])})" if remote[1:] else ""), flush=True)
             code = follow(args, mon, transport, children, t_launch)
     except KeyboardInterrupt:
         interrupted = True
@@ -209,7 +238,8 @@ def main(argv: list[str] | None = None) -> int:
         code = EXIT_INTERRUPTED
     finally:
         for name in ("goal", "firmware", "optimiser", "plant"):  # the firmware first: it watches the optimiser
-            children[name].stop()
+            if name in children:
+                children[name].stop()
         drain(mon, transport, 0.3)
         for name in ("viewer", "recorder"):  # last: they record everyone's final Status; finishing files takes a moment
             if name in children:

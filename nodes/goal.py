@@ -22,9 +22,9 @@ import numpy as np
 from protocol import messages as msg
 from protocol.messages import Header
 
-from nodes.bus.node import Output, StopRequested, configured, install_stop_handler, node_parser, setup_logging
+from nodes.bus.node import EXIT_DUPLICATE, Output, StopRequested, configured, install_stop_handler, node_parser, setup_logging
 from nodes.run.scenarios import Scenario
-from nodes.bus.transport import Event, PeerAlive, Received, Transport
+from nodes.bus.transport import DuplicateRole, Event, PeerAlive, Received, Transport
 
 log = logging.getLogger("tloc.goal")
 
@@ -150,6 +150,9 @@ def main(argv: list[str] | None = None) -> int:
         transport.announce()
         ok = run(state, transport, timeout_s=args.timeout_s)
         time.sleep(0.2)
+    except DuplicateRole as error:
+        log.error("refusing to start: %s", error)
+        return EXIT_DUPLICATE
     except StopRequested:
         ok = False
     finally:

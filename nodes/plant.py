@@ -36,10 +36,10 @@ from tloc_core.params import Robot
 from tloc_core.plant import Plant, bat_motion, plant_step
 
 from nodes.bus.node import (
-    Heartbeat, housekeeping, NodeHealth, Output, StopRequested, add_spin_argument, configured, install_stop_handler, node_parser, setup_logging,
+    EXIT_DUPLICATE, Heartbeat, housekeeping, NodeHealth, Output, StopRequested, add_spin_argument, configured, install_stop_handler, node_parser, setup_logging,
     settle_after_warm_up, spin_seconds, status_message,
 )
-from nodes.bus.transport import Event, PeerLost, Received, Transport
+from nodes.bus.transport import DuplicateRole, Event, PeerLost, Received, Transport
 
 log = logging.getLogger("tloc.plant")
 
@@ -331,7 +331,11 @@ def main(argv: list[str] | None = None) -> int:
     try:
         plant_step(plant, state.x, np.zeros(3), None, 1e-3)  # compile before announcing 'ready'
         settle_after_warm_up()
-        transport.announce()
+        try:
+            transport.announce()
+        except DuplicateRole as error:
+            log.error("refusing to start: %s", error)
+            return EXIT_DUPLICATE
         transport.publish("status", status_message(state.health, state.header("status"), 0))
         timeout = (args.command_timeout_ms if args.command_timeout_ms is not None else
                    LOCKSTEP_COMMAND_TIMEOUT_MS if mode == "lockstep" else REALTIME_COMMAND_TIMEOUT_MS) * 1e-3

@@ -52,7 +52,7 @@ from protocol.messages import Clock, Command, GainSchedule, Message, ProtocolErr
 
 from nodes.bus.node import StopRequested, install_stop_handler, node_parser, setup_logging
 from nodes.logs.mcap_file import NotMcapError, RecordedMessage, RecordingFile, RUN_METADATA, reroot, sim_time_ns, topic_suffix
-from nodes.bus.transport import PeerLost, Received, Transport, alive_key
+from nodes.bus.transport import PeerLost, Received, Transport, alive_key, instance_name
 
 log = logging.getLogger("tloc.replay")
 
@@ -328,7 +328,7 @@ def run_verify(recording: RecordingFile, args: argparse.Namespace, transport: Tr
     # Zenoh hands each subscriber's samples to the firmware on its own thread, so a schedule published
     # before State(k) may still reach the firmware's inbox after it. A lockstep firmware that sees an
     # optimiser waits for the schedule of each update tick, whatever the order: so replay is that optimiser.
-    token = transport.session.liveliness().declare_token(alive_key(args.robot, "optimiser"))
+    token = transport.session.liveliness().declare_token(alive_key(args.robot, "optimiser", instance_name()))
     try:
         if not wait_for_firmware(transport, args.timeout_s):
             print(f"verify: no firmware of robot {args.robot!r} reported seeing the stand-in optimiser within "

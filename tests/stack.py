@@ -9,9 +9,11 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
+import threading
 import time
 import uuid
 from contextlib import contextmanager
@@ -58,17 +60,38 @@ def kill_pid(pid: int) -> None:
 class Run:
     """A launch.py process and what it leaves behind."""
 
-    def __init__(self, tmp: Path, *args: str, robot: str | None = None, port: int | None = None) -> None:
+    def __init__(self, tmp: Path, *args: str, robot: str | None = None, port: int | None = None,
+                 prefix: tuple[str, ...] = ()) -> None:
+        """``prefix``: what launch runs under, e.g. ("ip", "netns", "exec", NAME) (it execs, keeping the PID)."""
         self.robot = robot or unique_robot()
         self.port = port or free_port()
         self.run_dir = tmp / f"run-{self.robot}"
         self.json_path = tmp / f"{self.robot}.json"
-        self.argv = [sys.executable, str(ROOT / "launch.py"), "--robot", self.robot, "--port", str(self.port),
+        self.argv = [*prefix, sys.executable, str(ROOT / "launch.py"), "--robot", self.robot, "--port", str(self.port),
                      "--run-dir", str(self.run_dir), "--recordings", str(tmp), "--json", str(self.json_path),
                      "--no-progress", *args]
         self.process = subprocess.Popen(self.argv, cwd=ROOT, env=env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                                         text=True, start_new_session=True)
-        self.output = ""
+        self._lines: list[str] = []
+        self._reader = threading.Thread(target=lambda: self._lines.extend(self.process.stdout), daemon=True)
+        self._reader.start()
+
+    @property
+    def output(self) -> str:
+        """What launch has printed so far (stdout and stderr)."""
+        return "".join(self._lines)
+
+    def wait_for_line(self, pattern: str, timeout: float = 120.0) -> re.Match:
+        """The first line of launch's output that matches ``pattern`` (a regular expression), waiting for it."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            for line in list(self._lines):
+                if match := re.search(pattern, line):
+                    return match
+            if self.process.poll() is not None and not self._reader.is_alive():
+                break
+            time.sleep(0.05)
+        raise TimeoutError(f"launch printed no line matching {pattern!r} within {timeout} s:\n{self.output}")
 
     @property
     def endpoint(self) -> str:
@@ -91,11 +114,13 @@ class Run:
 
     def wait(self, timeout: float = 300.0) -> int:
         try:
-            self.output, _ = self.process.communicate(timeout=timeout)
+            self.process.wait(timeout=timeout)
         except subprocess.TimeoutExpired:
             self.stop()
-            self.output, _ = self.process.communicate()
+            self.process.wait()
             raise
+        finally:
+            self._reader.join(timeout=10)
         return self.process.returncode
 
     def result(self) -> dict:

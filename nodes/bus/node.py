@@ -35,10 +35,14 @@ __all__ = [
     "configured",
     "spin_seconds",
     "serve",
+    "EXIT_DUPLICATE",
     "settle_after_warm_up",
     "deferred_stop",
     "STOP_SIGNALS",
 ]
+
+EXIT_DUPLICATE = 2
+"""A node's exit code when its role is already on the bus: it never started (launch fails the run at once)."""
 
 Output = tuple[str, msg.Message]
 """(topic suffix, message) a step wants published."""
@@ -214,13 +218,20 @@ def settle_after_warm_up() -> None:
 
 def serve(transport: Transport, health: NodeHealth, status: Callable[[], Output], loop: Callable[[], None],
           logger: logging.Logger, *, warm_up: Callable[[], object] = lambda: None) -> int:
-    """A node's life: warm up, declare itself alive, run its loop until SIGTERM/SIGINT, say STOPPED, close."""
+    """A node's life: warm up, declare itself alive, run its loop until SIGTERM/SIGINT, say STOPPED, close.
+
+    Exit code 0, or 2 if its role is already on the bus (DuplicateRole)."""
+    from nodes.bus.transport import DuplicateRole
+
     try:
         warm_up()  # compile before announcing: 'alive' means 'ready'
         settle_after_warm_up()
         transport.announce()
         transport.publish(*status())
         loop()
+    except DuplicateRole as error:
+        logger.error("refusing to start: %s", error)
+        return EXIT_DUPLICATE
     except StopRequested:
         health.state = NodeState.STOPPED
         transport.publish(*status())

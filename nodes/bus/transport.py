@@ -20,8 +20,11 @@ Zenoh specifics, and why:
   the callback parses the protobuf and asks the gate, and only what it
   wants (and whatever does not parse as ours) reaches the inbox, so the
   node is not woken a thousand times a second for nothing;
-* each node declares a liveliness token ``tloc/<robot>/alive/<node>`` once it
-  is ready; watchers see PeerAlive / PeerLost events.
+* each node declares a liveliness token ``tloc/<robot>/alive/<node>/<instance>``
+  once it is ready (instance: host and PID); watchers see PeerAlive / PeerLost
+  events. One node per role per robot: a plant, firmware, optimiser or goal
+  node whose role's token already exists refuses to start (:class:`DuplicateRole`),
+  and launch fails a run in which a role shows two instances.
 """
 
 from __future__ import annotations
@@ -30,7 +33,10 @@ import abc
 import argparse
 import json
 import logging
+import os
 import queue
+import re
+import socket
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -39,6 +45,7 @@ from typing import Any, Callable, Iterable, Mapping, Union
 
 import zenoh
 
+from nodes.bus.addresses import default_listen
 from protocol import keys
 from protocol.messages import Header, Message, ProtocolError
 
@@ -53,6 +60,9 @@ __all__ = [
     "ZenohTransport",
     "MemoryBus",
     "alive_key",
+    "instance_name",
+    "UNIQUE_ROLES",
+    "DuplicateRole",
     "add_bus_arguments",
     "bus_config_from_args",
 ]
@@ -60,12 +70,32 @@ __all__ = [
 log = logging.getLogger("tloc.transport")
 
 
-def alive_key(robot: str, node: str) -> str:
-    """Liveliness token of a node: ``tloc/<robot>/alive/<node>`` (``*`` for all)."""
+UNIQUE_ROLES = ("plant", "firmware", "optimiser", "goal")
+"""Roles of which a robot's bus holds at most one node: two of them would both command, or both plan."""
+
+
+class DuplicateRole(RuntimeError):
+    """This node's role is already on the bus."""
+
+
+def instance_name() -> str:
+    """This process, for liveliness tokens and error messages: ``<host>-<pid>``."""
+    host = re.sub(r"[^A-Za-z0-9_.-]", "_", socket.gethostname()) or "host"
+    return f"{host}-{os.getpid()}"
+
+
+def alive_key(robot: str, node: str, instance: str = "*") -> str:
+    """Liveliness token of a node: ``tloc/<robot>/alive/<node>/<instance>`` (``*`` for any)."""
     keys.validate_name(robot)
     if node != "*":
         keys.validate_name(node, "node name")
-    return f"{keys.PREFIX}/{robot}/alive/{node}"
+    return f"{keys.PREFIX}/{robot}/alive/{node}/{instance}"
+
+
+def _alive_parts(key: str) -> tuple[str, str]:
+    """(node, instance) of a liveliness key."""
+    parts = key.split("/alive/", 1)[-1].split("/")
+    return parts[0], parts[1] if len(parts) > 1 else ""
 
 
 # ------------------------------------------------------------------ events
@@ -90,11 +120,13 @@ class Rejected:
 @dataclass(frozen=True)
 class PeerAlive:
     node: str
+    instance: str = field(default="", compare=False)
 
 
 @dataclass(frozen=True)
 class PeerLost:
     node: str
+    instance: str = field(default="", compare=False)
 
 
 Event = Union[Received, Rejected, PeerAlive, PeerLost]
@@ -164,7 +196,9 @@ def add_bus_arguments(parser: argparse.ArgumentParser, *, robot_from_config: boo
     else:
         group.add_argument("--robot", default=DEFAULT_ROBOT, help="robot name; keys are tloc/<robot>/... (default: %(default)s)")
     group.add_argument("--listen", action="append", metavar="ENDPOINT",
-                       help="endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable; default: tcp/127.0.0.1:0)")
+                       help="endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable; default: a free port on "
+                            "loopback, or, when --connect names another host, on the interface that reaches it, so "
+                            "that the other peers can connect back)")
     group.add_argument("--connect", action="append", metavar="ENDPOINT",
                        help="peer or router endpoint to connect to, e.g. tcp/192.168.1.5:7447 (repeatable)")
     group.add_argument("--zenoh-config", type=Path, metavar="FILE", help="Zenoh JSON5 config file to start from")
@@ -173,7 +207,7 @@ def add_bus_arguments(parser: argparse.ArgumentParser, *, robot_from_config: boo
 def bus_config_from_args(args: argparse.Namespace) -> BusConfig:
     return BusConfig(
         robot=args.robot or DEFAULT_ROBOT,
-        listen=tuple(args.listen or ("tcp/127.0.0.1:0",)),
+        listen=tuple(args.listen or default_listen(tuple(args.connect or ()))),
         connect=tuple(args.connect or ()),
         config_file=args.zenoh_config,
     )
@@ -309,9 +343,9 @@ class ZenohTransport(Transport):
         if item is None:
             return None
         topic_or_key, payload, stamp = item
-        if stamp is None:  # liveliness: the key names the node
-            node = topic_or_key.rsplit("/", 1)[-1]
-            return PeerAlive(node) if payload == zenoh.SampleKind.PUT else PeerLost(node)
+        if stamp is None:  # liveliness: the key names the node and its instance
+            node, instance = _alive_parts(topic_or_key)
+            return PeerAlive(node, instance) if payload == zenoh.SampleKind.PUT else PeerLost(node, instance)
         return _decode(topic_or_key, payload, stamp)
 
     def _next(self, timeout: float | None):
@@ -333,8 +367,17 @@ class ZenohTransport(Transport):
             return None
 
     def announce(self) -> None:
-        if self._token is None:
-            self._token = self.session.liveliness().declare_token(alive_key(self.robot, self.node))
+        """Declare the token; a node of a unique role first checks that no other holds its role (DuplicateRole)."""
+        if self._token is not None:
+            return
+        if self.node in UNIQUE_ROLES:
+            others = [_alive_parts(str(reply.ok.key_expr))[1]
+                      for reply in self.session.liveliness().get(alive_key(self.robot, self.node), timeout=2.0)
+                      if reply.ok is not None]
+            if others:
+                raise DuplicateRole(f"the {self.node} of robot {self.robot!r} is already on the bus ({', '.join(others)}): "
+                                    f"one {self.node} per robot; stop that one, or use another --robot")
+        self._token = self.session.liveliness().declare_token(alive_key(self.robot, self.node, instance_name()))
 
     def close(self) -> None:
         try:

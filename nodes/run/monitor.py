@@ -10,10 +10,11 @@ from typing import Any
 
 import numpy as np
 
-from nodes.bus.transport import PeerAlive, PeerLost, Received, Rejected, ZenohTransport
+from nodes.bus.transport import UNIQUE_ROLES, PeerAlive, PeerLost, Received, Rejected, ZenohTransport
 from nodes.logs.mcap_file import RecordingFile
 from nodes.run.scenarios import Scenario
 from nodes.run.supervise import Child
+from nodes.bus.node import EXIT_DUPLICATE
 from protocol import keys
 from protocol.messages import NodeState, ProtocolError
 
@@ -36,6 +37,7 @@ class RunMonitor:
     peak_torque: np.ndarray = field(default_factory=lambda: np.zeros(3))
     status: dict[str, Any] = field(default_factory=dict)
     alive: set[str] = field(default_factory=set)
+    instances: dict[str, set[str]] = field(default_factory=dict)
     lost: list[str] = field(default_factory=list)
     rejected: int = 0
     started_wall: float | None = None
@@ -45,8 +47,11 @@ class RunMonitor:
     def handle(self, event) -> None:
         if isinstance(event, PeerAlive):
             self.alive.add(event.node)
+            self.instances.setdefault(event.node, set()).add(event.instance)
         elif isinstance(event, PeerLost):
-            self.alive.discard(event.node)
+            self.instances.get(event.node, set()).discard(event.instance)
+            if not self.instances.get(event.node):
+                self.alive.discard(event.node)
             if self.started_wall is not None and self.ended_wall is None and event.node != "goal":
                 self.lost.append(event.node)  # during the run; the goal node leaves once it has started it
         elif isinstance(event, Rejected):
@@ -102,6 +107,17 @@ class RunMonitor:
             "command": lambda m: m.tick < self.end_tick and bool(np.any(np.abs(m.torque) > self.peak_torque)),
         }
 
+    def duplicates(self) -> dict[str, list[str]]:
+        """Roles held by more than one node on the bus, with their instances (host-pid)."""
+        return {role: sorted(self.instances[role]) for role in UNIQUE_ROLES if len(self.instances.get(role, ())) > 1}
+
+    @property
+    def plant_done(self) -> bool:
+        """The plant has reported its end (for a plant launch did not start: it learns it from Status alone)."""
+        status = self.status.get("plant")
+        return (self.started_wall is not None and status is not None
+                and status.state in (NodeState.STOPPED, NodeState.FAILED))
+
     @property
     def complete(self) -> bool:
         return all(t in self.states_at_goals for t in self.goal_ticks)
@@ -138,11 +154,23 @@ def follow(args, mon: RunMonitor, transport: ZenohTransport, children: dict[str,
     needed = set(NODES)
     failed = mon.failed
     last_print = 0.0
+    awaited = set(NODES) - set(children)  # --without: roles that join from elsewhere
     while True:
         event = transport.receive(0.05)
         if event is not None:
             mon.handle(event)
+            if isinstance(event, PeerAlive) and event.node in awaited:
+                awaited.discard(event.node)
+                print(f"      {event.node} joined ({event.instance})" + (f"; still waiting for {sorted(awaited)}" if awaited else ""))
+        if duplicates := mon.duplicates():
+            for role, instances in duplicates.items():
+                print(f"two or more {role} nodes of robot {transport.robot!r} on the bus ({', '.join(instances)}): "
+                      f"one {role} per robot; stop the extra one", file=sys.stderr)
+            return EXIT_FAILED
         now = time.monotonic()
+        if "plant" not in children and mon.plant_done:
+            drain(mon, transport, 0.3)
+            return EXIT_OK if not failed else EXIT_FAILED
         for name, child in children.items():
             rc = child.returncode()
             if rc is None or (name == "goal" and rc == 0) or name in failed:
@@ -152,8 +180,8 @@ def follow(args, mon: RunMonitor, transport: ZenohTransport, children: dict[str,
                 return EXIT_OK if not failed else EXIT_FAILED  # and if the result is complete: checked at the end
             failed.append(name)
             print(f"\nnode {name} exited with code {rc}; its log ends:\n{child.tail()}", file=sys.stderr)
-            if name in ("plant", "goal"):
-                return EXIT_FAILED  # nothing can go on without them
+            if name in ("plant", "goal") or rc == EXIT_DUPLICATE:
+                return EXIT_FAILED  # nothing can go on without them; or another node holds its role
             # Without the optimiser the firmware keeps the last schedule; without the firmware
             # the plant applies zero torque: the run goes on, and the result says what happened.
         if mon.started_wall is None:

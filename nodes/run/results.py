@@ -83,7 +83,7 @@ def report(args, sc: Scenario, mon: RunMonitor, children: dict[str, Child], code
             "latency_ms": sc.latency_ms,
             "real_time_factor": rtf,
             "wall_s": wall_s,
-            "completed": mon.complete and children["plant"].returncode() == 0,
+            "completed": mon.complete and (children["plant"].returncode() == 0 if "plant" in children else mon.plant_done),
             "interrupted": interrupted,
             "nodes": node_reports,
             "exit_codes": exit_codes,
