@@ -192,6 +192,7 @@ def main(argv: list[str] | None = None) -> int:
     live = ("status",) if "recorder" in observers else ("state", "command", "status")
     transport = ZenohTransport(bus, "launch", subscribe=live, watch=True, gates={t: g for t, g in mon.gates().items() if t in live})
     queryable = serve_config(transport, config)
+    transport.announce()  # nodes that joined from elsewhere end when this token does
     remote = reachable_endpoints(listen) if beyond_loopback(listen) else [endpoint]
     print(f"tloc: scenario {sc.name} ({sc.description}), {config.mode}, latency {config.latency_ms} ms, robot "
           f"{config.robot!r}; bus endpoint {' '.join(remote)}")
@@ -240,7 +241,8 @@ def main(argv: list[str] | None = None) -> int:
         for name in ("goal", "firmware", "optimiser", "plant"):  # the firmware first: it watches the optimiser
             if name in children:
                 children[name].stop()
-        drain(mon, transport, 0.3)
+        transport.withdraw()  # and those that joined from other hosts stop too, saying so on Status
+        drain(mon, transport, 0.5 if args.without else 0.3)
         for name in ("viewer", "recorder"):  # last: they record everyone's final Status; finishing files takes a moment
             if name in children:
                 children[name].stop(timeout=15.0)

@@ -17,13 +17,13 @@ replayed. A file cut short (recorder killed) replays up to where it ends,
 with a warning.
 
 --verify stands in for plant and optimiser against a live firmware
-(python -m nodes.firmware on the same --robot, with the recorded run's
---latency-ms): for each recorded tick k it publishes the GainSchedules the
+(python -m nodes.firmware --config <the recorded run's run-config.json>, which
+launch wrote into the run's log folder: same robot, mode and latency): for each recorded tick k it publishes the GainSchedules the
 recorded firmware had by then, then State(k), waits for the live
 Command(k) and compares it with the recorded one: torque exactly
 (float64) and gain_schedule_id. It declares the optimiser's liveliness
 token, so a lockstep firmware (the default) waits for each update's
-schedule as it did when recorded; a --mode realtime firmware does not wait,
+schedule as it did when recorded; a realtime firmware does not wait,
 and as its subscribers run on separate Zenoh threads it may take State(k)
 before a schedule published just before it (then verify reports a
 mismatch that is a race, not a bug).

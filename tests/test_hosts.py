@@ -12,6 +12,7 @@ import random
 import shutil
 import subprocess
 import sys
+import time
 import uuid
 from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
@@ -23,7 +24,8 @@ import pytest
 
 from memory_stack import MemoryStack
 from nodes.bus import addresses
-from nodes.bus.transport import BusConfig, ZenohTransport, alive_key
+from nodes.bus.transport import BusConfig, PeerAlive, ZenohTransport, alive_key
+from nodes.logs.mcap_file import RecordingFile
 from nodes.run.scenarios import ScriptedDisturbance, scenario
 from nodes.run.supervise import free_port
 from stack import ROOT, env, kill_pid, launched
@@ -92,10 +94,13 @@ def test_a_node_left_out_joins_with_only_the_printed_command(tmp_path):
         role, endpoint = run.wait_for_line(COMMAND).groups()
         assert (role, endpoint) == ("optimiser", run.endpoint)
         assert "waiting for the optimiser to join" in run.output
-        with started(["nodes.optimiser", "--connect", endpoint]):
+        with started(["nodes.optimiser", "--connect", endpoint]) as (optimiser,):
             assert run.wait() == 0, run.output
+            out, _ = optimiser.communicate(timeout=30)  # it ends with the run: launch's liveliness token goes
+            assert optimiser.returncode == 0, out
         r = run.result()["c"]
-    assert "optimiser joined" in run.output
+    assert "optimiser joined" in run.output and "stopped:" in out
+    assert r["nodes"]["optimiser"]["state"] == "STOPPED"  # its last Status reached launch
     assert r["nodes"]["optimiser"]["counters"]["updates"] == 6 and r["completed"]
     _assert_equals_node_logic(r, scenario("c"))
 
@@ -103,21 +108,23 @@ def test_a_node_left_out_joins_with_only_the_printed_command(tmp_path):
 def test_a_second_node_of_a_role_refuses_and_a_second_token_fails_the_run(tmp_path):
     with launched(tmp_path, "--scenario", "a", "--without", "goal", "--no-record") as run:
         run.wait_for_line(r"waiting for the goal to join")
-        run.pids(nodes=("plant", "firmware", "optimiser"))
-        # The node itself: its role's token is there, so it never starts.
-        with started(["nodes.optimiser", "--connect", run.endpoint]) as (second,):
-            out, _ = second.communicate(timeout=120)
-        assert second.returncode == 2, out
-        assert f"the optimiser of robot {run.robot!r} is already on the bus" in out
-        # launch: two tokens of one role (a node that came up at the same moment) fail the run at once.
-        intruder = ZenohTransport(BusConfig(robot=run.robot, listen=(f"tcp/127.0.0.1:{free_port()}",),
-                                            connect=(run.endpoint,)), "tester")
+        tester = ZenohTransport(BusConfig(robot=run.robot, listen=(f"tcp/127.0.0.1:{free_port()}",),
+                                          connect=(run.endpoint,)), "tester", watch=True)
         try:
-            token = intruder.session.liveliness().declare_token(alive_key(run.robot, "firmware", "elsewhere-1"))
+            deadline = time.monotonic() + 120
+            while time.monotonic() < deadline and tester.receive(0.1) != PeerAlive("optimiser"):
+                pass  # until launch's optimiser is ready
+            # The node itself: its role's token is there, so it never starts.
+            with started(["nodes.optimiser", "--connect", run.endpoint]) as (second,):
+                out, _ = second.communicate(timeout=120)
+            assert second.returncode == 2, out
+            assert f"the optimiser of robot {run.robot!r} is already on the bus" in out
+            # launch: two tokens of one role (a node that came up at the same moment) fail the run at once.
+            token = tester.session.liveliness().declare_token(alive_key(run.robot, "firmware", "elsewhere-1"))
             code = run.wait(timeout=60)
             token.undeclare()
         finally:
-            intruder.close()
+            tester.close()
     assert code == 1, run.output
     assert f"two or more firmware nodes of robot {run.robot!r} on the bus" in run.output
     assert "elsewhere-1" in run.output and "one firmware per robot" in run.output
@@ -194,8 +201,12 @@ def test_the_optimiser_on_another_host_joins_with_only_connect(tmp_path, two_hos
         h.processes.append(optimiser)
         assert run.wait() == 0, run.output
         r = run.result()["batting"]
+        assert optimiser.wait(timeout=30) == 0  # it ended with the run
     assert r["completed"] and r["nodes"]["plant"]["counters"]["disturbances_received"] == 1
     assert r["nodes"]["optimiser"]["counters"]["updates"] == 72
     disturbed = replace(scenario("batting"), disturbances=(ScriptedDisturbance((5.0, 0.0, 1.0), 3.0, 3.05),))
     _assert_equals_node_logic(r, disturbed)
+    # The recorder in A heard the optimiser in B (it listens where B reaches it): every schedule is in the file.
+    recorded = [m for m in RecordingFile(r["recording"]).messages() if m.key == f"tloc/{run.robot}/gains"]
+    assert len(recorded) == r["nodes"]["optimiser"]["counters"]["schedules"] > 72
     Path(r["recording"]).unlink()

@@ -36,6 +36,7 @@ import logging
 import os
 import queue
 import re
+import signal
 import socket
 import time
 from dataclasses import dataclass, field
@@ -72,6 +73,10 @@ log = logging.getLogger("tloc.transport")
 
 UNIQUE_ROLES = ("plant", "firmware", "optimiser", "goal")
 """Roles of which a robot's bus holds at most one node: two of them would both command, or both plan."""
+
+
+MESH_SETTLE_S = 1.0
+"""How long after opening its session a node of a unique role waits before it checks that its role is free."""
 
 
 class DuplicateRole(RuntimeError):
@@ -144,12 +149,15 @@ class BusConfig:
         connect: endpoints of peers (or a router) to connect to.
         config_file: a Zenoh JSON5 configuration to start from (endpoints above are added); without
             one, Zenoh's shared-memory transport optimisation is off (see ``zenoh_config``).
+        follow_launch: end this process (SIGTERM, as launch stops the nodes it starts) when launch's
+            liveliness token goes: a node that joined a run from another host ends with the run.
     """
 
     robot: str = "doggy"
     listen: tuple[str, ...] = ("tcp/127.0.0.1:0",)
     connect: tuple[str, ...] = ()
     config_file: Path | None = None
+    follow_launch: bool = False
 
     def __post_init__(self) -> None:
         keys.validate_name(self.robot)
@@ -250,6 +258,9 @@ class Transport(abc.ABC):
     def announce(self) -> None:
         """Declare this node alive (after its warm-up, so that 'alive' means 'ready')."""
 
+    def withdraw(self) -> None:
+        """Undeclare this node's liveliness (announce's), keeping the session."""
+
     def close(self) -> None:
         pass
 
@@ -277,6 +288,13 @@ def gate_refuses(topic: str, payload: bytes, gate: Callable[[Any], bool]) -> boo
     return message is not None and not gate(message)
 
 
+def _end_with(sample: zenoh.Sample) -> None:
+    """A followed liveliness token is gone: SIGTERM this process (on a Zenoh thread; Python handles the signal
+    in the main thread, where the node's stop handler ends it cleanly)."""
+    if sample.kind == zenoh.SampleKind.DELETE:
+        os.kill(os.getpid(), signal.SIGTERM)
+
+
 class ZenohTransport(Transport):
     """A node's Zenoh session: publishers per topic, subscribers feeding one inbox."""
 
@@ -302,6 +320,7 @@ class ZenohTransport(Transport):
         if unknown := set(gates) - set(subscribe):
             raise ValueError(f"gates: expected gates only for subscribed topics {sorted(subscribe)}, got {sorted(unknown)}")
         self.session = zenoh.open(config.zenoh_config())
+        self._opened = time.monotonic()
         self._inbox: queue.SimpleQueue = queue.SimpleQueue()
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._subscribers = []
@@ -315,6 +334,8 @@ class ZenohTransport(Transport):
             self._subscribers.append(
                 self.session.liveliness().declare_subscriber(alive_key(self.robot, "*"), self._on_liveliness, history=True)
             )
+        if config.follow_launch:
+            self._subscribers.append(self.session.liveliness().declare_subscriber(alive_key(self.robot, "launch"), _end_with))
 
     # Callbacks run on Zenoh's threads: copy and enqueue, nothing else.
     # Each subscription knows its topic (status/* is "status" too), so the key need not be read back.
@@ -371,6 +392,9 @@ class ZenohTransport(Transport):
         if self._token is not None:
             return
         if self.node in UNIQUE_ROLES:
+            # Peers do not forward each other's declarations: a token is known here only once gossip has
+            # connected this session to its holder, a few hundred ms after opening (launch counts too).
+            time.sleep(max(0.0, self._opened + MESH_SETTLE_S - time.monotonic()))
             others = [_alive_parts(str(reply.ok.key_expr))[1]
                       for reply in self.session.liveliness().get(alive_key(self.robot, self.node), timeout=2.0)
                       if reply.ok is not None]
@@ -379,10 +403,14 @@ class ZenohTransport(Transport):
                                     f"one {self.node} per robot; stop that one, or use another --robot")
         self._token = self.session.liveliness().declare_token(alive_key(self.robot, self.node, instance_name()))
 
+    def withdraw(self) -> None:
+        if self._token is not None:
+            self._token.undeclare()
+            self._token = None
+
     def close(self) -> None:
         try:
-            if self._token is not None:
-                self._token.undeclare()
+            self.withdraw()
             for sub in self._subscribers:
                 sub.undeclare()
             for pub in self._publishers.values():

@@ -185,27 +185,31 @@ def fetch_run_config(zenoh_config, robot: str | None, timeout_s: float) -> RunCo
     """
     import zenoh
 
-    deadline = time.monotonic() + timeout_s
     with zenoh.open(zenoh_config) as session:
-        while True:
-            answers = {}
-            for reply in session.get(config_key(robot or "*"), timeout=min(2.0, max(0.1, timeout_s))):
-                if reply.ok is not None:
-                    answers[str(reply.ok.key_expr)] = reply.ok.payload.to_bytes().decode("utf-8", errors="replace")
-            if len(answers) > 1:
-                robots = sorted(key.split("/")[1] for key in answers)
-                raise RunConfigError(f"several runs answer on this bus (robots {robots}); name one with --robot")
-            if answers:
-                (key, text), = answers.items()
-                return RunConfig.from_json(text, f"the run configuration on {key}")
-            if time.monotonic() > deadline:
-                raise RunConfigError(f"no run configuration on {config_key(robot or '*')} within {timeout_s:.0f} s: "
-                                     "is launch running, and is --connect its endpoint?")
-            time.sleep(0.2)
+        return _ask(session, robot, time.monotonic() + timeout_s, timeout_s)
+
+
+def _ask(session, robot: str | None, deadline: float, timeout_s: float) -> RunConfig:
+    while True:
+        answers = {}
+        for reply in session.get(config_key(robot or "*"), timeout=min(2.0, max(0.1, timeout_s))):
+            if reply.ok is not None:
+                answers[str(reply.ok.key_expr)] = reply.ok.payload.to_bytes().decode("utf-8", errors="replace")
+        if len(answers) > 1:
+            robots = sorted(key.split("/")[1] for key in answers)
+            raise RunConfigError(f"several runs answer on this bus (robots {robots}); name one with --robot")
+        if answers:
+            (key, text), = answers.items()
+            return RunConfig.from_json(text, f"the run configuration on {key}")
+        if time.monotonic() > deadline:
+            raise RunConfigError(f"no run configuration on {config_key(robot or '*')} within {timeout_s:.0f} s: "
+                                 "is launch running, and is --connect its endpoint?")
+        time.sleep(0.2)
 
 
 def node_config(args: argparse.Namespace) -> tuple[RunConfig, BusConfig]:
-    """A node's run configuration (``--config FILE``, else from the bus) and its bus, on the configuration's robot.
+    """A node's run configuration (``--config FILE``, else from the bus) and its bus, on the configuration's robot
+    (and, for a configuration from the bus, following launch: see BusConfig.follow_launch).
 
     A ``--robot`` that names another robot than the configuration's is a RunConfigError.
     """
@@ -213,7 +217,11 @@ def node_config(args: argparse.Namespace) -> tuple[RunConfig, BusConfig]:
     if args.config is not None:
         config = load_run_config(args.config)
     else:
-        config = fetch_run_config(asked.zenoh_config(), args.robot, args.config_timeout_s)
+        # Its own session, connecting out only: the node's may listen on a fixed port, which only one can hold.
+        zenoh_config = dataclasses.replace(asked, listen=()).zenoh_config()
+        zenoh_config.insert_json5("listen/endpoints", "[]")
+        config = fetch_run_config(zenoh_config, args.robot, args.config_timeout_s)
     if args.robot is not None and args.robot != config.robot:
         raise RunConfigError(f"--robot {args.robot!r}: the run configuration is robot {config.robot!r}")
-    return config, dataclasses.replace(asked, robot=config.robot)
+    # A node that had its configuration from the bus joined a run from elsewhere: it ends with launch.
+    return config, dataclasses.replace(asked, robot=config.robot, follow_launch=args.config is None)
