@@ -19,6 +19,7 @@ from protocol import messages as msg
 from stack import ROOT, env, launched, processes, run_config_file, unique_robot
 from nodes.run.supervise import free_port
 from nodes.experiments import run_experiment
+from tloc_core.params import load_parameters
 
 pytestmark = pytest.mark.timeout(400)
 
@@ -266,3 +267,20 @@ def test_launch_with_live_viewer_saves_a_complete_rerun_file(tmp_path):
     assert blueprints == 1
     Path(r["rerun_file"]).unlink()
     Path(r["recording"]).unlink()
+
+
+def test_params_perturbs_the_stacks_plant_as_monte_carlo_does_in_process(tmp_path):
+    """--params gives the plant another robot; the controller keeps the nominal model: the stack's run equals
+    the in-process run on that plant, and differs from the nominal one."""
+    text = (ROOT / "tloc_core/data/doggy.toml").read_text()
+    perturbed = text.replace("stiffness_nm_per_rad = [1500.0, 1500.0, 1500.0]", "stiffness_nm_per_rad = [1350.0, 1650.0, 1500.0]")
+    assert perturbed != text
+    path = tmp_path / "perturbed.toml"
+    path.write_text(perturbed)
+    with launched(tmp_path, "--scenario", "a", "--params", str(path), "--no-record") as run:
+        assert run.wait() == 0, run.output
+        got = run.result()["a"]
+    plant_robot = load_parameters(path).robot
+    expected = run_experiment(scenario("a"), plant_robot=plant_robot)
+    np.testing.assert_allclose(got["final_state"], expected["final_state"], rtol=0, atol=1e-9)
+    assert np.max(np.abs(np.subtract(expected["final_state"], run_experiment(scenario("a"))["final_state"]))) > 1.0  # measured 4.7
