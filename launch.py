@@ -49,7 +49,7 @@ from nodes.run.monitor import (EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK, EXIT_USAG
                                follow, wait_alive)
 from nodes.run.placement import cpu_placement, format_placement, idle_cpus_awake  # noqa: E402
 from nodes.run.results import report  # noqa: E402
-from nodes.run.config import CONFIG_FILE, RunConfig, RunConfigError, config_key, resolve  # noqa: E402
+from nodes.run.config import CONFIG_FILE, RunConfig, RunConfigError, resolve, serve_run_config  # noqa: E402
 from nodes.run.scenarios import (PARAMS_HELP, add_override_arguments, load_scenario, scenario_names,  # noqa: E402
                                  with_overrides)
 from nodes.run.supervise import CONTROL_NODES, OBSERVER_NICE, Child, free_port, lower_own_priority  # noqa: E402
@@ -131,7 +131,7 @@ def node_commands(args: argparse.Namespace, bus: BusConfig, endpoint: str, confi
 
 
 def observer_commands(args: argparse.Namespace, bus: BusConfig, endpoint: str, endpoints: dict[str, str],
-                      stem: Path, name: str) -> dict[str, list[str]]:
+                      stem: Path, scenario_name: str) -> dict[str, list[str]]:
     """The recorder (MCAP) and the live viewer (Rerun .rrd), each listening on its own endpoint."""
     def common(name: str) -> list[str]:
         # Local nodes connect to the loopback endpoint; nodes on other hosts reach it through gossip.
@@ -140,7 +140,7 @@ def observer_commands(args: argparse.Namespace, bus: BusConfig, endpoint: str, e
 
     commands = {}
     if "recorder" in endpoints:
-        commands["recorder"] = [sys.executable, "-m", "nodes.recorder", *common("recorder"), "--scenario", name,
+        commands["recorder"] = [sys.executable, "-m", "nodes.recorder", *common("recorder"), "--scenario", scenario_name,
                                 "--file", str(stem.with_suffix(".mcap"))]
     if "viewer" in endpoints:
         commands["viewer"] = [sys.executable, "-m", "nodes.viewer", *common("viewer"), "--save", str(stem.with_suffix(".rrd"))]
@@ -151,12 +151,6 @@ def _recording_path(recorder: Child) -> Path:
     # The recorder prints "recording to <path>" (a suffix may have been added) before it declares its token.
     lines = recorder.log_path.read_text(errors="replace").splitlines()
     return Path(next(line for line in lines if line.startswith("recording to ")).removeprefix("recording to "))
-
-
-def serve_config(transport: ZenohTransport, config: RunConfig):
-    """Answer ``tloc/<robot>/config`` with the run configuration (nodes started with only --connect ask it)."""
-    payload = config.to_json().encode()
-    return transport.session.declare_queryable(config_key(config.robot), lambda query: query.reply(query.key_expr, payload))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -191,7 +185,7 @@ def main(argv: list[str] | None = None) -> int:
     # With a recording the result is read from it at the end; only without one does launch follow the 1 kHz topics.
     live = ("status",) if "recorder" in observers else ("state", "command", "status")
     transport = ZenohTransport(bus, "launch", subscribe=live, watch=True, gates={t: g for t, g in mon.gates().items() if t in live})
-    queryable = serve_config(transport, config)
+    queryable = serve_run_config(transport.session, config)
     transport.announce()  # nodes that joined from elsewhere end when this token does
     remote = reachable_endpoints(listen) if beyond_loopback(listen) else [endpoint]
     print(f"tloc: scenario {sc.name} ({sc.description}), {config.mode}, latency {config.latency_ms} ms, robot "

@@ -30,7 +30,7 @@ from tloc_core.params import Parameters, parameters_from_dict
 from tloc_core.scenario import Scenario, default_latency_ms, scenario_from_dict, scenario_to_dict
 
 __all__ = ["CONFIG_FILE", "RunConfig", "RunConfigError", "config_key", "resolve", "add_config_arguments",
-           "load_run_config", "fetch_run_config", "node_config", "nominal_parameters_text"]
+           "load_run_config", "serve_run_config", "fetch_run_config", "node_config", "nominal_parameters_text"]
 
 CONFIG_FILE = "run-config.json"
 FORMAT = 1
@@ -175,6 +175,13 @@ def load_run_config(path: Path) -> RunConfig:
     except OSError as error:
         raise RunConfigError(f"--config: {error}") from None
     return RunConfig.from_json(text, str(path))
+
+
+def serve_run_config(session, config: RunConfig):
+    """Answer ``tloc/<robot>/config`` on a Zenoh session with the run configuration (what nodes started with only
+    --connect ask); the queryable, to undeclare at the end."""
+    payload = config.to_json().encode()
+    return session.declare_queryable(config_key(config.robot), lambda query: query.reply(query.key_expr, payload))
 
 
 def fetch_run_config(zenoh_config, robot: str | None, timeout_s: float) -> RunConfig:
