@@ -4,6 +4,7 @@
     python launch.py                          # scenario a, lockstep, embedded Zenoh peers on loopback
     python launch.py --scenario batting --json result.json
     python launch.py --scenario c --mode realtime
+    python launch.py --scenario my.toml --params perturbed.toml
 
 Every node (plant, firmware, optimiser, goal) runs as its own process and
 talks over Eclipse Zenoh in peer mode: launch listens on one loopback
@@ -13,6 +14,14 @@ is needed, multicast scouting is off. launch waits until all nodes are alive
 stops every child at the end or on Ctrl-C, and prints desired versus reached
 bat position and velocity at each goal time T.
 
+Several hosts: ``--listen tcp/0.0.0.0:7447 --without optimiser`` starts
+every node but the optimiser, with every process listening on this host's
+interfaces (not only loopback), serves the run configuration on
+``tloc/<robot>/config`` and prints the command for the other host
+(``python -m nodes.optimiser --connect tcp/<address>:7447``); the run starts
+once every role is present. Zenoh's peers need no router for this. A second
+node of a role (plant, firmware, optimiser, goal) on the bus fails the run.
+
 Exit codes: 0 the run completed; 1 a node failed or the run did not
 complete; 2 bad command line; 130 interrupted.
 """
@@ -21,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import datetime as _dt
 import json
 import os
@@ -34,14 +44,17 @@ sys.path.insert(0, str(ROOT))
 
 import nodes  # noqa: E402,F401  (first: one BLAS thread and one Zenoh runtime thread, before numpy and zenoh load)
 from nodes.bus.node import UsageParser  # noqa: E402
+from nodes.bus.addresses import LOOPBACK_LISTEN, beyond_loopback, reachable_endpoints  # noqa: E402
 from nodes.bus.transport import BusConfig, ZenohTransport  # noqa: E402
 from nodes.run.arguments import check as check_arguments  # noqa: E402
 from nodes.logs.mcap_file import NotMcapError  # noqa: E402
-from nodes.run.monitor import (EXIT_FAILED, EXIT_INTERRUPTED, NODES, RunMonitor, drain,  # noqa: E402
+from nodes.run.monitor import (EXIT_FAILED, EXIT_INTERRUPTED, EXIT_USAGE, NODES, RunMonitor, drain,  # noqa: E402
                                follow, wait_alive)
 from nodes.run.placement import cpu_placement, format_placement, idle_cpus_awake  # noqa: E402
 from nodes.run.results import report  # noqa: E402
-from nodes.run.scenarios import SCENARIOS, scenario  # noqa: E402
+from nodes.run.config import CONFIG_FILE, RunConfig, RunConfigError, resolve, serve_run_config  # noqa: E402
+from nodes.run.scenarios import (PARAMS_HELP, add_override_arguments, load_scenario, scenario_names,  # noqa: E402
+                                 with_overrides)
 from nodes.run.supervise import (CONTROL_NODES, OBSERVER_NICE, Child, claim_stem, free_port,  # noqa: E402
                                  lower_own_priority)
 
@@ -50,23 +63,27 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser = UsageParser(
         prog="python launch.py",
         description=__doc__.split("\n\n")[0] + " Every node is its own process; they talk over Eclipse Zenoh.",
-        epilog=("Nodes on other hosts: start them with python -m nodes.<name> --connect tcp/<this host>:<port>, "
-                "or give --zenoh-config with a router's endpoint. Inject a disturbance into a running stack with "
-                "python -m nodes.disturb --torque 10 0 2 --at 0.054 --connect <the endpoint launch prints>."),
+        epilog=("Several hosts, peer to peer (no router): python launch.py --listen tcp/0.0.0.0:7447 --without optimiser "
+                "here, and on the other host the command launch prints, python -m nodes.optimiser --connect "
+                "tcp/<this host's address>:7447; the node takes the run configuration from the bus. Inject a "
+                "disturbance into a running stack with python -m nodes.disturb --torque 10 0 2 --at 0.054 "
+                "--connect <the endpoint launch prints>."),
     )
-    parser.add_argument("--scenario", default="a", choices=SCENARIOS,
-                        help="a, b, c, elasticity, friction (the paper's Section 8) or batting (8.5) (default: %(default)s)")
-    parser.add_argument("--mode", default="lockstep", choices=("lockstep", "realtime"),
-                        help="lockstep: deterministic, as fast as the machine allows; realtime: 1 kHz wall clock (default: %(default)s)")
-    parser.add_argument("--latency-ms", type=int,
-                        help="a schedule built from the state at t applies from t + this; in lockstep a simulated delay "
-                             "(default 0), in realtime the optimiser's planning budget: it plans from where the running "
-                             "policy will have brought the robot by then, so a schedule that arrives in time fits (default 10)")
+    parser.add_argument("--scenario", default="a", metavar="NAME|FILE",
+                        help=f"scenarios/NAME.toml ({', '.join(scenario_names())}) or a scenario file (default: %(default)s)")
+    parser.add_argument("--params", type=Path, metavar="FILE", help=PARAMS_HELP)
+    add_override_arguments(parser)
     parser.add_argument("--robot", default="doggy", help="robot name; all keys are tloc/<robot>/... (default: %(default)s)")
     parser.add_argument("--port", type=int, default=0, help="loopback port launch listens on (default: a free one)")
     parser.add_argument("--listen", action="append", metavar="ENDPOINT",
-                        help="endpoint(s) launch listens on instead of tcp/127.0.0.1:<port> (e.g. tcp/0.0.0.0:7447 for other hosts)")
+                        help="endpoint(s) launch listens on instead of tcp/127.0.0.1:<port>: for other hosts "
+                             "tcp/0.0.0.0:7447 (every interface) or tcp/<this host's address>:7447; the nodes then "
+                             "listen on those interfaces too, so that peers on other hosts reach them")
     parser.add_argument("--connect", action="append", metavar="ENDPOINT", help="extra peer/router endpoint(s) every process connects to")
+    parser.add_argument("--without", nargs="+", default=[], choices=NODES, metavar="NODE",
+                        help=f"start every node but these ({', '.join(NODES)}): they join from another host with "
+                             "python -m nodes.NODE --connect ENDPOINT (launch prints the command, waits for them to "
+                             "join, and starts the run when every role is present)")
     parser.add_argument("--zenoh-config", type=Path, metavar="FILE", help="Zenoh JSON5 config every process starts from")
     parser.add_argument("--json", type=Path, metavar="FILE", help="write the result (experiments' keys plus per-node counters)")
     parser.add_argument("--record", action=argparse.BooleanOptionalAction, default=True,
@@ -93,42 +110,41 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         args.placement = cpu_placement(args.cpus)
     except ValueError as error:
         parser.error(str(error))
-    if args.latency_ms is None:
-        args.latency_ms = 10 if args.mode == "realtime" else 0
     try:
-        check_arguments(args, scenario(args.scenario))
-    except ValueError as error:
-        parser.error(str(error))
+        sc = with_overrides(load_scenario(args.scenario), args)
+        # The run id (and so the log folder's and the recording's name) is set in main, once claimed.
+        args.config = resolve(sc, robot=args.robot, plant_params_path=args.params)
+        check_arguments(args, args.config.scenario)
+    except (ValueError, RunConfigError) as error:
+        parser.exit(EXIT_USAGE, f"{parser.prog}: error: {error}\n")
     return args
 
 
-def node_commands(args: argparse.Namespace, bus: BusConfig, endpoint: str,
+def node_commands(args: argparse.Namespace, bus: BusConfig, endpoint: str, config_file: Path,
                   observer_endpoints: tuple[str, ...] = ()) -> dict[str, list[str]]:
+    """The nodes launch starts (all but --without's), on the run configuration's file."""
     # Every node connects to the observers (recorder, viewer) directly: reached only through
     # gossip, an observer would miss what a node publishes in its first milliseconds.
-    child_bus = BusConfig(robot=args.robot, listen=("tcp/127.0.0.1:0",),
+    child_bus = BusConfig(robot=args.robot, listen=beyond_loopback(bus.listen) or (LOOPBACK_LISTEN,),
                           connect=(endpoint, *observer_endpoints, *bus.connect), config_file=args.zenoh_config)
-    common = child_bus.as_args()
-    mode = ["--mode", args.mode]
-    py = [sys.executable, "-m"]
-    return {
-        "plant": [*py, "nodes.plant", *common, *mode, "--scenario", args.scenario],
-        "firmware": [*py, "nodes.firmware", *common, *mode, "--latency-ms", str(args.latency_ms)],
-        "optimiser": [*py, "nodes.optimiser", *common, *mode, "--latency-ms", str(args.latency_ms)],
-        "goal": [*py, "nodes.goal", *common, "--scenario", args.scenario],
-    }
+    common = [*child_bus.as_args(), "--config", str(config_file)]
+    # The goal node waits for the others as long as launch does (nodes joining from other hosts take a while).
+    extra = {"goal": ["--timeout-s", str(args.start_timeout_s)]}
+    return {name: [sys.executable, "-m", f"nodes.{name}", *common, *extra.get(name, [])]
+            for name in NODES if name not in args.without}
 
 
 def observer_commands(args: argparse.Namespace, bus: BusConfig, endpoint: str, endpoints: dict[str, str],
-                      stem: Path) -> dict[str, list[str]]:
+                      stem: Path, scenario_name: str) -> dict[str, list[str]]:
     """The recorder (MCAP) and the live viewer (Rerun .rrd), each listening on its own endpoint."""
     def common(name: str) -> list[str]:
-        return BusConfig(robot=args.robot, listen=(endpoints[name],), connect=(endpoint, *bus.connect),
-                         config_file=args.zenoh_config).as_args()
+        # Local nodes connect to the loopback endpoint; nodes on other hosts reach it through gossip.
+        return BusConfig(robot=args.robot, listen=(endpoints[name], *beyond_loopback(bus.listen)),
+                         connect=(endpoint, *bus.connect), config_file=args.zenoh_config).as_args()
 
     commands = {}
     if "recorder" in endpoints:
-        commands["recorder"] = [sys.executable, "-m", "nodes.recorder", *common("recorder"), "--scenario", args.scenario,
+        commands["recorder"] = [sys.executable, "-m", "nodes.recorder", *common("recorder"), "--scenario", scenario_name,
                                 "--file", str(stem.with_suffix(".mcap"))]
     if "viewer" in endpoints:
         commands["viewer"] = [sys.executable, "-m", "nodes.viewer", *common("viewer"), "--save", str(stem.with_suffix(".rrd"))]
@@ -143,20 +159,25 @@ def _recording_path(recorder: Child) -> Path:
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
-    sc = scenario(args.scenario)
+    config: RunConfig = args.config
+    sc = config.scenario
     port = args.port or free_port()
     listen = tuple(args.listen or (f"tcp/127.0.0.1:{port}",))
     bus = BusConfig(robot=args.robot, listen=listen, connect=tuple(args.connect or ()), config_file=args.zenoh_config)
     endpoint = listen[0].replace("0.0.0.0", "127.0.0.1")
     stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%dT%H%M%SZ")
     stem = claim_stem(args.recordings, f"{stamp}-{sc.name}", logs=args.run_dir is None)
+    config = dataclasses.replace(config, run_id=stem.name)  # unique: two runs in one second get -1, -2, …
     run_dir = args.run_dir or Path(f"{stem}-logs")
+    run_dir.mkdir(parents=True, exist_ok=True)
+    config_file = run_dir / CONFIG_FILE
+    config_file.write_text(config.to_json())
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
     observers = [name for name, on in (("recorder", args.record), ("viewer", args.viewer)) if on]
     observer_endpoints = {name: f"tcp/127.0.0.1:{free_port()}" for name in observers}
-    commands = {**observer_commands(args, bus, endpoint, observer_endpoints, stem),
-                **node_commands(args, bus, endpoint, tuple(observer_endpoints.values()))}
+    commands = {**observer_commands(args, bus, endpoint, observer_endpoints, stem, sc.name),
+                **node_commands(args, bus, endpoint, config_file, tuple(observer_endpoints.values()))}
     placement = args.placement
     children = {name: Child(name, argv_, run_dir / f"{name}.log", cpus=placement.get(name, placement.get("rest")),
                             nice=0 if name in CONTROL_NODES else OBSERVER_NICE)
@@ -173,8 +194,12 @@ def main(argv: list[str] | None = None) -> int:
     live = (("status", "update_state" if on_grid else "state") if "recorder" in observers
             else ("state", "command", "status"))
     transport = ZenohTransport(bus, "launch", subscribe=live, watch=True, gates={t: g for t, g in mon.gates().items() if t in live})
-    print(f"tloc: scenario {sc.name} ({sc.description}), {args.mode}, robot {args.robot!r}; bus endpoint {endpoint}")
-    print(f"      node logs in {run_dir}")
+    queryable = serve_run_config(transport.session, config)
+    transport.announce()  # nodes that joined from elsewhere end when this token does
+    remote = reachable_endpoints(listen) if beyond_loopback(listen) else [endpoint]
+    print(f"tloc: scenario {sc.name} ({sc.description}), {config.mode}, latency {config.latency_ms} ms, robot "
+          f"{config.robot!r}; bus endpoint {' '.join(remote)}")
+    print(f"      node logs and the run configuration ({CONFIG_FILE}) in {run_dir}")
     code = EXIT_FAILED
     interrupted = False
     t_launch = time.monotonic()
@@ -191,6 +216,8 @@ def main(argv: list[str] | None = None) -> int:
               f"{awake.enter_context(idle_cpus_awake(args.hold_cpus_awake))}")
         # Observers first, alive before anything else starts, so that they miss nothing.
         for name in (*observers, *NODES):
+            if name not in children:  # --without: it joins from elsewhere
+                continue
             children[name].start(env)
             # Who is who, for tests and people that want to stop or kill one node.
             (run_dir / "pids.json").write_text(json.dumps({n: c.process.pid for n, c in children.items() if c.process}))
@@ -204,6 +231,10 @@ def main(argv: list[str] | None = None) -> int:
                     print(f"      Rerun view saved to {stem.with_suffix('.rrd')} at the end")
         else:
             lower_own_priority(OBSERVER_NICE)  # launch watches, like the recorder; every child has started
+            for name in args.without:
+                print(f"      waiting for the {name} to join; on its host run:\n"
+                      f"          python -m nodes.{name} --connect {remote[0]}"
+                      + (f"\n      (or --connect any of {' '.join(remote[1:])})" if remote[1:] else ""), flush=True)
             code = follow(args, mon, transport, children, t_launch)
     except KeyboardInterrupt:
         interrupted = True
@@ -212,12 +243,15 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         mon.stopping = True
         for name in ("goal", "firmware", "optimiser", "plant"):  # the firmware first: it watches the optimiser
-            children[name].stop()
-        drain(mon, transport, 0.3)
+            if name in children:
+                children[name].stop()
+        transport.withdraw()  # and those that joined from other hosts stop too, saying so on Status
+        drain(mon, transport, 0.5 if args.without else 0.3)
         for name in ("viewer", "recorder"):  # last: they record everyone's final Status; finishing files takes a moment
             if name in children:
                 children[name].stop(timeout=15.0)
         drain(mon, transport, 0.3)
+        queryable.undeclare()
         transport.close()
         awake.close()
         signal.signal(signal.SIGINT, previous_sigint)

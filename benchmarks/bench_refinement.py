@@ -32,6 +32,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _machine import machine  # noqa: E402
 
+from nodes.run.scenarios import scenario  # noqa: E402
 from tloc_core.optimiser import Goal, warm_up  # noqa: E402
 from tloc_core.params import Parameters, default_parameters  # noqa: E402
 from tloc_core.plant import Plant  # noqa: E402
@@ -44,7 +45,8 @@ SHRINK_PER_FRAME = 0.5
 
 def goals(params: Parameters, n_random: int, seed: int = 2014) -> list[tuple[np.ndarray, np.ndarray, float]]:
     """(p (3,) [m], v (3,) [m/s], T [s]): experiments a, b, elasticity, then n_random seeded reachable goals."""
-    out = [(e.p_m, e.v_mps, e.hit_time_s) for e in map(params.experiment, ("a", "b", "elasticity"))]
+    out = [(np.asarray(g.p_m), np.asarray(g.v_mps), g.hit_time_s)
+           for g in (scenario(name).goals[0] for name in ("a", "b", "elasticity"))]
     robot, rng = params.robot, np.random.default_rng(seed)
     while len(out) < 3 + n_random:
         d = rng.normal(size=3)

@@ -17,13 +17,13 @@ replayed. A file cut short (recorder killed) replays up to where it ends,
 with a warning.
 
 --verify stands in for plant and optimiser against a live firmware
-(python -m nodes.firmware on the same --robot, with the recorded run's
---latency-ms): for each recorded tick k it publishes the GainSchedules the
+(python -m nodes.firmware --config <the recorded run's run-config.json>, which
+launch wrote into the run's log folder: same robot, mode and latency): for each recorded tick k it publishes the GainSchedules the
 recorded firmware had by then, then State(k), waits for the live
 Command(k) and compares it with the recorded one: torque exactly
 (float64) and gain_schedule_id. It declares the optimiser's liveliness
 token, so a lockstep firmware (the default) waits for each update's
-schedule as it did when recorded; a --mode realtime firmware does not wait,
+schedule as it did when recorded; a realtime firmware does not wait,
 and as its subscribers run on separate Zenoh threads it may take State(k)
 before a schedule published just before it (then verify reports a
 mismatch that is a race, not a bug).
@@ -52,7 +52,7 @@ from protocol.messages import Clock, Command, GainSchedule, Message, ProtocolErr
 
 from nodes.bus.node import POSITIVE, StopRequested, install_stop_handler, node_parser, setup_logging
 from nodes.logs.mcap_file import NotMcapError, RecordedMessage, RecordingFile, RUN_METADATA, reroot, sim_time_ns, topic_suffix
-from nodes.bus.transport import PeerLost, Received, Transport, alive_key
+from nodes.bus.transport import PeerLost, Received, Transport, alive_key, instance_name
 
 log = logging.getLogger("tloc.replay")
 
@@ -328,7 +328,7 @@ def run_verify(recording: RecordingFile, args: argparse.Namespace, transport: Tr
     # Zenoh hands each subscriber's samples to the firmware on its own thread, so a schedule published
     # before State(k) may still reach the firmware's inbox after it. A lockstep firmware that sees an
     # optimiser waits for the schedule of each update tick, whatever the order: so replay is that optimiser.
-    token = transport.session.liveliness().declare_token(alive_key(args.robot, "optimiser"))
+    token = transport.session.liveliness().declare_token(alive_key(args.robot, "optimiser", instance_name()))
     try:
         if not wait_for_firmware(transport, args.timeout_s):
             print(f"verify: no firmware of robot {args.robot!r} reported seeing the stand-in optimiser within "

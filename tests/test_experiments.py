@@ -1,5 +1,6 @@
 """The paper's experiments: the acceptance bounds, what each measure beyond the paper buys, and the command line."""
 
+import dataclasses
 import json
 import subprocess
 import sys
@@ -9,7 +10,8 @@ import pytest
 
 from acceptance import FACTOR, MONTE_CARLO, experiment_bounds, measured
 from nodes.experiments import run_experiment
-from tloc_core.experiments import EXPERIMENT_ORDER, run_goal
+from nodes.run.scenarios import scenario
+from tloc_core.experiments import EXPERIMENT_ORDER, goal_scenario
 from tloc_core.optimiser import OptimiserSettings
 
 SINGLE = ("elasticity", "a", "b", "c", "friction")
@@ -21,7 +23,7 @@ KEYS = {
 
 @pytest.fixture(scope="module")
 def results(params):
-    return {name: run_experiment(params, name) for name in SINGLE}
+    return {name: run_experiment(scenario(name)) for name in SINGLE}
 
 
 @pytest.mark.parametrize("name", SINGLE)
@@ -45,7 +47,7 @@ def test_more_time_needs_less_torque(results):
 
 @pytest.mark.parametrize("name", sorted(MONTE_CARLO))
 def test_monte_carlo(params, name):
-    r = run_experiment(params, name, workers=2)
+    r = run_experiment(scenario(name), workers=2)
     errors = np.array(r["position_errors_m"])
     assert len(errors) == 100 and len(r["velocity_errors_mps"]) == 100
     # measured; the bounds are 3x (BKD's max, 21.7 mm, is within the paper's 25 mm of Figure 11)
@@ -59,8 +61,8 @@ def test_monte_carlo(params, name):
 # What each measure beyond the paper buys (README, "What each measure bought"): the default against the
 # default with that one measure off, on the experiment where the README's table shows the effect.
 # The default must stay within 3x of its measured value (tests/acceptance.py), and the measure off must
-# be worse by at least a third of the measured ratio. Measured off with run_experiment(params, name,
-# settings=OFF[measure]).
+# be worse by at least a third of the measured ratio. Measured off with the scenario's settings replaced by
+# OFF[measure].
 OFF = {
     "disturbance estimate": OptimiserSettings(estimate_disturbance=False),
     "proximal term": OptimiserSettings(proximal_weight=0.0),
@@ -79,7 +81,7 @@ OFF = {
     ],
 )
 def test_what_each_measure_buys(params, results, measure, name, quantity, measured_off):
-    on, off = results[name][quantity], run_experiment(params, name, settings=OFF[measure])[quantity]
+    on, off = results[name][quantity], run_experiment(dataclasses.replace(scenario(name), settings=OFF[measure]))[quantity]
     measured_on = measured(name, quantity)
     assert on <= FACTOR * measured_on, (measure, name, on)
     assert off / on >= (measured_off / measured_on) / FACTOR, (measure, name, on, off)
@@ -87,7 +89,7 @@ def test_what_each_measure_buys(params, results, measure, name, quantity, measur
 
 def test_goal_rejects_bad_time(params):
     with pytest.raises(ValueError, match="at least one firmware step"):
-        run_goal(params, p=[0, 0, 1.9], v=[0, 0, 0], hit_time_s=0.0002)
+        goal_scenario(params, p=[0, 0, 1.9], v=[0, 0, 0], hit_time_s=0.0002)
 
 
 def _cli(*args, timeout=300):
@@ -117,7 +119,7 @@ def test_cli_runs_experiment_and_goal_with_json(tmp_path):
 @pytest.mark.parametrize(
     "args, message",
     [
-        (["nonsense"], "unknown experiment"),
+        (["nonsense"], "unknown scenario 'nonsense'"),
         ([], "name at least one experiment"),
         (["goal", "--p", "0", "0", "1.9"], "goal needs --p"),
         (["goal", "--p", "0", "0", "1.9", "--v", "0", "0", "0", "--T", "-1"], "hit_time_s"),

@@ -17,13 +17,15 @@ from pathlib import Path
 from acceptance import FACTOR, assert_batting_goals
 from memory_stack import MemoryStack
 from nodes.logs.mcap_file import RecordingFile
+from nodes.run.config import load_run_config
 from nodes.run.scenarios import ScriptedDisturbance, scenario
 from nodes.bus.transport import BusConfig, Received, ZenohTransport
 from protocol import tloc_pb2 as pb
 from protocol import messages as msg
-from stack import ROOT, env, launched, processes, unique_robot
+from stack import ROOT, env, launched, processes, run_config_file, unique_robot
 from nodes.run.supervise import free_port
 from nodes.experiments import run_experiment
+from tloc_core.params import load_parameters
 
 pytestmark = pytest.mark.timeout(400)
 
@@ -53,7 +55,7 @@ def test_lockstep_stack_equals_in_process_simulation(tmp_path, params, name):
     with launched(tmp_path, "--scenario", name) as run:
         assert run.wait() == 0, run.output
         got = run.result()[name]
-    expected = run_experiment(params, name)
+    expected = run_experiment(scenario(name))
     np.testing.assert_allclose(got["final_state"], expected["final_state"], rtol=0, atol=1e-9)
     np.testing.assert_allclose(got["reached_position_m"], expected["reached_position_m"], rtol=0, atol=1e-9)
     np.testing.assert_allclose(got["reached_velocity_mps"], expected["reached_velocity_mps"], rtol=0, atol=1e-9)
@@ -78,8 +80,8 @@ def test_two_robots_on_one_network_never_hear_each_other(tmp_path, params):
             assert first.wait() == 0, first.output
             assert second.wait() == 0, second.output
             a, c = first.result()["a"], second.result()["c"]
-    np.testing.assert_allclose(a["final_state"], run_experiment(params, "a")["final_state"], atol=1e-9, rtol=0)
-    np.testing.assert_allclose(c["final_state"], run_experiment(params, "c")["final_state"], atol=1e-9, rtol=0)
+    np.testing.assert_allclose(a["final_state"], run_experiment(scenario("a"))["final_state"], atol=1e-9, rtol=0)
+    np.testing.assert_allclose(c["final_state"], run_experiment(scenario("c"))["final_state"], atol=1e-9, rtol=0)
     for r in (a, c):
         counters = r["nodes"]["plant"]["counters"]
         assert counters["commands"] == 300 and counters.get("stale_commands", 0) == 0
@@ -92,6 +94,9 @@ def test_realtime_mode_runs_and_reports_lateness(tmp_path):
         assert code == 0, run.output
         r = run.result()["b"]
     counters = r["nodes"]["plant"]["counters"]
+    # Every node read mode and latency from the one file launch wrote: realtime's default latency is 10 ms.
+    config = load_run_config(run.run_dir / "run-config.json")
+    assert (config.mode, config.latency_ms, r["mode"], r["latency_ms"]) == ("realtime", 10, "realtime", 10)
     assert {"lateness_p50_us", "lateness_p99_us", "lateness_max_us", "missed_ticks"} <= set(counters)
     assert counters["ticks"] == 800
     # Real compute time is real latency here, yet the result hardly depends on the load: a missed tick waits
@@ -292,17 +297,12 @@ def test_two_disturb_commands_against_a_running_stack_both_act_from_their_tick(t
 def test_nodes_find_each_other_only_through_configured_endpoints(tmp_path, params):
     """No launch: four node processes told one endpoint (the test's session); a session without it hears nothing."""
     robot, hub = unique_robot(), free_port()
-    py = [sys.executable, "-m"]
+    config = run_config_file(tmp_path, robot, "a")
 
     def join():
-        return ["--robot", robot, "--connect", f"tcp/127.0.0.1:{hub}", "--listen", f"tcp/127.0.0.1:{free_port()}"]
+        return ["--config", str(config), "--connect", f"tcp/127.0.0.1:{hub}", "--listen", f"tcp/127.0.0.1:{free_port()}"]
 
-    argvs = [
-        [*py, "nodes.plant", *join(), "--scenario", "a"],
-        [*py, "nodes.firmware", *join()],
-        [*py, "nodes.optimiser", *join()],
-        [*py, "nodes.goal", *join(), "--scenario", "a"],
-    ]
+    argvs = [[sys.executable, "-m", f"nodes.{name}", *join()] for name in ("plant", "firmware", "optimiser", "goal")]
     listener = ZenohTransport(BusConfig(robot=robot, listen=(f"tcp/127.0.0.1:{hub}",)), "listener", subscribe=("state",))
     stranger = ZenohTransport(BusConfig(robot=robot, listen=(f"tcp/127.0.0.1:{free_port()}",)), "stranger", subscribe=("state",))
     try:
@@ -319,7 +319,7 @@ def test_nodes_find_each_other_only_through_configured_endpoints(tmp_path, param
         stranger.close()
         listener.close()
     assert [s.tick for s in states] == list(range(301))
-    np.testing.assert_allclose(states[-1].x, run_experiment(params, "a")["final_state"], atol=1e-9, rtol=0)
+    np.testing.assert_allclose(states[-1].x, run_experiment(scenario("a"))["final_state"], atol=1e-9, rtol=0)
 
 
 @pytest.mark.parametrize("module", ["launch.py", "nodes.plant", "nodes.firmware", "nodes.optimiser", "nodes.goal", "nodes.disturb"])
@@ -334,7 +334,7 @@ def test_help(module):
     "args, message",
     [
         (["--latency-ms", "-1"], "--latency-ms: expected >= 0"),
-        (["--scenario", "z"], "invalid choice"),
+        (["--scenario", "z"], "unknown scenario 'z'"),
         (["--robot", "a/*"], "--robot: 'a/*' contains '/'"),
     ],
 )
@@ -470,5 +470,22 @@ def test_a_full_disk_fails_the_recording_not_the_run_and_says_where(tmp_path):
                              "last complete chunk, later messages are counted as unwritten)"], run.output
     assert "Traceback" not in run.log("recorder") and size <= 64 * 1024
     # The run itself went right, and its result is the lockstep one.
-    np.testing.assert_allclose(r["final_state"], run_experiment(scenario("a").params, "a")["final_state"], atol=1e-9, rtol=0)
+    np.testing.assert_allclose(r["final_state"], run_experiment(scenario("a"))["final_state"], atol=1e-9, rtol=0)
     assert r["peak_torque_nm"] is None and "peak |u| per axis: unknown (the recording is incomplete)" in run.output
+
+
+def test_params_perturbs_the_stacks_plant_as_monte_carlo_does_in_process(tmp_path):
+    """--params gives the plant another robot; the controller keeps the nominal model: the stack's run equals
+    the in-process run on that plant, and differs from the nominal one."""
+    text = (ROOT / "tloc_core/data/doggy.toml").read_text()
+    perturbed = text.replace("stiffness_nm_per_rad = [1500.0, 1500.0, 1500.0]", "stiffness_nm_per_rad = [1350.0, 1650.0, 1500.0]")
+    assert perturbed != text
+    path = tmp_path / "perturbed.toml"
+    path.write_text(perturbed)
+    with launched(tmp_path, "--scenario", "a", "--params", str(path), "--no-record") as run:
+        assert run.wait() == 0, run.output
+        got = run.result()["a"]
+    plant_robot = load_parameters(path).robot
+    expected = run_experiment(scenario("a"), plant_robot=plant_robot)
+    np.testing.assert_allclose(got["final_state"], expected["final_state"], rtol=0, atol=1e-9)
+    assert np.max(np.abs(np.subtract(expected["final_state"], run_experiment(scenario("a"))["final_state"]))) > 1.0  # measured 4.7

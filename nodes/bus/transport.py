@@ -20,8 +20,11 @@ Zenoh specifics, and why:
   the callback parses the protobuf and asks the gate, and only what it
   wants (and whatever does not parse as ours) reaches the inbox, so the
   node is not woken a thousand times a second for nothing;
-* each node declares a liveliness token ``tloc/<robot>/alive/<node>`` once it
-  is ready; watchers see PeerAlive / PeerLost events.
+* each node declares a liveliness token ``tloc/<robot>/alive/<node>/<instance>``
+  once it is ready (instance: host and PID); watchers see PeerAlive / PeerLost
+  events. One node per role per robot: a plant, firmware, optimiser or goal
+  node whose role's token already exists refuses to start (:class:`DuplicateRole`),
+  and launch fails a run in which a role shows two instances.
 """
 
 from __future__ import annotations
@@ -30,8 +33,11 @@ import abc
 import argparse
 import json
 import logging
+import os
 import queue
 import re
+import signal
+import socket
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -40,6 +46,7 @@ from typing import Any, Callable, Iterable, Mapping, Union
 
 import zenoh
 
+from nodes.bus.addresses import default_listen
 from protocol import keys
 from protocol.messages import Header, Message, ProtocolError
 
@@ -54,6 +61,9 @@ __all__ = [
     "ZenohTransport",
     "MemoryBus",
     "alive_key",
+    "instance_name",
+    "UNIQUE_ROLES",
+    "DuplicateRole",
     "add_bus_arguments",
     "check_endpoint",
     "check_zenoh_config",
@@ -68,12 +78,36 @@ __all__ = [
 log = logging.getLogger("tloc.transport")
 
 
-def alive_key(robot: str, node: str) -> str:
-    """Liveliness token of a node: ``tloc/<robot>/alive/<node>`` (``*`` for all)."""
+UNIQUE_ROLES = ("plant", "firmware", "optimiser", "goal")
+"""Roles of which a robot's bus holds at most one node: two of them would both command, or both plan."""
+
+
+MESH_SETTLE_S = 1.0
+"""How long after opening its session a node of a unique role waits before it checks that its role is free."""
+
+
+class DuplicateRole(RuntimeError):
+    """This node's role is already on the bus."""
+
+
+def instance_name() -> str:
+    """This process, for liveliness tokens and error messages: ``<host>-<pid>``."""
+    host = re.sub(r"[^A-Za-z0-9_.-]", "_", socket.gethostname()) or "host"
+    return f"{host}-{os.getpid()}"
+
+
+def alive_key(robot: str, node: str, instance: str = "*") -> str:
+    """Liveliness token of a node: ``tloc/<robot>/alive/<node>/<instance>`` (``*`` for any)."""
     keys.validate_name(robot)
     if node != "*":
         keys.validate_name(node, "node name")
-    return f"{keys.PREFIX}/{robot}/alive/{node}"
+    return f"{keys.PREFIX}/{robot}/alive/{node}/{instance}"
+
+
+def _alive_parts(key: str) -> tuple[str, str]:
+    """(node, instance) of a liveliness key."""
+    parts = key.split("/alive/", 1)[-1].split("/")
+    return parts[0], parts[1] if len(parts) > 1 else ""
 
 
 # ------------------------------------------------------------------ events
@@ -98,11 +132,13 @@ class Rejected:
 @dataclass(frozen=True)
 class PeerAlive:
     node: str
+    instance: str = field(default="", compare=False)
 
 
 @dataclass(frozen=True)
 class PeerLost:
     node: str
+    instance: str = field(default="", compare=False)
 
 
 Event = Union[Received, Rejected, PeerAlive, PeerLost]
@@ -120,12 +156,15 @@ class BusConfig:
         connect: endpoints of peers (or a router) to connect to.
         config_file: a Zenoh JSON5 configuration to start from (endpoints above are added); without
             one, Zenoh's shared-memory transport optimisation is off (see ``zenoh_config``).
+        follow_launch: end this process (SIGTERM, as launch stops the nodes it starts) when launch's
+            liveliness token goes: a node that joined a run from another host ends with the run.
     """
 
     robot: str = "doggy"
     listen: tuple[str, ...] = ("tcp/127.0.0.1:0",)
     connect: tuple[str, ...] = ()
     config_file: Path | None = None
+    follow_launch: bool = False
 
     def __post_init__(self) -> None:
         keys.validate_name(self.robot)
@@ -213,12 +252,22 @@ CONNECT_ENDPOINT = argument_type(partial(check_endpoint, listen=False), "endpoin
 ZENOH_CONFIG = argument_type(lambda text: check_zenoh_config(Path(text)), "Zenoh config")
 
 
-def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
+DEFAULT_ROBOT = "doggy"
+
+
+def add_bus_arguments(parser: argparse.ArgumentParser, *, robot_from_config: bool = False) -> None:
+    """--robot, --listen, --connect, --zenoh-config. ``robot_from_config``: a node of a run, whose robot is
+    the run configuration's (--robot then only checks it)."""
     group = parser.add_argument_group("bus (Eclipse Zenoh, peer mode, multicast scouting off)")
-    group.add_argument("--robot", default="doggy", type=ROBOT_NAME,
-                       help="robot name; keys are tloc/<robot>/... (default: %(default)s)")
+    if robot_from_config:
+        group.add_argument("--robot", type=ROBOT_NAME, help="robot name; keys are tloc/<robot>/... (default: the run configuration's; "
+                                           "given, it must be the configuration's)")
+    else:
+        group.add_argument("--robot", default=DEFAULT_ROBOT, type=ROBOT_NAME, help="robot name; keys are tloc/<robot>/... (default: %(default)s)")
     group.add_argument("--listen", action="append", metavar="ENDPOINT", type=LISTEN_ENDPOINT,
-                       help="endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable; default: tcp/127.0.0.1:0)")
+                       help="endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable; default: a free port on "
+                            "loopback, or, when --connect names another host, on the interface that reaches it, so "
+                            "that the other peers can connect back)")
     group.add_argument("--connect", action="append", metavar="ENDPOINT", type=CONNECT_ENDPOINT,
                        help="peer or router endpoint to connect to, e.g. tcp/192.168.1.5:7447 (repeatable)")
     group.add_argument("--zenoh-config", type=ZENOH_CONFIG, metavar="FILE", help="Zenoh JSON5 config file to start from")
@@ -226,8 +275,8 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
 
 def bus_config_from_args(args: argparse.Namespace) -> BusConfig:
     return BusConfig(
-        robot=args.robot,
-        listen=tuple(args.listen or ("tcp/127.0.0.1:0",)),
+        robot=args.robot or DEFAULT_ROBOT,
+        listen=tuple(args.listen or default_listen(tuple(args.connect or ()))),
         connect=tuple(args.connect or ()),
         config_file=args.zenoh_config,
     )
@@ -270,6 +319,9 @@ class Transport(abc.ABC):
     def announce(self) -> None:
         """Declare this node alive (after its warm-up, so that 'alive' means 'ready')."""
 
+    def withdraw(self) -> None:
+        """Undeclare this node's liveliness (announce's), keeping the session."""
+
     def close(self) -> None:
         pass
 
@@ -295,6 +347,13 @@ def gate_refuses(topic: str, payload: bytes, gate: Callable[[Any], bool]) -> boo
     """
     message = keys.TOPIC_MESSAGES[topic].parse_ours(payload)
     return message is not None and not gate(message)
+
+
+def _end_with(sample: zenoh.Sample) -> None:
+    """A followed liveliness token is gone: SIGTERM this process (on a Zenoh thread; Python handles the signal
+    in the main thread, where the node's stop handler ends it cleanly)."""
+    if sample.kind == zenoh.SampleKind.DELETE:
+        os.kill(os.getpid(), signal.SIGTERM)
 
 
 class ZenohTransport(Transport):
@@ -325,6 +384,7 @@ class ZenohTransport(Transport):
         if unknown := set(gates) - set(subscribe):
             raise ValueError(f"gates: expected gates only for subscribed topics {sorted(subscribe)}, got {sorted(unknown)}")
         self.session = zenoh.open(config.zenoh_config())
+        self._opened = time.monotonic()
         self._inbox: queue.SimpleQueue = queue.SimpleQueue()
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._subscribers = []
@@ -338,6 +398,8 @@ class ZenohTransport(Transport):
             self._subscribers.append(
                 self.session.liveliness().declare_subscriber(alive_key(self.robot, "*"), self._on_liveliness, history=True)
             )
+        if config.follow_launch:
+            self._subscribers.append(self.session.liveliness().declare_subscriber(alive_key(self.robot, "launch"), _end_with))
 
     # Callbacks run on Zenoh's threads: copy and enqueue, nothing else.
     # Each subscription knows its topic (status/* is "status" too), so the key need not be read back.
@@ -366,9 +428,9 @@ class ZenohTransport(Transport):
         if item is None:
             return None
         topic_or_key, payload, stamp = item
-        if stamp is None:  # liveliness: the key names the node
-            node = topic_or_key.rsplit("/", 1)[-1]
-            return PeerAlive(node) if payload == zenoh.SampleKind.PUT else PeerLost(node)
+        if stamp is None:  # liveliness: the key names the node and its instance
+            node, instance = _alive_parts(topic_or_key)
+            return PeerAlive(node, instance) if payload == zenoh.SampleKind.PUT else PeerLost(node, instance)
         return _decode(topic_or_key, payload, stamp)
 
     def _next(self, timeout: float | None):
@@ -390,13 +452,29 @@ class ZenohTransport(Transport):
             return None
 
     def announce(self) -> None:
-        if self._token is None:
-            self._token = self.session.liveliness().declare_token(alive_key(self.robot, self.node))
+        """Declare the token; a node of a unique role first checks that no other holds its role (DuplicateRole)."""
+        if self._token is not None:
+            return
+        if self.node in UNIQUE_ROLES:
+            # Peers do not forward each other's declarations: a token is known here only once gossip has
+            # connected this session to its holder, a few hundred ms after opening (launch counts too).
+            time.sleep(max(0.0, self._opened + MESH_SETTLE_S - time.monotonic()))
+            others = [_alive_parts(str(reply.ok.key_expr))[1]
+                      for reply in self.session.liveliness().get(alive_key(self.robot, self.node), timeout=2.0)
+                      if reply.ok is not None]
+            if others:
+                raise DuplicateRole(f"the {self.node} of robot {self.robot!r} is already on the bus ({', '.join(others)}): "
+                                    f"one {self.node} per robot; stop that one, or use another --robot")
+        self._token = self.session.liveliness().declare_token(alive_key(self.robot, self.node, instance_name()))
+
+    def withdraw(self) -> None:
+        if self._token is not None:
+            self._token.undeclare()
+            self._token = None
 
     def close(self) -> None:
         try:
-            if self._token is not None:
-                self._token.undeclare()
+            self.withdraw()
             for sub in self._subscribers:
                 sub.undeclare()
             for pub in self._publishers.values():

@@ -43,7 +43,7 @@ def check(args: argparse.Namespace, sc: Scenario) -> None:
         value = getattr(args, option)
         if not (math.isfinite(value) and value > 0):
             raise ValueError(f"--{option.replace('_', '-')}: expected a positive number of seconds, got {value}")
-    _check_latency(args.latency_ms, sc)
+    _check_latency(sc.latency_ms, sc)  # resolved: the file's, an option's or the mode's default
     for host, port in _tcp_listeners(args):
         port_free(host, port, "--port" if args.listen is None else "--listen")
     writable_directory(args.recordings, "--recordings")
