@@ -20,7 +20,7 @@ from pathlib import Path
 import rerun as rr
 
 import nodes.views.rerun_log as rl
-from nodes.logs.recording import Recording, RecordingError, load_printing_warnings
+from nodes.logs.recording import Recording, RecordingError, goal_outcomes, load_printing_warnings
 
 EXIT_OK, EXIT_USAGE = 0, 2
 
@@ -30,13 +30,14 @@ def log_recording(rec: rr.RecordingStream, recording: Recording) -> None:
     robot = recording.robot
     rl.log_static_scene(rec, robot)
     rl.log_states(rec, robot, recording.tick, recording.sim_time_ns, recording.x)
-    rl.log_bat_path(rec, *rl.path_strips(recording.tick, recording.sim_time_ns, recording.bat_position_m))
+    rl.log_bat_speed(rec, recording.tick, recording.sim_time_ns, recording.bat_velocity_mps)
+    rl.log_bat_path(rec, *rl.path_segments(recording.tick, recording.sim_time_ns, recording.bat_position_m))
     rl.log_commands(rec, recording.command_tick, recording.u)
     if recording.disturbances:
         rl.log_disturbance(rec, recording.command_tick, recording.disturbance_at(recording.command_sim_time_ns))
     rl.log_policies(rec, robot, recording.schedules)
-    rl.log_update_markers(rec, recording.update_ticks, rl.panel_ranges(recording.x, recording.u))
     rl.log_goals(rec, recording.goals)
+    rl.log_outcomes(rec, goal_outcomes(recording))
     rl.log_statuses(rec, [s for statuses in recording.statuses.values() for s in statuses])
 
 

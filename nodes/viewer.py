@@ -38,7 +38,7 @@ from tloc_core.params import Robot, default_parameters
 import nodes.views.rerun_log as rl
 from nodes.bus.node import (Heartbeat, deferred_stop, NodeHealth, StopRequested, install_stop_handler, node_parser, setup_logging,
                      status_message)
-from nodes.logs.recording import TICK_NS, disturbance_torque
+from nodes.logs.recording import TICK_NS, GoalOutcome, disturbance_torque
 from nodes.bus.transport import Event, Received, Rejected, Transport
 
 log = logging.getLogger("tloc.viewer")
@@ -58,10 +58,10 @@ class LiveScene:
         rec: the Rerun recording stream.
         robot: the nominal robot (kinematics of the forecast).
         states, commands: buffered since the last flush.
-        path: bat positions kept for the path, one per PATH_SAMPLE_TICKS.
+        path_end_m: where the logged bat path ends (the last flushed State's bat centre), None before any.
         goals: latest goal per id.
+        reached: the ids of the goals whose State at T has been logged with its errors.
         disturbances: each disturbance once, by (publisher, sequence).
-        ranges: per panel, the values seen so far (for the update lines).
         health: Status counters: messages per topic ("state.messages", …), "rejected", "flushes".
         sim_time_ns: the latest State's sim time [ns].
     """
@@ -70,10 +70,10 @@ class LiveScene:
     robot: Robot
     states: list[msg.State] = field(default_factory=list)
     commands: list[msg.Command] = field(default_factory=list)
-    path: list[np.ndarray] = field(default_factory=list)
+    path_end_m: np.ndarray | None = None
     goals: dict[int, msg.Goal] = field(default_factory=dict)
+    reached: set[int] = field(default_factory=set)
     disturbances: dict[tuple[str, int], msg.Disturbance] = field(default_factory=dict)
-    ranges: rl.Ranges = field(default_factory=dict)
     health: NodeHealth = field(default_factory=lambda: NodeHealth(NODE, NodeState.RUNNING))
     sim_time_ns: int = 0
     last_flush: float = field(default_factory=time.monotonic)
@@ -97,7 +97,7 @@ class LiveScene:
         elif event.topic == "command":
             self.commands.append(m)
         elif event.topic == "gains":
-            self._schedule(m)
+            rl.log_policies(self.rec, self.robot, [m])
         elif event.topic == "goal":
             self.goals[m.id] = m
             rl.log_goals(self.rec, self.goals.values())
@@ -105,14 +105,6 @@ class LiveScene:
             self.disturbances[(m.header.publisher, m.header.sequence)] = m
         elif event.topic == "status":
             rl.log_statuses(self.rec, [m])
-
-    def _schedule(self, m: msg.GainSchedule) -> None:
-        """A policy's forecast, timings and update line, spanning what was seen and what it predicts."""
-        if m.horizon == 0:
-            return
-        rl.log_policies(self.rec, self.robot, [m])
-        buffered = rl.panel_ranges(_states_x(self.states), _commands_u(self.commands))
-        rl.log_update_markers(self.rec, [m.first_tick], rl.merge_ranges(self.ranges, buffered, rl.forecast_ranges(m)))
 
     def due(self, now: float, period_s: float, samples: int) -> bool:
         return self.buffered >= samples or (self.buffered > 0 and now - self.last_flush >= period_s)
@@ -123,24 +115,30 @@ class LiveScene:
         commands, self.commands = self.commands, []
         self.last_flush = time.monotonic()
         self.health.counters["flushes"] += 1
-        x, u = _states_x(states), _commands_u(commands)
         if states:
-            tick = np.array([s.tick for s in states], dtype=np.int64)
-            rl.log_states(self.rec, self.robot, tick, np.array([s.sim_time_ns for s in states], dtype=np.int64), x)
-            self._path(states)
+            self._states(states)
         if commands:
             tick = np.array([c.tick for c in commands], dtype=np.int64)
-            rl.log_commands(self.rec, tick, u)
+            rl.log_commands(self.rec, tick, _commands_u(commands))
             if self.disturbances:
                 rl.log_disturbance(self.rec, tick, disturbance_torque(list(self.disturbances.values()), tick * TICK_NS))
-        self.ranges = rl.merge_ranges(self.ranges, rl.panel_ranges(x, u))
 
-    def _path(self, states: list[msg.State]) -> None:
-        """Extend the kept path and log it up to the last State: one strip per flush."""
-        self.path += [s.bat_position for s in states if s.tick % rl.PATH_SAMPLE_TICKS == 0]
-        last = states[-1]
-        strip = np.array([*self.path, last.bat_position])
-        rl.log_bat_path(self.rec, np.array([last.tick]), np.array([last.sim_time_ns]), [strip])
+    def _states(self, states: list[msg.State]) -> None:
+        """The series, the pose, the bat path on from where the last flush left it, and the errors of any goal
+        whose T is among these States."""
+        tick = np.array([s.tick for s in states], dtype=np.int64)
+        ns = np.array([s.sim_time_ns for s in states], dtype=np.int64)
+        position = np.array([s.bat_position for s in states])
+        rl.log_states(self.rec, self.robot, tick, ns, _states_x(states))
+        rl.log_bat_speed(self.rec, tick, ns, np.array([s.bat_velocity for s in states]))
+        rl.log_bat_path(self.rec, *rl.path_segments(tick, ns, position, start_m=self.path_end_m))
+        self.path_end_m = position[-1]
+        at = {s.sim_time_ns: s for s in states}
+        outcomes = [GoalOutcome(g, at[g.hit_time_ns].tick, at[g.hit_time_ns].bat_position,
+                                at[g.hit_time_ns].bat_velocity)
+                    for g in self.goals.values() if g.hit_time_ns in at and g.id not in self.reached]
+        self.reached |= {o.goal.id for o in outcomes}
+        rl.log_outcomes(self.rec, outcomes)
 
 
 def _states_x(states: list[msg.State]) -> np.ndarray:

@@ -174,14 +174,73 @@ def test_view_saves_next_to_the_input_without_display(mcap_file):
     for joint in JOINT_NAMES:
         assert rows[f"/world/robot/joints/{joint}"] == states, joint
     assert rows["/plots/u"] == rows["/plots/u/disturbance"] == commands
-    assert rows["/world/forecast"] == rows["/plots/optimiser"] == POLICIES
-    assert rows["/plots/q/updates"] == 3 * POLICIES  # one spike (3 points) per update
-    assert rows["/world/goal"] == rows["/world/goal/velocity"] == 1
+    assert rows["/world/forecast"] == rows["/plots/optimiser"] == rows["/events/updates"] == POLICIES
+    assert rows["/plots/bat_speed"] == states
+    assert rows["/world/goal"] == rows["/world/goal/velocity"] == rows["/world/goal/label"] == 1
     assert rows["/status/optimiser"] == len([s for s in decoded("status") if s.node == "optimiser"])
     sent = decoded("state")
     assert column(chunks["/plots/q"], "sim_time") == [s.sim_time_ns for s in sent]  # exact ns
     q = np.array(column(chunks["/plots/q"], "Scalars:scalars"))
     np.testing.assert_allclose(q, [s.x[0:3] for s in sent])
+
+
+def assert_a_user_sees_the_run(rrd: Path) -> None:
+    """What the views must show, checked in the .rrd against the run's decoded messages.
+
+    The extremes of u, kept at any zoom (MinMax aggregation); a lane marking each goal's T, and
+    the errors at T computed here from the State at T; the forecast at every update; the bat path
+    as segments that join without a gap and pass through the bat centre every 5 ms.
+    """
+    _, chunks, _ = rrd_contents(rrd)
+    static = static_components(rrd)
+    minmax = rr.components.AggregationPolicy.MinMax.value
+    for entity in ("/plots/q", "/plots/qd", "/plots/theta", "/plots/thetad", "/plots/u", "/plots/bat_speed"):
+        assert static[entity]["SeriesLines:aggregation_policy"] == [[minmax]], entity
+    u = np.array(column(chunks["/plots/u"], "Scalars:scalars"))
+    torque = np.array([c.torque for c in decoded("command")])
+    np.testing.assert_array_equal(u.min(axis=0), torque.min(axis=0))  # float64 throughout: exact
+    np.testing.assert_array_equal(u.max(axis=0), torque.max(axis=0))
+
+    goals = {g.id: g for g in decoded("goal")}
+    states = {s.sim_time_ns: s for s in decoded("state")}
+    aim = _rows(chunks["/events/aim"], "StateChange:state")
+    assert aim[0] == (0, [f"aim: goal 1: T = {goals[1].hit_time_ns * 1e-9:.3f} s"])
+    assert aim[-1] == (goals[1].hit_time_ns, [None])  # the lane ends at T
+    [(t, [text])] = _rows(chunks["/events/reached"], "StateChange:state")
+    at_T = states[goals[1].hit_time_ns]
+    dp_mm = np.linalg.norm(at_T.bat_position - goals[1].position) * 1e3
+    dv = np.linalg.norm(at_T.bat_velocity - goals[1].velocity)
+    assert t == goals[1].hit_time_ns and f"|Δp| = {dp_mm:.2f} mm" in text and f"|Δv| = {dv:.3f} m/s" in text
+    assert _rows(chunks["/world/reached/label"], "Points3D:labels") == [(t, [text])]
+
+    updates = [g.first_tick * TICK_NS for g in decoded("gains") if g.horizon > 0]
+    assert [t for t, _ in _rows(chunks["/world/forecast"], "LineStrips3D:strips")] == updates
+    assert [t for t, _ in _rows(chunks["/world/forecast/beads"], "Points3D:positions")] == updates
+
+    segments = [np.array(strip) for _, [strip] in _rows(chunks["/world/bat_path"], "LineStrips3D:strips")]
+    for before, after in zip(segments, segments[1:]):
+        np.testing.assert_array_equal(after[0], before[-1])  # joined: no gap between segments
+    path = np.concatenate(segments)
+    every_5ms = np.array([s.bat_position for s in decoded("state") if s.tick % 5 == 0])
+    distance = np.linalg.norm(path[None, :, :] - every_5ms[:, None, :], axis=2).min(axis=1)
+    assert distance.max() < 1e-6  # float32 in the .rrd: about 1e-7 m at 2 m
+    np.testing.assert_allclose(path[-1], decoded("state")[-1].bat_position, atol=1e-6)  # up to the last State
+
+
+def _rows(chunks: list, name: str) -> list[tuple[int, object]]:
+    """(sim time [ns], value) of one component over an entity's chunks, in time order."""
+    pairs = []
+    for chunk in chunks:
+        batch = chunk.to_record_batch()
+        pairs += zip(batch.column("sim_time").cast(pa.int64()).to_pylist(), batch.column(name).to_pylist())
+    return sorted(pairs, key=lambda pair: pair[0])
+
+
+def test_view_shows_what_a_user_must_see(mcap_file, tmp_path):
+    out = tmp_path / "view.rrd"
+    result = run_module("nodes.view", str(mcap_file), "--save", str(out))
+    assert result.returncode == 0, result.stderr
+    assert_a_user_sees_the_run(out)
 
 
 def test_view_save_option(mcap_file, tmp_path):
@@ -302,8 +361,8 @@ def test_viewer_records_a_live_run(bus, processes, tmp_path):
     assert sent["state"] == states and sent["command"] == commands
     assert rows["/plots/q"] == rows["/world/robot/joints/joint_3"] == states
     assert rows["/plots/u"] == rows["/plots/u/disturbance"] == commands
-    assert rows["/world/forecast"] == POLICIES and rows["/plots/q/updates"] == 3 * POLICIES
+    assert rows["/world/forecast"] == rows["/events/updates"] == POLICIES
     assert rows["/world/goal"] >= 1 and rows["/status/optimiser"] == sent["status"]
-    assert rows["/world/bat_path"] >= 1
     q = np.array(column(chunks["/plots/q"], "Scalars:scalars"))
     np.testing.assert_allclose(q, [s.x[0:3] for s in decoded("state")])
+    assert_a_user_sees_the_run(rrd)

@@ -11,16 +11,29 @@ integer ns) and ``tick`` (the 1 ms firmware tick).
       robot/tf_static         the URDF's joint origins (static, from the loader)
       robot/joints/<joint>    Transform3D per tick, doggy/<parent> -> doggy/<child> at q_i (joint_1..3)
       robot/joint_axes        the three joint axes, axis 1 blue, 2 green, 3 red
-      bat_path                the bat centre's path so far
-      forecast                bat positions along the latest GainSchedule.forecast
+      bat_path                the bat centre's path: one segment per 10 ms, each starting where the last
+                              ended; the blueprint shows every segment up to the time cursor
+      forecast, forecast/beads  bat positions along the latest GainSchedule.forecast: a thin line, and a
+                              bead every 10 ms that stays visible where the bat follows the plan
       goal, goal/velocity     the goal aimed at, and its desired velocity as an arrow
+      goal/label              the goal's label, above the goal so that it hides neither sphere nor arrow
+      reached, reached/label  the bat centre at each goal's T; below it, the errors |Δp| and |Δv| at T
     plots/q, qd, theta, thetad, u   per-axis time series as in the paper's Figures 6-10
-    plots/<panel>/updates           the update times, as vertical lines
     plots/u/disturbance             the disturbance torque
-    plots/optimiser                 optimiser wall time per update [ms]
+    plots/bat_speed                 |v| of the bat centre [m/s]; plots/bat_speed/goal: desired |v| at T
+    plots/optimiser                 optimiser wall time per update [ms], one colour and marker per part
+    events/updates                  a state lane: the policy in force, a new segment at each update
+    events/aim                      a state lane: the goal aimed at and its T, from the previous goal's T
+    events/reached                  a state lane: from each T, the reached errors |Δp| and |Δv| at T
     status/<node>                   node Status as text
 
-Colours follow the paper: axis 1 blue, axis 2 green, axis 3 red.
+Colours follow the paper: axis 1 blue, 2 green, 3 red. Every series keeps
+its extremes when zoomed out (aggregation MinMax): a torque peak of one
+tick shows at its full height at any zoom.
+
+Each entity family has its own ``log_*`` function that takes arrays or
+messages; a new family (say, the ball) adds one function and its view entry
+in :func:`blueprint`.
 """
 
 from __future__ import annotations
@@ -37,6 +50,7 @@ from pathlib import Path
 from typing import Final
 
 import numpy as np
+import pyarrow as pa
 import rerun as rr
 import rerun.blueprint as rrb
 
@@ -45,26 +59,26 @@ from tloc_core.kinematics import f_kin, joint_axes
 from tloc_core.params import Robot
 from tloc_core.urdf import BAT_CENTRE_LINK, JOINT_NAMES, ROBOT_NAME, urdf_text
 
-from nodes.logs.recording import TICK_NS, TIMING_FIELDS
+from nodes.logs.recording import TICK_NS, TIMING_FIELDS, GoalOutcome
 
 __all__ = [
     "APPLICATION_ID",
     "AXIS_COLOURS",
+    "SERIES_AGGREGATION",
     "Panel",
     "PANELS",
     "time_columns",
     "log_static_scene",
     "log_states",
+    "log_bat_speed",
+    "path_segments",
     "log_bat_path",
-    "path_strips",
     "log_commands",
     "log_disturbance",
     "log_policies",
-    "log_update_markers",
-    "panel_ranges",
-    "forecast_ranges",
-    "merge_ranges",
     "log_goals",
+    "outcome_text",
+    "log_outcomes",
     "log_statuses",
     "blueprint",
     "add_sink_arguments",
@@ -79,23 +93,42 @@ APPLICATION_ID: Final = "tloc"
 AXIS_COLOURS: Final = np.array([[31, 119, 180], [44, 160, 44], [214, 39, 40]], dtype=np.uint8)
 """Axis 1 blue, 2 green, 3 red (matplotlib's tab: colours, as in nodes.report)."""
 AXIS_NAMES: Final = ("axis 1", "axis 2", "axis 3")
-MARKER_COLOUR: Final = (128, 128, 128)
+AXIS_KEY: Final = "axis 1 blue, 2 green, 3 red"
+SERIES_AGGREGATION: Final = rr.components.AggregationPolicy.MinMax
+"""Zoomed out, Rerun merges the samples under one pixel: MinMax keeps the extremes (Average would hide peaks)."""
 PATH_COLOUR: Final = (255, 140, 0)
-FORECAST_COLOUR: Final = (0, 170, 220)
+FORECAST_COLOUR: Final = (0, 200, 255)
 GOAL_COLOUR: Final = (220, 0, 220)
+REACHED_COLOUR: Final = (255, 255, 255)
+SPEED_COLOUR: Final = (255, 140, 0)
+TIMING_STYLE: Final = {  # distinct colour and marker per part of the optimiser's wall time
+    "forecast_ms": ((255, 127, 14), "Square"),
+    "linearise_ms": ((148, 103, 189), "Diamond"),
+    "discretise_ms": ((44, 160, 44), "Cross"),
+    "dp_ms": ((31, 119, 180), "Plus"),
+    "total_ms": ((230, 230, 230), "Circle"),
+}
 ROBOT_ENTITY: Final = "world/robot"
 FRAME_PREFIX: Final = "doggy/"  # the URDF's link frames are doggy/base, doggy/hip, …
 JOINTS_ENTITY: Final = "world/robot/joints"
 JOINT_AXIS_LENGTH_M: Final = 0.35
 VELOCITY_ARROW_S: Final = 0.1  # the desired velocity is drawn as the displacement over 0.1 s
+LABEL_ABOVE_M: Final = 0.3  # the goal's label sits this far above the goal: clear of the 0.2 m bat sphere
 PATH_SAMPLE_TICKS: Final = 5  # the bat path keeps one point per 5 ms: smooth enough, small enough
-PATH_ROW_TICKS: Final = 10  # the file view logs the path so far every 10 ms
-RANGE_MARGIN: Final = 0.05  # update lines reach 5 % beyond the data
+PATH_ROW_TICKS: Final = 10  # a new path segment every 10 ms
+PATH_RADIUS_M: Final = 0.004
+FORECAST_RADIUS_M: Final = 0.002
+BEAD_RADIUS_M: Final = 0.009  # wider than the path: beads show where forecast and path coincide
+BEAD_TICKS: Final = 10
+EVENT_ENTITIES: Final = ("events/aim", "events/reached", "events/updates")
 
 
 @dataclass(frozen=True)
 class Panel:
-    """One time-series panel: entity ``plots/<key>``, and which columns of State.x it shows (None: u)."""
+    """One time-series panel: entity ``plots/<key>``, and which columns of State.x it shows (None: u).
+
+    Titles spell time derivatives as d/dt: Rerun's font draws no combining dot (q̇ shows as q).
+    """
 
     key: str
     title: str
@@ -108,14 +141,11 @@ class Panel:
 
 PANELS: Final = (
     Panel("q", "joint angles q [rad]", slice(0, 3)),
-    Panel("qd", "joint velocities q̇ [rad/s]", slice(3, 6)),
+    Panel("qd", "joint velocities dq/dt [rad/s]", slice(3, 6)),
     Panel("theta", "motor angles θ [rad]", slice(6, 9)),
-    Panel("thetad", "motor velocities θ̇ [rad/s]", slice(9, 12)),
-    Panel("u", "commanded torque u [N m]", None),
+    Panel("thetad", "motor velocities dθ/dt [rad/s]", slice(9, 12)),
+    Panel("u", "commanded torque u [N m], τ_dist pale", None),
 )
-
-Ranges = dict[str, tuple[float, float]]
-"""Panel key -> (lowest, highest) value shown [panel unit]."""
 
 
 def time_columns(tick: np.ndarray, sim_time_ns: np.ndarray) -> list[rr.TimeColumn]:
@@ -129,6 +159,16 @@ def time_columns(tick: np.ndarray, sim_time_ns: np.ndarray) -> list[rr.TimeColum
 def _ticks_ns(ticks: Sequence[int] | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     ticks = np.asarray(ticks, dtype=np.int64)
     return ticks, ticks * TICK_NS
+
+
+def _at_ns(sim_time_ns: Sequence[int] | np.ndarray) -> list[rr.TimeColumn]:
+    """Timelines for rows at sim times [ns]: the tick is the one that starts at or before each."""
+    ns = np.asarray(sim_time_ns, dtype=np.int64)
+    return time_columns(ns // TICK_NS, ns)
+
+
+def _colours(colour: Sequence[int], n: int) -> np.ndarray:
+    return np.tile(np.asarray(colour, dtype=np.uint8), (n, 1))
 
 
 # ------------------------------------------------------------------ static
@@ -150,7 +190,7 @@ def robot_tree(robot: Robot) -> rr.urdf.UrdfTree:
 
 
 def log_static_scene(rec: rr.RecordingStream, robot: Robot) -> None:
-    """The parts that never move, and the series' names and colours."""
+    """The parts that never move, and the series' names, colours and aggregation."""
     rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
     tree = robot_tree(robot)
     tree.log_to_recording(rec)
@@ -161,15 +201,24 @@ def log_static_scene(rec: rr.RecordingStream, robot: Robot) -> None:
     [bat] = tree.get_visual_geometry_paths(BAT_CENTRE_LINK)
     rec.log(bat, rr.Ellipsoids3D.from_fields(fill_mode=rr.components.FillMode.TransparentFillMajorWireframe),
             static=True)
+    _log_series_styles(rec)
+
+
+def _log_series_styles(rec: rr.RecordingStream) -> None:
     for panel in PANELS:
-        rec.log(panel.path, rr.SeriesLines(colors=AXIS_COLOURS, names=AXIS_NAMES), static=True)
-        # No aggregation: averaging neighbouring samples when zoomed out would shorten the 1 ns lines.
-        rec.log(f"{panel.path}/updates", rr.SeriesLines(colors=MARKER_COLOUR, names="update", widths=1.0,
-                                                        aggregation_policy="Off"), static=True)
+        rec.log(panel.path, rr.SeriesLines(colors=AXIS_COLOURS, names=AXIS_NAMES,
+                                           aggregation_policy=SERIES_AGGREGATION), static=True)
     rec.log("plots/u/disturbance", rr.SeriesLines(colors=AXIS_COLOURS // 2 + 127, widths=1.0,
                                                   names=[f"τ_dist {i}" for i in (1, 2, 3)],
+                                                  aggregation_policy=SERIES_AGGREGATION,
                                                   interpolation_mode="StepAfter"), static=True)
-    rec.log("plots/optimiser", rr.SeriesPoints(names=list(TIMING_FIELDS), marker_sizes=2.0), static=True)
+    rec.log("plots/bat_speed", rr.SeriesLines(colors=SPEED_COLOUR, names="|v|", aggregation_policy=SERIES_AGGREGATION),
+            static=True)
+    rec.log("plots/bat_speed/goal", rr.SeriesPoints(colors=GOAL_COLOUR, names="desired |v| at T", markers="Diamond",
+                                                    marker_sizes=5.0), static=True)
+    colours, markers = zip(*(TIMING_STYLE[name] for name in TIMING_FIELDS))
+    rec.log("plots/optimiser", rr.SeriesPoints(names=[name.removesuffix("_ms") for name in TIMING_FIELDS],
+                                               colors=colours, markers=markers, marker_sizes=3.0), static=True)
 
 
 # ------------------------------------------------------------------ states
@@ -202,28 +251,48 @@ def log_states(rec: rr.RecordingStream, robot: Robot, tick: np.ndarray, sim_time
         colors=np.tile(AXIS_COLOURS, (n, 1))).partition(np.full(n, 3)))
 
 
-def path_strips(tick: np.ndarray, sim_time_ns: np.ndarray, bat_position_m: np.ndarray,
-                every_ticks: int = PATH_ROW_TICKS) -> tuple[np.ndarray, np.ndarray, list[np.ndarray]]:
-    """The bat path so far, every ``every_ticks`` ticks: (row ticks, row times [ns], strips (k, 3) [m]).
+def log_bat_speed(rec: rr.RecordingStream, tick: np.ndarray, sim_time_ns: np.ndarray,
+                  bat_velocity_mps: np.ndarray) -> None:
+    """|v| of the bat centre (n,) [m/s] from its velocity (n, 3) [m/s] at ``tick`` (n,), ``sim_time_ns`` (n,)."""
+    if len(tick):
+        rec.send_columns("plots/bat_speed", indexes=time_columns(tick, sim_time_ns),
+                         columns=rr.Scalars.columns(scalars=np.linalg.norm(bat_velocity_mps, axis=1)))
 
-    Each strip holds one point per PATH_SAMPLE_TICKS up to its row, and the row's own point;
-    the last State always gets a row, so that the whole path shows at the end.
+
+def path_segments(tick: np.ndarray, sim_time_ns: np.ndarray, bat_position_m: np.ndarray, *,
+                  start_m: np.ndarray | None = None,
+                  every_ticks: int = PATH_ROW_TICKS) -> tuple[np.ndarray, np.ndarray, list[np.ndarray]]:
+    """The bat path cut into segments, one per ``every_ticks`` ticks: (row ticks, row times [ns], segments (k, 3) [m]).
+
+    A segment holds the points sampled every PATH_SAMPLE_TICKS after the previous
+    row up to its row, and its row's own point; it starts with the previous
+    segment's last point (the first with ``start_m``, the end of an earlier
+    call's path, if given), so that the segments join without a gap. The last
+    State always ends a segment. States (n,) in tick order; ``bat_position_m`` (n, 3).
     """
     if len(tick) == 0:
         return tick, sim_time_ns, []
     rows = np.union1d(np.flatnonzero(tick % every_ticks == 0), [len(tick) - 1])
-    sampled = np.flatnonzero(tick % PATH_SAMPLE_TICKS == 0)
-    strips = [bat_position_m[np.union1d(sampled[sampled <= i], [i])] for i in rows]
-    return tick[rows], sim_time_ns[rows], strips
+    kept = (tick % PATH_SAMPLE_TICKS == 0)
+    kept[rows] = True
+    segments, previous = [], start_m
+    begin = 0
+    for row in rows:
+        points = bat_position_m[begin:row + 1][kept[begin:row + 1]]
+        if previous is not None:
+            points = np.vstack([previous, points])
+        segments.append(points)
+        previous, begin = bat_position_m[row], row + 1
+    return tick[rows], sim_time_ns[rows], segments
 
 
 def log_bat_path(rec: rr.RecordingStream, tick: np.ndarray, sim_time_ns: np.ndarray,
-                 strips: list[np.ndarray]) -> None:
-    """One path strip (k, 3) [m] per row: latest-at shows the path up to the time cursor."""
-    if strips:
+                 segments: list[np.ndarray]) -> None:
+    """One path segment (k, 3) [m] per row (see :func:`path_segments`)."""
+    if segments:
         rec.send_columns("world/bat_path", indexes=time_columns(tick, sim_time_ns),
-                         columns=rr.LineStrips3D.columns(strips=strips, radii=np.full(len(strips), 0.008),
-                                                         colors=np.tile(PATH_COLOUR, (len(strips), 1))))
+                         columns=rr.LineStrips3D.columns(strips=segments, radii=np.full(len(segments), PATH_RADIUS_M),
+                                                         colors=_colours(PATH_COLOUR, len(segments))))
 
 
 # ---------------------------------------------------------------- commands
@@ -246,90 +315,84 @@ def log_disturbance(rec: rr.RecordingStream, tick: np.ndarray, torque: np.ndarra
 
 
 def log_policies(rec: rr.RecordingStream, robot: Robot, schedules: Iterable[msg.GainSchedule]) -> None:
-    """Each policy's forecast bat path and timings, at its first tick; acknowledgements (N = 0) change nothing."""
+    """Each policy at its first tick: its forecast bat path, its timings, and a new segment of the update lane.
+
+    Acknowledgements (N = 0) change nothing.
+    """
     policies = [s for s in schedules if s.horizon > 0]
     if not policies:
         return
+    n = len(policies)
     index = time_columns(*_ticks_ns([s.first_tick for s in policies]))
     strips = [f_kin(robot, s.forecast[:, 0:3]) for s in policies]
     rec.send_columns("world/forecast", indexes=index, columns=rr.LineStrips3D.columns(
-        strips=strips, radii=np.full(len(strips), 0.006), colors=np.tile(FORECAST_COLOUR, (len(strips), 1))))
+        strips=strips, radii=np.full(n, FORECAST_RADIUS_M), colors=_colours(FORECAST_COLOUR, n)))
+    beads = [strip[::BEAD_TICKS] for strip in strips]
+    rec.send_columns("world/forecast/beads", indexes=index, columns=rr.Points3D.columns(
+        positions=np.concatenate(beads), radii=np.full(sum(map(len, beads)), BEAD_RADIUS_M),
+        colors=_colours(FORECAST_COLOUR, sum(map(len, beads)))).partition([len(b) for b in beads]))
     timing = np.array([[getattr(s.timing, name) for name in TIMING_FIELDS] for s in policies])
     rec.send_columns("plots/optimiser", indexes=index, columns=rr.Scalars.columns(scalars=timing))
-
-
-def log_update_markers(rec: rr.RecordingStream, ticks: Sequence[int] | np.ndarray, ranges: Ranges) -> None:
-    """A vertical line in every panel that has a range, at each update tick, spanning that range.
-
-    A time-series view has no vertical-line primitive, so each line is drawn
-    as (t, low), (t + 1 ns, high), (t + 2 ns, NaN): Rerun 0.41 breaks a line
-    at a NaN, so the lines are not joined. On the tick timeline all three
-    rows share tick k, which draws the same line.
-    """
-    ticks, ns = _ticks_ns(ticks)
-    if ticks.size == 0:
-        return
-    rows_tick = np.repeat(ticks, 3)
-    rows_ns = (ns[:, None] + np.array([0, 1, 2])).ravel()
-    index = time_columns(rows_tick, rows_ns)
-    for panel in PANELS:
-        if panel.key in ranges:
-            low, high = ranges[panel.key]
-            values = np.tile([low, high, np.nan], ticks.size)
-            rec.send_columns(f"{panel.path}/updates", indexes=index, columns=rr.Scalars.columns(scalars=values))
-
-
-def _span(values: np.ndarray) -> tuple[float, float] | None:
-    finite = values[np.isfinite(values)]
-    if finite.size == 0:
-        return None
-    low, high = float(finite.min()), float(finite.max())
-    margin = RANGE_MARGIN * max(high - low, 1e-6)
-    return low - margin, high + margin
-
-
-def panel_ranges(x: np.ndarray, u: np.ndarray) -> Ranges:
-    """Each panel's data range (with a margin) from states x (n, 12) and commands u (m, 3); empty data: no range."""
-    spans = {p.key: _span(x[:, p.columns] if p.columns is not None else u) for p in PANELS}
-    return {key: span for key, span in spans.items() if span is not None}
-
-
-def forecast_ranges(schedule: msg.GainSchedule) -> Ranges:
-    """The range a policy's forecast x* spans in each state panel (not u: x* is where the plan was
-    linearised, and K̄ₙ·(x*ₙ, 1) there is not the torque the plan will command)."""
-    x_star = schedule.forecast
-    spans = {p.key: _span(x_star[:, p.columns]) for p in PANELS if p.columns is not None}
-    return {key: span for key, span in spans.items() if span is not None}
-
-
-def merge_ranges(*ranges: Ranges) -> Ranges:
-    """The union of several panel ranges."""
-    out: Ranges = {}
-    for r in ranges:
-        for key, (low, high) in r.items():
-            old_low, old_high = out.get(key, (low, high))
-            out[key] = (min(low, old_low), max(high, old_high))
-    return out
+    rec.send_columns("events/updates", indexes=index,
+                     columns=rr.StateChange.columns(state=[f"policy {s.id}" for s in policies]))
 
 
 # -------------------------------------------------------------------- goals
 
 
 def log_goals(rec: rr.RecordingStream, goals: Iterable[msg.Goal]) -> None:
-    """Each goal, shown from the previous goal's time T (the first from 0) until the next one takes over."""
+    """Each goal, shown from the previous goal's time T (the first from 0) until the next one takes over.
+
+    In 3D: the goal, its velocity arrow and its label above it; on the lane
+    ``events/aim``: which goal is aimed at and its T, ending at the last T.
+    """
     goals = sorted(goals, key=lambda g: (g.hit_time_ns, g.id))
     if not goals:
         return
+    n = len(goals)
     shown_from_ns = np.array([0] + [g.hit_time_ns for g in goals[:-1]], dtype=np.int64)
-    index = time_columns(shown_from_ns // TICK_NS, shown_from_ns)
+    index = _at_ns(shown_from_ns)
     positions = np.array([g.position for g in goals])
     labels = [f"goal {g.id}: T = {g.hit_time_ns * 1e-9:.3f} s" for g in goals]
     rec.send_columns("world/goal", indexes=index, columns=rr.Points3D.columns(
-        positions=positions, radii=np.full(len(goals), 0.03), colors=np.tile(GOAL_COLOUR, (len(goals), 1)),
-        labels=labels))
+        positions=positions, radii=np.full(n, 0.02), colors=_colours(GOAL_COLOUR, n)))
     rec.send_columns("world/goal/velocity", indexes=index, columns=rr.Arrows3D.columns(
         origins=positions, vectors=VELOCITY_ARROW_S * np.array([g.velocity for g in goals]),
-        radii=np.full(len(goals), 0.01), colors=np.tile(GOAL_COLOUR, (len(goals), 1))))
+        radii=np.full(n, 0.008), colors=_colours(GOAL_COLOUR, n)))
+    rec.send_columns("world/goal/label", indexes=index, columns=rr.Points3D.columns(
+        positions=positions + [0.0, 0.0, LABEL_ABOVE_M], radii=np.full(n, 0.004), colors=_colours(GOAL_COLOUR, n),
+        labels=labels, show_labels=np.full(n, True)))
+    # The lane ends at the last T: a null state leaves a gap after it.
+    rec.send_columns("events/aim", indexes=_at_ns([*shown_from_ns, goals[-1].hit_time_ns]),
+                     columns=rr.StateChange.columns(state=pa.array([f"aim: {label}" for label in labels] + [None],
+                                                                   pa.utf8())))
+
+
+def outcome_text(outcome: GoalOutcome) -> str:
+    """One goal's result at T, as the lane ``events/reached`` shows it: |Δp| [mm] and |Δv| [m/s]."""
+    return (f"goal {outcome.goal.id} at T: |Δp| = {outcome.position_error_m * 1e3:.2f} mm, "
+            f"|Δv| = {outcome.velocity_error_mps:.3f} m/s")
+
+
+def log_outcomes(rec: rr.RecordingStream, outcomes: Iterable[GoalOutcome]) -> None:
+    """The reached errors at each goal's T: on the lane ``events/reached``, and as the label of the bat
+    centre at T (``world/reached``, the label below it: the goal's is above); the desired speed at T in the
+    bat speed plot. Goals without a State at T are left out."""
+    reached = [o for o in outcomes if o.reached]
+    if not reached:
+        return
+    n = len(reached)
+    index = _at_ns([o.goal.hit_time_ns for o in reached])
+    texts = [outcome_text(o) for o in reached]
+    rec.send_columns("events/reached", indexes=index, columns=rr.StateChange.columns(state=texts))
+    positions = np.array([o.reached_position_m for o in reached])
+    rec.send_columns("world/reached", indexes=index, columns=rr.Points3D.columns(
+        positions=positions, radii=np.full(n, 0.012), colors=_colours(REACHED_COLOUR, n)))
+    rec.send_columns("world/reached/label", indexes=index, columns=rr.Points3D.columns(
+        positions=positions - [0.0, 0.0, LABEL_ABOVE_M], radii=np.full(n, 0.004),
+        colors=_colours(REACHED_COLOUR, n), labels=texts, show_labels=np.full(n, True)))
+    rec.send_columns("plots/bat_speed/goal", indexes=index, columns=rr.Scalars.columns(
+        scalars=[float(np.linalg.norm(o.goal.velocity)) for o in reached]))
 
 
 # ------------------------------------------------------------------- status
@@ -341,10 +404,9 @@ def log_statuses(rec: rr.RecordingStream, statuses: Iterable[msg.Status]) -> Non
     for s in statuses:
         by_node.setdefault(s.node, []).append(s)
     for node, items in by_node.items():
-        ns = np.array([s.sim_time_ns for s in items], dtype=np.int64)
         text = [_status_text(s) for s in items]
         level = ["ERROR" if s.state == msg.NodeState.FAILED else "WARN" if s.last_error else "INFO" for s in items]
-        rec.send_columns(f"status/{node}", indexes=time_columns(ns // TICK_NS, ns),
+        rec.send_columns(f"status/{node}", indexes=_at_ns([s.sim_time_ns for s in items]),
                          columns=rr.TextLog.columns(text=text, level=level))
 
 
@@ -357,26 +419,52 @@ def _status_text(s: msg.Status) -> str:
 # ---------------------------------------------------------------- blueprint
 
 
-def blueprint() -> rrb.Blueprint:
-    """3D view and optimiser/status on the left, the paper's five time series on the right, sim_time selected.
+def _cursor_history() -> list[rrb.VisibleTimeRange]:
+    """Everything up to the time cursor, on both timelines."""
+    return [rrb.VisibleTimeRange("sim_time", start=rrb.TimeRangeBoundary.infinite(),
+                                 end=rrb.TimeRangeBoundary.cursor_relative(nanos=0)),
+            rrb.VisibleTimeRange("tick", start=rrb.TimeRangeBoundary.infinite(),
+                                 end=rrb.TimeRangeBoundary.cursor_relative(seq=0))]
 
-    Five stacked plots leave little height: only the first shows a legend
-    (axis 1/2/3 and the update lines), which holds for all of them.
-    """
-    series = [rrb.TimeSeriesView(origin=p.path, name=p.title, plot_legend=rrb.PlotLegend(visible=i == 0))
-              for i, p in enumerate(PANELS)]
+
+def _series_view(origin: str, name: str) -> rrb.TimeSeriesView:
+    """A time series without a legend (it would cover data; the name says the colours), its time axis linked."""
+    return rrb.TimeSeriesView(origin=origin, name=name, plot_legend=rrb.PlotLegend(visible=False),
+                              axis_x=rrb.TimeAxis(link=rrb.components.LinkAxis.LinkToGlobal))
+
+
+def _scene_view() -> rrb.Spatial3DView:
     # The URDF's collision sphere is the visual one again, opaque: not drawn.
-    scene = rrb.Spatial3DView(origin="world", name="Doggy", contents=[
-        "+ $origin/**", f"- /{ROBOT_ENTITY}/{ROBOT_NAME}/collision_geometries/**"], eye_controls=rrb.EyeControls3D(
-        kind=rrb.Eye3DKind.Orbital, position=(1.5, -1.25, 2.0), look_target=(0.0, 0.0, 1.45), eye_up=(0.0, 0.0, 1.0)))
-    left = rrb.Vertical(
-        scene,
-        rrb.Tabs(rrb.TimeSeriesView(origin="plots/optimiser", name="optimiser wall time per update [ms]"),
-                 rrb.TextLogView(origin="status", name="node status")),
-        row_shares=[3, 1],
-    )
+    return rrb.Spatial3DView(
+        origin="world", name="Doggy: bat path orange, forecast cyan, goal magenta, reached white",
+        contents=["+ $origin/**", f"- /{ROBOT_ENTITY}/{ROBOT_NAME}/collision_geometries/**"],
+        overrides={"world/bat_path": _cursor_history()},  # the path's segments up to the cursor
+        eye_controls=rrb.EyeControls3D(kind=rrb.Eye3DKind.Orbital, position=(1.0, -0.85, 2.0),
+                                       look_target=(0.0, 0.0, 1.55), eye_up=(0.0, 0.0, 1.0)))
+
+
+def blueprint() -> rrb.Blueprint:
+    """The 3D view over optimiser time and node status on the left; on the right the event lanes (updates,
+    goals, errors at T) over a grid of the paper's time series and the bat speed, sim_time selected.
+
+    Two plots per row give each enough height for its y-axis labels; the event
+    lanes share the plots' time axis, so that an update or a T lines up with
+    the data below it.
+    """
+    plots = [_series_view(p.path, f"{p.title}; {AXIS_KEY}") for p in PANELS]
+    plots.append(_series_view("plots/bat_speed", "bat speed |v| [m/s]; magenta: desired |v| at T"))
+    events = rrb.StateTimelineView(origin="events", name="updates, goals aimed at, errors at T",
+                                   time_view=rrb.TimeAxis(link=rrb.components.LinkAxis.LinkToGlobal))
+    optimiser = rrb.TimeSeriesView(origin="plots/optimiser", name="optimiser wall time per update [ms]",
+                                   plot_legend=rrb.PlotLegend(rrb.components.Corner2D.RightTop))
+    # The body first: the entity path column only repeats the node name the body starts with.
+    status = rrb.TextLogView(origin="status", name="node status", columns=rrb.archetypes.TextLogColumns(
+        timeline_columns=[rrb.encodings.TimelineColumn("sim_time")],
+        text_log_columns=[rrb.encodings.TextLogColumn("LogLevel"), rrb.encodings.TextLogColumn("Body")]))
+    left = rrb.Vertical(_scene_view(), optimiser, status, row_shares=[4, 1.5, 1.5])
+    right = rrb.Vertical(events, rrb.Grid(*plots, grid_columns=2), row_shares=[1.5, 6])  # room for three lanes
     return rrb.Blueprint(
-        rrb.Horizontal(left, rrb.Vertical(*series), column_shares=[2, 3]),
+        rrb.Horizontal(left, right, column_shares=[2, 3]),
         rrb.BlueprintPanel(state="collapsed"),
         rrb.SelectionPanel(state="collapsed"),
         rrb.TimePanel(timeline="sim_time", state="collapsed"),  # collapsed: the play bar only, more room for plots
