@@ -12,9 +12,12 @@ Writes into the output directory:
   errors, peak torque per axis, optimiser timing (median and maximum of the
   total and of each part), overruns, and messages per topic.
 
-Axis 1 blue, 2 green, 3 red; the disturbance torque dashed in the u panel;
-the update times (each new policy) as dashed vertical lines. Exit codes: 0
-done; 2 bad command line, missing file or not an MCAP recording.
+Axis 1 blue, 2 green, 3 red; the disturbance torque dashed in the u panel.
+The update times (each new policy) are short grey ticks along each panel's
+top edge, so that they mark without covering the data; each goal's T is a
+magenta line through every panel, labelled above the first, and the errors
+reached at each T are written under the title. Exit codes: 0 done; 2 bad
+command line, missing file or not an MCAP recording.
 """
 
 from __future__ import annotations
@@ -34,12 +37,14 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from nodes.logs.recording import (TICK_NS, TIMING_FIELDS, Recording, RecordingError, goal_outcomes,  # noqa: E402
-                        load_printing_warnings)
+                                  load_printing_warnings, outcome_text)
 
 EXIT_OK, EXIT_USAGE = 0, 2
 
 AXIS_COLOURS: Final = ("tab:blue", "tab:green", "tab:red")  # the paper: axis 1 blue, 2 green, 3 red
-UPDATE_COLOUR: Final = "0.6"
+UPDATE_COLOUR: Final = "0.45"
+UPDATE_TICK: Final = 0.06  # update ticks reach this fraction of the panel's height down from its top
+GOAL_COLOUR: Final = "tab:pink"
 
 # (title, y label, which data): "x" slices of State.x, or "u" for the command.
 QUANTITIES: Final = {
@@ -76,24 +81,49 @@ def _plot_panel(ax: plt.Axes, rec: Recording, key: str) -> None:
         for axis in np.flatnonzero(np.any(torque != 0, axis=0)):
             ax.step(t, torque[:, axis], where="post", color=AXIS_COLOURS[axis], linestyle="--", linewidth=1.0,
                     label=f"τ_dist {axis + 1}")
-    for tick in rec.update_ticks:
-        ax.axvline(tick * TICK_NS * 1e-9, color=UPDATE_COLOUR, linestyle="--", linewidth=0.7, zorder=0)
+    _mark_times(ax, rec)
     ax.set_ylabel(label)
     ax.set_title(title, fontsize=9, loc="left")
     ax.grid(True, linewidth=0.3)
 
 
-def plot_figure(rec: Recording, keys: Sequence[str], path: Path) -> Path:
-    """One column of panels over sim time [s], written as a PNG; returns ``path``."""
-    fig, axes = plt.subplots(len(keys), 1, sharex=True, figsize=(7.0, 1.9 * len(keys) + 0.6), squeeze=False)
+def _mark_times(ax: plt.Axes, rec: Recording) -> None:
+    """Update times as ticks down from the top edge, goal times T as lines through the panel."""
+    top = ax.get_xaxis_transform()  # x in data, y in axes fractions: the ticks keep their length at any y-range
+    ax.vlines(rec.update_ticks * TICK_NS * 1e-9, 1.0 - UPDATE_TICK, 1.0, transform=top, colors=UPDATE_COLOUR,
+              linewidth=0.8, zorder=3)
+    for goal in rec.goals:
+        ax.axvline(goal.hit_time_ns * 1e-9, color=GOAL_COLOUR, linewidth=1.0, zorder=1)
+
+
+def _label_goals(ax: plt.Axes, rec: Recording) -> None:
+    """Each goal's id and T above the panel, at its line."""
+    for goal in rec.goals:
+        ax.text(goal.hit_time_ns * 1e-9, 1.0, f"goal {goal.id}\nT = {goal.hit_time_ns * 1e-9:.3f} s",
+                transform=ax.get_xaxis_transform(), ha="center", va="bottom", fontsize=6.5, color=GOAL_COLOUR)
+
+
+def figure(rec: Recording, keys: Sequence[str]) -> plt.Figure:
+    """One column of panels over sim time [s]: the series, update ticks, goal times and the errors at T."""
+    outcomes = [outcome_text(o) for o in goal_outcomes(rec)]
+    fig, axes = plt.subplots(len(keys), 1, sharex=True, figsize=(7.0, 1.9 * len(keys) + 0.9 + 0.15 * len(outcomes)),
+                             squeeze=False)
     for ax, key in zip(axes[:, 0], keys):
         _plot_panel(ax, rec, key)
-    axes[0, 0].legend(loc="upper left", fontsize=7, ncols=3)
-    if "u" in keys:
-        axes[list(keys).index("u"), 0].legend(loc="upper left", fontsize=7, ncols=3)
-    axes[-1, 0].set_xlabel("t [s]  (dashed vertical lines: update times)")
-    fig.suptitle(_title(rec), fontsize=10)
+    _label_goals(axes[0, 0], rec)
+    # Legends outside the data: to the right of the first panel and of the u panel.
+    legend_panels = {0} | ({list(keys).index("u")} if "u" in keys else set())
+    for i in legend_panels:
+        axes[i, 0].legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=7, borderaxespad=0)
+    axes[-1, 0].set_xlabel("t [s]   (grey ticks at the top: update times; pink lines: goal times T)")
+    fig.suptitle("\n".join([_title(rec), *outcomes]), fontsize=9)
     fig.tight_layout()
+    return fig
+
+
+def plot_figure(rec: Recording, keys: Sequence[str], path: Path) -> Path:
+    """:func:`figure` written as a PNG; returns ``path``."""
+    fig = figure(rec, keys)
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path

@@ -166,6 +166,34 @@ def test_report_figures_and_summary(mcap_file, tmp_path):
         assert f"| `{key}` | {n} | 0 |" in summary
 
 
+def test_report_figures_mark_updates_and_goal_times_and_show_errors_at_T(mcap_file):
+    """Update times are short ticks at each panel's top (no fence of full-height lines), each goal's T a line
+    through every panel, labelled; the errors at T, computed here from the State at T, are in the title."""
+    import matplotlib.pyplot as plt
+    from matplotlib.collections import LineCollection
+
+    from nodes.report import UPDATE_TICK, figure
+
+    rec = load(mcap_file)
+    fig = figure(rec, ("q", "qd", "u"))
+    updates_s = [g.first_tick * 1e-3 for g in decoded("gains") if g.horizon > 0]
+    [goal] = {g.id: g for g in decoded("goal")}.values()
+    for ax in fig.axes[:3]:
+        [ticks] = [c for c in ax.collections if isinstance(c, LineCollection)]
+        segments = ticks.get_segments()
+        assert [s[0, 0] for s in segments] == pytest.approx(updates_s)
+        assert all(s[1, 1] - s[0, 1] == pytest.approx(UPDATE_TICK) for s in segments)  # axes fractions: short
+        verticals = [line for line in ax.lines if len(set(line.get_xdata())) == 1]
+        assert [line.get_xdata()[0] for line in verticals] == [pytest.approx(goal.hit_time_ns * 1e-9)]
+    assert any("goal 1" in t.get_text() and "T = 0.300 s" in t.get_text() for t in fig.axes[0].texts)
+    [state_T] = [s for s in decoded("state") if s.sim_time_ns == goal.hit_time_ns]
+    dp_mm = np.linalg.norm(state_T.bat_position - goal.position) * 1e3
+    dv = np.linalg.norm(state_T.bat_velocity - goal.velocity)
+    title = fig.get_suptitle()
+    assert f"|Δp| = {dp_mm:.2f} mm" in title and f"|Δv| = {dv:.3f} m/s" in title
+    plt.close(fig)
+
+
 def test_report_cli_bad_input_exits_2(tmp_path):
     text = tmp_path / "notes.txt"
     text.write_text("not a recording")

@@ -48,6 +48,7 @@ __all__ = [
     "load_printing_warnings",
     "disturbance_torque",
     "goal_outcomes",
+    "outcome_text",
 ]
 
 TIMING_FIELDS: Final = tuple(f.name for f in dataclasses.fields(msg.OptimiserTiming))
@@ -223,6 +224,14 @@ def disturbance_torque(disturbances: tuple[msg.Disturbance, ...] | list[msg.Dist
             active &= t < d.end_ns
         torque[active] += d.torque
     return torque
+
+
+def outcome_text(outcome: GoalOutcome) -> str:
+    """One goal's result at T in words, as the views show it: |Δp| [mm] and |Δv| [m/s]."""
+    if not outcome.reached:
+        return f"goal {outcome.goal.id} at T: no State at T"
+    return (f"goal {outcome.goal.id} at T: |Δp| = {outcome.position_error_m * 1e3:.2f} mm, "
+            f"|Δv| = {outcome.velocity_error_mps:.3f} m/s")
 
 
 def goal_outcomes(rec: Recording) -> list[GoalOutcome]:

@@ -59,7 +59,7 @@ from tloc_core.kinematics import f_kin, joint_axes
 from tloc_core.params import Robot
 from tloc_core.urdf import BAT_CENTRE_LINK, JOINT_NAMES, ROBOT_NAME, urdf_text
 
-from nodes.logs.recording import TICK_NS, TIMING_FIELDS, GoalOutcome
+from nodes.logs.recording import TICK_NS, TIMING_FIELDS, GoalOutcome, outcome_text
 
 __all__ = [
     "APPLICATION_ID",
@@ -77,7 +77,6 @@ __all__ = [
     "log_disturbance",
     "log_policies",
     "log_goals",
-    "outcome_text",
     "log_outcomes",
     "log_statuses",
     "blueprint",
@@ -366,12 +365,6 @@ def log_goals(rec: rr.RecordingStream, goals: Iterable[msg.Goal]) -> None:
     rec.send_columns("events/aim", indexes=_at_ns([*shown_from_ns, goals[-1].hit_time_ns]),
                      columns=rr.StateChange.columns(state=pa.array([f"aim: {label}" for label in labels] + [None],
                                                                    pa.utf8())))
-
-
-def outcome_text(outcome: GoalOutcome) -> str:
-    """One goal's result at T, as the lane ``events/reached`` shows it: |Δp| [mm] and |Δv| [m/s]."""
-    return (f"goal {outcome.goal.id} at T: |Δp| = {outcome.position_error_m * 1e3:.2f} mm, "
-            f"|Δv| = {outcome.velocity_error_mps:.3f} m/s")
 
 
 def log_outcomes(rec: rr.RecordingStream, outcomes: Iterable[GoalOutcome]) -> None:
