@@ -15,8 +15,8 @@ Writes into the output directory:
 Axis 1 blue, 2 green, 3 red; the disturbance torque dashed in the u panel.
 The update times (each new policy) are short grey ticks along each panel's
 top edge, so that they mark without covering the data; each goal's T is a
-magenta line through every panel, labelled above the first, and the errors
-reached at each T are written under the title. Exit codes: 0 done; 2 bad
+pink line through every panel, its id above the first, and a table under
+the panels gives each goal's T and the errors |Δp|, |Δv| reached at T. Exit codes: 0 done; 2 bad
 command line, missing file or not an MCAP recording.
 """
 
@@ -37,7 +37,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from nodes.logs.recording import (TICK_NS, TIMING_FIELDS, Recording, RecordingError, goal_outcomes,  # noqa: E402
-                                  load_printing_warnings, outcome_text)
+                                  load_printing_warnings)
 
 EXIT_OK, EXIT_USAGE = 0, 2
 
@@ -49,9 +49,9 @@ GOAL_COLOUR: Final = "tab:pink"
 # (title, y label, which data): "x" slices of State.x, or "u" for the command.
 QUANTITIES: Final = {
     "q": ("joint angles", "q [rad]", slice(0, 3)),
-    "qd": ("joint velocities", "q̇ [rad/s]", slice(3, 6)),
+    "qd": ("joint velocities", r"$\dot{q}$ [rad/s]", slice(3, 6)),
     "theta": ("motor angles", "θ [rad]", slice(6, 9)),
-    "thetad": ("motor velocities", "θ̇ [rad/s]", slice(9, 12)),
+    "thetad": ("motor velocities", r"$\dot{\theta}$ [rad/s]", slice(9, 12)),
     "u": ("commanded torque", "u [N m]", None),
 }
 FIGURES: Final = {
@@ -82,8 +82,7 @@ def _plot_panel(ax: plt.Axes, rec: Recording, key: str) -> None:
             ax.step(t, torque[:, axis], where="post", color=AXIS_COLOURS[axis], linestyle="--", linewidth=1.0,
                     label=f"τ_dist {axis + 1}")
     _mark_times(ax, rec)
-    ax.set_ylabel(label)
-    ax.set_title(title, fontsize=9, loc="left")
+    ax.set_ylabel(f"{title}\n{label}", fontsize=8)  # no title above: the goal ids sit there
     ax.grid(True, linewidth=0.3)
 
 
@@ -97,26 +96,48 @@ def _mark_times(ax: plt.Axes, rec: Recording) -> None:
 
 
 def _label_goals(ax: plt.Axes, rec: Recording) -> None:
-    """Each goal's id and T above the panel, at its line."""
+    """Each goal's id above the panel, at its line (the table under the panels has its T and errors)."""
     for goal in rec.goals:
-        ax.text(goal.hit_time_ns * 1e-9, 1.0, f"goal {goal.id}\nT = {goal.hit_time_ns * 1e-9:.3f} s",
-                transform=ax.get_xaxis_transform(), ha="center", va="bottom", fontsize=6.5, color=GOAL_COLOUR)
+        ax.text(goal.hit_time_ns * 1e-9, 1.0, str(goal.id), transform=ax.get_xaxis_transform(), ha="center",
+                va="bottom", fontsize=7, color=GOAL_COLOUR)
+
+
+def _outcome_table(ax: plt.Axes, rec: Recording) -> None:
+    """A table under the panels: per goal, T [s] and the errors reached at T, |Δp| [mm] and |Δv| [mm/s]."""
+    outcomes = goal_outcomes(rec)
+    ax.axis("off")
+    if not outcomes:
+        return
+    cells = [[f"{o.goal.hit_time_ns * 1e-9:.3f}" for o in outcomes],
+             [f"{o.position_error_m * 1e3:.2f}" if o.reached else "–" for o in outcomes],
+             [f"{o.velocity_error_mps * 1e3:.2f}" if o.reached else "–" for o in outcomes]]
+    table = ax.table(cellText=cells, colLabels=[f"goal {o.goal.id}" for o in outcomes],
+                     rowLabels=["T [s]", "|Δp| at T [mm]", "|Δv| at T [mm/s]"], loc="center", cellLoc="center")
+    table.auto_set_font_size(False)
+    table.set_fontsize(7)
+    for (row, _), cell in table.get_celld().items():
+        cell.set_linewidth(0.3)
+        if row == 0:
+            cell.get_text().set_color(GOAL_COLOUR)
 
 
 def figure(rec: Recording, keys: Sequence[str]) -> plt.Figure:
-    """One column of panels over sim time [s]: the series, update ticks, goal times and the errors at T."""
-    outcomes = [outcome_text(o) for o in goal_outcomes(rec)]
-    fig, axes = plt.subplots(len(keys), 1, sharex=True, figsize=(7.0, 1.9 * len(keys) + 0.9 + 0.15 * len(outcomes)),
-                             squeeze=False)
-    for ax, key in zip(axes[:, 0], keys):
+    """One column of panels over sim time [s] (series, update ticks, goal times) over a table of the errors at T."""
+    fig, axes = plt.subplots(len(keys) + 1, 1, figsize=(7.5, 1.9 * len(keys) + 1.5), squeeze=False,
+                             gridspec_kw={"height_ratios": [1.0] * len(keys) + [0.45]})
+    panels = axes[:-1, 0]
+    for ax, key in zip(panels, keys):
+        ax.sharex(panels[0])
         _plot_panel(ax, rec, key)
-    _label_goals(axes[0, 0], rec)
+    for ax in panels[:-1]:
+        ax.tick_params(labelbottom=False)
+    _label_goals(panels[0], rec)
+    _outcome_table(axes[-1, 0], rec)
     # Legends outside the data: to the right of the first panel and of the u panel.
-    legend_panels = {0} | ({list(keys).index("u")} if "u" in keys else set())
-    for i in legend_panels:
-        axes[i, 0].legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=7, borderaxespad=0)
-    axes[-1, 0].set_xlabel("t [s]   (grey ticks at the top: update times; pink lines: goal times T)")
-    fig.suptitle("\n".join([_title(rec), *outcomes]), fontsize=9)
+    for i in {0} | ({list(keys).index("u")} if "u" in keys else set()):
+        panels[i].legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=7, borderaxespad=0)
+    panels[-1].set_xlabel("t [s]   (grey ticks at the top: update times; pink lines: goal times T)")
+    fig.suptitle(_title(rec), fontsize=10)
     fig.tight_layout()
     return fig
 

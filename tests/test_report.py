@@ -168,7 +168,7 @@ def test_report_figures_and_summary(mcap_file, tmp_path):
 
 def test_report_figures_mark_updates_and_goal_times_and_show_errors_at_T(mcap_file):
     """Update times are short ticks at each panel's top (no fence of full-height lines), each goal's T a line
-    through every panel, labelled; the errors at T, computed here from the State at T, are in the title."""
+    through every panel, labelled; the errors at T, computed here from the State at T, in a table below."""
     import matplotlib.pyplot as plt
     from matplotlib.collections import LineCollection
 
@@ -185,12 +185,13 @@ def test_report_figures_mark_updates_and_goal_times_and_show_errors_at_T(mcap_fi
         assert all(s[1, 1] - s[0, 1] == pytest.approx(UPDATE_TICK) for s in segments)  # axes fractions: short
         verticals = [line for line in ax.lines if len(set(line.get_xdata())) == 1]
         assert [line.get_xdata()[0] for line in verticals] == [pytest.approx(goal.hit_time_ns * 1e-9)]
-    assert any("goal 1" in t.get_text() and "T = 0.300 s" in t.get_text() for t in fig.axes[0].texts)
+    assert [t.get_text() for t in fig.axes[0].texts] == ["1"]
     [state_T] = [s for s in decoded("state") if s.sim_time_ns == goal.hit_time_ns]
     dp_mm = np.linalg.norm(state_T.bat_position - goal.position) * 1e3
-    dv = np.linalg.norm(state_T.bat_velocity - goal.velocity)
-    title = fig.get_suptitle()
-    assert f"|Δp| = {dp_mm:.2f} mm" in title and f"|Δv| = {dv:.3f} m/s" in title
+    dv_mm_s = np.linalg.norm(state_T.bat_velocity - goal.velocity) * 1e3
+    [table] = fig.axes[-1].tables
+    column = {row: cell.get_text().get_text() for (row, col), cell in table.get_celld().items() if col == 0}
+    assert column == {0: "goal 1", 1: "0.300", 2: f"{dp_mm:.2f}", 3: f"{dv_mm_s:.2f}"}
     plt.close(fig)
 
 

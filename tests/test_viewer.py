@@ -204,13 +204,13 @@ def assert_a_user_sees_the_run(rrd: Path) -> None:
     goals = {g.id: g for g in decoded("goal")}
     states = {s.sim_time_ns: s for s in decoded("state")}
     aim = _rows(chunks["/events/aim"], "StateChange:state")
-    assert aim[0] == (0, [f"aim: goal 1: T = {goals[1].hit_time_ns * 1e-9:.3f} s"])
+    assert aim[0] == (0, [f"goal 1, T = {goals[1].hit_time_ns * 1e-9:.3f} s"])
     assert aim[-1] == (goals[1].hit_time_ns, [None])  # the lane ends at T
     [(t, [text])] = _rows(chunks["/events/reached"], "StateChange:state")
     at_T = states[goals[1].hit_time_ns]
     dp_mm = np.linalg.norm(at_T.bat_position - goals[1].position) * 1e3
     dv = np.linalg.norm(at_T.bat_velocity - goals[1].velocity)
-    assert t == goals[1].hit_time_ns and f"|Δp| = {dp_mm:.2f} mm" in text and f"|Δv| = {dv:.3f} m/s" in text
+    assert t == goals[1].hit_time_ns and f"|Δp| {dp_mm:.2f} mm," in text and f"|Δv| {dv * 1e3:.2f} mm/s" in text
     assert _rows(chunks["/world/reached/label"], "Points3D:labels") == [(t, [text])]
 
     updates = [g.first_tick * TICK_NS for g in decoded("gains") if g.horizon > 0]

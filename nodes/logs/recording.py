@@ -227,11 +227,11 @@ def disturbance_torque(disturbances: tuple[msg.Disturbance, ...] | list[msg.Dist
 
 
 def outcome_text(outcome: GoalOutcome) -> str:
-    """One goal's result at T in words, as the views show it: |Δp| [mm] and |Δv| [m/s]."""
+    """One goal's result at T in words, as the views show it: |Δp| and |Δv| in mm and mm/s (they are small)."""
     if not outcome.reached:
         return f"goal {outcome.goal.id} at T: no State at T"
-    return (f"goal {outcome.goal.id} at T: |Δp| = {outcome.position_error_m * 1e3:.2f} mm, "
-            f"|Δv| = {outcome.velocity_error_mps:.3f} m/s")
+    return (f"goal {outcome.goal.id} at T: |Δp| {outcome.position_error_m * 1e3:.2f} mm, "
+            f"|Δv| {outcome.velocity_error_mps * 1e3:.2f} mm/s")
 
 
 def goal_outcomes(rec: Recording) -> list[GoalOutcome]:

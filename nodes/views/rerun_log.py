@@ -119,7 +119,6 @@ PATH_RADIUS_M: Final = 0.004
 FORECAST_RADIUS_M: Final = 0.002
 BEAD_RADIUS_M: Final = 0.009  # wider than the path: beads show where forecast and path coincide
 BEAD_TICKS: Final = 10
-EVENT_ENTITIES: Final = ("events/aim", "events/reached", "events/updates")
 
 
 @dataclass(frozen=True)
@@ -352,7 +351,7 @@ def log_goals(rec: rr.RecordingStream, goals: Iterable[msg.Goal]) -> None:
     shown_from_ns = np.array([0] + [g.hit_time_ns for g in goals[:-1]], dtype=np.int64)
     index = _at_ns(shown_from_ns)
     positions = np.array([g.position for g in goals])
-    labels = [f"goal {g.id}: T = {g.hit_time_ns * 1e-9:.3f} s" for g in goals]
+    labels = [f"goal {g.id}, T = {g.hit_time_ns * 1e-9:.3f} s" for g in goals]
     rec.send_columns("world/goal", indexes=index, columns=rr.Points3D.columns(
         positions=positions, radii=np.full(n, 0.02), colors=_colours(GOAL_COLOUR, n)))
     rec.send_columns("world/goal/velocity", indexes=index, columns=rr.Arrows3D.columns(
@@ -363,7 +362,7 @@ def log_goals(rec: rr.RecordingStream, goals: Iterable[msg.Goal]) -> None:
         labels=labels, show_labels=np.full(n, True)))
     # The lane ends at the last T: a null state leaves a gap after it.
     rec.send_columns("events/aim", indexes=_at_ns([*shown_from_ns, goals[-1].hit_time_ns]),
-                     columns=rr.StateChange.columns(state=pa.array([f"aim: {label}" for label in labels] + [None],
+                     columns=rr.StateChange.columns(state=pa.array([*labels, None],
                                                                    pa.utf8())))
 
 
