@@ -206,12 +206,13 @@ def assert_a_user_sees_the_run(rrd: Path) -> None:
     aim = _rows(chunks["/events/aim"], "StateChange:state")
     assert aim[0] == (0, [f"goal 1, T = {goals[1].hit_time_ns * 1e-9:.3f} s"])
     assert aim[-1] == (goals[1].hit_time_ns, [None])  # the lane ends at T
-    [(t, [text])] = _rows(chunks["/events/reached"], "StateChange:state")
     at_T = states[goals[1].hit_time_ns]
-    dp_mm = np.linalg.norm(at_T.bat_position - goals[1].position) * 1e3
-    dv = np.linalg.norm(at_T.bat_velocity - goals[1].velocity)
-    assert t == goals[1].hit_time_ns and f"|Δp| {dp_mm:.2f} mm," in text and f"|Δv| {dv * 1e3:.2f} mm/s" in text
-    assert _rows(chunks["/world/reached/label"], "Points3D:labels") == [(t, [text])]
+    errors = (f"|Δp| {np.linalg.norm(at_T.bat_position - goals[1].position) * 1e3:.2f} mm, "
+              f"|Δv| {np.linalg.norm(at_T.bat_velocity - goals[1].velocity) * 1e3:.2f} mm/s")
+    [(t, [lane])] = _rows(chunks["/events/reached"], "StateChange:state")
+    [(t_label, [label])] = _rows(chunks["/world/reached/label"], "Points3D:labels")
+    assert t == t_label == goals[1].hit_time_ns
+    assert lane == f"{errors}, goal 1" and label == f"goal 1 at T: {errors}"
 
     updates = [g.first_tick * TICK_NS for g in decoded("gains") if g.horizon > 0]
     assert [t for t, _ in _rows(chunks["/world/forecast"], "LineStrips3D:strips")] == updates

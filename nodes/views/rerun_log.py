@@ -14,7 +14,7 @@ integer ns) and ``tick`` (the 1 ms firmware tick).
       bat_path                the bat centre's path: one segment per 10 ms, each starting where the last
                               ended; the blueprint shows every segment up to the time cursor
       forecast, forecast/beads  bat positions along the latest GainSchedule.forecast: a thin line, and a
-                              bead every 10 ms that stays visible where the bat follows the plan
+                              bead every 20 ms that stays visible where the bat follows the plan
       goal, goal/velocity     the goal aimed at, and its desired velocity as an arrow
       goal/label              the goal's label, above the goal so that it hides neither sphere nor arrow
       reached, reached/label  the bat centre at each goal's T; below it, the errors |Δp| and |Δv| at T
@@ -92,7 +92,7 @@ APPLICATION_ID: Final = "tloc"
 AXIS_COLOURS: Final = np.array([[31, 119, 180], [44, 160, 44], [214, 39, 40]], dtype=np.uint8)
 """Axis 1 blue, 2 green, 3 red (matplotlib's tab: colours, as in nodes.report)."""
 AXIS_NAMES: Final = ("axis 1", "axis 2", "axis 3")
-AXIS_KEY: Final = "axis 1 blue, 2 green, 3 red"
+AXIS_KEY: Final = "1 blue 2 green 3 red"
 SERIES_AGGREGATION: Final = rr.components.AggregationPolicy.MinMax
 """Zoomed out, Rerun merges the samples under one pixel: MinMax keeps the extremes (Average would hide peaks)."""
 PATH_COLOUR: Final = (255, 140, 0)
@@ -117,15 +117,16 @@ PATH_SAMPLE_TICKS: Final = 5  # the bat path keeps one point per 5 ms: smooth en
 PATH_ROW_TICKS: Final = 10  # a new path segment every 10 ms
 PATH_RADIUS_M: Final = 0.004
 FORECAST_RADIUS_M: Final = 0.002
-BEAD_RADIUS_M: Final = 0.009  # wider than the path: beads show where forecast and path coincide
-BEAD_TICKS: Final = 10
+BEAD_RADIUS_M: Final = 0.007  # wider than the path: beads show where forecast and path coincide
+BEAD_TICKS: Final = 20  # sparse enough to read as beads, not a tube, at 1-2 m/s
 
 
 @dataclass(frozen=True)
 class Panel:
     """One time-series panel: entity ``plots/<key>``, and which columns of State.x it shows (None: u).
 
-    Titles spell time derivatives as d/dt: Rerun's font draws no combining dot (q̇ shows as q).
+    Titles spell time derivatives as d/dt: Rerun's font draws no combining dot (q̇ shows as q). The
+    titles are short: three plots share a row.
     """
 
     key: str
@@ -138,12 +139,13 @@ class Panel:
 
 
 PANELS: Final = (
-    Panel("q", "joint angles q [rad]", slice(0, 3)),
-    Panel("qd", "joint velocities dq/dt [rad/s]", slice(3, 6)),
-    Panel("theta", "motor angles θ [rad]", slice(6, 9)),
-    Panel("thetad", "motor velocities dθ/dt [rad/s]", slice(9, 12)),
-    Panel("u", "commanded torque u [N m], τ_dist pale", None),
+    Panel("q", "q [rad]", slice(0, 3)),
+    Panel("qd", "dq/dt [rad/s]", slice(3, 6)),
+    Panel("u", "u [N m]", None),
+    Panel("theta", "θ [rad]", slice(6, 9)),
+    Panel("thetad", "dθ/dt [rad/s]", slice(9, 12)),
 )
+"""In the blueprint's order: joint positions, velocities and torque above, motor positions and velocities below."""
 
 
 def time_columns(tick: np.ndarray, sim_time_ns: np.ndarray) -> list[rr.TimeColumn]:
@@ -376,7 +378,10 @@ def log_outcomes(rec: rr.RecordingStream, outcomes: Iterable[GoalOutcome]) -> No
     n = len(reached)
     index = _at_ns([o.goal.hit_time_ns for o in reached])
     texts = [outcome_text(o) for o in reached]
-    rec.send_columns("events/reached", indexes=index, columns=rr.StateChange.columns(state=texts))
+    # On the lane, which starts where goal N's aim ends, the errors come first: a segment is narrow.
+    lane = [f"|Δp| {o.position_error_m * 1e3:.2f} mm, |Δv| {o.velocity_error_mps * 1e3:.2f} mm/s, goal {o.goal.id}"
+            for o in reached]
+    rec.send_columns("events/reached", indexes=index, columns=rr.StateChange.columns(state=lane))
     positions = np.array([o.reached_position_m for o in reached])
     rec.send_columns("world/reached", indexes=index, columns=rr.Points3D.columns(
         positions=positions, radii=np.full(n, 0.012), colors=_colours(REACHED_COLOUR, n)))
@@ -437,24 +442,25 @@ def _scene_view() -> rrb.Spatial3DView:
 
 def blueprint() -> rrb.Blueprint:
     """The 3D view over optimiser time and node status on the left; on the right the event lanes (updates,
-    goals, errors at T) over a grid of the paper's time series and the bat speed, sim_time selected.
+    goals, errors at T) over the paper's time series and the bat speed, three plots per row; sim_time selected.
 
-    Two plots per row give each enough height for its y-axis labels; the event
-    lanes share the plots' time axis, so that an update or a T lines up with
-    the data below it.
+    Two rows of plots leave each enough height for y-axis labels every 1 rad/s
+    on a batting run (Rerun labels powers of ten only); the event lanes share
+    the plots' time axis, so that an update or a T lines up with the data below.
     """
-    plots = [_series_view(p.path, f"{p.title}; {AXIS_KEY}") for p in PANELS]
-    plots.append(_series_view("plots/bat_speed", "bat speed |v| [m/s]; magenta: desired |v| at T"))
+    plots = [_series_view(p.path, f"{p.title} · {AXIS_KEY}" + (", pale τ_dist" if p.key == "u" else ""))
+             for p in PANELS]
+    plots.append(_series_view("plots/bat_speed", "bat speed [m/s] · magenta: desired at T"))
     events = rrb.StateTimelineView(origin="events", name="updates, goals aimed at, errors at T",
                                    time_view=rrb.TimeAxis(link=rrb.components.LinkAxis.LinkToGlobal))
     optimiser = rrb.TimeSeriesView(origin="plots/optimiser", name="optimiser wall time per update [ms]",
                                    plot_legend=rrb.PlotLegend(rrb.components.Corner2D.RightTop))
-    # The body first: the entity path column only repeats the node name the body starts with.
+    # No entity path column: the body starts with the node's name.
     status = rrb.TextLogView(origin="status", name="node status", columns=rrb.archetypes.TextLogColumns(
         timeline_columns=[rrb.encodings.TimelineColumn("sim_time")],
         text_log_columns=[rrb.encodings.TextLogColumn("LogLevel"), rrb.encodings.TextLogColumn("Body")]))
     left = rrb.Vertical(_scene_view(), optimiser, status, row_shares=[4, 1.5, 1.5])
-    right = rrb.Vertical(events, rrb.Grid(*plots, grid_columns=2), row_shares=[1.5, 6])  # room for three lanes
+    right = rrb.Vertical(events, rrb.Grid(*plots, grid_columns=3), row_shares=[1.4, 6])  # room for three lanes
     return rrb.Blueprint(
         rrb.Horizontal(left, right, column_shares=[2, 3]),
         rrb.BlueprintPanel(state="collapsed"),
