@@ -153,6 +153,33 @@ def test_robot_is_drawn_from_its_urdf_and_moves_with_q(robot, rng, tmp_path):
     np.testing.assert_allclose(chained[:, :3, 3], f_kin(robot, q), rtol=0, atol=3e-7)
 
 
+# ------------------------------------------------------------------ bat path
+
+
+def _visited(segments: list[np.ndarray]) -> set[tuple[float, ...]]:
+    return {tuple(p) for segment in segments for p in segment}
+
+
+@pytest.mark.parametrize("cut", [1, 7, 10, 55, 136])
+def test_bat_path_cut_into_flushes_is_the_file_views_path(rng, cut):
+    """The live viewer logs each flush's segments on from the last flush's end: split anywhere, the segments
+    join without a gap and pass through the same points as the file view's, plus the flush's last point."""
+    tick = np.arange(3, 140)  # not from 0: a viewer may join late
+    ns, position = tick * TICK_NS, rng.standard_normal((tick.size, 3))
+    whole = rl.path_segments(tick, ns, position)[2]
+    first = rl.path_segments(tick[:cut], ns[:cut], position[:cut])
+    second = rl.path_segments(tick[cut:], ns[cut:], position[cut:], start_m=position[cut - 1])
+    for segments in (whole, first[2] + second[2]):
+        for before, after in zip(segments, segments[1:]):
+            np.testing.assert_array_equal(after[0], before[-1])
+        np.testing.assert_array_equal(segments[0][0], position[0])
+        np.testing.assert_array_equal(segments[-1][-1], position[-1])
+    assert _visited(first[2] + second[2]) == _visited(whole) | {tuple(position[cut - 1])}
+    assert {tuple(p) for p in position[tick % rl.PATH_SAMPLE_TICKS == 0]} <= _visited(whole)
+    rows = [*first[0], *second[0]]
+    assert rows == sorted(set(rows)) and set(rl.path_segments(tick, ns, position)[0]) <= set(rows)
+
+
 # ---------------------------------------------------------------------- view
 
 

@@ -267,14 +267,16 @@ def path_segments(tick: np.ndarray, sim_time_ns: np.ndarray, bat_position_m: np.
     A segment holds the points sampled every PATH_SAMPLE_TICKS after the previous
     row up to its row, and its row's own point; it starts with the previous
     segment's last point (the first with ``start_m``, the end of an earlier
-    call's path, if given), so that the segments join without a gap. The last
-    State always ends a segment. States (n,) in tick order; ``bat_position_m`` (n, 3).
+    call's path, if given, else with the first State), so that the segments
+    join without a gap. The last State always ends a segment. States (n,) in
+    tick order; ``bat_position_m`` (n, 3).
     """
     if len(tick) == 0:
         return tick, sim_time_ns, []
     rows = np.union1d(np.flatnonzero(tick % every_ticks == 0), [len(tick) - 1])
     kept = (tick % PATH_SAMPLE_TICKS == 0)
     kept[rows] = True
+    kept[0] |= start_m is None  # a path starts at its first State, whatever its tick
     segments, previous = [], start_m
     begin = 0
     for row in rows:
