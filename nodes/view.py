@@ -38,7 +38,7 @@ def log_recording(rec: rr.RecordingStream, recording: Recording) -> None:
     rl.log_policies(rec, robot, recording.schedules)
     rl.log_goals(rec, recording.goals)
     rl.log_outcomes(rec, goal_outcomes(recording))
-    rl.log_statuses(rec, [s for statuses in recording.statuses.values() for s in statuses])
+    rl.log_statuses(rec, [s for statuses in recording.statuses.values() for s in statuses], latest={})
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:

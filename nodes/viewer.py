@@ -62,6 +62,7 @@ class LiveScene:
         goals: latest goal per id.
         reached: the ids of the goals whose State at T has been logged with its errors.
         disturbances: each disturbance once, by (publisher, sequence).
+        latest_status: the latest Status of each node (for the status board).
         health: Status counters: messages per topic ("state.messages", …), "rejected", "flushes".
         sim_time_ns: the latest State's sim time [ns].
     """
@@ -74,6 +75,7 @@ class LiveScene:
     goals: dict[int, msg.Goal] = field(default_factory=dict)
     reached: set[int] = field(default_factory=set)
     disturbances: dict[tuple[str, int], msg.Disturbance] = field(default_factory=dict)
+    latest_status: dict[str, msg.Status] = field(default_factory=dict)
     health: NodeHealth = field(default_factory=lambda: NodeHealth(NODE, NodeState.RUNNING))
     sim_time_ns: int = 0
     last_flush: float = field(default_factory=time.monotonic)
@@ -104,7 +106,7 @@ class LiveScene:
         elif event.topic == "disturbance":
             self.disturbances[(m.header.publisher, m.header.sequence)] = m
         elif event.topic == "status":
-            rl.log_statuses(self.rec, [m])
+            rl.log_statuses(self.rec, [m], self.latest_status)
 
     def due(self, now: float, period_s: float, samples: int) -> bool:
         return self.buffered >= samples or (self.buffered > 0 and now - self.last_flush >= period_s)

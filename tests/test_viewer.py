@@ -211,12 +211,13 @@ def test_view_saves_next_to_the_input_without_display(mcap_file):
     np.testing.assert_allclose(q, [s.x[0:3] for s in sent])
 
 
-def assert_a_user_sees_the_run(rrd: Path) -> None:
+def assert_a_user_sees_the_run(rrd: Path, status_nodes: tuple[str, ...]) -> None:
     """What the views must show, checked in the .rrd against the run's decoded messages.
 
     The extremes of u, kept at any zoom (MinMax aggregation); a lane marking each goal's T, and
     the errors at T computed here from the State at T; the forecast at every update; the bat path
-    as segments that join without a gap and pass through the bat centre every 5 ms.
+    as segments that join without a gap and pass through the bat centre every 5 ms; at the end, the
+    status board with the last Status of each of ``status_nodes``.
     """
     _, chunks, _ = rrd_contents(rrd)
     static = static_components(rrd)
@@ -254,6 +255,12 @@ def assert_a_user_sees_the_run(rrd: Path) -> None:
     assert distance.max() < 1e-6  # float32 in the .rrd: about 1e-7 m at 2 m
     np.testing.assert_allclose(path[-1], decoded("state")[-1].bat_position, atol=1e-6)  # up to the last State
 
+    [board] = _rows(chunks["/status_board"], "TextDocument:text")[-1][1]
+    for node in status_nodes:
+        last = [st for st in decoded("status") if st.node == node][-1]
+        counters = ", ".join(f"{k} {v}" for k, v in sorted(last.counters.items()))
+        assert f"**{node} {last.state.name}**: {counters}" in board, board
+
 
 def _rows(chunks: list, name: str) -> list[tuple[int, object]]:
     """(sim time [ns], value) of one component over an entity's chunks, in time order."""
@@ -268,7 +275,7 @@ def test_view_shows_what_a_user_must_see(mcap_file, tmp_path):
     out = tmp_path / "view.rrd"
     result = run_module("nodes.view", str(mcap_file), "--save", str(out))
     assert result.returncode == 0, result.stderr
-    assert_a_user_sees_the_run(out)
+    assert_a_user_sees_the_run(out, status_nodes=("plant", "firmware", "optimiser"))
 
 
 def test_view_save_option(mcap_file, tmp_path):
@@ -393,4 +400,4 @@ def test_viewer_records_a_live_run(bus, processes, tmp_path):
     assert rows["/world/goal"] >= 1 and rows["/status/optimiser"] == sent["status"]
     q = np.array(column(chunks["/plots/q"], "Scalars:scalars"))
     np.testing.assert_allclose(q, [s.x[0:3] for s in decoded("state")])
-    assert_a_user_sees_the_run(rrd)
+    assert_a_user_sees_the_run(rrd, status_nodes=("optimiser",))  # the only Status the test publishes

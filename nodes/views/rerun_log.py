@@ -25,7 +25,8 @@ integer ns) and ``tick`` (the 1 ms firmware tick).
     events/updates                  a state lane: the policy in force, a new segment at each update
     events/aim                      a state lane: the goal aimed at and its T, from the previous goal's T
     events/reached                  a state lane: from each T, the reached errors |Δp| and |Δv| at T
-    status/<node>                   node Status as text
+    status/<node>                   node Status as text lines (the history)
+    status_board                    the latest Status of every node, as a text document (markdown)
 
 Colours follow the paper: axis 1 blue, 2 green, 3 red. Every series keeps
 its extremes when zoomed out (aggregation MinMax): a torque peak of one
@@ -397,22 +398,42 @@ def log_outcomes(rec: rr.RecordingStream, outcomes: Iterable[GoalOutcome]) -> No
 # ------------------------------------------------------------------- status
 
 
-def log_statuses(rec: rr.RecordingStream, statuses: Iterable[msg.Status]) -> None:
-    """Status messages as text lines on ``status/<node>``, at their sim time."""
+def log_statuses(rec: rr.RecordingStream, statuses: Iterable[msg.Status], latest: dict[str, msg.Status]) -> None:
+    """Status messages as text lines on ``status/<node>``, at their sim time, and after each, on
+    ``status_board``, the latest Status of every node so far (``latest``, by node, updated here).
+
+    The board is a text document: a node's counters wrap instead of running off a log row.
+    """
+    items = sorted(statuses, key=lambda s: s.sim_time_ns)
     by_node: dict[str, list[msg.Status]] = {}
-    for s in statuses:
+    boards = []
+    for s in items:
         by_node.setdefault(s.node, []).append(s)
-    for node, items in by_node.items():
-        text = [_status_text(s) for s in items]
-        level = ["ERROR" if s.state == msg.NodeState.FAILED else "WARN" if s.last_error else "INFO" for s in items]
-        rec.send_columns(f"status/{node}", indexes=_at_ns([s.sim_time_ns for s in items]),
+        latest[s.node] = s
+        boards.append(_status_board(latest))
+    for node, mine in by_node.items():
+        text = [_status_text(s) for s in mine]
+        level = ["ERROR" if s.state == msg.NodeState.FAILED else "WARN" if s.last_error else "INFO" for s in mine]
+        rec.send_columns(f"status/{node}", indexes=_at_ns([s.sim_time_ns for s in mine]),
                          columns=rr.TextLog.columns(text=text, level=level))
+    if items:
+        rec.send_columns("status_board", indexes=_at_ns([s.sim_time_ns for s in items]),
+                         columns=rr.TextDocument.columns(text=boards, media_type=np.full(len(boards), "text/markdown")))
+
+
+def _status_board(latest: dict[str, msg.Status]) -> str:
+    """Markdown: one paragraph per node, its name and state in bold, from its latest Status."""
+    return "\n\n".join(f"**{s.node} {s.state.name}**{_status_details(s)}" for _, s in sorted(latest.items()))
 
 
 def _status_text(s: msg.Status) -> str:
+    return f"{s.node} {s.state.name}{_status_details(s)}"
+
+
+def _status_details(s: msg.Status) -> str:
     counters = ", ".join(f"{k} {v}" for k, v in sorted(s.counters.items()))
     error = f"; last error: {s.last_error}" if s.last_error else ""
-    return f"{s.node} {s.state.name}: {counters}{error}"
+    return f": {counters}{error}"
 
 
 # ---------------------------------------------------------------- blueprint
@@ -458,9 +479,11 @@ def blueprint() -> rrb.Blueprint:
     optimiser = rrb.TimeSeriesView(origin="plots/optimiser", name="optimiser wall time per update [ms]",
                                    plot_legend=rrb.PlotLegend(rrb.components.Corner2D.RightTop))
     # No entity path column: the body starts with the node's name.
-    status = rrb.TextLogView(origin="status", name="node status", columns=rrb.archetypes.TextLogColumns(
+    history = rrb.TextLogView(origin="status", name="status history", columns=rrb.archetypes.TextLogColumns(
         timeline_columns=[rrb.encodings.TimelineColumn("sim_time")],
         text_log_columns=[rrb.encodings.TextLogColumn("LogLevel"), rrb.encodings.TextLogColumn("Body")]))
+    board = rrb.TextDocumentView(origin="status_board", name="node status at the cursor")
+    status = rrb.Tabs(board, history, active_tab=0)
     left = rrb.Vertical(_scene_view(), optimiser, status, row_shares=[4, 1.5, 1.5])
     right = rrb.Vertical(events, rrb.Grid(*plots, grid_columns=3), row_shares=[1.4, 6])  # room for three lanes
     return rrb.Blueprint(
