@@ -48,6 +48,7 @@ __all__ = [
     "load_printing_warnings",
     "disturbance_torque",
     "goal_outcomes",
+    "error_text",
     "outcome_text",
 ]
 
@@ -226,12 +227,16 @@ def disturbance_torque(disturbances: tuple[msg.Disturbance, ...] | list[msg.Dist
     return torque
 
 
+def error_text(outcome: GoalOutcome) -> str:
+    """The errors reached at T in words: |Δp| and |Δv| in mm and mm/s (they are small); a reached outcome."""
+    return f"|Δp| {outcome.position_error_m * 1e3:.2f} mm, |Δv| {outcome.velocity_error_mps * 1e3:.2f} mm/s"
+
+
 def outcome_text(outcome: GoalOutcome) -> str:
-    """One goal's result at T in words, as the views show it: |Δp| and |Δv| in mm and mm/s (they are small)."""
+    """One goal's result at T in words, as the views show it."""
     if not outcome.reached:
         return f"goal {outcome.goal.id} at T: no State at T"
-    return (f"goal {outcome.goal.id} at T: |Δp| {outcome.position_error_m * 1e3:.2f} mm, "
-            f"|Δv| {outcome.velocity_error_mps * 1e3:.2f} mm/s")
+    return f"goal {outcome.goal.id} at T: {error_text(outcome)}"
 
 
 def goal_outcomes(rec: Recording) -> list[GoalOutcome]:

@@ -60,7 +60,7 @@ from tloc_core.kinematics import f_kin, joint_axes
 from tloc_core.params import Robot
 from tloc_core.urdf import BAT_CENTRE_LINK, JOINT_NAMES, ROBOT_NAME, urdf_text
 
-from nodes.logs.recording import TICK_NS, TIMING_FIELDS, GoalOutcome, outcome_text
+from nodes.logs.recording import TICK_NS, TIMING_FIELDS, GoalOutcome, error_text, outcome_text
 
 __all__ = [
     "APPLICATION_ID",
@@ -367,8 +367,7 @@ def log_goals(rec: rr.RecordingStream, goals: Iterable[msg.Goal]) -> None:
         labels=labels, show_labels=np.full(n, True)))
     # The lane ends at the last T: a null state leaves a gap after it.
     rec.send_columns("events/aim", indexes=_at_ns([*shown_from_ns, goals[-1].hit_time_ns]),
-                     columns=rr.StateChange.columns(state=pa.array([*labels, None],
-                                                                   pa.utf8())))
+                     columns=rr.StateChange.columns(state=pa.array([*labels, None], pa.utf8())))
 
 
 def log_outcomes(rec: rr.RecordingStream, outcomes: Iterable[GoalOutcome]) -> None:
@@ -382,8 +381,7 @@ def log_outcomes(rec: rr.RecordingStream, outcomes: Iterable[GoalOutcome]) -> No
     index = _at_ns([o.goal.hit_time_ns for o in reached])
     texts = [outcome_text(o) for o in reached]
     # On the lane, which starts where goal N's aim ends, the errors come first: a segment is narrow.
-    lane = [f"|Δp| {o.position_error_m * 1e3:.2f} mm, |Δv| {o.velocity_error_mps * 1e3:.2f} mm/s, goal {o.goal.id}"
-            for o in reached]
+    lane = [f"{error_text(o)}, goal {o.goal.id}" for o in reached]
     rec.send_columns("events/reached", indexes=index, columns=rr.StateChange.columns(state=lane))
     positions = np.array([o.reached_position_m for o in reached])
     rec.send_columns("world/reached", indexes=index, columns=rr.Points3D.columns(
