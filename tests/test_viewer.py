@@ -295,6 +295,16 @@ def test_view_bad_input_exits_2(tmp_path):
     assert result.returncode == 2 and "no such file" in result.stderr
 
 
+def test_screenshot_script_cli():
+    """docs/screenshots.py (rendering needs Xvfb and Vulkan, not run here): help, and a missing file is exit 2."""
+    script = [sys.executable, str(ROOT / "docs" / "screenshots.py")]
+    result = subprocess.run([*script, "--help"], cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=60)
+    assert result.returncode == 0 and "--size" in result.stdout
+    result = subprocess.run([*script, "absent.mcap"], cwd=ROOT, env=_env(), capture_output=True, text=True,
+                            timeout=60)
+    assert result.returncode == 2 and "no such file" in result.stderr and "Traceback" not in result.stderr
+
+
 def test_spawn_without_display_is_refused(mcap_file):
     for module, args in (("nodes.view", [str(mcap_file)]), ("nodes.viewer", [])):
         result = run_module(module, *args, "--spawn")
