@@ -124,7 +124,7 @@ def _outcome_table(ax: plt.Axes, rec: Recording) -> None:
 def figure(rec: Recording, keys: Sequence[str]) -> plt.Figure:
     """One column of panels over sim time [s] (series, update ticks, goal times) over a table of the errors at T."""
     fig, axes = plt.subplots(len(keys) + 1, 1, figsize=(7.5, 1.9 * len(keys) + 1.5), squeeze=False,
-                             gridspec_kw={"height_ratios": [1.0] * len(keys) + [0.45]})
+                             gridspec_kw={"height_ratios": [1.0] * len(keys) + [0.45]}, layout="constrained")
     panels = axes[:-1, 0]
     for ax, key in zip(panels, keys):
         ax.sharex(panels[0])
@@ -138,7 +138,6 @@ def figure(rec: Recording, keys: Sequence[str]) -> plt.Figure:
         panels[i].legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=7, borderaxespad=0)
     panels[-1].set_xlabel("t [s]   (grey ticks at the top: update times; pink lines: goal times T)")
     fig.suptitle(_title(rec), fontsize=10)
-    fig.tight_layout()
     return fig
 
 
