@@ -7,8 +7,10 @@ Needs Xvfb and a Vulkan driver (on Debian: ``apt-get install -y xvfb
 mesa-vulkan-drivers``; Mesa's llvmpipe renders on the CPU). It starts its
 own Xvfb (with the Composite extension, which the viewer's window needs) on
 a free display, runs ``rerun --screenshot-to`` with ``WGPU_BACKEND=vulkan``
-on a free gRPC port, and stops both by PID. The time cursor sits at the end
-of the recording. On a loaded 2-core machine a screenshot takes 1-2 minutes.
+on a free gRPC port, and stops both by PID. The viewer starts playing, so
+the time cursor sits wherever playback is when the screenshot is taken, and
+a hover tooltip may show in the 3D view (moving the X pointer away does not
+remove it). On a loaded 2-core machine a screenshot takes 1-2 minutes.
 
 Exit codes: 0 saved; 1 the viewer failed (its log is printed); 2 bad
 command line or missing tool.

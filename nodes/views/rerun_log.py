@@ -101,12 +101,12 @@ FORECAST_COLOUR: Final = (0, 200, 255)
 GOAL_COLOUR: Final = (220, 0, 220)
 REACHED_COLOUR: Final = (255, 255, 255)
 SPEED_COLOUR: Final = (255, 140, 0)
-TIMING_STYLE: Final = {  # distinct colour and marker per part of the optimiser's wall time
-    "forecast_ms": ((255, 127, 14), "Square"),
-    "linearise_ms": ((148, 103, 189), "Diamond"),
-    "discretise_ms": ((44, 160, 44), "Cross"),
-    "dp_ms": ((31, 119, 180), "Plus"),
-    "total_ms": ((230, 230, 230), "Circle"),
+TIMING_STYLE: Final = {  # distinct colour and marker per part of the optimiser's wall time, the view names them
+    "total_ms": ((230, 230, 230), "Circle", "white"),
+    "dp_ms": ((31, 119, 180), "Plus", "blue"),
+    "forecast_ms": ((255, 127, 14), "Square", "orange"),
+    "linearise_ms": ((148, 103, 189), "Diamond", "purple"),
+    "discretise_ms": ((44, 160, 44), "Cross", "green"),
 }
 ROBOT_ENTITY: Final = "world/robot"
 FRAME_PREFIX: Final = "doggy/"  # the URDF's link frames are doggy/base, doggy/hip, …
@@ -217,7 +217,7 @@ def _log_series_styles(rec: rr.RecordingStream) -> None:
             static=True)
     rec.log("plots/bat_speed/goal", rr.SeriesPoints(colors=GOAL_COLOUR, names="desired |v| at T", markers="Diamond",
                                                     marker_sizes=5.0), static=True)
-    colours, markers = zip(*(TIMING_STYLE[name] for name in TIMING_FIELDS))
+    colours, markers, _ = zip(*(TIMING_STYLE[name] for name in TIMING_FIELDS))
     rec.log("plots/optimiser", rr.SeriesPoints(names=[name.removesuffix("_ms") for name in TIMING_FIELDS],
                                                colors=colours, markers=markers, marker_sizes=3.0), static=True)
 
@@ -474,8 +474,8 @@ def blueprint() -> rrb.Blueprint:
     plots.append(_series_view("plots/bat_speed", "bat speed [m/s] · magenta: desired at T"))
     events = rrb.StateTimelineView(origin="events", name="updates, goals aimed at, errors at T",
                                    time_view=rrb.TimeAxis(link=rrb.components.LinkAxis.LinkToGlobal))
-    optimiser = rrb.TimeSeriesView(origin="plots/optimiser", name="optimiser wall time per update [ms]",
-                                   plot_legend=rrb.PlotLegend(rrb.components.Corner2D.RightTop))
+    optimiser = _series_view("plots/optimiser", "optimiser wall time [ms]: " + ", ".join(
+        f"{name.removesuffix('_ms')} {colour_name}" for name, (_, _, colour_name) in TIMING_STYLE.items()))
     # No entity path column: the body starts with the node's name.
     history = rrb.TextLogView(origin="status", name="status history", columns=rrb.archetypes.TextLogColumns(
         timeline_columns=[rrb.encodings.TimelineColumn("sim_time")],
