@@ -27,9 +27,10 @@ from rerun.chunk import RrdReader
 from scipy.spatial.transform import Rotation
 
 from nodes.bus.transport import BusConfig, PeerAlive, Received, ZenohTransport
-from nodes.logs.recording import TICK_NS
+from nodes.logs.recording import TICK_NS, GoalOutcome
 from nodes.views import rerun_log as rl
 from protocol import keys
+from protocol import messages as msg
 
 from recordings import decoded, run_scenario, write_recording  # the shared in-process run
 from stack import ROOT, free_port
@@ -178,6 +179,43 @@ def test_bat_path_cut_into_flushes_is_the_file_views_path(rng, cut):
     assert {tuple(p) for p in position[tick % rl.PATH_SAMPLE_TICKS == 0]} <= _visited(whole)
     rows = [*first[0], *second[0]]
     assert rows == sorted(set(rows)) and set(rl.path_segments(tick, ns, position)[0]) <= set(rows)
+
+
+# --------------------------------------------------------------- goal lanes
+
+
+def test_goal_lanes_mark_every_T_when_goals_arrive_one_by_one(tmp_path):
+    """As the live viewer logs them (all goals again as each arrives): the aim lane changes at every T and ends
+    at the last; the errors lane starts at each T with the errors of that goal (chosen here: 1, 2, 3 mm and
+    4, 5, 6 mm/s off)."""
+    times_ns = [400_000_000, 900_000_000, 1_300_000_000]
+    goals = [msg.Goal(header=msg.Header(robot="doggy", publisher="goal", sequence=i), id=i + 1,
+                      position=np.array([0.1 * i, 0.0, 1.9]), velocity=np.array([0.0, 2.0 * i, 0.0]), hit_time_ns=t,
+                      q_p=1.0, q_v=1.0, q_vib=0.0, r_tau=0.0) for i, t in enumerate(times_ns)]
+    rrd = tmp_path / "goals.rrd"
+    rec = rr.RecordingStream(rl.APPLICATION_ID)
+    rec.set_sinks(rr.FileSink(rrd))
+    for k in range(1, len(goals) + 1):
+        rl.log_goals(rec, goals[:k])
+    rl.log_outcomes(rec, [GoalOutcome(g, g.hit_time_ns // TICK_NS, g.position + [0.0, 0.0, 1e-3 * (i + 1)],
+                                      g.velocity + [4e-3 + 1e-3 * i, 0.0, 0.0]) for i, g in enumerate(goals)])
+    rec.flush()
+    rec.disconnect()
+
+    chunks = rrd_contents(rrd)[1]
+    latest: dict[int, object] = {}  # the lane's state at each time: the row logged last there
+    for chunk in chunks["/events/aim"]:
+        batch = chunk.to_record_batch()
+        rows = zip(batch.column("rerun.controls.RowId").to_pylist(),
+                   batch.column("sim_time").cast(pa.int64()).to_pylist(), batch.column("StateChange:state").to_pylist())
+        for _, t, state in sorted(rows):  # row ids grow in logging order
+            latest[t] = state
+    assert latest == {0: ["goal 1, T = 0.400 s"], times_ns[0]: ["goal 2, T = 0.900 s"],
+                      times_ns[1]: ["goal 3, T = 1.300 s"], times_ns[2]: [None]}
+    assert _rows(chunks["/events/reached"], "StateChange:state") == [
+        (t, [f"|Δp| {i + 1}.00 mm, |Δv| {i + 4}.00 mm/s, goal {i + 1}"]) for i, t in enumerate(times_ns)]
+    desired = [(t, np.linalg.norm(g.velocity)) for t, g in zip(times_ns, goals)]
+    assert _rows(chunks["/plots/bat_speed/goal"], "Scalars:scalars") == [(t, [v]) for t, v in desired]
 
 
 # ---------------------------------------------------------------------- view
