@@ -27,9 +27,10 @@ from rerun.chunk import RrdReader
 from scipy.spatial.transform import Rotation
 
 from nodes.bus.transport import BusConfig, PeerAlive, Received, ZenohTransport
-from nodes.logs.recording import TICK_NS
+from nodes.logs.recording import TICK_NS, GoalOutcome
 from nodes.views import rerun_log as rl
 from protocol import keys
+from protocol import messages as msg
 
 from recordings import decoded, run_scenario, write_foreign_mcap, write_recording  # the shared in-process run
 from stack import ROOT, free_port
@@ -153,6 +154,70 @@ def test_robot_is_drawn_from_its_urdf_and_moves_with_q(robot, rng, tmp_path):
     np.testing.assert_allclose(chained[:, :3, 3], f_kin(robot, q), rtol=0, atol=3e-7)
 
 
+# ------------------------------------------------------------------ bat path
+
+
+def _visited(segments: list[np.ndarray]) -> set[tuple[float, ...]]:
+    return {tuple(p) for segment in segments for p in segment}
+
+
+@pytest.mark.parametrize("cut", [1, 7, 10, 55, 136])
+def test_bat_path_cut_into_flushes_is_the_file_views_path(rng, cut):
+    """The live viewer logs each flush's segments on from the last flush's end: split anywhere, the segments
+    join without a gap and pass through the same points as the file view's, plus the flush's last point."""
+    tick = np.arange(3, 140)  # not from 0: a viewer may join late
+    ns, position = tick * TICK_NS, rng.standard_normal((tick.size, 3))
+    whole = rl.path_segments(tick, ns, position)[2]
+    first = rl.path_segments(tick[:cut], ns[:cut], position[:cut])
+    second = rl.path_segments(tick[cut:], ns[cut:], position[cut:], start_m=position[cut - 1])
+    for segments in (whole, first[2] + second[2]):
+        for before, after in zip(segments, segments[1:]):
+            np.testing.assert_array_equal(after[0], before[-1])
+        np.testing.assert_array_equal(segments[0][0], position[0])
+        np.testing.assert_array_equal(segments[-1][-1], position[-1])
+    assert _visited(first[2] + second[2]) == _visited(whole) | {tuple(position[cut - 1])}
+    assert {tuple(p) for p in position[tick % rl.PATH_SAMPLE_TICKS == 0]} <= _visited(whole)
+    rows = [*first[0], *second[0]]
+    assert rows == sorted(set(rows)) and set(rl.path_segments(tick, ns, position)[0]) <= set(rows)
+
+
+# --------------------------------------------------------------- goal lanes
+
+
+def test_goal_lanes_mark_every_T_when_goals_arrive_one_by_one(tmp_path):
+    """As the live viewer logs them (all goals again as each arrives): the aim lane changes at every T and ends
+    at the last; the errors lane starts at each T with the errors of that goal (chosen here: 1, 2, 3 mm and
+    4, 5, 6 mm/s off)."""
+    times_ns = [400_000_000, 900_000_000, 1_300_000_000]
+    goals = [msg.Goal(header=msg.Header(robot="doggy", publisher="goal", sequence=i), id=i + 1,
+                      position=np.array([0.1 * i, 0.0, 1.9]), velocity=np.array([0.0, 2.0 * i, 0.0]), hit_time_ns=t,
+                      q_p=1.0, q_v=1.0, q_vib=0.0, r_tau=0.0) for i, t in enumerate(times_ns)]
+    rrd = tmp_path / "goals.rrd"
+    rec = rr.RecordingStream(rl.APPLICATION_ID)
+    rec.set_sinks(rr.FileSink(rrd))
+    for k in range(1, len(goals) + 1):
+        rl.log_goals(rec, goals[:k])
+    rl.log_outcomes(rec, [GoalOutcome(g, g.hit_time_ns // TICK_NS, g.position + [0.0, 0.0, 1e-3 * (i + 1)],
+                                      g.velocity + [4e-3 + 1e-3 * i, 0.0, 0.0]) for i, g in enumerate(goals)])
+    rec.flush()
+    rec.disconnect()
+
+    chunks = rrd_contents(rrd)[1]
+    latest: dict[int, object] = {}  # the lane's state at each time: the row logged last there
+    for chunk in chunks["/events/aim"]:
+        batch = chunk.to_record_batch()
+        rows = zip(batch.column("rerun.controls.RowId").to_pylist(),
+                   batch.column("sim_time").cast(pa.int64()).to_pylist(), batch.column("StateChange:state").to_pylist())
+        for _, t, state in sorted(rows):  # row ids grow in logging order
+            latest[t] = state
+    assert latest == {0: ["goal 1, T = 0.400 s"], times_ns[0]: ["goal 2, T = 0.900 s"],
+                      times_ns[1]: ["goal 3, T = 1.300 s"], times_ns[2]: [None]}
+    assert _rows(chunks["/events/reached"], "StateChange:state") == [
+        (t, [f"|Δp| {i + 1}.00 mm, |Δv| {i + 4}.00 mm/s, goal {i + 1}"]) for i, t in enumerate(times_ns)]
+    desired = [(t, np.linalg.norm(g.velocity)) for t, g in zip(times_ns, goals)]
+    assert _rows(chunks["/plots/bat_speed/goal"], "Scalars:scalars") == [(t, [v]) for t, v in desired]
+
+
 # ---------------------------------------------------------------------- view
 
 
@@ -174,14 +239,81 @@ def test_view_saves_next_to_the_input_without_display(mcap_file):
     for joint in JOINT_NAMES:
         assert rows[f"/world/robot/joints/{joint}"] == states, joint
     assert rows["/plots/u"] == rows["/plots/u/disturbance"] == commands
-    assert rows["/world/forecast"] == rows["/plots/optimiser"] == POLICIES
-    assert rows["/plots/q/updates"] == 3 * POLICIES  # one spike (3 points) per update
-    assert rows["/world/goal"] == rows["/world/goal/velocity"] == 1
+    assert rows["/world/forecast"] == rows["/plots/optimiser"] == rows["/events/updates"] == POLICIES
+    assert rows["/plots/bat_speed"] == states
+    assert rows["/world/goal"] == rows["/world/goal/velocity"] == rows["/world/goal/label"] == 1
     assert rows["/status/optimiser"] == len([s for s in decoded("status") if s.node == "optimiser"])
     sent = decoded("state")
     assert column(chunks["/plots/q"], "sim_time") == [s.sim_time_ns for s in sent]  # exact ns
     q = np.array(column(chunks["/plots/q"], "Scalars:scalars"))
     np.testing.assert_allclose(q, [s.x[0:3] for s in sent])
+
+
+def assert_a_user_sees_the_run(rrd: Path, status_nodes: tuple[str, ...]) -> None:
+    """What the views must show, checked in the .rrd against the run's decoded messages.
+
+    The extremes of u, kept at any zoom (MinMax aggregation); a lane marking each goal's T, and
+    the errors at T computed here from the State at T; the forecast at every update; the bat path
+    as segments that join without a gap and pass through the bat centre every 5 ms; at the end, the
+    status board with the last Status of each of ``status_nodes``.
+    """
+    _, chunks, _ = rrd_contents(rrd)
+    static = static_components(rrd)
+    minmax = rr.components.AggregationPolicy.MinMax.value
+    for entity in ("/plots/q", "/plots/qd", "/plots/theta", "/plots/thetad", "/plots/u", "/plots/bat_speed"):
+        assert static[entity]["SeriesLines:aggregation_policy"] == [[minmax]], entity
+    u = np.array(column(chunks["/plots/u"], "Scalars:scalars"))
+    torque = np.array([c.torque for c in decoded("command")])
+    np.testing.assert_array_equal(u.min(axis=0), torque.min(axis=0))  # float64 throughout: exact
+    np.testing.assert_array_equal(u.max(axis=0), torque.max(axis=0))
+
+    goals = {g.id: g for g in decoded("goal")}
+    states = {s.sim_time_ns: s for s in decoded("state")}
+    aim = _rows(chunks["/events/aim"], "StateChange:state")
+    assert aim[0] == (0, [f"goal 1, T = {goals[1].hit_time_ns * 1e-9:.3f} s"])
+    assert aim[-1] == (goals[1].hit_time_ns, [None])  # the lane ends at T
+    at_T = states[goals[1].hit_time_ns]
+    errors = (f"|Δp| {np.linalg.norm(at_T.bat_position - goals[1].position) * 1e3:.2f} mm, "
+              f"|Δv| {np.linalg.norm(at_T.bat_velocity - goals[1].velocity) * 1e3:.2f} mm/s")
+    [(t, [lane])] = _rows(chunks["/events/reached"], "StateChange:state")
+    [(t_label, [label])] = _rows(chunks["/world/reached/label"], "Points3D:labels")
+    assert t == t_label == goals[1].hit_time_ns
+    assert lane == f"{errors}, goal 1" and label == f"goal 1 at T: {errors}"
+
+    updates = [g.first_tick * TICK_NS for g in decoded("gains") if g.horizon > 0]
+    assert [t for t, _ in _rows(chunks["/world/forecast"], "LineStrips3D:strips")] == updates
+    assert [t for t, _ in _rows(chunks["/world/forecast/beads"], "Points3D:positions")] == updates
+
+    segments = [np.array(strip) for _, [strip] in _rows(chunks["/world/bat_path"], "LineStrips3D:strips")]
+    for before, after in zip(segments, segments[1:]):
+        np.testing.assert_array_equal(after[0], before[-1])  # joined: no gap between segments
+    path = np.concatenate(segments)
+    every_5ms = np.array([s.bat_position for s in decoded("state") if s.tick % 5 == 0])
+    distance = np.linalg.norm(path[None, :, :] - every_5ms[:, None, :], axis=2).min(axis=1)
+    assert distance.max() < 1e-6  # float32 in the .rrd: about 1e-7 m at 2 m
+    np.testing.assert_allclose(path[-1], decoded("state")[-1].bat_position, atol=1e-6)  # up to the last State
+
+    [board] = _rows(chunks["/status_board"], "TextDocument:text")[-1][1]
+    for node in status_nodes:
+        last = [st for st in decoded("status") if st.node == node][-1]
+        counters = ", ".join(f"{k} {v}" for k, v in sorted(last.counters.items()))
+        assert f"**{node} {last.state.name}**: {counters}" in board, board
+
+
+def _rows(chunks: list, name: str) -> list[tuple[int, object]]:
+    """(sim time [ns], value) of one component over an entity's chunks, in time order."""
+    pairs = []
+    for chunk in chunks:
+        batch = chunk.to_record_batch()
+        pairs += zip(batch.column("sim_time").cast(pa.int64()).to_pylist(), batch.column(name).to_pylist())
+    return sorted(pairs, key=lambda pair: pair[0])
+
+
+def test_view_shows_what_a_user_must_see(mcap_file, tmp_path):
+    out = tmp_path / "view.rrd"
+    result = run_module("nodes.view", str(mcap_file), "--save", str(out))
+    assert result.returncode == 0, result.stderr
+    assert_a_user_sees_the_run(out, status_nodes=("plant", "firmware", "optimiser"))
 
 
 def test_view_save_option(mcap_file, tmp_path):
@@ -205,6 +337,16 @@ def test_view_bad_input_exits_2(tmp_path):
     result = run_module("nodes.view", str(foreign))
     assert result.returncode == 2 and "without a tloc message" in result.stderr and result.stderr.count("\n") == 1
     assert not foreign.with_suffix(".rrd").exists()
+
+
+def test_screenshot_script_cli():
+    """docs/screenshots.py (rendering needs Xvfb and Vulkan, not run here): help, and a missing file is exit 2."""
+    script = [sys.executable, str(ROOT / "docs" / "screenshots.py")]
+    result = subprocess.run([*script, "--help"], cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=60)
+    assert result.returncode == 0 and "--size" in result.stdout
+    result = subprocess.run([*script, "absent.mcap"], cwd=ROOT, env=_env(), capture_output=True, text=True,
+                            timeout=60)
+    assert result.returncode == 2 and "no such file" in result.stderr and "Traceback" not in result.stderr
 
 
 def test_spawn_without_display_is_refused(mcap_file):
@@ -308,8 +450,8 @@ def test_viewer_records_a_live_run(bus, processes, tmp_path):
     assert sent["state"] == states and sent["command"] == commands
     assert rows["/plots/q"] == rows["/world/robot/joints/joint_3"] == states
     assert rows["/plots/u"] == rows["/plots/u/disturbance"] == commands
-    assert rows["/world/forecast"] == POLICIES and rows["/plots/q/updates"] == 3 * POLICIES
+    assert rows["/world/forecast"] == rows["/events/updates"] == POLICIES
     assert rows["/world/goal"] >= 1 and rows["/status/optimiser"] == sent["status"]
-    assert rows["/world/bat_path"] >= 1
     q = np.array(column(chunks["/plots/q"], "Scalars:scalars"))
     np.testing.assert_allclose(q, [s.x[0:3] for s in decoded("state")])
+    assert_a_user_sees_the_run(rrd, status_nodes=("optimiser",))  # the only Status the test publishes

@@ -48,6 +48,8 @@ __all__ = [
     "load_printing_warnings",
     "disturbance_torque",
     "goal_outcomes",
+    "error_text",
+    "outcome_text",
 ]
 
 TIMING_FIELDS: Final = tuple(f.name for f in dataclasses.fields(msg.OptimiserTiming))
@@ -223,6 +225,18 @@ def disturbance_torque(disturbances: tuple[msg.Disturbance, ...] | list[msg.Dist
             active &= t < d.end_ns
         torque[active] += d.torque
     return torque
+
+
+def error_text(outcome: GoalOutcome) -> str:
+    """The errors reached at T in words: |Δp| and |Δv| in mm and mm/s (they are small); a reached outcome."""
+    return f"|Δp| {outcome.position_error_m * 1e3:.2f} mm, |Δv| {outcome.velocity_error_mps * 1e3:.2f} mm/s"
+
+
+def outcome_text(outcome: GoalOutcome) -> str:
+    """One goal's result at T in words, as the views show it."""
+    if not outcome.reached:
+        return f"goal {outcome.goal.id} at T: no State at T"
+    return f"goal {outcome.goal.id} at T: {error_text(outcome)}"
 
 
 def goal_outcomes(rec: Recording) -> list[GoalOutcome]:
