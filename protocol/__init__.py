@@ -29,12 +29,13 @@ Topics (``<robot>`` is the robot name, e.g. ``doggy``; rates in sim time)::
 
 Every message also has ``header``: schema version, message type, sequence
 number (per publisher, +1 per message, so gaps reveal loss), robot and
-publisher names.
+publisher names, and the run id (launch draws one per run; every node drops
+messages of other runs; 0 = no run, tools only).
 
 Units::
 
-    tick                      firmware ticks of 1 ms (int, uint64)
-    *_ns                      simulation time in integer nanoseconds (int, 0 .. 2**63-1), never floats
+    tick                      firmware ticks of 1 ms (int, 0 .. MAX_TICK = 3 600 000)
+    *_ns                      simulation time in integer nanoseconds (int, 0 .. MAX_RUN_NS = 1 h), never floats
     x = (q, q_dot, theta, theta_dot)   link angles [rad], link rates [rad/s], motor angles [rad], motor rates [rad/s]
     bat_position / position   [m], world frame
     bat_velocity / velocity   [m/s], world frame
@@ -51,6 +52,8 @@ from .keys import PREFIX, PROTOBUF_TYPES, QOS, TOPIC_MESSAGES, QoS, Topic, all_t
 from .messages import (
     CARTESIAN_DIM,
     GAIN_COLUMNS,
+    MAX_RUN_NS,
+    MAX_TICK,
     MESSAGE_ENCODING,
     MESSAGE_TYPES,
     N_JOINTS,
@@ -69,12 +72,15 @@ from .messages import (
     ProtocolError,
     State,
     Status,
+    header_tail,
     validate_name,
 )
 
 __all__ = [
     "CARTESIAN_DIM",
     "GAIN_COLUMNS",
+    "MAX_RUN_NS",
+    "MAX_TICK",
     "MESSAGE_ENCODING",
     "MESSAGE_TYPES",
     "N_JOINTS",
@@ -100,6 +106,7 @@ __all__ = [
     "Status",
     "Topic",
     "all_topics",
+    "header_tail",
     "keys",
     "parse_key",
     "publisher_options",

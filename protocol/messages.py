@@ -48,6 +48,16 @@ CARTESIAN_DIM: Final = 3
 UINT64_MAX: Final = 2**64 - 1
 INT64_MAX: Final = 2**63 - 1
 
+TICK_NS: Final = 1_000_000
+"""A tick is one 1 ms firmware period."""
+MAX_RUN_NS: Final = 3_600 * 10**9
+"""The longest run the protocol carries: 1 h of sim time. Times above it and ticks above
+:data:`MAX_TICK` are rejected, so that no well-formed message can make a node compute a time
+beyond int64 (tick 2**64 - 1 did, building its Status) or plan a horizon it cannot hold."""
+MAX_TICK: Final = MAX_RUN_NS // TICK_NS
+
+_RUN_ID_TAG: Final = b"\x31"  # Header.run_id: field 6, wire type 1 (fixed64)
+
 _NAME_FORBIDDEN: Final = "/*$?#"  # key-expression separators and wildcards
 
 
@@ -111,9 +121,25 @@ def _uint64(field: str, value: object, low: int = 0) -> int:
     return _integer(field, value, low, UINT64_MAX)
 
 
+def _tick(field: str, value: object) -> int:
+    """A tick of a run: 0 <= tick <= MAX_TICK."""
+    return _integer(field, value, 0, MAX_TICK)
+
+
 def _time_ns(field: str, value: object) -> int:
-    """Sim time: integer ns from the start of the simulation, so >= 0."""
-    return _integer(field, value, 0, INT64_MAX, unit=" number of ns")
+    """Sim time: integer ns from the start of the simulation, so >= 0, and at most MAX_RUN_NS."""
+    return _integer(field, value, 0, MAX_RUN_NS, unit=" number of ns")
+
+
+def header_tail(run_id: int) -> bytes:
+    """The last bytes of every canonical payload of run ``run_id`` (b"" for 0, no run).
+
+    The header is a message's last field and the run id its header's last (fixed64),
+    so ``payload.endswith(header_tail(run))`` tells a run's messages from every other
+    run's without parsing: a test of a few ns, where parsing takes µs.
+    """
+    run_id = _uint64("run_id", run_id)
+    return _RUN_ID_TAG + run_id.to_bytes(8, "little") if run_id else b""
 
 
 def _real(field: str, value: object, low: float = -math.inf) -> float:
@@ -253,11 +279,13 @@ class Header:
     robot: str  # robot name, as in the key tloc/<robot>/...
     publisher: str  # publishing node, e.g. "plant"
     sequence: int  # per publisher, +1 per message, so gaps reveal loss
+    run_id: int = 0  # the run (launch draws one per run); 0 = no run, for tools only
 
     def __post_init__(self) -> None:
         validate_name(self.robot, "Header.robot")
         validate_name(self.publisher, "Header.publisher")
         _set(self, "sequence", _uint64("Header.sequence", self.sequence))
+        _set(self, "run_id", _uint64("Header.run_id", self.run_id))
 
 
 class Message(abc.ABC):
@@ -355,6 +383,7 @@ def _fill_header(target: Any, header: Header, message_type: int) -> None:
     target.sequence = header.sequence
     target.robot = header.robot
     target.publisher = header.publisher
+    target.run_id = header.run_id
 
 
 def _type_name(message_type: int) -> str:
@@ -382,9 +411,10 @@ def _header_from_pb(cls: type[Message], message: Any) -> Header:
     if (problem := _header_problem(cls, message)) is not None:
         raise ProtocolError(problem)
     header = message.header
-    # A decoded uint64 is always a valid sequence; only the names need checking (and are cached).
+    # A decoded uint64 is always a valid sequence and run id; only the names need checking (and are cached).
     return _decoded(Header, robot=validate_name(header.robot, "Header.robot"),
-                    publisher=validate_name(header.publisher, "Header.publisher"), sequence=header.sequence)
+                    publisher=validate_name(header.publisher, "Header.publisher"), sequence=header.sequence,
+                    run_id=header.run_id)
 
 
 @functools.cache
@@ -425,7 +455,7 @@ class State(Message):
     bat_velocity: np.ndarray  # (3,) [m/s]
 
     def _validate(self) -> None:
-        tick, sim_time_ns = _uint64("State.tick", self.tick), _time_ns("State.sim_time_ns", self.sim_time_ns)
+        tick, sim_time_ns = _tick("State.tick", self.tick), _time_ns("State.sim_time_ns", self.sim_time_ns)
         x, p, v = _vectors("State", (("x", self.x, STATE_DIM), ("bat_position", self.bat_position, CARTESIAN_DIM),
                                      ("bat_velocity", self.bat_velocity, CARTESIAN_DIM)))
         # As _set, in one call: a State is built every 1 ms.
@@ -442,7 +472,8 @@ class State(Message):
     def _from_pb(cls, header: Header, message: Any) -> Self:
         x, p, v = _packed("State", (("x", message.x, STATE_DIM), ("bat_position", message.bat_position, CARTESIAN_DIM),
                                     ("bat_velocity", message.bat_velocity, CARTESIAN_DIM)))
-        return _decoded(cls, header=header, tick=message.tick, sim_time_ns=_time_ns("State.sim_time_ns", message.sim_time_ns),
+        return _decoded(cls, header=header, tick=_tick("State.tick", message.tick),
+                        sim_time_ns=_time_ns("State.sim_time_ns", message.sim_time_ns),
                         x=x, bat_position=p, bat_velocity=v)
 
 
@@ -459,7 +490,7 @@ class Command(Message):
     gain_schedule_id: int
 
     def _validate(self) -> None:
-        tick = _uint64("Command.tick", self.tick)
+        tick = _tick("Command.tick", self.tick)
         (torque,) = _vectors("Command", (("torque", self.torque, N_JOINTS),))
         # As _set, in one call: a Command is built every 1 ms.
         self.__dict__.update(tick=tick, torque=torque, gain_schedule_id=_uint64("Command.gain_schedule_id", self.gain_schedule_id))
@@ -472,7 +503,8 @@ class Command(Message):
     @classmethod
     def _from_pb(cls, header: Header, message: Any) -> Self:
         (torque,) = _packed("Command", (("torque", message.torque, N_JOINTS),))
-        return _decoded(cls, header=header, tick=message.tick, torque=torque, gain_schedule_id=message.gain_schedule_id)
+        return _decoded(cls, header=header, tick=_tick("Command.tick", message.tick), torque=torque,
+                        gain_schedule_id=message.gain_schedule_id)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -517,11 +549,11 @@ class GainSchedule(Message):
 
     def _validate(self) -> None:
         _set(self, "id", _uint64("GainSchedule.id", self.id, low=1))
-        _set(self, "first_tick", _uint64("GainSchedule.first_tick", self.first_tick))
+        _set(self, "first_tick", _tick("GainSchedule.first_tick", self.first_tick))
         gains = _float_array("GainSchedule.gains", self.gains)
         if gains.ndim != 3:
             raise ProtocolError(f"GainSchedule.gains: expected shape (N, 3, 13) with N >= 0, got {gains.shape}")
-        horizon = gains.shape[0]
+        horizon = _schedule_horizon(self.first_tick, gains.shape[0])
         _set(self, "gains", _frozen("GainSchedule.gains", gains, (horizon, N_JOINTS, GAIN_COLUMNS)))
         _set(self, "forecast", _array("GainSchedule.forecast", self.forecast, (horizon + 1, STATE_DIM)))
         _set(self, "goal_id", _uint64("GainSchedule.goal_id", self.goal_id))
@@ -556,7 +588,7 @@ class GainSchedule(Message):
     @classmethod
     def _from_pb(cls, header: Header, message: Any) -> Self:
         schedule_id = _uint64("GainSchedule.id", message.id, low=1)
-        n = message.horizon
+        n = _schedule_horizon(_tick("GainSchedule.first_tick", message.first_tick), message.horizon)
         gains_shape = (n, N_JOINTS, GAIN_COLUMNS)
         forecast_shape = (n + 1, STATE_DIM)
         # The checks of _validate, done once on the fresh arrays: through __init__ the 100 kB of a
@@ -570,6 +602,11 @@ class GainSchedule(Message):
         timing = OptimiserTiming(**{field.name: getattr(message.timing, field.name) for field in dataclasses.fields(OptimiserTiming)})
         return _decoded(cls, header=header, id=schedule_id, first_tick=message.first_tick,
                         gains=gains, forecast=forecast, goal_id=message.goal_id, timing=timing)
+
+
+def _schedule_horizon(first_tick: int, horizon: int) -> int:
+    """N, if the schedule ends within the run (first_tick + N <= MAX_TICK)."""
+    return _integer("GainSchedule.horizon", horizon, 0, MAX_TICK - first_tick)
 
 
 _GAINS_FIELD: Final = pb.GainSchedule.DESCRIPTOR.fields_by_name["gains"].number
@@ -704,7 +741,7 @@ class Clock(Message):
     sim_time_ns: int
 
     def _validate(self) -> None:
-        _set(self, "tick", _uint64("Clock.tick", self.tick))
+        _set(self, "tick", _tick("Clock.tick", self.tick))
         _set(self, "sim_time_ns", _time_ns("Clock.sim_time_ns", self.sim_time_ns))
 
     def _fill(self, message: Any) -> None:

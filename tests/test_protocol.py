@@ -30,7 +30,7 @@ from protocol import (
     keys,
 )
 from protocol import tloc_pb2 as pb
-from protocol.messages import INT64_MAX, UINT64_MAX, Message
+from protocol.messages import MAX_RUN_NS, MAX_TICK, UINT64_MAX, Message, header_tail
 
 ROBOT = "doggy"
 
@@ -38,8 +38,8 @@ ROBOT = "doggy"
 # ------------------------------------------------------------------- samples
 
 
-def _header(sequence: int = 7) -> Header:
-    return Header(robot=ROBOT, publisher="plant", sequence=sequence)
+def _header(sequence: int = 7, run_id: int = 0) -> Header:
+    return Header(robot=ROBOT, publisher="plant", sequence=sequence, run_id=run_id)
 
 
 def _awkward(rng: np.random.Generator, shape: tuple[int, ...]) -> np.ndarray:
@@ -54,23 +54,23 @@ def _awkward(rng: np.random.Generator, shape: tuple[int, ...]) -> np.ndarray:
 def _samples(extreme: bool, horizon: int = 500) -> list[Message]:
     """One message of each type; ``extreme`` puts every integer at its maximum, else at 0."""
     rng = np.random.default_rng(1 if extreme else 2)
-    big, time = (UINT64_MAX, INT64_MAX) if extreme else (0, 0)
-    header = _header(big)
+    big, tick, time = (UINT64_MAX, MAX_TICK, MAX_RUN_NS) if extreme else (0, 0, 0)
+    header = _header(big, run_id=big)
     timing = OptimiserTiming(forecast_ms=1.5, linearise_ms=2.25, discretise_ms=0.0, dp_ms=30.125, total_ms=34.0)
     return [
         State(
             header=header,
-            tick=big,
+            tick=tick,
             sim_time_ns=time,
             x=_awkward(rng, (12,)),
             bat_position=_awkward(rng, (3,)),
             bat_velocity=_awkward(rng, (3,)),
         ),
-        Command(header=header, tick=big, torque=_awkward(rng, (3,)), gain_schedule_id=big),
+        Command(header=header, tick=tick, torque=_awkward(rng, (3,)), gain_schedule_id=big),
         GainSchedule(
             header=header,
             id=big or 1,
-            first_tick=big,
+            first_tick=tick - horizon if extreme else 0,
             gains=_awkward(rng, (horizon, 3, 13)),
             forecast=_awkward(rng, (horizon + 1, 12)),
             goal_id=big,
@@ -93,7 +93,7 @@ def _samples(extreme: bool, horizon: int = 500) -> list[Message]:
             start_ns=time - 1 if extreme else 0,
             end_ns=time if extreme else None,
         ),
-        Clock(header=header, tick=big, sim_time_ns=time),
+        Clock(header=header, tick=tick, sim_time_ns=time),
         Status(
             header=header,
             node="firmware",
@@ -178,7 +178,8 @@ def test_gain_schedule_encodes_the_bytes_protobuf_writes(horizon: int, extreme: 
         gains=schedule.gains.ravel().tolist(), forecast=schedule.forecast.ravel().tolist(), goal_id=schedule.goal_id,
         timing=pb.OptimiserTiming(**dataclasses.asdict(schedule.timing)),
         header=pb.Header(schema_version=protocol.SCHEMA_VERSION, type=pb.MESSAGE_TYPE_GAIN_SCHEDULE,
-                         sequence=header.sequence, robot=header.robot, publisher=header.publisher),
+                         sequence=header.sequence, robot=header.robot, publisher=header.publisher,
+                             run_id=header.run_id),
     )
     assert schedule.encode() == reference.SerializeToString(deterministic=True)
 
@@ -187,7 +188,7 @@ def test_disturbance_interval_is_half_open() -> None:
     closed = Disturbance(header=_header(), torque=[1, 0, 0], start_ns=10, end_ns=20)
     assert [closed.is_active(t) for t in (9, 10, 19, 20)] == [False, True, True, False]
     open_ended = Disturbance(header=_header(), torque=[1, 0, 0], start_ns=10)
-    assert open_ended.end_ns is None and open_ended.is_active(INT64_MAX)
+    assert open_ended.end_ns is None and open_ended.is_active(MAX_RUN_NS)
     assert not pb.Disturbance.FromString(open_ended.encode()).HasField("end_ns")
 
 
@@ -383,9 +384,11 @@ def _schedule(**changes: Any) -> GainSchedule:
         (lambda: _state(bat_position=[0, 0, -math.inf]), r"State\.bat_position: expected finite values, got -inf"),
         (lambda: _state(sim_time_ns=0.001), r"State\.sim_time_ns: expected an integer number of ns, got float"),
         (lambda: _state(sim_time_ns=-1), r"State\.sim_time_ns: expected 0 <= value"),
-        (lambda: _state(sim_time_ns=INT64_MAX + 1), r"State\.sim_time_ns: expected 0 <= value"),
+        (lambda: _state(sim_time_ns=MAX_RUN_NS + 1), r"State\.sim_time_ns: expected 0 <= value <= 3600000000000"),
         (lambda: _state(tick=True), r"State\.tick: expected an integer, got bool"),
-        (lambda: _state(tick=UINT64_MAX + 1), r"State\.tick: expected 0 <= value"),
+        (lambda: _state(tick=MAX_TICK + 1), r"State\.tick: expected 0 <= value <= 3600000"),
+        (lambda: _schedule(first_tick=MAX_TICK - 1), r"GainSchedule\.horizon: expected 0 <= value <= 1, got 2"),
+        (lambda: Header(robot="doggy", publisher="plant", sequence=0, run_id=2**64), r"Header\.run_id: expected 0 <= value"),
         (lambda: _state(header=None), r"State\.header: expected a Header"),
         (
             lambda: _schedule(gains=np.zeros((3, 13)), forecast=np.zeros((1, 12))),
@@ -628,3 +631,37 @@ def test_generated_code_does_not_pin_the_protobuf_runtime() -> None:
     source = Path(pb.__file__).read_text()
     assert "runtime_version" not in source
     assert "# Protobuf Python Version: 5.26.1" in source
+
+
+@pytest.mark.parametrize("message", SAMPLES, ids=IDS)
+def test_every_payload_ends_with_its_run_id(message):
+    """What the transport checks before parsing: the header is last on the wire, its run id last in it."""
+    run_id = message.header.run_id
+    assert message.encode().endswith(header_tail(run_id)) and len(header_tail(run_id)) == (9 if run_id else 0)
+    other = dataclasses.replace(message, header=dataclasses.replace(message.header, run_id=12345))
+    assert other.encode().endswith(header_tail(12345)) and not other.encode().endswith(header_tail(12346))
+
+
+@pytest.mark.parametrize(
+    ("pb_type", "fields", "pattern"),
+    [
+        (pb.State, {"tick": UINT64_MAX, "x": [0.0] * 12, "bat_position": [0.0] * 3, "bat_velocity": [0.0] * 3},
+         r"State\.tick: expected 0 <= value <= 3600000"),
+        (pb.State, {"sim_time_ns": 2**63 - 1, "x": [0.0] * 12, "bat_position": [0.0] * 3, "bat_velocity": [0.0] * 3},
+         r"State\.sim_time_ns: expected 0 <= value <= 3600000000000"),
+        (pb.Command, {"tick": UINT64_MAX, "torque": [0.0] * 3}, r"Command\.tick: expected 0 <= value"),
+        (pb.GainSchedule, {"id": 1, "first_tick": UINT64_MAX, "forecast": [0.0] * 12}, r"GainSchedule\.first_tick"),
+        (pb.GainSchedule, {"id": 1, "first_tick": MAX_TICK, "horizon": 1}, r"GainSchedule\.horizon: expected 0 <= value <= 0"),
+        (pb.Goal, {"id": 1, "position": [0.0] * 3, "velocity": [0.0] * 3, "hit_time_ns": 2**63 - 1},
+         r"Goal\.hit_time_ns: expected 0 <= value <= 3600000000000"),
+        (pb.Clock, {"tick": UINT64_MAX}, r"Clock\.tick"),
+        (pb.Status, {"node": "plant", "state": 3, "sim_time_ns": MAX_RUN_NS + 1}, r"Status\.sim_time_ns"),
+    ],
+)
+def test_decoding_rejects_ticks_and_times_beyond_the_longest_run(pb_type, fields, pattern):
+    """Well-formed payloads with extreme ticks or times: rejected at the boundary, never a node's overflow later."""
+    message = pb_type(**fields)
+    cls = next(c for c in protocol.MESSAGE_TYPES if c._PB is pb_type)
+    message.header.CopyFrom(pb.Header(schema_version=protocol.SCHEMA_VERSION, type=cls._TYPE, robot=ROBOT, publisher="x"))
+    with pytest.raises(ProtocolError, match=pattern):
+        cls.decode(message.SerializeToString())
