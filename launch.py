@@ -24,6 +24,7 @@ import contextlib
 import datetime as _dt
 import json
 import os
+import secrets
 import signal
 import sys
 import time
@@ -33,7 +34,7 @@ ROOT = Path(__file__).resolve().parent
 sys.path.insert(0, str(ROOT))
 
 import nodes  # noqa: E402,F401  (first: one BLAS thread and one Zenoh runtime thread, before numpy and zenoh load)
-from nodes.bus.transport import BusConfig, ZenohTransport  # noqa: E402
+from nodes.bus.transport import BusConfig, ZenohTransport, run_id_argument  # noqa: E402
 from nodes.logs.mcap_file import NotMcapError  # noqa: E402
 from nodes.run.monitor import (EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK, NODES, RunMonitor, drain,  # noqa: E402
                                follow, wait_alive)
@@ -49,7 +50,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         description=__doc__.split("\n\n")[0] + " Every node is its own process; they talk over Eclipse Zenoh.",
         epilog=("Nodes on other hosts: start them with python -m nodes.<name> --connect tcp/<this host>:<port>, "
                 "or give --zenoh-config with a router's endpoint. Inject a disturbance into a running stack with "
-                "python -m nodes.disturb --torque 10 0 2 --at 0.054 --connect <the endpoint launch prints>."),
+                "python -m nodes.disturb --torque 10 0 2 --at 0.054 --connect <the endpoint launch prints> "
+                "--run-id <the run id launch prints>."),
     )
     parser.add_argument("--scenario", default="a", choices=SCENARIOS,
                         help="a, b, c, elasticity, friction (the paper's Section 8) or batting (8.5) (default: %(default)s)")
@@ -60,6 +62,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                              "(default 0), in realtime the optimiser's planning budget: it plans from where the running "
                              "policy will have brought the robot by then, so a schedule that arrives in time fits (default 10)")
     parser.add_argument("--robot", default="doggy", help="robot name; all keys are tloc/<robot>/... (default: %(default)s)")
+    parser.add_argument("--run-id", type=run_id_argument, metavar="ID",
+                        help="the run's id, in every message; every node drops messages of other runs (a replay, another "
+                             "stack, an old process) (default: drawn at random)")
     parser.add_argument("--port", type=int, default=0, help="loopback port launch listens on (default: a free one)")
     parser.add_argument("--listen", action="append", metavar="ENDPOINT",
                         help="endpoint(s) launch listens on instead of tcp/127.0.0.1:<port> (e.g. tcp/0.0.0.0:7447 for other hosts)")
@@ -94,6 +99,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         args.latency_ms = 10 if args.mode == "realtime" else 0
     if args.latency_ms < 0:
         parser.error(f"--latency-ms: expected >= 0, got {args.latency_ms}")
+    if args.run_id == 0:
+        parser.error("--run-id: expected an id >= 1 (0 means no run), got 0")
+    args.run_id = args.run_id or secrets.randbits(64) or 1
     return args
 
 
@@ -102,7 +110,8 @@ def node_commands(args: argparse.Namespace, bus: BusConfig, endpoint: str,
     # Every node connects to the observers (recorder, viewer) directly: reached only through
     # gossip, an observer would miss what a node publishes in its first milliseconds.
     child_bus = BusConfig(robot=args.robot, listen=("tcp/127.0.0.1:0",),
-                          connect=(endpoint, *observer_endpoints, *bus.connect), config_file=args.zenoh_config)
+                          connect=(endpoint, *observer_endpoints, *bus.connect), config_file=args.zenoh_config,
+                          run_id=bus.run_id)
     common = child_bus.as_args()
     mode = ["--mode", args.mode]
     py = [sys.executable, "-m"]
@@ -119,7 +128,7 @@ def observer_commands(args: argparse.Namespace, bus: BusConfig, endpoint: str, e
     """The recorder (MCAP) and the live viewer (Rerun .rrd), each listening on its own endpoint."""
     def common(name: str) -> list[str]:
         return BusConfig(robot=args.robot, listen=(endpoints[name],), connect=(endpoint, *bus.connect),
-                         config_file=args.zenoh_config).as_args()
+                         config_file=args.zenoh_config, run_id=bus.run_id).as_args()
 
     commands = {}
     if "recorder" in endpoints:
@@ -141,7 +150,8 @@ def main(argv: list[str] | None = None) -> int:
     sc = scenario(args.scenario)
     port = args.port or free_port()
     listen = tuple(args.listen or (f"tcp/127.0.0.1:{port}",))
-    bus = BusConfig(robot=args.robot, listen=listen, connect=tuple(args.connect or ()), config_file=args.zenoh_config)
+    bus = BusConfig(robot=args.robot, listen=listen, connect=tuple(args.connect or ()), config_file=args.zenoh_config,
+                    run_id=args.run_id)
     endpoint = listen[0].replace("0.0.0.0", "127.0.0.1")
     stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%dT%H%M%SZ")
     args.recordings.mkdir(parents=True, exist_ok=True)
@@ -161,11 +171,12 @@ def main(argv: list[str] | None = None) -> int:
         os.sched_setaffinity(0, own_cpus)
     recording: Path | None = None
 
-    mon = RunMonitor(sc, sc.goal_ticks(), sc.end_tick)
+    mon = RunMonitor(sc, sc.goal_ticks(), sc.end_tick, nodes=frozenset(commands))
     # With a recording the result is read from it at the end; only without one does launch follow the 1 kHz topics.
     live = ("status",) if "recorder" in observers else ("state", "command", "status")
     transport = ZenohTransport(bus, "launch", subscribe=live, watch=True, gates={t: g for t, g in mon.gates().items() if t in live})
-    print(f"tloc: scenario {sc.name} ({sc.description}), {args.mode}, robot {args.robot!r}; bus endpoint {endpoint}")
+    print(f"tloc: scenario {sc.name} ({sc.description}), {args.mode}, robot {args.robot!r}; bus endpoint {endpoint}; "
+          f"run id {args.run_id}")
     print(f"      node logs in {run_dir}")
     code = EXIT_FAILED
     interrupted = False
@@ -209,12 +220,13 @@ def main(argv: list[str] | None = None) -> int:
             if name in children:
                 children[name].stop(timeout=15.0)
         drain(mon, transport, 0.3)
+        mon.bus_counters = dict(transport.counters)
         transport.close()
         awake.close()
         signal.signal(signal.SIGINT, previous_sigint)
     if recording is not None and recording.exists():
         try:
-            mon.take_recording(recording, args.robot)
+            mon.take_recording(recording, args.robot, args.run_id)
         except NotMcapError as error:
             print(f"cannot read the result from the recording: {error}", file=sys.stderr)
     if code == EXIT_OK and not mon.complete:

@@ -58,6 +58,9 @@ QUICK_LADDERS = {"state": (1_000, 5_000), "gains": (20, 100)}
 LAG_LIMIT_MS = FLUSH_INTERVAL_S * 1e3
 
 
+RUN_ID = 1  # the recorder's run, and the blaster's messages
+
+
 def _env() -> dict[str, str]:
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep))
     for name in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
@@ -69,10 +72,11 @@ def _env() -> dict[str, str]:
 def recorder(robot: str, path: Path) -> Iterator[tuple[subprocess.Popen, str, ZenohTransport]]:
     """A recorder on its own port, alive; its process, endpoint and a session watching its Status."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    argv = [sys.executable, "-m", "nodes.recorder", "--robot", robot, "--listen", endpoint, "--file", str(path)]
+    argv = [sys.executable, "-m", "nodes.recorder", "--robot", robot, "--listen", endpoint, "--file", str(path),
+            "--run-id", str(RUN_ID)]
     log = path.with_suffix(".log").open("w")
     process = subprocess.Popen(argv, cwd=ROOT, env=_env(), stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
-    bus = ZenohTransport(BusConfig(robot=robot, connect=(endpoint,)), "bench", subscribe=("status",), watch=True)
+    bus = ZenohTransport(BusConfig(robot=robot, connect=(endpoint,), run_id=RUN_ID), "bench", subscribe=("status",), watch=True)
     try:
         deadline = time.monotonic() + 120
         while not isinstance(event := bus.receive(0.1), PeerAlive) or event.node != "recorder":
@@ -87,9 +91,9 @@ def recorder(robot: str, path: Path) -> Iterator[tuple[subprocess.Popen, str, Ze
 
 # ------------------------------------------------------------------ the publisher process
 
-def _template(kind: str) -> Any:
+def _template(kind: str, robot: str) -> Any:
     """A protobuf message of the right size whose header.sequence the publisher sets per message."""
-    header = Header(robot="bench", publisher="blaster", sequence=0)
+    header = Header(robot=robot, publisher="blaster", sequence=0, run_id=RUN_ID)
     rng = np.random.default_rng(0)
     if kind == "state":
         message = State(header=header, tick=0, sim_time_ns=0, x=rng.standard_normal(12), bat_position=rng.standard_normal(3),
@@ -107,7 +111,7 @@ def blast(kind: str, rate: float, seconds: float, endpoint: str, robot: str, rep
 
     session = zenoh.open(BusConfig(robot=robot, connect=(endpoint,)).zenoh_config())
     publisher = session.declare_publisher(f"tloc/{robot}/{kind}", **keys.publisher_options(kind))
-    message = _template(kind)
+    message = _template(kind, robot)
     count = round(rate * seconds)
     size = 0
     start = time.perf_counter()

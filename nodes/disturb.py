@@ -1,12 +1,12 @@
 """Inject a disturbance torque into a running stack.
 
-    python -m nodes.disturb --torque 10 0 2 --at 0.054 [--until 0.2] --connect tcp/127.0.0.1:7447
+    python -m nodes.disturb --torque 10 0 2 --at 0.054 [--until 0.2] --connect tcp/127.0.0.1:7447 --run-id ID
 
 Publishes one Disturbance on tloc/<robot>/disturbance and waits until the
 plant acknowledges it on Status (its disturbances_received counter grows).
 The torque is added to u on the plant's motor equation while
 at <= t < until (sim time); a start already in the past acts from the
-plant's next tick. launch.py prints the endpoint to connect to.
+plant's next tick. launch.py prints the endpoint to connect to and the run id.
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ import numpy as np
 
 from protocol import messages as msg
 
-from nodes.bus.node import check_finite_vector, node_parser, setup_logging
+from nodes.bus.node import check_finite_vector, node_parser, parse_run_node_args, setup_logging
 from nodes.bus.transport import Received, ZenohTransport, bus_config_from_args
 
 log = logging.getLogger("tloc.disturb")
@@ -44,7 +44,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--at", type=float, default=0.0, metavar="SECONDS", help="sim time it starts [s] (default: 0 = now)")
     parser.add_argument("--until", type=float, metavar="SECONDS", help="sim time it ends [s] (default: never)")
     parser.add_argument("--timeout-s", type=float, default=10.0, help="wait this long for the plant's acknowledgement")
-    args = parser.parse_args(argv)
+    args = parse_run_node_args(parser, argv)
     setup_logging("disturb", args.log_level)
     transport = ZenohTransport(bus_config_from_args(args), "disturb", subscribe=("status",))
     try:

@@ -17,7 +17,6 @@ applies from the tick at which it arrives.
 from __future__ import annotations
 
 import logging
-import time
 from bisect import insort
 from dataclasses import dataclass, field
 from typing import Callable
@@ -30,8 +29,8 @@ from tloc_core.firmware import firmware_step
 from tloc_core.schedule import GainSchedule
 
 from nodes.bus.node import (
-    Heartbeat, housekeeping, NodeHealth, Output, add_clock_arguments, install_stop_handler, node_parser, serve, setup_logging,
-    spin_seconds, status_message,
+    Heartbeat, IdleTimer, housekeeping, NodeHealth, Output, add_clock_arguments, install_stop_handler, node_parser,
+    parse_run_node_args, serve, setup_logging, spin_seconds, status_message,
 )
 from nodes.bus.transport import Event, PeerAlive, PeerLost, Received, Transport
 
@@ -142,14 +141,16 @@ def step(state: FirmwareState, event: Event) -> tuple[FirmwareState, list[Output
 
 
 def run(state: FirmwareState, transport: Transport, *, optimiser_timeout_s: float) -> None:
-    waiting_since = None
+    """Serve until stopped; a held State waits for the optimiser at most optimiser_timeout_s of waiting (IdleTimer)."""
+    idle = IdleTimer()
     heartbeat = Heartbeat()
     while True:
-        event = transport.receive(0.05)
+        was_waiting = state.waiting is not None
+        event = idle.receive(transport, 0.05)
         if event is None:
             if heartbeat.due():
                 transport.publish(*status(state))
-            if state.waiting is not None and waiting_since is not None and time.monotonic() - waiting_since > optimiser_timeout_s:
+            if was_waiting and idle.idle_s > optimiser_timeout_s:
                 state.health.error(log, f"no answer from the optimiser for tick {state.waiting.tick} within "
                                    f"{optimiser_timeout_s:.1f} s: going on with the last schedule", "optimiser_late")
                 held, state.waiting = state.waiting, None
@@ -158,10 +159,8 @@ def run(state: FirmwareState, transport: Transport, *, optimiser_timeout_s: floa
                 continue
         else:
             state, outputs = step(state, event)
-        if state.waiting is None:
-            waiting_since = None
-        elif waiting_since is None:
-            waiting_since = time.monotonic()
+        if not was_waiting:
+            idle.reset()  # the wait for the answer starts now, if it does
         for topic, message in outputs:
             transport.publish(topic, message)
 
@@ -173,7 +172,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--update-period-ticks", type=int, default=50, help="ticks between optimiser updates (default: 50)")
     parser.add_argument("--optimiser-timeout-s", type=float, default=10.0,
                         help="lockstep: longest wait for the optimiser's answer before going on (default: %(default)s)")
-    args = parser.parse_args(argv)
+    args = parse_run_node_args(parser, argv)
     setup_logging(NODE, args.log_level)
     from nodes.bus.transport import ZenohTransport, bus_config_from_args
 

@@ -22,7 +22,7 @@ import numpy as np
 from protocol import messages as msg
 from protocol.messages import Header
 
-from nodes.bus.node import Output, StopRequested, install_stop_handler, node_parser, setup_logging
+from nodes.bus.node import Output, StopRequested, install_stop_handler, node_parser, parse_run_node_args, setup_logging
 from nodes.run.scenarios import SCENARIOS, Scenario, scenario
 from nodes.bus.transport import Event, PeerAlive, Received, Transport
 
@@ -139,7 +139,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = node_parser("python -m nodes.goal", __doc__.split("\n\n")[0])
     parser.add_argument("--scenario", default="a", choices=SCENARIOS, help="what to play (default: %(default)s)")
     parser.add_argument("--timeout-s", type=float, default=120.0, help="give up if the stack is not up by then (default: %(default)s)")
-    args = parser.parse_args(argv)
+    args = parse_run_node_args(parser, argv)
     setup_logging(NODE, args.log_level)
     from nodes.bus.transport import ZenohTransport, bus_config_from_args
 

@@ -20,8 +20,9 @@ after a hit. In lockstep it is published before the update's own schedule,
 so the firmware, waiting for that answer, has it before it goes on
 (deterministic); in realtime after it, so it does not delay it.
 
-Bad goals (T not after the current time, NaN — the latter never get past
-decoding) are reported on Status and ignored; an unreachable p is not an
+Bad goals (T not after the current time, or more than --max-horizon-s
+after it: the plan's arrays grow with T; NaN or T beyond the protocol's
+longest run never get past decoding) are reported on Status and ignored; an unreachable p is not an
 error: the distance is minimised, as the paper says. Updates that take
 longer than the 50 ms budget are counted as overruns.
 """
@@ -40,14 +41,19 @@ from tloc_core.optimiser import Goal, Optimiser, OptimiserSettings, warm_up
 from tloc_core.params import Timing, Weights, default_parameters
 
 from nodes.bus.node import (
-    Heartbeat, housekeeping, NodeHealth, Output, add_clock_arguments, install_stop_handler, node_parser, serve, setup_logging,
-    status_message,
+    Heartbeat, housekeeping, NodeHealth, Output, add_clock_arguments, install_stop_handler, node_parser, parse_run_node_args,
+    serve, setup_logging, status_message,
 )
 from nodes.bus.transport import Event, Received, Transport
 
 log = logging.getLogger("tloc.optimiser")
 
 NODE = "optimiser"
+
+MAX_HORIZON_S = 10.0
+"""Default longest horizon T - now a goal may ask for [s]: the plan holds about 4 kB per tick of
+horizon (states, linearisation, gains, value function), so 10 s is ~40 MB; the paper's goals are
+under 1 s ahead, batting's last one 3.6 s after the start."""
 
 
 @dataclass(frozen=True)
@@ -76,6 +82,7 @@ class OptimiserNodeState:
         last_tick: latest state tick seen (on update_state: at most one update period behind).
         next_update_tick: realtime: the next update is due at the first state from here.
         handover: the hand-over still to plan after this update, if any.
+        max_horizon_ticks: goals more than this many ticks ahead of the current time are rejected.
     """
 
     optimiser: Optimiser
@@ -89,6 +96,7 @@ class OptimiserNodeState:
     last_tick: int = -1
     next_update_tick: int = 0
     handover: HandOver | None = None
+    max_horizon_ticks: int = round(MAX_HORIZON_S * 1e3)
     health: NodeHealth = field(default_factory=lambda: NodeHealth(NODE, NodeState.WAITING))
 
     @property
@@ -115,6 +123,11 @@ def _receive_goal(state: OptimiserNodeState, goal: msg.Goal) -> list[Output]:
             f"{f' + latency {state.latency_ticks} ms' if state.latency_ticks else ''}, got T = {goal.hit_time_ns * 1e-9:.3f} s; ignored",
             "goals_rejected",
         )
+        return [status(state)]
+    if T - max(now, 0) > state.max_horizon_ticks:
+        state.health.error(
+            log, f"goal {goal.id}: expected T at most {state.max_horizon_ticks * 1e-3:.3f} s (--max-horizon-s) after the "
+                 f"current time {max(now, 0) * 1e-3:.3f} s, got T = {goal.hit_time_ns * 1e-9:.3f} s; ignored", "goals_rejected")
         return [status(state)]
     previous = state.goals.get(goal.id)
     if previous is not None and _goal_key(previous) == _goal_key(goal):
@@ -285,7 +298,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--latency-ms", type=int, default=0, help="schedules built from State(k) apply from k + this (default: 0)")
     parser.add_argument("--iterations", type=int, default=1, help="Algorithm 1 iterations per update (default: 1)")
     parser.add_argument("--no-disturbance-estimate", action="store_true", help="do not estimate unmodelled torque")
-    args = parser.parse_args(argv)
+    parser.add_argument("--max-horizon-s", type=float, default=MAX_HORIZON_S,
+                        help="reject goals more than this far ahead of the current sim time [s] (default: %(default)s)")
+    args = parse_run_node_args(parser, argv)
+    if not 0 < args.max_horizon_s <= 3600:
+        parser.error(f"--max-horizon-s: expected 0 < seconds <= 3600, got {args.max_horizon_s}")
     setup_logging(NODE, args.log_level)
     from nodes.bus.transport import ZenohTransport, bus_config_from_args
 
@@ -294,7 +311,8 @@ def main(argv: list[str] | None = None) -> int:
     install_stop_handler()
     transport = ZenohTransport(bus_config_from_args(args), NODE, subscribe=("update_state", "goal", "status"))
     state = OptimiserNodeState(optimiser=Optimiser(params.robot, params.timing, settings=settings), timing=params.timing,
-                               latency_ticks=args.latency_ms, lockstep=args.mode == "lockstep", header=transport.header)
+                               latency_ticks=args.latency_ms, lockstep=args.mode == "lockstep", header=transport.header,
+                               max_horizon_ticks=round(args.max_horizon_s * 1e3))
     return serve(transport, state.health, lambda: status(state), lambda: run(state, transport), log,
                  warm_up=lambda: warm_up(params.robot, params.timing, settings))
 

@@ -33,8 +33,8 @@ from tloc_core.params import Robot
 from tloc_core.plant import Plant, bat_motion, plant_step
 
 from nodes.bus.node import (
-    Heartbeat, housekeeping, NodeHealth, Output, StopRequested, add_clock_arguments, install_stop_handler, node_parser, setup_logging,
-    settle_after_warm_up, spin_seconds, status_message,
+    Heartbeat, IdleTimer, housekeeping, NodeHealth, Output, StopRequested, add_clock_arguments, install_stop_handler, node_parser,
+    parse_run_node_args, setup_logging, settle_after_warm_up, spin_seconds, status_message,
 )
 from nodes.bus.transport import Event, PeerLost, Received, Transport
 
@@ -195,16 +195,18 @@ def step(state: PlantState, event: Event | NoCommand) -> tuple[PlantState, list[
 # --------------------------------------------------------------------- loop
 
 def run_lockstep(state: PlantState, transport: Transport, *, command_timeout_s: float, stop: Callable[[], bool]) -> None:
-    """Wait for each tick's command; without one for command_timeout_s (or with the firmware gone), zero torque."""
-    waited_since = time.monotonic()
+    """Wait for each tick's command; without one for command_timeout_s of waiting (or with the firmware
+    gone), zero torque. Only time spent waiting counts, not time spent on other messages (see IdleTimer)."""
+    idle = IdleTimer()
     heartbeat = Heartbeat()
     while not state.done and not stop():
-        if state.firmware_lost and state.waiting_for_command:
+        waiting = state.waiting_for_command
+        if state.firmware_lost and waiting:
             event: Event | NoCommand | None = transport.receive(0) or NoCommand("firmware lost")
         else:
-            event = transport.receive(0.05)
+            event = idle.receive(transport, 0.05)
             if event is None:
-                if state.waiting_for_command and time.monotonic() - waited_since > command_timeout_s:
+                if waiting and idle.idle_s > command_timeout_s:
                     event = NoCommand(f"none for {command_timeout_s * 1e3:.0f} ms")
                 else:
                     if heartbeat.due():
@@ -214,8 +216,8 @@ def run_lockstep(state: PlantState, transport: Transport, *, command_timeout_s: 
         state, outputs = step(state, event)
         for topic, message in outputs:
             transport.publish(topic, message)
-        if state.tick != tick:
-            waited_since = time.monotonic()
+        if state.tick != tick or not waiting:
+            idle.reset()
 
 
 def run_realtime(state: PlantState, transport: Transport, *, command_timeout_s: float, stop: Callable[[], bool]) -> dict:
@@ -313,7 +315,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--command-timeout-ms", type=float,
                         help="no command for this long [wall ms] while the firmware is alive: zero torque (default: "
                              f"{LOCKSTEP_COMMAND_TIMEOUT_MS:.0f} in lockstep, {REALTIME_COMMAND_TIMEOUT_MS:.0f} in realtime)")
-    args = parser.parse_args(argv)
+    args = parse_run_node_args(parser, argv)
     setup_logging(NODE, args.log_level)
     from nodes.bus.transport import ZenohTransport, bus_config_from_args
 

@@ -5,7 +5,11 @@
 Subscribes to tloc/<robot>/** and writes each payload exactly as received
 into recordings/<UTC time>-<scenario>.mcap (an existing file is never
 overwritten: -1, -2, … is added), one channel per key; the layout is in
-nodes/mcap_io.py. Payloads that fail to decode go to "<key>/rejected".
+nodes/logs/mcap_file.py. Payloads that fail to decode, or whose header names
+another robot than the key or another run, go to "<key>/rejected". Payloads
+that do not end with the run's id (other runs, junk: see
+nodes/bus/transport.py) are dropped before they are queued and counted as
+``foreign.<topic>``: a flood of them costs a test of a few bytes each.
 
 Readiness: once the file is open and the subscription is up, it prints
 "recording to <path>" on stdout and declares its liveliness token
@@ -30,6 +34,7 @@ import signal
 import subprocess
 import time
 from collections.abc import Callable
+from functools import partial
 from pathlib import Path
 from typing import BinaryIO, Final
 
@@ -37,11 +42,12 @@ import zenoh
 from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
 
 from protocol import keys
-from protocol.messages import MESSAGE_ENCODING, SCHEMA_ENCODING, SCHEMA_VERSION, Message, NodeState, ProtocolError
+from protocol.messages import (MESSAGE_ENCODING, SCHEMA_ENCODING, SCHEMA_VERSION, Message, NodeState, ProtocolError,
+                               header_tail)
 
 from nodes.bus.node import (
-    STOP_SIGNALS, NodeHealth, StopRequested, deferred_stop, install_stop_handler, node_parser, setup_logging,
-    status_message,
+    STOP_SIGNALS, NodeHealth, StopRequested, deferred_stop, install_stop_handler, node_parser, parse_run_node_args,
+    setup_logging, status_message,
 )
 from nodes.logs.mcap_file import MCAP_SEQUENCE_MODULUS, REJECTED_ENCODING, REJECTED_SUFFIX, RUN_METADATA, sim_time_ns, topic_suffix
 from nodes.bus.transport import Transport
@@ -57,6 +63,9 @@ FLUSH_INTERVAL_S: Final = 0.5  # ... and we close it at the latest this long aft
 STATUS_INTERVAL_S: Final = 1.0
 BATCH: Final = 1000  # messages taken from the inbox per loop turn, between flush and status checks
 COMPRESSION: Final = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
+INBOX_LIMIT: Final = 500_000
+"""Payloads waiting to be written at most (~100 s of a run's traffic): beyond, they are dropped and
+counted ("overflow"), so that a recorder that cannot keep up does not exhaust memory."""
 
 Inbox = queue.SimpleQueue  # of (key, payload, receive time [Unix ns])
 
@@ -72,15 +81,20 @@ class McapRecorder:
 
     def __init__(self, stream: BinaryIO, *, compression: CompressionType = CompressionType.ZSTD,
                  metadata: dict[str, str] | None = None, chunk_bytes: int = CHUNK_BYTES,
-                 flush_interval_s: float = FLUSH_INTERVAL_S, clock: Callable[[], float] = time.monotonic) -> None:
-        """Start the file (header, then ``metadata`` as a "tloc.run" record) and flush it to the OS."""
+                 flush_interval_s: float = FLUSH_INTERVAL_S, clock: Callable[[], float] = time.monotonic,
+                 run_id: int = 0) -> None:
+        """Start the file (header, then ``metadata`` as a "tloc.run" record) and flush it to the OS.
+
+        ``run_id``: messages of another run go to the rejected channels (0: any run is recorded)."""
         self.health = NodeHealth(NODE)
+        self.run_id = run_id
         self.sim_time_ns = 0
         self._writer = Writer(stream, chunk_size=chunk_bytes, compression=compression)
         self._flush_interval_s = flush_interval_s
         self._clock = clock
         self._schemas: dict[type[Message], int] = {}
         self._channels: dict[str, tuple[int, type[Message] | None]] = {}
+        self._robots: dict[str, str] = {}  # key -> the robot it names
         self._oldest_unflushed: float | None = None  # clock() when the open chunk got its first message
         self._writer.start(library=f"tloc nodes.recorder; {LIBRARY_IDENTIFIER}")
         self._writer.add_metadata(RUN_METADATA, metadata or {})
@@ -89,7 +103,7 @@ class McapRecorder:
     def record(self, key: str, payload: bytes, log_time_ns: int) -> None:
         """Write one payload received on ``key`` at ``log_time_ns`` [Unix ns]; never raises on bad input."""
         channel, cls = self._channel(key)
-        message = _decode(cls, payload) if cls is not None else "not a tloc key"
+        message = self._check(key, _decode(cls, payload)) if cls is not None else "not a tloc key"
         suffix = topic_suffix(key) or key
         c = self.health.counters
         if isinstance(message, str):
@@ -108,6 +122,17 @@ class McapRecorder:
         c["bytes"] += len(payload)
         c[f"{suffix}.messages"] += 1
         c[f"{suffix}.bytes"] += len(payload)
+
+    def _check(self, key: str, message: Message | str) -> Message | str:
+        """The decoded message if its header names the key's robot and this run, else why not."""
+        if isinstance(message, str):
+            return message
+        header = message.header
+        if header.robot != self._robots[key]:
+            return f"Header.robot: expected {self._robots[key]!r}, the robot of the key, got {header.robot!r}"
+        if self.run_id and header.run_id != self.run_id:
+            return f"Header.run_id: expected this run's {self.run_id}, got {header.run_id}"
+        return message
 
     def maybe_flush(self) -> bool:
         """Close and flush the open chunk if its first message is FLUSH_INTERVAL_S old; True if it did."""
@@ -135,9 +160,11 @@ class McapRecorder:
         if known is not None:
             return known
         try:
-            cls = keys.parse_key(key).message_class
+            topic = keys.parse_key(key)
         except ProtocolError:
             return self._rejected_channel(key)
+        cls = topic.message_class
+        self._robots[key] = topic.robot
         schema = self._schemas.get(cls)
         if schema is None:
             schema = self._schemas[cls] = self._writer.register_schema(
@@ -181,11 +208,12 @@ def create_file(path: Path) -> tuple[Path, BinaryIO]:
     raise AssertionError("unreachable")
 
 
-def run_metadata(scenario: str, robot: str, compression: str) -> dict[str, str]:
+def run_metadata(scenario: str, robot: str, compression: str, run_id: int = 0) -> dict[str, str]:
     """The "tloc.run" record: what ran, on what code, with which parameters and library versions."""
     return {
         "scenario": scenario,
         "robot": robot,
+        "run_id": str(run_id),
         "parameters": importlib.resources.files("tloc_core").joinpath("data/doggy.toml").read_text(),
         "git_revision": _git_revision(),
         "python": platform.python_version(),
@@ -213,6 +241,19 @@ def _version(distribution: str) -> str:
 
 
 # ------------------------------------------------------------------- the loop
+
+def enqueue(inbox: Inbox, tail: bytes, dropped: dict[str, int], sample: zenoh.Sample) -> None:
+    """The subscriber callback, on Zenoh's thread: queue a payload of this run (it ends with ``tail``)
+    for the loop; count in ``dropped`` (the transport's counters, on Status) the others and what
+    a full inbox cannot take."""
+    payload = sample.payload.to_bytes()
+    if payload.endswith(tail) and inbox.qsize() < INBOX_LIMIT:
+        inbox.put((str(sample.key_expr), payload, time.time_ns()))
+        return
+    why = "foreign" if not payload.endswith(tail) else "overflow"
+    counter = f"{why}.{topic_suffix(str(sample.key_expr)).split('/')[0] or 'other'}"  # status/*: one counter
+    dropped[counter] = dropped.get(counter, 0) + 1
+
 
 def take(inbox: Inbox, timeout_s: float, limit: int = BATCH) -> list[tuple[str, bytes, int]]:
     """Up to ``limit`` inbox items: wait up to ``timeout_s`` [s] for the first, take the rest if already there."""
@@ -294,7 +335,7 @@ def main(argv: list[str] | None = None) -> int:
                        help="directory for <UTC time>-<scenario>.mcap (default: recordings/ of this checkout)")
     where.add_argument("--file", type=Path, metavar="PATH", help="record into PATH (a suffix is added if it exists)")
     parser.add_argument("--compression", default="zstd", choices=sorted(COMPRESSION), help="chunk compression (default: %(default)s)")
-    args = parser.parse_args(argv)
+    args = parse_run_node_args(parser, argv)
     try:
         keys.validate_name(args.scenario, "--scenario")
     except ProtocolError as error:
@@ -316,12 +357,10 @@ def main(argv: list[str] | None = None) -> int:
             except OSError as error:
                 log.error("cannot create the recording: expected a writable file, got %s", error)
                 return 1
-            recorder = McapRecorder(stream, compression=COMPRESSION[args.compression],
-                                    metadata=run_metadata(args.scenario, config.robot, args.compression))
-        # Zenoh's threads call this: enqueue and return, the loop does the work.
-        subscriber = transport.session.declare_subscriber(
-            keys.all_topics(config.robot),
-            lambda sample: inbox.put((str(sample.key_expr), sample.payload.to_bytes(), time.time_ns())))
+            recorder = McapRecorder(stream, compression=COMPRESSION[args.compression], run_id=config.run_id,
+                                    metadata=run_metadata(args.scenario, config.robot, args.compression, config.run_id))
+        subscriber = transport.session.declare_subscriber(keys.all_topics(config.robot), partial(
+            enqueue, inbox, header_tail(config.run_id), transport.counters))
         print(f"recording to {path}", flush=True)
         log.info("recording %s into %s (%s)", keys.all_topics(config.robot), path, args.compression)
         recorder.health.state = NodeState.RUNNING

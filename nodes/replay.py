@@ -1,11 +1,15 @@
 """Replay a recording on the bus, or check a live firmware against it.
 
     python -m nodes.replay FILE [--rate X | --fast] [--topics state,gains,...] [--start S] [--end S] [--loop]
-    python -m nodes.replay FILE --verify --connect tcp/127.0.0.1:<firmware's port>
+    python -m nodes.replay FILE --verify --run-id ID --connect tcp/127.0.0.1:<firmware's port>
 
-Replay publishes the recorded payloads unchanged, on the recorded keys
-(re-rooted to --robot if given; the payloads' headers keep the recorded
-robot), in the recorded timing: log-time differences divided by --rate, or
+Replay publishes the recorded messages under its own identity: on the
+recorded keys (re-rooted to --robot if given), each header re-stamped with
+that robot, publisher "replay", its own sequence per key and its own run id
+(--run-id, else drawn at random and logged), the rest of every payload
+unchanged. So it drives only what was started to follow it (with that
+--run-id): a stack of another run drops every replayed message, as it drops
+any other run's. It publishes in the recorded timing: log-time differences divided by --rate, or
 as fast as possible with --fast. --topics keeps the keys whose part after
 the robot is one of the names or starts with one and "/" ("status" keeps
 every status/<node>); --start/--end keep the sim time window [S, E) in
@@ -17,8 +21,8 @@ replayed. A file cut short (recorder killed) replays up to where it ends,
 with a warning.
 
 --verify stands in for plant and optimiser against a live firmware
-(python -m nodes.firmware on the same --robot, with the recorded run's
---latency-ms): for each recorded tick k it publishes the GainSchedules the
+(python -m nodes.firmware on the same --robot and --run-id, with the recorded
+run's --latency-ms): for each recorded tick k it publishes the GainSchedules the
 recorded firmware had by then, then State(k), waits for the live
 Command(k) and compares it with the recorded one: torque exactly
 (float64) and gain_schedule_id. It declares the optimiser's liveliness
@@ -38,6 +42,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import secrets
 import sys
 import time
 from collections.abc import Callable, Iterable, Iterator
@@ -148,12 +153,24 @@ def paced(items: Iterable[tuple[int, Item]], rate: float | None, *, clock: Calla
 # ------------------------------------------------------------------ publishing
 
 class Publishers:
-    """Raw publishers per key (QoS of the key's topic), and the Clock through the transport."""
+    """Publishers per key (QoS of the key's topic) of recorded payloads re-stamped as replay's, and the Clock."""
 
     def __init__(self, session: zenoh.Session, transport: Transport) -> None:
         self._session = session
         self._transport = transport
         self._publishers: dict[str, zenoh.Publisher] = {}
+        self._sequence: dict[str, int] = {}
+
+    def restamped(self, key: str, data: bytes) -> bytes:
+        """A recorded payload with replay's header: the key's robot, publisher "replay", replay's run id, and
+        the next sequence number of the key; every other field as recorded (protobuf's canonical bytes)."""
+        topic = keys.parse_key(key)
+        message = topic.message_class._PB.FromString(data)
+        n = self._sequence.get(key, 0)
+        self._sequence[key] = n + 1
+        header = message.header
+        header.robot, header.publisher, header.sequence, header.run_id = topic.robot, self._transport.node, n, self._transport.run_id
+        return message.SerializeToString(deterministic=True)
 
     def publish(self, item: Item) -> None:
         if isinstance(item, ClockTick):
@@ -164,7 +181,7 @@ class Publishers:
         if publisher is None:
             options = keys.publisher_options(keys.parse_key(item.key).topic)
             publisher = self._publishers[item.key] = self._session.declare_publisher(item.key, **options)
-        publisher.put(item.data)
+        publisher.put(self.restamped(item.key, item.data))
 
     def close(self) -> None:
         for publisher in self._publishers.values():
@@ -369,6 +386,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         parser.error(f"--rate: expected a speed > 0, got {args.rate}")
     if args.start < 0 or (args.end is not None and args.end <= args.start):
         parser.error(f"--start/--end: expected 0 <= start < end [s], got {args.start} and {args.end}")
+    if args.verify and not args.run_id:
+        parser.error("--verify: expected --run-id, the run id the live firmware was started with")
     if args.verify and (args.topics or args.loop or args.start or args.end is not None or args.fast or args.rate != 1.0):
         parser.error("--verify replays every tick as fast as the firmware answers: "
                      "it does not combine with --topics, --start, --end, --loop, --rate or --fast")
@@ -395,6 +414,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"replay: {error}", file=sys.stderr)
         return EXIT_USAGE
     args.robot = args.robot or recorded_robot(recording)
+    args.run_id = args.run_id or secrets.randbits(64) or 1
+    log.info("replaying as robot %r, run id %d", args.robot, args.run_id)
     install_stop_handler()
     transport = ZenohTransport(bus_config_from_args(args), NODE, subscribe=("command", "status") if args.verify else (),
                                watch=args.verify)

@@ -85,7 +85,7 @@ class LiveScene:
     def handle(self, event: Event) -> None:
         """Buffer a State or Command; log anything else at once."""
         if isinstance(event, Rejected):
-            self.health.error(log, f"rejected a {event.topic} payload: {event.error}", "rejected")
+            self.health.reject(log, event.topic, f"rejected a {event.topic} payload: {event.error}")
             return
         if not isinstance(event, Received):
             return

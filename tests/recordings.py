@@ -34,37 +34,39 @@ from protocol.messages import Command, GainSchedule, Goal, Header, NodeState, Op
 from tloc_core.optimiser import warm_up
 
 ROBOT = "doggy"
+RUN_ID = MemoryBus.run_id
+"""The run of every sample and of the in-process run; the recorder processes started here record it."""
 
 
 # ------------------------------------------------------------------ samples
 
 def state(k: int, sequence: int | None = None, robot: str = ROBOT) -> State:
     """State(k) from "plant" with recognisable numbers."""
-    return State(header=Header(robot=robot, publisher="plant", sequence=k if sequence is None else sequence), tick=k,
+    return State(header=Header(robot=robot, publisher="plant", sequence=k if sequence is None else sequence, run_id=RUN_ID), tick=k,
                  sim_time_ns=k * 1_000_000, x=np.arange(12) * 0.1 + k, bat_position=np.full(3, 0.5 * k),
                  bat_velocity=np.full(3, -1.0 * k))
 
 
 def command(k: int, torque: tuple[float, float, float] = (1.0, -2.0, 0.25), schedule: int = 1) -> Command:
-    return Command(header=Header(robot=ROBOT, publisher="firmware", sequence=k), tick=k, torque=np.array(torque),
+    return Command(header=Header(robot=ROBOT, publisher="firmware", sequence=k, run_id=RUN_ID), tick=k, torque=np.array(torque),
                    gain_schedule_id=schedule)
 
 
 def gains(first_tick: int, horizon: int, schedule: int, sequence: int = 0) -> GainSchedule:
     rng = np.random.default_rng(schedule)
-    return GainSchedule(header=Header(robot=ROBOT, publisher="optimiser", sequence=sequence), id=schedule,
+    return GainSchedule(header=Header(robot=ROBOT, publisher="optimiser", sequence=sequence, run_id=RUN_ID), id=schedule,
                         first_tick=first_tick, gains=rng.standard_normal((horizon, 3, 13)),
                         forecast=rng.standard_normal((horizon + 1, 12)), goal_id=1,
                         timing=OptimiserTiming(forecast_ms=1, linearise_ms=1, discretise_ms=1, dp_ms=1, total_ms=4))
 
 
 def status(node: str, sim_time_ns: int, sequence: int = 0) -> Status:
-    return Status(header=Header(robot=ROBOT, publisher=node, sequence=sequence), node=node, state=NodeState.RUNNING,
+    return Status(header=Header(robot=ROBOT, publisher=node, sequence=sequence, run_id=RUN_ID), node=node, state=NodeState.RUNNING,
                   sim_time_ns=sim_time_ns, counters={"ticks": 3})
 
 
 def goal() -> Goal:
-    return Goal(header=Header(robot=ROBOT, publisher="goal", sequence=0), id=1, position=np.array([0.0, 0.0, 1.9]),
+    return Goal(header=Header(robot=ROBOT, publisher="goal", sequence=0, run_id=RUN_ID), id=1, position=np.array([0.0, 0.0, 1.9]),
                 velocity=np.array([5.0, 0.0, 0.0]), hit_time_ns=300_000_000, q_p=1.0, q_v=1.0, q_vib=0.0, r_tau=0.0)
 
 
@@ -83,7 +85,7 @@ class FakeClock:
 def bus_session(robot: str, connect: tuple[str, ...] = (), subscribe: tuple[str, ...] = ("status",),
            port: int | None = None) -> ZenohTransport:
     """A test-side Zenoh session on loopback that watches liveliness."""
-    config = BusConfig(robot=robot, listen=(f"tcp/127.0.0.1:{port or free_port()}",), connect=connect)
+    config = BusConfig(robot=robot, listen=(f"tcp/127.0.0.1:{port or free_port()}",), connect=connect, run_id=RUN_ID)
     return ZenohTransport(config, "tester", subscribe=subscribe, watch=True)
 
 
@@ -113,7 +115,8 @@ def recorder_status(counter: str, at_least: int) -> Callable[[Event], bool]:
 def running_recorder(robot: str, path: Path, *extra: str) -> Iterator[tuple[subprocess.Popen, str, ZenohTransport]]:
     """A recorder process listening on its own port, alive (token seen); its process, endpoint and a tester session."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    argv = [sys.executable, "-m", "nodes.recorder", "--robot", robot, "--listen", endpoint, "--file", str(path), *extra]
+    argv = [sys.executable, "-m", "nodes.recorder", "--robot", robot, "--listen", endpoint, "--file", str(path),
+            "--run-id", str(RUN_ID), *extra]
     with processes(argv) as (recorder,):
         bus = bus_session(robot, connect=(endpoint,))
         try:
@@ -137,7 +140,8 @@ def record_lockstep_run(tmp: Path, scenario: str) -> tuple[Path, dict, str]:
     path = tmp / f"{scenario}.mcap"
     with running_recorder(robot, path, "--scenario", scenario) as (recorder, endpoint, _):
         # Every node connects to the recorder directly: through gossip alone its first messages could miss it.
-        with launched(tmp, "--scenario", scenario, "--no-record", "--connect", endpoint, robot=robot) as run:
+        with launched(tmp, "--scenario", scenario, "--no-record", "--connect", endpoint, "--run-id", str(RUN_ID),
+                      robot=robot) as run:
             code = run.wait(timeout=300)
             assert code == 0, f"expected launch.py to exit 0, got {code}:\n{run.output}"
         code, output = stop(recorder)
@@ -168,7 +172,7 @@ def _key(topic: str, payload: bytes) -> str:
 @cache
 def recorder_metadata() -> dict[str, str]:
     """The "tloc.run" record as the recorder node writes it (scenario, robot, the parameter TOML, versions, …)."""
-    return run_metadata("c", ROBOT, "zstd")
+    return run_metadata("c", ROBOT, "zstd", RUN_ID)
 
 
 @cache
@@ -182,6 +186,14 @@ def run_scenario(name: str = "c") -> tuple[Recorded, ...]:
     return tuple(Recorded(_key(topic, payload), payload) for topic, payload in recorder.inbox)
 
 
+def as_robot(recorded: Recorded, robot: str) -> bytes:
+    """A recorded payload with ``robot`` in its header, for a key of that robot: nodes reject a header
+    that names another robot than the key."""
+    message = keys.parse_key(recorded.key).message_class._PB.FromString(recorded.payload)
+    message.header.robot = robot
+    return message.SerializeToString(deterministic=True)
+
+
 def write_recording(path: Path, records: tuple[Recorded, ...] | None = None, *, garbage: int = 0,
                     chunk_bytes: int = 64 * 1024) -> Path:
     """An MCAP file of ``records`` (default: the scenario c run), written by the recorder's McapRecorder.
@@ -192,7 +204,7 @@ def write_recording(path: Path, records: tuple[Recorded, ...] | None = None, *, 
     records = run_scenario() if records is None else records
     garbage_records = (Recorded(f"{keys.PREFIX}/{ROBOT}/state", b"\x07garbage"),) * garbage
     with path.open("wb") as stream:
-        recorder = McapRecorder(stream, metadata=recorder_metadata(), chunk_bytes=chunk_bytes)
+        recorder = McapRecorder(stream, metadata=recorder_metadata(), chunk_bytes=chunk_bytes, run_id=RUN_ID)
         for i, r in enumerate((*records, *garbage_records)):
             recorder.record(r.key, r.payload, WALL_START_NS + 1000 * i)
         recorder.finish()

@@ -12,6 +12,7 @@ import os
 import signal
 import subprocess
 import sys
+import secrets
 import time
 import uuid
 from contextlib import contextmanager
@@ -49,11 +50,14 @@ class Run:
     def __init__(self, tmp: Path, *args: str, robot: str | None = None, port: int | None = None) -> None:
         self.robot = robot or unique_robot()
         self.port = port or free_port()
+        # The run id launch gives every node, known to the test (to talk to the run), unless the test gives one.
+        self.run_id = int(args[args.index("--run-id") + 1]) if "--run-id" in args else secrets.randbits(63) + 1
+        run_args = () if "--run-id" in args else ("--run-id", str(self.run_id))
         self.run_dir = tmp / f"run-{self.robot}"
         self.json_path = tmp / f"{self.robot}.json"
         self.argv = [sys.executable, str(ROOT / "launch.py"), "--robot", self.robot, "--port", str(self.port),
                      "--run-dir", str(self.run_dir), "--recordings", str(tmp), "--json", str(self.json_path),
-                     "--no-progress", *args]
+                     "--no-progress", *run_args, *args]
         self.process = subprocess.Popen(self.argv, cwd=ROOT, env=env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                                         text=True, start_new_session=True)
         self.output = ""

@@ -22,7 +22,7 @@ from nodes.run.scenarios import scenario
 from protocol import keys
 from protocol import messages as msg
 from protocol import tloc_pb2 as pb
-from recordings import ROBOT, run_scenario, write_recording
+from recordings import ROBOT, RUN_ID, run_scenario, write_recording
 
 ROOT = Path(__file__).resolve().parent.parent
 CPUS = sorted(os.sched_getaffinity(0))
@@ -128,7 +128,7 @@ def test_the_monitor_reads_the_same_result_from_the_recording_as_from_the_bus(tm
         topic = keys.parse_key(r.key)
         live.handle(Received(topic.topic, topic.message_class.decode(r.payload)))
     read = RunMonitor(sc, sc.goal_ticks(), sc.end_tick)
-    read.take_recording(write_recording(tmp_path / "c.mcap", garbage=3), ROBOT)
+    read.take_recording(write_recording(tmp_path / "c.mcap", garbage=3), ROBOT, RUN_ID)
     assert read.complete and live.complete and read.rejected == 0  # garbage stays on the rejected channel
     assert goal_results(read) == goal_results(live)
     np.testing.assert_array_equal(read.peak_torque, live.peak_torque)

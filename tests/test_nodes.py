@@ -1,5 +1,7 @@
 """Node logic through the in-memory transport: no sessions, real encode/decode."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -272,16 +274,70 @@ def _garbage_payloads():
     }
 
 
-@pytest.mark.parametrize("kind", list(_garbage_payloads()))
+RUN = MemoryBus().run_id  # every MemoryStack's run
+
+
+def _pb(message: msg.Message, **changes) -> bytes:
+    """A well-formed message of this run, with protobuf fields set beyond what the dataclass allows."""
+    m = type(message)._PB.FromString(message.encode())
+    for name, value in changes.items():
+        target = m.header if name in ("robot", "run_id") else m
+        setattr(target, name, value)
+    return m.SerializeToString()
+
+
+def _hostile_payloads() -> dict[str, dict[str, bytes]]:
+    """Per kind, per topic: well-formed payloads of this run that a node must reject, not act on."""
+    ours = msg.Header(robot="doggy", publisher="x", sequence=0, run_id=RUN)
+    state = msg.State(header=ours, tick=0, sim_time_ns=0, x=np.zeros(12), bat_position=np.zeros(3), bat_velocity=np.zeros(3))
+    goal = msg.Goal(header=ours, id=1, position=np.zeros(3), velocity=np.zeros(3), hit_time_ns=200_000_000,
+                    q_p=1.0, q_v=1.0, q_vib=1.0, r_tau=1.0)
+    samples = {
+        "state": state, "update_state": state,
+        "command": msg.Command(header=ours, tick=0, torque=np.zeros(3), gain_schedule_id=0),
+        "gains": dataclasses.replace(_schedule(0, N=2), header=ours),
+        "goal": goal,
+        "disturbance": msg.Disturbance(header=ours, torque=np.zeros(3), start_ns=0),
+        "clock": msg.Clock(header=ours, tick=0, sim_time_ns=0),
+        "status": msg.Status(header=ours, node="plant", state=msg.NodeState.RUNNING, sim_time_ns=0),
+    }
+    huge = {"state": "tick", "update_state": "tick", "command": "tick", "gains": "first_tick", "clock": "tick",
+            "goal": "hit_time_ns", "disturbance": "start_ns", "status": "sim_time_ns"}
+    return {
+        "tick or time 2**64-1 or 2**63-1": {t: _pb(m, **{huge[t]: 2**63 - 1 if huge[t].endswith("_ns") else 2**64 - 1})
+                                            for t, m in samples.items()},
+        "header naming another robot": {t: _pb(m, robot="evil") for t, m in samples.items()},
+        "header of this run, non-canonical": {t: _pb(m, run_id=RUN + 1) + msg.header_tail(RUN) for t, m in samples.items()},
+    }
+
+
+def _bad_kinds() -> dict[str, dict[str, bytes]]:
+    """Garbage of every kind as it comes (no run: dropped before decoding) and ending with this run's id
+    (decoded, rejected), and the hostile well-formed payloads."""
+    garbage = _garbage_payloads()
+    kinds = {f"{kind}, foreign": {t: p for t in keys.TOPIC_MESSAGES} for kind, p in garbage.items()}
+    kinds |= {f"{kind}, this run's id": {t: p + msg.header_tail(RUN) for t in keys.TOPIC_MESSAGES} for kind, p in garbage.items()}
+    return kinds | _hostile_payloads()
+
+
+@pytest.mark.parametrize("kind", list(_bad_kinds()))
 def test_every_node_rejects_bad_payloads_and_keeps_running(params, kind):
-    payload = _garbage_payloads()[kind]
+    """Every topic of every node gets the payload once: each is dropped (foreign) or rejected, counted,
+    and the run still completes with the undisturbed result."""
+    payloads = _bad_kinds()[kind]
     stack = MemoryStack(scenario("a"))
-    for topic in keys.TOPIC_MESSAGES:
+    for topic, payload in payloads.items():
         stack.bus.inject(topic, payload)
     stack.run()
-    for state in (stack.plant, stack.firmware, stack.optimiser):
-        assert state.health.counters["rejected"] >= 1, (kind, state.health.node)
+    foreign = kind.endswith("foreign")
+    for transport, state in ((stack.tp, stack.plant), (stack.tf, stack.firmware), (stack.to, stack.optimiser), (stack.tg, stack.goal)):
+        dropped = sum(n for key, n in transport.counters.items() if key.startswith("foreign."))
+        rejected = getattr(state, "health", None) and state.health.counters["rejected"]
+        assert (dropped, rejected or 0) == ((len(transport.subscriptions), 0) if foreign else (0, len(transport.subscriptions))) \
+            or state is stack.goal, (kind, transport.node, dropped, rejected)
     assert stack.plant.done and len(stack.states_at) == 1  # and the run completed
+    reference = MemoryStack(scenario("a")).run()
+    np.testing.assert_array_equal(stack.states_at[300], reference.states_at[300])
 
 
 def test_rejected_event_names_the_field():

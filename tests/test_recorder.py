@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import datetime as dt
 import subprocess
 import sys
@@ -17,12 +18,12 @@ from mcap_protobuf.decoder import DecoderFactory
 from nodes.logs.mcap_file import RUN_METADATA, RecordingFile, topic_suffix
 from nodes.recorder import McapRecorder, create_file, default_path, run_metadata
 from protocol import keys
-from protocol.messages import State
+from protocol.messages import State, header_tail
 from stack import ROOT, unique_robot
 
 pytestmark = pytest.mark.timeout(300)
 
-from recordings import FakeClock, command, gains, goal, record_lockstep_run, recorder_status, running_recorder, state, status, stop, wait_for
+from recordings import RUN_ID, FakeClock, command, gains, goal, record_lockstep_run, recorder_status, running_recorder, state, status, stop, wait_for
 
 
 # ------------------------------------------------------------------ without the bus
@@ -143,9 +144,18 @@ def test_records_the_bus_and_finishes_the_file_on_sigterm(tmp_path):
     with running_recorder(robot, path, "--scenario", "unit", "--compression", "lz4") as (recorder, _, bus):
         for message in sent:
             bus.publish("state", message)
-        bus.session.put(keys.state(robot), b"\x08\x01garbage")
-        bus.session.put(f"tloc/{robot}/nonsense", b"x")
-        wait_for(bus, recorder_status("rejected", 2), "a recorder Status counting 2 rejected payloads", watch=(recorder,))
+        tail = header_tail(RUN_ID)
+        bus.session.put(keys.state(robot), b"\x08\x01garbage" + tail)
+        bus.session.put(f"tloc/{robot}/nonsense", b"x" + tail)
+        bus.session.put(keys.state(robot), dataclasses.replace(sent[0], header=dataclasses.replace(
+            sent[0].header, robot="evil")).encode())  # this run's, but another robot's header on this robot's key
+        other_run = dataclasses.replace(sent[1], header=dataclasses.replace(sent[1].header, run_id=RUN_ID + 1))
+        for _ in range(3):
+            bus.session.put(keys.state(robot), other_run.encode())
+            bus.session.put(keys.goal(robot), b"\x07junk")
+        wait_for(bus, recorder_status("rejected", 3), "a recorder Status counting 3 rejected payloads", watch=(recorder,))
+        wait_for(bus, recorder_status("foreign.state", 3), "a recorder Status counting 3 foreign states", watch=(recorder,))
+        wait_for(bus, recorder_status("foreign.goal", 3), "a recorder Status counting 3 foreign goals", watch=(recorder,))
         wait_for(bus, recorder_status("state.messages", len(sent)), "a recorder Status counting 20 states",
                  watch=(recorder,))
         code, output = stop(recorder)
@@ -158,10 +168,12 @@ def test_records_the_bus_and_finishes_the_file_on_sigterm(tmp_path):
         metadata = {m.name: m.metadata for m in reader.iter_metadata()}
     assert summary is not None and summary.chunk_indexes, "expected a finished file with summary and chunk index"
     assert [data for topic, data in records if topic == keys.state(robot)] == [m.encode() for m in sent]
-    assert [data for topic, data in records if topic.endswith("/rejected")].count(b"x") == 1
+    assert [data for topic, data in records if topic.endswith("/rejected")].count(b"x" + tail) == 1
+    assert len([data for topic, data in records if topic == keys.state(robot) + "/rejected"]) == 2  # garbage, 'evil'
+    assert other_run.encode() not in [data for _, data in records] and not any(data == b"\x07junk" for _, data in records)
     assert any(topic == keys.status(robot, "recorder") for topic, _ in records), "expected the recorder's own Status"
     run = metadata[RUN_METADATA]
-    assert (run["scenario"], run["robot"], run["compression"]) == ("unit", robot, "lz4")
+    assert (run["scenario"], run["robot"], run["compression"], run["run_id"]) == ("unit", robot, "lz4", str(RUN_ID))
 
 
 def test_sigkill_leaves_a_file_that_reads_up_to_the_last_flushed_chunk(tmp_path):

@@ -76,6 +76,26 @@ def listening(robot: str) -> Iterator[tuple[str, list[tuple[str, bytes]]]]:
         bus.close()
 
 
+REPLAY_RUN = 4242
+
+
+def body(key: str, data: bytes) -> bytes:
+    """A payload without its header: what replay publishes as recorded (it re-stamps the header)."""
+    message = keys.parse_key(key).message_class._PB.FromString(data)
+    message.ClearField("header")
+    return message.SerializeToString(deterministic=True)
+
+
+def assert_replay_headers(received: list[tuple[str, bytes]], robot: str) -> None:
+    """Every replayed message is replay's: the key's robot, publisher "replay", its run id, 0, 1, … per key."""
+    sequences: dict[str, list[int]] = {}
+    for key, data in received:
+        header = keys.parse_key(key).message_class.decode(data).header
+        assert (header.robot, header.publisher, header.run_id) == (robot, "replay", REPLAY_RUN), (key, header)
+        sequences.setdefault(key, []).append(header.sequence)
+    assert all(sorted(s) == list(range(len(s))) for s in sequences.values()), sequences
+
+
 def replay_cli(*args: str, timeout_s: float = 120.0) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "nodes.replay", *args], cwd=ROOT, capture_output=True, text=True,
                           timeout=timeout_s)
@@ -172,11 +192,13 @@ def test_replays_the_recorded_bytes_on_another_robot(tmp_path):
                 if key in ("tloc/doggy/state", "tloc/doggy/gains") and data != GARBAGE]
     with listening(robot) as (endpoint, received):
         done = replay_cli(str(tmp_path / "run.mcap"), "--rate", "20", "--topics", "state,gains", "--robot", robot,
-                          "--connect", endpoint)
+                          "--connect", endpoint, "--run-id", str(REPLAY_RUN))
         wait_until(lambda: len(received) >= len(expected) + 10)  # and 10 clock ticks
     assert done.returncode == 0, done.stderr
     replayed = [(key, data) for key, data in received if not key.endswith("/clock")]
-    assert sorted(replayed) == sorted(expected), "expected the recorded bytes of state and gains, unchanged"
+    assert sorted((key, body(key, data)) for key, data in replayed) == sorted((key, body(key, data)) for key, data in expected), \
+        "expected the recorded state and gains, unchanged but for the header"
+    assert_replay_headers(received, robot)
     clocks = [Clock.decode(data) for key, data in received if key == keys.clock(robot)]
     assert sorted(c.tick for c in clocks) == list(range(10))
     assert all(c.sim_time_ns == c.tick * MS and c.header.publisher == "replay" for c in clocks)
@@ -194,15 +216,15 @@ def test_a_file_cut_short_replays_up_to_its_end_with_a_warning(tmp_path):
         wait_until(lambda: sum(key.endswith("/state") for key, _ in received) >= 4)
     assert done.returncode == 0, done.stderr
     assert "cut short" in done.stderr, f"expected a warning about the missing end, got:\n{done.stderr}"
-    states = [data for key, data in received if key == keys.state(robot)]
-    assert states == [data for key, data, _ in run[:12] if key == "tloc/doggy/state" and data != GARBAGE]
+    states = [body(key, data) for key, data in received if key == keys.state(robot)]
+    assert states == [body(key, data) for key, data, _ in run[:12] if key == "tloc/doggy/state" and data != GARBAGE]
 
 
 def test_loop_starts_again_until_stopped(tmp_path):
     run = synthetic_run()
     write_recording(tmp_path / "run.mcap", run)
     robot = unique_robot()
-    states = [data for key, data, _ in run if key == "tloc/doggy/state" and data != GARBAGE]
+    states = [body(key, data) for key, data, _ in run if key == "tloc/doggy/state" and data != GARBAGE]
     with listening(robot) as (endpoint, received):
         argv = [sys.executable, "-m", "nodes.replay", str(tmp_path / "run.mcap"), "--loop", "--rate", "10",
                 "--topics", "state", "--robot", robot, "--connect", endpoint]
@@ -211,7 +233,7 @@ def test_loop_starts_again_until_stopped(tmp_path):
             replaying.send_signal(signal.SIGTERM)
             output, _ = replaying.communicate(timeout=30)
     assert replaying.returncode == 0, f"expected exit 0 on SIGTERM, got {replaying.returncode}:\n{output}"
-    replayed = [data for key, data in received if key == keys.state(robot)]
+    replayed = [body(key, data) for key, data in received if key == keys.state(robot)]
     assert len(replayed) >= 3 * len(states), f"expected at least 3 passes of {len(states)} states, got {len(replayed)}"
     assert replayed[: 3 * len(states)] == 3 * states
 
@@ -219,7 +241,8 @@ def test_loop_starts_again_until_stopped(tmp_path):
 # ------------------------------------------------------------------ --verify
 
 def firmware_argv(robot: str, endpoint: str) -> list[str]:
-    return [sys.executable, "-m", "nodes.firmware", "--robot", robot, "--listen", endpoint]
+    """A firmware that follows the replay: started with its run id."""
+    return [sys.executable, "-m", "nodes.firmware", "--robot", robot, "--listen", endpoint, "--run-id", str(REPLAY_RUN)]
 
 
 def tamper(source: Path, target: Path, tick: int) -> None:
@@ -242,7 +265,8 @@ def verify_against_fresh_firmware(recording: Path) -> subprocess.CompletedProces
     robot = unique_robot()  # a new bus: its own robot name and port
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     with processes(firmware_argv(robot, endpoint)):
-        return replay_cli(str(recording), "--verify", "--robot", robot, "--connect", endpoint, timeout_s=180)
+        return replay_cli(str(recording), "--verify", "--robot", robot, "--connect", endpoint, "--run-id", str(REPLAY_RUN),
+                          timeout_s=180)
 
 
 def test_verify_a_lockstep_recording_against_a_live_firmware(tmp_path):

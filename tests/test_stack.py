@@ -13,6 +13,7 @@ from memory_stack import MemoryStack
 from nodes.logs.mcap_file import RecordingFile
 from nodes.run.scenarios import scenario
 from nodes.bus.transport import BusConfig, ZenohTransport
+from protocol import keys
 from protocol import tloc_pb2 as pb
 from protocol import messages as msg
 from stack import ROOT, env, launched, processes, unique_robot
@@ -39,7 +40,8 @@ def _started(run):
 
 def _bus(run) -> ZenohTransport:
     """A test-side session on the run's bus (connects to launch's endpoint)."""
-    return ZenohTransport(BusConfig(robot=run.robot, listen=(f"tcp/127.0.0.1:{free_port()}",), connect=(run.endpoint,)), "tester")
+    return ZenohTransport(BusConfig(robot=run.robot, listen=(f"tcp/127.0.0.1:{free_port()}",), connect=(run.endpoint,),
+                                    run_id=run.run_id), "tester")
 
 
 @pytest.mark.parametrize("name", ["a", "c"])
@@ -137,25 +139,66 @@ def _bad_payloads() -> list[bytes]:
     return [b"\x00\xffgarbage\x13", wrong_version.SerializeToString(), good[:-3], nan.SerializeToString()]
 
 
+def _hostile(robot: str, run_id: int) -> dict[str, list[bytes]]:
+    """Per topic, well-formed messages of this run that no node may act on: ticks 2**64-1, T = 2**63-1 ns,
+    a header naming another robot; and a Status of a node that is not the run's."""
+    from flood import foreign_messages
+
+    def changed(data: bytes, topic: str, **fields) -> bytes:
+        m = keys.TOPIC_MESSAGES[topic]._PB.FromString(data)
+        for name, value in fields.items():
+            setattr(m.header if name == "robot" else m, name, value)
+        return m.SerializeToString()
+
+    ours = foreign_messages(robot, run_id)  # well-formed, of this run
+    huge = {"state": "tick", "update_state": "tick", "command": "tick", "gains": "first_tick", "clock": "tick",
+            "goal": "hit_time_ns", "disturbance": "start_ns", "status": "sim_time_ns"}
+    return {topic: [changed(data, topic, **{huge[topic]: 2**63 - 1 if huge[topic].endswith("_ns") else 2**64 - 1}),
+                    changed(data, topic, robot="evil")] for topic, data in ours.items()}
+
+
 def test_bad_messages_to_every_topic_of_a_running_stack(tmp_path):
-    """Garbage, wrong version, truncated and NaN payloads on every key: logged, counted, nothing crashes or changes."""
+    """Garbage, wrong version, truncated and NaN payloads on every key, as they come (another run's, or none) and
+    ending with this run's id; ticks of 2**64-1, a goal at T = 2**63-1 ns, headers naming another robot; forged
+    Status: dropped or rejected, counted, no node dies, launch's table and the result do not change."""
     with launched(tmp_path, "--scenario", "batting") as run:
         _wait_for(lambda: _started(run), what="the run to start")
         tester = _bus(run)
+        tail = msg.header_tail(run.run_id)
+        forged = msg.Status(header=msg.Header(robot=run.robot, publisher="plant", sequence=0, run_id=run.run_id),
+                            node="forged", state=msg.NodeState.FAILED, sim_time_ns=0, counters={"ticks": 1})
+        impostor = msg.Status(header=msg.Header(robot=run.robot, publisher="tester", sequence=0, run_id=run.run_id),
+                              node="plant", state=msg.NodeState.FAILED, sim_time_ns=0, counters={"ticks": 1})
         try:
-            keys = [f"tloc/{run.robot}/{t}" for t in ("state", "command", "gains", "goal", "disturbance", "clock")]
-            keys += [f"tloc/{run.robot}/status/forged"]
+            time.sleep(1.0)  # until the tester's session has learnt every subscriber (puts before that are lost)
+            topics = ("state", "update_state", "command", "gains", "goal", "disturbance", "clock")
+            hostile = _hostile(run.robot, run.run_id)
             for _ in range(3):
-                for key in keys:
+                for topic in (*topics, "status"):
+                    key = f"tloc/{run.robot}/status/forged" if topic == "status" else f"tloc/{run.robot}/{topic}"
                     for payload in _bad_payloads():
                         tester.session.put(key, payload)
+                        tester.session.put(key, payload + tail)
+                    for payload in hostile[topic]:
+                        tester.session.put(key, payload)
+                tester.session.put(f"tloc/{run.robot}/status/forged", forged.encode())
+                tester.session.put(f"tloc/{run.robot}/status/plant", impostor.encode())
                 time.sleep(0.2)
         finally:
             tester.close()
         assert run.wait() == 0, run.output
         r = run.result()["batting"]
-    for node in ("plant", "firmware", "optimiser"):
-        assert r["nodes"][node]["counters"]["rejected"] >= 4, node
+    subscribed = {"plant": 4, "firmware": 3, "optimiser": 3}  # command, disturbance, clock, status / state, gains, status / ...
+    for node, n in subscribed.items():
+        counters = r["nodes"][node]["counters"]
+        # Per subscribed topic and round: 4 bad payloads ending with this run's id, 2 hostile ones (status: 2 forged
+        # ones more, which are well-formed: a node only notes that it hears them).
+        assert counters["rejected"] >= 3 * 6 * n - 3 * 2, (node, counters)
+        assert sum(v for k, v in counters.items() if k.startswith("foreign.")) >= 3 * 4 * n, (node, counters)
+        assert r["exit_codes"][node] == 0
+    assert set(r["nodes"]) == {"plant", "firmware", "optimiser", "recorder"}, r["nodes"].keys()  # no "forged"
+    assert r["nodes"]["plant"]["counters"]["ticks"] == scenario("batting").end_tick  # not the impostor's 1
+    assert r["foreign_status_ignored"] >= 6
     # Nothing lost: the run equals the undisturbed node logic bit for bit.
     reference = MemoryStack(scenario("batting")).run()
     for goal in r["goals"]:
@@ -187,7 +230,8 @@ def test_disturb_command_against_a_running_stack(tmp_path):
         _wait_for(lambda: _started(run), what="the run to start")
         out = subprocess.run(
             [sys.executable, "-m", "nodes.disturb", "--torque", "5", "0", "1", "--at", "2.0", "--until", "2.1",
-             "--robot", run.robot, "--connect", run.endpoint, "--listen", f"tcp/127.0.0.1:{free_port()}"],
+             "--robot", run.robot, "--connect", run.endpoint, "--listen", f"tcp/127.0.0.1:{free_port()}",
+             "--run-id", str(run.run_id)],
             cwd=ROOT, env=env(), capture_output=True, text=True, timeout=60,
         )
         assert out.returncode == 0, out.stdout + out.stderr
@@ -203,7 +247,8 @@ def test_nodes_find_each_other_only_through_configured_endpoints(tmp_path, param
     py = [sys.executable, "-m"]
 
     def join():
-        return ["--robot", robot, "--connect", f"tcp/127.0.0.1:{hub}", "--listen", f"tcp/127.0.0.1:{free_port()}"]
+        return ["--robot", robot, "--connect", f"tcp/127.0.0.1:{hub}", "--listen", f"tcp/127.0.0.1:{free_port()}",
+                "--run-id", "7"]
 
     argvs = [
         [*py, "nodes.plant", *join(), "--scenario", "a"],
@@ -251,7 +296,8 @@ def test_launch_bad_arguments(args, message):
 
 
 def test_disturb_bad_input():
-    out = subprocess.run([sys.executable, "-m", "nodes.disturb", "--torque", "nan", "0", "0", "--robot", unique_robot()],
+    out = subprocess.run([sys.executable, "-m", "nodes.disturb", "--torque", "nan", "0", "0", "--robot", unique_robot(),
+                          "--run-id", "1"],
                          cwd=ROOT, env=env(), capture_output=True, text=True, timeout=60)
     assert out.returncode == 2 and "--torque: expected 3 finite numbers" in out.stderr
 
@@ -267,3 +313,70 @@ def test_launch_with_live_viewer_saves_a_complete_rerun_file(tmp_path):
     assert blueprints == 1
     Path(r["rerun_file"]).unlink()
     Path(r["recording"]).unlink()
+
+
+_UNDISTURBED: dict[str, dict] = {}
+
+
+def _undisturbed(params, name: str) -> dict:
+    if name not in _UNDISTURBED:
+        _UNDISTURBED[name] = run_experiment(params, name)
+    return _UNDISTURBED[name]
+
+
+def _assert_undisturbed(r: dict, expected: dict) -> None:
+    """Bit for bit the in-process run: final state, reached position and velocity, and the peak torque."""
+    np.testing.assert_array_equal(r["final_state"], expected["final_state"])
+    np.testing.assert_array_equal(r["peak_torque_nm"], expected["peak_torque_nm"])
+    for field in ("reached_position_m", "reached_velocity_mps"):  # computed from the state here and there: an ulp apart
+        np.testing.assert_allclose(r[field], expected[field], rtol=0, atol=1e-12, err_msg=field)
+    assert r["completed"] and r["failed_nodes"] == []
+
+
+@pytest.fixture(scope="module")
+def recording_of_a(tmp_path_factory) -> Path:
+    """A recording of scenario a (launch records by default), for replays onto other runs."""
+    tmp = tmp_path_factory.mktemp("recorded")
+    with launched(tmp, "--scenario", "a") as run:
+        assert run.wait() == 0, run.output
+        return Path(run.result()["a"]["recording"])
+
+
+@pytest.mark.parametrize("topics", ["status", "all"])
+def test_a_replay_onto_a_starting_stack_does_not_drive_it(tmp_path, params, recording_of_a, topics):
+    """A recording replayed in a loop on the robot of a stack that is starting (every node connects to the replay):
+    its Clock, its plant's RUNNING Status, its goals, states, commands are another run's, so no node takes them;
+    the run is the undisturbed one and launch exits 0 because its goals were reached."""
+    robot, port = unique_robot(), free_port()
+    replay = [sys.executable, "-m", "nodes.replay", str(recording_of_a), "--loop", "--rate", "2", "--robot", robot,
+              "--listen", f"tcp/127.0.0.1:{port}", *(["--topics", topics] if topics != "all" else [])]
+    with processes(replay) as (replaying,):
+        with launched(tmp_path, "--scenario", "a", "--connect", f"tcp/127.0.0.1:{port}", robot=robot) as run:
+            assert run.wait() == 0, run.output
+            r = run.result()["a"]
+        assert replaying.poll() is None, "expected the replay to be still looping"
+    _assert_undisturbed(r, _undisturbed(params, "a"))
+    for node in ("plant", "firmware", "optimiser", "recorder"):
+        foreign = sum(v for k, v in r["nodes"][node]["counters"].items() if k.startswith("foreign."))
+        assert foreign > 0, (node, r["nodes"][node]["counters"])  # the replay reached it, and was dropped
+    assert r["launch_bus_counters"].get("foreign.status", 0) > 0
+
+
+def test_a_flood_on_every_key_changes_nothing(tmp_path, params):
+    """≈ 3 000 payloads/s (random bytes, and well-formed messages of another run) on every key of a lockstep run:
+    each is dropped for a few bytes' test, the result is bit for bit the undisturbed one, the logs stay small."""
+    robot, port = unique_robot(), free_port()
+    flood = [sys.executable, str(ROOT / "tests" / "flood.py"), "--robot", robot, "--listen", f"tcp/127.0.0.1:{port}",
+             "--rate", "300", "--seconds", "120"]
+    with processes(flood) as (flooding,):
+        assert flooding.stdout.readline().strip() == "flooding"
+        with launched(tmp_path, "--scenario", "c", "--connect", f"tcp/127.0.0.1:{port}", robot=robot) as run:
+            assert run.wait() == 0, run.output
+            r = run.result()["c"]
+            logs = {node: len(run.log(node)) for node in ("plant", "firmware", "optimiser", "goal", "recorder")}
+        assert flooding.poll() is None, "expected the flood to last the whole run"
+    _assert_undisturbed(r, _undisturbed(params, "c"))
+    for node in ("plant", "firmware", "optimiser", "recorder"):
+        foreign = sum(v for k, v in r["nodes"][node]["counters"].items() if k.startswith("foreign."))
+        assert foreign > 1000, (node, r["nodes"][node]["counters"])
+    assert max(logs.values()) < 20_000, logs  # a line per second at most for the drops, not one per payload

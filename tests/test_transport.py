@@ -71,12 +71,12 @@ def test_a_gated_subscriber_on_a_real_session_is_woken_only_by_what_it_wants():
     sender = ZenohTransport(BusConfig(robot="gated", listen=(), connect=(f"tcp/127.0.0.1:{port}",)), "plant")
     try:
         deadline = time.monotonic() + 10
-        while not receiver.gated.get("state") and time.monotonic() < deadline:  # until the sessions have met
+        while not receiver.counters.get("gated.state") and time.monotonic() < deadline:  # until the sessions have met
             sender.publish("state", _state(1))
             time.sleep(0.05)
         while receiver.receive(0.2) is not None:
             pass
-        before = receiver.gated["state"]
+        before = receiver.counters["gated.state"]
         for tick in range(100, 201):
             sender.publish("state", _state(tick))
         for payload in (b"\x00\xffgarbage", _wrong_version(101), _nan_state(150)):
@@ -87,7 +87,7 @@ def test_a_gated_subscriber_on_a_real_session_is_woken_only_by_what_it_wants():
         assert received == [100, 150, 200]
         assert len(rejected) == 3 and any("schema_version" in e.error for e in rejected)
         assert any("finite" in e.error for e in rejected)
-        assert receiver.gated["state"] - before == 98  # the other 98 states never reached the loop
+        assert receiver.counters["gated.state"] - before == 98  # the other 98 states never reached the loop
     finally:
         sender.close()
         receiver.close()

@@ -28,7 +28,7 @@ from rerun.chunk import RrdReader
 from nodes.bus.transport import BusConfig, PeerAlive, Received, ZenohTransport
 from protocol import keys
 
-from recordings import decoded, run_scenario, write_recording  # the shared in-process run
+from recordings import as_robot, decoded, run_scenario, write_recording  # the shared in-process run
 from stack import ROOT, free_port
 
 POLICIES = 6  # scenario c: one policy per 50 ms update before T = 0.3 s
@@ -214,7 +214,7 @@ def test_viewer_records_a_live_run(bus, processes, tmp_path):
     for r in records:
         topic = keys.parse_key(r.key)
         if topic.topic in pubs and (topic.topic != "status" or topic.node == "optimiser"):
-            pubs[topic.topic].put(r.payload)
+            pubs[topic.topic].put(as_robot(r, bus.robot))
             sent[topic.topic] += 1
     pubs["state"].put(b"\x07garbage")  # counted as rejected, and logged nowhere
     # The viewer's Status says when it has everything: no sleep that a slow machine could outlast.

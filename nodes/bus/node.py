@@ -28,6 +28,8 @@ __all__ = [
     "install_stop_handler",
     "StopRequested",
     "node_parser",
+    "parse_run_node_args",
+    "IdleTimer",
     "check_finite_vector",
     "Heartbeat",
     "housekeeping",
@@ -60,6 +62,7 @@ class NodeHealth:
     state: NodeState = NodeState.STARTING
     counters: Counter = field(default_factory=Counter)
     last_error: str = ""
+    _rejections: dict[str, list] = field(default_factory=dict, repr=False)  # topic -> [unlogged count, next log time]
 
     def hear(self, status: msg.Status) -> bool:
         """Note a peer's Status: data from it reaches this node. True the first time (worth reporting)."""
@@ -75,13 +78,34 @@ class NodeHealth:
         self.counters[counter] += 1
         self.last_error = text
 
+    def reject(self, logger: logging.Logger, topic: str, text: str) -> bool:
+        """Count and remember a rejected message; log the first REJECTIONS_LOGGED of a topic in full,
+        then at most one line per REJECTION_LOG_PERIOD_S with how many more. True if it logged (and
+        the node should say so on Status): a flood of bad messages costs a count each, not a log line."""
+        self.counters["rejected"] += 1
+        self.last_error = text
+        pending = self._rejections.setdefault(topic, [0, 0.0])
+        if self.counters["rejected"] <= REJECTIONS_LOGGED:
+            logger.error(text)
+            return True
+        pending[0] += 1
+        now = time.monotonic()
+        if now < pending[1]:
+            return False
+        logger.error("%d more %s messages rejected; the latest: %s", pending[0], topic, text)
+        pending[:] = [0, now + REJECTION_LOG_PERIOD_S]
+        return True
+
+
+REJECTIONS_LOGGED = 5
+REJECTION_LOG_PERIOD_S = 1.0
+
 
 def housekeeping(health: NodeHealth, event, status: Callable[[], Output], logger: logging.Logger) -> list[Output] | None:
     """What every node does with a rejected payload (log, count, report) and with a peer's Status
     (note that it hears that peer); None for every other event, which is the node's own business."""
     if isinstance(event, Rejected):
-        health.error(logger, f"rejected a {event.topic} message: {event.error}", "rejected")
-        return [status()]
+        return [status()] if health.reject(logger, event.topic, f"rejected a {event.topic} message: {event.error}") else []
     if isinstance(event, Received) and event.topic == "status":
         return [status()] if health.hear(event.message) else []
     return None
@@ -176,6 +200,37 @@ def node_parser(prog: str, description: str) -> argparse.ArgumentParser:
     add_bus_arguments(parser)
     parser.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
     return parser
+
+
+def parse_run_node_args(parser: argparse.ArgumentParser, argv: list[str] | None) -> argparse.Namespace:
+    """``parser.parse_args``, for a node of a run: it must be given the run's id (a usage error
+    otherwise). A node that guessed its run (from the first clock or goal it hears) could be
+    captured by a replay or another stack; launch draws the id and passes it to every node."""
+    args = parser.parse_args(argv)
+    if not args.run_id:
+        parser.error("--run-id: expected the id of the run this node is part of (launch draws one per run and "
+                     "prints it; give the same to every node of a run), got none")
+    return args
+
+
+class IdleTimer:
+    """How long a node has waited for a message with nothing to do: the time its receive calls spent
+    returning nothing since the last :meth:`reset`. Time spent on other messages (junk a flood sends,
+    which the node rejects) is not waiting: a timeout on this is one on the peer, not on the node."""
+
+    def __init__(self) -> None:
+        self.idle_s = 0.0
+
+    def reset(self) -> None:
+        self.idle_s = 0.0
+
+    def receive(self, transport: Transport, timeout: float | None):
+        """``transport.receive(timeout)``, adding the wait to idle_s if nothing came."""
+        start = time.monotonic()
+        event = transport.receive(timeout)
+        if event is None:
+            self.idle_s += time.monotonic() - start
+        return event
 
 
 def add_clock_arguments(parser: argparse.ArgumentParser, *, spin: bool = False) -> None:

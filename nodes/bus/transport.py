@@ -13,9 +13,20 @@ Zenoh specifics, and why:
   test, never join each other by accident;
 * publisher QoS per topic from :data:`protocol.keys.QOS` (control topics:
   reliable, congestion control BLOCK, express, real-time priority);
+* every message carries the run id launch drew for the run; a node with a
+  run id keeps only its run's messages. The check is the subscriber
+  callback's first step and costs a few ns, without parsing: a canonical
+  payload ends with its run id (:func:`protocol.messages.header_tail`).
+  Messages of other runs (a replay, a second stack, an old process, junk) are
+  dropped there and counted (``foreign.<topic>`` on Status, logged at most
+  once a second), so no flood of them can reach the node's loop;
 * subscriber callbacks only copy the payload into the node's inbox (a
   thread-safe queue): they never block and never call Zenoh; the node's own
-  loop decodes and steps. A node that needs only some messages of a
+  loop decodes and steps. The inbox holds at most :data:`INBOX_LIMIT`
+  messages per topic: what comes on a full topic is dropped and counted
+  (``overflow.<topic>``), so a flood on one topic cannot grow memory without
+  bound or delay the others; decoding checks the header's robot against the
+  key's and the run id. A node that needs only some messages of a
   1 kHz topic (launch without a recorder: the states of goal ticks) gives a *gate*:
   the callback parses the protobuf and asks the gate, and only what it
   wants (and whatever does not parse as ours) reaches the inbox, so the
@@ -28,6 +39,8 @@ from __future__ import annotations
 
 import abc
 import argparse
+import collections
+import dataclasses
 import json
 import logging
 import queue
@@ -40,7 +53,7 @@ from typing import Any, Callable, Iterable, Mapping, Union
 import zenoh
 
 from protocol import keys
-from protocol.messages import Header, Message, ProtocolError
+from protocol.messages import UINT64_MAX, Header, Message, ProtocolError, header_tail
 
 __all__ = [
     "BusConfig",
@@ -58,6 +71,12 @@ __all__ = [
 ]
 
 log = logging.getLogger("tloc.transport")
+
+INBOX_LIMIT = 10_000
+"""Messages per topic a node's inbox holds at most. A lockstep node has one or two of a topic
+waiting, a realtime one a few; the limit only bounds what a flood can make it hold."""
+DROP_LOG_PERIOD_S = 1.0
+"""Dropped messages (other runs, full inbox) are logged in one line at most this often."""
 
 
 def alive_key(robot: str, node: str) -> str:
@@ -112,15 +131,19 @@ class BusConfig:
         connect: endpoints of peers (or a router) to connect to.
         config_file: a Zenoh JSON5 configuration to start from (endpoints above are added); without
             one, Zenoh's shared-memory transport optimisation is off (see ``zenoh_config``).
+        run_id: the run this process belongs to: its messages carry it, and it keeps only messages
+            that carry it. 0 = no run: a tool that follows whatever runs (nothing keeps its messages).
     """
 
     robot: str = "doggy"
     listen: tuple[str, ...] = ("tcp/127.0.0.1:0",)
     connect: tuple[str, ...] = ()
     config_file: Path | None = None
+    run_id: int = 0
 
     def __post_init__(self) -> None:
         keys.validate_name(self.robot)
+        header_tail(self.run_id)  # raises on a run id that is not a uint64
 
     def zenoh_config(self) -> zenoh.Config:
         config = zenoh.Config.from_file(str(self.config_file)) if self.config_file else zenoh.Config()
@@ -148,7 +171,20 @@ class BusConfig:
             args += ["--connect", endpoint]
         if self.config_file:
             args += ["--zenoh-config", str(self.config_file)]
+        if self.run_id:
+            args += ["--run-id", str(self.run_id)]
         return args
+
+
+def run_id_argument(text: str) -> int:
+    """A --run-id value: an integer 0 <= id < 2**64 (decimal, or hex with 0x)."""
+    try:
+        value = int(text, 0)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer 0 <= id < 2**64, got {text!r}") from None
+    if not 0 <= value <= UINT64_MAX:
+        raise argparse.ArgumentTypeError(f"expected an integer 0 <= id < 2**64, got {text}")
+    return value
 
 
 def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
@@ -159,6 +195,9 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--connect", action="append", metavar="ENDPOINT",
                        help="peer or router endpoint to connect to, e.g. tcp/192.168.1.5:7447 (repeatable)")
     group.add_argument("--zenoh-config", type=Path, metavar="FILE", help="Zenoh JSON5 config file to start from")
+    group.add_argument("--run-id", type=run_id_argument, default=0, metavar="ID",
+                       help="the run (launch draws one per run and prints it): messages carry it, and only the "
+                            "run's messages are kept (0: no run, follow any; default: %(default)s)")
 
 
 def bus_config_from_args(args: argparse.Namespace) -> BusConfig:
@@ -167,6 +206,7 @@ def bus_config_from_args(args: argparse.Namespace) -> BusConfig:
         listen=tuple(args.listen or ("tcp/127.0.0.1:0",)),
         connect=tuple(args.connect or ()),
         config_file=args.zenoh_config,
+        run_id=args.run_id,
     )
 
 
@@ -177,25 +217,73 @@ class Transport(abc.ABC):
 
     robot: str
     node: str
+    run_id: int
 
-    def __init__(self, robot: str, node: str) -> None:
+    def __init__(self, robot: str, node: str, run_id: int = 0, subscribe: Iterable[str] = ()) -> None:
+        """``subscribe``: the topics whose messages this transport admits (see :meth:`_admit`)."""
         self.robot = keys.validate_name(robot)
         self.node = keys.validate_name(node, "node name")
+        self.run_id = run_id
+        self._tail = header_tail(run_id)
         self._sequence: dict[str, int] = {}
         self.published: dict[str, int] = {}
+        self.counters: dict[str, int] = {}
+        """What the bus dropped before the loop saw it, by "<why>.<topic>"; added to every Status this
+        transport publishes. Written by the subscriber callbacks only (one Zenoh thread)."""
+        self._queued: dict[str, int] = {}  # admitted per topic, by the callbacks ...
+        self._taken: dict[str, int] = {}  # ... and taken by the loop: the difference is in the inbox
+        self._drop_keys: dict[str, tuple[str, str, str]] = {}
+        for topic in subscribe:
+            self._queued[topic] = self._taken[topic] = 0
+            self._drop_keys[topic] = (f"foreign.{topic}", f"overflow.{topic}", f"gated.{topic}")
+        self._logged_drops: dict[str, int] = {}
+        self._next_drop_log = 0.0
 
     def header(self, topic: str) -> Header:
         """The next header for a message on ``topic``: sequence numbers count per publisher and topic."""
         n = self._sequence.get(topic, 0)
         self._sequence[topic] = n + 1
-        return Header(robot=self.robot, publisher=self.node, sequence=n)
+        return Header(robot=self.robot, publisher=self.node, sequence=n, run_id=self.run_id)
 
     def key(self, topic: str) -> str:
         return keys.status(self.robot, self.node) if topic == "status" else f"{keys.PREFIX}/{self.robot}/{topic}"
 
     def publish(self, topic: str, message: Message) -> None:
+        if topic == "status" and self.counters:
+            message = dataclasses.replace(message, counters={**message.counters, **self.counters})
         self._send(topic, message.encode())
         self.published[topic] = self.published.get(topic, 0) + 1
+
+    def _admit(self, topic: str, payload: bytes) -> bool:
+        """Whether a payload on ``topic`` may enter the inbox: it is of this run (or this transport
+        follows any) and the topic's inbox is not full. Counts what it refuses; on the callback's thread."""
+        foreign, overflow, _ = self._drop_keys[topic]
+        if not payload.endswith(self._tail):
+            self.counters[foreign] = self.counters.get(foreign, 0) + 1
+            return False
+        if self._queued[topic] - self._taken[topic] >= INBOX_LIMIT:
+            self.counters[overflow] = self.counters.get(overflow, 0) + 1
+            return False
+        self._queued[topic] += 1
+        return True
+
+    def _event(self, topic: str, payload: bytes, receive_ns: int) -> Received | Rejected:
+        """A payload the loop takes from the inbox, decoded and checked."""
+        self._taken[topic] += 1
+        if self.counters and time.monotonic() >= self._next_drop_log:
+            self._log_drops()
+        return _decode(topic, payload, receive_ns, robot=self.robot, run_id=self.run_id)
+
+    def _log_drops(self) -> None:
+        """One line for what the bus dropped since the last one (at most every DROP_LOG_PERIOD_S)."""
+        self._next_drop_log = time.monotonic() + DROP_LOG_PERIOD_S
+        counts = dict(self.counters)  # one C-level copy: the callbacks may add keys meanwhile
+        new = {key: n - self._logged_drops.get(key, 0) for key, n in counts.items() if n != self._logged_drops.get(key, 0)}
+        self._logged_drops = counts
+        dropped = {key: n for key, n in new.items() if not key.startswith("gated.")}
+        if dropped:
+            log.warning("%s dropped %d messages before decoding (foreign: of another run or none; overflow: inbox "
+                        "full): %s", self.node, sum(dropped.values()), ", ".join(f"{k} {n}" for k, n in sorted(dropped.items())))
 
     @abc.abstractmethod
     def _send(self, topic: str, payload: bytes) -> None: ...
@@ -211,12 +299,20 @@ class Transport(abc.ABC):
         pass
 
 
-def _decode(topic: str, payload: bytes, receive_ns: int) -> Received | Rejected:
+def _decode(topic: str, payload: bytes, receive_ns: int, *, robot: str | None = None, run_id: int = 0) -> Received | Rejected:
+    """The payload as a message of ``topic``, checked: its header names ``robot`` (the key's; None:
+    any) and, unless ``run_id`` is 0, that run. Anything else is Rejected, saying why."""
     cls = keys.TOPIC_MESSAGES[topic]
     try:
-        return Received(topic, cls.decode(payload), receive_ns)
+        message = cls.decode(payload)
     except ProtocolError as error:
         return Rejected(topic, str(error))
+    header = message.header
+    if robot is not None and header.robot != robot:
+        return Rejected(topic, f"{cls.__name__}.header.robot: expected {robot!r}, the robot of the key, got {header.robot!r}")
+    if run_id and header.run_id != run_id:
+        return Rejected(topic, f"{cls.__name__}.header.run_id: expected this run's {run_id}, got {header.run_id}")
+    return Received(topic, message, receive_ns)
 
 
 def gate_refuses(topic: str, payload: bytes, gate: Callable[[Any], bool]) -> bool:
@@ -243,7 +339,7 @@ class ZenohTransport(Transport):
     ) -> None:
         """``gates``: topic -> predicate on the parsed protobuf message; well-formed messages it
         refuses are dropped and counted in ``gated[topic]`` (see :func:`gate_refuses`)."""
-        super().__init__(config.robot, node)
+        super().__init__(config.robot, node, config.run_id, subscribe)
         self.config = config
         # Waking a thread blocked on the inbox costs ~100 µs here; a node whose
         # reply is due within a few hundred µs may poll that long first. It
@@ -263,7 +359,6 @@ class ZenohTransport(Transport):
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._subscribers = []
         self._token = None
-        self.gated: dict[str, int] = {}
         for topic in subscribe:
             key = f"{keys.PREFIX}/{self.robot}/status/*" if topic == "status" else self.key(topic)
             callback = partial(self._on_gated, topic, gates[topic]) if topic in gates else partial(self._on_sample, topic)
@@ -276,14 +371,18 @@ class ZenohTransport(Transport):
     # Callbacks run on Zenoh's threads: copy and enqueue, nothing else.
     # Each subscription knows its topic (status/* is "status" too), so the key need not be read back.
     def _on_sample(self, topic: str, sample: zenoh.Sample) -> None:
-        self._inbox.put((topic, sample.payload.to_bytes(), time.monotonic_ns()))
+        payload = sample.payload.to_bytes()
+        if self._admit(topic, payload):
+            self._inbox.put((topic, payload, time.monotonic_ns()))
 
     def _on_gated(self, topic: str, gate: Callable[[Any], bool], sample: zenoh.Sample) -> None:
         payload = sample.payload.to_bytes()
-        if gate_refuses(topic, payload, gate):
-            self.gated[topic] = self.gated.get(topic, 0) + 1
+        if not payload.endswith(self._tail) or not gate_refuses(topic, payload, gate):
+            if self._admit(topic, payload):  # counts the foreign ones
+                self._inbox.put((topic, payload, time.monotonic_ns()))
         else:
-            self._inbox.put((topic, payload, time.monotonic_ns()))
+            gated = self._drop_keys[topic][2]
+            self.counters[gated] = self.counters.get(gated, 0) + 1
 
     def _on_liveliness(self, sample: zenoh.Sample) -> None:
         self._inbox.put((str(sample.key_expr), sample.kind, None))
@@ -303,7 +402,7 @@ class ZenohTransport(Transport):
         if stamp is None:  # liveliness: the key names the node
             node = topic_or_key.rsplit("/", 1)[-1]
             return PeerAlive(node) if payload == zenoh.SampleKind.PUT else PeerLost(node)
-        return _decode(topic_or_key, payload, stamp)
+        return self._event(topic_or_key, payload, stamp)
 
     def _next(self, timeout: float | None):
         """The next inbox item: spin briefly first (a reply in a lockstep chain is usually that close), then block."""
@@ -348,6 +447,7 @@ class MemoryBus:
     """
 
     robot: str = "doggy"
+    run_id: int = 1
     _endpoints: list["MemoryTransport"] = field(default_factory=list)
 
     def endpoint(self, node: str, subscribe: Iterable[str] = ()) -> "MemoryTransport":
@@ -355,24 +455,22 @@ class MemoryBus:
         self._endpoints.append(endpoint)
         return endpoint
 
-    def deliver(self, sender: "MemoryTransport", topic: str, payload: bytes) -> None:
+    def deliver(self, sender: "MemoryTransport | None", topic: str, payload: bytes) -> None:
         for endpoint in self._endpoints:
-            if topic in endpoint.subscriptions and endpoint is not sender:
+            if topic in endpoint.subscriptions and endpoint is not sender and endpoint._admit(topic, payload):
                 endpoint.inbox.append((topic, payload))
 
     def inject(self, topic: str, payload: bytes) -> None:
         """Deliver raw bytes (garbage included) to every subscriber of ``topic``."""
-        for endpoint in self._endpoints:
-            if topic in endpoint.subscriptions:
-                endpoint.inbox.append((topic, payload))
+        self.deliver(None, topic, payload)
 
 
 class MemoryTransport(Transport):
     def __init__(self, bus: MemoryBus, node: str, subscriptions: tuple[str, ...]) -> None:
-        super().__init__(bus.robot, node)
+        super().__init__(bus.robot, node, bus.run_id, subscriptions)
         self.bus = bus
         self.subscriptions = subscriptions
-        self.inbox: list[tuple[str, bytes]] = []
+        self.inbox: collections.deque[tuple[str, bytes]] = collections.deque()
 
     def _send(self, topic: str, payload: bytes) -> None:
         self.bus.deliver(self, topic, payload)
@@ -380,5 +478,5 @@ class MemoryTransport(Transport):
     def receive(self, timeout: float | None) -> Event | None:
         if not self.inbox:
             return None
-        topic, payload = self.inbox.pop(0)
-        return _decode(topic, payload, 0)
+        topic, payload = self.inbox.popleft()
+        return self._event(topic, payload, 0)

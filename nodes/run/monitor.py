@@ -26,11 +26,17 @@ EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
 
 @dataclass
 class RunMonitor:
-    """What launch learns from the bus while the run goes on."""
+    """What launch learns from the bus while the run goes on.
+
+    ``nodes``: the names of the run's own nodes. Only their Status counts, and only from the node it
+    names (a Status on status/<anything> from anyone else, even of this run, changes nothing); the
+    transport has already dropped every message of another run.
+    """
 
     scenario: Scenario
     goal_ticks: list[int]
     end_tick: int
+    nodes: frozenset[str] = frozenset(NODES)
     states_at_goals: dict[int, Any] = field(default_factory=dict)
     last_tick: int = -1
     peak_torque: np.ndarray = field(default_factory=lambda: np.zeros(3))
@@ -38,6 +44,8 @@ class RunMonitor:
     alive: set[str] = field(default_factory=set)
     lost: list[str] = field(default_factory=list)
     rejected: int = 0
+    foreign_status: int = 0  # Status naming a node that is not the run's, or published by another
+    bus_counters: dict[str, int] = field(default_factory=dict)  # what launch's transport dropped (foreign.<topic>, ...)
     started_wall: float | None = None
     ended_wall: float | None = None
     failed: list[str] = field(default_factory=list)
@@ -53,6 +61,9 @@ class RunMonitor:
             self.rejected += 1
         elif isinstance(event, Received):
             if event.topic == "status":
+                if event.message.node not in self.nodes or event.message.header.publisher != event.message.node:
+                    self.foreign_status += 1
+                    return
                 self.status[event.message.node] = event.message
                 if event.message.node == "plant":
                     self._follow_plant(event.message)
@@ -77,7 +88,7 @@ class RunMonitor:
         elif topic == "command" and message.tick < self.end_tick:
             self.peak_torque = np.maximum(self.peak_torque, np.abs(message.torque))
 
-    def take_recording(self, path: Path, robot: str) -> None:
+    def take_recording(self, path: Path, robot: str, run_id: int) -> None:
         """The result's states and commands from a finished recording (every message, as it was on the bus).
 
         Launch then needs no subscription to the 1 kHz topics during the run: every subscriber session
@@ -89,7 +100,11 @@ class RunMonitor:
             if topic is None:
                 continue
             try:
-                self.take(topic, keys.TOPIC_MESSAGES[topic].decode(item.data))
+                message = keys.TOPIC_MESSAGES[topic].decode(item.data)
+                if message.header.run_id == run_id and message.header.robot == robot:  # as the recorder checked
+                    self.take(topic, message)
+                else:
+                    self.rejected += 1
             except ProtocolError:
                 self.rejected += 1  # the recorder keeps what it could not decode on its own channels: not expected here
 
