@@ -1,6 +1,7 @@
 """Node logic through the in-memory transport: no sessions, real encode/decode."""
 
 import dataclasses
+import time
 
 import numpy as np
 import pytest
@@ -224,6 +225,60 @@ def test_optimiser_rejects_a_goal_in_the_past_and_keeps_running(params):
     opt, out = O.step(opt, Received("update_state", _state(150)))
     schedules = [m for t, m in out if t == "gains"]
     assert schedules[0].horizon == 250 and schedules[0].goal_id == 2
+
+
+def test_optimiser_rejects_a_goal_beyond_its_horizon_and_plans_the_next(params):
+    """T = 1 h (the protocol's longest run) would make the plan's arrays ~15 GB: rejected, counted; 10 s is the limit."""
+    opt = _optimiser(params)
+    O.step(opt, Received("update_state", _state(100)))
+    opt, out = O.step(opt, Received("goal", _goal(1, 3600.0)))
+    assert opt.health.counters["goals_rejected"] == 1 and not opt.goals
+    assert "goal 1: expected T at most 10.000 s (--max-horizon-s) after the current time 0.100 s" in opt.health.last_error
+    opt, _ = O.step(opt, Received("goal", _goal(2, 10.1)))  # exactly the limit ahead
+    opt, _ = O.step(opt, Received("goal", _goal(3, 10.1011)))  # one tick more
+    assert list(opt.goals) == [2] and opt.health.counters["goals_rejected"] == 2
+
+
+class _Junk:
+    """A transport whose receive returns a Rejected event every ``every_s`` (a flood the node must reject)."""
+
+    def __init__(self, every_s: float, for_s: float) -> None:
+        self.every_s, self.until = every_s, time.monotonic() + for_s
+        self.published: list[str] = []
+
+    def receive(self, timeout):
+        if time.monotonic() < self.until:
+            time.sleep(min(self.every_s, timeout))
+            return Rejected("command", "junk")
+        time.sleep(timeout)
+        return None
+
+    def publish(self, topic, message):
+        self.published.append(topic)
+
+
+def test_plant_lockstep_timeout_counts_only_waiting_not_rejecting_junk():
+    """0.4 s of junk, rejected one by one, with a 0.15 s command timeout: no zero-torque tick, because the plant
+    was never idle that long; then, with nothing coming, zero torque after the timeout."""
+    ps = _plant(end_tick=3)
+    P.step(ps, Received("clock", msg.Clock(header=_header(), tick=0, sim_time_ns=0)))
+    start = time.monotonic()
+    P.run_lockstep(ps, _Junk(every_s=0.01, for_s=0.4), command_timeout_s=0.15, stop=lambda: ps.tick >= 1)
+    assert time.monotonic() - start >= 0.4 + 0.15
+    assert ps.health.counters["ticks_without_command"] == 1 and ps.health.counters["rejected"] >= 20
+
+
+def test_rejections_are_counted_each_and_logged_at_a_bounded_rate(caplog):
+    from nodes.bus.node import REJECTIONS_LOGGED, NodeHealth, housekeeping
+
+    health = NodeHealth("x")
+    with caplog.at_level("ERROR"):
+        statuses = sum(bool(housekeeping(health, Rejected("state", f"bad {i}"), lambda: ("status", None), P.log))
+                       for i in range(10_000))
+    assert health.counters["rejected"] == 10_000 and health.last_error == "rejected a state message: bad 9999"
+    assert REJECTIONS_LOGGED + 1 <= len(caplog.records) <= REJECTIONS_LOGGED + 3, len(caplog.records)  # 10 000 in < 1 s
+    assert statuses == len(caplog.records)  # a Status only with a log line
+    assert "more state messages rejected" in caplog.records[-1].getMessage()
 
 
 def test_optimiser_acknowledges_without_goal_and_plans_goals_in_time_order(params):
