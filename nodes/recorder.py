@@ -13,7 +13,7 @@ nodes/bus/transport.py) are dropped before they are queued and counted as
 
 Readiness: once the file is open and the subscription is up, it prints
 "recording to <path>" on stdout and declares its liveliness token
-tloc/<robot>/alive/recorder. Chunks are closed and flushed at least every
+tloc/<robot>/alive/<run id>/recorder. Chunks are closed and flushed at least every
 0.5 s, so a recorder killed with SIGKILL leaves a file that reads back up to
 its last flushed chunk (nodes.logs.mcap_file.RecordingFile); SIGTERM or SIGINT finishes
 the file with its summary and index. Status with per-topic counters goes to

@@ -345,7 +345,7 @@ def run_verify(recording: RecordingFile, args: argparse.Namespace, transport: Tr
     # Zenoh hands each subscriber's samples to the firmware on its own thread, so a schedule published
     # before State(k) may still reach the firmware's inbox after it. A lockstep firmware that sees an
     # optimiser waits for the schedule of each update tick, whatever the order: so replay is that optimiser.
-    token = transport.session.liveliness().declare_token(alive_key(args.robot, "optimiser"))
+    token = transport.session.liveliness().declare_token(alive_key(args.robot, "optimiser", args.run_id))
     try:
         if not wait_for_firmware(transport, args.timeout_s):
             print(f"verify: no firmware of robot {args.robot!r} reported seeing the stand-in optimiser within "

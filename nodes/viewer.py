@@ -9,7 +9,7 @@ loop here decodes them and buffers States and Commands, and sends them to
 Rerun as columns every ``--flush-ms`` of wall time (or every
 ``--flush-samples`` samples), the same entities as ``nodes.view`` logs from a
 file. Gain schedules, goals, disturbances and Status are rare and logged as
-they come. It declares the liveliness token ``tloc/<robot>/alive/viewer``
+they come. It declares the liveliness token ``tloc/<robot>/alive/<run id>/viewer``
 once Rerun is set up and publishes its own Status (messages per topic) about
 once a second. On SIGTERM or Ctrl-C it takes what is still arriving (until
 the bus is quiet for 0.2 s), logs what is buffered and finishes the .rrd.

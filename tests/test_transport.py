@@ -106,3 +106,29 @@ def test_shared_memory_transport_is_off_unless_a_config_file_says(tmp_path):
     own = tmp_path / "zenoh.json5"
     own.write_text('{ transport: { shared_memory: { transport_optimization: { enabled: true } } } }')
     assert BusConfig(config_file=own).zenoh_config().get_json(key) == "true"
+
+
+def test_liveliness_of_another_run_is_no_peer():
+    """A node of another run on the same robot name that comes and goes (a second stack's firmware exiting) is
+    neither PeerAlive nor PeerLost to this run's nodes; a watcher without a run sees both."""
+    from nodes.bus.transport import PeerAlive, PeerLost, alive_key
+
+    port = free_port()
+    ours = ZenohTransport(BusConfig(robot="alive", listen=(f"tcp/127.0.0.1:{port}",), run_id=5), "plant", watch=True)
+    tool = ZenohTransport(BusConfig(robot="alive", listen=(), connect=(f"tcp/127.0.0.1:{port}",)), "tool", watch=True)
+    other = ZenohTransport(BusConfig(robot="alive", listen=(), connect=(f"tcp/127.0.0.1:{port}",)), "x")
+    try:
+        time.sleep(0.5)
+        token = other.session.liveliness().declare_token(alive_key("alive", "firmware", 6))
+        time.sleep(0.5)
+        token.undeclare()
+        token = other.session.liveliness().declare_token(alive_key("alive", "firmware", 5))
+        time.sleep(0.5)
+        token.undeclare()
+        seen = [e for e in _collect(ours, 2, timeout_s=3) if isinstance(e, (PeerAlive, PeerLost))]
+        assert seen == [PeerAlive("firmware"), PeerLost("firmware")], seen  # run 5's only
+        seen = [e for e in _collect(tool, 5, timeout_s=3) if isinstance(e, (PeerAlive, PeerLost)) and e.node == "firmware"]
+        assert seen == [PeerAlive("firmware"), PeerLost("firmware")] * 2, seen
+    finally:
+        for t in (other, tool, ours):
+            t.close()

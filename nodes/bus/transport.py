@@ -31,8 +31,10 @@ Zenoh specifics, and why:
   the callback parses the protobuf and asks the gate, and only what it
   wants (and whatever does not parse as ours) reaches the inbox, so the
   node is not woken a thousand times a second for nothing;
-* each node declares a liveliness token ``tloc/<robot>/alive/<node>`` once it
-  is ready; watchers see PeerAlive / PeerLost events.
+* each node declares a liveliness token ``tloc/<robot>/alive/<run id>/<node>``
+  once it is ready; watchers see PeerAlive / PeerLost events of their run's
+  nodes only (a tool without a run, of every run): a node of another run on
+  the same robot name that comes or goes is not a peer coming or going.
 """
 
 from __future__ import annotations
@@ -79,12 +81,15 @@ DROP_LOG_PERIOD_S = 1.0
 """Dropped messages (other runs, full inbox) are logged in one line at most this often."""
 
 
-def alive_key(robot: str, node: str) -> str:
-    """Liveliness token of a node: ``tloc/<robot>/alive/<node>`` (``*`` for all)."""
+def alive_key(robot: str, node: str, run_id: int | None = 0) -> str:
+    """Liveliness token of a node of a run: ``tloc/<robot>/alive/<run id>/<node>`` (node ``*``: every node;
+    run_id None: every run)."""
     keys.validate_name(robot)
     if node != "*":
         keys.validate_name(node, "node name")
-    return f"{keys.PREFIX}/{robot}/alive/{node}"
+    if run_id is not None:
+        header_tail(run_id)  # raises unless a uint64
+    return f"{keys.PREFIX}/{robot}/alive/{'*' if run_id is None else run_id}/{node}"
 
 
 # ------------------------------------------------------------------ events
@@ -365,7 +370,8 @@ class ZenohTransport(Transport):
             self._subscribers.append(self.session.declare_subscriber(key, callback))
         if watch:
             self._subscribers.append(
-                self.session.liveliness().declare_subscriber(alive_key(self.robot, "*"), self._on_liveliness, history=True)
+                self.session.liveliness().declare_subscriber(alive_key(self.robot, "*", self.run_id or None), self._on_liveliness,
+                                                            history=True)
             )
 
     # Callbacks run on Zenoh's threads: copy and enqueue, nothing else.
@@ -424,7 +430,7 @@ class ZenohTransport(Transport):
 
     def announce(self) -> None:
         if self._token is None:
-            self._token = self.session.liveliness().declare_token(alive_key(self.robot, self.node))
+            self._token = self.session.liveliness().declare_token(alive_key(self.robot, self.node, self.run_id))
 
     def close(self) -> None:
         try:
