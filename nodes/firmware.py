@@ -25,7 +25,8 @@ import numpy as np
 
 from protocol import messages as msg
 from protocol.messages import Header, NodeState
-from tloc_core.firmware import firmware_step
+from tloc_core.checks import all_finite
+from tloc_core.firmware import SAFE_COMMAND, firmware_step
 from tloc_core.schedule import GainSchedule
 
 from nodes.bus.node import (
@@ -83,6 +84,14 @@ def command(state: FirmwareState, s: msg.State) -> list[Output]:
         _, _, state.active = state.pending.pop(0)
     u, covered = firmware_step(state.active, s.tick, s.x)
     c = state.health.counters
+    if not all_finite(u):
+        # K̄ₖ·(xₖ, 1) overflowed (a state of ~1e308, diverged or forged): no torque to command but the safe one.
+        if not c["nonfinite_commands"]:
+            state.health.error(log, f"tick {s.tick}: u = K·(x, 1) = {u.tolist()} is not finite (|x| up to "
+                                    f"{float(np.max(np.abs(s.x))):.3g}): commanding zero torque", "nonfinite_commands")
+        else:
+            c["nonfinite_commands"] += 1
+        u, covered = SAFE_COMMAND.copy(), False
     c["commands"] += 1
     if not covered:
         c["safe_commands"] += 1

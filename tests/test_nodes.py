@@ -123,6 +123,19 @@ def test_firmware_safe_command_past_the_schedule_and_realtime_never_waits():
     assert fw.health.counters["safe_commands"] == 1
 
 
+def test_firmware_commands_zero_torque_when_its_gains_overflow():
+    """A state of 1e308 (diverged, or forged by someone who knows the run id) makes K·(x, 1) infinite: no Command
+    can carry that; the firmware sends the safe one, says so once, and goes on."""
+    fw = F.FirmwareState(lockstep=False, latency_ticks=0, update_period_ticks=50, header=MemoryBus().endpoint("f", ()).header)
+    F.step(fw, Received("gains", _schedule(0, N=10)))
+    for tick in (1, 2):
+        _, out = F.step(fw, Received("state", _state(tick, x=np.full(12, 1e308))))
+        assert out[0][1].torque.tolist() == [0.0, 0.0, 0.0] and out[0][1].gain_schedule_id == 0
+    _, out = F.step(fw, Received("state", _state(3)))
+    assert out[0][1].torque.tolist() == [1.0, 1.0, 1.0] and out[0][1].gain_schedule_id == 1  # K = 1: u = 1·(0, 1)
+    assert fw.health.counters["nonfinite_commands"] == 2 and "is not finite" in fw.health.last_error
+
+
 def test_firmware_latency_shifts_the_waits():
     fw = _firmware(latency=5)
     F.step(fw, PeerAlive("optimiser"))
