@@ -288,11 +288,25 @@ def test_help(module):
     [
         (["--latency-ms", "-1"], "--latency-ms: expected >= 0"),
         (["--scenario", "z"], "invalid choice"),
+        (["--run-id", "0"], "--run-id: expected an id >= 1"),
+        (["--run-id", "x1"], "--run-id: expected an integer 0 <= id < 2**64, got 'x1'"),
+        (["--run-id", str(2**64)], "--run-id: expected an integer 0 <= id < 2**64"),
     ],
 )
 def test_launch_bad_arguments(args, message):
     out = subprocess.run([sys.executable, "launch.py", *args], cwd=ROOT, env=env(), capture_output=True, text=True, timeout=60)
     assert out.returncode == 2 and message in out.stderr
+
+
+@pytest.mark.parametrize("module", ["nodes.plant", "nodes.firmware", "nodes.optimiser", "nodes.goal", "nodes.recorder",
+                                    "nodes.disturb"])
+def test_a_node_of_a_run_needs_the_run_id(module):
+    """Guessing the run (from the first clock or goal heard) would let a replay or another stack capture the node."""
+    extra = ["--torque", "0", "0", "0"] if module == "nodes.disturb" else []
+    out = subprocess.run([sys.executable, "-m", module, "--robot", unique_robot(), *extra], cwd=ROOT, env=env(),
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2 and "--run-id: expected the id of the run this node is part of" in out.stderr, out.stderr
+    assert "Traceback" not in out.stderr
 
 
 def test_disturb_bad_input():
