@@ -132,3 +132,23 @@ def test_liveliness_of_another_run_is_no_peer():
     finally:
         for t in (other, tool, ours):
             t.close()
+
+
+def test_each_topic_inbox_is_bounded_and_a_full_one_does_not_block_the_others():
+    """A flood on one topic (this run's, so not dropped as foreign) fills that topic's share of the inbox only:
+    what comes on beyond INBOX_LIMIT is dropped and counted, other topics still get in, and taking from the
+    inbox makes room again."""
+    from nodes.bus.transport import INBOX_LIMIT, MemoryBus
+
+    bus = MemoryBus(robot="gated")
+    node = bus.endpoint("firmware", ("state", "gains"))
+    state = msg.State(header=msg.Header(robot="gated", publisher="plant", sequence=0, run_id=bus.run_id), tick=1,
+                      sim_time_ns=1_000_000, x=np.zeros(12), bat_position=np.zeros(3), bat_velocity=np.zeros(3)).encode()
+    for _ in range(INBOX_LIMIT + 5):
+        bus.inject("state", state)
+    bus.inject("gains", b"\x07" + msg.header_tail(bus.run_id))
+    assert node.counters == {"overflow.state": 5} and len(node.inbox) == INBOX_LIMIT + 1
+    assert isinstance(node.receive(0), Received)
+    bus.inject("state", state)  # room for one again
+    assert node.counters == {"overflow.state": 5} and len(node.inbox) == INBOX_LIMIT + 1
+    assert sum(isinstance(e, Rejected) for e in iter(lambda: node.receive(0), None)) == 1  # the gains junk, rejected
