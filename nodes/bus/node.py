@@ -79,8 +79,8 @@ class NodeHealth:
         self.last_error = text
 
     def reject(self, logger: logging.Logger, topic: str, text: str) -> bool:
-        """Count and remember a rejected message; log the first REJECTIONS_LOGGED of a topic in full,
-        then at most one line per REJECTION_LOG_PERIOD_S with how many more. True if it logged (and
+        """Count and remember a rejected message; log the node's first REJECTIONS_LOGGED in full, then
+        per topic at most one line per REJECTION_LOG_PERIOD_S with how many more. True if it logged (and
         the node should say so on Status): a flood of bad messages costs a count each, not a log line."""
         self.counters["rejected"] += 1
         self.last_error = text

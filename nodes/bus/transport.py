@@ -343,7 +343,7 @@ class ZenohTransport(Transport):
         gates: Mapping[str, Callable[[Any], bool]] | None = None,
     ) -> None:
         """``gates``: topic -> predicate on the parsed protobuf message; well-formed messages it
-        refuses are dropped and counted in ``gated[topic]`` (see :func:`gate_refuses`)."""
+        refuses are dropped and counted in ``counters["gated.<topic>"]`` (see :func:`gate_refuses`)."""
         super().__init__(config.robot, node, config.run_id, subscribe)
         self.config = config
         # Waking a thread blocked on the inbox costs ~100 µs here; a node whose
