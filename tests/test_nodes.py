@@ -123,6 +123,7 @@ def test_firmware_safe_command_past_the_schedule_and_realtime_never_waits():
     assert fw.health.counters["safe_commands"] == 1
 
 
+@pytest.mark.filterwarnings("ignore:overflow encountered in matmul:RuntimeWarning")  # the overflow is the point
 def test_firmware_commands_zero_torque_when_its_gains_overflow():
     """A state of 1e308 (diverged, or forged by someone who knows the run id) makes K·(x, 1) infinite: no Command
     can carry that; the firmware sends the safe one, says so once, and goes on."""
