@@ -64,8 +64,9 @@ STATUS_INTERVAL_S: Final = 1.0
 BATCH: Final = 1000  # messages taken from the inbox per loop turn, between flush and status checks
 COMPRESSION: Final = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
 INBOX_LIMIT: Final = 500_000
-"""Payloads waiting to be written at most (~100 s of a run's traffic): beyond, they are dropped and
-counted ("overflow"), so that a recorder that cannot keep up does not exhaust memory."""
+"""Payloads waiting to be written at most (a run publishes ~2 000 a second at real time: minutes of
+them): beyond, they are dropped and counted ("overflow.<topic>"), so that a recorder that cannot
+keep up does not exhaust memory."""
 
 Inbox = queue.SimpleQueue  # of (key, payload, receive time [Unix ns])
 
