@@ -30,10 +30,10 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import dataclasses
 import datetime as _dt
 import json
 import os
+import secrets
 import signal
 import sys
 import time
@@ -45,7 +45,7 @@ sys.path.insert(0, str(ROOT))
 import nodes  # noqa: E402,F401  (first: one BLAS thread and one Zenoh runtime thread, before numpy and zenoh load)
 from nodes.bus.node import UsageParser  # noqa: E402
 from nodes.bus.addresses import LOOPBACK_LISTEN, beyond_loopback, reachable_endpoints  # noqa: E402
-from nodes.bus.transport import BusConfig, ZenohTransport  # noqa: E402
+from nodes.bus.transport import BusConfig, ZenohTransport, run_id_argument  # noqa: E402
 from nodes.run.arguments import check as check_arguments  # noqa: E402
 from nodes.logs.mcap_file import NotMcapError  # noqa: E402
 from nodes.run.monitor import (EXIT_FAILED, EXIT_INTERRUPTED, EXIT_USAGE, NODES, RunMonitor, drain,  # noqa: E402
@@ -74,6 +74,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--params", type=Path, metavar="FILE", help=PARAMS_HELP)
     add_override_arguments(parser)
     parser.add_argument("--robot", default="doggy", help="robot name; all keys are tloc/<robot>/... (default: %(default)s)")
+    parser.add_argument("--run-id", type=run_id_argument, metavar="ID",
+                        help="the run's id, in every message; every node drops messages of other runs (a replay, another "
+                             "stack, an old process) (default: drawn at random)")
     parser.add_argument("--port", type=int, default=0, help="loopback port launch listens on (default: a free one)")
     parser.add_argument("--listen", action="append", metavar="ENDPOINT",
                         help="endpoint(s) launch listens on instead of tcp/127.0.0.1:<port>: for other hosts "
@@ -110,10 +113,12 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         args.placement = cpu_placement(args.cpus)
     except ValueError as error:
         parser.error(str(error))
+    if args.run_id == 0:
+        parser.error("--run-id: expected an id >= 1 (0 means no run), got 0")
+    args.run_id = args.run_id or secrets.randbits(64) or 1
     try:
         sc = with_overrides(load_scenario(args.scenario), args)
-        # The run id (and so the log folder's and the recording's name) is set in main, once claimed.
-        args.config = resolve(sc, robot=args.robot, plant_params_path=args.params)
+        args.config = resolve(sc, robot=args.robot, plant_params_path=args.params, run_id=args.run_id)
         check_arguments(args, args.config.scenario)
     except (ValueError, RunConfigError) as error:
         parser.exit(EXIT_USAGE, f"{parser.prog}: error: {error}\n")
@@ -126,7 +131,8 @@ def node_commands(args: argparse.Namespace, bus: BusConfig, endpoint: str, confi
     # Every node connects to the observers (recorder, viewer) directly: reached only through
     # gossip, an observer would miss what a node publishes in its first milliseconds.
     child_bus = BusConfig(robot=args.robot, listen=beyond_loopback(bus.listen) or (LOOPBACK_LISTEN,),
-                          connect=(endpoint, *observer_endpoints, *bus.connect), config_file=args.zenoh_config)
+                          connect=(endpoint, *observer_endpoints, *bus.connect), config_file=args.zenoh_config,
+                          run_id=bus.run_id)
     common = [*child_bus.as_args(), "--config", str(config_file)]
     # The goal node waits for the others as long as launch does (nodes joining from other hosts take a while).
     extra = {"goal": ["--timeout-s", str(args.start_timeout_s)]}
@@ -140,7 +146,7 @@ def observer_commands(args: argparse.Namespace, bus: BusConfig, endpoint: str, e
     def common(name: str) -> list[str]:
         # Local nodes connect to the loopback endpoint; nodes on other hosts reach it through gossip.
         return BusConfig(robot=args.robot, listen=(endpoints[name], *beyond_loopback(bus.listen)),
-                         connect=(endpoint, *bus.connect), config_file=args.zenoh_config).as_args()
+                         connect=(endpoint, *bus.connect), config_file=args.zenoh_config, run_id=bus.run_id).as_args()
 
     commands = {}
     if "recorder" in endpoints:
@@ -163,11 +169,11 @@ def main(argv: list[str] | None = None) -> int:
     sc = config.scenario
     port = args.port or free_port()
     listen = tuple(args.listen or (f"tcp/127.0.0.1:{port}",))
-    bus = BusConfig(robot=args.robot, listen=listen, connect=tuple(args.connect or ()), config_file=args.zenoh_config)
+    bus = BusConfig(robot=args.robot, listen=listen, connect=tuple(args.connect or ()), config_file=args.zenoh_config,
+                    run_id=args.run_id)
     endpoint = listen[0].replace("0.0.0.0", "127.0.0.1")
     stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%dT%H%M%SZ")
     stem = claim_stem(args.recordings, f"{stamp}-{sc.name}", logs=args.run_dir is None)
-    config = dataclasses.replace(config, run_id=stem.name)  # unique: two runs in one second get -1, -2, …
     run_dir = args.run_dir or Path(f"{stem}-logs")
     run_dir.mkdir(parents=True, exist_ok=True)
     config_file = run_dir / CONFIG_FILE
@@ -186,7 +192,7 @@ def main(argv: list[str] | None = None) -> int:
         os.sched_setaffinity(0, own_cpus)
     recording: Path | None = None
 
-    mon = RunMonitor(sc, sc.goal_ticks(), sc.end_tick)
+    mon = RunMonitor(sc, sc.goal_ticks(), sc.end_tick, nodes=frozenset((*commands, *args.without)))
     # With a recording the result is read from it at the end; only without one does launch follow the 1 kHz
     # topics. The states at the goal ticks (on the 50 ms update grid: also on the 20 Hz update_state) are
     # followed live either way, so that a failed recording does not take the result with it.
@@ -198,7 +204,7 @@ def main(argv: list[str] | None = None) -> int:
     transport.announce()  # nodes that joined from elsewhere end when this token does
     remote = reachable_endpoints(listen) if beyond_loopback(listen) else [endpoint]
     print(f"tloc: scenario {sc.name} ({sc.description}), {config.mode}, latency {config.latency_ms} ms, robot "
-          f"{config.robot!r}; bus endpoint {' '.join(remote)}")
+          f"{config.robot!r}; bus endpoint {' '.join(remote)}; run id {config.run_id}")
     print(f"      node logs and the run configuration ({CONFIG_FILE}) in {run_dir}")
     code = EXIT_FAILED
     interrupted = False
@@ -252,12 +258,13 @@ def main(argv: list[str] | None = None) -> int:
                 children[name].stop(timeout=15.0)
         drain(mon, transport, 0.3)
         queryable.undeclare()
+        mon.bus_counters = dict(transport.counters)
         transport.close()
         awake.close()
         signal.signal(signal.SIGINT, previous_sigint)
     if recording is not None and recording.exists():
         try:
-            mon.take_recording(recording, args.robot)
+            mon.take_recording(recording, args.robot, args.run_id)
         except NotMcapError as error:
             print(f"cannot read the result from the recording: {error}", file=sys.stderr)
     rerun_file = stem.with_suffix(".rrd") if "viewer" in children and stem.with_suffix(".rrd").exists() else None

@@ -20,7 +20,6 @@ applies from the tick at which it arrives.
 from __future__ import annotations
 
 import logging
-import time
 from bisect import insort
 from dataclasses import dataclass, field
 from typing import Callable
@@ -29,12 +28,13 @@ import numpy as np
 
 from protocol import messages as msg
 from protocol.messages import Header, NodeState
-from tloc_core.firmware import firmware_step
+from tloc_core.checks import all_finite
+from tloc_core.firmware import SAFE_COMMAND, firmware_step
 from tloc_core.schedule import GainSchedule
 
 from nodes.bus.node import (
-    POSITIVE, Heartbeat, housekeeping, NodeHealth, Output, add_spin_argument, configured, install_stop_handler, node_parser, serve,
-    setup_logging, spin_seconds, status_message,
+    POSITIVE, Heartbeat, IdleTimer, housekeeping, NodeHealth, Output, add_spin_argument, configured, install_stop_handler,
+    node_parser, serve, setup_logging, spin_seconds, status_message,
 )
 from nodes.bus.transport import Event, PeerAlive, PeerLost, Received, Transport
 
@@ -89,6 +89,14 @@ def command(state: FirmwareState, s: msg.State) -> list[Output]:
         _, _, state.active = state.pending.pop(0)
     u, covered = firmware_step(state.active, s.tick, s.x)
     c = state.health.counters
+    if not all_finite(u):
+        # K̄ₖ·(xₖ, 1) overflowed (a state of ~1e308, diverged or forged): no torque to command but the safe one.
+        if not c["nonfinite_commands"]:
+            state.health.error(log, f"tick {s.tick}: u = K·(x, 1) = {u.tolist()} is not finite (|x| up to "
+                                    f"{float(np.max(np.abs(s.x))):.3g}): commanding zero torque", "nonfinite_commands")
+        else:
+            c["nonfinite_commands"] += 1
+        u, covered = SAFE_COMMAND.copy(), False
     c["commands"] += 1
     if not covered:
         c["safe_commands"] += 1
@@ -152,14 +160,16 @@ def step(state: FirmwareState, event: Event) -> tuple[FirmwareState, list[Output
 
 
 def run(state: FirmwareState, transport: Transport, *, optimiser_timeout_s: float) -> None:
-    waiting_since = None
+    """Serve until stopped; a held State waits for the optimiser at most optimiser_timeout_s of waiting (IdleTimer)."""
+    idle = IdleTimer()
     heartbeat = Heartbeat()
     while True:
-        event = transport.receive(0.05)
+        was_waiting = state.waiting is not None
+        event = idle.receive(transport, 0.05)
         if event is None:
             if heartbeat.due():
                 transport.publish(*status(state))
-            if state.waiting is not None and waiting_since is not None and time.monotonic() - waiting_since > optimiser_timeout_s:
+            if was_waiting and idle.idle_s > optimiser_timeout_s:
                 state.health.error(log, f"no answer from the optimiser for tick {state.waiting.tick} within "
                                    f"{optimiser_timeout_s:.1f} s: going on with the last schedule", "optimiser_late")
                 held, state.waiting = state.waiting, None
@@ -168,10 +178,8 @@ def run(state: FirmwareState, transport: Transport, *, optimiser_timeout_s: floa
                 continue
         else:
             state, outputs = step(state, event)
-        if state.waiting is None:
-            waiting_since = None
-        elif waiting_since is None:
-            waiting_since = time.monotonic()
+        if not was_waiting:
+            idle.reset()  # the wait for the answer starts now, if it does
         for topic, message in outputs:
             transport.publish(topic, message)
 

@@ -13,6 +13,7 @@ import re
 import signal
 import subprocess
 import sys
+import secrets
 import threading
 import time
 import uuid
@@ -38,7 +39,7 @@ def env() -> dict[str, str]:
     return e
 
 
-def run_config_file(tmp: Path, robot: str, scenario: str = "a", **overrides) -> Path:
+def run_config_file(tmp: Path, robot: str, scenario: str = "a", *, run_id: int = 1, **overrides) -> Path:
     """A run configuration, as launch writes it, for nodes started without launch (``overrides``: Scenario fields)."""
     import dataclasses
 
@@ -46,7 +47,7 @@ def run_config_file(tmp: Path, robot: str, scenario: str = "a", **overrides) -> 
     from nodes.run.scenarios import scenario as named
 
     path = tmp / f"{robot}-run-config.json"
-    path.write_text(resolve(dataclasses.replace(named(scenario), **overrides), robot=robot).to_json())
+    path.write_text(resolve(dataclasses.replace(named(scenario), **overrides), robot=robot, run_id=run_id).to_json())
     return path
 
 
@@ -65,11 +66,14 @@ class Run:
         """``prefix``: what launch runs under, e.g. ("ip", "netns", "exec", NAME) (it execs, keeping the PID)."""
         self.robot = robot or unique_robot()
         self.port = port or free_port()
+        # The run id launch gives every node, known to the test (to talk to the run), unless the test gives one.
+        self.run_id = int(args[args.index("--run-id") + 1]) if "--run-id" in args else secrets.randbits(63) + 1
+        run_args = () if "--run-id" in args else ("--run-id", str(self.run_id))
         self.run_dir = tmp / f"run-{self.robot}"
         self.json_path = tmp / f"{self.robot}.json"
         self.argv = [*prefix, sys.executable, str(ROOT / "launch.py"), "--robot", self.robot, "--port", str(self.port),
                      "--run-dir", str(self.run_dir), "--recordings", str(tmp), "--json", str(self.json_path),
-                     "--no-progress", *args]
+                     "--no-progress", *run_args, *args]
         self.process = subprocess.Popen(self.argv, cwd=ROOT, env=env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                                         text=True, start_new_session=True)
         self._lines: list[str] = []

@@ -109,7 +109,7 @@ def test_a_second_node_of_a_role_refuses_and_a_second_token_fails_the_run(tmp_pa
     with launched(tmp_path, "--scenario", "a", "--without", "goal", "--no-record") as run:
         run.wait_for_line(r"waiting for the goal to join")
         tester = ZenohTransport(BusConfig(robot=run.robot, listen=(f"tcp/127.0.0.1:{free_port()}",),
-                                          connect=(run.endpoint,)), "tester", watch=True)
+                                          connect=(run.endpoint,), run_id=run.run_id), "tester", watch=True)
         try:
             deadline = time.monotonic() + 120
             while time.monotonic() < deadline and tester.receive(0.1) != PeerAlive("optimiser"):
@@ -120,14 +120,14 @@ def test_a_second_node_of_a_role_refuses_and_a_second_token_fails_the_run(tmp_pa
             assert second.returncode == 2, out
             assert f"the optimiser of robot {run.robot!r} is already on the bus" in out
             # launch: two tokens of one role (a node that came up at the same moment) fail the run at once.
-            token = tester.session.liveliness().declare_token(alive_key(run.robot, "firmware", "elsewhere-1"))
+            token = tester.session.liveliness().declare_token(alive_key(run.robot, "firmware", run.run_id, "elsewhere-1"))
             code = run.wait(timeout=60)
             token.undeclare()
         finally:
             tester.close()
     assert code == 1, run.output
     assert f"two or more firmware nodes of robot {run.robot!r} on the bus" in run.output
-    assert "elsewhere-1" in run.output and "one firmware per robot" in run.output
+    assert "elsewhere-1" in run.output and "one firmware per run" in run.output
 
 
 # ----------------------------------------------------------------- two hosts

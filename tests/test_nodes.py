@@ -1,6 +1,7 @@
 """Node logic through the in-memory transport: no sessions, real encode/decode."""
 
 import dataclasses
+import time
 
 import numpy as np
 import pytest
@@ -110,6 +111,20 @@ def test_firmware_safe_command_past_the_schedule_and_realtime_never_waits():
     command = out[0][1]
     assert command.gain_schedule_id == 0 and not command.torque.any()
     assert fw.health.counters["safe_commands"] == 1
+
+
+@pytest.mark.filterwarnings("ignore:overflow encountered in matmul:RuntimeWarning")  # the overflow is the point
+def test_firmware_commands_zero_torque_when_its_gains_overflow():
+    """A state of 1e308 (diverged, or forged by someone who knows the run id) makes K·(x, 1) infinite: no Command
+    can carry that; the firmware sends the safe one, says so once, and goes on."""
+    fw = F.FirmwareState(lockstep=False, latency_ticks=0, update_period_ticks=50, header=MemoryBus().endpoint("f", ()).header)
+    F.step(fw, Received("gains", _schedule(0, N=10)))
+    for tick in (1, 2):
+        _, out = F.step(fw, Received("state", _state(tick, x=np.full(12, 1e308))))
+        assert out[0][1].torque.tolist() == [0.0, 0.0, 0.0] and out[0][1].gain_schedule_id == 0
+    _, out = F.step(fw, Received("state", _state(3)))
+    assert out[0][1].torque.tolist() == [1.0, 1.0, 1.0] and out[0][1].gain_schedule_id == 1  # K = 1: u = 1·(0, 1)
+    assert fw.health.counters["nonfinite_commands"] == 2 and "is not finite" in fw.health.last_error
 
 
 def test_firmware_latency_shifts_the_waits():
@@ -232,6 +247,60 @@ def test_optimiser_rejects_a_goal_in_the_past_and_keeps_running(params):
     assert schedules[0].horizon == 250 and schedules[0].goal_id == 2
 
 
+def test_optimiser_rejects_a_goal_beyond_its_horizon_and_plans_the_next(params):
+    """T = 1 h (the protocol's longest run) would make the plan's arrays ~15 GB: rejected, counted; 10 s is the limit."""
+    opt = _optimiser(params)
+    O.step(opt, Received("update_state", _state(100)))
+    opt, out = O.step(opt, Received("goal", _goal(1, 3600.0)))
+    assert opt.health.counters["goals_rejected"] == 1 and not opt.goals
+    assert "goal 1: expected T at most 10.000 s (--max-horizon-s) after the current time 0.100 s" in opt.health.last_error
+    opt, _ = O.step(opt, Received("goal", _goal(2, 10.1)))  # exactly the limit ahead
+    opt, _ = O.step(opt, Received("goal", _goal(3, 10.1011)))  # one tick more
+    assert list(opt.goals) == [2] and opt.health.counters["goals_rejected"] == 2
+
+
+class _Junk:
+    """A transport whose receive returns a Rejected event every ``every_s`` (a flood the node must reject)."""
+
+    def __init__(self, every_s: float, for_s: float) -> None:
+        self.every_s, self.until = every_s, time.monotonic() + for_s
+        self.published: list[str] = []
+
+    def receive(self, timeout):
+        if time.monotonic() < self.until:
+            time.sleep(min(self.every_s, timeout))
+            return Rejected("command", "junk")
+        time.sleep(timeout)
+        return None
+
+    def publish(self, topic, message):
+        self.published.append(topic)
+
+
+def test_plant_lockstep_timeout_counts_only_waiting_not_rejecting_junk():
+    """0.4 s of junk, rejected one by one, with a 0.15 s command timeout: no zero-torque tick, because the plant
+    was never idle that long; then, with nothing coming, zero torque after the timeout."""
+    ps = _plant(end_tick=3)
+    P.step(ps, Received("clock", msg.Clock(header=_header(), tick=0, sim_time_ns=0)))
+    start = time.monotonic()
+    P.run_lockstep(ps, _Junk(every_s=0.01, for_s=0.4), command_timeout_s=0.15, stop=lambda: ps.tick >= 1)
+    assert time.monotonic() - start >= 0.4 + 0.15
+    assert ps.health.counters["ticks_without_command"] == 1 and ps.health.counters["rejected"] >= 20
+
+
+def test_rejections_are_counted_each_and_logged_at_a_bounded_rate(caplog):
+    from nodes.bus.node import REJECTIONS_LOGGED, NodeHealth, housekeeping
+
+    health = NodeHealth("x")
+    with caplog.at_level("ERROR"):
+        statuses = sum(bool(housekeeping(health, Rejected("state", f"bad {i}"), lambda: ("status", None), P.log))
+                       for i in range(10_000))
+    assert health.counters["rejected"] == 10_000 and health.last_error == "rejected a state message: bad 9999"
+    assert REJECTIONS_LOGGED + 1 <= len(caplog.records) <= REJECTIONS_LOGGED + 3, len(caplog.records)  # 10 000 in < 1 s
+    assert statuses == len(caplog.records)  # a Status only with a log line
+    assert "more state messages rejected" in caplog.records[-1].getMessage()
+
+
 def test_optimiser_acknowledges_without_goal_and_plans_goals_in_time_order(params):
     opt = _optimiser(params)
     opt, out = O.step(opt, Received("update_state", _state(0)))
@@ -333,16 +402,70 @@ def _garbage_payloads():
     }
 
 
-@pytest.mark.parametrize("kind", list(_garbage_payloads()))
+RUN = MemoryBus().run_id  # every MemoryStack's run
+
+
+def _pb(message: msg.Message, **changes) -> bytes:
+    """A well-formed message of this run, with protobuf fields set beyond what the dataclass allows."""
+    m = type(message)._PB.FromString(message.encode())
+    for name, value in changes.items():
+        target = m.header if name in ("robot", "run_id") else m
+        setattr(target, name, value)
+    return m.SerializeToString()
+
+
+def _hostile_payloads() -> dict[str, dict[str, bytes]]:
+    """Per kind, per topic: well-formed payloads of this run that a node must reject, not act on."""
+    ours = msg.Header(robot="doggy", publisher="x", sequence=0, run_id=RUN)
+    state = msg.State(header=ours, tick=0, sim_time_ns=0, x=np.zeros(12), bat_position=np.zeros(3), bat_velocity=np.zeros(3))
+    goal = msg.Goal(header=ours, id=1, position=np.zeros(3), velocity=np.zeros(3), hit_time_ns=200_000_000,
+                    q_p=1.0, q_v=1.0, q_vib=1.0, r_tau=1.0)
+    samples = {
+        "state": state, "update_state": state,
+        "command": msg.Command(header=ours, tick=0, torque=np.zeros(3), gain_schedule_id=0),
+        "gains": dataclasses.replace(_schedule(0, N=2), header=ours),
+        "goal": goal,
+        "disturbance": msg.Disturbance(header=ours, torque=np.zeros(3), start_ns=0),
+        "clock": msg.Clock(header=ours, tick=0, sim_time_ns=0),
+        "status": msg.Status(header=ours, node="plant", state=msg.NodeState.RUNNING, sim_time_ns=0),
+    }
+    huge = {"state": "tick", "update_state": "tick", "command": "tick", "gains": "first_tick", "clock": "tick",
+            "goal": "hit_time_ns", "disturbance": "start_ns", "status": "sim_time_ns"}
+    return {
+        "tick or time 2**64-1 or 2**63-1": {t: _pb(m, **{huge[t]: 2**63 - 1 if huge[t].endswith("_ns") else 2**64 - 1})
+                                            for t, m in samples.items()},
+        "header naming another robot": {t: _pb(m, robot="evil") for t, m in samples.items()},
+        "header of this run, non-canonical": {t: _pb(m, run_id=RUN + 1) + msg.header_tail(RUN) for t, m in samples.items()},
+    }
+
+
+def _bad_kinds() -> dict[str, dict[str, bytes]]:
+    """Garbage of every kind as it comes (no run: dropped before decoding) and ending with this run's id
+    (decoded, rejected), and the hostile well-formed payloads."""
+    garbage = _garbage_payloads()
+    kinds = {f"{kind}, foreign": {t: p for t in keys.TOPIC_MESSAGES} for kind, p in garbage.items()}
+    kinds |= {f"{kind}, this run's id": {t: p + msg.header_tail(RUN) for t in keys.TOPIC_MESSAGES} for kind, p in garbage.items()}
+    return kinds | _hostile_payloads()
+
+
+@pytest.mark.parametrize("kind", list(_bad_kinds()))
 def test_every_node_rejects_bad_payloads_and_keeps_running(params, kind):
-    payload = _garbage_payloads()[kind]
+    """Every topic of every node gets the payload once: each is dropped (foreign) or rejected, counted,
+    and the run still completes with the undisturbed result."""
+    payloads = _bad_kinds()[kind]
     stack = MemoryStack(scenario("a"))
-    for topic in keys.TOPIC_MESSAGES:
+    for topic, payload in payloads.items():
         stack.bus.inject(topic, payload)
     stack.run()
-    for state in (stack.plant, stack.firmware, stack.optimiser):
-        assert state.health.counters["rejected"] >= 1, (kind, state.health.node)
+    foreign = kind.endswith("foreign")
+    for transport, state in ((stack.tp, stack.plant), (stack.tf, stack.firmware), (stack.to, stack.optimiser), (stack.tg, stack.goal)):
+        dropped = sum(n for key, n in transport.counters.items() if key.startswith("foreign."))
+        rejected = getattr(state, "health", None) and state.health.counters["rejected"]
+        assert (dropped, rejected or 0) == ((len(transport.subscriptions), 0) if foreign else (0, len(transport.subscriptions))) \
+            or state is stack.goal, (kind, transport.node, dropped, rejected)
     assert stack.plant.done and len(stack.states_at) == 1  # and the run completed
+    reference = MemoryStack(scenario("a")).run()
+    np.testing.assert_array_equal(stack.states_at[300], reference.states_at[300])
 
 
 def test_rejected_event_names_the_field():

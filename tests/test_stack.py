@@ -20,6 +20,7 @@ from nodes.logs.mcap_file import RecordingFile
 from nodes.run.config import load_run_config
 from nodes.run.scenarios import ScriptedDisturbance, scenario
 from nodes.bus.transport import BusConfig, Received, ZenohTransport
+from protocol import keys
 from protocol import tloc_pb2 as pb
 from protocol import messages as msg
 from stack import ROOT, env, launched, processes, run_config_file, unique_robot
@@ -47,7 +48,8 @@ def _started(run):
 
 def _bus(run) -> ZenohTransport:
     """A test-side session on the run's bus (connects to launch's endpoint)."""
-    return ZenohTransport(BusConfig(robot=run.robot, listen=(f"tcp/127.0.0.1:{free_port()}",), connect=(run.endpoint,)), "tester")
+    return ZenohTransport(BusConfig(robot=run.robot, listen=(f"tcp/127.0.0.1:{free_port()}",), connect=(run.endpoint,),
+                                    run_id=run.run_id), "tester")
 
 
 @pytest.mark.parametrize("name", ["a", "c"])
@@ -193,25 +195,66 @@ def _bad_payloads() -> list[bytes]:
     return [b"\x00\xffgarbage\x13", wrong_version.SerializeToString(), good[:-3], nan.SerializeToString()]
 
 
+def _hostile(robot: str, run_id: int) -> dict[str, list[bytes]]:
+    """Per topic, well-formed messages of this run that no node may act on: ticks 2**64-1, T = 2**63-1 ns,
+    a header naming another robot; and a Status of a node that is not the run's."""
+    from flood import foreign_messages
+
+    def changed(data: bytes, topic: str, **fields) -> bytes:
+        m = keys.TOPIC_MESSAGES[topic]._PB.FromString(data)
+        for name, value in fields.items():
+            setattr(m.header if name == "robot" else m, name, value)
+        return m.SerializeToString()
+
+    ours = foreign_messages(robot, run_id)  # well-formed, of this run
+    huge = {"state": "tick", "update_state": "tick", "command": "tick", "gains": "first_tick", "clock": "tick",
+            "goal": "hit_time_ns", "disturbance": "start_ns", "status": "sim_time_ns"}
+    return {topic: [changed(data, topic, **{huge[topic]: 2**63 - 1 if huge[topic].endswith("_ns") else 2**64 - 1}),
+                    changed(data, topic, robot="evil")] for topic, data in ours.items()}
+
+
 def test_bad_messages_to_every_topic_of_a_running_stack(tmp_path):
-    """Garbage, wrong version, truncated and NaN payloads on every key: logged, counted, nothing crashes or changes."""
+    """Garbage, wrong version, truncated and NaN payloads on every key, as they come (another run's, or none) and
+    ending with this run's id; ticks of 2**64-1, a goal at T = 2**63-1 ns, headers naming another robot; forged
+    Status: dropped or rejected, counted, no node dies, launch's table and the result do not change."""
     with launched(tmp_path, "--scenario", "batting") as run:
         _wait_for(lambda: _started(run), what="the run to start")
         tester = _bus(run)
+        tail = msg.header_tail(run.run_id)
+        forged = msg.Status(header=msg.Header(robot=run.robot, publisher="plant", sequence=0, run_id=run.run_id),
+                            node="forged", state=msg.NodeState.FAILED, sim_time_ns=0, counters={"ticks": 1})
+        impostor = msg.Status(header=msg.Header(robot=run.robot, publisher="tester", sequence=0, run_id=run.run_id),
+                              node="plant", state=msg.NodeState.FAILED, sim_time_ns=0, counters={"ticks": 1})
         try:
-            keys = [f"tloc/{run.robot}/{t}" for t in ("state", "command", "gains", "goal", "disturbance", "clock")]
-            keys += [f"tloc/{run.robot}/status/forged"]
+            time.sleep(1.0)  # until the tester's session has learnt every subscriber (puts before that are lost)
+            topics = ("state", "update_state", "command", "gains", "goal", "disturbance", "clock")
+            hostile = _hostile(run.robot, run.run_id)
             for _ in range(3):
-                for key in keys:
+                for topic in (*topics, "status"):
+                    key = f"tloc/{run.robot}/status/forged" if topic == "status" else f"tloc/{run.robot}/{topic}"
                     for payload in _bad_payloads():
                         tester.session.put(key, payload)
+                        tester.session.put(key, payload + tail)
+                    for payload in hostile[topic]:
+                        tester.session.put(key, payload)
+                tester.session.put(f"tloc/{run.robot}/status/forged", forged.encode())
+                tester.session.put(f"tloc/{run.robot}/status/plant", impostor.encode())
                 time.sleep(0.2)
         finally:
             tester.close()
         assert run.wait() == 0, run.output
         r = run.result()["batting"]
-    for node in ("plant", "firmware", "optimiser"):
-        assert r["nodes"][node]["counters"]["rejected"] >= 4, node
+    subscribed = {"plant": 4, "firmware": 3, "optimiser": 3}  # command, disturbance, clock, status / state, gains, status / ...
+    for node, n in subscribed.items():
+        counters = r["nodes"][node]["counters"]
+        # Per subscribed topic and round: 4 bad payloads ending with this run's id, 2 hostile ones (status: 2 forged
+        # ones more, which are well-formed: a node only notes that it hears them).
+        assert counters["rejected"] >= 3 * 6 * n - 3 * 2, (node, counters)
+        assert sum(v for k, v in counters.items() if k.startswith("foreign.")) >= 3 * 4 * n, (node, counters)
+        assert r["exit_codes"][node] == 0
+    assert set(r["nodes"]) == {"plant", "firmware", "optimiser", "recorder"}, r["nodes"].keys()  # no "forged"
+    assert r["nodes"]["plant"]["counters"]["ticks"] == scenario("batting").end_tick  # not the impostor's 1
+    assert r["foreign_status_ignored"] >= 6
     # Nothing lost: the run equals the undisturbed node logic bit for bit.
     reference = MemoryStack(scenario("batting")).run()
     for goal in r["goals"]:
@@ -229,7 +272,7 @@ def test_goals_sent_to_a_running_stack_that_cannot_be_met_fail_the_run(tmp_path)
     with launched(tmp_path, "--scenario", "batting") as run:
         _wait_for(lambda: _started(run), what="the run to start")
         tester = ZenohTransport(BusConfig(robot=run.robot, listen=(f"tcp/127.0.0.1:{free_port()}",),
-                                          connect=(run.endpoint,)), "tester", subscribe=("gains",))
+                                          connect=(run.endpoint,), run_id=run.run_id), "tester", subscribe=("gains",))
         try:
             def answered(after_tick: int) -> int:
                 """The update tick u of the optimiser's next answer (a schedule from u) from ``after_tick`` on."""
@@ -262,7 +305,8 @@ def test_goals_sent_to_a_running_stack_that_cannot_be_met_fail_the_run(tmp_path)
 
 def _disturb(run, torque, at_s, until_s) -> list[str]:
     return [sys.executable, "-m", "nodes.disturb", "--torque", *map(str, torque), "--at", str(at_s), "--until", str(until_s),
-            "--robot", run.robot, "--connect", run.endpoint, "--listen", f"tcp/127.0.0.1:{free_port()}"]
+            "--robot", run.robot, "--connect", run.endpoint, "--listen", f"tcp/127.0.0.1:{free_port()}",
+            "--run-id", str(run.run_id)]
 
 
 def test_two_disturb_commands_against_a_running_stack_both_act_from_their_tick(tmp_path):
@@ -336,12 +380,25 @@ def test_help(module):
         (["--latency-ms", "-1"], "--latency-ms: expected >= 0"),
         (["--scenario", "z"], "unknown scenario 'z'"),
         (["--robot", "a/*"], "--robot: 'a/*' contains '/'"),
+        (["--run-id", "0"], "--run-id: expected an id >= 1"),
+        (["--run-id", "x1"], "--run-id: expected an integer 0 <= id < 2**64, got 'x1'"),
+        (["--run-id", str(2**64)], "--run-id: expected an integer 0 <= id < 2**64"),
     ],
 )
 def test_launch_bad_arguments(args, message):
     out = subprocess.run([sys.executable, "launch.py", *args], cwd=ROOT, env=env(), capture_output=True, text=True, timeout=60)
     assert out.returncode == 2 and message in out.stderr
     assert out.stderr.count("\n") == 1 and "Traceback" not in out.stderr and out.stdout == "", out.stderr
+
+
+def test_the_recorder_needs_the_run_id():
+    """Guessing the run (from the first clock or goal heard) would let a replay or another stack capture the node.
+    (The nodes of a run take the run id from the run configuration; nodes.disturb without --run-id from the one
+    launch serves.)"""
+    out = subprocess.run([sys.executable, "-m", "nodes.recorder", "--robot", unique_robot()], cwd=ROOT, env=env(),
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2 and "--run-id: expected the id of the run this node is part of" in out.stderr, out.stderr
+    assert "Traceback" not in out.stderr
 
 
 @pytest.mark.parametrize(
@@ -422,7 +479,7 @@ def test_launch_refuses_every_argument_it_cannot_run_with_before_it_starts(tmp_p
     ],
 )
 def test_disturb_bad_input(args, message):
-    out = subprocess.run([sys.executable, "-m", "nodes.disturb", *args, "--robot", unique_robot()],
+    out = subprocess.run([sys.executable, "-m", "nodes.disturb", *args, "--robot", unique_robot(), "--run-id", "1"],
                          cwd=ROOT, env=env(), capture_output=True, text=True, timeout=60)
     assert out.returncode == 2 and message in out.stderr and out.stderr.count("\n") == 1, out.stderr
 
@@ -489,3 +546,70 @@ def test_params_perturbs_the_stacks_plant_as_monte_carlo_does_in_process(tmp_pat
     expected = run_experiment(scenario("a"), plant_robot=plant_robot)
     np.testing.assert_allclose(got["final_state"], expected["final_state"], rtol=0, atol=1e-9)
     assert np.max(np.abs(np.subtract(expected["final_state"], run_experiment(scenario("a"))["final_state"]))) > 1.0  # measured 4.7
+
+
+_UNDISTURBED: dict[str, dict] = {}
+
+
+def _undisturbed(params, name: str) -> dict:
+    if name not in _UNDISTURBED:
+        _UNDISTURBED[name] = run_experiment(scenario(name))
+    return _UNDISTURBED[name]
+
+
+def _assert_undisturbed(r: dict, expected: dict) -> None:
+    """Bit for bit the in-process run: final state, reached position and velocity, and the peak torque."""
+    np.testing.assert_array_equal(r["final_state"], expected["final_state"])
+    np.testing.assert_array_equal(r["peak_torque_nm"], expected["peak_torque_nm"])
+    for field in ("reached_position_m", "reached_velocity_mps"):  # computed from the state here and there: an ulp apart
+        np.testing.assert_allclose(r[field], expected[field], rtol=0, atol=1e-12, err_msg=field)
+    assert r["completed"] and r["failed_nodes"] == []
+
+
+@pytest.fixture(scope="module")
+def recording_of_a(tmp_path_factory) -> Path:
+    """A recording of scenario a (launch records by default), for replays onto other runs."""
+    tmp = tmp_path_factory.mktemp("recorded")
+    with launched(tmp, "--scenario", "a") as run:
+        assert run.wait() == 0, run.output
+        return Path(run.result()["a"]["recording"])
+
+
+@pytest.mark.parametrize("topics", ["status", "all"])
+def test_a_replay_onto_a_starting_stack_does_not_drive_it(tmp_path, params, recording_of_a, topics):
+    """A recording replayed in a loop on the robot of a stack that is starting (every node connects to the replay):
+    its Clock, its plant's RUNNING Status, its goals, states, commands are another run's, so no node takes them;
+    the run is the undisturbed one and launch exits 0 because its goals were reached."""
+    robot, port = unique_robot(), free_port()
+    replay = [sys.executable, "-m", "nodes.replay", str(recording_of_a), "--loop", "--rate", "2", "--robot", robot,
+              "--listen", f"tcp/127.0.0.1:{port}", *(["--topics", topics] if topics != "all" else [])]
+    with processes(replay) as (replaying,):
+        with launched(tmp_path, "--scenario", "a", "--connect", f"tcp/127.0.0.1:{port}", robot=robot) as run:
+            assert run.wait() == 0, run.output
+            r = run.result()["a"]
+        assert replaying.poll() is None, "expected the replay to be still looping"
+    _assert_undisturbed(r, _undisturbed(params, "a"))
+    for node in ("plant", "firmware", "optimiser", "recorder"):
+        foreign = sum(v for k, v in r["nodes"][node]["counters"].items() if k.startswith("foreign."))
+        assert foreign > 0, (node, r["nodes"][node]["counters"])  # the replay reached it, and was dropped
+    assert r["launch_bus_counters"].get("foreign.status", 0) > 0
+
+
+def test_a_flood_on_every_key_changes_nothing(tmp_path, params):
+    """≈ 3 000 payloads/s (random bytes, and well-formed messages of another run) on every key of a lockstep run:
+    each is dropped for a few bytes' test, the result is bit for bit the undisturbed one, the logs stay small."""
+    robot, port = unique_robot(), free_port()
+    flood = [sys.executable, str(ROOT / "tests" / "flood.py"), "--robot", robot, "--listen", f"tcp/127.0.0.1:{port}",
+             "--rate", "300", "--seconds", "120"]
+    with processes(flood) as (flooding,):
+        assert flooding.stdout.readline().strip() == "flooding"
+        with launched(tmp_path, "--scenario", "c", "--connect", f"tcp/127.0.0.1:{port}", robot=robot) as run:
+            assert run.wait() == 0, run.output
+            r = run.result()["c"]
+            logs = {node: len(run.log(node)) for node in ("plant", "firmware", "optimiser", "goal", "recorder")}
+        assert flooding.poll() is None, "expected the flood to last the whole run"
+    _assert_undisturbed(r, _undisturbed(params, "c"))
+    for node in ("plant", "firmware", "optimiser", "recorder"):
+        foreign = sum(v for k, v in r["nodes"][node]["counters"].items() if k.startswith("foreign."))
+        assert foreign > 1000, (node, r["nodes"][node]["counters"])
+    assert max(logs.values()) < 20_000, logs  # a line per second at most for the drops, not one per payload

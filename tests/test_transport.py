@@ -71,12 +71,12 @@ def test_a_gated_subscriber_on_a_real_session_is_woken_only_by_what_it_wants():
     sender = ZenohTransport(BusConfig(robot="gated", listen=(), connect=(f"tcp/127.0.0.1:{port}",)), "plant")
     try:
         deadline = time.monotonic() + 10
-        while not receiver.gated.get("state") and time.monotonic() < deadline:  # until the sessions have met
+        while not receiver.counters.get("gated.state") and time.monotonic() < deadline:  # until the sessions have met
             sender.publish("state", _state(1))
             time.sleep(0.05)
         while receiver.receive(0.2) is not None:
             pass
-        before = receiver.gated["state"]
+        before = receiver.counters["gated.state"]
         for tick in range(100, 201):
             sender.publish("state", _state(tick))
         for payload in (b"\x00\xffgarbage", _wrong_version(101), _nan_state(150)):
@@ -87,7 +87,7 @@ def test_a_gated_subscriber_on_a_real_session_is_woken_only_by_what_it_wants():
         assert received == [100, 150, 200]
         assert len(rejected) == 3 and any("schema_version" in e.error for e in rejected)
         assert any("finite" in e.error for e in rejected)
-        assert receiver.gated["state"] - before == 98  # the other 98 states never reached the loop
+        assert receiver.counters["gated.state"] - before == 98  # the other 98 states never reached the loop
     finally:
         sender.close()
         receiver.close()
@@ -106,3 +106,49 @@ def test_shared_memory_transport_is_off_unless_a_config_file_says(tmp_path):
     own = tmp_path / "zenoh.json5"
     own.write_text('{ transport: { shared_memory: { transport_optimization: { enabled: true } } } }')
     assert BusConfig(config_file=own).zenoh_config().get_json(key) == "true"
+
+
+def test_liveliness_of_another_run_is_no_peer():
+    """A node of another run on the same robot name that comes and goes (a second stack's firmware exiting) is
+    neither PeerAlive nor PeerLost to this run's nodes; a watcher without a run sees both."""
+    from nodes.bus.transport import PeerAlive, PeerLost, alive_key
+
+    port = free_port()
+    ours = ZenohTransport(BusConfig(robot="alive", listen=(f"tcp/127.0.0.1:{port}",), run_id=5), "plant", watch=True)
+    tool = ZenohTransport(BusConfig(robot="alive", listen=(), connect=(f"tcp/127.0.0.1:{port}",)), "tool", watch=True)
+    other = ZenohTransport(BusConfig(robot="alive", listen=(), connect=(f"tcp/127.0.0.1:{port}",)), "x")
+    try:
+        time.sleep(0.5)
+        token = other.session.liveliness().declare_token(alive_key("alive", "firmware", 6))
+        time.sleep(0.5)
+        token.undeclare()
+        token = other.session.liveliness().declare_token(alive_key("alive", "firmware", 5))
+        time.sleep(0.5)
+        token.undeclare()
+        seen = [e for e in _collect(ours, 2, timeout_s=3) if isinstance(e, (PeerAlive, PeerLost))]
+        assert seen == [PeerAlive("firmware"), PeerLost("firmware")], seen  # run 5's only
+        seen = [e for e in _collect(tool, 5, timeout_s=3) if isinstance(e, (PeerAlive, PeerLost)) and e.node == "firmware"]
+        assert seen == [PeerAlive("firmware"), PeerLost("firmware")] * 2, seen
+    finally:
+        for t in (other, tool, ours):
+            t.close()
+
+
+def test_each_topic_inbox_is_bounded_and_a_full_one_does_not_block_the_others():
+    """A flood on one topic (this run's, so not dropped as foreign) fills that topic's share of the inbox only:
+    what comes on beyond INBOX_LIMIT is dropped and counted, other topics still get in, and taking from the
+    inbox makes room again."""
+    from nodes.bus.transport import INBOX_LIMIT, MemoryBus
+
+    bus = MemoryBus(robot="gated")
+    node = bus.endpoint("firmware", ("state", "gains"))
+    state = msg.State(header=msg.Header(robot="gated", publisher="plant", sequence=0, run_id=bus.run_id), tick=1,
+                      sim_time_ns=1_000_000, x=np.zeros(12), bat_position=np.zeros(3), bat_velocity=np.zeros(3)).encode()
+    for _ in range(INBOX_LIMIT + 5):
+        bus.inject("state", state)
+    bus.inject("gains", b"\x07" + msg.header_tail(bus.run_id))
+    assert node.counters == {"overflow.state": 5} and len(node.inbox) == INBOX_LIMIT + 1
+    assert isinstance(node.receive(0), Received)
+    bus.inject("state", state)  # room for one again
+    assert node.counters == {"overflow.state": 5} and len(node.inbox) == INBOX_LIMIT + 1
+    assert sum(isinstance(e, Rejected) for e in iter(lambda: node.receive(0), None)) == 1  # the gains junk, rejected

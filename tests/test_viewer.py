@@ -32,7 +32,7 @@ from nodes.views import rerun_log as rl
 from protocol import keys
 from protocol import messages as msg
 
-from recordings import decoded, run_scenario, write_foreign_mcap, write_recording  # the shared in-process run
+from recordings import as_robot, decoded, run_scenario, write_foreign_mcap, write_recording  # the shared in-process run
 from stack import ROOT, free_port
 from tloc_core.kinematics import f_kin
 from tloc_core.urdf import JOINT_NAMES
@@ -436,7 +436,7 @@ def test_viewer_records_a_live_run(bus, processes, tmp_path):
     for r in records:
         topic = keys.parse_key(r.key)
         if topic.topic in pubs and (topic.topic != "status" or topic.node == "optimiser"):
-            pubs[topic.topic].put(r.payload)
+            pubs[topic.topic].put(as_robot(r, bus.robot))
             sent[topic.topic] += 1
     pubs["state"].put(b"\x07garbage")  # counted as rejected, and logged nowhere
     # The viewer's Status says when it has everything: no sleep that a slow machine could outlast.

@@ -67,14 +67,14 @@ class RunConfig:
         robot: robot name: every key is under ``tloc/<robot>/``.
         nominal_params_toml: text of the parameter file the controller models.
         plant_params_toml: text of the plant's parameter file, or None: the plant is the nominal robot.
-        run_id: names this run (log folder, recording, message headers).
+        run_id: the run every message header carries (a random uint64 launch draws; 0: none).
     """
 
     scenario: Scenario
     robot: str
     nominal_params_toml: str
     plant_params_toml: str | None = None
-    run_id: str = ""
+    run_id: int = 0
 
     def __post_init__(self) -> None:
         if self.scenario.latency_ms is None:
@@ -129,14 +129,14 @@ class RunConfig:
             if sc.latency_ms is None:
                 raise ValueError("scenario.latency_ms: missing; expected the resolved latency")
             return cls(scenario=sc, robot=data["robot"], nominal_params_toml=data["nominal_params_toml"],
-                       plant_params_toml=data.get("plant_params_toml"), run_id=data.get("run_id", ""))
+                       plant_params_toml=data.get("plant_params_toml"), run_id=data.get("run_id", 0))
         except KeyError as error:
             raise RunConfigError(f"{source}: {error.args[0]}: missing") from None
         except (ValueError, TypeError, AttributeError) as error:
             raise RunConfigError(f"{source}: {error}") from None
 
 
-def resolve(sc: Scenario, *, robot: str, plant_params_path: Path | None = None, run_id: str = "") -> RunConfig:
+def resolve(sc: Scenario, *, robot: str, plant_params_path: Path | None = None, run_id: int = 0) -> RunConfig:
     """The run configuration of a scenario (options already applied): latency resolved for its mode.
 
     Raises RunConfigError for a plant parameter file that cannot be read, and for a scenario the stack
@@ -230,5 +230,7 @@ def node_config(args: argparse.Namespace) -> tuple[RunConfig, BusConfig]:
         config = fetch_run_config(zenoh_config, args.robot, args.config_timeout_s)
     if args.robot is not None and args.robot != config.robot:
         raise RunConfigError(f"--robot {args.robot!r}: the run configuration is robot {config.robot!r}")
+    if args.run_id and args.run_id != config.run_id:
+        raise RunConfigError(f"--run-id {args.run_id}: the run configuration is run {config.run_id}")
     # A node that had its configuration from the bus joined a run from elsewhere: it ends with launch.
-    return config, dataclasses.replace(asked, robot=config.robot, follow_launch=args.config is None)
+    return config, dataclasses.replace(asked, robot=config.robot, run_id=config.run_id, follow_launch=args.config is None)
