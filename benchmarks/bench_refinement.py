@@ -88,8 +88,8 @@ def refinements(
     return events
 
 
-def run(params: Parameters, p, v, T_s: float, events, latency_ticks: int = 0) -> SimResult:
-    return simulate(robot=params.robot, plant=Plant.from_robot(params.robot), timing=params.timing, p=p, v=v, hit_time_s=T_s,
+def run(params: Parameters, p, v, hit_time_s: float, events, latency_ticks: int = 0) -> SimResult:
+    return simulate(robot=params.robot, plant=Plant.from_robot(params.robot), timing=params.timing, p=p, v=v, hit_time_s=hit_time_s,
                     goal_events=events, latency_ticks=latency_ticks)
 
 
@@ -97,14 +97,14 @@ def compare(params: Parameters, *, seeds: int, random_goals: int, latency_ticks:
     """One row per goal and seed: position error [m], velocity error [m/s], peak torque [N m], warm and restart.
     ``errors``: first_T_error_ms, T_step_ms of ``refinements``."""
     rows = []
-    for g, (p, v, T_s) in enumerate(goals(params, random_goals)):
-        T_tick = int(round(T_s / params.timing.firmware_period_s))
+    for g, (p, v, hit_time_s) in enumerate(goals(params, random_goals)):
+        T_tick = int(round(hit_time_s / params.timing.firmware_period_s))
         for seed in range(seeds):
             row = {"goal": g, "seed": seed}
             for name, restart in (("warm", False), ("restart", True)):
                 rng = np.random.default_rng(100 * g + seed)  # the same refinements for both
                 events = refinements(params, p, v, T_tick, rng, restart=restart, latency_ticks=latency_ticks, **errors)
-                r = run(params, p, v, T_s, events, latency_ticks)
+                r = run(params, p, v, hit_time_s, events, latency_ticks)
                 row[name] = {"position_error_m": r.position_error, "velocity_error_mps": r.velocity_error,
                              "peak_torque_nm": float(r.peak_torque.max())}
             rows.append(row)

@@ -134,7 +134,7 @@ def simulate(
         latency_ticks: optimiser delay; a schedule built from x_k applies from k + latency.
         x0: start state, (12,).
         goal_events: (tick, Goal) pairs, ticks increasing update ticks: each goal is set on the
-            optimiser before the update at its tick. The goal (p, v, T_s) has id 0 and revision 0;
+            optimiser before the update at its tick. The goal (p, v, hit_time_s) has id 0 and revision 0;
             an event at tick 0 refines or replaces it before the first update.
     """
     dt = timing.firmware_period_s
