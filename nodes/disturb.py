@@ -1,6 +1,6 @@
 """Inject a disturbance torque into a running stack.
 
-    python -m nodes.disturb --torque 10 0 2 --at 0.054 [--until 0.2] --connect tcp/127.0.0.1:7447
+    python -m nodes.disturb --torque 10 0 2 --at 0.054 [--until 0.2] --connect tcp/127.0.0.1:7447 --run-id ID
 
 Publishes one Disturbance on tloc/<robot>/disturbance and waits until the
 plant acknowledges it on Status (its counter ``disturbances_from.<publisher>``).
@@ -8,7 +8,7 @@ Each process publishes as ``disturb-<random hex>``: the plant tells a re-send
 (same publisher and sequence, applied once) from another injector's disturbance.
 The torque is added to u on the plant's motor equation while
 at <= t < until (sim time); a start already in the past acts from the
-plant's next tick. launch.py prints the endpoint to connect to.
+plant's next tick. launch.py prints the endpoint to connect to and the run id.
 """
 
 from __future__ import annotations
@@ -27,7 +27,8 @@ from protocol.messages import ProtocolError
 from tloc_core.params import default_parameters
 
 from nodes.bus.node import POSITIVE, check_finite_vector, node_parser, setup_logging
-from nodes.bus.transport import Received, ZenohTransport, bus_config_from_args
+from nodes.bus.transport import BusConfig, Received, ZenohTransport, bus_config_from_args
+from nodes.run.config import RunConfigError, fetch_run_config
 
 log = logging.getLogger("tloc.disturb")
 
@@ -55,6 +56,20 @@ def disturbance(torque: list[float], at_s: float, until_s: float | None, header:
         raise ValueError(str(error)) from None
 
 
+def _bus_of_the_run(args) -> BusConfig:
+    """The bus, on the run of ``--run-id``, or else of the run configuration launch serves on the bus (so that
+    ``--connect ENDPOINT`` is all an injector on another host needs)."""
+    bus = bus_config_from_args(args)
+    if args.run_id:
+        return bus
+    # Its own session, connecting out only, as a joining node asks (nodes.run.config.node_config).
+    zenoh_config = dataclasses.replace(bus, listen=()).zenoh_config()
+    zenoh_config.insert_json5("listen/endpoints", "[]")
+    config = fetch_run_config(zenoh_config, args.robot, args.config_timeout_s)
+    log.info("injecting into run %d of robot %r", config.run_id, config.robot)
+    return dataclasses.replace(bus, robot=config.robot, run_id=config.run_id)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = node_parser("python -m nodes.disturb", __doc__.split("\n\n")[0])
     parser.add_argument("--torque", type=float, nargs=3, required=True, metavar=("T1", "T2", "T3"),
@@ -62,6 +77,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--at", type=float, default=0.0, metavar="SECONDS", help="sim time it starts [s] (default: 0 = now)")
     parser.add_argument("--until", type=float, metavar="SECONDS", help="sim time it ends [s] (default: never)")
     parser.add_argument("--timeout-s", type=POSITIVE, default=10.0, help="wait this long for the plant's acknowledgement")
+    parser.add_argument("--config-timeout-s", type=POSITIVE, default=10.0,
+                        help="without --run-id: wait this long for the running stack's run configuration (default: %(default)s)")
     args = parser.parse_args(argv)
     name = f"disturb-{secrets.token_hex(8)}"
     try:
@@ -71,7 +88,11 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as error:
         parser.error(str(error))
     setup_logging("disturb", args.log_level)
-    transport = ZenohTransport(bus_config_from_args(args), name, subscribe=("status",))
+    try:
+        bus = _bus_of_the_run(args)
+    except RunConfigError as error:
+        parser.exit(1, f"{parser.prog}: error: {error}\n")
+    transport = ZenohTransport(bus, name, subscribe=("status",))
     acknowledged = f"disturbances_from.{name}"
     try:
         message = dataclasses.replace(message, header=transport.header("disturbance"))

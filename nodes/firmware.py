@@ -1,6 +1,9 @@
 """The firmware node: every tick, u = K̄ₖ·(xₖ, 1) from the latest gain schedule. Nothing else.
 
-    python -m nodes.firmware [--mode lockstep|realtime] [--latency-ms D]
+    python -m nodes.firmware --config FILE | --connect ENDPOINT
+
+(launch starts it with --config <run dir>/run-config.json; on another host ``--connect ENDPOINT``
+suffices: the run configuration — mode, latency, settings, robot — comes from the bus.)
 
 It imports nothing from the optimiser: it knows gain schedules, not how they
 are made. Without a schedule covering the tick (none yet, or past its last
@@ -23,7 +26,6 @@ schedule begins the firmware commands zero torque, as the in-process game's.
 from __future__ import annotations
 
 import logging
-import time
 from bisect import insort
 from dataclasses import dataclass, field
 from typing import Callable
@@ -32,12 +34,13 @@ import numpy as np
 
 from protocol import messages as msg
 from protocol.messages import Header, NodeState
-from tloc_core.firmware import firmware_step
+from tloc_core.checks import all_finite
+from tloc_core.firmware import SAFE_COMMAND, firmware_step
 from tloc_core.schedule import GainSchedule
 
 from nodes.bus.node import (
-    POSITIVE, Heartbeat, housekeeping, NodeHealth, Output, add_clock_arguments, install_stop_handler, node_parser, serve, setup_logging,
-    spin_seconds, status_message,
+    POSITIVE, Heartbeat, IdleTimer, housekeeping, NodeHealth, Output, add_spin_argument, configured, install_stop_handler,
+    node_parser, serve, setup_logging, spin_seconds, status_message,
 )
 from nodes.bus.transport import Event, PeerAlive, PeerLost, Received, Transport
 
@@ -100,6 +103,14 @@ def command(state: FirmwareState, s: msg.State) -> list[Output]:
         _, _, state.active = state.pending.pop(0)
     u, covered = firmware_step(state.active, s.tick, s.x)
     c = state.health.counters
+    if not all_finite(u):
+        # K̄ₖ·(xₖ, 1) overflowed (a state of ~1e308, diverged or forged): no torque to command but the safe one.
+        if not c["nonfinite_commands"]:
+            state.health.error(log, f"tick {s.tick}: u = K·(x, 1) = {u.tolist()} is not finite (|x| up to "
+                                    f"{float(np.max(np.abs(s.x))):.3g}): commanding zero torque", "nonfinite_commands")
+        else:
+            c["nonfinite_commands"] += 1
+        u, covered = SAFE_COMMAND.copy(), False
     c["commands"] += 1
     if not covered:
         c["safe_commands"] += 1
@@ -165,14 +176,16 @@ def step(state: FirmwareState, event: Event) -> tuple[FirmwareState, list[Output
 
 
 def run(state: FirmwareState, transport: Transport, *, optimiser_timeout_s: float) -> None:
-    waiting_since = None
+    """Serve until stopped; a held State waits for the optimiser at most optimiser_timeout_s of waiting (IdleTimer)."""
+    idle = IdleTimer()
     heartbeat = Heartbeat()
     while True:
-        event = transport.receive(0.05)
+        was_waiting = state.waiting is not None
+        event = idle.receive(transport, 0.05)
         if event is None:
             if heartbeat.due():
                 transport.publish(*status(state))
-            if state.waiting is not None and waiting_since is not None and time.monotonic() - waiting_since > optimiser_timeout_s:
+            if was_waiting and idle.idle_s > optimiser_timeout_s:
                 state.health.error(log, f"no answer from the optimiser for tick {state.waiting.tick} within "
                                    f"{optimiser_timeout_s:.1f} s: going on with the last schedule", "optimiser_late")
                 held, state.waiting = state.waiting, None
@@ -181,30 +194,27 @@ def run(state: FirmwareState, transport: Transport, *, optimiser_timeout_s: floa
                 continue
         else:
             state, outputs = step(state, event)
-        if state.waiting is None:
-            waiting_since = None
-        elif waiting_since is None:
-            waiting_since = time.monotonic()
+        if not was_waiting:
+            idle.reset()  # the wait for the answer starts now, if it does
         for topic, message in outputs:
             transport.publish(topic, message)
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = node_parser("python -m nodes.firmware", __doc__.split("\n\n")[0])
-    add_clock_arguments(parser, spin=True)
-    parser.add_argument("--latency-ms", type=int, default=0, help="optimiser latency D in whole ms (default: 0)")
-    parser.add_argument("--update-period-ticks", type=int, default=50, help="ticks between optimiser updates (default: 50)")
+    parser = node_parser("python -m nodes.firmware", __doc__.split("\n\n")[0], run_config=True)
+    add_spin_argument(parser)
     parser.add_argument("--optimiser-timeout-s", type=POSITIVE, default=10.0,
                         help="lockstep: longest wait for the optimiser's answer before going on (default: %(default)s)")
     args = parser.parse_args(argv)
     setup_logging(NODE, args.log_level)
-    from nodes.bus.transport import ZenohTransport, bus_config_from_args
+    from nodes.bus.transport import ZenohTransport
 
+    config, bus = configured(parser, args)
     install_stop_handler()
-    transport = ZenohTransport(bus_config_from_args(args), NODE, subscribe=("state", "gains", "status"), watch=True,
-                               spin_s=spin_seconds(args), realtime=args.mode == "realtime")
-    state = FirmwareState(lockstep=args.mode == "lockstep", latency_ticks=args.latency_ms,
-                          update_period_ticks=args.update_period_ticks, header=transport.header)
+    transport = ZenohTransport(bus, NODE, subscribe=("state", "gains", "status"), watch=True,
+                               spin_s=spin_seconds(args, config.mode), realtime=config.mode == "realtime")
+    state = FirmwareState(lockstep=config.mode == "lockstep", latency_ticks=config.latency_ms,
+                          update_period_ticks=config.params.timing.ticks_per_update, header=transport.header)
     return serve(transport, state.health, lambda: status(state),
                  lambda: run(state, transport, optimiser_timeout_s=args.optimiser_timeout_s), log,
                  warm_up=lambda: firmware_step(None, 0, np.zeros(12)))

@@ -1,6 +1,9 @@
 """The optimiser node: one Algorithm 1 iteration every 50 ms from the measured state.
 
-    python -m nodes.optimiser [--mode lockstep|realtime] [--latency-ms D]
+    python -m nodes.optimiser --config FILE | --connect ENDPOINT
+
+(launch starts it with --config <run dir>/run-config.json; on another host ``--connect ENDPOINT``
+suffices: the run configuration — mode, latency, settings, robot — comes from the bus.)
 
 It keeps the goals it has received by id: a higher revision of a known id
 replaces that goal (a refined prediction of the same ball), new ids queue up
@@ -26,7 +29,7 @@ after a hit. In lockstep it is published before the update's own schedule,
 so the firmware, waiting for that answer, has it before it goes on
 (deterministic); in realtime after it, so it does not delay it.
 
-In a ball game (``--tracker``) the goals come from the tracker, refined at
+In a ball game (a scenario with throws) the goals come from the tracker, refined at
 every camera frame. In lockstep the optimiser then plans an update tick only
 once it has the tracker's answer to that tick's frame (``BallEstimate``) and
 every goal revision that answer names (they travel on another key, and
@@ -35,8 +38,9 @@ it plans at once with the goals it has. When a BallEstimate's impact count
 rises it forgets the disturbance estimate before its next update: an impact
 is no constant torque.
 
-Bad goals (T not after the current time, NaN — the latter never get past
-decoding) are reported on Status and ignored; an unreachable p is not an
+Bad goals (T not after the current time, or more than --max-horizon-s
+after it: the plan's arrays grow with T; NaN or T beyond the protocol's
+longest run never get past decoding) are reported on Status and ignored; an unreachable p is not an
 error: the distance is minimised, as the paper says. Updates that take
 longer than the 50 ms budget are counted as overruns.
 """
@@ -51,11 +55,11 @@ import numpy as np
 
 from protocol import messages as msg
 from protocol.messages import Header, NodeState
-from tloc_core.optimiser import Goal, Optimiser, OptimiserSettings, warm_up
-from tloc_core.params import Timing, Weights, default_parameters
+from tloc_core.optimiser import Goal, Optimiser, warm_up
+from tloc_core.params import Timing, Weights
 
 from nodes.bus.node import (
-    Heartbeat, housekeeping, NodeHealth, Output, add_clock_arguments, install_stop_handler, node_parser, serve, setup_logging,
+    Heartbeat, housekeeping, NodeHealth, Output, configured, install_stop_handler, node_parser, serve, setup_logging,
     status_message,
 )
 from nodes.bus.transport import Event, Received, Transport
@@ -63,6 +67,11 @@ from nodes.bus.transport import Event, Received, Transport
 log = logging.getLogger("tloc.optimiser")
 
 NODE = "optimiser"
+
+MAX_HORIZON_S = 10.0
+"""Default longest horizon T - now a goal may ask for [s]: the plan holds about 4 kB per tick of
+horizon (states, linearisation, gains, value function), so 10 s is ~40 MB; the paper's goals are
+under 1 s ahead, batting's last one 3.6 s after the start."""
 
 
 @dataclass(frozen=True)
@@ -98,6 +107,7 @@ class OptimiserNodeState:
         forget: an impact happened since the last update: forget the disturbance estimate first.
         refused: the highest revision of each goal id rejected (stale, or T not ahead): an answer naming
             it is complete all the same.
+        max_horizon_ticks: goals more than this many ticks ahead of the current time are rejected.
     """
 
     optimiser: Optimiser
@@ -111,6 +121,7 @@ class OptimiserNodeState:
     last_tick: int = -1
     next_update_tick: int = 0
     handover: HandOver | None = None
+    max_horizon_ticks: int = round(MAX_HORIZON_S * 1e3)
     health: NodeHealth = field(default_factory=lambda: NodeHealth(NODE, NodeState.WAITING))
     await_tracker: bool = False
     tracked: dict[int, msg.BallEstimate] = field(default_factory=dict)
@@ -158,6 +169,11 @@ def _receive_goal(state: OptimiserNodeState, goal: msg.Goal) -> list[Output]:
             "goals_rejected",
         )
         _refuse(state, goal)
+        return [status(state)]
+    if T - max(now, 0) > state.max_horizon_ticks:
+        state.health.error(
+            log, f"goal {goal.id}: expected T at most {state.max_horizon_ticks * 1e-3:.3f} s (--max-horizon-s) after the "
+                 f"current time {max(now, 0) * 1e-3:.3f} s, got T = {goal.hit_time_ns * 1e-9:.3f} s; ignored", "goals_rejected")
         return [status(state)]
     state.goals[goal.id] = goal
     state.health.counters["goals_received"] += 1
@@ -369,24 +385,24 @@ def run(state: OptimiserNodeState, transport: Transport) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = node_parser("python -m nodes.optimiser", __doc__.split("\n\n")[0])
-    add_clock_arguments(parser)
-    parser.add_argument("--latency-ms", type=int, default=0, help="schedules built from State(k) apply from k + this (default: 0)")
-    parser.add_argument("--iterations", type=int, default=1, help="Algorithm 1 iterations per update (default: 1)")
-    parser.add_argument("--no-disturbance-estimate", action="store_true", help="do not estimate unmodelled torque")
-    parser.add_argument("--tracker", action="store_true",
-                        help="a ball game: in lockstep, plan each update tick once the tracker has answered its frame")
+    parser = node_parser("python -m nodes.optimiser", __doc__.split("\n\n")[0], run_config=True)
+    parser.add_argument("--max-horizon-s", type=float, default=MAX_HORIZON_S,
+                        help="reject goals more than this far ahead of the current sim time [s] (default: %(default)s; "
+                             "a ball game: at least its length, whose hold goals are all known before tick 0)")
     args = parser.parse_args(argv)
+    if not 0 < args.max_horizon_s <= 3600:
+        parser.error(f"--max-horizon-s: expected 0 < seconds <= 3600, got {args.max_horizon_s}")
     setup_logging(NODE, args.log_level)
-    from nodes.bus.transport import ZenohTransport, bus_config_from_args
+    from nodes.bus.transport import ZenohTransport
 
-    params = default_parameters()
-    settings = OptimiserSettings(iterations_per_update=args.iterations, estimate_disturbance=not args.no_disturbance_estimate)
+    config, bus = configured(parser, args)
+    params, settings, sc = config.params, config.settings, config.scenario
     install_stop_handler()
-    transport = ZenohTransport(bus_config_from_args(args), NODE, subscribe=("update_state", "goal", "status", "ball"))
+    transport = ZenohTransport(bus, NODE, subscribe=("update_state", "goal", "status", "ball"))
+    horizon_s = max(args.max_horizon_s, sc.end_tick * params.timing.firmware_period_s if sc.ball_game else 0.0)
     state = OptimiserNodeState(optimiser=Optimiser(params.robot, params.timing, settings=settings), timing=params.timing,
-                               latency_ticks=args.latency_ms, lockstep=args.mode == "lockstep", header=transport.header,
-                               await_tracker=args.tracker)
+                               latency_ticks=config.latency_ms, lockstep=config.mode == "lockstep", header=transport.header,
+                               max_horizon_ticks=round(horizon_s * 1e3), await_tracker=sc.ball_game)
     return serve(transport, state.health, lambda: status(state), lambda: run(state, transport), log,
                  warm_up=lambda: warm_up(params.robot, params.timing, settings))
 

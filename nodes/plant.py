@@ -1,6 +1,9 @@
 """The plant node: the nonlinear flexible-joint robot, one State per 1 ms tick.
 
-    python -m nodes.plant --scenario a [--mode lockstep|realtime] [--end-tick N]
+    python -m nodes.plant --config FILE | --connect ENDPOINT [--end-tick N]
+
+(launch starts it with --config <run dir>/run-config.json; on another host ``--connect ENDPOINT``
+suffices: the run configuration — mode, latency, settings, robot — comes from the bus.)
 
 Lockstep (default): the plant is the clock. It publishes State(k) and waits
 for Command(k), integrates [t_k, t_k+1) with u held, and publishes State(k+1).
@@ -52,10 +55,10 @@ from tloc_core.throws import Throw, check_throw
 from tloc_core.world import BallPhase, World, WorldState, throw_ball, world_step
 
 from nodes.bus.node import (
-    POSITIVE, Heartbeat, housekeeping, NodeHealth, Output, StopRequested, add_clock_arguments, install_stop_handler, node_parser, setup_logging,
-    settle_after_warm_up, spin_seconds, status_message,
+    EXIT_DUPLICATE, POSITIVE, Heartbeat, IdleTimer, housekeeping, NodeHealth, Output, StopRequested, add_spin_argument,
+    configured, install_stop_handler, node_parser, setup_logging, settle_after_warm_up, spin_seconds, status_message,
 )
-from nodes.bus.transport import Event, PeerLost, Received, Transport
+from nodes.bus.transport import DuplicateRole, Event, PeerLost, Received, Transport
 
 log = logging.getLogger("tloc.plant")
 
@@ -353,16 +356,18 @@ def step(state: PlantState, event: Event | NoCommand) -> tuple[PlantState, list[
 # --------------------------------------------------------------------- loop
 
 def run_lockstep(state: PlantState, transport: Transport, *, command_timeout_s: float, stop: Callable[[], bool]) -> None:
-    """Wait for each tick's command; without one for command_timeout_s (or with the firmware gone), zero torque."""
-    waited_since = time.monotonic()
+    """Wait for each tick's command; without one for command_timeout_s of waiting (or with the firmware
+    gone), zero torque. Only time spent waiting counts, not time spent on other messages (see IdleTimer)."""
+    idle = IdleTimer()
     heartbeat = Heartbeat()
     while not state.done and not stop():
-        if state.firmware_lost and state.waiting_for_command:
+        waiting = state.waiting_for_command
+        if state.firmware_lost and waiting:
             event: Event | NoCommand | None = transport.receive(0) or NoCommand("firmware lost")
         else:
-            event = transport.receive(0.05)
+            event = idle.receive(transport, 0.05)
             if event is None:
-                if state.waiting_for_command and time.monotonic() - waited_since > command_timeout_s:
+                if waiting and idle.idle_s > command_timeout_s:
                     event = NoCommand(f"none for {command_timeout_s * 1e3:.0f} ms")
                 else:
                     if heartbeat.due():
@@ -372,8 +377,8 @@ def run_lockstep(state: PlantState, transport: Transport, *, command_timeout_s: 
         state, outputs = step(state, event)
         for topic, message in outputs:
             transport.publish(topic, message)
-        if state.tick != tick:
-            waited_since = time.monotonic()
+        if state.tick != tick or not waiting:
+            idle.reset()
 
 
 def run_realtime(state: PlantState, transport: Transport, *, command_timeout_s: float, stop: Callable[[], bool]) -> dict:
@@ -489,27 +494,26 @@ def sleep_until(t: float) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from nodes.run.scenarios import add_scenario_arguments, plant_for, scenario_from_args
+    from nodes.run.scenarios import plant_for
 
-    parser = node_parser("python -m nodes.plant", __doc__.split("\n\n")[0])
-    add_scenario_arguments(parser)  # the plant extras (friction), the end tick, a ball game's camera and seed
-    add_clock_arguments(parser, spin=True)
+    parser = node_parser("python -m nodes.plant", __doc__.split("\n\n")[0], run_config=True)
+    add_spin_argument(parser)
     parser.add_argument("--end-tick", type=int, help="last tick (default: the scenario's end)")
     parser.add_argument("--command-timeout-ms", type=POSITIVE,
                         help="no command for this long [wall ms] while the firmware is alive: zero torque (default: "
                              f"{LOCKSTEP_COMMAND_TIMEOUT_MS:.0f} in lockstep, {REALTIME_COMMAND_TIMEOUT_MS:.0f} in realtime)")
     args = parser.parse_args(argv)
     setup_logging(NODE, args.log_level)
-    from nodes.bus.transport import ZenohTransport, bus_config_from_args
+    from nodes.bus.transport import ZenohTransport
 
-    sc = scenario_from_args(parser, args)
-    params = sc.params
-    robot, plant = plant_for(sc)
+    config, bus = configured(parser, args)
+    sc, params, mode = config.scenario, config.params, config.mode
+    robot, plant = plant_for(sc, config.plant_params())
     state_end = args.end_tick if args.end_tick is not None else sc.end_tick
     install_stop_handler()
-    transport = ZenohTransport(bus_config_from_args(args), NODE, subscribe=("command", "disturbance", "clock", "status", "throw"), watch=True,
-                               spin_s=spin_seconds(args), realtime=args.mode == "realtime")
-    state = PlantState(robot=params.robot, plant=plant, dt_ns=params.timing.firmware_period_ns, end_tick=state_end,
+    transport = ZenohTransport(bus, NODE, subscribe=("command", "disturbance", "clock", "status", "throw"), watch=True,
+                               spin_s=spin_seconds(args, mode), realtime=mode == "realtime")
+    state = PlantState(robot=robot, plant=plant, dt_ns=params.timing.firmware_period_ns, end_tick=state_end,
                        header=transport.header, update_period_ticks=params.timing.ticks_per_update,
                        game=ball_game(sc, plant) if sc.ball_game else None)
     try:
@@ -517,11 +521,15 @@ def main(argv: list[str] | None = None) -> int:
         if state.game is not None:
             warm_up_world(state.game.world)
         settle_after_warm_up()
-        transport.announce()
+        try:
+            transport.announce()
+        except DuplicateRole as error:
+            log.error("refusing to start: %s", error)
+            return EXIT_DUPLICATE
         transport.publish("status", status_message(state.health, state.header("status"), 0))
         timeout = (args.command_timeout_ms if args.command_timeout_ms is not None else
-                   LOCKSTEP_COMMAND_TIMEOUT_MS if args.mode == "lockstep" else REALTIME_COMMAND_TIMEOUT_MS) * 1e-3
-        if args.mode == "lockstep":
+                   LOCKSTEP_COMMAND_TIMEOUT_MS if mode == "lockstep" else REALTIME_COMMAND_TIMEOUT_MS) * 1e-3
+        if mode == "lockstep":
             run_lockstep(state, transport, command_timeout_s=timeout, stop=lambda: False)
         else:
             stats = run_realtime(state, transport, command_timeout_s=timeout, stop=lambda: False)

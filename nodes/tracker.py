@@ -1,6 +1,6 @@
 """The tracker node: camera frames -> ball estimate -> intercept -> goal revisions (the computer's task layer).
 
-    python -m nodes.tracker [--mode lockstep|realtime] [--latency-ms D]
+    python -m nodes.tracker --config RUN.json
 
 Every camera frame (``BallObservation``, from the plant at each update tick
 of a ball game) goes through the functions the in-process game calls, in its
@@ -16,8 +16,8 @@ it at the hit's last update as it does between any two goals. Goal ids:
 goals have the ids below). Once the hit's T has come the ball's frames change
 nothing (the game takes none after the hand-over).
 
-The filter assumes the plant's camera (``--camera``): its noise model is the
-measurement covariance R. m_eff is taken at q(T) of the optimiser's latest schedule for the hit (its
+The filter assumes the plant's camera (the scenario's): its noise model is
+the measurement covariance R. m_eff is taken at q(T) of the optimiser's latest schedule for the hit (its
 forecast at the previous intercept's T), before the first one at the inverse
 kinematics of p from upright.
 
@@ -54,7 +54,7 @@ from tloc_core.throws import Throw, check_throw
 from tloc_core.tracker import TrackerState, tracker_step
 
 from nodes.bus.node import (
-    Heartbeat, housekeeping, NodeHealth, Output, add_clock_arguments, install_stop_handler, node_parser, serve, setup_logging,
+    Heartbeat, housekeeping, NodeHealth, Output, configured, install_stop_handler, node_parser, serve, setup_logging,
     status_message,
 )
 from nodes.bus.transport import Event, Received, Transport
@@ -302,20 +302,17 @@ def warm_up(state: TrackerNodeState) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = node_parser("python -m nodes.tracker", __doc__.split("\n\n")[0])
-    add_clock_arguments(parser)
-    parser.add_argument("--latency-ms", type=int, default=0, help="the optimiser's latency D (default: 0)")
-    parser.add_argument("--camera", default="default", choices=("default", "perfect"),
-                        help="the camera whose noise the filter assumes: the plant's (default: %(default)s)")
+    parser = node_parser("python -m nodes.tracker", __doc__.split("\n\n")[0], run_config=True)
     args = parser.parse_args(argv)
     setup_logging(NODE, args.log_level)
-    from nodes.bus.transport import ZenohTransport, bus_config_from_args
+    from nodes.bus.transport import ZenohTransport
 
+    config, bus = configured(parser, args)
     install_stop_handler()
-    transport = ZenohTransport(bus_config_from_args(args), NODE,
-                               subscribe=("throw", "camera", "gains", "status"))
-    state = make_state(lockstep=args.mode == "lockstep", latency_ticks=args.latency_ms, header=transport.header,
-                       camera=args.camera)
+    transport = ZenohTransport(bus, NODE, subscribe=("throw", "camera", "gains", "status"))
+    # The filter assumes the plant's camera: the scenario's.
+    state = make_state(lockstep=config.mode == "lockstep", latency_ticks=config.latency_ms, header=transport.header,
+                       camera=config.scenario.camera)
     return serve(transport, state.health, lambda: status(state), lambda: run(state, transport), log,
                  warm_up=lambda: warm_up(state))
 

@@ -16,7 +16,7 @@ from nodes import plant as P
 from nodes import tracker as T
 from nodes.bus.transport import MemoryBus, Received
 from nodes.run.catch import TOPICS, CatchLog, throw_results
-from nodes.run.scenarios import CATCH_SLOT_S, catch_scenario, plant_for
+from nodes.run.scenarios import BALL_GAME_SLOT_S, catch_scenario, plant_for
 from protocol import messages as msg
 from tloc_core.ball import default_ball_world
 from tloc_core.game import make_game, play_throw, throw_rngs
@@ -25,8 +25,11 @@ from tloc_core.optimiser import Optimiser
 pytestmark = pytest.mark.timeout(600)
 
 
+RUN = MemoryBus().run_id  # the in-memory stack's run: messages of other runs are dropped unread
+
+
 def _header(publisher="tester", sequence=0):
-    return msg.Header(robot="doggy", publisher=publisher, sequence=sequence)
+    return msg.Header(robot="doggy", publisher=publisher, sequence=sequence, run_id=RUN)
 
 
 def _throw_message(throw, **changes):
@@ -210,7 +213,7 @@ def test_plant_rejects_a_throw_released_in_the_past_or_with_an_old_ball_id():
     assert state.game.now.ball_id == 1  # released at its tick
     P.step(state, Received("throw", _throw_message(sc.throws[0], ball_id=2, release_time_ns=10_000_000)))
     assert "expected after the current tick 60" in state.health.last_error
-    P.step(state, Received("throw", _throw_message(sc.throws[0], ball_id=1, release_time_ns=round(CATCH_SLOT_S * 1e9))))
+    P.step(state, Received("throw", _throw_message(sc.throws[0], ball_id=1, release_time_ns=round(BALL_GAME_SLOT_S * 1e9))))
     assert state.health.counters["throws_rejected"] == 2 and "expected a new ball id above 1" in state.health.last_error
     assert state.tick == 60 and not state.done  # and it runs on
 
@@ -228,10 +231,10 @@ def test_a_catch_sequence_plays_every_throw_and_holds_the_robot_between_them():
     assert_same_throw(first.as_dict(), _game_result(sc, 0).as_dict())
     throw = sc.throws[1]
     game = make_game(sc.params, default_ball_world())
-    from_rest = play_throw(game, dataclasses.replace(throw, release_time_s=throw.release_time_s - CATCH_SLOT_S),
+    from_rest = play_throw(game, dataclasses.replace(throw, release_time_s=throw.release_time_s - BALL_GAME_SLOT_S),
                            rng=throw_rngs(1, 1)[1])
     assert second.hit and from_rest.hit
-    assert abs(second.contact_time_s - CATCH_SLOT_S - from_rest.contact_time_s) < FACTOR * 4.8e-8
+    assert abs(second.contact_time_s - BALL_GAME_SLOT_S - from_rest.contact_time_s) < FACTOR * 4.8e-8
     assert abs(second.landing_error_m - from_rest.landing_error_m) < FACTOR * 0.043e-3
     assert abs(second.peak_torque_nm.max() - from_rest.peak_torque_nm.max()) < FACTOR * 0.066
     # At the end of the second slot, held upright by its rest goal (q1 turns the upright bat about itself).

@@ -1,10 +1,13 @@
 """Algorithm 1: interface, bad input, convergence, arbitrary and unreachable goals."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
 from acceptance import FACTOR
 from tloc_core.kinematics import f_kin
+from nodes.run.scenarios import scenario
 from tloc_core.optimiser import Goal, Optimiser, OptimiserSettings
 from tloc_core.params import Weights
 from tloc_core.plant import Plant, simulate_policy
@@ -92,7 +95,7 @@ def test_unreachable_goal_ends_at_the_closest_reachable_point(params):
 @pytest.mark.parametrize("name, moved_m, error_m", [("a", 1.1e-6, 22.0e-6), ("b", 0.4e-6, 6.3e-6), ("elasticity", 42.9e-6, 301.7e-6)])
 def test_more_iterations_per_update_change_little(params, name, moved_m, error_m):
     """Converged: three iterations per update move the reached position by micrometres."""
-    e = params.experiment(name)
+    e = scenario(name).goals[0]
     one = _run(params, e.p_m, e.v_mps, e.hit_time_s)
     three = _run(params, e.p_m, e.v_mps, e.hit_time_s, settings=OptimiserSettings(iterations_per_update=3))
     assert np.linalg.norm(one.reached_position - three.reached_position) < FACTOR * moved_m
@@ -123,7 +126,7 @@ def test_random_reachable_goals(params):
 def test_disturbance_estimate_finds_a_constant_torque(params):
     """A torque present from the start is recovered from the measured motion."""
     torque = np.array([3.0, -4.0, 2.0])
-    e = params.experiment("a")
+    e = scenario("a").goals[0]
     r = _run(params, e.p_m, e.v_mps, e.hit_time_s, disturbance=Disturbance(torque_nm=torque, start_tick=0))
     assert r.position_error < FACTOR * 0.0224e-3  # measured
     # The optimiser is deterministic: fed the same measured states at the same
@@ -136,7 +139,7 @@ def test_disturbance_estimate_finds_a_constant_torque(params):
 
 
 def test_optimiser_latency_runs(params):
-    e = params.experiment("a")
+    e = scenario("a").goals[0]
     r = _run(params, e.p_m, e.v_mps, e.hit_time_s, latency_ticks=10)
     assert r.update_ticks[0] == 0 and r.schedules_applied[:10].max() == 0  # safe command until the first schedule is due
     assert r.position_error < FACTOR * 0.0219e-3  # measured
@@ -150,7 +153,7 @@ def test_nonlinear_forecast_is_where_the_policy_really_goes(params):
     the measured state, against the plant (RK4, 10 substeps) driven by the first schedule from that state.
     Measured: max |q* − q| 4.4e-8 rad (nonlinear) and 0.085 rad (linear); the bat at T 2.9 nm and 6.85 mm apart.
     """
-    e, robot = params.experiment("elasticity"), params.robot
+    e, robot = scenario("elasticity").goals[0], params.robot
     run = _run(params, e.p_m, e.v_mps, e.hit_time_s, weights=e.weights)
     k = run.update_ticks[1]
     apart = {}
@@ -372,8 +375,13 @@ def test_warm_start_follows_a_moving_goal_better_than_restarting(params):
     assert restart["velocity_error_mps"]["median"] > 3.0 * warm["velocity_error_mps"]["median"]
 
 
+def _goal_arrays(goal):
+    """A scenario goal with p and v as arrays, for arithmetic."""
+    return dataclasses.replace(goal, p_m=np.asarray(goal.p_m), v_mps=np.asarray(goal.v_mps))
+
+
 def test_simulate_plays_goal_events(params):
-    e = params.experiment("a")
+    e = _goal_arrays(scenario("a").goals[0])
     plain = _run(params, e.p_m, e.v_mps, e.hit_time_s)
     # A new id at tick 0 replaces the (p, v, hit_time_s) goal before the first update: the same run, to the bit.
     elsewhere = _run(params, [0.3, 0.0, 1.5], np.zeros(3), 0.6,
@@ -401,6 +409,6 @@ def test_simulate_plays_goal_events(params):
     ],
 )
 def test_simulate_rejects_bad_goal_events(params, events, message):
-    e = params.experiment("a")
+    e = _goal_arrays(scenario("a").goals[0])
     with pytest.raises(ValueError, match=message):
         _run(params, e.p_m, e.v_mps, e.hit_time_s, goal_events=events)

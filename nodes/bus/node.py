@@ -30,21 +30,26 @@ __all__ = [
     "node_parser",
     "UsageParser",
     "POSITIVE",
+    "parse_run_node_args",
+    "IdleTimer",
     "check_finite_vector",
     "Heartbeat",
     "housekeeping",
-    "add_clock_arguments",
+    "add_spin_argument",
+    "configured",
     "spin_seconds",
     "serve",
+    "EXIT_DUPLICATE",
     "settle_after_warm_up",
     "deferred_stop",
     "STOP_SIGNALS",
 ]
 
+EXIT_DUPLICATE = 2
+"""A node's exit code when its role is already on the bus: it never started (launch fails the run at once)."""
+
 Output = tuple[str, msg.Message]
 """(topic suffix, message) a step wants published."""
-
-CLOCK_MODES = ("lockstep", "realtime")
 
 
 @dataclass
@@ -62,6 +67,7 @@ class NodeHealth:
     state: NodeState = NodeState.STARTING
     counters: Counter = field(default_factory=Counter)
     last_error: str = ""
+    _rejections: dict[str, list] = field(default_factory=dict, repr=False)  # topic -> [unlogged count, next log time]
 
     def hear(self, status: msg.Status) -> bool:
         """Note a peer's Status: data from it reaches this node. True the first time (worth reporting)."""
@@ -77,13 +83,34 @@ class NodeHealth:
         self.counters[counter] += 1
         self.last_error = text
 
+    def reject(self, logger: logging.Logger, topic: str, text: str) -> bool:
+        """Count and remember a rejected message; log the node's first REJECTIONS_LOGGED in full, then
+        per topic at most one line per REJECTION_LOG_PERIOD_S with how many more. True if it logged (and
+        the node should say so on Status): a flood of bad messages costs a count each, not a log line."""
+        self.counters["rejected"] += 1
+        self.last_error = text
+        pending = self._rejections.setdefault(topic, [0, 0.0])
+        if self.counters["rejected"] <= REJECTIONS_LOGGED:
+            logger.error(text)
+            return True
+        pending[0] += 1
+        now = time.monotonic()
+        if now < pending[1]:
+            return False
+        logger.error("%d more %s messages rejected; the latest: %s", pending[0], topic, text)
+        pending[:] = [0, now + REJECTION_LOG_PERIOD_S]
+        return True
+
+
+REJECTIONS_LOGGED = 5
+REJECTION_LOG_PERIOD_S = 1.0
+
 
 def housekeeping(health: NodeHealth, event, status: Callable[[], Output], logger: logging.Logger) -> list[Output] | None:
     """What every node does with a rejected payload (log, count, report) and with a peer's Status
     (note that it hears that peer); None for every other event, which is the node's own business."""
     if isinstance(event, Rejected):
-        health.error(logger, f"rejected a {event.topic} message: {event.error}", "rejected")
-        return [status()]
+        return [status()] if health.reject(logger, event.topic, f"rejected a {event.topic} message: {event.error}") else []
     if isinstance(event, Received) and event.topic == "status":
         return [status()] if health.hear(event.message) else []
     return None
@@ -189,25 +216,71 @@ class UsageParser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
 
 
-def node_parser(prog: str, description: str) -> argparse.ArgumentParser:
+def node_parser(prog: str, description: str, *, run_config: bool = False) -> argparse.ArgumentParser:
+    """The options every node has; ``run_config``: a node of a run (plant, firmware, optimiser, goal), which takes
+    the run configuration (--config FILE, or from the bus)."""
     from nodes.bus.transport import add_bus_arguments
 
     parser = UsageParser(prog=prog, description=description)
-    add_bus_arguments(parser)
+    add_bus_arguments(parser, robot_from_config=run_config)
+    if run_config:
+        from nodes.run.config import add_config_arguments
+
+        add_config_arguments(parser)
     parser.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
     return parser
 
 
-def add_clock_arguments(parser: argparse.ArgumentParser, *, spin: bool = False) -> None:
-    """--mode (lockstep or realtime), and for the nodes on the lockstep chain --spin-us."""
-    parser.add_argument("--mode", default="lockstep", choices=CLOCK_MODES, help="clock mode (default: %(default)s)")
-    if spin:
-        parser.add_argument("--spin-us", type=float, default=0.0,
-                            help="lockstep: poll this long for the reply before blocking (0: always block; default: %(default)s)")
+def add_spin_argument(parser: argparse.ArgumentParser) -> None:
+    """--spin-us, for the nodes on the lockstep chain."""
+    parser.add_argument("--spin-us", type=float, default=0.0,
+                        help="lockstep: poll this long for the reply before blocking (0: always block; default: %(default)s)")
 
 
-def spin_seconds(args: argparse.Namespace) -> float:
-    return args.spin_us * 1e-6 if args.mode == "lockstep" else 0.0
+def parse_run_node_args(parser: argparse.ArgumentParser, argv: list[str] | None) -> argparse.Namespace:
+    """``parser.parse_args``, for a node of a run: it must be given the run's id (a usage error
+    otherwise). A node that guessed its run (from the first clock or goal it hears) could be
+    captured by a replay or another stack; launch draws the id and passes it to every node."""
+    args = parser.parse_args(argv)
+    if not args.run_id:
+        parser.error("--run-id: expected the id of the run this node is part of (launch draws one per run and "
+                     "prints it; give the same to every node of a run), got none")
+    return args
+
+
+class IdleTimer:
+    """How long a node has waited for a message with nothing to do: the time its receive calls spent
+    returning nothing since the last :meth:`reset`. Time spent on other messages (junk a flood sends,
+    which the node rejects) is not waiting: a timeout on this is one on the peer, not on the node."""
+
+    def __init__(self) -> None:
+        self.idle_s = 0.0
+
+    def reset(self) -> None:
+        self.idle_s = 0.0
+
+    def receive(self, transport: Transport, timeout: float | None):
+        """``transport.receive(timeout)``, adding the wait to idle_s if nothing came."""
+        start = time.monotonic()
+        event = transport.receive(timeout)
+        if event is None:
+            self.idle_s += time.monotonic() - start
+        return event
+
+
+def spin_seconds(args: argparse.Namespace, mode: str) -> float:
+    return args.spin_us * 1e-6 if mode == "lockstep" else 0.0
+
+
+def configured(parser: argparse.ArgumentParser, args: argparse.Namespace):
+    """The run configuration and bus of a node of a run (see nodes.run.config.node_config); a configuration
+    that cannot be had is one line on stderr and exit code 2."""
+    from nodes.run.config import RunConfigError, node_config
+
+    try:
+        return node_config(args)
+    except RunConfigError as error:
+        parser.exit(2, f"{parser.prog}: error: {error}\n")
 
 
 def settle_after_warm_up() -> None:
@@ -220,13 +293,20 @@ def settle_after_warm_up() -> None:
 
 def serve(transport: Transport, health: NodeHealth, status: Callable[[], Output], loop: Callable[[], None],
           logger: logging.Logger, *, warm_up: Callable[[], object] = lambda: None) -> int:
-    """A node's life: warm up, declare itself alive, run its loop until SIGTERM/SIGINT, say STOPPED, close."""
+    """A node's life: warm up, declare itself alive, run its loop until SIGTERM/SIGINT, say STOPPED, close.
+
+    Exit code 0, or 2 if its role is already on the bus (DuplicateRole)."""
+    from nodes.bus.transport import DuplicateRole
+
     try:
         warm_up()  # compile before announcing: 'alive' means 'ready'
         settle_after_warm_up()
         transport.announce()
         transport.publish(*status())
         loop()
+    except DuplicateRole as error:
+        logger.error("refusing to start: %s", error)
+        return EXIT_DUPLICATE
     except StopRequested:
         health.state = NodeState.STOPPED
         transport.publish(*status())

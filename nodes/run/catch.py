@@ -27,7 +27,7 @@ from tloc_core.ball import default_ball_world
 from tloc_core.game import Revision, ThrowResult, catch_summary, landing_error_m, make_game
 from tloc_core.impact import Impact
 
-from nodes.run.scenarios import CATCH_SLOT_S, Scenario
+from nodes.run.scenarios import BALL_GAME_SLOT_S, Scenario
 from nodes.tracker import GOAL_IDS_PER_BALL, NOT_DECLINED
 
 __all__ = ["CatchLog", "throw_results", "catch_result"]
@@ -89,7 +89,7 @@ def throw_results(sc: Scenario, log: CatchLog) -> list[ThrowResult]:
     """One ThrowResult per throw of the scenario, from the run's messages."""
     world = make_game(sc.params, default_ball_world()).world
     rest_position = sc.params.robot.pivot_m + np.array([0.0, 0.0, sc.params.robot.arm_length_m])
-    slot_ticks = round(CATCH_SLOT_S * 1e9 / log.dt_ns)
+    slot_ticks = round(BALL_GAME_SLOT_S * 1e9 / log.dt_ns)
     results = []
     for i, throw in enumerate(sc.throws):
         b = throw.ball_id

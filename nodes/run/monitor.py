@@ -10,11 +10,12 @@ from typing import Any
 
 import numpy as np
 
-from nodes.bus.transport import PeerAlive, PeerLost, Received, Rejected, ZenohTransport
+from nodes.bus.transport import UNIQUE_ROLES, PeerAlive, PeerLost, Received, Rejected, ZenohTransport
 from nodes.run.catch import TOPICS as BALL_GAME_TOPICS, CatchLog
 from nodes.logs.mcap_file import RecordingFile
 from nodes.run.scenarios import Scenario
 from nodes.run.supervise import Child
+from nodes.bus.node import EXIT_DUPLICATE
 from protocol import keys
 from protocol.messages import NodeState, ProtocolError
 
@@ -27,18 +28,27 @@ EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
 
 @dataclass
 class RunMonitor:
-    """What launch learns from the bus while the run goes on."""
+    """What launch learns from the bus while the run goes on.
+
+    ``nodes``: the names of the run's own nodes. Only their Status counts, and only from the node it
+    names (a Status on status/<anything> from anyone else, even of this run, changes nothing); the
+    transport has already dropped every message of another run.
+    """
 
     scenario: Scenario
     goal_ticks: list[int]
     end_tick: int
+    nodes: frozenset[str] = frozenset(NODES)
     states_at_goals: dict[int, Any] = field(default_factory=dict)
     last_tick: int = -1
     peak_torque: np.ndarray = field(default_factory=lambda: np.zeros(3))
     status: dict[str, Any] = field(default_factory=dict)
     alive: set[str] = field(default_factory=set)
+    instances: dict[str, set[str]] = field(default_factory=dict)
     lost: list[str] = field(default_factory=list)
     rejected: int = 0
+    foreign_status: int = 0  # Status naming a node that is not the run's, or published by another
+    bus_counters: dict[str, int] = field(default_factory=dict)  # what launch's transport dropped (foreign.<topic>, ...)
     started_wall: float | None = None
     ended_wall: float | None = None
     failed: list[str] = field(default_factory=list)
@@ -49,6 +59,7 @@ class RunMonitor:
     def __post_init__(self) -> None:
         if self.scenario.ball_game and self.catch is None:
             self.catch = CatchLog(dt_ns=self.scenario.params.timing.firmware_period_ns)
+            self.nodes = self.nodes | {"tracker"}
 
     @property
     def topics(self) -> tuple[str, ...]:
@@ -58,14 +69,20 @@ class RunMonitor:
     def handle(self, event) -> None:
         if isinstance(event, PeerAlive):
             self.alive.add(event.node)
+            self.instances.setdefault(event.node, set()).add(event.instance)
         elif isinstance(event, PeerLost):
-            self.alive.discard(event.node)
+            self.instances.get(event.node, set()).discard(event.instance)
+            if not self.instances.get(event.node):
+                self.alive.discard(event.node)
             if self.started_wall is not None and self.ended_wall is None and not self.stopping and event.node != "goal":
                 self.lost.append(event.node)  # during the run; the goal node leaves once it has started it
         elif isinstance(event, Rejected):
             self.rejected += 1
         elif isinstance(event, Received):
             if event.topic == "status":
+                if event.message.node not in self.nodes or event.message.header.publisher != event.message.node:
+                    self.foreign_status += 1
+                    return
                 self.status[event.message.node] = event.message
                 if event.message.node == "plant":
                     self._follow_plant(event.message)
@@ -92,7 +109,7 @@ class RunMonitor:
         elif topic == "command" and message.tick < self.end_tick:
             self.peak_torque = np.maximum(self.peak_torque, np.abs(message.torque))
 
-    def take_recording(self, path: Path, robot: str) -> None:
+    def take_recording(self, path: Path, robot: str, run_id: int) -> None:
         """The result's states and commands from a finished recording (every message, as it was on the bus).
 
         Launch then needs no subscription to the 1 kHz topics during the run: every subscriber session
@@ -104,7 +121,11 @@ class RunMonitor:
             if topic is None:
                 continue
             try:
-                self.take(topic, keys.TOPIC_MESSAGES[topic].decode(item.data))
+                message = keys.TOPIC_MESSAGES[topic].decode(item.data)
+                if message.header.run_id == run_id and message.header.robot == robot:  # as the recorder checked
+                    self.take(topic, message)
+                else:
+                    self.rejected += 1
             except ProtocolError:
                 self.rejected += 1  # the recorder keeps what it could not decode on its own channels: not expected here
 
@@ -119,6 +140,17 @@ class RunMonitor:
             "update_state": lambda m: m.tick in goal_ticks,
             "command": lambda m: m.tick < self.end_tick and bool(np.any(np.abs(m.torque) > self.peak_torque)),
         }
+
+    def duplicates(self) -> dict[str, list[str]]:
+        """Roles held by more than one node on the bus, with their instances (host-pid)."""
+        return {role: sorted(self.instances[role]) for role in UNIQUE_ROLES if len(self.instances.get(role, ())) > 1}
+
+    @property
+    def plant_done(self) -> bool:
+        """The plant has reported its end (for a plant launch did not start: it learns it from Status alone)."""
+        status = self.status.get("plant")
+        return (self.started_wall is not None and status is not None
+                and status.state in (NodeState.STOPPED, NodeState.FAILED))
 
     @property
     def complete(self) -> bool:
@@ -220,11 +252,23 @@ def follow(args, mon: RunMonitor, transport: ZenohTransport, children: dict[str,
     needed = set(NODES)
     failed = mon.failed
     last_print = 0.0
+    awaited = set(NODES) - set(children)  # --without: roles that join from elsewhere
     while True:
         event = transport.receive(0.05)
         if event is not None:
             mon.handle(event)
+            if isinstance(event, PeerAlive) and event.node in awaited:
+                awaited.discard(event.node)
+                print(f"      {event.node} joined ({event.instance})" + (f"; still waiting for {sorted(awaited)}" if awaited else ""))
+        if duplicates := mon.duplicates():
+            for role, instances in duplicates.items():
+                print(f"two or more {role} nodes of robot {transport.robot!r} on the bus ({', '.join(instances)}): "
+                      f"one {role} per run; stop the extra one", file=sys.stderr)
+            return EXIT_FAILED
         now = time.monotonic()
+        if "plant" not in children and mon.plant_done:
+            drain(mon, transport, 0.3)
+            return EXIT_OK if not failed else EXIT_FAILED
         for name, child in children.items():
             rc = child.returncode()
             if rc is None or (name == "goal" and rc == 0) or name in failed:
@@ -235,8 +279,8 @@ def follow(args, mon: RunMonitor, transport: ZenohTransport, children: dict[str,
             failed.append(name)
             mon.problems.append(f"node {name} exited with code {rc} (its log: {child.log_path})")
             print(f"\nnode {name} exited with code {rc}; its log ends:\n{child.tail()}", file=sys.stderr)
-            if name in ("plant", "goal"):
-                return EXIT_FAILED  # nothing can go on without them
+            if name in ("plant", "goal") or rc == EXIT_DUPLICATE:
+                return EXIT_FAILED  # nothing can go on without them; or another node holds its role
             # Without the optimiser the firmware keeps the last schedule; without the firmware
             # the plant applies zero torque: the run goes on, and the result says what happened.
         if mon.started_wall is None:

@@ -1,270 +1,156 @@
-"""Scenarios the stack can play: the paper's single-goal experiments and ``batting``.
+"""Scenario files: ``scenarios/<name>.toml`` of this checkout, or any TOML file a user names.
 
-A scenario is a list of goals (p, v, T absolute), optional scripted
-disturbances, the plant's extras, and the tick at which the run ends (the
-last goal's T). ``batting`` is the paper's intended use (Section 8.5): four
-hits, each followed by a return to the upright rest with zero velocity.
-Goal times lie on the 50 ms update grid so that the next goal is planned at
-the very tick the previous one is due.
-
-``throw`` is one throw given on the command line (``--release``,
-``--velocity``, ``--target``, ``--release-time``; checked by
-``throws.check_throw``), played in one slot like a catch's throw.
-
-``catch`` is the ball game (Sections 1.2, 7): N seeded playable throws
-(``tloc_core.game.generated_throw``, throw i from ``throw_rngs(seed, i)``,
-ball id i + 1), one per slot of ``CATCH_SLOT_S``, released at the slot's
-start plus the throw's own phase. A slot holds the longest throw the game
-plays (release, the players' latest reach time and the intercept horizon,
-then the rest goal's 0.5 s). Its goals are not the hits (the tracker makes
-those from the camera) but a rest goal at the end of every slot, so the
-robot is held upright between throws and to the end of the run.
+The layout of a file and its dataclasses are ``tloc_core.scenario``'s; this
+module finds and reads files. ``NAME`` is a file in ``scenarios/``, anything
+with a ``/`` or ending in ``.toml`` is a path. A bad file raises
+:class:`ScenarioError`, one line naming the file, the key and what was expected.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+import argparse
+import dataclasses
+import tomllib
 from functools import cache
+from pathlib import Path
 
 import numpy as np
 
-import math
-
-from tloc_core.params import Parameters, Robot, Weights, default_parameters
+from tloc_core.params import Parameters, Robot, default_parameters
 from tloc_core.plant import Plant
+from tloc_core.scenario import (BALL_GAME_SLOT_S, CAMERAS, MODES, Scenario, ScenarioGoal, ScriptedDisturbance, ball_game,
+                                scenario_from_dict)
 from tloc_core.throws import Throw
 
-__all__ = ["ScenarioGoal", "ScriptedDisturbance", "Scenario", "SCENARIOS", "CAMERAS", "CATCH_SLOT_S", "scenario",
-           "plant_for", "catch_scenario", "throw_scenario", "add_ball_game_arguments", "add_scenario_arguments", "scenario_from_args", "scenario_arguments"]
+__all__ = ["SCENARIO_DIR", "ScenarioError", "Scenario", "ScenarioGoal", "ScriptedDisturbance", "scenario_names",
+           "scenario", "load_scenario", "plant_for", "PARAMS_HELP", "add_override_arguments", "with_overrides",
+           "catch_scenario", "BALL_GAME_SLOT_S"]
 
-CAMERAS = ("default", "perfect")
-
-
-@dataclass(frozen=True)
-class ScenarioGoal:
-    """Be at p_m with v_mps at hit_time_s (absolute sim time)."""
-
-    p_m: tuple[float, float, float]
-    v_mps: tuple[float, float, float]
-    hit_time_s: float
-    weights: Weights = field(default_factory=Weights)
+SCENARIO_DIR = Path(__file__).resolve().parents[2] / "scenarios"
 
 
-@dataclass(frozen=True)
-class ScriptedDisturbance:
-    torque_nm: tuple[float, float, float]
-    start_s: float
-    end_s: float | None = None
+class ScenarioError(ValueError):
+    """A scenario that cannot be found or read: the message names the file and the key."""
 
 
-@dataclass(frozen=True)
-class Scenario:
-    name: str
-    description: str
-    goals: tuple[ScenarioGoal, ...]
-    disturbances: tuple[ScriptedDisturbance, ...] = ()
-    friction: bool = False
-    params: Parameters = field(default_factory=default_parameters, repr=False)
-    throws: tuple[Throw, ...] = ()
-    camera: str = "default"
-    seed: int = 0
-    duration_s: float | None = None  # the run's length; default: the last goal's T
-
-    @property
-    def end_tick(self) -> int:
-        end_s = self.duration_s if self.duration_s is not None else max(g.hit_time_s for g in self.goals)
-        return round(end_s / self.params.timing.firmware_period_s)
-
-    @property
-    def ball_game(self) -> bool:
-        """Whether balls are thrown: the plant then simulates the world and its camera, and a tracker plays."""
-        return bool(self.throws)
-
-    def goal_ticks(self) -> list[int]:
-        return [round(g.hit_time_s / self.params.timing.firmware_period_s) for g in self.goals]
+def scenario_names() -> tuple[str, ...]:
+    """The scenarios in ``scenarios/``, sorted."""
+    return tuple(sorted(p.stem for p in SCENARIO_DIR.glob("*.toml")))
 
 
-def _on_sphere(direction: tuple[float, float, float], robot: Robot) -> tuple[float, float, float]:
-    d = np.asarray(direction, dtype=float)
-    return tuple((robot.pivot_m + robot.arm_length_m * d / np.linalg.norm(d)).round(4).tolist())
+def _path(name_or_file: str | Path) -> Path:
+    text = str(name_or_file)
+    if "/" in text or text.endswith(".toml"):
+        return Path(text)
+    path = SCENARIO_DIR / f"{text}.toml"
+    if not path.exists():
+        raise ScenarioError(f"unknown scenario {text!r}; expected one of {list(scenario_names())} or a .toml file")
+    return path
 
 
-def _tangent(p: tuple[float, float, float], direction: tuple[float, float, float], speed: float, robot: Robot):
-    r = np.asarray(p) - robot.pivot_m
-    t = np.asarray(direction, dtype=float)
-    t = t - (t @ r) / (r @ r) * r
-    return tuple((speed * t / np.linalg.norm(t)).round(4).tolist())
-
-
-def _from_experiment(params: Parameters, name: str) -> Scenario:
-    e = params.experiment(name)
-    disturbances = ()
-    if np.any(e.disturbance_nm):
-        disturbances = (ScriptedDisturbance(tuple(e.disturbance_nm.tolist()), e.disturbance_start_s),)
-    goal = ScenarioGoal(tuple(e.p_m.tolist()), tuple(e.v_mps.tolist()), e.hit_time_s, e.weights)
-    return Scenario(name, f"paper Section {e.paper}", (goal,), disturbances, e.friction, params)
-
-
-def _batting(params: Parameters) -> Scenario:
-    robot = params.robot
-    rest = (0.0, 0.0, float(robot.pivot_m[2] + robot.arm_length_m))
-    hits = []
-    for direction, velocity_hint, speed in (
-        ((0.0, 0.0, 1.0), (1.0, 0.0, 0.0), 5.0),
-        ((0.5, 0.7, -0.5), (0.0, -1.0, 1.0), 1.7),
-        ((-0.6, 0.3, 0.6), (0.0, 1.0, 0.5), 3.0),
-        ((0.2, -0.7, 0.55), (-1.0, 0.0, 0.3), 4.0),
-    ):
-        p = _on_sphere(direction, robot)
-        hits.append((p, _tangent(p, velocity_hint, speed, robot)))
-    goals, t = [], 0.0
-    for p, v in hits:
-        t += 0.40
-        goals.append(ScenarioGoal(p, v, round(t, 3), params.weights))
-        t += 0.50
-        goals.append(ScenarioGoal(rest, (0.0, 0.0, 0.0), round(t, 3), params.weights))
-    return Scenario("batting", "paper Section 8.5: four hits, each followed by a return to rest", tuple(goals), (), False, params)
+def load_scenario(name_or_file: str | Path, params: Parameters | None = None) -> Scenario:
+    """The scenario named (a file in scenarios/) or at a path; goal weights default to ``params``' (the robot's)."""
+    path = _path(name_or_file)
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+        return scenario_from_dict(path.stem, data, params)
+    except (OSError, tomllib.TOMLDecodeError, ValueError) as error:
+        raise ScenarioError(f"{path}: {error}") from None
 
 
 @cache
-def _scenarios() -> dict[str, Scenario]:
-    params = default_parameters()
-    out = {name: _from_experiment(params, name) for name in ("elasticity", "a", "b", "c", "friction")}
-    out["batting"] = _batting(params)
-    return out
+def scenario(name: str) -> Scenario:
+    """A scenario of scenarios/ on the packaged robot (read once)."""
+    return load_scenario(name, default_parameters())
 
 
-SCENARIOS = ("a", "b", "c", "elasticity", "friction", "batting", "catch", "throw")
+def plant_for(sc: Scenario, plant_params: Parameters | None = None) -> tuple[Robot, Plant]:
+    """The plant a scenario runs on: the robot of ``plant_params`` (default: the nominal one), with that
+    file's friction if the scenario has friction."""
+    params = plant_params or sc.params
+    return params.robot, Plant.from_robot(params.robot, friction=params.friction if sc.friction else None)
 
 
-def _catch_slot_s() -> float:
-    from tloc_core.ball import default_ball_world
-    from tloc_core.game import GameSettings
-    from tloc_core.rebound import ReboundSettings
+# --------------------------------------------------------- command-line overrides
 
-    params, settings = default_parameters(), GameSettings()
-    longest = (default_ball_world().players.reach_time_s[1] + ReboundSettings().horizon_s
-               + settings.rest_after_hit_s + params.timing.optimiser_period_s)
-    period = params.timing.optimiser_period_s
-    return math.ceil(longest / period - 1e-9) * period
+PARAMS_HELP = ("the plant's robot file (the layout of tloc_core/data/doggy.toml; its [robot] and [friction]): the "
+               "simulated robot deviates from the nominal one, the controller keeps the packaged nominal model, "
+               "as in the paper's Monte Carlo runs (default: the nominal robot)")
 
 
-CATCH_SLOT_S = round(_catch_slot_s(), 3)
-"""One throw's slot in a catch scenario [s], a multiple of the 50 ms update period."""
+def add_override_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options that override a scenario file's mode, latency and optimiser settings (absent: the file's)."""
+    group = parser.add_argument_group("overrides of the scenario file (absent: the file's values)")
+    group.add_argument("--mode", choices=MODES, help="lockstep: deterministic, as fast as the machine allows; realtime: "
+                                                     "1 kHz wall clock (file default: lockstep)")
+    group.add_argument("--latency-ms", type=int, metavar="D",
+                       help="a schedule built from the state at t applies from t + D; in lockstep a simulated delay "
+                            "(default 0), in realtime the optimiser's planning budget (default 10)")
+    group.add_argument("--iterations", type=int, help="Algorithm 1 iterations per update (default: 1)")
+    group.add_argument("--proximal-weight", type=float, help="weight of the proximal term on x − x* (0: off; default: 1)")
+    group.add_argument("--disturbance-estimate", action=argparse.BooleanOptionalAction, default=None,
+                       help="estimate and compensate unmodelled torque (default: on)")
+    group.add_argument("--discretisation", choices=("zoh", "euler"),
+                       help="exact zero-order hold, or the paper's first order I + F T_s (default: zoh)")
+    group.add_argument("--forecast", choices=("nonlinear", "linear"),
+                       help="systemForecast through the nonlinear model or the previous linear models (default: nonlinear)")
+    group.add_argument("--running-cost", choices=("per_step", "integral"),
+                       help="sum running costs per step (Eq. 39) or times T_s (default: per_step)")
+    game = parser.add_argument_group("overrides of a ball game's scenario (catch, throw)")
+    game.add_argument("--throws", type=int, metavar="N", help="that many generated playable throws")
+    game.add_argument("--seed", type=int, help="the camera's and the generated throws' seed")
+    game.add_argument("--camera", choices=CAMERAS, help="the reference stereo camera, or a perfect one")
+    for name, meta, what in (("--release", ("X", "Y", "Z"), "one throw's release point of the ball centre [m]"),
+                             ("--velocity", ("VX", "VY", "VZ"), "its release velocity [m/s]"),
+                             ("--target", ("X", "Y", "Z"), "where it shall go [m] (default: back to the thrower)")):
+        game.add_argument(name, type=float, nargs=3, metavar=meta, help=what)
+    game.add_argument("--release-time", type=float, metavar="SECONDS", help="its release time, within the first 50 ms")
 
 
-def _ball_game(name: str, description: str, throws: list[Throw], *, camera: str, seed: int) -> Scenario:
-    """Throw i in slot i, its release put on the integer-ns grid of the wire (so that the stack and the
-    in-process game fly the same ball), a hold goal at every slot's end."""
-    from dataclasses import replace
-
-    if camera not in CAMERAS:
-        raise ValueError(f"--camera: expected one of {list(CAMERAS)}, got {camera!r}")
-    params = default_parameters()
-    placed = [replace(t, release_time_s=round((i * CATCH_SLOT_S + t.release_time_s) * 1e9) * 1e-9)
-              for i, t in enumerate(throws)]
-    rest = (0.0, 0.0, float(params.robot.pivot_m[2] + params.robot.arm_length_m))
-    holds = tuple(ScenarioGoal(rest, (0.0, 0.0, 0.0), round((i + 1) * CATCH_SLOT_S, 3), params.weights)
-                  for i in range(len(throws)))
-    return Scenario(name, description, holds, params=params, throws=tuple(placed), camera=camera, seed=seed,
-                    duration_s=round(len(throws) * CATCH_SLOT_S, 3))
+_SETTINGS_OPTIONS = {"iterations": "iterations_per_update", "proximal_weight": "proximal_weight",
+                     "disturbance_estimate": "estimate_disturbance", "discretisation": "discretisation",
+                     "forecast": "forecast", "running_cost": "running_cost_scale"}
 
 
-@cache
+def with_overrides(sc: Scenario, args: argparse.Namespace) -> Scenario:
+    """``sc`` with the options of :func:`add_override_arguments` that were given; ValueError on a bad value."""
+    changes = {field: getattr(args, option) for option, field in _SETTINGS_OPTIONS.items() if getattr(args, option) is not None}
+    settings = dataclasses.replace(sc.settings, **changes)
+    if args.latency_ms is not None and args.latency_ms < 0:
+        raise ValueError(f"--latency-ms: expected >= 0, got {args.latency_ms}")
+    sc = dataclasses.replace(sc, settings=settings, mode=args.mode or sc.mode,
+                             latency_ms=sc.latency_ms if args.latency_ms is None else args.latency_ms)
+    return _ball_game_overrides(sc, args)
+
+
+_BALL_GAME_OPTIONS = ("throws", "seed", "camera", "release", "velocity", "target", "release_time")
+
+
+def _ball_game_overrides(sc: Scenario, args: argparse.Namespace) -> Scenario:
+    """``sc`` with the ball-game options given: generated throws (--throws, --seed) or one given throw
+    (--release, --velocity, --target, --release-time), and the camera; ValueError on a bad value."""
+    given = [option for option in _BALL_GAME_OPTIONS if getattr(args, option, None) is not None]
+    if not given:
+        return sc
+    if not sc.ball_game:
+        raise ValueError(f"--{given[0].replace('_', '-')}: scenario {sc.name} is no ball game (catch, throw)")
+    seed = sc.seed if args.seed is None else args.seed
+    camera = args.camera or sc.camera
+    if args.release is not None or args.velocity is not None:
+        if args.release is None or args.velocity is None:
+            raise ValueError("--release, --velocity: expected both for a throw")
+        throw = Throw(1, args.release_time or 0.0, np.array(args.release), np.array(args.velocity),
+                      None if args.target is None else np.array(args.target))
+        return ball_game(sc, seed=seed, camera=camera, throws=(throw,))
+    if args.throws is not None and args.throws < 1:
+        raise ValueError(f"--throws: expected an integer >= 1, got {args.throws}")
+    if sc.generated or args.throws is not None:
+        return ball_game(sc, generate=args.throws or sc.generated, seed=seed, camera=camera)
+    relative = tuple(dataclasses.replace(t, release_time_s=t.release_time_s - i * BALL_GAME_SLOT_S)
+                     for i, t in enumerate(sc.throws))
+    return ball_game(sc, seed=seed, camera=camera, throws=relative)
+
+
 def catch_scenario(throws: int = 1, seed: int = 0, camera: str = "default") -> Scenario:
-    """``throws`` generated playable throws, seeded ``seed``, one per slot (module docstring)."""
-    from tloc_core.ball import default_ball_world
-    from tloc_core.game import generated_throw, make_game, throw_rngs
-
-    if isinstance(throws, bool) or not isinstance(throws, int) or throws < 1:
-        raise ValueError(f"--throws: expected an integer >= 1, got {throws!r}")
-    game = make_game(default_parameters(), default_ball_world())
-    drawn = [generated_throw(game, throw_rngs(seed, i)[0], ball_id=i + 1) for i in range(throws)]
-    return _ball_game("catch", f"the ball game: {throws} generated throw(s), seed {seed}, {camera} camera", drawn,
-                      camera=camera, seed=seed)
-
-
-def throw_scenario(*, release_m, velocity_mps, target_m=None, release_time_s: float = 0.0, seed: int = 0,
-                   camera: str = "default") -> Scenario:
-    """One throw from the command line (ball id 1, its camera drawing as throw 0 of a catch seeded ``seed``).
-
-    Raises:
-        ValueError: the throw is not physically possible (NaN, a release or target below the ground or
-            inside the robot's reach), or its release is not within the slot's first 50 ms.
-    """
-    from tloc_core.ball import default_ball_world
-    from tloc_core.throws import check_throw
-
-    params = default_parameters()
-    throw = Throw(1, release_time_s, np.asarray(release_m, dtype=float), np.asarray(velocity_mps, dtype=float),
-                  None if target_m is None else np.asarray(target_m, dtype=float))
-    check_throw(throw, world=default_ball_world(), robot=params.robot)
-    if throw.release_time_s >= params.timing.optimiser_period_s:
-        raise ValueError(f"--release-time: expected within the first {params.timing.optimiser_period_s} s "
-                         f"(the throw's phase in its slot), got {release_time_s}")
-    return _ball_game("throw", f"one throw from {throw.release_m.round(3).tolist()} m at "
-                      f"{throw.velocity_mps.round(3).tolist()} m/s, {camera} camera", [throw], camera=camera, seed=seed)
-
-
-def scenario(name: str, *, throws: int = 1, seed: int = 0, camera: str = "default", **throw) -> Scenario:
-    """A scenario by name; ``throws``, ``seed`` and ``camera`` make the ``catch`` one, ``throw`` the keyword
-    arguments of :func:`throw_scenario` (release_m, velocity_mps, target_m, release_time_s)."""
-    if name == "catch":
-        return catch_scenario(throws, seed, camera)
-    if name == "throw":
-        if throw.get("release_m") is None or throw.get("velocity_mps") is None:
-            raise ValueError("--scenario throw: expected --release X Y Z and --velocity VX VY VZ")
-        return throw_scenario(seed=seed, camera=camera, **throw)
-    try:
-        return _scenarios()[name]
-    except KeyError:
-        raise ValueError(f"unknown scenario {name!r}; expected one of {list(SCENARIOS)}") from None
-
-
-def add_scenario_arguments(parser) -> None:
-    """--scenario, and the ball games' arguments (:func:`add_ball_game_arguments`)."""
-    parser.add_argument("--scenario", default="a", choices=SCENARIOS, help="what to play (default: %(default)s)")
-    add_ball_game_arguments(parser)
-
-
-def add_ball_game_arguments(parser) -> None:
-    """catch's --throws, --seed and --camera; throw's --release, --velocity, --target, --release-time."""
-    parser.add_argument("--throws", type=int, default=1, help="catch: how many generated throws (default: %(default)s)")
-    parser.add_argument("--seed", type=int, default=0, help="catch: the throws' and the camera's seed (default: %(default)s)")
-    parser.add_argument("--camera", default="default", choices=CAMERAS,
-                        help="catch, throw: the stereo camera of reference-ball.md, or a perfect one (default: %(default)s)")
-    for name, meta, what in (("--release", ("X", "Y", "Z"), "release point of the ball centre [m]"),
-                             ("--velocity", ("VX", "VY", "VZ"), "release velocity [m/s]"),
-                             ("--target", ("X", "Y", "Z"), "where the ball shall go [m] (default: back to the thrower)")):
-        parser.add_argument(name, type=float, nargs=3, metavar=meta, help=f"throw: {what}")
-    parser.add_argument("--release-time", type=float, default=0.0, metavar="SECONDS",
-                        help="throw: release time, within the first 50 ms (default: %(default)s)")
-
-
-_THROW_OPTIONS = (("release", "release_m"), ("velocity", "velocity_mps"), ("target", "target_m"))
-
-
-def scenario_from_args(parser, args) -> Scenario:
-    """The scenario the arguments name; a bad value is the parser's error (one line, exit code 2)."""
-    throw = {key: getattr(args, option) for option, key in _THROW_OPTIONS}
-    try:
-        return scenario(args.scenario, throws=args.throws, seed=args.seed, camera=args.camera,
-                        release_time_s=args.release_time, **throw)
-    except ValueError as error:
-        parser.error(str(error))
-
-
-def scenario_arguments(args) -> list[str]:
-    """The command-line arguments that give a node the same scenario."""
-    out = ["--scenario", args.scenario, "--throws", str(args.throws), "--seed", str(args.seed), "--camera", args.camera,
-           "--release-time", repr(args.release_time)]
-    for option, _ in _THROW_OPTIONS:
-        if getattr(args, option) is not None:
-            out += [f"--{option}", *map(repr, getattr(args, option))]
-    return out
-
-
-def plant_for(sc: Scenario) -> tuple[Robot, Plant]:
-    """The plant a scenario runs on (nominal robot, friction if the scenario has it)."""
-    robot = sc.params.robot
-    return robot, Plant.from_robot(robot, friction=sc.params.friction if sc.friction else None)
+    """scenarios/catch.toml with ``throws`` generated throws, seeded ``seed``."""
+    return ball_game(scenario("catch"), generate=throws, seed=seed, camera=camera)
