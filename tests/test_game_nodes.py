@@ -242,3 +242,17 @@ def test_a_catch_sequence_plays_every_throw_and_holds_the_robot_between_them():
 
     held = np.linalg.norm(f_kin(sc.params.robot, stack.plant.x[:3]) - game.rest_position_m)
     assert held < FACTOR * 0.363e-6 and stack.optimiser.health.counters["impacts"] == 2, held
+
+
+def test_a_slot_holds_the_longest_throw_the_game_plays():
+    """The slot: the players' latest reach time, the intercept horizon, the rest goal's time and one update
+    period, on the update grid (the game ends a throw at most that long after its release)."""
+    from tloc_core.game import GameSettings
+    from tloc_core.rebound import ReboundSettings
+
+    params, settings = catch_scenario(1, 1, "default").params, GameSettings()
+    period = params.timing.optimiser_period_s
+    longest = (default_ball_world().players.reach_time_s[1] + ReboundSettings().horizon_s + settings.rest_after_hit_s
+               + period)
+    assert longest <= BALL_GAME_SLOT_S < longest + period
+    assert abs(BALL_GAME_SLOT_S / period - round(BALL_GAME_SLOT_S / period)) < 1e-9
