@@ -44,6 +44,15 @@ def foreign_messages(robot: str, run_id: int) -> dict[str, bytes]:
         "clock": msg.Clock(header=header, tick=0, sim_time_ns=0).encode(),
         "status": msg.Status(header=header, node="plant", state=msg.NodeState.RUNNING, sim_time_ns=0,
                              counters={"ticks": 99}).encode(),
+        "throw": msg.Throw(header=header, ball_id=1, release_time_ns=0, release_position=np.array([4.0, 0.0, 1.5]),
+                           release_velocity=np.array([-4.0, 0.0, 4.0]), target=np.array([4.0, 0.0, 1.5])).encode(),
+        "camera": msg.BallObservation(header=header, tick=0, sim_time_ns=0, ball_id=1,
+                                      position=np.array([4.0, 0.0, 1.5])).encode(),
+        "ball": msg.BallEstimate(header=header, tick=0, ball_id=1, impacts=1).encode(),
+        "impact": msg.Impact(header=header, ball_id=1, contact_time_ns=0, impulse=1.0, inverse_effective_mass=1.0,
+                             **{name: np.array([1.0, 0.0, 0.0]) for name in (
+                                 "normal", "ball_position", "ball_velocity_before", "ball_velocity_after",
+                                 "bat_position", "bat_velocity_before", "bat_velocity_after")}).encode(),
     }
 
 
