@@ -43,20 +43,17 @@ ROOT = Path(__file__).resolve().parent
 sys.path.insert(0, str(ROOT))
 
 import nodes  # noqa: E402,F401  (first: one BLAS thread and one Zenoh runtime thread, before numpy and zenoh load)
-from nodes.bus.node import UsageParser  # noqa: E402
 from nodes.bus.addresses import LOOPBACK_LISTEN, beyond_loopback, reachable_endpoints  # noqa: E402
+from nodes.bus.node import UsageParser  # noqa: E402
 from nodes.bus.transport import BusConfig, ZenohTransport, run_id_argument  # noqa: E402
-from nodes.run.arguments import check as check_arguments  # noqa: E402
 from nodes.logs.mcap_file import NotMcapError  # noqa: E402
-from nodes.run.monitor import (EXIT_FAILED, EXIT_INTERRUPTED, EXIT_USAGE, NODES, RunMonitor, drain,  # noqa: E402
-                               follow, wait_alive)
+from nodes.run.arguments import check as check_arguments  # noqa: E402
+from nodes.run.config import CONFIG_FILE, RunConfig, RunConfigError, resolve, serve_run_config  # noqa: E402
+from nodes.run.monitor import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_USAGE, NODES, RunMonitor, drain, follow, wait_alive  # noqa: E402
 from nodes.run.placement import cpu_placement, format_placement, idle_cpus_awake  # noqa: E402
 from nodes.run.results import report  # noqa: E402
-from nodes.run.config import CONFIG_FILE, RunConfig, RunConfigError, resolve, serve_run_config  # noqa: E402
-from nodes.run.scenarios import (PARAMS_HELP, add_override_arguments, load_scenario, scenario_names,  # noqa: E402
-                                 with_overrides)
-from nodes.run.supervise import (CONTROL_NODES, OBSERVER_NICE, Child, claim_stem, free_port,  # noqa: E402
-                                 lower_own_priority)
+from nodes.run.scenarios import PARAMS_HELP, add_override_arguments, load_scenario, scenario_names, with_overrides  # noqa: E402
+from nodes.run.supervise import CONTROL_NODES, OBSERVER_NICE, Child, claim_stem, free_port, lower_own_priority  # noqa: E402
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -95,10 +92,13 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                         help="also run the live Rerun viewer node, saving recordings/<UTC time>-<scenario>.rrd (open it with: rerun FILE)")
     parser.add_argument("--recordings", type=Path, default=ROOT / "recordings", metavar="DIR",
                         help="where the .mcap (and .rrd) go (default: recordings/ of this checkout)")
-    parser.add_argument("--run-dir", type=Path, help="where node logs go (default: <recordings>/<UTC time>-<scenario>-logs, with -1, -2, … if another run took it)")
+    parser.add_argument("--run-dir", type=Path,
+                        help="where node logs go (default: <recordings>/<UTC time>-<scenario>-logs, with -1, -2, … if another "
+                             "run took it)")
     parser.add_argument("--start-timeout-s", type=float, default=180.0,
                         help="give up if the nodes are not all alive by then (first run compiles; default: %(default)s)")
-    parser.add_argument("--run-timeout-s", type=float, default=600.0, help="give up if the run has not ended by then (default: %(default)s)")
+    parser.add_argument("--run-timeout-s", type=float, default=600.0,
+                        help="give up if the run has not ended by then (default: %(default)s)")
     parser.add_argument("--no-progress", action="store_true", help="no progress line")
     parser.add_argument("--cpus", default="auto", metavar="auto|off|NAME=CPUS;...",
                         help="CPU affinity of the processes: auto (measured best on 2 cores), off (the OS decides), or "
@@ -172,7 +172,7 @@ def main(argv: list[str] | None = None) -> int:
     bus = BusConfig(robot=args.robot, listen=listen, connect=tuple(args.connect or ()), config_file=args.zenoh_config,
                     run_id=args.run_id)
     endpoint = listen[0].replace("0.0.0.0", "127.0.0.1")
-    stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%dT%H%M%SZ")
+    stamp = _dt.datetime.now(_dt.UTC).strftime("%Y%m%dT%H%M%SZ")
     stem = claim_stem(args.recordings, f"{stamp}-{sc.name}", logs=args.run_dir is None)
     run_dir = args.run_dir or Path(f"{stem}-logs")
     run_dir.mkdir(parents=True, exist_ok=True)

@@ -23,11 +23,11 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _machine import machine  # noqa: E402
-
 from tloc_core.optimiser import Goal, Optimiser, OptimiserSettings, warm_up  # noqa: E402
 from tloc_core.params import default_parameters  # noqa: E402
 from tloc_core.plant import Plant, plant_step  # noqa: E402
+
+from _machine import machine  # noqa: E402
 
 PARTS = ("forecast", "linearise", "discretise", "dp")
 

@@ -43,14 +43,15 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 
 import numpy as np  # noqa: E402
 
-from _machine import machine  # noqa: E402
-from nodes.run.supervise import free_port, stop_process  # noqa: E402
+from nodes.bus.transport import BusConfig, PeerAlive, Received, ZenohTransport  # noqa: E402
 from nodes.logs.mcap_file import RecordingFile  # noqa: E402
 from nodes.recorder import FLUSH_INTERVAL_S  # noqa: E402
-from nodes.bus.transport import BusConfig, PeerAlive, Received, ZenohTransport  # noqa: E402
+from nodes.run.supervise import free_port, stop_process  # noqa: E402
 from protocol import keys  # noqa: E402
 from protocol import tloc_pb2 as pb  # noqa: E402
 from protocol.messages import GainSchedule, Header, OptimiserTiming, State, Status  # noqa: E402
+
+from _machine import machine  # noqa: E402
 
 LADDERS = {"state": (1_000, 2_000, 5_000, 10_000, 20_000, 30_000, 50_000),
            "gains": (10, 20, 50, 100, 200, 500, 1_000, 2_000)}

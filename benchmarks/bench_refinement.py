@@ -30,13 +30,13 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _machine import machine  # noqa: E402
-
 from nodes.run.scenarios import scenario  # noqa: E402
 from tloc_core.optimiser import Goal, warm_up  # noqa: E402
 from tloc_core.params import Parameters, default_parameters  # noqa: E402
 from tloc_core.plant import Plant  # noqa: E402
 from tloc_core.sim import SimResult, simulate  # noqa: E402
+
+from _machine import machine  # noqa: E402
 
 FIRST_ERROR = dict(p_m=0.03, v_mps=0.3)
 STEP_SIGMA = dict(p_m=0.003, v_mps=0.03)

@@ -36,9 +36,10 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _machine import machine, python_speed_ms, steal_ms  # noqa: E402
-from nodes.run.supervise import free_port  # noqa: E402
 from nodes import ZENOH_RUNTIME  # noqa: E402
+from nodes.run.supervise import free_port  # noqa: E402
+
+from _machine import machine, python_speed_ms, steal_ms  # noqa: E402
 
 
 def launch(scenario: str, mode: str, tmp: Path, extra: list[str] = ()) -> dict:

@@ -29,8 +29,6 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _machine import machine  # noqa: E402
-
 from tloc_core.ball import default_ball_world, flight_path  # noqa: E402
 from tloc_core.camera import camera_frame  # noqa: E402
 from tloc_core.dynamics import Model  # noqa: E402
@@ -38,6 +36,8 @@ from tloc_core.params import default_parameters  # noqa: E402
 from tloc_core.rebound import inverse_rebound  # noqa: E402
 from tloc_core.throws import random_throw  # noqa: E402
 from tloc_core.tracker import TrackerState, tracker_step, tracker_update  # noqa: E402
+
+from _machine import machine  # noqa: E402
 
 
 def _timed(fn, repeat: int):

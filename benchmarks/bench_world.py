@@ -24,18 +24,18 @@ import argparse
 import json
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _machine import machine  # noqa: E402
-
 from tloc_core.ball import default_ball_world, flight_step  # noqa: E402
 from tloc_core.params import default_parameters  # noqa: E402
 from tloc_core.plant import Plant, plant_step  # noqa: E402
 from tloc_core.world import BallPhase, World, WorldState, contact_gap_m, world_step  # noqa: E402
+
+from _machine import machine  # noqa: E402
 
 DT = 1e-3
 BATCH = 100

@@ -13,7 +13,6 @@ plant's next tick. launch.py prints the endpoint to connect to and the run id.
 
 from __future__ import annotations
 
-
 import dataclasses
 import logging
 import math
@@ -22,13 +21,12 @@ import time
 
 import numpy as np
 
-from protocol import messages as msg
-from protocol.messages import ProtocolError
-from tloc_core.params import default_parameters
-
 from nodes.bus.node import POSITIVE, check_finite_vector, node_parser, setup_logging
 from nodes.bus.transport import BusConfig, Received, ZenohTransport, bus_config_from_args
 from nodes.run.config import RunConfigError, fetch_run_config
+from protocol import messages as msg
+from protocol.messages import ProtocolError
+from tloc_core.params import default_parameters
 
 log = logging.getLogger("tloc.disturb")
 

@@ -29,16 +29,23 @@ import os
 import platform
 import sys
 import textwrap
+from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 
 from nodes.run.scenarios import PARAMS_HELP, add_override_arguments, load_scenario, with_overrides
-from tloc_core.experiments import (EXPERIMENT_ORDER, check_in_process, goal_scenario, monte_carlo_plants,
-                                   monte_carlo_summary, run_single)
 from tloc_core.ball import default_ball_world
+from tloc_core.experiments import (
+    EXPERIMENT_ORDER,
+    check_in_process,
+    goal_scenario,
+    monte_carlo_plants,
+    monte_carlo_summary,
+    run_single,
+)
 from tloc_core.game import Game, GameSettings, ThrowResult, catch_summary, generated_throw, make_game, play_throw, throw_rngs
 from tloc_core.optimiser import OptimiserSettings, warm_up
 from tloc_core.params import Parameters, Robot, default_parameters, load_parameters

@@ -21,22 +21,33 @@ from __future__ import annotations
 
 import logging
 from bisect import insort
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
 
 import numpy as np
 
+from nodes.bus.node import (
+    POSITIVE,
+    Heartbeat,
+    IdleTimer,
+    NodeHealth,
+    Output,
+    add_spin_argument,
+    configured,
+    housekeeping,
+    install_stop_handler,
+    node_parser,
+    serve,
+    setup_logging,
+    spin_seconds,
+    status_message,
+)
+from nodes.bus.transport import Event, PeerAlive, PeerLost, Received, Transport
 from protocol import messages as msg
 from protocol.messages import Header, NodeState
 from tloc_core.checks import all_finite
 from tloc_core.firmware import SAFE_COMMAND, firmware_step
 from tloc_core.schedule import GainSchedule
-
-from nodes.bus.node import (
-    POSITIVE, Heartbeat, IdleTimer, housekeeping, NodeHealth, Output, add_spin_argument, configured, install_stop_handler,
-    node_parser, serve, setup_logging, spin_seconds, status_message,
-)
-from nodes.bus.transport import Event, PeerAlive, PeerLost, Received, Transport
 
 log = logging.getLogger("tloc.firmware")
 

@@ -11,20 +11,27 @@ all known before tick 0, so a lockstep run is deterministic.
 
 from __future__ import annotations
 
-
 import logging
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
 
 import numpy as np
 
+from nodes.bus.node import (
+    EXIT_DUPLICATE,
+    POSITIVE,
+    Output,
+    StopRequested,
+    configured,
+    install_stop_handler,
+    node_parser,
+    setup_logging,
+)
+from nodes.bus.transport import DuplicateRole, Event, PeerAlive, Received, Transport
+from nodes.run.scenarios import Scenario
 from protocol import messages as msg
 from protocol.messages import Header
-
-from nodes.bus.node import EXIT_DUPLICATE, POSITIVE, Output, StopRequested, configured, install_stop_handler, node_parser, setup_logging
-from nodes.run.scenarios import Scenario
-from nodes.bus.transport import DuplicateRole, Event, PeerAlive, Received, Transport
 
 log = logging.getLogger("tloc.goal")
 

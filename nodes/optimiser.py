@@ -39,21 +39,28 @@ longer than the 50 ms budget are counted as overruns.
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
 
 import numpy as np
 
+from nodes.bus.node import (
+    Heartbeat,
+    NodeHealth,
+    Output,
+    configured,
+    housekeeping,
+    install_stop_handler,
+    node_parser,
+    serve,
+    setup_logging,
+    status_message,
+)
+from nodes.bus.transport import Event, Received, Transport
 from protocol import messages as msg
 from protocol.messages import Header, NodeState
 from tloc_core.optimiser import Goal, Optimiser, warm_up
 from tloc_core.params import Timing, Weights
-
-from nodes.bus.node import (
-    Heartbeat, housekeeping, NodeHealth, Output, configured, install_stop_handler, node_parser, serve, setup_logging,
-    status_message,
-)
-from nodes.bus.transport import Event, Received, Transport
 
 log = logging.getLogger("tloc.optimiser")
 

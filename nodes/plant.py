@@ -19,27 +19,38 @@ Status and runs on to the end.
 
 from __future__ import annotations
 
-import nodes.bus.node  # noqa: F401  (sets the BLAS thread limits before numpy loads)
-
 import logging
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
-from typing import Callable
 
 import numpy as np
 
+from nodes.bus.node import (
+    EXIT_DUPLICATE,
+    POSITIVE,
+    Heartbeat,
+    IdleTimer,
+    NodeHealth,
+    Output,
+    StopRequested,
+    add_spin_argument,
+    configured,
+    housekeeping,
+    install_stop_handler,
+    node_parser,
+    settle_after_warm_up,
+    setup_logging,
+    spin_seconds,
+    status_message,
+)
+from nodes.bus.transport import DuplicateRole, Event, PeerLost, Received, Transport
 from protocol import messages as msg
 from protocol.messages import Header, NodeState
 from tloc_core.checks import all_finite
 from tloc_core.firmware import SAFE_COMMAND
 from tloc_core.params import Robot
 from tloc_core.plant import Plant, bat_motion, plant_step
-
-from nodes.bus.node import (
-    EXIT_DUPLICATE, POSITIVE, Heartbeat, IdleTimer, housekeeping, NodeHealth, Output, StopRequested, add_spin_argument,
-    configured, install_stop_handler, node_parser, setup_logging, settle_after_warm_up, spin_seconds, status_message,
-)
-from nodes.bus.transport import DuplicateRole, Event, PeerLost, Received, Transport
 
 log = logging.getLogger("tloc.plant")
 

@@ -22,7 +22,6 @@ tloc/<robot>/status/recorder about once a second (and is recorded too).
 
 from __future__ import annotations
 
-
 import contextlib
 import datetime as _dt
 import importlib.metadata
@@ -42,16 +41,28 @@ from typing import BinaryIO, Final
 import zenoh
 from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
 
-from protocol import keys
-from protocol.messages import (MESSAGE_ENCODING, SCHEMA_ENCODING, SCHEMA_VERSION, Message, NodeState, ProtocolError,
-                               header_tail)
-
 from nodes.bus.node import (
-    STOP_SIGNALS, NodeHealth, StopRequested, deferred_stop, install_stop_handler, node_parser, parse_run_node_args,
-    setup_logging, status_message,
+    STOP_SIGNALS,
+    NodeHealth,
+    StopRequested,
+    deferred_stop,
+    install_stop_handler,
+    node_parser,
+    parse_run_node_args,
+    setup_logging,
+    status_message,
 )
-from nodes.logs.mcap_file import MCAP_SEQUENCE_MODULUS, REJECTED_ENCODING, REJECTED_SUFFIX, RUN_METADATA, sim_time_ns, topic_suffix
 from nodes.bus.transport import Transport
+from nodes.logs.mcap_file import (
+    MCAP_SEQUENCE_MODULUS,
+    REJECTED_ENCODING,
+    REJECTED_SUFFIX,
+    RUN_METADATA,
+    sim_time_ns,
+    topic_suffix,
+)
+from protocol import keys
+from protocol.messages import MESSAGE_ENCODING, SCHEMA_ENCODING, SCHEMA_VERSION, Message, NodeState, ProtocolError, header_tail
 
 log = logging.getLogger("tloc.recorder")
 
@@ -228,7 +239,7 @@ def _decode(cls: type[Message], payload: bytes) -> Message | str:
 
 def default_path(out_dir: Path, scenario: str, now: _dt.datetime | None = None) -> Path:
     """``<out_dir>/<UTC time>-<scenario>.mcap``, the time stamped as launch stamps its log directory."""
-    stamp = (now or _dt.datetime.now(_dt.timezone.utc)).strftime("%Y%m%dT%H%M%SZ")
+    stamp = (now or _dt.datetime.now(_dt.UTC)).strftime("%Y%m%dT%H%M%SZ")
     return out_dir / f"{stamp}-{keys.validate_name(scenario, 'scenario')}.mcap"
 
 
@@ -256,7 +267,7 @@ def run_metadata(scenario: str, robot: str, compression: str, run_id: int = 0) -
         **{name: _version(dist) for name, dist in
            (("numpy", "numpy"), ("zenoh", "eclipse-zenoh"), ("mcap", "mcap"), ("protobuf", "protobuf"))},
         "protocol_schema_version": str(SCHEMA_VERSION),
-        "start_time": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="milliseconds"),
+        "start_time": _dt.datetime.now(_dt.UTC).isoformat(timespec="milliseconds"),
         "compression": compression,
     }
 

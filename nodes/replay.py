@@ -22,7 +22,8 @@ with a warning.
 
 --verify stands in for plant and optimiser against a live firmware
 (python -m nodes.firmware --config <the recorded run's run-config.json>, which
-launch wrote into the run's log folder; give the replay that file's run id with --run-id): for each recorded tick k it publishes the GainSchedules the
+launch wrote into the run's log folder; give the replay that file's run id
+with --run-id): for each recorded tick k it publishes the GainSchedules the
 recorded firmware had by then, then State(k), waits for the live
 Command(k) and compares it with the recorded one: torque exactly
 (float64) and gain_schedule_id. It declares the optimiser's liveliness
@@ -39,7 +40,6 @@ not a readable MCAP file.
 
 from __future__ import annotations
 
-
 import argparse
 import logging
 import secrets
@@ -52,12 +52,11 @@ from typing import Final
 import numpy as np
 import zenoh
 
+from nodes.bus.node import POSITIVE, StopRequested, install_stop_handler, node_parser, setup_logging
+from nodes.bus.transport import PeerLost, Received, Transport, alive_key, instance_name
+from nodes.logs.mcap_file import RUN_METADATA, NotMcapError, RecordedMessage, RecordingFile, reroot, sim_time_ns, topic_suffix
 from protocol import keys
 from protocol.messages import Clock, Command, GainSchedule, Message, ProtocolError, State
-
-from nodes.bus.node import POSITIVE, StopRequested, install_stop_handler, node_parser, setup_logging
-from nodes.logs.mcap_file import NotMcapError, RecordedMessage, RecordingFile, RUN_METADATA, reroot, sim_time_ns, topic_suffix
-from nodes.bus.transport import PeerLost, Received, Transport, alive_key, instance_name
 
 log = logging.getLogger("tloc.replay")
 

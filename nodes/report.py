@@ -22,7 +22,6 @@ command line, missing file or not an MCAP recording.
 
 from __future__ import annotations
 
-
 import argparse
 import sys
 from collections.abc import Sequence
@@ -36,8 +35,7 @@ matplotlib.use("Agg")  # files only: no display needed
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from nodes.logs.recording import (TICK_NS, TIMING_FIELDS, Recording, RecordingError, goal_outcomes,  # noqa: E402
-                                  load_printing_warnings)
+from nodes.logs.recording import TICK_NS, TIMING_FIELDS, Recording, RecordingError, goal_outcomes, load_printing_warnings  # noqa: E402
 
 EXIT_OK, EXIT_USAGE = 0, 2
 

@@ -11,7 +11,6 @@ Everything is sent as columns, one send per entity. Exit codes: 0 done;
 
 from __future__ import annotations
 
-
 import argparse
 import signal
 import sys

@@ -19,7 +19,6 @@ Exit codes: 0 stopped cleanly; 2 bad command line.
 
 from __future__ import annotations
 
-
 import argparse
 import datetime as dt
 import logging
@@ -31,15 +30,22 @@ from pathlib import Path
 import numpy as np
 import rerun as rr
 
+import nodes.views.rerun_log as rl
+from nodes.bus.node import (
+    Heartbeat,
+    NodeHealth,
+    StopRequested,
+    deferred_stop,
+    install_stop_handler,
+    node_parser,
+    setup_logging,
+    status_message,
+)
+from nodes.bus.transport import Event, Received, Rejected, Transport
+from nodes.logs.recording import TICK_NS, GoalOutcome, disturbance_torque
 from protocol import messages as msg
 from protocol.messages import NodeState
 from tloc_core.params import Robot, default_parameters
-
-import nodes.views.rerun_log as rl
-from nodes.bus.node import (Heartbeat, deferred_stop, NodeHealth, StopRequested, install_stop_handler, node_parser, setup_logging,
-                     status_message)
-from nodes.logs.recording import TICK_NS, GoalOutcome, disturbance_torque
-from nodes.bus.transport import Event, Received, Rejected, Transport
 
 log = logging.getLogger("tloc.viewer")
 
@@ -217,7 +223,7 @@ def main(argv: list[str] | None = None) -> int:
     from nodes.bus.transport import ZenohTransport, bus_config_from_args
 
     install_stop_handler()
-    stamp = dt.datetime.now(dt.timezone.utc).strftime("%Y%m%dT%H%M%SZ")
+    stamp = dt.datetime.now(dt.UTC).strftime("%Y%m%dT%H%M%SZ")
     rec = rr.RecordingStream(rl.APPLICATION_ID, recording_id=f"{args.robot}-live-{stamp}")
     for note in rl.open_sinks(rec, args, ROOT / "recordings" / f"{stamp}-{args.robot}-live.rrd"):
         log.info("%s", note)

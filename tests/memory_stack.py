@@ -15,8 +15,8 @@ from nodes import firmware as F
 from nodes import goal as G
 from nodes import optimiser as O
 from nodes import plant as P
-from nodes.run.scenarios import Scenario, plant_for
 from nodes.bus.transport import MemoryBus, MemoryTransport, PeerAlive
+from nodes.run.scenarios import Scenario, plant_for
 from tloc_core.optimiser import Optimiser, OptimiserSettings
 
 
@@ -63,7 +63,7 @@ class MemoryStack:
         for topic, message in outputs:
             transport.publish(topic, message)
 
-    def run(self, max_rounds: int = 10_000_000) -> "MemoryStack":
+    def run(self, max_rounds: int = 10_000_000) -> MemoryStack:
         goal_ticks = set(self.scenario.goal_ticks())
         for _ in range(max_rounds):
             if self.plant.done:

@@ -21,17 +21,18 @@ from functools import cache
 from pathlib import Path
 
 import numpy as np
-from memory_stack import MemoryStack
-from stack import launched, processes, unique_robot
 
-from nodes.run.supervise import free_port
+from nodes.bus.transport import BusConfig, Event, MemoryBus, PeerAlive, Received, ZenohTransport
 from nodes.recorder import McapRecorder, run_metadata
 from nodes.run.scenarios import scenario
-from nodes.bus.transport import BusConfig, Event, MemoryBus, PeerAlive, Received, ZenohTransport
+from nodes.run.supervise import free_port
 from protocol import keys
 from protocol import messages as msg
 from protocol.messages import Command, GainSchedule, Goal, Header, NodeState, OptimiserTiming, State, Status
 from tloc_core.optimiser import warm_up
+
+from memory_stack import MemoryStack
+from stack import launched, processes, unique_robot
 
 ROBOT = "doggy"
 RUN_ID = MemoryBus.run_id

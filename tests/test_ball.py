@@ -10,8 +10,7 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from tloc_core.ball import (Camera, default_ball_world, flight_jacobian, flight_path, flight_rhs, flight_step,
-                            flight_transition)
+from tloc_core.ball import Camera, default_ball_world, flight_jacobian, flight_path, flight_rhs, flight_step, flight_transition
 
 REFERENCE = {
     "ball": {"radius_m": 0.105, "mass_kg": 0.27, "gravity_mps2": (0, 0, -9.81), "air_density_kgpm3": 1.2,

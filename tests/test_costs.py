@@ -2,10 +2,15 @@
 
 import numpy as np
 import pytest
-
 from conftest import random_state
+
 from tloc_core.costs import (
-    final_cost, final_residual, final_residual_and_jacobian, final_residual_jacobian, linearise_final_cost, torque_cost,
+    final_cost,
+    final_residual,
+    final_residual_and_jacobian,
+    final_residual_jacobian,
+    linearise_final_cost,
+    torque_cost,
     vibration_cost,
 )
 from tloc_core.params import Weights

@@ -2,10 +2,10 @@
 
 import numpy as np
 import pytest
+from conftest import random_state
 from scipy.integrate import solve_ivp
 from scipy.spatial.transform import Rotation
 
-from conftest import random_state
 from tloc_core.dynamics import (
     Model,
     bias_torques,
@@ -96,8 +96,10 @@ def test_inverse_dynamics_jacobians_against_central_differences(model, rng):
     for _ in range(20):
         q, qd, qdd = rng.uniform(-np.pi, np.pi, 3), rng.uniform(-3, 3, 3), rng.uniform(-50, 50, 3)
         dq, dqd = inverse_dynamics_jacobians(model, q, qd, qdd)
-        fd_q = np.stack([(inverse_dynamics(model, q + h * e, qd, qdd) - inverse_dynamics(model, q - h * e, qd, qdd)) / (2 * h) for e in np.eye(3)], 1)
-        fd_qd = np.stack([(inverse_dynamics(model, q, qd + h * e, qdd) - inverse_dynamics(model, q, qd - h * e, qdd)) / (2 * h) for e in np.eye(3)], 1)
+        fd_q = np.stack([(inverse_dynamics(model, q + h * e, qd, qdd) - inverse_dynamics(model, q - h * e, qd, qdd)) / (2 * h)
+                         for e in np.eye(3)], 1)
+        fd_qd = np.stack([(inverse_dynamics(model, q, qd + h * e, qdd) - inverse_dynamics(model, q, qd - h * e, qdd)) / (2 * h)
+                          for e in np.eye(3)], 1)
         np.testing.assert_allclose(dq, fd_q, rtol=1e-6, atol=1e-6)
         np.testing.assert_allclose(dqd, fd_qd, rtol=1e-6, atol=1e-6)
 

@@ -8,11 +8,12 @@ import sys
 import numpy as np
 import pytest
 
-from acceptance import FACTOR, MONTE_CARLO, experiment_bounds, measured
 from nodes.experiments import run_experiment
 from nodes.run.scenarios import scenario
 from tloc_core.experiments import EXPERIMENT_ORDER, goal_scenario
 from tloc_core.optimiser import OptimiserSettings
+
+from acceptance import FACTOR, MONTE_CARLO, experiment_bounds, measured
 
 SINGLE = ("elasticity", "a", "b", "c", "friction")
 KEYS = {

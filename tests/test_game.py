@@ -9,8 +9,16 @@ import numpy as np
 import pytest
 
 from tloc_core.ball import default_ball_world, flight_step
-from tloc_core.game import (GameSettings, catch_summary, closest_approach_m, generated_throw, goal_from_intercept,
-                            make_game, play_throw, throw_rngs)
+from tloc_core.game import (
+    GameSettings,
+    catch_summary,
+    closest_approach_m,
+    generated_throw,
+    goal_from_intercept,
+    make_game,
+    play_throw,
+    throw_rngs,
+)
 from tloc_core.initial_guess import straight_line_forecast
 from tloc_core.kinematics import f_kin
 from tloc_core.optimiser import Optimiser

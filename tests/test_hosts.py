@@ -14,20 +14,21 @@ import subprocess
 import sys
 import time
 import uuid
+from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Iterator
 
 import numpy as np
 import pytest
 
-from memory_stack import MemoryStack
 from nodes.bus import addresses
 from nodes.bus.transport import BusConfig, PeerAlive, ZenohTransport, alive_key
 from nodes.logs.mcap_file import RecordingFile
 from nodes.run.scenarios import ScriptedDisturbance, scenario
 from nodes.run.supervise import free_port
+
+from memory_stack import MemoryStack
 from stack import ROOT, env, kill_pid, launched
 
 pytestmark = pytest.mark.timeout(400)

@@ -3,8 +3,8 @@ of f_kin and the link inertia by polarisation of the kinetic energy, neither of 
 
 import numpy as np
 import pytest
-
 from conftest import random_state
+
 from tloc_core.ball import default_ball_world
 from tloc_core.dynamics import energy
 from tloc_core.impact import apply_impact, effective_mass_kg
@@ -18,7 +18,9 @@ E = CONTACT.restitution
 
 def jacobian_fd(robot, q, h=1e-3):
     """∂f_kin/∂q by the fourth-order central difference (truncation ~h⁴, rounding ~1e-13)."""
-    f = lambda dq: f_kin(robot, q + dq)
+    def f(dq):
+        return f_kin(robot, q + dq)
+
     return np.stack([(8 * (f(h * e) - f(-h * e)) - (f(2 * h * e) - f(-2 * h * e))) / (12 * h) for e in np.eye(3)], axis=1)
 
 
@@ -70,7 +72,9 @@ def test_impact_law_against_twins(robot, model, seed):
     np.testing.assert_allclose(rec.bat_velocity_after_mps - rec.bat_velocity_before_mps, J @ (qd_after - qd), rtol=0, atol=5e-13)
     np.testing.assert_allclose(rec.bat_velocity_after_mps, f_vel(robot, q, qd_after), rtol=1e-12, atol=1e-14)
     # Kinetic energy lost: ½ μ (1 − e²) v_rel².
-    kinetic = lambda qd_, v: 0.5 * qd_ @ M @ qd_ + 0.5 * m_b * v @ v
+    def kinetic(qd_, v):
+        return 0.5 * qd_ @ M @ qd_ + 0.5 * m_b * v @ v
+
     mu = 1 / (1 / m_b + 1 / m_eff)
     assert kinetic(qd, s[3:]) - kinetic(qd_after, s_after[3:]) == pytest.approx(0.5 * mu * (1 - E**2) * v_rel**2, rel=2e-12)
     # Positions and the motor side do not jump.

@@ -12,16 +12,17 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from nodes.bus.node import settle_after_warm_up
 from nodes.bus.transport import Received
+from nodes.plant import sleep_until
 from nodes.run.monitor import RunMonitor
 from nodes.run.placement import cpu_placement, idle_cpus_awake
 from nodes.run.results import goal_results
-from nodes.bus.node import settle_after_warm_up
-from nodes.plant import sleep_until
 from nodes.run.scenarios import scenario
 from protocol import keys
 from protocol import messages as msg
 from protocol import tloc_pb2 as pb
+
 from recordings import ROBOT, RUN_ID, run_scenario, write_recording
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -6,19 +6,20 @@ import time
 import numpy as np
 import pytest
 
-from acceptance import assert_batting_goals
-from memory_stack import MemoryStack
 from nodes import firmware as F
 from nodes import optimiser as O
 from nodes import plant as P
-from nodes.run.scenarios import plant_for, scenario
 from nodes.bus.transport import MemoryBus, PeerAlive, PeerLost, Received, Rejected
+from nodes.experiments import run_experiment
+from nodes.run.scenarios import plant_for, scenario
 from protocol import keys
 from protocol import messages as msg
 from protocol import tloc_pb2 as pb
-from nodes.experiments import run_experiment
 from tloc_core.kinematics import f_kin, f_vel
 from tloc_core.optimiser import Optimiser
+
+from acceptance import assert_batting_goals
+from memory_stack import MemoryStack
 
 
 def _header(publisher="test", sequence=0):

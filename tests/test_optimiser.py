@@ -5,13 +5,14 @@ import dataclasses
 import numpy as np
 import pytest
 
-from acceptance import FACTOR
-from tloc_core.kinematics import f_kin
 from nodes.run.scenarios import scenario
+from tloc_core.kinematics import f_kin
 from tloc_core.optimiser import Goal, Optimiser, OptimiserSettings
 from tloc_core.params import Weights
 from tloc_core.plant import Plant, simulate_policy
 from tloc_core.sim import Disturbance, simulate
+
+from acceptance import FACTOR
 
 
 @pytest.fixture
@@ -319,9 +320,12 @@ def test_the_disturbance_estimate_is_kept_across_refinements_and_goals(params):
     torque = np.array([3.0, -4.0, 2.0])
     opt = Optimiser(params.robot, params.timing)
     opt.set_goal(Goal(**GOAL_A, T_tick=300, goal_id=1))
-    refine = lambda o: o.set_goal(Goal(p_m=GOAL_A["p_m"] + [0, 0.004, 0], v_mps=GOAL_A["v_mps"], T_tick=300,
-                                       goal_id=1, revision=1))
-    rest = lambda o: o.set_goal(Goal(p_m=np.array([0, 0, 1.9]), v_mps=np.zeros(3), T_tick=600, goal_id=2))
+    def refine(o):
+        o.set_goal(Goal(p_m=GOAL_A["p_m"] + [0, 0.004, 0], v_mps=GOAL_A["v_mps"], T_tick=300, goal_id=1, revision=1))
+
+    def rest(o):
+        o.set_goal(Goal(p_m=np.array([0, 0, 1.9]), v_mps=np.zeros(3), T_tick=600, goal_id=2))
+
     estimates = _closed_loop(params, opt, torque, 400, {150: refine, 300: rest})
     for k in (100, 150, 200, 250, 300, 350):  # off by at most 3.5e-4 N m (measured)
         np.testing.assert_allclose(estimates[k], torque, rtol=0, atol=1e-3, err_msg=f"tick {k}")

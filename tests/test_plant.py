@@ -2,12 +2,23 @@
 
 import numpy as np
 import pytest
+from conftest import random_state
 from scipy.integrate import solve_ivp
 
-from conftest import random_state
 from tloc_core.dynamics import f_dyn
-from tloc_core.kinematics import f_kin as _f_kin, f_vel as _f_vel
-from tloc_core.plant import bat_motion, DEFAULT_SUBSTEPS, FRICTION_SUBSTEPS, Plant, friction_torque, perturbed_robot, plant_rhs, plant_step, simulate_policy
+from tloc_core.kinematics import f_kin as _f_kin
+from tloc_core.kinematics import f_vel as _f_vel
+from tloc_core.plant import (
+    DEFAULT_SUBSTEPS,
+    FRICTION_SUBSTEPS,
+    Plant,
+    bat_motion,
+    friction_torque,
+    perturbed_robot,
+    plant_rhs,
+    plant_step,
+    simulate_policy,
+)
 
 
 def _reference(plant, x0, us, taus, dt):
@@ -124,8 +135,8 @@ def test_read_only_inputs_need_no_second_compilation(model):
 
 
 def test_all_finite_agrees_with_isfinite_on_every_kind_of_value():
-    from tloc_core.checks import all_finite
     from protocol.messages import _all_finite
+    from tloc_core.checks import all_finite
 
     rng = np.random.default_rng(3)
     specials = [0.0, -0.0, 5e-324, -1e308, 1e308, np.nan, np.inf, -np.inf]

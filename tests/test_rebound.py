@@ -16,8 +16,15 @@ from tloc_core.ball import Ball, default_ball_world, flight_path
 from tloc_core.camera import camera_frame
 from tloc_core.impact import effective_mass_kg
 from tloc_core.kinematics import f_kin
-from tloc_core.rebound import (ReboundSettings, bat_velocity, first_reach_time, forecast_configuration,
-                               inverse_rebound, lowest_speed_arc, shoot)
+from tloc_core.rebound import (
+    ReboundSettings,
+    bat_velocity,
+    first_reach_time,
+    forecast_configuration,
+    inverse_rebound,
+    lowest_speed_arc,
+    shoot,
+)
 from tloc_core.schedule import GainSchedule
 from tloc_core.throws import random_throw
 from tloc_core.tracker import tracker_update

@@ -18,18 +18,29 @@ from mcap.exceptions import EndOfFile
 from mcap.reader import NonSeekingReader, make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
-from nodes.logs.mcap_file import RUN_METADATA, RecordingFile, topic_suffix
 from nodes.bus.transport import MemoryBus
+from nodes.logs.mcap_file import RUN_METADATA, RecordingFile, topic_suffix
 from nodes.recorder import McapRecorder, create_file, default_path, run_metadata, shut_down
-from protocol.messages import NodeState
 from protocol import keys
-from protocol.messages import State, header_tail
+from protocol.messages import NodeState, State, header_tail
+
+from recordings import (
+    RUN_ID,
+    FakeClock,
+    command,
+    gains,
+    goal,
+    record_lockstep_run,
+    recorder_status,
+    running_recorder,
+    state,
+    status,
+    stop,
+    wait_for,
+)
 from stack import ROOT, unique_robot
 
 pytestmark = pytest.mark.timeout(300)
-
-from recordings import RUN_ID, FakeClock, command, gains, goal, record_lockstep_run, recorder_status, running_recorder, state, status, stop, wait_for
-
 
 # ------------------------------------------------------------------ without the bus
 
@@ -155,7 +166,7 @@ def test_chunks_are_closed_within_the_flush_interval_and_read_back_without_summa
 
 
 def test_file_names_never_overwrite(tmp_path):
-    stamp = dt.datetime(2026, 12, 12, 8, 14, 32, tzinfo=dt.timezone.utc)
+    stamp = dt.datetime(2026, 12, 12, 8, 14, 32, tzinfo=dt.UTC)
     path = default_path(tmp_path / "recordings", "batting", stamp)
     assert path == tmp_path / "recordings" / "20261212T081432Z-batting.mcap"
     created = []

@@ -13,14 +13,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from nodes.run.supervise import free_port
 from nodes.logs.mcap_file import RecordingFile
 from nodes.recorder import McapRecorder
 from nodes.replay import ClockTick, Payload, Selection, paced, replay_items, verify_plan
+from nodes.run.supervise import free_port
 from protocol import keys
 from protocol.messages import Clock, Command, Header, Message, State
-from stack import ROOT, processes, run_config_file, unique_robot
+
 from recordings import FakeClock, bus_session, command, gains, goal, record_lockstep_run, state, status
+from stack import ROOT, processes, run_config_file, unique_robot
 
 pytestmark = pytest.mark.timeout(300)
 

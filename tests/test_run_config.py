@@ -9,6 +9,7 @@ import pytest
 
 from nodes.run.config import RunConfig, RunConfigError, load_run_config, resolve
 from nodes.run.scenarios import scenario
+
 from stack import ROOT, env, run_config_file, unique_robot
 
 

@@ -15,11 +15,11 @@ import numpy as np
 import pytest
 
 from nodes.run.scenarios import SCENARIO_DIR, ScenarioError, load_scenario, scenario, scenario_names
-from stack import ROOT, env
 from tloc_core.optimiser import OptimiserSettings
 from tloc_core.params import Weights
-from tloc_core.scenario import (MonteCarlo, Scenario, ScenarioGoal, ScriptedDisturbance, scenario_from_dict,
-                                scenario_to_dict)
+from tloc_core.scenario import MonteCarlo, Scenario, ScenarioGoal, ScriptedDisturbance, scenario_from_dict, scenario_to_dict
+
+from stack import ROOT, env
 
 HIT = ((0.0, 0.0, 1.9), (5.0, 0.0, 0.0))
 TODAY = {

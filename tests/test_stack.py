@@ -8,25 +8,25 @@ import subprocess
 import sys
 import time
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
 
-from pathlib import Path
-
-from acceptance import FACTOR, assert_batting_goals
-from memory_stack import MemoryStack
+from nodes.bus.transport import BusConfig, Received, ZenohTransport
+from nodes.experiments import run_experiment
 from nodes.logs.mcap_file import RecordingFile
 from nodes.run.config import load_run_config
 from nodes.run.scenarios import ScriptedDisturbance, scenario
-from nodes.bus.transport import BusConfig, Received, ZenohTransport
-from protocol import keys
-from protocol import tloc_pb2 as pb
-from protocol import messages as msg
-from stack import ROOT, env, launched, processes, run_config_file, unique_robot
 from nodes.run.supervise import free_port
-from nodes.experiments import run_experiment
+from protocol import keys
+from protocol import messages as msg
+from protocol import tloc_pb2 as pb
 from tloc_core.params import load_parameters
+
+from acceptance import FACTOR, assert_batting_goals
+from memory_stack import MemoryStack
+from stack import ROOT, env, launched, processes, run_config_file, unique_robot
 
 pytestmark = pytest.mark.timeout(400)
 

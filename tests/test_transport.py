@@ -7,8 +7,8 @@ import time
 import numpy as np
 import pytest
 
-from nodes.run.supervise import free_port
 from nodes.bus.transport import BusConfig, Received, Rejected, ZenohTransport, gate_refuses
+from nodes.run.supervise import free_port
 from protocol import messages as msg
 from protocol import tloc_pb2 as pb
 

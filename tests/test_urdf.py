@@ -12,10 +12,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import tloc_core.urdf as urdf_module
 from tloc_core.dynamics import Model, bias_torques, gravity_torques, mass_matrix
 from tloc_core.kinematics import f_kin, kin_jacobian
 from tloc_core.params import Body
-import tloc_core.urdf as urdf_module
 from tloc_core.urdf import BAT_CENTRE_LINK, JOINT_NAMES, urdf_text
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -31,11 +31,11 @@ from nodes.logs.recording import TICK_NS, GoalOutcome
 from nodes.views import rerun_log as rl
 from protocol import keys
 from protocol import messages as msg
+from tloc_core.kinematics import f_kin
+from tloc_core.urdf import JOINT_NAMES
 
 from recordings import as_robot, decoded, run_scenario, write_foreign_mcap, write_recording  # the shared in-process run
 from stack import ROOT, free_port
-from tloc_core.kinematics import f_kin
-from tloc_core.urdf import JOINT_NAMES
 
 POLICIES = 6  # scenario c: one policy per 50 ms update before T = 0.3 s
 

@@ -6,9 +6,9 @@ import math
 
 import numpy as np
 import pytest
+from conftest import random_state
 from scipy.integrate import solve_ivp
 
-from conftest import random_state
 from tloc_core.ball import Ball, default_ball_world, flight_path, flight_step
 from tloc_core.kinematics import f_kin
 from tloc_core.plant import Plant, bat_motion, plant_rhs, plant_step

@@ -143,7 +143,7 @@ class Camera:
         if self.miss_probability >= 1.0:
             raise ValueError(f"camera.miss_probability: expected < 1, got {self.miss_probability!r}")
 
-    def perfect(self) -> "Camera":
+    def perfect(self) -> Camera:
         """The same camera without noise and misses (a setting for tests)."""
         return Camera(self.position_m, self.frame_period_s, 0.0, 0.0, 0.0)
 

@@ -87,7 +87,7 @@ class Model:
     D: np.ndarray
 
     @classmethod
-    def from_robot(cls, robot: Robot) -> "Model":
+    def from_robot(cls, robot: Robot) -> Model:
         arrays = dict(
             inertia=np.stack([b.inertia_about_pivot() for b in robot.bodies]),
             mass_com=np.stack([b.mass_kg * b.com_m for b in robot.bodies]),

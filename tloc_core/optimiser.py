@@ -72,8 +72,9 @@ Pure numerics: no I/O, no bus, no clock but the perf counter that times the part
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable, Literal
+from typing import Literal
 
 import numpy as np
 from numba import njit

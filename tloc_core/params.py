@@ -136,7 +136,7 @@ class Robot:
         """Radius of the sphere the bat centre moves on [m]."""
         return float(np.linalg.norm(self.bat_offset_m))
 
-    def replace(self, **changes: Any) -> "Robot":
+    def replace(self, **changes: Any) -> Robot:
         """A copy with some fields changed (e.g. a perturbed plant)."""
         return dataclasses.replace(self, **changes)
 

@@ -28,11 +28,12 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from .dynamics import INPUT_DIM, STATE_DIM, Model, _add, _chain, _cross, _flexible_point, _matvec, _scale
 from .checks import all_finite, check_state
+from .dynamics import INPUT_DIM, STATE_DIM, Model, _add, _chain, _cross, _flexible_point, _matvec, _scale
 from .params import Friction, Robot
 
-__all__ = ["Plant", "plant_step", "simulate_policy", "bat_motion", "plant_rhs", "friction_torque", "perturbed_robot", "DEFAULT_SUBSTEPS", "FRICTION_SUBSTEPS"]
+__all__ = ["Plant", "plant_step", "simulate_policy", "bat_motion", "plant_rhs", "friction_torque", "perturbed_robot",
+           "DEFAULT_SUBSTEPS", "FRICTION_SUBSTEPS"]
 
 # RK4 substeps per 1 ms step. Measured against DOP853 at rtol 1e-12 over 100 ms
 # of random held torques (tests/test_plant.py): without friction 10 substeps
@@ -61,7 +62,7 @@ class Plant:
             raise ValueError(f"Plant.substeps: expected >= 1, got {self.substeps}")
 
     @classmethod
-    def from_robot(cls, robot: Robot, *, friction: Friction | None = None, substeps: int | None = None) -> "Plant":
+    def from_robot(cls, robot: Robot, *, friction: Friction | None = None, substeps: int | None = None) -> Plant:
         """The plant for a robot; substeps default to what the friction's stiffness needs."""
         if substeps is None:
             substeps = DEFAULT_SUBSTEPS if friction is None else FRICTION_SUBSTEPS

@@ -41,8 +41,9 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any, Mapping
+from typing import Any
 
 from .optimiser import OptimiserSettings
 from .params import Parameters, Weights, default_parameters

@@ -52,9 +52,10 @@ Pure numerics.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
-from enum import Enum
-from typing import Callable, TypeVar
+from enum import StrEnum
+from typing import TypeVar
 
 import numpy as np
 from numba import njit
@@ -80,7 +81,7 @@ EVENT_TOLERANCE_M = 1e-14
 _MAX_ROOT_ITERATIONS = 100  # Illinois converges superlinearly (1–8 are used); this only bounds the loop
 
 
-class BallPhase(str, Enum):
+class BallPhase(StrEnum):
     """Where the world's ball is in its life."""
 
     NONE = "none"        # no ball

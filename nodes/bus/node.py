@@ -9,16 +9,15 @@ import signal
 import sys
 import time
 from collections import Counter
-from dataclasses import dataclass, field
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from typing import Callable, Iterator
+from dataclasses import dataclass, field
 
 import numpy as np
 
+from nodes.bus.transport import Received, Rejected, Transport, argument_type
 from protocol import messages as msg
 from protocol.messages import Header, NodeState
-
-from nodes.bus.transport import Received, Rejected, Transport, argument_type
 
 __all__ = [
     "Output",

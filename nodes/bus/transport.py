@@ -54,10 +54,11 @@ import re
 import signal
 import socket
 import time
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
-from pathlib import Path
 from functools import partial
-from typing import Any, Callable, Iterable, Mapping, Union
+from pathlib import Path
+from typing import Any
 
 import zenoh
 
@@ -164,7 +165,7 @@ class PeerLost:
     instance: str = field(default="", compare=False)
 
 
-Event = Union[Received, Rejected, PeerAlive, PeerLost]
+Event = Received | Rejected | PeerAlive | PeerLost
 
 
 # ------------------------------------------------------------------ config
@@ -303,7 +304,8 @@ def add_bus_arguments(parser: argparse.ArgumentParser, *, robot_from_config: boo
         group.add_argument("--robot", type=ROBOT_NAME, help="robot name; keys are tloc/<robot>/... (default: the run configuration's; "
                                            "given, it must be the configuration's)")
     else:
-        group.add_argument("--robot", default=DEFAULT_ROBOT, type=ROBOT_NAME, help="robot name; keys are tloc/<robot>/... (default: %(default)s)")
+        group.add_argument("--robot", default=DEFAULT_ROBOT, type=ROBOT_NAME,
+                           help="robot name; keys are tloc/<robot>/... (default: %(default)s)")
     group.add_argument("--listen", action="append", metavar="ENDPOINT", type=LISTEN_ENDPOINT,
                        help="endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable; default: a free port on "
                             "loopback, or, when --connect names another host, on the interface that reaches it, so "
@@ -597,14 +599,14 @@ class MemoryBus:
 
     robot: str = "doggy"
     run_id: int = 1
-    _endpoints: list["MemoryTransport"] = field(default_factory=list)
+    _endpoints: list[MemoryTransport] = field(default_factory=list)
 
-    def endpoint(self, node: str, subscribe: Iterable[str] = ()) -> "MemoryTransport":
+    def endpoint(self, node: str, subscribe: Iterable[str] = ()) -> MemoryTransport:
         endpoint = MemoryTransport(self, node, tuple(subscribe))
         self._endpoints.append(endpoint)
         return endpoint
 
-    def deliver(self, sender: "MemoryTransport | None", topic: str, payload: bytes) -> None:
+    def deliver(self, sender: MemoryTransport | None, topic: str, payload: bytes) -> None:
         for endpoint in self._endpoints:
             if topic in endpoint.subscriptions and endpoint is not sender and endpoint._admit(topic, payload):
                 endpoint.inbox.append((topic, payload))

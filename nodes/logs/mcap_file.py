@@ -31,7 +31,8 @@ from typing import Final
 
 import zstandard
 from mcap.exceptions import InvalidMagic, McapError
-from mcap.records import Channel, Footer, Message as McapMessage, Metadata, Schema
+from mcap.records import Channel, Footer, Metadata, Schema
+from mcap.records import Message as McapMessage
 from mcap.stream_reader import StreamReader
 
 from protocol import keys

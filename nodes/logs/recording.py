@@ -28,13 +28,11 @@ from typing import Any, Final
 
 import numpy as np
 
+from nodes.logs.mcap_file import REJECTED_SUFFIX, RUN_METADATA, TICK_NS, NotMcapError, RecordedMessage, RecordingFile
 from protocol import keys
 from protocol import messages as msg
 from protocol.messages import ProtocolError
 from tloc_core.params import Robot, default_parameters, parameters_from_dict
-
-from nodes.logs.mcap_file import REJECTED_SUFFIX, RUN_METADATA, TICK_NS, NotMcapError, RecordedMessage
-from nodes.logs.mcap_file import RecordingFile
 
 __all__ = [
     "RecordingError",

@@ -118,7 +118,7 @@ class RunConfig:
         }, indent=2)
 
     @classmethod
-    def from_json(cls, text: str, source: str) -> "RunConfig":
+    def from_json(cls, text: str, source: str) -> RunConfig:
         """The configuration ``to_json`` wrote; RunConfigError naming ``source`` and the key otherwise."""
         try:
             data: dict[str, Any] = json.loads(text)

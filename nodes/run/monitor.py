@@ -10,11 +10,11 @@ from typing import Any
 
 import numpy as np
 
+from nodes.bus.node import EXIT_DUPLICATE
 from nodes.bus.transport import UNIQUE_ROLES, PeerAlive, PeerLost, Received, Rejected, ZenohTransport
 from nodes.logs.mcap_file import RecordingFile
 from nodes.run.scenarios import Scenario
 from nodes.run.supervise import Child
-from nodes.bus.node import EXIT_DUPLICATE
 from protocol import keys
 from protocol.messages import NodeState, ProtocolError
 

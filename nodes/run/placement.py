@@ -5,7 +5,7 @@ from __future__ import annotations
 import contextlib
 import os
 import struct
-from typing import Iterator
+from collections.abc import Iterator
 
 __all__ = ["TICK_PROCESSES", "cpu_placement", "idle_cpus_awake", "format_placement"]
 

@@ -23,7 +23,8 @@ def goal_results(mon: RunMonitor) -> list[dict[str, Any]]:
     out = []
     for g, tick in zip(mon.scenario.goals, mon.goal_ticks):
         s = mon.states_at_goals.get(tick)
-        row: dict[str, Any] = {"hit_time_s": g.hit_time_s, "tick": tick, "desired_position_m": list(g.p_m), "desired_velocity_mps": list(g.v_mps)}
+        row: dict[str, Any] = {"hit_time_s": g.hit_time_s, "tick": tick, "desired_position_m": list(g.p_m),
+                               "desired_velocity_mps": list(g.v_mps)}
         if s is not None:
             row.update(
                 reached_position_m=s.bat_position.tolist(),

@@ -55,12 +55,11 @@ import pyarrow as pa
 import rerun as rr
 import rerun.blueprint as rrb
 
+from nodes.logs.recording import TICK_NS, TIMING_FIELDS, GoalOutcome, error_text, outcome_text
 from protocol import messages as msg
 from tloc_core.kinematics import f_kin, joint_axes
 from tloc_core.params import Robot
 from tloc_core.urdf import BAT_CENTRE_LINK, JOINT_NAMES, ROBOT_NAME, urdf_text
-
-from nodes.logs.recording import TICK_NS, TIMING_FIELDS, GoalOutcome, error_text, outcome_text
 
 __all__ = [
     "APPLICATION_ID",
