@@ -155,13 +155,14 @@ def launched(tmp: Path, *args: str, **kwargs) -> Iterator[Run]:
 
 
 @contextmanager
-def processes(*argvs: list[str]) -> Iterator[list[subprocess.Popen]]:
-    """Start node processes directly; kill them by PID on the way out."""
+def processes(*argvs: list[str], prefix: tuple[str, ...] = ()) -> Iterator[list[subprocess.Popen]]:
+    """Start node processes directly (each argv after ``prefix``, e.g. ``ip netns exec NS``); kill them by PID
+    on the way out."""
     started: list[subprocess.Popen] = []
     try:
         for argv in argvs:
-            started.append(subprocess.Popen(argv, cwd=ROOT, env=env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                                            text=True, start_new_session=True))
+            started.append(subprocess.Popen([*prefix, *argv], cwd=ROOT, env=env(), stdout=subprocess.PIPE,
+                                            stderr=subprocess.STDOUT, text=True, start_new_session=True))
         yield started
     finally:
         for p in started:

@@ -15,7 +15,6 @@ import sys
 import time
 import uuid
 from collections.abc import Iterator
-from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -29,7 +28,7 @@ from nodes.run.scenarios import ScriptedDisturbance, scenario
 from nodes.run.supervise import free_port
 
 from memory_stack import MemoryStack
-from stack import ROOT, env, kill_pid, launched
+from stack import ROOT, env, kill_pid, launched, processes
 
 pytestmark = pytest.mark.timeout(400)
 
@@ -37,26 +36,14 @@ COMMAND = r"python -m nodes\.(\w+) --connect (\S+)"
 
 
 def _node(argv: list[str], prefix: tuple[str, ...] = ()) -> subprocess.Popen:
+    """One node process (``python -m`` argv, after ``prefix``); the caller stops it by PID."""
     return subprocess.Popen([*prefix, sys.executable, "-m", *argv], cwd=ROOT, env=env(), stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True, start_new_session=True)
 
 
-@contextmanager
-def started(*argvs: list[str], prefix: tuple[str, ...] = ()) -> Iterator[list[subprocess.Popen]]:
-    """Node processes, killed by PID on the way out."""
-    procs: list[subprocess.Popen] = []
-    try:
-        for argv in argvs:
-            procs.append(_node(argv, prefix))
-        yield procs
-    finally:
-        for p in procs:
-            if p.poll() is None:
-                kill_pid(p.pid)
-            try:
-                p.communicate(timeout=10)
-            except subprocess.TimeoutExpired:
-                pass
+def started(*argvs: list[str], prefix: tuple[str, ...] = ()):
+    """Node processes (``python -m`` each argv, after ``prefix``), killed by PID on the way out."""
+    return processes(*([sys.executable, "-m", *argv] for argv in argvs), prefix=prefix)
 
 
 def _assert_equals_node_logic(result: dict, sc) -> None:

@@ -29,16 +29,14 @@ from __future__ import annotations
 
 import functools
 import math
-import tomllib
 from dataclasses import dataclass
-from importlib import resources
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from numba import njit
 
-from .params import _positive, _vector
+from .params import _positive, _vector, read_toml
 
 __all__ = [
     "Ball",
@@ -215,11 +213,7 @@ def ball_world_from_dict(data: dict[str, Any]) -> BallWorld:
 
 def load_ball_world(path: str | Path | None = None) -> BallWorld:
     """Load a ball-world file; ``None`` loads the packaged reference values."""
-    if path is None:
-        text = resources.files("tloc_core").joinpath("data/ball.toml").read_text(encoding="utf-8")
-    else:
-        text = Path(path).read_text(encoding="utf-8")
-    return ball_world_from_dict(tomllib.loads(text))
+    return ball_world_from_dict(read_toml(path, "ball.toml"))
 
 
 @functools.cache

@@ -247,13 +247,18 @@ def parameters_from_dict(data: dict[str, Any]) -> Parameters:
     )
 
 
-def load_parameters(path: str | Path | None = None) -> Parameters:
-    """Load a parameter file; ``None`` loads the packaged reference robot."""
+def read_toml(path: str | Path | None, packaged: str) -> dict[str, Any]:
+    """The tables of a TOML file; ``None`` reads the packaged ``tloc_core/data/<packaged>``."""
     if path is None:
-        text = resources.files("tloc_core").joinpath("data/doggy.toml").read_text(encoding="utf-8")
+        text = resources.files("tloc_core").joinpath(f"data/{packaged}").read_text(encoding="utf-8")
     else:
         text = Path(path).read_text(encoding="utf-8")
-    return parameters_from_dict(tomllib.loads(text))
+    return tomllib.loads(text)
+
+
+def load_parameters(path: str | Path | None = None) -> Parameters:
+    """Load a parameter file; ``None`` loads the packaged reference robot."""
+    return parameters_from_dict(read_toml(path, "doggy.toml"))
 
 
 @functools.cache
