@@ -9,8 +9,6 @@ import dataclasses
 import numpy as np
 import pytest
 
-from acceptance import FACTOR
-from memory_stack import MemoryStack
 from nodes import optimiser as O
 from nodes import plant as P
 from nodes import tracker as T
@@ -21,6 +19,9 @@ from protocol import messages as msg
 from tloc_core.ball import default_ball_world
 from tloc_core.game import make_game, play_throw, throw_rngs
 from tloc_core.optimiser import Optimiser
+
+from acceptance import FACTOR
+from memory_stack import MemoryStack
 
 pytestmark = pytest.mark.timeout(600)
 

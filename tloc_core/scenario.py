@@ -61,10 +61,11 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
-from dataclasses import dataclass, field
-from typing import Any, Mapping
 
 from .optimiser import OptimiserSettings
 from .params import Parameters, Weights, default_parameters

@@ -22,13 +22,12 @@ from typing import Any
 
 import numpy as np
 
+from nodes.run.scenarios import BALL_GAME_SLOT_S, Scenario
+from nodes.tracker import GOAL_IDS_PER_BALL, NOT_DECLINED
 from protocol import messages as msg
 from tloc_core.ball import default_ball_world
 from tloc_core.game import Revision, ThrowResult, catch_summary, landing_error_m, make_game
 from tloc_core.impact import Impact
-
-from nodes.run.scenarios import BALL_GAME_SLOT_S, Scenario
-from nodes.tracker import GOAL_IDS_PER_BALL, NOT_DECLINED
 
 __all__ = ["CatchLog", "throw_results", "catch_result"]
 
