@@ -255,7 +255,8 @@ def _hostile(robot: str, run_id: int) -> dict[str, list[bytes]]:
 
     ours = foreign_messages(robot, run_id)  # well-formed, of this run
     huge = {"state": "tick", "update_state": "tick", "command": "tick", "gains": "first_tick", "clock": "tick",
-            "goal": "hit_time_ns", "disturbance": "start_ns", "status": "sim_time_ns"}
+            "goal": "hit_time_ns", "disturbance": "start_ns", "status": "sim_time_ns", "throw": "release_time_ns",
+            "camera": "tick", "ball": "tick", "impact": "contact_time_ns"}
     return {topic: [changed(data, topic, **{huge[topic]: 2**63 - 1 if huge[topic].endswith("_ns") else 2**64 - 1}),
                     changed(data, topic, robot="evil")] for topic, data in ours.items()}
 
