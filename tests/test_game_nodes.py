@@ -257,3 +257,47 @@ def test_a_slot_holds_the_longest_throw_the_game_plays():
                + period)
     assert longest <= BALL_GAME_SLOT_S < longest + period
     assert abs(BALL_GAME_SLOT_S / period - round(BALL_GAME_SLOT_S / period)) < 1e-9
+
+
+def test_the_throw_scenario_through_the_nodes_is_experiments_throw():
+    """scenarios/throw.toml (a given throw, seed 2) on the in-memory bus against play_throw with the camera
+    ``python -m nodes.experiments throw --seed 2`` uses (throw 0 of a catch seeded 2)."""
+    from nodes.run.scenarios import scenario
+
+    sc = scenario("throw")
+    assert sc.ball_game and not sc.generated and sc.seed == 2
+    stack = MemoryStack(sc)
+    listener = stack.bus.endpoint("launch", ("state", "command", *TOPICS))
+    stack.run()
+    (got,) = _stack_results(stack, listener)
+    assert got.hit
+    assert_same_throw(got.as_dict(), _game_result(sc).as_dict())
+
+
+@pytest.mark.parametrize("generate", [0, 2])
+def test_a_ball_game_round_trips_through_the_run_configuration(generate):
+    """What launch writes for the nodes (scenario_to_dict) reads back as the same ball game: the same throws
+    at the same times, the same hold goals and length (so every node plays the same run)."""
+    from nodes.run.scenarios import scenario
+    from tloc_core.scenario import scenario_from_dict, scenario_to_dict
+
+    sc = catch_scenario(generate, 3, "perfect") if generate else scenario("throw")
+    back = scenario_from_dict(sc.name, scenario_to_dict(sc))
+    assert back == sc and back.end_tick == sc.end_tick and back.goals == sc.goals
+    for a, b in zip(back.throws, sc.throws, strict=True):
+        assert a.ball_id == b.ball_id and a.release_time_s == b.release_time_s
+        assert all(np.array_equal(getattr(a, f), getattr(b, f)) for f in ("release_m", "velocity_mps", "target_m"))
+
+
+def test_bad_ball_game_tables_are_named():
+    from tloc_core.scenario import scenario_from_dict
+
+    with pytest.raises(ValueError, match="ball_game.throws: expected either a number of generated throws"):
+        scenario_from_dict("x", {"ball_game": {}})
+    with pytest.raises(ValueError, match="Throw.release_m: the ball's centre at z = -1.0 m is below the ground"):
+        scenario_from_dict("x", {"ball_game": {}, "throws": [{"release_m": [4, 0, -1], "velocity_mps": [-4, 0, 4]}]})
+    with pytest.raises(ValueError, match=r"throws\[0\].release_time_s: expected within its slot's first 0.05 s"):
+        scenario_from_dict("x", {"ball_game": {}, "throws": [{"release_m": [4, 0, 1.5], "velocity_mps": [-4, 0, 4],
+                                                              "release_time_s": 0.2}]})
+    with pytest.raises(ValueError, match="ball_game.camera: expected 'default' or 'perfect'"):
+        scenario_from_dict("x", {"ball_game": {"throws": 1, "camera": "blurry"}})
