@@ -81,8 +81,9 @@ from numba import njit
 
 from .checks import check_state
 from .costs import linearise_final_cost, torque_cost, vibration_cost
-from .dynamics import Model, f_dyn_jacobians
+from .dynamics import Model
 from .initial_guess import straight_line_forecast
+from .linearise import augmented_models
 from .lqr import discretise_euler, discretise_zoh, dplqr_affine
 from .params import Robot, Timing, Weights
 from .plant import Plant, simulate_policy
@@ -225,6 +226,24 @@ def _torque_sensitivity(A_d, B_d, gains):
         closed = A_d[n] + B_d[n] @ gains[n]
         S = closed @ S + B_d[n]
     return S[:12]
+
+
+@njit(cache=True)
+def _running_cost_kernel(Q_vib, rho, x_star, Q):
+    """Q̄_n = Q_vib + ρ |x − x*_n|² in augmented form into Q (N, 13, 13); x_star (N, 12).
+
+    ρ |x − x*_n|² = x̄ᵀ [[ρI, −ρx*_n], [−ρx*_nᵀ, ρ|x*_n|²]] x̄; ρ = 0 leaves Q_vib.
+    """
+    for n in range(Q.shape[0]):
+        Q[n] = Q_vib
+        if rho > 0.0:
+            sq = 0.0
+            for i in range(12):
+                Q[n, i, i] += rho
+                Q[n, i, 12] -= rho * x_star[n, i]
+                Q[n, 12, i] -= rho * x_star[n, i]
+                sq += x_star[n, i] * x_star[n, i]
+            Q[n, 12, 12] += rho * sq
 
 
 class Optimiser:
@@ -419,16 +438,9 @@ class Optimiser:
     def _solve(self, first_tick: int, x_star: np.ndarray, u_star: np.ndarray, disturbance: np.ndarray, parts) -> Plan:
         """Linearise along the forecast, discretise, linearise the final cost, run the DP."""
         dt = self.timing.firmware_period_s
-        N = u_star.shape[0]
         t0 = time.perf_counter()
         # Eq. 20-24: the model is f_dyn(x, u + d̂); d̂ only shifts the affine term.
-        xdot, A, B = f_dyn_jacobians(self.model, x_star[:-1], u_star + disturbance)
-        c = xdot - np.einsum("nij,nj->ni", A, x_star[:-1]) - np.einsum("nij,nj->ni", B, u_star)  # Eq. 21
-        A_bar = np.zeros((N, 13, 13))
-        A_bar[:, :12, :12] = A
-        A_bar[:, :12, 12] = c
-        B_bar = np.zeros((N, 13, 3))
-        B_bar[:, :12, :] = B
+        A_bar, B_bar = augmented_models(self.model, x_star[:-1], u_star, disturbance=disturbance)
         t1 = time.perf_counter()
         discretise = discretise_zoh if self.settings.discretisation == "zoh" else discretise_euler
         A_d, B_d = discretise(A_bar, B_bar, dt)
@@ -446,16 +458,9 @@ class Optimiser:
     def _running_costs(self, x_star: np.ndarray, weights: Weights) -> tuple[np.ndarray, np.ndarray]:
         """Q̄_n (N, 13, 13): vibration (Eq. 32) plus the proximal term; R (3, 3) (Eq. 34)."""
         scale = self.timing.firmware_period_s if self.settings.running_cost_scale == "integral" else 1.0
-        Q_vib = vibration_cost(weights, scale=scale)
-        N = x_star.shape[0]
-        Q = np.broadcast_to(Q_vib, (N, 13, 13)).copy()
-        rho = self.settings.proximal_weight
-        if rho > 0.0:
-            # ρ |x − x*_n|² = x̄ᵀ [[ρI, −ρx*], [−ρx*ᵀ, ρ|x*|²]] x̄
-            Q[:, :12, :12] += rho * np.eye(12)
-            Q[:, :12, 12] -= rho * x_star
-            Q[:, 12, :12] -= rho * x_star
-            Q[:, 12, 12] += rho * np.einsum("ni,ni->n", x_star, x_star)
+        Q = np.empty((x_star.shape[0], 13, 13))
+        _running_cost_kernel(vibration_cost(weights, scale=scale), float(self.settings.proximal_weight),
+                             np.ascontiguousarray(x_star), Q)
         return Q, torque_cost(weights, scale=scale)
 
     def _estimate_disturbance(self, x: np.ndarray, tick: int) -> np.ndarray:
