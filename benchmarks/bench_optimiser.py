@@ -2,6 +2,10 @@
 
     python benchmarks/bench_optimiser.py [--sizes 300 500] [--repeat 50] [--json FILE]
 
+Each size also prints the time per horizon step (iteration / N): every part
+is one pass over the horizon, so it should be flat in N
+(``--sizes 100 300 500 1000 2000``).
+
 One iteration = systemForecast (nonlinear rollout of the previous policy),
 linearisation along it, zero-order-hold discretisation, lineariseFpv and the
 DP, for a horizon of N steps (the goal of experiment a at T = N ms). Numba
@@ -75,18 +79,21 @@ def main(argv: list[str] | None = None) -> int:
     info = machine()
     print(f"machine: {info.get('cpu_model', info['processor'])}, {info['cpus']} cpus, {info['platform']}")
     print(f"numpy {info['numpy']}, scipy {info['scipy']}, numba {info['numba']}; medians of {args.repeat} runs")
-    iteration, parts = {}, {}
+    iteration, parts, per_step = {}, {}, {}
     for N in args.sizes:
         r = bench_iteration(N, args.repeat, settings)
         iteration[str(N)] = r["total"]
         parts[str(N)] = {part: r[part] for part in PARTS}
+        per_step[str(N)] = r["total"] / N * 1e3
         detail = ", ".join(f"{part} {r[part]:.3f}" for part in PARTS)
-        print(f"N = {N:4d}: one Algorithm 1 iteration {r['total']:.3f} ms ({detail} ms)")
+        print(f"N = {N:4d}: one Algorithm 1 iteration {r['total']:.3f} ms ({detail} ms), "
+              f"{per_step[str(N)]:.2f} µs per step")
     step = bench_plant_step(max(3, args.repeat // 5))
     print(f"one 1 ms plant step (RK4, {Plant.from_robot(params.robot).substeps} substeps): {step * 1e3:.1f} µs")
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps({"iteration_ms": iteration, "parts_ms": parts, "plant_step_ms": step, "machine": info}, indent=2))
+        args.json.write_text(json.dumps({"iteration_ms": iteration, "parts_ms": parts, "per_step_us": per_step,
+                                              "plant_step_ms": step, "machine": info}, indent=2))
         print(f"written {args.json}")
     return 0
 

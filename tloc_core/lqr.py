@@ -41,6 +41,8 @@ import math
 import numpy as np
 from numba import njit
 
+from .checks import all_finite
+
 __all__ = ["discretise_zoh", "discretise_euler", "dplqr_affine"]
 
 # Truncation thresholds for the degree-q Taylor polynomial of exp used by
@@ -64,7 +66,7 @@ def _as_float_array(name: str, value, ndim_expected: tuple[int, ...], shape_text
     if arr.ndim not in ndim_expected:
         raise ValueError(f"{name} must have shape {shape_text}, got {arr.shape}")
     arr = np.ascontiguousarray(arr, dtype=np.float64)
-    if not np.isfinite(arr).all():
+    if not all_finite(arr):
         idx = tuple(int(i) for i in np.argwhere(~np.isfinite(arr))[0])
         raise ValueError(f"{name} must be finite, got {arr[idx]} at index {idx}")
     return arr
