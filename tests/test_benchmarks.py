@@ -54,3 +54,22 @@ def test_tiny_run_writes_json(script, tmp_path):
         assert set(data["realtime_lateness_us"]) == {"p50", "p99", "max"}
         assert len(data["steal_ms"]["lockstep"]) == len(data["steal_ms"]["realtime"]) == 1
         assert all(v > 0 for v in data["python_loop_ms"]["start"].values())
+
+
+@pytest.mark.timeout(600)
+def test_alternating_comparison_against_a_checkout(tmp_path):
+    path = tmp_path / "out.json"
+    out = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "bench_optimiser.py"), "--against", str(ROOT),
+                          "--sizes", "20", "--rounds", "2", "--json", str(path)],
+                         cwd=ROOT, env=env(), capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stdout + out.stderr
+    r = json.loads(path.read_text())["alternating_ms"]["20"]
+    assert 0 < r["this_min"] <= r["this_median"] and 0 < r["other_min"] <= r["other_median"]
+    assert r["ratio_min"] == pytest.approx(r["this_min"] / r["other_min"])
+
+
+def test_against_a_directory_without_tloc_core_is_a_usage_error(tmp_path):
+    out = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "bench_optimiser.py"), "--against", str(tmp_path)],
+                         cwd=ROOT, env=env(), capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2 and "--against: expected a checkout" in out.stderr
+
