@@ -10,7 +10,7 @@ controller's model f_dyn(x, u + d̂) (d̂ a constant motor torque),
 in the augmented form x̄ = (x, 1) that lqr.discretise_zoh / discretise_euler
 take. The same as building them with numpy from ``f_dyn_jacobians`` (the
 reference the tests check against), but the Jacobian kernel writes straight
-into the blocks of Ā, B̄ and c is summed in the same pass: no (N, 12, 12)
+into the blocks of Ā, B̄ and c is summed in the same kernel: no (N, 12, 12)
 Jacobians copied into the augmented arrays and no einsum over the horizon.
 """
 
