@@ -8,9 +8,17 @@ Writes into the output directory:
 * ``states_and_torque.png``: joint angles q, joint velocities q̇, motor angles
   θ, motor velocities θ̇ and commanded torque u over time (Figure 6);
 * ``joints_and_torque.png``: q, q̇ and u (Figures 7-10);
+* in a ball game, ``goal_refinements.png``: each hit goal's revisions over the
+  time of the camera frame that sent them, p and v per axis and T (against
+  the last revision's T);
+* in a ball game, ``ball_path.png``: from the side (x, z) and from above (x, y),
+  the measured ball centres, the ball's flight after the hit, its landing point
+  and the target;
 * ``summary.md``: desired against reached p and v at each goal time T, the
-  errors, peak torque per axis, optimiser timing (median and maximum of the
-  total and of each part), overruns, and messages per topic.
+  errors, in a ball game the catch table (per throw: hit, contact time,
+  planned T, revisions, landing error, landing point, peak torque), peak
+  torque per axis, optimiser timing (median and maximum of the total and of
+  each part), overruns, and messages per topic.
 
 Axis 1 blue, 2 green, 3 red; the disturbance torque dashed in the u panel.
 The update times (each new policy) are short grey ticks along each panel's
@@ -36,8 +44,8 @@ matplotlib.use("Agg")  # files only: no display needed
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from nodes.logs.recording import (TICK_NS, TIMING_FIELDS, Recording, RecordingError, goal_outcomes,  # noqa: E402
-                                  load_printing_warnings)
+from nodes.logs.recording import (TICK_NS, TIMING_FIELDS, CatchRow, Recording, RecordingError,  # noqa: E402
+                                  catch_rows, goal_outcomes, load_printing_warnings)
 
 EXIT_OK, EXIT_USAGE = 0, 2
 
@@ -143,7 +151,67 @@ def figure(rec: Recording, keys: Sequence[str]) -> plt.Figure:
 
 def plot_figure(rec: Recording, keys: Sequence[str], path: Path) -> Path:
     """:func:`figure` written as a PNG; returns ``path``."""
-    fig = figure(rec, keys)
+    return _save(figure(rec, keys), path)
+
+
+def refinements_figure(rows: Sequence[CatchRow]) -> plt.Figure:
+    """Each hit goal's revisions against the time of the frame that sent them [s]: p [m] and v [m/s] per axis
+    (axis colours; one line per throw) and T, as its offset from the throw's last T [ms]. The values are the
+    tracker's intercept (BallEstimate)."""
+    fig, axes = plt.subplots(3, 1, figsize=(7.5, 6.5), sharex=True, layout="constrained")
+    for row in rows:
+        if not row.revisions:
+            continue
+        t = np.array([e.tick * TICK_NS for e in row.revisions]) * 1e-9
+        p = np.array([e.hit_position for e in row.revisions])
+        v = np.array([e.hit_velocity for e in row.revisions])
+        for axis in range(3):
+            label = f"axis {axis + 1}" if row is rows[0] else None
+            axes[0].plot(t, p[:, axis], ".-", color=AXIS_COLOURS[axis], linewidth=1.0, markersize=3, label=label)
+            axes[1].plot(t, v[:, axis], ".-", color=AXIS_COLOURS[axis], linewidth=1.0, markersize=3)
+        T_ms = (np.array([e.hit_time_ns for e in row.revisions]) - row.revisions[-1].hit_time_ns) * 1e-6
+        axes[2].plot(t, T_ms, ".-", color="k", linewidth=1.0, markersize=3)
+        axes[2].annotate(f"ball {row.throw.ball_id}: last T = {row.planned_T_s:.3f} s", (t[0], T_ms[0]), fontsize=7,
+                         xytext=(0, 4), textcoords="offset points")
+    for ax, label in zip(axes, ("goal p [m]", "goal v [m/s]", "T − last T [ms]")):
+        ax.set_ylabel(label, fontsize=8)
+        ax.grid(True, linewidth=0.3)
+    axes[0].legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=7, borderaxespad=0)
+    axes[-1].set_xlabel("time of the camera frame that sent the revision [s]")
+    fig.suptitle("hit goal refinements: one point per revision", fontsize=10)
+    return fig
+
+
+def ball_path_figure(rec: Recording, rows: Sequence[CatchRow]) -> plt.Figure:
+    """The ball from the side (x, z) and from above (x, y) [m]: measured centres (grey), the flight after the
+    hit (red) to its landing point (red cross), each target (gold star), the bat centre's path (orange)."""
+    fig, axes = plt.subplots(1, 2, figsize=(10.0, 4.5), layout="constrained")
+    seen = np.array([f.position for f in rec.observations if f.seen]).reshape(-1, 3)
+    for ax, (i, j), name in zip(axes, ((0, 2), (0, 1)), ("side", "top")):
+        ax.plot(rec.bat_position_m[:, i], rec.bat_position_m[:, j], color="tab:orange", linewidth=0.8,
+                label="bat centre")
+        ax.plot(seen[:, i], seen[:, j], ".", color="0.55", markersize=3, label="measured ball")
+        for row in rows:
+            first = row is rows[0]
+            ax.plot(*row.throw.target[[i, j]], "*", color="gold", markeredgecolor="k", markersize=12,
+                    label="target" if first else None)
+            if row.hit:
+                path = row.path_after_m
+                ax.plot(path[:, i], path[:, j], color="tab:red", linewidth=1.2,
+                        label="flight after the hit" if first else None)
+                ax.plot(*row.landing_point_m[[i, j]], "x", color="tab:red", markersize=9,
+                        label="landing point" if first else None)
+        ax.set_xlabel("x [m]")
+        ax.set_ylabel(("z" if name == "side" else "y") + " [m]")
+        ax.set_title(f"from the {name}", fontsize=9)
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.grid(True, linewidth=0.3)
+    axes[1].legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=7, borderaxespad=0)
+    fig.suptitle(f"the ball: {_title(rec)}", fontsize=10)
+    return fig
+
+
+def _save(fig: plt.Figure, path: Path) -> Path:
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
@@ -174,6 +242,23 @@ def goals_table(rec: Recording) -> list[str]:
         lines.append(f"{head} {_vector(o.reached_position_m, 1e3, 2)} | {o.position_error_m * 1e3:.3f} | "
                      f"{_vector(g.velocity, 1, 3)} | {_vector(o.reached_velocity_mps, 1, 4)} | "
                      f"{o.velocity_error_mps:.5f} |")
+    return lines
+
+
+def _optional(value: float | None, scale: float, digits: int) -> str:
+    return "–" if value is None else f"{value * scale:.{digits}f}"
+
+
+def catch_table(rows: Sequence[CatchRow]) -> list[str]:
+    """Markdown rows: per throw, hit, contact time, the last revision's T, revisions, landing error, landing
+    point and peak torque per axis."""
+    lines = ["| ball | hit | contact [s] | planned T [s] | revisions | landing error [mm] | landing point [m] "
+             "| peak torque [N m] |", "|---:|---|---:|---:|---:|---:|---|---|"]
+    for r in rows:
+        landing = "–" if r.landing_point_m is None else _vector(r.landing_point_m, 1, 3)
+        lines.append(f"| {r.throw.ball_id} | {'yes' if r.hit else 'no'} | {_optional(r.contact_time_s, 1, 4)} | "
+                     f"{_optional(r.planned_T_s, 1, 4)} | {len(r.revisions)} | "
+                     f"{_optional(r.landing_error_m, 1e3, 1)} | {landing} | {_vector(r.peak_torque_nm, 1, 2)} |")
     return lines
 
 
@@ -209,6 +294,8 @@ def summary_markdown(rec: Recording) -> str:
               f"{'truncated file' if rec.truncated else 'complete file'}.", ""]
     lines += [f"- warning: {w}" for w in rec.warnings] + ([""] if rec.warnings else [])
     lines += ["## Goals: desired against reached at T", "", *goals_table(rec), ""]
+    if rec.throws:
+        lines += ["## Catch: per throw", "", *catch_table(catch_rows(rec)), ""]
     peak = peak_torque(rec)
     lines += ["## Peak torque", "", "| axis 1 [N m] | axis 2 [N m] | axis 3 [N m] |", "|---:|---:|---:|",
               "| " + " | ".join(f"{value:.2f}" for value in peak) + " |", ""]
@@ -227,6 +314,10 @@ def write_report(rec: Recording, out: Path) -> list[Path]:
     """Every figure and summary.md into ``out``; returns the files written."""
     out.mkdir(parents=True, exist_ok=True)
     written = [plot_figure(rec, keys, out / name) for name, keys in FIGURES.items()]
+    if rec.throws:
+        rows = catch_rows(rec)
+        written += [_save(refinements_figure(rows), out / "goal_refinements.png"),
+                    _save(ball_path_figure(rec, rows), out / "ball_path.png")]
     summary = out / "summary.md"
     summary.write_text(summary_markdown(rec), encoding="utf-8")
     return [*written, summary]

@@ -20,6 +20,7 @@ from pathlib import Path
 import rerun as rr
 
 import nodes.views.rerun_log as rl
+from tloc_core.ball import default_ball_world
 from nodes.logs.recording import Recording, RecordingError, goal_outcomes, load_printing_warnings
 
 EXIT_OK, EXIT_USAGE = 0, 2
@@ -39,6 +40,19 @@ def log_recording(rec: rr.RecordingStream, recording: Recording) -> None:
     rl.log_goals(rec, recording.goals)
     rl.log_outcomes(rec, goal_outcomes(recording))
     rl.log_statuses(rec, [s for statuses in recording.statuses.values() for s in statuses], latest={})
+    log_ball_game(rec, recording)
+
+
+def log_ball_game(rec: rr.RecordingStream, recording: Recording) -> None:
+    """The ball game's entities: targets, camera frames, the tracker's answers and goal revisions, the hits."""
+    ball = default_ball_world().ball
+    rl.log_throws(rec, recording.throws)
+    rl.log_observations(rec, ball, recording.observations)
+    rl.log_estimates(rec, ball, recording.estimates)
+    revisions = {(g.id, g.revision): g for g in recording.goal_revisions}
+    rl.log_goal_revisions(rec, [(e.tick, revisions[(e.goal_id, e.revision)]) for e in recording.estimates
+                                if (e.goal_id, e.revision) in revisions])
+    rl.log_impacts(rec, ball, recording.impacts, {t.ball_id: t.target for t in recording.throws})
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:

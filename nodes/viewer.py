@@ -4,12 +4,13 @@
     python -m nodes.viewer --connect tcp/127.0.0.1:7447 --save run.rrd --spawn
 
 It subscribes to every tloc/<robot> topic it shows (state, command, gains,
-goal, disturbance, status); Zenoh's callbacks only enqueue the bytes, the
+goal, disturbance, status, and the ball game's throw, camera, ball, impact); Zenoh's callbacks only enqueue the bytes, the
 loop here decodes them and buffers States and Commands, and sends them to
 Rerun as columns every ``--flush-ms`` of wall time (or every
 ``--flush-samples`` samples), the same entities as ``nodes.view`` logs from a
-file. Gain schedules, goals, disturbances and Status are rare and logged as
-they come. It declares the liveliness token ``tloc/<robot>/alive/<run id>/viewer``
+file. Gain schedules, goals, disturbances, Status and the ball game's
+messages are rare and logged as they come (a hit goal's revision with the
+tracker's answer that names it, which follows the goal). It declares the liveliness token ``tloc/<robot>/alive/<run id>/viewer``
 once Rerun is set up and publishes its own Status (messages per topic) about
 once a second. On SIGTERM or Ctrl-C it takes what is still arriving (until
 the bus is quiet for 0.2 s), logs what is buffered and finishes the .rrd.
@@ -33,6 +34,7 @@ import rerun as rr
 
 from protocol import messages as msg
 from protocol.messages import NodeState
+from tloc_core.ball import Ball, default_ball_world
 from tloc_core.params import Robot, default_parameters
 
 import nodes.views.rerun_log as rl
@@ -44,7 +46,7 @@ from nodes.bus.transport import Event, Received, Rejected, Transport
 log = logging.getLogger("tloc.viewer")
 
 NODE = "viewer"
-TOPICS = ("state", "command", "gains", "goal", "disturbance", "status")
+TOPICS = ("state", "command", "gains", "goal", "disturbance", "status", "throw", "camera", "ball", "impact")
 STATUS_INTERVAL_S = 1.0
 DRAIN_QUIET_S, DRAIN_LIMIT_S = 0.2, 2.0
 ROOT = Path(__file__).resolve().parents[1]
@@ -60,6 +62,10 @@ class LiveScene:
         states, commands: buffered since the last flush.
         path_end_m: where the logged bat path ends (the last flushed State's bat centre), None before any.
         goals: latest goal per id.
+        revisions: by (id, revision), the half that came first of a hit goal's revision (the Goal, or the
+            tick of the tracker's answer that names it), until the other half comes.
+        ball: the thrown ball's parameters (its radius and flight).
+        targets: each thrown ball's target, by ball id.
         reached: the ids of the goals whose State at T has been logged with its errors.
         disturbances: each disturbance once, by (publisher, sequence).
         latest_status: the latest Status of each node (for the status board).
@@ -73,6 +79,9 @@ class LiveScene:
     commands: list[msg.Command] = field(default_factory=list)
     path_end_m: np.ndarray | None = None
     goals: dict[int, msg.Goal] = field(default_factory=dict)
+    revisions: dict[tuple[int, int], msg.Goal | int] = field(default_factory=dict)
+    ball: Ball = field(default_factory=lambda: default_ball_world().ball)
+    targets: dict[int, np.ndarray] = field(default_factory=dict)
     reached: set[int] = field(default_factory=set)
     disturbances: dict[tuple[str, int], msg.Disturbance] = field(default_factory=dict)
     latest_status: dict[str, msg.Status] = field(default_factory=dict)
@@ -102,11 +111,39 @@ class LiveScene:
             rl.log_policies(self.rec, self.robot, [m])
         elif event.topic == "goal":
             self.goals[m.id] = m
+            if m.ends_at_impact:  # a hit goal: drawn per revision
+                self._revision((m.id, m.revision), goal=m)
             rl.log_goals(self.rec, self.goals.values())
+        elif event.topic == "throw":
+            self.targets[m.ball_id] = m.target
+            rl.log_throws(self.rec, [m])
+        elif event.topic == "camera":
+            rl.log_observations(self.rec, self.ball, [m])
+        elif event.topic == "ball":
+            self._estimate(m)
+        elif event.topic == "impact":
+            rl.log_impacts(self.rec, self.ball, [m], self.targets)
         elif event.topic == "disturbance":
             self.disturbances[(m.header.publisher, m.header.sequence)] = m
         elif event.topic == "status":
             rl.log_statuses(self.rec, [m], self.latest_status)
+
+    def _estimate(self, m: msg.BallEstimate) -> None:
+        """The tracker's answer, and the hit goal revision it sent."""
+        rl.log_estimates(self.rec, self.ball, [m])
+        if m.goal_id:
+            self._revision((m.goal_id, m.revision), tick=m.tick)
+
+    def _revision(self, key: tuple[int, int], *, goal: msg.Goal | None = None, tick: int | None = None) -> None:
+        """Log a hit goal's revision once both halves are in: the Goal and the tick of the tracker's answer
+        that names it (the tracker sends the goal first, but on two keys the order is not guaranteed)."""
+        pending = self.revisions.pop(key, None)
+        if pending is None:
+            self.revisions[key] = goal if goal is not None else tick
+            return
+        goal = goal if goal is not None else pending
+        tick = tick if tick is not None else pending
+        rl.log_goal_revisions(self.rec, [(tick, goal)])
 
     def due(self, now: float, period_s: float, samples: int) -> bool:
         return self.buffered >= samples or (self.buffered > 0 and now - self.last_flush >= period_s)

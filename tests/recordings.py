@@ -1,6 +1,6 @@
 """What the tests of recordings share: message samples, a recorder process, a recorded lockstep run
 (tests/test_recorder.py, tests/test_replay.py), and an in-process run of scenario c written by the
-real recorder (tests/test_report.py, tests/test_viewer.py).
+real recorder (tests/test_report.py, tests/test_viewer.py), and a two-throw ball game recorded the same way.
 
 The in-process run: the plant, firmware, optimiser and goal nodes' own step
 functions on a MemoryBus (tests/memory_stack.py), lockstep, scenario c (the
@@ -26,7 +26,7 @@ from stack import launched, processes, unique_robot
 
 from nodes.run.supervise import free_port
 from nodes.recorder import McapRecorder, run_metadata
-from nodes.run.scenarios import scenario
+from nodes.run.scenarios import Scenario, catch_scenario, scenario
 from nodes.bus.transport import BusConfig, Event, MemoryBus, PeerAlive, Received, ZenohTransport
 from protocol import keys
 from protocol import messages as msg
@@ -178,7 +178,25 @@ def recorder_metadata() -> dict[str, str]:
 @cache
 def run_scenario(name: str = "c") -> tuple[Recorded, ...]:
     """Every payload of one lockstep run of scenario ``name``, in the order the recorder received them."""
-    sc = scenario(name)
+    return _record(scenario(name))
+
+
+CATCH = (2, 1, "default")
+"""The recorded ball game: catch_scenario(throws, seed, camera) — two throws, both hit."""
+
+
+@cache
+def run_catch() -> tuple[Recorded, ...]:
+    """Every payload of a lockstep ball game (:data:`CATCH`, about a minute here), as the recorder received them."""
+    return _record(catch_scenario(*CATCH))
+
+
+@cache
+def catch_metadata() -> dict[str, str]:
+    return run_metadata("catch", ROBOT, "zstd", RUN_ID)
+
+
+def _record(sc: Scenario) -> tuple[Recorded, ...]:
     warm_up(sc.params.robot, sc.params.timing)  # as the optimiser node does before it announces itself
     bus = MemoryBus(ROBOT)
     recorder = bus.endpoint("recorder", tuple(keys.TOPIC_MESSAGES))  # before the stack: it sees the goals too
@@ -195,26 +213,28 @@ def as_robot(recorded: Recorded, robot: str) -> bytes:
 
 
 def write_recording(path: Path, records: tuple[Recorded, ...] | None = None, *, garbage: int = 0,
-                    chunk_bytes: int = 64 * 1024) -> Path:
+                    chunk_bytes: int = 64 * 1024, metadata: dict[str, str] | None = None) -> Path:
     """An MCAP file of ``records`` (default: the scenario c run), written by the recorder's McapRecorder.
 
     ``garbage`` adds that many undecodable payloads on tloc/<robot>/state (the recorder files them
-    under tloc/<robot>/state/rejected).
+    under tloc/<robot>/state/rejected). ``metadata``: the "tloc.run" record, default scenario c's.
     """
     records = run_scenario() if records is None else records
     garbage_records = (Recorded(f"{keys.PREFIX}/{ROBOT}/state", b"\x07garbage"),) * garbage
     with path.open("wb") as stream:
-        recorder = McapRecorder(stream, metadata=recorder_metadata(), chunk_bytes=chunk_bytes, run_id=RUN_ID)
+        recorder = McapRecorder(stream, metadata=metadata or recorder_metadata(), chunk_bytes=chunk_bytes, run_id=RUN_ID)
         for i, r in enumerate((*records, *garbage_records)):
             recorder.record(r.key, r.payload, WALL_START_NS + 1000 * i)
         recorder.finish()
     return path
 
 
-def decoded(topic: str) -> list:
-    """The run's messages on one topic ("state", "status": every node's), decoded here (independently of nodes.logs.recording)."""
+def decoded(topic: str, records: tuple[Recorded, ...] | None = None) -> list:
+    """The messages of ``records`` (default: the scenario c run) on one topic ("state", "status": every node's),
+    decoded here (independently of nodes.logs.recording)."""
     cls = keys.TOPIC_MESSAGES[topic]
-    return [cls.decode(r.payload) for r in run_scenario() if keys.parse_key(r.key).topic == topic]
+    return [cls.decode(r.payload) for r in (run_scenario() if records is None else records)
+            if keys.parse_key(r.key).topic == topic]
 
 
 def write_foreign_mcap(path: Path) -> Path:

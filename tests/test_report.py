@@ -14,11 +14,15 @@ from matplotlib import image as mpimg
 from mcap.writer import Writer
 
 from nodes.logs.recording import RecordingError, goal_outcomes, load
-from nodes.run.scenarios import scenario
+from nodes.run.catch import TOPICS as CATCH_TOPICS
+from nodes.run.catch import CatchLog, throw_results
+from nodes.run.scenarios import catch_scenario, scenario
 from protocol import messages as msg
+from tloc_core.ball import default_ball_world
 
 from acceptance import experiment_bounds
-from recordings import ROBOT, decoded, recorder_metadata, run_scenario, write_foreign_mcap, write_recording
+from recordings import (CATCH, ROBOT, catch_metadata, decoded, recorder_metadata, run_catch, run_scenario,
+                        write_foreign_mcap, write_recording)
 from stack import ROOT
 
 
@@ -213,3 +217,72 @@ def test_report_cli_bad_input_exits_2(tmp_path):
     assert "expected a tloc recording (channels tloc/<robot>/...), got an MCAP file without a tloc message " \
            "(its channels: /camera/pose)" in result.stderr
     assert not (tmp_path / "out").exists()
+
+
+# ----------------------------------------------------------------- ball game
+
+
+@pytest.fixture(scope="module")
+def catch_file(tmp_path_factory) -> Path:
+    return write_recording(tmp_path_factory.mktemp("catch") / "catch.mcap", run_catch(), metadata=catch_metadata())
+
+
+def _launch_results():
+    """Launch's per-throw results (nodes.run.catch, tested equal to the in-process game) from the decoded run."""
+    log = CatchLog(dt_ns=1_000_000)
+    for topic in ("state", "command", *CATCH_TOPICS):
+        for m in decoded(topic, run_catch()):
+            log.take(topic, m)
+    return throw_results(catch_scenario(*CATCH), log)
+
+
+def test_report_catch_table_is_launchs_result_per_throw(catch_file, tmp_path):
+    out = tmp_path / "report"
+    result = run_cli(str(catch_file), "--out", str(out))
+    assert result.returncode == 0, result.stderr
+    for name in ("goal_refinements.png", "ball_path.png"):
+        assert mpimg.imread(out / name).shape[0] > 400, name
+    summary = (out / "summary.md").read_text(encoding="utf-8")
+    catch = summary.split("## Catch: per throw")[1].split("\n## ")[0]  # the goals table has rows "| 1 |" too
+    results = _launch_results()
+    assert len(results) == 2 and all(r.hit for r in results)
+    for r in results:
+        d = r.as_dict()
+        row = _row(catch, str(r.throw.ball_id))
+        cells = [c.strip() for c in row.strip("|").split("|")]
+        assert cells[1:6] == ["yes", f"{d['contact_time_s']:.4f}", f"{d['planned_T_s']:.4f}", str(d["goal_revisions"]),
+                              f"{d['landing_error_m'] * 1e3:.1f}"], row
+        assert cells[7] == "(" + ", ".join(f"{v:.2f}" for v in d["peak_torque_nm"]) + ")", row
+
+
+def test_report_ball_figures_show_the_revisions_and_the_landing_point(catch_file):
+    """The refinements figure has one point per revision sent, at the frame's time, with the goal's p, v and
+    T (against the last T); the ball figure's landing crosses lie on the ground, at the end of the flight after
+    the hit whose closest approach to the target is launch's landing error."""
+    import matplotlib.pyplot as plt
+
+    from nodes.logs.recording import catch_rows
+    from nodes.report import ball_path_figure, refinements_figure
+
+    rec = load(catch_file)
+    rows = catch_rows(rec)
+    fig = refinements_figure(rows)
+    estimates = [e for e in decoded("ball", run_catch()) if e.goal_id]
+    for ball_id, (p_line, v_line, T_line) in zip((1, 2), zip(fig.axes[0].lines[0::3], fig.axes[1].lines[0::3],
+                                                             fig.axes[2].lines)):
+        mine = [e for e in estimates if e.ball_id == ball_id]
+        np.testing.assert_allclose(p_line.get_xdata(), [e.tick * 1e-3 for e in mine])
+        np.testing.assert_allclose(p_line.get_ydata(), [e.hit_position[0] for e in mine])
+        np.testing.assert_allclose(v_line.get_ydata(), [e.hit_velocity[0] for e in mine])
+        np.testing.assert_allclose(T_line.get_ydata(), [(e.hit_time_ns - mine[-1].hit_time_ns) * 1e-6 for e in mine])
+    plt.close(fig)
+    fig = ball_path_figure(rec, rows)
+    side = fig.axes[0]
+    crosses = [line for line in side.lines if line.get_marker() == "x"]
+    ground = default_ball_world().ball.landing_height_m
+    assert [line.get_ydata()[0] for line in crosses] == [pytest.approx(ground, abs=1e-12)] * 2
+    for line, row, launched_result in zip(crosses, rows, _launch_results()):
+        assert (line.get_xdata()[0], line.get_ydata()[0]) == (row.landing_point_m[0], row.landing_point_m[2])
+        # The flight ending there comes as close to the target as launch's (the game's) landing error says.
+        assert row.landing_error_m == pytest.approx(launched_result.landing_error_m, rel=0, abs=1e-9)
+    plt.close(fig)

@@ -24,16 +24,22 @@ import pyarrow as pa
 import pytest
 import rerun as rr
 from rerun.chunk import RrdReader
+from scipy.integrate import solve_ivp
 from scipy.spatial.transform import Rotation
 
 from nodes.bus.transport import BusConfig, PeerAlive, Received, ZenohTransport
 from nodes.logs.recording import TICK_NS, GoalOutcome
+from nodes.run.catch import TOPICS as CATCH_TOPICS
+from nodes.run.catch import CatchLog, throw_results
+from nodes.run.scenarios import catch_scenario
 from nodes.views import rerun_log as rl
 from protocol import keys
 from protocol import messages as msg
 
-from recordings import as_robot, decoded, run_scenario, write_foreign_mcap, write_recording  # the shared in-process run
+from recordings import (CATCH, as_robot, catch_metadata, decoded, run_catch, run_scenario,  # the shared in-process runs
+                        write_foreign_mcap, write_recording)
 from stack import ROOT, free_port
+from tloc_core.ball import default_ball_world
 from tloc_core.kinematics import f_kin
 from tloc_core.urdf import JOINT_NAMES
 
@@ -455,3 +461,126 @@ def test_viewer_records_a_live_run(bus, processes, tmp_path):
     q = np.array(column(chunks["/plots/q"], "Scalars:scalars"))
     np.testing.assert_allclose(q, [s.x[0:3] for s in decoded("state")])
     assert_a_user_sees_the_run(rrd, status_nodes=("optimiser",))  # the only Status the test publishes
+
+
+# ----------------------------------------------------------------- ball game
+
+
+@pytest.fixture(scope="module")
+def catch_file(tmp_path_factory) -> Path:
+    return write_recording(tmp_path_factory.mktemp("catch") / "catch.mcap", run_catch(), metadata=catch_metadata())
+
+
+def _flown(state: np.ndarray, span_s: float, *, until_ground: bool = False) -> np.ndarray:
+    """An independent twin of the ball's flight: scipy's RK45 at tight tolerance on b̈ = g − k‖ḃ‖ḃ
+    (reference-ball.md), from ``state`` (6,) for ``span_s`` [s] or, ``until_ground``, to the landing height."""
+    ball = default_ball_world().ball
+    k = 0.5 * ball.air_density_kgpm3 * ball.drag_coefficient * np.pi * ball.radius_m**2 / ball.mass_kg
+
+    def rhs(_, s):
+        return np.concatenate([s[3:], ball.gravity_mps2 - k * np.linalg.norm(s[3:]) * s[3:]])
+
+    def ground(_, s):
+        return s[2] - (ball.ground_height_m + ball.radius_m)
+    ground.terminal = True
+    done = solve_ivp(rhs, (0.0, span_s), state, rtol=1e-11, atol=1e-12,
+                     events=ground if until_ground else None)
+    return done.y[:3, -1]
+
+
+def assert_a_user_sees_the_ball_game(rrd: Path, records) -> None:
+    """The ball game's entities, checked against the run's decoded messages: every measured centre at its
+    frame time; per tracked frame the predicted flight from the estimate to its T (its end against scipy's
+    flight); each intercept; each hit goal revision from the frame that sent it, with its arrow; each target
+    from its release; each hit's flight to the ground and the landing point (against scipy's) labelled with
+    launch's landing error."""
+    _, chunks, _ = rrd_contents(rrd)
+    frames = [f for f in decoded("camera", records) if f.seen]
+    measured = _rows(chunks["/world/ball/measured"], "Points3D:positions")
+    assert [t for t, _ in measured] == [f.sim_time_ns for f in frames] and len(frames) > 20
+    np.testing.assert_allclose([p for _, [p] in measured], [f.position for f in frames], atol=1e-6)
+
+    estimates = decoded("ball", records)
+    tracked = [e for e in estimates if e.state is not None]
+    predicted = _rows(chunks["/world/ball/prediction"], "LineStrips3D:strips")
+    assert [t for t, _ in predicted] == [e.tick * TICK_NS for e in tracked]
+    ends = []
+    for (_, [strip]), e in zip(predicted, tracked):
+        np.testing.assert_allclose(strip[0], e.state[:3], atol=1e-6)
+        if e.playable:
+            ends.append(np.linalg.norm(np.array(strip[-1]) - _flown(e.state, (e.hit_time_ns - e.tick * TICK_NS) * 1e-9)))
+    # The flight is 1.4e-10 m off scipy's (float64); the .rrd's float32 of ~3 m coordinates adds up to 4e-7 m.
+    assert len(ends) > 20 and max(ends) < 1.2e-6, max(ends)
+    playable = [e for e in tracked if e.playable]
+    intercepts = _rows(chunks["/world/ball/intercept"], "Points3D:positions")
+    assert [t for t, _ in intercepts] == [e.tick * TICK_NS for e in playable]
+    np.testing.assert_allclose([p for _, [p] in intercepts], [e.hit_position for e in playable], atol=1e-6)
+
+    goals = {(g.id, g.revision): g for g in decoded("goal", records)}
+    sent = [(e.tick * TICK_NS, goals[(e.goal_id, e.revision)]) for e in estimates if e.goal_id]
+    assert len(sent) == len({(g.id, g.revision) for _, g in sent}) > 20  # each revision once
+    revisions = _rows(chunks["/world/hit_goal"], "Points3D:positions")
+    assert [t for t, _ in revisions] == [t for t, _ in sent]
+    np.testing.assert_allclose([p for _, [p] in revisions], [g.position for _, g in sent], atol=1e-6)
+    arrows = _rows(chunks["/world/hit_goal/velocity"], "Arrows3D:vectors")
+    np.testing.assert_allclose([a for _, [a] in arrows], [rl.VELOCITY_ARROW_S * g.velocity for _, g in sent],
+                               atol=1e-6)
+    labels = [label for _, [label] in _rows(chunks["/world/hit_goal"], "Points3D:labels")]
+    assert labels == [f"goal {g.id} rev {g.revision}, T = {g.hit_time_ns * 1e-9:.3f} s" for _, g in sent]
+
+    throws = decoded("throw", records)
+    targets = _rows(chunks["/world/target"], "Points3D:positions")
+    assert [t for t, _ in targets] == [m.release_time_ns for m in throws]
+    np.testing.assert_allclose([p for _, [p] in targets], [m.target for m in throws], atol=1e-6)
+
+    impacts = decoded("impact", records)
+    expected = throw_results(catch_scenario(*CATCH), _catch_log(records))
+    flights = _rows(chunks["/world/ball/after_hit"], "LineStrips3D:strips")
+    landings = _rows(chunks["/world/ball/landing"], "Points3D:positions")
+    landing_labels = _rows(chunks["/world/ball/landing"], "Points3D:labels")
+    assert [t for t, _ in flights] == [t for t, _ in landings] == [m.contact_time_ns for m in impacts]
+    assert len(impacts) == len(throws) == 2
+    for m, (_, [flight]), (_, [landing]), (_, [label]), result in zip(impacts, flights, landings, landing_labels,
+                                                                       expected):
+        np.testing.assert_allclose(flight[0], m.ball_position, atol=1e-6)
+        twin = _flown(np.concatenate([m.ball_position, m.ball_velocity_after]), 5.0, until_ground=True)
+        # Linear interpolation between 1 ms samples: measured 3.4e-7 and 6.8e-7 m (float64), and float32.
+        np.testing.assert_allclose(landing, twin, rtol=0, atol=2e-6)
+        assert label == f"ball {m.ball_id} lands {result.landing_error_m * 100:.1f} cm from its target"
+
+
+def _catch_log(records) -> CatchLog:
+    """Launch's per-throw log of the run (nodes.run.catch), from the decoded messages."""
+    log = CatchLog(dt_ns=TICK_NS)
+    for topic in ("state", "command", *CATCH_TOPICS):
+        for m in decoded(topic, records):
+            log.take(topic, m)
+    return log
+
+
+def test_view_shows_the_ball_game(catch_file, tmp_path):
+    out = tmp_path / "catch.rrd"
+    result = run_module("nodes.view", str(catch_file), "--save", str(out), timeout=120)
+    assert result.returncode == 0, result.stderr
+    assert_a_user_sees_the_ball_game(out, run_catch())
+
+
+def test_viewer_shows_a_live_ball_game(bus, processes, tmp_path):
+    """The ball game's messages published live (the 1 kHz topics left out: they are scenario c's test), the
+    same entities as the file view."""
+    rrd = tmp_path / "live-catch.rrd"
+    viewer = processes("-m", "nodes.viewer", "--robot", bus.robot, "--connect", bus.config.listen[0],
+                       "--save", str(rrd), "--flush-ms", "50", log=tmp_path / "viewer.log")
+    assert _wait_for(bus, lambda e: e == PeerAlive("viewer"), 60), (tmp_path / "viewer.log").read_text()
+    topics = ("throw", "camera", "ball", "impact", "goal")
+    pubs = _publishers(bus, topics, 30)
+    sent: Counter = Counter()
+    for r in run_catch():
+        topic = keys.parse_key(r.key).topic
+        if topic in pubs:
+            pubs[topic].put(as_robot(r, bus.robot))
+            sent[topic] += 1
+    assert _wait_for(bus, _viewer_counted(sent, rejected=0), 60), (tmp_path / "viewer.log").read_text()
+    viewer.send_signal(signal.SIGTERM)
+    assert viewer.wait(30) == 0, (tmp_path / "viewer.log").read_text()
+    assert_a_user_sees_the_ball_game(rrd, run_catch())

@@ -31,10 +31,14 @@ import numpy as np
 from protocol import keys
 from protocol import messages as msg
 from protocol.messages import ProtocolError
+from tloc_core.ball import Ball, default_ball_world, flight_path
+from tloc_core.game import closest_approach_m
 from tloc_core.params import Robot, default_parameters, parameters_from_dict
+from tloc_core.scenario import BALL_GAME_SLOT_S
 
 from nodes.logs.mcap_file import REJECTED_SUFFIX, RUN_METADATA, TICK_NS, NotMcapError, RecordedMessage
 from nodes.logs.mcap_file import RecordingFile
+from nodes.tracker import GOAL_IDS_PER_BALL
 
 __all__ = [
     "RecordingError",
@@ -48,6 +52,9 @@ __all__ = [
     "load_printing_warnings",
     "disturbance_torque",
     "goal_outcomes",
+    "CatchRow",
+    "catch_rows",
+    "flight_after_impact",
     "error_text",
     "outcome_text",
 ]
@@ -134,6 +141,11 @@ class Recording:
         goals: the latest version of each goal id, ordered by hit time T.
         disturbances: each disturbance once (re-sends dropped), in order of start.
         statuses: every Status, per node, in file order.
+        goal_revisions: every goal sent, each (id, revision) once, ordered by (id, revision).
+        throws: the ball game's throws, one per ball id, in order of ball id.
+        observations: every camera frame (BallObservation), in tick order.
+        estimates: every tracker answer (BallEstimate), in tick order.
+        impacts: every ball-bat Impact, in order of contact time.
     """
 
     path: Path
@@ -153,6 +165,11 @@ class Recording:
     goals: tuple[msg.Goal, ...] = ()
     disturbances: tuple[msg.Disturbance, ...] = ()
     statuses: dict[str, tuple[msg.Status, ...]] = field(default_factory=dict)
+    goal_revisions: tuple[msg.Goal, ...] = ()
+    throws: tuple[msg.Throw, ...] = ()
+    observations: tuple[msg.BallObservation, ...] = ()
+    estimates: tuple[msg.BallEstimate, ...] = ()
+    impacts: tuple[msg.Impact, ...] = ()
 
     @property
     def sim_time_s(self) -> np.ndarray:
@@ -252,6 +269,93 @@ def goal_outcomes(rec: Recording) -> list[GoalOutcome]:
     return out
 
 
+# ---------------------------------------------------------------- ball game
+
+FLIGHT_SAMPLE_S: Final = 1e-3
+FLIGHT_HORIZON_S: Final = 5.0  # a ball played back to a player lands well within this
+
+
+def flight_after_impact(ball: Ball, impact: msg.Impact) -> np.ndarray:
+    """The ball's path after a hit, (K, 3) [m]: free flight from the Impact's ball position and outgoing
+    velocity, sampled every 1 ms, its last point on the ground (where the centre reaches
+    ``ball.landing_height_m``, interpolated linearly), or after 5 s if it never lands."""
+    s = np.concatenate([impact.ball_position, impact.ball_velocity_after])
+    path = flight_path(ball, s, FLIGHT_SAMPLE_S, round(FLIGHT_HORIZON_S / FLIGHT_SAMPLE_S))[:, :3]
+    below = np.flatnonzero(path[:, 2] < ball.landing_height_m)
+    if not below.size:
+        return path
+    i, h = int(below[0]), ball.landing_height_m
+    z0, z1 = path[i - 1, 2], path[i, 2]
+    return np.vstack([path[:i], path[i - 1] + (path[i] - path[i - 1]) * (z0 - h) / (z0 - z1)])
+
+
+@dataclass(frozen=True)
+class CatchRow:
+    """One throw of a ball game as the recording tells it (SI units).
+
+    Attributes:
+        throw: the Throw message.
+        impact: the ball's Impact, None if it was not hit.
+        revisions: the BallEstimates that sent a revision of the ball's hit goal, in tick order.
+        peak_torque_nm: max |u| per axis over the commands of the throw's slot up to its rest goal's T, (3,).
+        path_after_m: the ball's path after the hit, (K, 3) [m] (:func:`flight_after_impact`); (0, 3) unhit.
+    """
+
+    throw: msg.Throw
+    impact: msg.Impact | None
+    revisions: tuple[msg.BallEstimate, ...]
+    peak_torque_nm: np.ndarray
+    path_after_m: np.ndarray
+
+    @property
+    def hit(self) -> bool:
+        return self.impact is not None
+
+    @property
+    def contact_time_s(self) -> float | None:
+        return None if self.impact is None else self.impact.contact_time_ns * 1e-9
+
+    @property
+    def planned_T_s(self) -> float | None:
+        """The last revision's T [s]."""
+        return self.revisions[-1].hit_time_ns * 1e-9 if self.revisions else None
+
+    @property
+    def landing_point_m(self) -> np.ndarray | None:
+        """Where the ball after the hit reaches the ground, (3,) [m]; None unhit or if it never lands."""
+        return self.path_after_m[-1] if self.hit else None
+
+    @property
+    def landing_error_m(self) -> float | None:
+        """Smallest distance of the path after the hit to the target [m] (the game's landing error)."""
+        return closest_approach_m(self.path_after_m, self.throw.target) if self.hit else None
+
+
+def catch_rows(rec: Recording, ball: Ball | None = None) -> list[CatchRow]:
+    """One row per recorded Throw; ``ball`` defaults to the packaged ball world's ball.
+
+    The throw of ball index i (0-based, in ball id order) plays in the slot that starts at
+    i · BALL_GAME_SLOT_S and ends at its rest goal's T (the latest revision), or at the slot's end.
+    """
+    ball = ball or default_ball_world().ball
+    impacts = {m.ball_id: m for m in rec.impacts}
+    rest_goals = {g.id: g for g in rec.goal_revisions}  # the latest revision last
+    rows = []
+    for i, throw in enumerate(rec.throws):
+        start_ns = round(i * BALL_GAME_SLOT_S * 1e9)
+        rest = rest_goals.get(GOAL_IDS_PER_BALL * throw.ball_id + 2)  # the rest after the hit
+        end_ns = start_ns + round(BALL_GAME_SLOT_S * 1e9) if rest is None else rest.hit_time_ns
+        t = rec.command_sim_time_ns
+        u = rec.u[(t >= start_ns) & (t < end_ns)]
+        impact = impacts.get(throw.ball_id)
+        rows.append(CatchRow(
+            throw=throw, impact=impact,
+            revisions=tuple(e for e in rec.estimates if e.ball_id == throw.ball_id and e.goal_id),
+            peak_torque_nm=np.max(np.abs(u), axis=0, initial=0.0),
+            path_after_m=_empty(3) if impact is None else flight_after_impact(ball, impact)))
+    return rows
+
+
 # ------------------------------------------------------------------ reading
 
 
@@ -327,7 +431,10 @@ def load(path: str | Path) -> Recording:
         truncated=cut_short is not None, **_state_arrays(d["state"]), **_command_arrays(d["command"]),
         schedules=tuple(sorted(d["gains"], key=lambda s: (s.first_tick, s.id))),
         goals=_latest_goals(d["goal"]), disturbances=_unique_disturbances(d["disturbance"]),
-        statuses=_statuses(d["status"]),
+        statuses=_statuses(d["status"]), goal_revisions=_revisions(d["goal"]),
+        throws=tuple(sorted({t.ball_id: t for t in d["throw"]}.values(), key=lambda t: t.ball_id)),
+        observations=tuple(_by_tick(d["camera"])), estimates=tuple(_by_tick(d["ball"])),
+        impacts=tuple(sorted(d["impact"], key=lambda m: m.contact_time_ns)),
     )
 
 
@@ -392,6 +499,12 @@ def _latest_goals(goals: list[msg.Goal]) -> tuple[msg.Goal, ...]:
     """A re-sent or refined goal replaces the one with its id, as in the optimiser."""
     latest = {g.id: g for g in goals}
     return tuple(sorted(latest.values(), key=lambda g: (g.hit_time_ns, g.id)))
+
+
+def _revisions(goals: list[msg.Goal]) -> tuple[msg.Goal, ...]:
+    """Each (id, revision) once (the last received), ordered by id, then revision."""
+    unique = {(g.id, g.revision): g for g in goals}
+    return tuple(unique[key] for key in sorted(unique))
 
 
 def _unique_disturbances(disturbances: list[msg.Disturbance]) -> tuple[msg.Disturbance, ...]:

@@ -18,6 +18,15 @@ integer ns) and ``tick`` (the 1 ms firmware tick).
       goal, goal/velocity     the goal aimed at, and its desired velocity as an arrow
       goal/label              the goal's label, above the goal so that it hides neither sphere nor arrow
       reached, reached/label  the bat centre at each goal's T; below it, the errors |Δp| and |Δv| at T
+      target                  each throw's target, from its release (Throw)
+      ball                    the ball where the camera last measured it (BallObservation), ball-sized
+      ball/measured           every measured ball centre, one point per camera frame; the blueprint shows
+                              every point up to the time cursor
+      ball/prediction         the tracker's predicted flight from its estimate (BallEstimate) to its T, or 1 s
+      ball/intercept          the tracker's intercept: the bat position at T, labelled with T
+      hit_goal, hit_goal/velocity  the hit goal of each revision (Goal.revision), from the frame that sent it
+      ball/after_hit          the ball's flight after the hit (Impact), to the ground
+      ball/landing            where it lands, labelled with the distance of the flight to the target
     plots/q, qd, theta, thetad, u   per-axis time series as in the paper's Figures 6-10
     plots/u/disturbance             the disturbance torque
     plots/bat_speed                 |v| of the bat centre [m/s]; plots/bat_speed/goal: desired |v| at T
@@ -56,11 +65,14 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from protocol import messages as msg
+from tloc_core.ball import Ball, flight_path
+from tloc_core.game import closest_approach_m
 from tloc_core.kinematics import f_kin, joint_axes
 from tloc_core.params import Robot
 from tloc_core.urdf import BAT_CENTRE_LINK, JOINT_NAMES, ROBOT_NAME, urdf_text
 
-from nodes.logs.recording import TICK_NS, TIMING_FIELDS, GoalOutcome, error_text, outcome_text
+from nodes.logs.recording import (TICK_NS, TIMING_FIELDS, GoalOutcome, error_text,
+                                  flight_after_impact, outcome_text)
 
 __all__ = [
     "APPLICATION_ID",
@@ -80,6 +92,11 @@ __all__ = [
     "log_goals",
     "log_outcomes",
     "log_statuses",
+    "log_throws",
+    "log_observations",
+    "log_estimates",
+    "log_goal_revisions",
+    "log_impacts",
     "blueprint",
     "add_sink_arguments",
     "check_sink_arguments",
@@ -101,6 +118,14 @@ FORECAST_COLOUR: Final = (0, 200, 255)
 GOAL_COLOUR: Final = (220, 0, 220)
 REACHED_COLOUR: Final = (255, 255, 255)
 SPEED_COLOUR: Final = (255, 140, 0)
+BALL_COLOUR: Final = (255, 255, 0)
+MEASURED_COLOUR: Final = (190, 190, 190)
+PREDICTION_COLOUR: Final = (0, 230, 120)
+AFTER_HIT_COLOUR: Final = (255, 70, 70)
+TARGET_COLOUR: Final = (255, 200, 0)
+MEASURED_RADIUS_M: Final = 0.008
+PREDICTION_STEP_S: Final = 0.01  # the predicted flight is drawn with a point per 10 ms
+UNPLAYABLE_PREDICTION_S: Final = 1.0  # without an intercept, the prediction is drawn this far ahead
 TIMING_STYLE: Final = {  # distinct colour and marker per part of the optimiser's wall time, the view names them
     "total_ms": ((230, 230, 230), "Circle", "white"),
     "dp_ms": ((31, 119, 180), "Plus", "blue"),
@@ -393,6 +418,104 @@ def log_outcomes(rec: rr.RecordingStream, outcomes: Iterable[GoalOutcome]) -> No
         scalars=[float(np.linalg.norm(o.goal.velocity)) for o in reached]))
 
 
+# --------------------------------------------------------------- ball game
+
+
+def log_throws(rec: rr.RecordingStream, throws: Iterable[msg.Throw]) -> None:
+    """Each throw's target, shown from its release time, labelled with its ball id."""
+    throws = sorted(throws, key=lambda t: t.release_time_ns)
+    if not throws:
+        return
+    n = len(throws)
+    rec.send_columns("world/target", indexes=_at_ns([t.release_time_ns for t in throws]), columns=rr.Points3D.columns(
+        positions=np.array([t.target for t in throws]), radii=np.full(n, 0.05), colors=_colours(TARGET_COLOUR, n),
+        labels=[f"target of ball {t.ball_id}" for t in throws], show_labels=np.full(n, True)))
+
+
+def log_observations(rec: rr.RecordingStream, ball: Ball, frames: Iterable[msg.BallObservation]) -> None:
+    """The camera frames that measured the ball: each measured centre as a point (``ball/measured``), and the
+    ball, drawn at its radius, at the latest one (``ball``)."""
+    seen = [f for f in frames if f.seen]
+    if not seen:
+        return
+    n = len(seen)
+    index = _at_ns([f.sim_time_ns for f in seen])
+    positions = np.array([f.position for f in seen])
+    rec.send_columns("world/ball", indexes=index, columns=rr.Points3D.columns(
+        positions=positions, radii=np.full(n, ball.radius_m), colors=_colours(BALL_COLOUR, n)))
+    rec.send_columns("world/ball/measured", indexes=index, columns=rr.Points3D.columns(
+        positions=positions, radii=np.full(n, MEASURED_RADIUS_M), colors=_colours(MEASURED_COLOUR, n)))
+
+
+def predicted_path(ball: Ball, estimate: msg.BallEstimate) -> np.ndarray:
+    """The tracker's predicted flight from its state at the frame's tick, (K, 3) [m]: a point every 10 ms up to
+    its intercept's T (the last point at T), or 1 s ahead without one; it stops at the ground."""
+    start_ns = estimate.tick * TICK_NS
+    span_s = (estimate.hit_time_ns - start_ns) * 1e-9 if estimate.playable else UNPLAYABLE_PREDICTION_S
+    steps = max(1, int(np.ceil(span_s / PREDICTION_STEP_S)))
+    path = flight_path(ball, estimate.state, span_s / steps, steps)[:, :3]
+    above = path[:, 2] >= ball.landing_height_m
+    return path[: int(np.argmin(above)) if not above.all() else len(path)]
+
+
+def log_estimates(rec: rr.RecordingStream, ball: Ball, estimates: Iterable[msg.BallEstimate]) -> None:
+    """Per tracked frame: the predicted flight (``ball/prediction``); per playable one, the intercept, the bat
+    position at T labelled with T (``ball/intercept``)."""
+    tracked = [e for e in estimates if e.state is not None]
+    if tracked:
+        n = len(tracked)
+        rec.send_columns("world/ball/prediction", indexes=_at_ns([e.tick * TICK_NS for e in tracked]),
+                         columns=rr.LineStrips3D.columns(strips=[predicted_path(ball, e) for e in tracked],
+                                                         radii=np.full(n, FORECAST_RADIUS_M),
+                                                         colors=_colours(PREDICTION_COLOUR, n)))
+    playable = [e for e in tracked if e.playable]
+    if playable:
+        n = len(playable)
+        rec.send_columns("world/ball/intercept", indexes=_at_ns([e.tick * TICK_NS for e in playable]),
+                         columns=rr.Points3D.columns(
+                             positions=np.array([e.hit_position for e in playable]), radii=np.full(n, 0.015),
+                             colors=_colours(PREDICTION_COLOUR, n),
+                             labels=[f"intercept T = {e.hit_time_ns * 1e-9:.3f} s" for e in playable]))
+
+
+def log_goal_revisions(rec: rr.RecordingStream, sent: Iterable[tuple[int, msg.Goal]]) -> None:
+    """Each revision of a hit goal from the frame tick that sent it: (tick, Goal) pairs. The goal, its velocity
+    arrow and a label with its revision and T (``hit_goal``, ``hit_goal/velocity``)."""
+    sent = sorted(sent, key=lambda pair: (pair[0], pair[1].id, pair[1].revision))
+    if not sent:
+        return
+    n = len(sent)
+    index = time_columns(*_ticks_ns([tick for tick, _ in sent]))
+    goals = [g for _, g in sent]
+    positions = np.array([g.position for g in goals])
+    rec.send_columns("world/hit_goal", indexes=index, columns=rr.Points3D.columns(
+        positions=positions, radii=np.full(n, 0.02), colors=_colours(GOAL_COLOUR, n),
+        labels=[f"goal {g.id} rev {g.revision}, T = {g.hit_time_ns * 1e-9:.3f} s" for g in goals]))
+    rec.send_columns("world/hit_goal/velocity", indexes=index, columns=rr.Arrows3D.columns(
+        origins=positions, vectors=VELOCITY_ARROW_S * np.array([g.velocity for g in goals]),
+        radii=np.full(n, 0.008), colors=_colours(GOAL_COLOUR, n)))
+
+
+def log_impacts(rec: rr.RecordingStream, ball: Ball, impacts: Iterable[msg.Impact],
+                targets_m: dict[int, np.ndarray]) -> None:
+    """From each hit's contact time: the ball's flight after it to the ground (``ball/after_hit``) and where it
+    lands (``ball/landing``), labelled with the flight's closest distance to the ball's target
+    (``targets_m``, by ball id; unlabelled without)."""
+    impacts = sorted(impacts, key=lambda m: m.contact_time_ns)
+    if not impacts:
+        return
+    n = len(impacts)
+    index = _at_ns([m.contact_time_ns for m in impacts])
+    paths = [flight_after_impact(ball, m) for m in impacts]
+    rec.send_columns("world/ball/after_hit", indexes=index, columns=rr.LineStrips3D.columns(
+        strips=paths, radii=np.full(n, PATH_RADIUS_M), colors=_colours(AFTER_HIT_COLOUR, n)))
+    labels = [f"ball {m.ball_id} lands {closest_approach_m(path, targets_m[m.ball_id]) * 100:.1f} cm from its "
+              "target" if m.ball_id in targets_m else f"ball {m.ball_id} lands" for m, path in zip(impacts, paths)]
+    rec.send_columns("world/ball/landing", indexes=index, columns=rr.Points3D.columns(
+        positions=np.array([path[-1] for path in paths]), radii=np.full(n, 0.03),
+        colors=_colours(AFTER_HIT_COLOUR, n), labels=labels, show_labels=np.full(n, True)))
+
+
 # ------------------------------------------------------------------- status
 
 
@@ -454,9 +577,11 @@ def _series_view(origin: str, name: str) -> rrb.TimeSeriesView:
 def _scene_view() -> rrb.Spatial3DView:
     # The URDF's collision sphere is the visual one again, opaque: not drawn.
     return rrb.Spatial3DView(
-        origin="world", name="Doggy: bat path orange, forecast cyan, goal magenta, reached white",
+        origin="world", name="Doggy: bat path orange, forecast cyan, goal magenta, reached white; ball yellow, "
+                             "measured grey, predicted green, after the hit red, target gold",
         contents=["+ $origin/**", f"- /{ROBOT_ENTITY}/{ROBOT_NAME}/collision_geometries/**"],
-        overrides={"world/bat_path": _cursor_history()},  # the path's segments up to the cursor
+        # The path's segments and the measured ball centres up to the cursor.
+        overrides={"world/bat_path": _cursor_history(), "world/ball/measured": _cursor_history()},
         eye_controls=rrb.EyeControls3D(kind=rrb.Eye3DKind.Orbital, position=(1.0, -0.85, 2.0),
                                        look_target=(0.0, 0.0, 1.55), eye_up=(0.0, 0.0, 1.0)))
 
