@@ -30,7 +30,6 @@ command line, missing file or not an MCAP recording.
 
 from __future__ import annotations
 
-
 import argparse
 import sys
 from collections.abc import Sequence
@@ -44,8 +43,16 @@ matplotlib.use("Agg")  # files only: no display needed
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from nodes.logs.recording import (TICK_NS, TIMING_FIELDS, CatchRow, Recording, RecordingError,  # noqa: E402
-                                  catch_rows, goal_outcomes, load_printing_warnings)
+from nodes.logs.recording import (  # noqa: E402
+    TICK_NS,
+    TIMING_FIELDS,
+    CatchRow,
+    Recording,
+    RecordingError,
+    catch_rows,
+    goal_outcomes,
+    load_printing_warnings,
+)
 
 EXIT_OK, EXIT_USAGE = 0, 2
 

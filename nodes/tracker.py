@@ -39,11 +39,24 @@ older ball, or from the past (``frames_rejected``).
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
 
 import numpy as np
 
+from nodes.bus.node import (
+    Heartbeat,
+    NodeHealth,
+    Output,
+    configured,
+    housekeeping,
+    install_stop_handler,
+    node_parser,
+    serve,
+    setup_logging,
+    status_message,
+)
+from nodes.bus.transport import Event, Received, Transport
 from protocol import messages as msg
 from protocol.messages import Header, NodeState
 from tloc_core.camera import CameraFrame
@@ -52,12 +65,6 @@ from tloc_core.optimiser import Goal
 from tloc_core.schedule import GainSchedule
 from tloc_core.throws import Throw, check_throw
 from tloc_core.tracker import TrackerState, tracker_step
-
-from nodes.bus.node import (
-    Heartbeat, housekeeping, NodeHealth, Output, configured, install_stop_handler, node_parser, serve, setup_logging,
-    status_message,
-)
-from nodes.bus.transport import Event, Received, Transport
 
 log = logging.getLogger("tloc.tracker")
 

@@ -11,7 +11,6 @@ Everything is sent as columns, one send per entity. Exit codes: 0 done;
 
 from __future__ import annotations
 
-
 import argparse
 import signal
 import sys
@@ -20,8 +19,8 @@ from pathlib import Path
 import rerun as rr
 
 import nodes.views.rerun_log as rl
-from tloc_core.ball import default_ball_world
 from nodes.logs.recording import Recording, RecordingError, goal_outcomes, load_printing_warnings
+from tloc_core.ball import default_ball_world
 
 EXIT_OK, EXIT_USAGE = 0, 2
 

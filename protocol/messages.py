@@ -1031,7 +1031,8 @@ class BallEstimate(Message):
         covariance = _optional_pb(name, "covariance", message.covariance, BALL_STATE_DIM**2, tracked,
                                   "with a state" if tracked else "without a state")
         why = "when playable" if playable else "unless playable"
-        return cls(header=header, tick=message.tick, ball_id=message.ball_id, state=state, covariance=None if covariance is None else covariance.reshape(6, 6),
+        return cls(header=header, tick=message.tick, ball_id=message.ball_id, state=state,
+                   covariance=None if covariance is None else covariance.reshape(6, 6),
                    playable=playable, hit_time_ns=message.hit_time_ns,
                    hit_position=_optional_pb(name, "hit_position", message.hit_position, CARTESIAN_DIM, playable, why),
                    hit_velocity=_optional_pb(name, "hit_velocity", message.hit_velocity, CARTESIAN_DIM, playable, why),

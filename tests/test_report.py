@@ -21,8 +21,17 @@ from protocol import messages as msg
 from tloc_core.ball import default_ball_world
 
 from acceptance import experiment_bounds
-from recordings import (CATCH, ROBOT, catch_metadata, decoded, recorder_metadata, run_catch, run_scenario,
-                        write_foreign_mcap, write_recording)
+from recordings import (
+    CATCH,
+    ROBOT,
+    catch_metadata,
+    decoded,
+    recorder_metadata,
+    run_catch,
+    run_scenario,
+    write_foreign_mcap,
+    write_recording,
+)
 from stack import ROOT
 
 

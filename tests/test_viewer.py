@@ -35,13 +35,21 @@ from nodes.run.scenarios import catch_scenario
 from nodes.views import rerun_log as rl
 from protocol import keys
 from protocol import messages as msg
-
-from recordings import (CATCH, as_robot, catch_metadata, decoded, run_catch, run_scenario,  # the shared in-process runs
-                        write_foreign_mcap, write_recording)
-from stack import ROOT, free_port
 from tloc_core.ball import default_ball_world
 from tloc_core.kinematics import f_kin
 from tloc_core.urdf import JOINT_NAMES
+
+from recordings import (  # the shared in-process runs
+    CATCH,
+    as_robot,
+    catch_metadata,
+    decoded,
+    run_catch,
+    run_scenario,
+    write_foreign_mcap,
+    write_recording,
+)
+from stack import ROOT, free_port
 
 POLICIES = 6  # scenario c: one policy per 50 ms update before T = 0.3 s
 

@@ -28,6 +28,8 @@ from typing import Any, Final
 
 import numpy as np
 
+from nodes.logs.mcap_file import REJECTED_SUFFIX, RUN_METADATA, TICK_NS, NotMcapError, RecordedMessage, RecordingFile
+from nodes.tracker import GOAL_IDS_PER_BALL
 from protocol import keys
 from protocol import messages as msg
 from protocol.messages import ProtocolError
@@ -35,10 +37,6 @@ from tloc_core.ball import Ball, default_ball_world, flight_path
 from tloc_core.game import closest_approach_m
 from tloc_core.params import Robot, default_parameters, parameters_from_dict
 from tloc_core.scenario import BALL_GAME_SLOT_S
-
-from nodes.logs.mcap_file import REJECTED_SUFFIX, RUN_METADATA, TICK_NS, NotMcapError, RecordedMessage
-from nodes.logs.mcap_file import RecordingFile
-from nodes.tracker import GOAL_IDS_PER_BALL
 
 __all__ = [
     "RecordingError",

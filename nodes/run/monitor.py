@@ -10,12 +10,13 @@ from typing import Any
 
 import numpy as np
 
+from nodes.bus.node import EXIT_DUPLICATE
 from nodes.bus.transport import UNIQUE_ROLES, PeerAlive, PeerLost, Received, Rejected, ZenohTransport
-from nodes.run.catch import TOPICS as BALL_GAME_TOPICS, CatchLog
 from nodes.logs.mcap_file import RecordingFile
+from nodes.run.catch import TOPICS as BALL_GAME_TOPICS
+from nodes.run.catch import CatchLog
 from nodes.run.scenarios import Scenario
 from nodes.run.supervise import Child
-from nodes.bus.node import EXIT_DUPLICATE
 from protocol import keys
 from protocol.messages import NodeState, ProtocolError
 

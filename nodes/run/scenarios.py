@@ -18,8 +18,7 @@ import numpy as np
 
 from tloc_core.params import Parameters, Robot, default_parameters
 from tloc_core.plant import Plant
-from tloc_core.scenario import (BALL_GAME_SLOT_S, CAMERAS, MODES, Scenario, ScenarioGoal, ScriptedDisturbance, ball_game,
-                                scenario_from_dict)
+from tloc_core.scenario import BALL_GAME_SLOT_S, CAMERAS, MODES, Scenario, ScenarioGoal, ScriptedDisturbance, ball_game, scenario_from_dict
 from tloc_core.throws import Throw
 
 __all__ = ["SCENARIO_DIR", "ScenarioError", "Scenario", "ScenarioGoal", "ScriptedDisturbance", "scenario_names",
