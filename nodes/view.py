@@ -83,7 +83,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {error}", file=sys.stderr)
         return EXIT_USAGE
     rec = rr.RecordingStream(rl.APPLICATION_ID, recording_id=args.recording.stem)
-    for note in rl.open_sinks(rec, args, args.recording.with_suffix(".rrd")):
+    for note in rl.open_sinks(rec, args, args.recording.with_suffix(".rrd"), ball_game=bool(recording.throws)):
         print(note)
     log_recording(rec, recording)
     rec.flush()

@@ -121,6 +121,8 @@ class LiveScene:
                 self._revision((m.id, m.revision), goal=m)
             rl.log_goals(self.rec, self.goals.values())
         elif event.topic == "throw":
+            if not self.targets:  # a ball game: the layout whose 3D view holds the throws
+                self.rec.send_blueprint(rl.blueprint(ball_game=True))
             self.targets[m.ball_id] = m.target
             rl.log_throws(self.rec, [m])
         elif event.topic == "camera":

@@ -3,6 +3,7 @@
     rec = load("recordings/run.mcap")     # RecordingError if missing or not MCAP
     rec.x[:, 0:3]                          # joint angles q [rad] at every State tick
     for o in goal_outcomes(rec): print(o.goal.id, o.position_error_m)
+    for row in catch_rows(rec): print(row.throw.ball_id, row.hit, row.landing_error_m)   # a ball game
 
 The file is what ``nodes.recorder`` writes (layout in ``nodes.logs.mcap_file``):
 one channel per Zenoh key (``tloc/<robot>/state``, ``…/status/<node>``),

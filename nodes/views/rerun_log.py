@@ -23,7 +23,7 @@ integer ns) and ``tick`` (the 1 ms firmware tick).
       ball/measured           every measured ball centre, one point per camera frame; the blueprint shows
                               every point up to the time cursor
       ball/prediction         the tracker's predicted flight from its estimate (BallEstimate) to its T, or 1 s
-      ball/intercept          the tracker's intercept: the bat position at T, labelled with T
+      ball/intercept          the tracker's intercept: the bat position at T
       hit_goal, hit_goal/velocity  the hit goal of each revision (Goal.revision), from the frame that sent it
       ball/after_hit          the ball's flight after the hit (Impact), to the ground
       ball/landing            where it lands, labelled with the distance of the flight to the target
@@ -121,7 +121,7 @@ MEASURED_COLOUR: Final = (190, 190, 190)
 PREDICTION_COLOUR: Final = (0, 230, 120)
 AFTER_HIT_COLOUR: Final = (255, 70, 70)
 TARGET_COLOUR: Final = (255, 200, 0)
-MEASURED_RADIUS_M: Final = 0.008
+MEASURED_RADIUS_M: Final = 0.015  # readable from the ball game's eye, 7 m away
 PREDICTION_STEP_S: Final = 0.01  # the predicted flight is drawn with a point per 10 ms
 UNPLAYABLE_PREDICTION_S: Final = 1.0  # without an intercept, the prediction is drawn this far ahead
 TIMING_STYLE: Final = {  # distinct colour and marker per part of the optimiser's wall time, the view names them
@@ -143,6 +143,8 @@ PATH_RADIUS_M: Final = 0.004
 FORECAST_RADIUS_M: Final = 0.002
 BEAD_RADIUS_M: Final = 0.007  # wider than the path: beads show where forecast and path coincide
 BEAD_TICKS: Final = 20  # sparse enough to read as beads, not a tube, at 1-2 m/s
+ROBOT_EYE: Final = ((1.0, -0.85, 2.0), (0.0, 0.0, 1.55))  # (eye position, look target) [m]
+BALL_GAME_EYE: Final = ((2.0, -6.5, 3.5), (2.2, 0.0, 1.4))  # beside the throws, which fly along +x
 
 
 @dataclass(frozen=True)
@@ -449,7 +451,7 @@ def predicted_path(ball: Ball, estimate: msg.BallEstimate) -> np.ndarray:
     """The tracker's predicted flight from its state at the frame's tick, (K, 3) [m]: a point every 10 ms up to
     its intercept's T (the last point at T), or 1 s ahead without one; it stops at the ground."""
     start_ns = estimate.tick * TICK_NS
-    span_s = (estimate.hit_time_ns - start_ns) * 1e-9 if estimate.playable else UNPLAYABLE_PREDICTION_S
+    span_s = max(0.0, (estimate.hit_time_ns - start_ns) * 1e-9) if estimate.playable else UNPLAYABLE_PREDICTION_S
     steps = max(1, int(np.ceil(span_s / PREDICTION_STEP_S)))
     path = flight_path(ball, estimate.state, span_s / steps, steps)[:, :3]
     above = path[:, 2] >= ball.landing_height_m
@@ -458,7 +460,7 @@ def predicted_path(ball: Ball, estimate: msg.BallEstimate) -> np.ndarray:
 
 def log_estimates(rec: rr.RecordingStream, ball: Ball, estimates: Iterable[msg.BallEstimate]) -> None:
     """Per tracked frame: the predicted flight (``ball/prediction``); per playable one, the intercept, the bat
-    position at T labelled with T (``ball/intercept``)."""
+    position at T (``ball/intercept``; unlabelled: the hit goal's label, on it, has its T)."""
     tracked = [e for e in estimates if e.state is not None]
     if tracked:
         n = len(tracked)
@@ -472,8 +474,7 @@ def log_estimates(rec: rr.RecordingStream, ball: Ball, estimates: Iterable[msg.B
         rec.send_columns("world/ball/intercept", indexes=_at_ns([e.tick * TICK_NS for e in playable]),
                          columns=rr.Points3D.columns(
                              positions=np.array([e.hit_position for e in playable]), radii=np.full(n, 0.015),
-                             colors=_colours(PREDICTION_COLOUR, n),
-                             labels=[f"intercept T = {e.hit_time_ns * 1e-9:.3f} s" for e in playable]))
+                             colors=_colours(PREDICTION_COLOUR, n)))
 
 
 def log_goal_revisions(rec: rr.RecordingStream, sent: Iterable[tuple[int, msg.Goal]]) -> None:
@@ -572,21 +573,25 @@ def _series_view(origin: str, name: str) -> rrb.TimeSeriesView:
                               axis_x=rrb.TimeAxis(link=rrb.components.LinkAxis.LinkToGlobal))
 
 
-def _scene_view() -> rrb.Spatial3DView:
+def _scene_view(ball_game: bool) -> rrb.Spatial3DView:
     # The URDF's collision sphere is the visual one again, opaque: not drawn.
+    eye = BALL_GAME_EYE if ball_game else ROBOT_EYE
     return rrb.Spatial3DView(
         origin="world", name="Doggy: bat path orange, forecast cyan, goal magenta, reached white; ball yellow, "
                              "measured grey, predicted green, after the hit red, target gold",
         contents=["+ $origin/**", f"- /{ROBOT_ENTITY}/{ROBOT_NAME}/collision_geometries/**"],
         # The path's segments and the measured ball centres up to the cursor.
         overrides={"world/bat_path": _cursor_history(), "world/ball/measured": _cursor_history()},
-        eye_controls=rrb.EyeControls3D(kind=rrb.Eye3DKind.Orbital, position=(1.0, -0.85, 2.0),
-                                       look_target=(0.0, 0.0, 1.55), eye_up=(0.0, 0.0, 1.0)))
+        eye_controls=rrb.EyeControls3D(kind=rrb.Eye3DKind.Orbital, position=eye[0], look_target=eye[1],
+                                       eye_up=(0.0, 0.0, 1.0)))
 
 
-def blueprint() -> rrb.Blueprint:
+def blueprint(*, ball_game: bool = False) -> rrb.Blueprint:
     """The 3D view over optimiser time and node status on the left; on the right the event lanes (updates,
     goals, errors at T) over the paper's time series and the bat speed, three plots per row; sim_time selected.
+
+    ``ball_game``: the 3D view's eye stands back so that thrower, robot and targets are all in view (the
+    ball flies about 6 m); else it is close to the robot.
 
     Two rows of plots leave each enough height for y-axis labels every 1 rad/s
     on a batting run (Rerun labels powers of ten only); the event lanes share
@@ -605,7 +610,7 @@ def blueprint() -> rrb.Blueprint:
         text_log_columns=[rrb.encodings.TextLogColumn("LogLevel"), rrb.encodings.TextLogColumn("Body")]))
     board = rrb.TextDocumentView(origin="status_board", name="node status at the cursor")
     status = rrb.Tabs(board, history, active_tab=0)
-    left = rrb.Vertical(_scene_view(), optimiser, status, row_shares=[4, 1.5, 1.5])
+    left = rrb.Vertical(_scene_view(ball_game), optimiser, status, row_shares=[4, 1.5, 1.5])
     right = rrb.Vertical(events, rrb.Grid(*plots, grid_columns=3), row_shares=[1.4, 6])  # room for three lanes
     return rrb.Blueprint(
         rrb.Horizontal(left, right, column_shares=[2, 3]),
@@ -650,8 +655,10 @@ def check_sink_arguments(parser: argparse.ArgumentParser, args: argparse.Namespa
         parser.error("--spawn needs a display (DISPLAY or WAYLAND_DISPLAY); use --save FILE.rrd or --serve")
 
 
-def open_sinks(rec: rr.RecordingStream, args: argparse.Namespace, default_save: Path) -> list[str]:
-    """Attach the sinks the command line asks for, with the blueprint; return what to tell the user.
+def open_sinks(rec: rr.RecordingStream, args: argparse.Namespace, default_save: Path, *,
+               ball_game: bool = False) -> list[str]:
+    """Attach the sinks the command line asks for, with the blueprint (``blueprint(ball_game=…)``); return
+    what to tell the user.
 
     Without --save/--spawn/--serve: spawn a viewer where a display exists, else save to ``default_save``.
     """
@@ -674,7 +681,7 @@ def open_sinks(rec: rr.RecordingStream, args: argparse.Namespace, default_save: 
         sinks.append(server)
         notes.append(f"serving: {rerun_command()} {server.uri}  "
                      f"(web viewer: http://localhost:{args.web_port}/?url={server.uri})")
-    rec.set_sinks(*sinks, default_blueprint=blueprint())
+    rec.set_sinks(*sinks, default_blueprint=blueprint(ball_game=ball_game))
     if server is not None:
         rr.serve_web_viewer(web_port=args.web_port, open_browser=False, connect_to=server.uri)
     return notes
