@@ -4,13 +4,15 @@
     python -m nodes.viewer --connect tcp/127.0.0.1:7447 --save run.rrd --spawn
 
 It subscribes to every tloc/<robot> topic it shows (state, command, gains,
-goal, disturbance, status, and the ball game's throw, camera, ball, impact); Zenoh's callbacks only enqueue the bytes, the
-loop here decodes them and buffers States and Commands, and sends them to
-Rerun as columns every ``--flush-ms`` of wall time (or every
-``--flush-samples`` samples), the same entities as ``nodes.view`` logs from a
-file. Gain schedules, goals, disturbances, Status and the ball game's
-messages are rare and logged as they come (a hit goal's revision with the
-tracker's answer that names it, which follows the goal). It declares the liveliness token ``tloc/<robot>/alive/<run id>/viewer``
+goal, disturbance, status, and the ball game's throw, camera, ball and
+impact); Zenoh's callbacks only enqueue the bytes, the loop here decodes
+them and buffers States and Commands, and sends them to Rerun as columns
+every ``--flush-ms`` of wall time (or every ``--flush-samples`` samples), the
+same entities as ``nodes.view`` logs from a file. Gain schedules, goals,
+disturbances, Status and the ball game's messages are rare and logged as
+they come (a hit goal's revision once both it and the tracker's answer that
+names it are in). It declares the liveliness token
+``tloc/<robot>/alive/<run id>/viewer``
 once Rerun is set up and publishes its own Status (messages per topic) about
 once a second. On SIGTERM or Ctrl-C it takes what is still arriving (until
 the bus is quiet for 0.2 s), logs what is buffered and finishes the .rrd.

@@ -592,3 +592,29 @@ def test_viewer_shows_a_live_ball_game(bus, processes, tmp_path):
     viewer.send_signal(signal.SIGTERM)
     assert viewer.wait(30) == 0, (tmp_path / "viewer.log").read_text()
     assert_a_user_sees_the_ball_game(rrd, run_catch())
+
+
+def test_live_viewer_draws_a_revision_whichever_half_comes_first(tmp_path):
+    """On two keys the tracker's answer may overtake the goal revision it names: the revision is drawn once
+    both are in, at the answer's frame tick, in either order."""
+    from nodes.viewer import LiveScene
+    from tloc_core.params import default_parameters
+
+    estimates = [e for e in decoded("ball", run_catch()) if e.goal_id][:2]
+    goals = {(g.id, g.revision): g for g in decoded("goal", run_catch())}
+    rrd = tmp_path / "order.rrd"
+    rec = rr.RecordingStream(rl.APPLICATION_ID)
+    rec.set_sinks(rr.FileSink(rrd))
+    scene = LiveScene(rec, default_parameters().robot)
+    first, second = estimates
+    scene.handle(Received("ball", first))  # the answer first
+    scene.handle(Received("goal", goals[(first.goal_id, first.revision)]))
+    scene.handle(Received("goal", goals[(second.goal_id, second.revision)]))  # the goal first
+    scene.handle(Received("ball", second))
+    rec.flush()
+    rec.disconnect()
+    rows = _rows(rrd_contents(rrd)[1]["/world/hit_goal"], "Points3D:positions")
+    assert [t for t, _ in rows] == [first.tick * TICK_NS, second.tick * TICK_NS]
+    np.testing.assert_allclose([p for _, [p] in rows], [goals[(e.goal_id, e.revision)].position for e in estimates],
+                               atol=1e-6)
+    assert not scene.revisions  # nothing left waiting
