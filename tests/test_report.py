@@ -295,3 +295,17 @@ def test_report_ball_figures_show_the_revisions_and_the_landing_point(catch_file
         # The flight ending there comes as close to the target as launch's (the game's) landing error says.
         assert row.landing_error_m == pytest.approx(launched_result.landing_error_m, rel=0, abs=1e-9)
     plt.close(fig)
+
+
+def test_catch_table_of_a_missed_ball_has_no_contact_and_no_landing(catch_file):
+    import dataclasses
+
+    from nodes.logs.recording import catch_rows
+    from nodes.report import catch_table
+
+    row = catch_rows(load(catch_file))[0]
+    missed = dataclasses.replace(row, impact=None, path_after_m=np.zeros((0, 3)))
+    assert missed.landing_error_m is None and missed.landing_point_m is None and missed.contact_time_s is None
+    [line] = catch_table([missed])[2:]
+    cells = [c.strip() for c in line.strip("|").split("|")]
+    assert cells[:7] == ["1", "no", "–", f"{row.planned_T_s:.4f}", str(len(row.revisions)), "–", "–"], line
