@@ -54,7 +54,6 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from nodes.bus.node import (
-    Heartbeat,
     NodeHealth,
     Output,
     configured,
@@ -64,6 +63,7 @@ from nodes.bus.node import (
     serve,
     setup_logging,
     status_message,
+    step_loop,
 )
 from nodes.bus.transport import Event, Received, Transport
 from protocol import messages as msg
@@ -375,20 +375,13 @@ def update_due(state: OptimiserNodeState, tick: int) -> bool:
     return tick % state.period == 0 if state.lockstep else tick >= state.next_update_tick
 
 
+def _realtime_hand_over(state: OptimiserNodeState) -> list[Output]:
+    """Realtime: the hand-over goes out after this update's schedule, not before."""
+    return hand_over(state) if state.handover is not None else []
+
+
 def run(state: OptimiserNodeState, transport: Transport) -> None:
-    heartbeat = Heartbeat()
-    while True:
-        event = transport.receive(0.05)
-        if event is None:
-            if heartbeat.due():
-                transport.publish(*status(state))
-            continue
-        state, outputs = step(state, event)
-        for topic, message in outputs:
-            transport.publish(topic, message)
-        if state.handover is not None:  # realtime: after this update's schedule is out, not before
-            for topic, message in hand_over(state):
-                transport.publish(topic, message)
+    step_loop(state, transport, step, status, after=_realtime_hand_over)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -45,7 +45,6 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from nodes.bus.node import (
-    Heartbeat,
     NodeHealth,
     Output,
     configured,
@@ -55,6 +54,7 @@ from nodes.bus.node import (
     serve,
     setup_logging,
     status_message,
+    step_loop,
 )
 from nodes.bus.transport import Event, Received, Transport
 from protocol import messages as msg
@@ -268,16 +268,7 @@ def step(state: TrackerNodeState, event: Event) -> tuple[TrackerNodeState, list[
 
 
 def run(state: TrackerNodeState, transport: Transport) -> None:
-    heartbeat = Heartbeat()
-    while True:
-        event = transport.receive(0.05)
-        if event is None:
-            if heartbeat.due():
-                transport.publish(*status(state))
-            continue
-        state, outputs = step(state, event)
-        for topic, message in outputs:
-            transport.publish(topic, message)
+    step_loop(state, transport, step, status)
 
 
 def make_state(*, lockstep: bool, latency_ticks: int, header: Callable[[str], Header], camera: str = "default",

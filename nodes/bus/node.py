@@ -31,6 +31,7 @@ __all__ = [
     "POSITIVE",
     "parse_run_node_args",
     "IdleTimer",
+    "step_loop",
     "check_finite_vector",
     "Heartbeat",
     "housekeeping",
@@ -150,6 +151,25 @@ class Heartbeat:
             self._last = now
             return True
         return False
+
+
+def step_loop(state, transport: Transport, step: Callable, status: Callable[[object], Output], *,
+              after: Callable[[object], list[Output]] = lambda state: []) -> None:
+    """The loop of a node that only reacts: receive, ``step(state, event) -> (state, outputs)``, publish, then
+    publish ``after(state)`` (what must go out only once the step's outputs are out); Status on the heartbeat
+    while nothing comes. Ends by StopRequested."""
+    heartbeat = Heartbeat()
+    while True:
+        event = transport.receive(0.05)
+        if event is None:
+            if heartbeat.due():
+                transport.publish(*status(state))
+            continue
+        state, outputs = step(state, event)
+        for topic, message in outputs:
+            transport.publish(topic, message)
+        for topic, message in after(state):  # computed once the step's outputs are out
+            transport.publish(topic, message)
 
 
 def setup_logging(node: str, level: str = "INFO") -> logging.Logger:
