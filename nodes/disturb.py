@@ -60,10 +60,7 @@ def _bus_of_the_run(args) -> BusConfig:
     bus = bus_config_from_args(args)
     if args.run_id:
         return bus
-    # Its own session, connecting out only, as a joining node asks (nodes.run.config.node_config).
-    zenoh_config = dataclasses.replace(bus, listen=()).zenoh_config()
-    zenoh_config.insert_json5("listen/endpoints", "[]")
-    config = fetch_run_config(zenoh_config, args.robot, args.config_timeout_s)
+    config = fetch_run_config(bus, args.robot, args.config_timeout_s)
     log.info("injecting into run %d of robot %r", config.run_id, config.robot)
     return dataclasses.replace(bus, robot=config.robot, run_id=config.run_id)
 

@@ -184,14 +184,17 @@ def serve_run_config(session, config: RunConfig):
     return session.declare_queryable(config_key(config.robot), lambda query: query.reply(query.key_expr, payload))
 
 
-def fetch_run_config(zenoh_config, robot: str | None, timeout_s: float) -> RunConfig:
+def fetch_run_config(bus: BusConfig, robot: str | None, timeout_s: float) -> RunConfig:
     """Ask the bus for ``tloc/<robot>/config`` (any robot if None) until launch answers or ``timeout_s`` passes.
 
-    ``zenoh_config``: the node's own zenoh.Config (its endpoints). Several robots answering without a
-    ``robot`` is an error naming them.
+    ``bus``: the asking process's bus; the question goes out on a session of its own that only connects (the
+    process's may listen on a fixed port, which only one session can hold). Several robots answering without
+    a ``robot`` is an error naming them.
     """
     import zenoh
 
+    zenoh_config = dataclasses.replace(bus, listen=()).zenoh_config()
+    zenoh_config.insert_json5("listen/endpoints", "[]")
     with zenoh.open(zenoh_config) as session:
         return _ask(session, robot, time.monotonic() + timeout_s, timeout_s)
 
@@ -224,10 +227,7 @@ def node_config(args: argparse.Namespace) -> tuple[RunConfig, BusConfig]:
     if args.config is not None:
         config = load_run_config(args.config)
     else:
-        # Its own session, connecting out only: the node's may listen on a fixed port, which only one can hold.
-        zenoh_config = dataclasses.replace(asked, listen=()).zenoh_config()
-        zenoh_config.insert_json5("listen/endpoints", "[]")
-        config = fetch_run_config(zenoh_config, args.robot, args.config_timeout_s)
+        config = fetch_run_config(asked, args.robot, args.config_timeout_s)
     if args.robot is not None and args.robot != config.robot:
         raise RunConfigError(f"--robot {args.robot!r}: the run configuration is robot {config.robot!r}")
     if args.run_id and args.run_id != config.run_id:
