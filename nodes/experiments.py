@@ -36,6 +36,7 @@ from typing import Any
 
 import numpy as np
 
+from nodes.bus.node import UsageParser
 from nodes.run.scenarios import PARAMS_HELP, add_override_arguments, load_scenario, with_overrides
 from tloc_core.ball import default_ball_world
 from tloc_core.experiments import (
@@ -198,20 +199,12 @@ def _scenario(name: str, params: Parameters, args: argparse.Namespace) -> Scenar
 
 # ------------------------------------------------------------- the ball game
 
-class _OneLineParser(argparse.ArgumentParser):
-    """A user mistake is one line on stderr and exit code 2 (no usage block)."""
-
-    def error(self, message: str) -> None:  # type: ignore[override]
-        print(f"{self.prog}: error: {message}", file=sys.stderr)
-        raise SystemExit(2)
-
-
 def _game_parser(command: str) -> argparse.ArgumentParser:
     what = {"throw": "Play one throw: the camera, the tracker refining the goal every 50 ms, the hit, the return "
                      "to rest; print where the ball went.",
             "catch": "Play N generated playable throws in sequence (each from the upright rest) and print the "
                      "summary: hit rate, landing error, peak torque, rest error."}[command]
-    parser = _OneLineParser(prog=f"python -m nodes.experiments {command}", description=what)
+    parser = UsageParser(prog=f"python -m nodes.experiments {command}", description=what)
     if command == "throw":
         parser.add_argument("--release", type=float, nargs=3, required=True, metavar=("X", "Y", "Z"),
                             help="release point of the ball centre [m]")
