@@ -31,6 +31,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from nodes.run.scenarios import scenario  # noqa: E402
+from tloc_core.experiments import random_reachable_goals  # noqa: E402
 from tloc_core.optimiser import Goal, warm_up  # noqa: E402
 from tloc_core.params import Parameters, default_parameters  # noqa: E402
 from tloc_core.plant import Plant  # noqa: E402
@@ -47,17 +48,7 @@ def goals(params: Parameters, n_random: int, seed: int = 2014) -> list[tuple[np.
     """(p (3,) [m], v (3,) [m/s], T [s]): experiments a, b, elasticity, then n_random seeded reachable goals."""
     out = [(np.asarray(g.p_m), np.asarray(g.v_mps), g.hit_time_s)
            for g in (scenario(name).goals[0] for name in ("a", "b", "elasticity"))]
-    robot, rng = params.robot, np.random.default_rng(seed)
-    while len(out) < 3 + n_random:
-        d = rng.normal(size=3)
-        d /= np.linalg.norm(d)
-        p = robot.pivot_m + robot.arm_length_m * d
-        if p[2] < 1.3:
-            continue
-        t = rng.normal(size=3)
-        t -= (t @ d) * d
-        out.append((p, t / np.linalg.norm(t) * rng.uniform(0.0, 5.0), rng.uniform(0.3, 0.8)))
-    return out
+    return out + random_reachable_goals(params.robot, np.random.default_rng(seed), n_random)
 
 
 def refinements(

@@ -7,6 +7,7 @@ import pytest
 
 from nodes.run.scenarios import scenario
 from tloc_core.costs import vibration_cost
+from tloc_core.experiments import random_reachable_goals
 from tloc_core.kinematics import f_kin
 from tloc_core.optimiser import Goal, Optimiser, OptimiserSettings
 from tloc_core.params import Weights
@@ -104,23 +105,9 @@ def test_more_iterations_per_update_change_little(params, name, moved_m, error_m
     assert three.position_error < FACTOR * error_m
 
 
-def _random_goals(robot, rng, n):
-    goals = []
-    while len(goals) < n:
-        d = rng.normal(size=3)
-        d /= np.linalg.norm(d)
-        p = robot.pivot_m + robot.arm_length_m * d
-        if p[2] < 1.3:
-            continue
-        t = rng.normal(size=3)
-        t -= (t @ d) * d
-        goals.append((p, t / np.linalg.norm(t) * rng.uniform(0.0, 5.0), rng.uniform(0.3, 0.8)))
-    return goals
-
-
 def test_random_reachable_goals(params):
     measured_m = (0.2910e-3, 0.0714e-3, 0.0257e-3, 0.0703e-3, 0.1074e-3)  # |Δp| of each goal
-    for (p, v, T), error_m in zip(_random_goals(params.robot, np.random.default_rng(2014), 5), measured_m, strict=True):
+    for (p, v, T), error_m in zip(random_reachable_goals(params.robot, np.random.default_rng(2014), 5), measured_m, strict=True):
         r = _run(params, p, v, T)
         assert r.position_error < FACTOR * error_m, (p, v, T, r.position_error)
 

@@ -22,7 +22,8 @@ from .plant import Plant, perturbed_robot
 from .scenario import MonteCarlo, Scenario, ScenarioGoal
 from .sim import Disturbance, SimResult, simulate
 
-__all__ = ["EXPERIMENT_ORDER", "check_in_process", "run_single", "goal_scenario", "monte_carlo_plants", "monte_carlo_summary"]
+__all__ = ["EXPERIMENT_ORDER", "check_in_process", "run_single", "goal_scenario", "monte_carlo_plants", "monte_carlo_summary",
+           "random_reachable_goals"]
 
 EXPERIMENT_ORDER = ("elasticity", "a", "b", "c", "friction", "montecarlo-BK", "montecarlo-BKD")
 
@@ -130,3 +131,20 @@ def goal_scenario(params: Parameters, *, p: Sequence[float], v: Sequence[float],
         raise ValueError(f"hit_time_s: expected at least one firmware step ({dt} s), got {hit_time_s} s")
     goal = ScenarioGoal(tuple(map(float, p)), tuple(map(float, v)), float(hit_time_s), params.weights)
     return Scenario("goal", "user goal", (goal,), params=params, paper="user goal")
+
+
+def random_reachable_goals(robot: Robot, rng: np.random.Generator, n: int) -> list[tuple[np.ndarray, np.ndarray, float]]:
+    """``n`` seeded goals (p (3,) [m], v (3,) [m/s], T [s]) the bat can reach: p on the sphere the bat
+    sweeps (pivot + arm length, a uniform direction, at least 1.3 m high so the arm is not folded
+    down), v tangent to it (the bat cannot move radially) at 0..5 m/s, T in 0.3..0.8 s."""
+    goals: list[tuple[np.ndarray, np.ndarray, float]] = []
+    while len(goals) < n:
+        d = rng.normal(size=3)
+        d /= np.linalg.norm(d)
+        p = robot.pivot_m + robot.arm_length_m * d
+        if p[2] < 1.3:
+            continue
+        t = rng.normal(size=3)
+        t -= (t @ d) * d
+        goals.append((p, t / np.linalg.norm(t) * rng.uniform(0.0, 5.0), rng.uniform(0.3, 0.8)))
+    return goals
