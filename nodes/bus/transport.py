@@ -63,6 +63,7 @@ from typing import Any
 import zenoh
 
 from nodes.bus.addresses import default_listen
+from nodes.bus.trace import Trace, trace_from_env
 from protocol import keys
 from protocol.messages import UINT64_MAX, Header, Message, ProtocolError, header_tail
 
@@ -356,6 +357,8 @@ class Transport(abc.ABC):
             self._drop_keys[topic] = (f"foreign.{topic}", f"overflow.{topic}", f"gated.{topic}")
         self._logged_drops: dict[str, int] = {}
         self._next_drop_log = 0.0
+        self.trace: Trace | None = None
+        """Per-message put and receive times, when tracing (nodes.bus.trace); None: off."""
 
     def header(self, topic: str) -> Header:
         """The next header for a message on ``topic``: sequence numbers count per publisher and topic."""
@@ -369,7 +372,14 @@ class Transport(abc.ABC):
     def publish(self, topic: str, message: Message) -> None:
         if topic == "status" and self.counters:
             message = dataclasses.replace(message, counters={**message.counters, **self.counters})
-        self._send(topic, message.encode())
+        if self.trace is None:
+            self._send(topic, message.encode())
+        else:
+            encoding = time.monotonic_ns()
+            payload = message.encode()
+            putting = time.monotonic_ns()
+            self._send(topic, payload)
+            self.trace.rows.append(("put", topic, _tick_of(message), encoding, putting, time.monotonic_ns()))
         self.published[topic] = self.published.get(topic, 0) + 1
 
     def _admit(self, topic: str, payload: bytes) -> bool:
@@ -390,7 +400,13 @@ class Transport(abc.ABC):
         self._taken[topic] += 1
         if self.counters and time.monotonic() >= self._next_drop_log:
             self._log_drops()
-        return _decode(topic, payload, receive_ns, robot=self.robot, run_id=self.run_id)
+        if self.trace is None:
+            return _decode(topic, payload, receive_ns, robot=self.robot, run_id=self.run_id)
+        taken = time.monotonic_ns()
+        event = _decode(topic, payload, receive_ns, robot=self.robot, run_id=self.run_id)
+        tick = _tick_of(event.message) if isinstance(event, Received) else -1
+        self.trace.rows.append(("recv", topic, tick, receive_ns, taken, time.monotonic_ns()))
+        return event
 
     def _log_drops(self) -> None:
         """One line for what the bus dropped since the last one (at most every DROP_LOG_PERIOD_S)."""
@@ -418,6 +434,11 @@ class Transport(abc.ABC):
 
     def close(self) -> None:
         pass
+
+
+def _tick_of(message: Message) -> int:
+    """The tick a message is about, for the trace: ``tick``, a gain schedule's ``first_tick``, else -1."""
+    return getattr(message, "tick", getattr(message, "first_tick", -1))
 
 
 def _decode(topic: str, payload: bytes, receive_ns: int, *, robot: str | None = None, run_id: int = 0) -> Received | Rejected:
@@ -491,6 +512,7 @@ class ZenohTransport(Transport):
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._subscribers = []
         self._token = None
+        self.trace = trace_from_env(node)
         for topic in subscribe:
             key = f"{keys.PREFIX}/{self.robot}/status/*" if topic == "status" else self.key(topic)
             callback = partial(self._on_gated, topic, gates[topic]) if topic in gates else partial(self._on_sample, topic)
@@ -587,6 +609,8 @@ class ZenohTransport(Transport):
                 pub.undeclare()
         finally:
             self.session.close()
+            if self.trace is not None:
+                self.trace.write()
 
 
 @dataclass

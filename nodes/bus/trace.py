@@ -1,0 +1,134 @@
+"""Per-message timing of a running stack: where a lockstep tick's time goes, hop by hop.
+
+    TLOC_TRACE_DIR=DIR python launch.py ...      # every node writes DIR/<node>-<pid>.trace.json
+    python -m nodes.bus.trace DIR                # median / p99 per hop of the plant → firmware → plant chain
+
+Off unless ``TLOC_TRACE_DIR`` is set when a transport is made: the transport
+then appends one row per message it publishes or takes in (a list append,
+~0.2 µs) and writes them when it closes. Times are CLOCK_MONOTONIC [ns],
+one clock for every process on the host, so rows of different nodes compare.
+
+Rows (JSON lists):
+
+* ``["put", topic, tick, t_encode, t_put, t_sent]``: the transport began to
+  encode the message, handed the bytes to Zenoh's ``put``, and ``put`` returned;
+* ``["recv", topic, tick, t_callback, t_taken, t_decoded]``: Zenoh's
+  subscriber callback had the payload, the node's loop took it from the
+  inbox, and it was decoded.
+
+``tick`` is the message's ``tick`` (``first_tick`` for a gain schedule), -1
+for messages without one. A lockstep tick k is State(k) put by the plant →
+taken by the firmware → Command(k) put → taken by the plant → State(k+1) put;
+:func:`tick_hops` splits it into the hops below.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["TRACE_ENV", "Trace", "trace_from_env", "load", "tick_hops", "summary", "format_summary", "HOPS"]
+
+TRACE_ENV = "TLOC_TRACE_DIR"
+
+
+class Trace:
+    """The rows of one node's transport, written to ``path`` on :meth:`write`."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.rows: list[tuple] = []
+
+    def write(self) -> None:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.path.write_text(json.dumps(self.rows))
+
+
+def trace_from_env(node: str) -> Trace | None:
+    """A Trace for this node if ``TLOC_TRACE_DIR`` is set, else None (and no cost)."""
+    directory = os.environ.get(TRACE_ENV)
+    return Trace(Path(directory) / f"{node}-{os.getpid()}.trace.json") if directory else None
+
+
+def load(directory: Path) -> dict[str, list[list]]:
+    """The rows of every node traced in ``directory``, by node name (the file name before its pid)."""
+    rows: dict[str, list[list]] = {}
+    for path in sorted(Path(directory).glob("*.trace.json")):
+        rows.setdefault(path.name.rsplit("-", 1)[0], []).extend(json.loads(path.read_text()))
+    return rows
+
+
+HOPS = (
+    ("plant encodes State", "plant: building the protobuf bytes of State(k)"),
+    ("plant put State", "plant: Zenoh's put of State(k) until it returns"),
+    ("State put → firmware callback", "from the plant's put to the firmware's subscriber callback"),
+    ("firmware callback → loop", "the firmware's inbox: callback thread to the node's loop"),
+    ("firmware decodes State", "protobuf parse and checks"),
+    ("firmware step", "u = K̄·(x, 1) and the Command"),
+    ("firmware encodes Command", ""),
+    ("Command put → plant callback", "from the firmware's put to the plant's subscriber callback"),
+    ("plant callback → loop", "the plant's inbox"),
+    ("plant decodes Command", ""),
+    ("plant step", "integrate [t_k, t_k+1), bat motion, State(k+1)"),
+    ("tick", "State(k) encode to State(k+1) encode"),
+)
+
+
+def _by_tick(rows: list[list], kind: str, topic: str) -> dict[int, list]:
+    return {row[2]: row for row in rows if row[0] == kind and row[1] == topic}
+
+
+def tick_hops(rows: dict[str, list[list]]) -> tuple[np.ndarray, np.ndarray]:
+    """Each complete lockstep tick's hops [µs], (ticks, len(HOPS)), and whether the firmware took in a gain
+    schedule inside it (an update tick: it waited for the optimiser), (ticks,)."""
+    plant, firmware = rows.get("plant", []), rows.get("firmware", [])
+    state_put, command_in = _by_tick(plant, "put", "state"), _by_tick(plant, "recv", "command")
+    state_in, command_put = _by_tick(firmware, "recv", "state"), _by_tick(firmware, "put", "command")
+    gains_in = sorted(row[4] for row in firmware if row[0] == "recv" and row[1] == "gains")
+    hops, updates = [], []
+    for k in sorted(state_put):
+        if not all(k in table for table in (state_in, command_put, command_in)) or k + 1 not in state_put:
+            continue
+        sp, si, cp, ci, nxt = state_put[k], state_in[k], command_put[k], command_in[k], state_put[k + 1]
+        hops.append([sp[4] - sp[3], sp[5] - sp[4], si[3] - sp[4], si[4] - si[3], si[5] - si[4], cp[3] - si[5],
+                     cp[4] - cp[3], ci[3] - cp[4], ci[4] - ci[3], ci[5] - ci[4], nxt[3] - ci[5], nxt[3] - sp[3]])
+        updates.append(bool(np.searchsorted(gains_in, cp[3]) - np.searchsorted(gains_in, si[4])))
+    return np.array(hops, dtype=float).reshape(-1, len(HOPS)) * 1e-3, np.array(updates, dtype=bool)
+
+
+def summary(rows: dict[str, list[list]]) -> dict:
+    """Median and p99 per hop [µs] over the ticks without an update, and the ticks counted."""
+    hops, updates = tick_hops(rows)
+    plain = hops[~updates]
+    if not len(plain):
+        return {"ticks": 0, "update_ticks": int(updates.sum()), "hops_us": {}}
+    return {"ticks": len(plain), "update_ticks": int(updates.sum()),
+            "hops_us": {name: {"p50": round(float(np.median(plain[:, i])), 1),
+                               "p99": round(float(np.percentile(plain[:, i], 99)), 1)}
+                        for i, (name, _) in enumerate(HOPS)}}
+
+
+def format_summary(s: dict) -> str:
+    lines = [f"lockstep tick, hop by hop, over {s['ticks']} ticks without an update "
+             f"({s['update_ticks']} update ticks left out) [µs]:", f"  {'hop':<32} {'p50':>8} {'p99':>8}"]
+    lines += [f"  {name:<32} {v['p50']:>8.1f} {v['p99']:>8.1f}" for name, v in s["hops_us"].items()]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m nodes.bus.trace", description=__doc__.split("\n\n")[0])
+    parser.add_argument("directory", type=Path, help=f"the {TRACE_ENV} of a traced run")
+    parser.add_argument("--json", action="store_true", help="print the summary as JSON")
+    args = parser.parse_args(argv)
+    s = summary(load(args.directory))
+    print(json.dumps(s, indent=2) if args.json else format_summary(s))
+    return 0 if s["ticks"] else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
