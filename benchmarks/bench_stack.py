@@ -1,9 +1,17 @@
 """The full stack's speed: lockstep real-time factor, realtime tick lateness.
 
-    python benchmarks/bench_stack.py [--repeat 3] [--json FILE] [--quick]
+    python benchmarks/bench_stack.py [--repeat 3] [--json FILE] [--quick] [--trace]
 
 Lockstep: launch.py runs plant, firmware, optimiser and goal on experiment a
-(and batting, a longer run) and reports simulated seconds per wall second.
+(and batting, a longer run) and reports simulated seconds per wall second;
+the wall time per tick (1 ms / real-time factor: the optimiser's updates
+included) as a multiple of the bare round trip measured in the same run
+(``tick_over_roundtrip``), and beside it the CPU the plant's and the
+firmware's processes spent per tick (their Status ``cpu_us``, every thread).
+The round trip divided by is the one between two processes on one CPU: launch
+puts plant and firmware on one CPU (nodes/run/placement.py), so that is the
+floor under their chain. ``--trace`` adds one traced lockstep run of
+experiment a and prints its ticks hop by hop (nodes/bus/trace.py).
 Realtime: batting three times (about 10 s of 1 kHz ticks) paced by the wall
 clock; the plant reports its tick lateness (publication time minus the
 tick's deadline) and the ticks whose command came after the deadline
@@ -37,12 +45,13 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from nodes import ZENOH_RUNTIME  # noqa: E402
+from nodes.bus import trace  # noqa: E402
 from nodes.run.supervise import free_port  # noqa: E402
 
 from _machine import machine, python_speed_ms, steal_ms  # noqa: E402
 
 
-def launch(scenario: str, mode: str, tmp: Path, extra: list[str] = ()) -> dict:
+def launch(scenario: str, mode: str, tmp: Path, extra: list[str] = (), env: dict[str, str] | None = None) -> dict:
     """One launch.py run: its JSON result, plus "steal_ms", what the hypervisor took from each CPU meanwhile."""
     robot = f"bench{os.getpid()}{int(time.time() * 1e3) % 100000}"
     out = tmp / f"{robot}.json"
@@ -50,7 +59,7 @@ def launch(scenario: str, mode: str, tmp: Path, extra: list[str] = ()) -> dict:
             "--port", str(free_port()), "--json", str(out), "--run-dir", str(tmp / robot), "--recordings", str(tmp),
             "--no-progress", *extra]
     stolen_before = steal_ms()
-    done = subprocess.run(argv, cwd=ROOT, capture_output=True, text=True, timeout=900)
+    done = subprocess.run(argv, cwd=ROOT, capture_output=True, text=True, timeout=900, env=env)
     stolen = {cpu: ms - stolen_before[cpu] for cpu, ms in steal_ms().items()}
     if done.returncode != 0:
         raise RuntimeError(f"launch failed ({done.returncode}):\n{done.stdout[-2000:]}\n{done.stderr[-2000:]}")
@@ -101,6 +110,15 @@ s.close()
         pong.wait()
 
 
+def _median(values: list[float | None]) -> float | None:
+    known = [v for v in values if v is not None]
+    return float(np.median(known)) if known else None
+
+
+def _us(value: float | None) -> str:
+    return "n/a" if value is None else f"{value:.0f} µs"
+
+
 def _listed(values, form: str = "{:.2f}") -> str:
     return ", ".join(form.format(v) for v in values)
 
@@ -114,11 +132,22 @@ def _stolen(runs: list[dict]) -> str:
     return _listed(("/".join(f"{ms:.0f}" for ms in r["steal_ms"].values()) + " ms" if r["steal_ms"] else "n/a" for r in runs), "{}")
 
 
+def cpu_per_tick_us(run: dict) -> dict[str, float | None]:
+    """The CPU [µs] the plant's and the firmware's processes spent per tick of a run (Status ``cpu_us`` over
+    the plant's ticks, the firmware's commands); None for a node that did not report it."""
+    def per_tick(node: str, count: str) -> float | None:
+        c = run["nodes"].get(node, {}).get("counters", {})
+        return round(c["cpu_us"] / c[count], 1) if c.get("cpu_us") and c.get(count) else None
+
+    return {"plant": per_tick("plant", "ticks"), "firmware": per_tick("firmware", "commands")}
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--repeat", type=int, default=3, help="lockstep runs per scenario (default: %(default)s)")
     parser.add_argument("--quick", action="store_true", help="one short run of each kind (CI size)")
     parser.add_argument("--json", type=Path, metavar="FILE", help="write the figures as JSON")
+    parser.add_argument("--trace", action="store_true", help="also one traced lockstep run of experiment a: its ticks hop by hop")
     args = parser.parse_args(argv)
     repeat = 1 if args.quick else args.repeat
     info = machine()
@@ -134,14 +163,27 @@ def main(argv: list[str] | None = None) -> int:
             rtt |= {"one_cpu": zenoh_round_trip_us(n, (cpus[-1], cpus[-1])), "two_cpus": zenoh_round_trip_us(n, (cpus[0], cpus[-1]))}
         print("bare Zenoh round trip between two Python processes (median): "
               + ", ".join(f"{where.replace('_', ' ')} {us:.0f} µs" for where, us in rtt.items()))
-        rtf, lockstep_steal = {}, []
+        floor = rtt.get("one_cpu", rtt["os"])  # where launch puts plant and firmware
+        rtf, lockstep_steal, tick_cpu = {}, [], {}
         for scenario in (("a",) if args.quick else ("a", "batting")):
             scenario_runs = [launch(scenario, "lockstep", tmp) for _ in range(repeat)]
             values = [r["real_time_factor"] for r in scenario_runs]
             lockstep_steal += [r["steal_ms"] for r in scenario_runs]
             rtf[scenario] = float(np.median(values))
+            cpu = [cpu_per_tick_us(r) for r in scenario_runs]
+            tick_cpu[scenario] = {node: _median([c[node] for c in cpu]) for node in ("plant", "firmware")}
             print(f"lockstep {scenario}: real-time factor median {rtf[scenario]:.2f} over {repeat} runs ({_listed(values)}); "
+                  f"a tick {1e3 / rtf[scenario]:.0f} µs of wall time = {1e3 / rtf[scenario] / floor:.1f}x the one-CPU round trip; "
+                  f"CPU per tick: plant {_us(tick_cpu[scenario]['plant'])}, firmware {_us(tick_cpu[scenario]['firmware'])} "
+                  f"(per run: {_listed((c['plant'] for c in cpu), '{}')} / {_listed((c['firmware'] for c in cpu), '{}')}); "
                   f"stolen by the host per run: {_stolen(scenario_runs)}")
+        hops = None
+        if args.trace:
+            trace_dir = tmp / "trace"
+            traced = launch("a", "lockstep", tmp, env=dict(os.environ, **{trace.TRACE_ENV: str(trace_dir)}))
+            hops = trace.summary(trace.load(trace_dir))
+            print(f"traced lockstep a (real-time factor {traced['real_time_factor']:.2f}); "
+                  + trace.format_summary(hops).replace("\n", "\n  "))
         if not args.quick:  # the same with launch's placement and PM QoS request off: the OS decides, as before
             values = [launch("batting", "lockstep", tmp, ["--cpus", "off", "--no-hold-cpus-awake"])["real_time_factor"]
                       for _ in range(repeat)]
@@ -165,6 +207,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.json:
         args.json.write_text(json.dumps({
             "lockstep_rtf": rtf.get("a"), "lockstep_rtf_by_scenario": rtf,
+            "tick_over_roundtrip": 1e3 / rtf["a"] / floor, "roundtrip_divided_by": "one_cpu" if "one_cpu" in rtt else "os",
+            "cpu_per_tick_us": tick_cpu, "trace": hops,
             "realtime_lateness_us": lateness, "missed_ticks": missed, "realtime_ticks": ticks,
             "zenoh_round_trip_us": rtt, "machine": info,
             "realtime_missed_per_run": [c["missed_ticks"] for c in counters],

@@ -178,6 +178,8 @@ def step(state: FirmwareState, event: Event) -> tuple[FirmwareState, list[Output
             return state, command(state, held)
         return state, []
     if event.topic == "state":
+        if state.health.cpu_since_ns is None:
+            state.health.start_cpu_clock()  # the run's first tick
         if state.lockstep and state.optimiser_alive and _due(state, m.tick) and m.tick not in state.answered:
             state.waiting = m  # the optimiser's answer for this tick is on its way
             c["waits"] += 1

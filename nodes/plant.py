@@ -328,6 +328,7 @@ def step(state: PlantState, event: Event | NoCommand) -> tuple[PlantState, list[
     if event.topic == "clock" and not state.started:
         state.started = True
         state.health.state = NodeState.RUNNING
+        state.health.start_cpu_clock()
         log.info("clock started; running to tick %d", state.end_tick)
         return state, [*state_outputs(state), status(state)]
     if event.topic == "disturbance":

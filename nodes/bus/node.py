@@ -61,13 +61,21 @@ class NodeHealth:
         state: lifecycle state.
         counters: monotonically increasing counts (messages, rejections, waits, …).
         last_error: the latest error, "" if none.
+        cpu_since_ns: the process's CPU time (time.process_time_ns: every thread, Zenoh's included) when
+            the node began its run (:meth:`start_cpu_clock`); Status then carries ``cpu_us``, the CPU
+            spent since. None: not started.
     """
 
     node: str
     state: NodeState = NodeState.STARTING
     counters: Counter = field(default_factory=Counter)
     last_error: str = ""
+    cpu_since_ns: int | None = None
     _rejections: dict[str, list] = field(default_factory=dict, repr=False)  # topic -> [unlogged count, next log time]
+
+    def start_cpu_clock(self) -> None:
+        """From now on Status says how much CPU the process has spent (``cpu_us``): per tick, the node's cost."""
+        self.cpu_since_ns = time.process_time_ns()
 
     def hear(self, status: msg.Status) -> bool:
         """Note a peer's Status: data from it reaches this node. True the first time (worth reporting)."""
@@ -117,11 +125,14 @@ def housekeeping(health: NodeHealth, event, status: Callable[[], Output], logger
 
 
 def status_message(health: NodeHealth, header: Header, sim_time_ns: int) -> msg.Status:
+    counters = {k: int(v) for k, v in health.counters.items()}
+    if health.cpu_since_ns is not None:
+        counters["cpu_us"] = (time.process_time_ns() - health.cpu_since_ns) // 1000
     return msg.Status(
         header=header,
         node=health.node,
         state=health.state,
-        counters={k: int(v) for k, v in health.counters.items()},
+        counters=counters,
         last_error=health.last_error[:1000],
         sim_time_ns=max(0, int(sim_time_ns)),
     )
