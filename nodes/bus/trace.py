@@ -14,7 +14,8 @@ Rows (JSON lists):
   encode the message, handed the bytes to Zenoh's ``put``, and ``put`` returned;
 * ``["recv", topic, tick, t_callback, t_taken, t_decoded]``: Zenoh's
   subscriber callback had the payload, the node's loop took it from the
-  inbox, and it was decoded.
+  inbox, and it was decoded;
+* ``["gc", generation, t_start, t_end]``: a garbage collection in the process.
 
 ``tick`` is the message's ``tick`` (``first_tick`` for a gain schedule), -1
 for messages without one. A lockstep tick k is State(k) put by the plant →
@@ -25,9 +26,11 @@ taken by the firmware → Command(k) put → taken by the plant → State(k+1) p
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import os
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -43,8 +46,18 @@ class Trace:
     def __init__(self, path: Path) -> None:
         self.path = path
         self.rows: list[tuple] = []
+        self._gc_start = 0
+        gc.callbacks.append(self._on_gc)
+
+    def _on_gc(self, phase: str, info: dict) -> None:
+        if phase == "start":
+            self._gc_start = time.monotonic_ns()
+        else:
+            self.rows.append(("gc", info["generation"], self._gc_start, time.monotonic_ns()))
 
     def write(self) -> None:
+        if self._on_gc in gc.callbacks:
+            gc.callbacks.remove(self._on_gc)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.path.write_text(json.dumps(self.rows))
 
@@ -101,13 +114,25 @@ def tick_hops(rows: dict[str, list[list]]) -> tuple[np.ndarray, np.ndarray]:
     return np.array(hops, dtype=float).reshape(-1, len(HOPS)) * 1e-3, np.array(updates, dtype=bool)
 
 
+def gc_pauses(rows: dict[str, list[list]]) -> dict[str, dict]:
+    """Per node, the garbage collections while the plant ticked: how many and the longest [µs]."""
+    puts = [row[3] for row in rows.get("plant", []) if row[0] == "put" and row[1] == "state"]
+    if not puts:
+        return {}
+    first, last = min(puts), max(puts)
+    pauses = {node: [(row[3] - row[2]) * 1e-3 for row in node_rows if row[0] == "gc" and first <= row[2] <= last]
+              for node, node_rows in rows.items()}
+    return {node: {"count": len(p), "max_us": round(max(p), 1) if p else 0.0} for node, p in pauses.items()}
+
+
 def summary(rows: dict[str, list[list]]) -> dict:
-    """Median and p99 per hop [µs] over the ticks without an update, and the ticks counted."""
+    """Median and p99 per hop [µs] over the ticks without an update, the ticks counted, and the
+    garbage collections meanwhile."""
     hops, updates = tick_hops(rows)
     plain = hops[~updates]
     if not len(plain):
-        return {"ticks": 0, "update_ticks": int(updates.sum()), "hops_us": {}}
-    return {"ticks": len(plain), "update_ticks": int(updates.sum()),
+        return {"ticks": 0, "update_ticks": int(updates.sum()), "hops_us": {}, "gc": gc_pauses(rows)}
+    return {"ticks": len(plain), "update_ticks": int(updates.sum()), "gc": gc_pauses(rows),
             "hops_us": {name: {"p50": round(float(np.median(plain[:, i])), 1),
                                "p99": round(float(np.percentile(plain[:, i], 99)), 1)}
                         for i, (name, _) in enumerate(HOPS)}}
@@ -117,6 +142,8 @@ def format_summary(s: dict) -> str:
     lines = [f"lockstep tick, hop by hop, over {s['ticks']} ticks without an update "
              f"({s['update_ticks']} update ticks left out) [µs]:", f"  {'hop':<32} {'p50':>8} {'p99':>8}"]
     lines += [f"  {name:<32} {v['p50']:>8.1f} {v['p99']:>8.1f}" for name, v in s["hops_us"].items()]
+    lines.append("garbage collections while the plant ticked: " + ", ".join(
+        f"{node} {g['count']} (longest {g['max_us']:.0f} µs)" for node, g in s["gc"].items()))
     return "\n".join(lines)
 
 
