@@ -4,8 +4,8 @@
     python -m nodes.bus.trace DIR                # median / p99 per hop of the plant → firmware → plant chain
 
 Off unless ``TLOC_TRACE_DIR`` is set when a transport is made: the transport
-then appends one row per message it publishes or takes in (a list append,
-~0.2 µs) and writes them when it closes. Times are CLOCK_MONOTONIC [ns],
+then records one row per message it publishes or takes in (:meth:`Trace.add`,
+~0.3 µs) and writes them when it closes. Times are CLOCK_MONOTONIC [ns],
 one clock for every process on the host, so rows of different nodes compare.
 
 Rows (JSON lists):
@@ -15,7 +15,7 @@ Rows (JSON lists):
 * ``["recv", topic, tick, t_callback, t_taken, t_decoded]``: Zenoh's
   subscriber callback had the payload, the node's loop took it from the
   inbox, and it was decoded;
-* ``["gc", generation, t_start, t_end]``: a garbage collection in the process.
+* ``["gc", generation, t_start, t_end, 0, 0]``: a garbage collection in the process.
 
 ``tick`` is the message's ``tick`` (``first_tick`` for a gain schedule), -1
 for messages without one. A lockstep tick k is State(k) put by the plant →
@@ -40,20 +40,34 @@ __all__ = ["TRACE_ENV", "Trace", "trace_from_env", "load", "tick_hops", "summary
 TRACE_ENV = "TLOC_TRACE_DIR"
 
 
+ROW = 6
+"""Fields per row."""
+
+
 class Trace:
-    """The rows of one node's transport, written to ``path`` on :meth:`write`."""
+    """The rows of one node's transport, written to ``path`` on :meth:`write`.
+
+    Kept in one flat list of ints and interned strings: a list of row tuples would add an object
+    for the garbage collector per row, and the collections it triggers would be the trace's own."""
 
     def __init__(self, path: Path) -> None:
         self.path = path
-        self.rows: list[tuple] = []
+        self._flat: list = []
+        self.add = self._flat.extend
+        """``add((kind, topic, tick, t0, t1, t2))``: record one row."""
         self._gc_start = 0
         gc.callbacks.append(self._on_gc)
+
+    @property
+    def rows(self) -> list[list]:
+        flat = self._flat
+        return [flat[i:i + ROW] for i in range(0, len(flat), ROW)]
 
     def _on_gc(self, phase: str, info: dict) -> None:
         if phase == "start":
             self._gc_start = time.monotonic_ns()
         else:
-            self.rows.append(("gc", info["generation"], self._gc_start, time.monotonic_ns()))
+            self.add(("gc", info["generation"], self._gc_start, time.monotonic_ns(), 0, 0))
 
     def write(self) -> None:
         if self._on_gc in gc.callbacks:
