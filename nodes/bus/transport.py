@@ -379,7 +379,7 @@ class Transport(abc.ABC):
             payload = message.encode()
             putting = time.monotonic_ns()
             self._send(topic, payload)
-            self.trace.rows.append(("put", topic, _tick_of(message), encoding, putting, time.monotonic_ns()))
+            self.trace.add(("put", topic, _tick_of(message), encoding, putting, time.monotonic_ns()))
         self.published[topic] = self.published.get(topic, 0) + 1
 
     def _admit(self, topic: str, payload: bytes) -> bool:
@@ -405,7 +405,7 @@ class Transport(abc.ABC):
         taken = time.monotonic_ns()
         event = _decode(topic, payload, receive_ns, robot=self.robot, run_id=self.run_id)
         tick = _tick_of(event.message) if isinstance(event, Received) else -1
-        self.trace.rows.append(("recv", topic, tick, receive_ns, taken, time.monotonic_ns()))
+        self.trace.add(("recv", topic, tick, receive_ns, taken, time.monotonic_ns()))
         return event
 
     def _log_drops(self) -> None:
@@ -562,18 +562,17 @@ class ZenohTransport(Transport):
         return self._event(topic_or_key, payload, stamp)
 
     def _next(self, timeout: float | None):
-        """The next inbox item: spin briefly first (a reply in a lockstep chain is usually that close), then block."""
-        try:
-            return self._inbox.get_nowait()
-        except queue.Empty:
-            if timeout == 0:
-                return None
-        spin_until = time.perf_counter() + self.spin_s
-        while time.perf_counter() < spin_until:
-            try:
-                return self._inbox.get_nowait()
-            except queue.Empty:
-                pass
+        """The next inbox item, or None after ``timeout``: with --spin-us, spin briefly first (a reply in a
+        lockstep chain is usually that close), then block. Without, one call that returns at once when
+        something is waiting (the lockstep chain's usual wait raised and caught queue.Empty first: ~1 µs)."""
+        if self.spin_s:
+            spin_until = time.perf_counter() + self.spin_s
+            while time.perf_counter() < spin_until:
+                try:
+                    return self._inbox.get_nowait()
+                except queue.Empty:
+                    if timeout == 0:
+                        return None
         try:
             return self._inbox.get(timeout=timeout)
         except queue.Empty:
