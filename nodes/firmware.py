@@ -47,6 +47,7 @@ from nodes.bus.node import (
     setup_logging,
     spin_seconds,
     status_message,
+    unheard_peers_gate,
 )
 from nodes.bus.transport import Event, PeerAlive, PeerLost, Received, Transport
 from protocol import messages as msg
@@ -224,10 +225,12 @@ def main(argv: list[str] | None = None) -> int:
 
     config, bus = configured(parser, args)
     install_stop_handler()
+    health = NodeHealth(NODE, NodeState.RUNNING)
     transport = ZenohTransport(bus, NODE, subscribe=("state", "gains", "status"), watch=True,
-                               spin_s=spin_seconds(args, config.mode), realtime=config.mode == "realtime")
+                               spin_s=spin_seconds(args, config.mode), realtime=config.mode == "realtime",
+                               gates={"status": unheard_peers_gate(health)})
     state = FirmwareState(lockstep=config.mode == "lockstep", latency_ticks=config.latency_ms,
-                          update_period_ticks=config.params.timing.ticks_per_update, header=transport.header)
+                          update_period_ticks=config.params.timing.ticks_per_update, header=transport.header, health=health)
     return serve(transport, state.health, lambda: status(state),
                  lambda: run(state, transport, optimiser_timeout_s=args.optimiser_timeout_s), log,
                  warm_up=lambda: firmware_step(None, 0, np.zeros(12)))

@@ -56,6 +56,7 @@ from nodes.bus.node import (
     setup_logging,
     spin_seconds,
     status_message,
+    unheard_peers_gate,
 )
 from nodes.bus.transport import DuplicateRole, Event, PeerLost, Received, Transport
 from protocol import messages as msg
@@ -523,11 +524,13 @@ def main(argv: list[str] | None = None) -> int:
     robot, plant = plant_for(sc, config.plant_params())
     state_end = args.end_tick if args.end_tick is not None else sc.end_tick
     install_stop_handler()
+    health = NodeHealth(NODE, NodeState.WAITING)
     transport = ZenohTransport(bus, NODE, subscribe=("command", "disturbance", "clock", "status", "throw"), watch=True,
-                               spin_s=spin_seconds(args, mode), realtime=mode == "realtime")
+                               spin_s=spin_seconds(args, mode), realtime=mode == "realtime",
+                               gates={"status": unheard_peers_gate(health)})
     state = PlantState(robot=robot, plant=plant, dt_ns=params.timing.firmware_period_ns, end_tick=state_end,
                        header=transport.header, update_period_ticks=params.timing.ticks_per_update,
-                       game=ball_game(sc, plant) if sc.ball_game else None)
+                       game=ball_game(sc, plant) if sc.ball_game else None, health=health)
     try:
         plant_step(plant, state.x, np.zeros(3), None, 1e-3)  # compile before announcing 'ready'
         if state.game is not None:

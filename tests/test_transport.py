@@ -7,6 +7,7 @@ import time
 import numpy as np
 import pytest
 
+from nodes.bus.node import NodeHealth, unheard_peers_gate
 from nodes.bus.transport import BusConfig, Received, Rejected, ZenohTransport, gate_refuses
 from nodes.run.supervise import free_port
 from protocol import messages as msg
@@ -45,6 +46,22 @@ def test_gate_drops_only_well_formed_messages_it_does_not_want():
     # A NaN in a message this node never reads is not its business (the firmware, which reads every state, rejects it).
     assert gate_refuses("state", _nan_state(7), due)
     assert not gate_refuses("state", _nan_state(50), due)
+
+
+def _status(node: str) -> bytes:
+    return msg.Status(header=msg.Header(robot="gated", publisher=node, sequence=0), node=node, state=msg.NodeState.RUNNING,
+                      counters={"ticks": 5}, last_error="", sim_time_ns=0).encode()
+
+
+def test_the_unheard_peers_gate_wants_a_peers_status_until_it_is_heard_and_never_its_own():
+    health = NodeHealth("plant")
+    gate = unheard_peers_gate(health)
+    assert not gate_refuses("status", _status("firmware"), gate)
+    assert gate_refuses("status", _status("plant"), gate)
+    assert health.hear(msg.Status.decode(_status("firmware")))
+    assert gate_refuses("status", _status("firmware"), gate)
+    assert not gate_refuses("status", _status("optimiser"), gate)
+    assert not gate_refuses("status", b"\x00\xffgarbage", gate)  # the loop rejects it, and counts it
 
 
 def test_parse_ours_checks_version_and_type():

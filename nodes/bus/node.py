@@ -12,6 +12,7 @@ from collections import Counter
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -33,6 +34,7 @@ __all__ = [
     "IdleTimer",
     "step_loop",
     "check_finite_vector",
+    "unheard_peers_gate",
     "Heartbeat",
     "housekeeping",
     "add_spin_argument",
@@ -122,6 +124,18 @@ def housekeeping(health: NodeHealth, event, status: Callable[[], Output], logger
     if isinstance(event, Received) and event.topic == "status":
         return [status()] if health.hear(event.message) else []
     return None
+
+
+def unheard_peers_gate(health: NodeHealth) -> Callable[[Any], bool]:
+    """A ``status`` gate (ZenohTransport ``gates``) for a node that reads peers' Status only to note that
+    it hears them (housekeeping): it wants a peer's Status until it has heard that peer, never its own.
+
+    Every Status that reaches a node's loop costs a wake-up and a decode (100-200 µs on the tick CPU in
+    the running stack); the plant and the firmware heard 13 of them in a 300-tick lockstep run, after
+    the first of each peer all for nothing. Called on Zenoh's callback thread; it only reads the counters.
+    """
+    counters, own = health.counters, health.node
+    return lambda status: status.node != own and not counters.get(f"heard_{status.node}")
 
 
 def status_message(health: NodeHealth, header: Header, sim_time_ns: int) -> msg.Status:
