@@ -152,6 +152,25 @@ def summary(rows: dict[str, list[list]]) -> dict:
                         for i, (name, _) in enumerate(HOPS)}}
 
 
+def late_commands(rows: dict[str, list[list]], period_ns: int = 1_000_000) -> dict[str, int]:
+    """Realtime: the ticks whose Command reached the plant more than a period after State(k) went out
+    (about the plant's missed ticks), by what else the plant's and the firmware's processes did meanwhile:
+    took in a gain schedule, a Status, collected garbage, or none of these (the chain itself, or the host)."""
+    plant, firmware = rows.get("plant", []), rows.get("firmware", [])
+    state_put, command_in = _by_tick(plant, "put", "state"), _by_tick(plant, "recv", "command")
+    busy = {"gain schedule": [(r[4], r[5]) for r in firmware if r[0] == "recv" and r[1] == "gains"],
+            "status": [(r[4], r[5]) for r in plant + firmware if r[0] == "recv" and r[1] == "status"],
+            "garbage collection": [(r[2], r[3]) for r in plant + firmware if r[0] == "gc"]}
+    late = dict.fromkeys((*busy, "none of these"), 0)
+    for k, put in state_put.items():
+        if k not in command_in or command_in[k][3] - put[4] <= period_ns:
+            continue
+        start, end = put[4], command_in[k][3]
+        cause = next((name for name, spans in busy.items() if any(a < end and b > start for a, b in spans)), "none of these")
+        late[cause] += 1
+    return late
+
+
 def format_summary(s: dict) -> str:
     lines = [f"lockstep tick, hop by hop, over {s['ticks']} ticks without an update "
              f"({s['update_ticks']} update ticks left out) [µs]:", f"  {'hop':<32} {'p50':>8} {'p99':>8}"]
@@ -165,9 +184,13 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m nodes.bus.trace", description=__doc__.split("\n\n")[0])
     parser.add_argument("directory", type=Path, help=f"the {TRACE_ENV} of a traced run")
     parser.add_argument("--json", action="store_true", help="print the summary as JSON")
+    parser.add_argument("--realtime", action="store_true", help="also count the late commands by what else happened meanwhile")
     args = parser.parse_args(argv)
-    s = summary(load(args.directory))
-    print(json.dumps(s, indent=2) if args.json else format_summary(s))
+    rows = load(args.directory)
+    s = summary(rows) | ({"late_commands": late_commands(rows)} if args.realtime else {})
+    print(json.dumps(s, indent=2) if args.json else format_summary(s)
+          + (f"\nlate commands (over 1 ms after their State), by what else happened meanwhile: {s['late_commands']}"
+             if args.realtime else ""))
     return 0 if s["ticks"] else 1
 
 
