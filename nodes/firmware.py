@@ -13,8 +13,11 @@ Lockstep: at the ticks where an optimiser update is due (k − D a multiple of
 the 50-tick update period) the firmware waits for the optimiser's answer for
 that tick — a schedule with first_tick = k, or an empty acknowledgement —
 unless the optimiser's liveliness token is gone (then it goes on with the
-last schedule, and says so on Status). Realtime: it never waits; a schedule
-applies from the tick at which it arrives.
+last schedule, and says so on Status). Realtime: it never waits; it takes a
+schedule in right after its next Command has gone out, in the slack before
+the following State (decoding 100-200 kB took 250-330 µs of the tick CPU
+here: when a State came meanwhile, its Command came after the tick's
+deadline), and the schedule applies from the next tick it covers.
 
 A hit's schedule (``ends_at_impact``, a tracker's goal) is dropped at the
 first State whose impact count has risen: the goal is over, and the
@@ -194,6 +197,10 @@ def run(state: FirmwareState, transport: Transport, *, optimiser_timeout_s: floa
     idle = IdleTimer()
     heartbeat = Heartbeat()
     while True:
+        for deferred in transport.deferred():  # realtime: the schedules, once the last event's Command is out
+            state, outputs = step(state, deferred)
+            for topic, message in outputs:
+                transport.publish(topic, message)
         was_waiting = state.waiting is not None
         event = idle.receive(transport, 0.05)
         if event is None:
@@ -226,9 +233,10 @@ def main(argv: list[str] | None = None) -> int:
     config, bus = configured(parser, args)
     install_stop_handler()
     health = NodeHealth(NODE, NodeState.RUNNING)
+    realtime = config.mode == "realtime"
     transport = ZenohTransport(bus, NODE, subscribe=("state", "gains", "status"), watch=True,
-                               spin_s=spin_seconds(args, config.mode), realtime=config.mode == "realtime",
-                               gates={"status": unheard_peers_gate(health)})
+                               spin_s=spin_seconds(args, config.mode), realtime=realtime,
+                               gates={"status": unheard_peers_gate(health)}, defer=("gains",) if realtime else ())
     state = FirmwareState(lockstep=config.mode == "lockstep", latency_ticks=config.latency_ms,
                           update_period_ticks=config.params.timing.ticks_per_update, header=transport.header, health=health)
     return serve(transport, state.health, lambda: status(state),

@@ -110,6 +110,40 @@ def test_a_gated_subscriber_on_a_real_session_is_woken_only_by_what_it_wants():
         receiver.close()
 
 
+def test_a_deferred_topic_waits_outside_the_inbox_until_the_node_asks_for_it():
+    port = free_port()
+    receiver = ZenohTransport(BusConfig(robot="gated", listen=(f"tcp/127.0.0.1:{port}",)), "firmware",
+                              subscribe=("state", "clock"), defer=("clock",))
+    sender = ZenohTransport(BusConfig(robot="gated", listen=(), connect=(f"tcp/127.0.0.1:{port}",)), "plant")
+    clock = msg.Clock(header=msg.Header(robot="gated", publisher="goal", sequence=0), tick=7, sim_time_ns=0)
+    try:
+        deadline = time.monotonic() + 10
+        while receiver.receive(0.05) is None and time.monotonic() < deadline:  # until the sessions have met
+            sender.publish("state", _state(1))
+        while receiver.receive(0.2) is not None:
+            pass
+        sender.publish("clock", clock)
+        sender.publish("state", _state(2))
+        events = _collect(receiver, 2, timeout_s=1.0)
+        assert [e.message.tick for e in events] == [2]  # the clock never reached the inbox
+        later, deadline = [], time.monotonic() + 5
+        while not later and time.monotonic() < deadline:
+            later = receiver.deferred()
+        assert [type(e.message) for e in later] == [msg.Clock] and later[0].message.tick == 7
+        assert receiver.deferred() == []
+    finally:
+        sender.close()
+        receiver.close()
+
+
+def test_deferred_topics_are_subscribed_and_ungated():
+    config = BusConfig(robot="gated", listen=(f"tcp/127.0.0.1:{free_port()}",))
+    with pytest.raises(ValueError, match="defer: expected ungated subscribed topics"):
+        ZenohTransport(config, "x", subscribe=("goal",), defer=("gains",))
+    with pytest.raises(ValueError, match="defer: expected ungated subscribed topics"):
+        ZenohTransport(config, "x", subscribe=("state",), gates={"state": due}, defer=("state",))
+
+
 def test_gates_only_for_subscribed_topics():
     with pytest.raises(ValueError, match="gates: expected gates only for subscribed topics"):
         ZenohTransport(BusConfig(robot="gated", listen=(f"tcp/127.0.0.1:{free_port()}",)), "x", subscribe=("goal",),

@@ -426,6 +426,11 @@ class Transport(abc.ABC):
     def receive(self, timeout: float | None) -> Event | None:
         """The next event, or None after ``timeout`` seconds (None: wait for ever)."""
 
+    def deferred(self) -> list[Received | Rejected]:
+        """The messages of the deferred topics (ZenohTransport's ``defer``) that came since the last call,
+        decoded now; none on a transport without such topics."""
+        return []
+
     def announce(self) -> None:
         """Declare this node alive (after its warm-up, so that 'alive' means 'ready')."""
 
@@ -484,12 +489,14 @@ class ZenohTransport(Transport):
 
     def __init__(
         self, config: BusConfig, node: str, *, subscribe: Iterable[str] = (), watch: bool = False, spin_s: float = 0.0,
-        gates: Mapping[str, Callable[[Any], bool]] | None = None, realtime: bool = False,
+        gates: Mapping[str, Callable[[Any], bool]] | None = None, realtime: bool = False, defer: Iterable[str] = (),
     ) -> None:
         """``gates``: topic -> predicate on the parsed protobuf message; well-formed messages it
         refuses are dropped and counted in ``counters["gated.<topic>"]`` (see :func:`gate_refuses`).
         ``realtime``: the 1 kHz samples are dropped, not blocked, on a congested link
-        (``protocol.keys.REALTIME_DROPPED``)."""
+        (``protocol.keys.REALTIME_DROPPED``). ``defer``: subscribed topics whose messages wait, undecoded,
+        outside the inbox until the node asks for them (:meth:`deferred`): they neither wake the loop
+        nor hold up what comes after them."""
         super().__init__(config.robot, node, config.run_id, subscribe)
         self.config = config
         self.realtime = realtime
@@ -506,16 +513,22 @@ class ZenohTransport(Transport):
                 raise ValueError(f"subscribe: expected topics from {sorted(keys.TOPIC_MESSAGES)}, got {topic!r}")
         if unknown := set(gates) - set(subscribe):
             raise ValueError(f"gates: expected gates only for subscribed topics {sorted(subscribe)}, got {sorted(unknown)}")
+        defer = frozenset(defer)
+        if unknown := defer - set(subscribe) or defer & set(gates):
+            raise ValueError(f"defer: expected ungated subscribed topics from {sorted(set(subscribe) - set(gates))}, "
+                             f"got {sorted(unknown)}")
         self.session = zenoh.open(config.zenoh_config())
         self._opened = time.monotonic()
         self._inbox: queue.SimpleQueue = queue.SimpleQueue()
+        self._later: queue.SimpleQueue = queue.SimpleQueue()  # the deferred topics' payloads
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._subscribers = []
         self._token = None
         self.trace = trace_from_env(node)
         for topic in subscribe:
             key = f"{keys.PREFIX}/{self.robot}/status/*" if topic == "status" else self.key(topic)
-            callback = partial(self._on_gated, topic, gates[topic]) if topic in gates else partial(self._on_sample, topic)
+            callback = (partial(self._on_gated, topic, gates[topic]) if topic in gates else
+                        partial(self._on_sample, topic, self._later if topic in defer else self._inbox))
             self._subscribers.append(self.session.declare_subscriber(key, callback))
         if watch:
             self._subscribers.append(
@@ -527,10 +540,10 @@ class ZenohTransport(Transport):
 
     # Callbacks run on Zenoh's threads: copy and enqueue, nothing else.
     # Each subscription knows its topic (status/* is "status" too), so the key need not be read back.
-    def _on_sample(self, topic: str, sample: zenoh.Sample) -> None:
+    def _on_sample(self, topic: str, inbox: queue.SimpleQueue, sample: zenoh.Sample) -> None:
         payload = sample.payload.to_bytes()
         if self._admit(topic, payload):
-            self._inbox.put((topic, payload, time.monotonic_ns()))
+            inbox.put((topic, payload, time.monotonic_ns()))
 
     def _on_gated(self, topic: str, gate: Callable[[Any], bool], sample: zenoh.Sample) -> None:
         payload = sample.payload.to_bytes()
@@ -560,6 +573,12 @@ class ZenohTransport(Transport):
             node, instance = _alive_parts(topic_or_key)
             return PeerAlive(node, instance) if payload == zenoh.SampleKind.PUT else PeerLost(node, instance)
         return self._event(topic_or_key, payload, stamp)
+
+    def deferred(self) -> list[Received | Rejected]:
+        events = []
+        while not self._later.empty():  # only this thread takes from it
+            events.append(self._event(*self._later.get_nowait()))
+        return events
 
     def _next(self, timeout: float | None):
         """The next inbox item, or None after ``timeout``: with --spin-us, spin briefly first (a reply in a
