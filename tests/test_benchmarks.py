@@ -50,7 +50,9 @@ def test_tiny_run_writes_json(script, tmp_path):
         assert set(data["ms"]["cpu"]) == {"filter", "rebound_cold", "frame"}
         assert all(v["p50"] > 0 for clock in data["ms"].values() for v in clock.values())
     if script == "bench_stack.py":
-        assert {"lockstep_rtf", "realtime_lateness_us", "missed_ticks"} <= set(data)
+        assert {"lockstep_rtf", "tick_over_roundtrip", "realtime_lateness_us", "missed_ticks", "steal_ms"} <= set(data)
+        assert data["tick_over_roundtrip"] > 0 and data["roundtrip_divided_by"] in ("one_cpu", "os")
+        assert all(v > 0 for v in data["cpu_per_tick_us"]["a"].values())  # plant and firmware report cpu_us
         assert set(data["realtime_lateness_us"]) == {"p50", "p99", "max"}
         assert len(data["steal_ms"]["lockstep"]) == len(data["steal_ms"]["realtime"]) == 1
         assert all(v > 0 for v in data["python_loop_ms"]["start"].values())
