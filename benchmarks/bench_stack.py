@@ -11,7 +11,9 @@ firmware's processes spent per tick (their Status ``cpu_us``, every thread).
 The round trip divided by is the one between two processes on one CPU: launch
 puts plant and firmware on one CPU (nodes/run/placement.py), so that is the
 floor under their chain. ``--trace`` adds one traced lockstep run of
-experiment a and prints its ticks hop by hop (nodes/bus/trace.py).
+experiment a and prints its ticks hop by hop (nodes/bus/trace.py), and its
+median tick without an update as a multiple of the round trip: the chain
+alone, without the waits for the optimiser.
 Realtime: batting three times (about 10 s of 1 kHz ticks) paced by the wall
 clock; the plant reports its tick lateness (publication time minus the
 tick's deadline) and the ticks whose command came after the deadline
@@ -182,8 +184,12 @@ def main(argv: list[str] | None = None) -> int:
             trace_dir = tmp / "trace"
             traced = launch("a", "lockstep", tmp, env=dict(os.environ, **{trace.TRACE_ENV: str(trace_dir)}))
             hops = trace.summary(trace.load(trace_dir))
+            if hops["ticks"]:
+                hops["tick_over_roundtrip"] = hops["hops_us"]["tick"]["p50"] / floor
             print(f"traced lockstep a (real-time factor {traced['real_time_factor']:.2f}); "
-                  + trace.format_summary(hops).replace("\n", "\n  "))
+                  + trace.format_summary(hops).replace("\n", "\n  ")
+                  + (f"\n  its median tick without an update: {hops['tick_over_roundtrip']:.1f}x the one-CPU round trip"
+                     if hops["ticks"] else ""))
         if not args.quick:  # the same with launch's placement and PM QoS request off: the OS decides, as before
             values = [launch("batting", "lockstep", tmp, ["--cpus", "off", "--no-hold-cpus-awake"])["real_time_factor"]
                       for _ in range(repeat)]
