@@ -35,7 +35,8 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["TRACE_ENV", "Trace", "trace_from_env", "load", "tick_hops", "summary", "format_summary", "HOPS"]
+__all__ = ["TRACE_ENV", "Trace", "trace_from_env", "load", "HOPS", "tick_hops", "gc_pauses", "summary", "late_commands",
+           "format_summary"]
 
 TRACE_ENV = "TLOC_TRACE_DIR"
 
@@ -91,18 +92,18 @@ def load(directory: Path) -> dict[str, list[list]]:
 
 
 HOPS = (
-    ("plant encodes State", "plant: building the protobuf bytes of State(k)"),
-    ("plant put State", "plant: Zenoh's put of State(k) until it returns"),
-    ("State put → firmware callback", "from the plant's put to the firmware's subscriber callback"),
-    ("firmware callback → loop", "the firmware's inbox: callback thread to the node's loop"),
-    ("firmware decodes State", "protobuf parse and checks"),
-    ("firmware step", "u = K̄·(x, 1) and the Command"),
-    ("firmware encodes Command", ""),
-    ("Command put → plant callback", "from the firmware's put to the plant's subscriber callback"),
-    ("plant callback → loop", "the plant's inbox"),
-    ("plant decodes Command", ""),
-    ("plant step", "integrate [t_k, t_k+1), bat motion, State(k+1)"),
-    ("tick", "State(k) encode to State(k+1) encode"),
+    "plant encodes State",
+    "plant put State",  # Zenoh's put, until it returns
+    "State put → firmware callback",  # from the put's start to the firmware's subscriber callback
+    "firmware callback → loop",  # the firmware's inbox
+    "firmware decodes State",
+    "firmware step",  # u = K̄·(x, 1) and the Command
+    "firmware encodes Command",
+    "Command put → plant callback",
+    "plant callback → loop",
+    "plant decodes Command",
+    "plant step",  # integrate [t_k, t_k+1), bat motion, State(k+1)
+    "tick",  # State(k)'s encode to State(k+1)'s
 )
 
 
@@ -149,7 +150,7 @@ def summary(rows: dict[str, list[list]]) -> dict:
     return {"ticks": len(plain), "update_ticks": int(updates.sum()), "gc": gc_pauses(rows),
             "hops_us": {name: {"p50": round(float(np.median(plain[:, i])), 1),
                                "p99": round(float(np.percentile(plain[:, i], 99)), 1)}
-                        for i, (name, _) in enumerate(HOPS)}}
+                        for i, name in enumerate(HOPS)}}
 
 
 def late_commands(rows: dict[str, list[list]], period_ns: int = 1_000_000) -> dict[str, int]:

@@ -26,7 +26,9 @@ Zenoh specifics, and why:
   messages per topic: what comes on a full topic is dropped and counted
   (``overflow.<topic>``), so a flood on one topic cannot grow memory without
   bound or delay the others; decoding checks the header's robot against the
-  key's and the run id. A node that needs only some messages of a
+  key's and the run id. A *deferred* topic's payloads wait outside the inbox
+  until the node asks for them (the realtime firmware's gain schedules, taken
+  in right after a Command). A node that needs only some messages of a
   1 kHz topic (launch without a recorder: the states of goal ticks) gives a *gate*:
   the callback parses the protobuf and asks the gate, and only what it
   wants (and whatever does not parse as ours) reaches the inbox, so the
