@@ -9,6 +9,7 @@ import pytest
 from nodes import firmware as F
 from nodes import optimiser as O
 from nodes import plant as P
+from nodes.bus.node import StopRequested
 from nodes.bus.transport import MemoryBus, PeerAlive, PeerLost, Received, Rejected
 from nodes.experiments import run_experiment
 from nodes.run.scenarios import plant_for, scenario
@@ -112,6 +113,36 @@ def test_firmware_safe_command_past_the_schedule_and_realtime_never_waits():
     command = out[0][1]
     assert command.gain_schedule_id == 0 and not command.torque.any()
     assert fw.health.counters["safe_commands"] == 1
+
+
+class _Scripted:
+    """A transport whose receive hands out ``events`` and then stops the loop, and whose deferred topics hold
+    ``later``, come in while the first event was being handled (deferred() has them once anything went out)."""
+
+    def __init__(self, events, later) -> None:
+        self.events, self.later, self.published = list(events), list(later), []
+
+    def receive(self, timeout):
+        if not self.events:
+            raise StopRequested("script done")
+        return self.events.pop(0)
+
+    def deferred(self):
+        later, self.later = (self.later, []) if self.published else ([], self.later)
+        return later
+
+    def publish(self, topic, message):
+        self.published.append((topic, message))
+
+
+def test_realtime_firmware_takes_in_a_schedule_after_the_command_it_came_during():
+    fw = _firmware(lockstep=False)
+    transport = _Scripted([Received("state", _state(5)), Received("state", _state(6))], [Received("gains", _schedule(0, N=10))])
+    with pytest.raises(StopRequested):
+        F.run(fw, transport, optimiser_timeout_s=1.0)
+    commands = [m for topic, m in transport.published if topic == "command"]
+    assert [(c.tick, c.gain_schedule_id) for c in commands] == [(5, 0), (6, 1)]
+    assert fw.health.counters["schedules"] == 1
 
 
 @pytest.mark.filterwarnings("ignore:overflow encountered in matmul:RuntimeWarning")  # the overflow is the point
