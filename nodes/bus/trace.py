@@ -4,9 +4,10 @@
     python -m nodes.bus.trace DIR                # median / p99 per hop of the plant → firmware → plant chain
 
 Off unless ``TLOC_TRACE_DIR`` is set when a transport is made: the transport
-then records one row per message it publishes or takes in (:meth:`Trace.add`,
-~0.3 µs) and writes them when it closes. Times are CLOCK_MONOTONIC [ns],
-one clock for every process on the host, so rows of different nodes compare.
+then records one row per message it publishes or takes in (:meth:`Trace.add`
+with its clock reads: ~1 µs) and writes them when it closes. Times are
+CLOCK_MONOTONIC [ns], one clock for every process on the host, so rows of
+different nodes compare.
 
 Rows (JSON lists):
 
