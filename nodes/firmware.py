@@ -16,8 +16,8 @@ unless the optimiser's liveliness token is gone (then it goes on with the
 last schedule, and says so on Status). Realtime: it never waits; it takes a
 schedule in right after its next Command has gone out, in the slack before
 the following State (decoding 100-200 kB took 250-330 µs of the tick CPU
-here: when a State came meanwhile, its Command came after the tick's
-deadline), and the schedule applies from the next tick it covers.
+on a loaded 2-core VM: a State that came meanwhile had its Command after the
+tick's deadline), and the schedule applies from the next tick it covers.
 
 A hit's schedule (``ends_at_impact``, a tracker's goal) is dropped at the
 first State whose impact count has risen: the goal is over, and the
