@@ -7,6 +7,7 @@ import time
 import numpy as np
 import pytest
 
+from nodes.bus.node import NodeHealth, unheard_peers_gate
 from nodes.bus.transport import BusConfig, Received, Rejected, ZenohTransport, gate_refuses
 from nodes.run.supervise import free_port
 from protocol import messages as msg
@@ -45,6 +46,22 @@ def test_gate_drops_only_well_formed_messages_it_does_not_want():
     # A NaN in a message this node never reads is not its business (the firmware, which reads every state, rejects it).
     assert gate_refuses("state", _nan_state(7), due)
     assert not gate_refuses("state", _nan_state(50), due)
+
+
+def _status(node: str) -> bytes:
+    return msg.Status(header=msg.Header(robot="gated", publisher=node, sequence=0), node=node, state=msg.NodeState.RUNNING,
+                      counters={"ticks": 5}, last_error="", sim_time_ns=0).encode()
+
+
+def test_the_unheard_peers_gate_wants_a_peers_status_until_it_is_heard_and_never_its_own():
+    health = NodeHealth("plant")
+    gate = unheard_peers_gate(health)
+    assert not gate_refuses("status", _status("firmware"), gate)
+    assert gate_refuses("status", _status("plant"), gate)
+    assert health.hear(msg.Status.decode(_status("firmware")))
+    assert gate_refuses("status", _status("firmware"), gate)
+    assert not gate_refuses("status", _status("optimiser"), gate)
+    assert not gate_refuses("status", b"\x00\xffgarbage", gate)  # the loop rejects it, and counts it
 
 
 def test_parse_ours_checks_version_and_type():
@@ -91,6 +108,40 @@ def test_a_gated_subscriber_on_a_real_session_is_woken_only_by_what_it_wants():
     finally:
         sender.close()
         receiver.close()
+
+
+def test_a_deferred_topic_waits_outside_the_inbox_until_the_node_asks_for_it():
+    port = free_port()
+    receiver = ZenohTransport(BusConfig(robot="gated", listen=(f"tcp/127.0.0.1:{port}",)), "firmware",
+                              subscribe=("state", "clock"), defer=("clock",))
+    sender = ZenohTransport(BusConfig(robot="gated", listen=(), connect=(f"tcp/127.0.0.1:{port}",)), "plant")
+    clock = msg.Clock(header=msg.Header(robot="gated", publisher="goal", sequence=0), tick=7, sim_time_ns=0)
+    try:
+        deadline = time.monotonic() + 10
+        while receiver.receive(0.05) is None and time.monotonic() < deadline:  # until the sessions have met
+            sender.publish("state", _state(1))
+        while receiver.receive(0.2) is not None:
+            pass
+        sender.publish("clock", clock)
+        sender.publish("state", _state(2))
+        events = _collect(receiver, 2, timeout_s=1.0)
+        assert [e.message.tick for e in events] == [2]  # the clock never reached the inbox
+        later, deadline = [], time.monotonic() + 5
+        while not later and time.monotonic() < deadline:
+            later = receiver.deferred()
+        assert [type(e.message) for e in later] == [msg.Clock] and later[0].message.tick == 7
+        assert receiver.deferred() == []
+    finally:
+        sender.close()
+        receiver.close()
+
+
+def test_deferred_topics_are_subscribed_and_ungated():
+    config = BusConfig(robot="gated", listen=(f"tcp/127.0.0.1:{free_port()}",))
+    with pytest.raises(ValueError, match="defer: expected ungated subscribed topics"):
+        ZenohTransport(config, "x", subscribe=("goal",), defer=("gains",))
+    with pytest.raises(ValueError, match="defer: expected ungated subscribed topics"):
+        ZenohTransport(config, "x", subscribe=("state",), gates={"state": due}, defer=("state",))
 
 
 def test_gates_only_for_subscribed_topics():

@@ -12,6 +12,7 @@ from collections import Counter
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -33,6 +34,7 @@ __all__ = [
     "IdleTimer",
     "step_loop",
     "check_finite_vector",
+    "unheard_peers_gate",
     "Heartbeat",
     "housekeeping",
     "add_spin_argument",
@@ -61,13 +63,21 @@ class NodeHealth:
         state: lifecycle state.
         counters: monotonically increasing counts (messages, rejections, waits, …).
         last_error: the latest error, "" if none.
+        cpu_since_ns: the process's CPU time (time.process_time_ns: every thread, Zenoh's included) when
+            the node began its run (:meth:`start_cpu_clock`); Status then carries ``cpu_us``, the CPU
+            spent since. None: not started.
     """
 
     node: str
     state: NodeState = NodeState.STARTING
     counters: Counter = field(default_factory=Counter)
     last_error: str = ""
+    cpu_since_ns: int | None = None
     _rejections: dict[str, list] = field(default_factory=dict, repr=False)  # topic -> [unlogged count, next log time]
+
+    def start_cpu_clock(self) -> None:
+        """From now on Status says how much CPU the process has spent (``cpu_us``): per tick, the node's cost."""
+        self.cpu_since_ns = time.process_time_ns()
 
     def hear(self, status: msg.Status) -> bool:
         """Note a peer's Status: data from it reaches this node. True the first time (worth reporting)."""
@@ -116,12 +126,27 @@ def housekeeping(health: NodeHealth, event, status: Callable[[], Output], logger
     return None
 
 
+def unheard_peers_gate(health: NodeHealth) -> Callable[[Any], bool]:
+    """A ``status`` gate (ZenohTransport ``gates``) for a node that reads peers' Status only to note that
+    it hears them (housekeeping): it wants a peer's Status until it has heard that peer, never its own.
+
+    Every Status that reaches a node's loop costs a wake-up and a decode (100-200 µs on the tick CPU in
+    the running stack); the plant and the firmware heard 13 of them in a 300-tick lockstep run, after
+    the first of each peer all for nothing. Called on Zenoh's callback thread; it only reads the counters.
+    """
+    counters, own = health.counters, health.node
+    return lambda status: status.node != own and not counters.get(f"heard_{status.node}")
+
+
 def status_message(health: NodeHealth, header: Header, sim_time_ns: int) -> msg.Status:
+    counters = {k: int(v) for k, v in health.counters.items()}
+    if health.cpu_since_ns is not None:
+        counters["cpu_us"] = (time.process_time_ns() - health.cpu_since_ns) // 1000
     return msg.Status(
         header=header,
         node=health.node,
         state=health.state,
-        counters={k: int(v) for k, v in health.counters.items()},
+        counters=counters,
         last_error=health.last_error[:1000],
         sim_time_ns=max(0, int(sim_time_ns)),
     )

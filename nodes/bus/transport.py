@@ -26,7 +26,9 @@ Zenoh specifics, and why:
   messages per topic: what comes on a full topic is dropped and counted
   (``overflow.<topic>``), so a flood on one topic cannot grow memory without
   bound or delay the others; decoding checks the header's robot against the
-  key's and the run id. A node that needs only some messages of a
+  key's and the run id. A *deferred* topic's payloads wait outside the inbox
+  until the node asks for them (the realtime firmware's gain schedules, taken
+  in right after a Command). A node that needs only some messages of a
   1 kHz topic (launch without a recorder: the states of goal ticks) gives a *gate*:
   the callback parses the protobuf and asks the gate, and only what it
   wants (and whatever does not parse as ours) reaches the inbox, so the
@@ -63,6 +65,7 @@ from typing import Any
 import zenoh
 
 from nodes.bus.addresses import default_listen
+from nodes.bus.trace import Trace, trace_from_env
 from protocol import keys
 from protocol.messages import UINT64_MAX, Header, Message, ProtocolError, header_tail
 
@@ -356,6 +359,8 @@ class Transport(abc.ABC):
             self._drop_keys[topic] = (f"foreign.{topic}", f"overflow.{topic}", f"gated.{topic}")
         self._logged_drops: dict[str, int] = {}
         self._next_drop_log = 0.0
+        self.trace: Trace | None = None
+        """Per-message put and receive times, when tracing (nodes.bus.trace); None: off."""
 
     def header(self, topic: str) -> Header:
         """The next header for a message on ``topic``: sequence numbers count per publisher and topic."""
@@ -369,7 +374,14 @@ class Transport(abc.ABC):
     def publish(self, topic: str, message: Message) -> None:
         if topic == "status" and self.counters:
             message = dataclasses.replace(message, counters={**message.counters, **self.counters})
-        self._send(topic, message.encode())
+        if self.trace is None:
+            self._send(topic, message.encode())
+        else:
+            encoding = time.monotonic_ns()
+            payload = message.encode()
+            putting = time.monotonic_ns()
+            self._send(topic, payload)
+            self.trace.add(("put", topic, _tick_of(message), encoding, putting, time.monotonic_ns()))
         self.published[topic] = self.published.get(topic, 0) + 1
 
     def _admit(self, topic: str, payload: bytes) -> bool:
@@ -390,7 +402,13 @@ class Transport(abc.ABC):
         self._taken[topic] += 1
         if self.counters and time.monotonic() >= self._next_drop_log:
             self._log_drops()
-        return _decode(topic, payload, receive_ns, robot=self.robot, run_id=self.run_id)
+        if self.trace is None:
+            return _decode(topic, payload, receive_ns, robot=self.robot, run_id=self.run_id)
+        taken = time.monotonic_ns()
+        event = _decode(topic, payload, receive_ns, robot=self.robot, run_id=self.run_id)
+        tick = _tick_of(event.message) if isinstance(event, Received) else -1
+        self.trace.add(("recv", topic, tick, receive_ns, taken, time.monotonic_ns()))
+        return event
 
     def _log_drops(self) -> None:
         """One line for what the bus dropped since the last one (at most every DROP_LOG_PERIOD_S)."""
@@ -410,6 +428,11 @@ class Transport(abc.ABC):
     def receive(self, timeout: float | None) -> Event | None:
         """The next event, or None after ``timeout`` seconds (None: wait for ever)."""
 
+    def deferred(self) -> list[Received | Rejected]:
+        """The messages of the deferred topics (ZenohTransport's ``defer``) that came since the last call,
+        decoded now; none on a transport without such topics."""
+        return []
+
     def announce(self) -> None:
         """Declare this node alive (after its warm-up, so that 'alive' means 'ready')."""
 
@@ -418,6 +441,11 @@ class Transport(abc.ABC):
 
     def close(self) -> None:
         pass
+
+
+def _tick_of(message: Message) -> int:
+    """The tick a message is about, for the trace: ``tick``, a gain schedule's ``first_tick``, else -1."""
+    return getattr(message, "tick", getattr(message, "first_tick", -1))
 
 
 def _decode(topic: str, payload: bytes, receive_ns: int, *, robot: str | None = None, run_id: int = 0) -> Received | Rejected:
@@ -463,12 +491,14 @@ class ZenohTransport(Transport):
 
     def __init__(
         self, config: BusConfig, node: str, *, subscribe: Iterable[str] = (), watch: bool = False, spin_s: float = 0.0,
-        gates: Mapping[str, Callable[[Any], bool]] | None = None, realtime: bool = False,
+        gates: Mapping[str, Callable[[Any], bool]] | None = None, realtime: bool = False, defer: Iterable[str] = (),
     ) -> None:
         """``gates``: topic -> predicate on the parsed protobuf message; well-formed messages it
         refuses are dropped and counted in ``counters["gated.<topic>"]`` (see :func:`gate_refuses`).
         ``realtime``: the 1 kHz samples are dropped, not blocked, on a congested link
-        (``protocol.keys.REALTIME_DROPPED``)."""
+        (``protocol.keys.REALTIME_DROPPED``). ``defer``: subscribed topics whose messages wait, undecoded,
+        outside the inbox until the node asks for them (:meth:`deferred`): they neither wake the loop
+        nor hold up what comes after them."""
         super().__init__(config.robot, node, config.run_id, subscribe)
         self.config = config
         self.realtime = realtime
@@ -485,15 +515,22 @@ class ZenohTransport(Transport):
                 raise ValueError(f"subscribe: expected topics from {sorted(keys.TOPIC_MESSAGES)}, got {topic!r}")
         if unknown := set(gates) - set(subscribe):
             raise ValueError(f"gates: expected gates only for subscribed topics {sorted(subscribe)}, got {sorted(unknown)}")
+        defer = frozenset(defer)
+        if unknown := defer - set(subscribe) or defer & set(gates):
+            raise ValueError(f"defer: expected ungated subscribed topics from {sorted(set(subscribe) - set(gates))}, "
+                             f"got {sorted(unknown)}")
         self.session = zenoh.open(config.zenoh_config())
         self._opened = time.monotonic()
         self._inbox: queue.SimpleQueue = queue.SimpleQueue()
+        self._later: queue.SimpleQueue = queue.SimpleQueue()  # the deferred topics' payloads
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._subscribers = []
         self._token = None
+        self.trace = trace_from_env(node)
         for topic in subscribe:
             key = f"{keys.PREFIX}/{self.robot}/status/*" if topic == "status" else self.key(topic)
-            callback = partial(self._on_gated, topic, gates[topic]) if topic in gates else partial(self._on_sample, topic)
+            callback = (partial(self._on_gated, topic, gates[topic]) if topic in gates else
+                        partial(self._on_sample, topic, self._later if topic in defer else self._inbox))
             self._subscribers.append(self.session.declare_subscriber(key, callback))
         if watch:
             self._subscribers.append(
@@ -505,10 +542,10 @@ class ZenohTransport(Transport):
 
     # Callbacks run on Zenoh's threads: copy and enqueue, nothing else.
     # Each subscription knows its topic (status/* is "status" too), so the key need not be read back.
-    def _on_sample(self, topic: str, sample: zenoh.Sample) -> None:
+    def _on_sample(self, topic: str, inbox: queue.SimpleQueue, sample: zenoh.Sample) -> None:
         payload = sample.payload.to_bytes()
         if self._admit(topic, payload):
-            self._inbox.put((topic, payload, time.monotonic_ns()))
+            inbox.put((topic, payload, time.monotonic_ns()))
 
     def _on_gated(self, topic: str, gate: Callable[[Any], bool], sample: zenoh.Sample) -> None:
         payload = sample.payload.to_bytes()
@@ -539,19 +576,24 @@ class ZenohTransport(Transport):
             return PeerAlive(node, instance) if payload == zenoh.SampleKind.PUT else PeerLost(node, instance)
         return self._event(topic_or_key, payload, stamp)
 
+    def deferred(self) -> list[Received | Rejected]:
+        events = []
+        while not self._later.empty():  # only this thread takes from it
+            events.append(self._event(*self._later.get_nowait()))
+        return events
+
     def _next(self, timeout: float | None):
-        """The next inbox item: spin briefly first (a reply in a lockstep chain is usually that close), then block."""
-        try:
-            return self._inbox.get_nowait()
-        except queue.Empty:
-            if timeout == 0:
-                return None
-        spin_until = time.perf_counter() + self.spin_s
-        while time.perf_counter() < spin_until:
-            try:
-                return self._inbox.get_nowait()
-            except queue.Empty:
-                pass
+        """The next inbox item, or None after ``timeout``: with --spin-us, spin briefly first (a reply in a
+        lockstep chain is usually that close), then block. Without, one call that returns at once when
+        something is waiting (the lockstep chain's usual wait raised and caught queue.Empty first: ~1 µs)."""
+        if self.spin_s:
+            spin_until = time.perf_counter() + self.spin_s
+            while time.perf_counter() < spin_until:
+                try:
+                    return self._inbox.get_nowait()
+                except queue.Empty:
+                    if timeout == 0:
+                        return None
         try:
             return self._inbox.get(timeout=timeout)
         except queue.Empty:
@@ -587,6 +629,8 @@ class ZenohTransport(Transport):
                 pub.undeclare()
         finally:
             self.session.close()
+            if self.trace is not None:
+                self.trace.write()
 
 
 @dataclass
