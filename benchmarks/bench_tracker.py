@@ -24,6 +24,7 @@ import argparse
 import json
 import sys
 import time
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -69,12 +70,12 @@ def bench(throws: int, seed: int, repeat: int) -> dict[str, object]:
         state = TrackerState()
         for k in range(frames + 1):
             frame = camera_frame(world.camera, truth[k, :3], time_s=k * dt, ball_id=ball_id, rng=rng)
-            _, t_filter = _timed(lambda: tracker_update(state.track, frame, world=world), repeat)
-            (state, _, hit), t_frame = _timed(lambda: tracker_step(state, frame, target_m=throw.target_m, world=world,
+            _, t_filter = _timed(partial(tracker_update, state.track, frame, world=world), repeat)
+            (state, _, hit), t_frame = _timed(partial(tracker_step, state, frame, target_m=throw.target_m, world=world,
                                                                    robot=robot, model=model), repeat)
             if hit is None:
                 continue
-            cold, t_cold = _timed(lambda: inverse_rebound(state.track.state, state.track.time_s, throw.target_m,
+            cold, t_cold = _timed(partial(inverse_rebound, state.track.state, state.track.time_s, throw.target_m,
                                                           world=world, robot=robot, model=model), repeat)
             samples["filter"].append(t_filter)  # (wall, CPU) pairs
             samples["rebound_cold"].append(t_cold)

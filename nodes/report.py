@@ -141,7 +141,7 @@ def figure(rec: Recording, keys: Sequence[str]) -> plt.Figure:
     fig, axes = plt.subplots(len(keys) + 1, 1, figsize=(7.5, 1.9 * len(keys) + 1.5), squeeze=False,
                              gridspec_kw={"height_ratios": [1.0] * len(keys) + [0.45]}, layout="constrained")
     panels = axes[:-1, 0]
-    for ax, key in zip(panels, keys):
+    for ax, key in zip(panels, keys, strict=True):
         ax.sharex(panels[0])
         _plot_panel(ax, rec, key)
     for ax in panels[:-1]:
@@ -180,7 +180,7 @@ def refinements_figure(rows: Sequence[CatchRow]) -> plt.Figure:
         axes[2].plot(t, T_ms, ".-", color="k", linewidth=1.0, markersize=3)
         axes[2].annotate(f"ball {row.throw.ball_id}: last T = {row.planned_T_s:.3f} s", (t[0], T_ms[0]), fontsize=7,
                          xytext=(0, 4), textcoords="offset points")
-    for ax, label in zip(axes, ("goal p [m]", "goal v [m/s]", "T − last T [ms]")):
+    for ax, label in zip(axes, ("goal p [m]", "goal v [m/s]", "T − last T [ms]"), strict=True):
         ax.set_ylabel(label, fontsize=8)
         ax.grid(True, linewidth=0.3)
     axes[0].legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=7, borderaxespad=0)
@@ -194,7 +194,7 @@ def ball_path_figure(rec: Recording, rows: Sequence[CatchRow]) -> plt.Figure:
     hit (red) to its landing point (red cross), each target (gold star), the bat centre's path (orange)."""
     fig, axes = plt.subplots(1, 2, figsize=(10.0, 4.5), layout="constrained")
     seen = np.array([f.position for f in rec.observations if f.seen]).reshape(-1, 3)
-    for ax, (i, j), name in zip(axes, ((0, 2), (0, 1)), ("side", "top")):
+    for ax, (i, j), name in zip(axes, ((0, 2), (0, 1)), ("side", "top"), strict=True):
         ax.plot(rec.bat_position_m[:, i], rec.bat_position_m[:, j], color="tab:orange", linewidth=0.8,
                 label="bat centre")
         ax.plot(seen[:, i], seen[:, j], ".", color="0.55", markersize=3, label="measured ball")
@@ -279,7 +279,7 @@ def timing_table(rec: Recording) -> list[str]:
     timing = rec.timing_ms
     lines = [f"{timing.shape[0]} updates with a policy.", "", "| part | median [ms] | max [ms] |", "|---|---:|---:|"]
     if timing.size:
-        for name, column in zip(TIMING_FIELDS, timing.T):
+        for name, column in zip(TIMING_FIELDS, timing.T, strict=True):
             lines.append(f"| {name.removesuffix('_ms')} | {np.median(column):.3f} | {column.max():.3f} |")
     return lines
 

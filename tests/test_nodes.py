@@ -53,8 +53,8 @@ def test_batting_reaches_every_goal():
     assert len(sc.goals) >= 8 and len(stack.states_at) == len(sc.goals)
     robot = sc.params.robot
     reached = [stack.states_at[tick] for tick in sc.goal_ticks()]
-    assert_batting_goals([np.linalg.norm(f_kin(robot, x[:3]) - g.p_m) for g, x in zip(sc.goals, reached)],
-                         [np.linalg.norm(f_vel(robot, x[:3], x[3:6]) - g.v_mps) for g, x in zip(sc.goals, reached)])
+    assert_batting_goals([np.linalg.norm(f_kin(robot, x[:3]) - g.p_m) for g, x in zip(sc.goals, reached, strict=True)],
+                         [np.linalg.norm(f_vel(robot, x[:3], x[3:6]) - g.v_mps) for g, x in zip(sc.goals, reached, strict=True)])
     rests = sc.goals[1::2]
     assert all(g.v_mps == (0.0, 0.0, 0.0) and g.p_m == (0.0, 0.0, 1.9) for g in rests)
 

@@ -47,7 +47,7 @@ def test_robot_matches_reference(params):
     np.testing.assert_array_equal(r.damping_nms_per_rad, [REFERENCE["D"]] * 3)
     # B = n_G^2 B_motor (Eq. 6) to the table's rounding.
     assert r.gear_ratio**2 * r.motor_rotor_inertia_kgm2 == pytest.approx(REFERENCE["B"], rel=1e-4)
-    for body, (name, mass, com, inertia) in zip(r.bodies, REFERENCE["bodies"]):
+    for body, (name, mass, com, inertia) in zip(r.bodies, REFERENCE["bodies"], strict=True):
         assert body.name == name and body.mass_kg == mass
         np.testing.assert_array_equal(body.com_m, com)
         np.testing.assert_array_equal(body.inertia_com_kgm2, inertia)

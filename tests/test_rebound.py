@@ -144,7 +144,7 @@ def test_bat_velocity_is_the_smallest_tangent_one():
 
 
 def test_round_trip_the_impact_returns_the_ball_to_the_target(intercepts, robot, model):
-    for s0, hit in zip(PLAYABLE, intercepts):
+    for s0, hit in zip(PLAYABLE, intercepts, strict=True):
         assert hit.playable, hit.reason
         target = np.array(s0[:3])
         # Geometry: p on the workspace sphere, the ball touching the bat, v tangent, n ∥ v_out − v_in.
@@ -170,7 +170,7 @@ def test_round_trip_the_impact_returns_the_ball_to_the_target(intercepts, robot,
 
 
 def test_T_is_the_first_intersection(intercepts, robot):
-    for s0, hit in zip(PLAYABLE, intercepts):
+    for s0, hit in zip(PLAYABLE, intercepts, strict=True):
         t = np.linspace(0.0, hit.T_s, 4001)[:-1]
         b = _twin_flight(np.array(s0), hit.T_s, t_eval=t).y[:3].T
         assert np.all(np.linalg.norm(b - RHO * hit.n - robot.pivot_m, axis=1) > 0.9)
@@ -178,7 +178,7 @@ def test_T_is_the_first_intersection(intercepts, robot):
 
 def test_the_fixed_point_is_one(intercepts, robot, model):
     """At the answer, the lowest-speed arc from b(T) gives n again, and n gives T again."""
-    for s0, hit in zip(PLAYABLE, intercepts):
+    for s0, hit in zip(PLAYABLE, intercepts, strict=True):
         arc = lowest_speed_arc(BALL, hit.ball_m, np.array(s0[:3]))
         delta = arc.velocity_mps - hit.ball_velocity_in_mps
         np.testing.assert_allclose(delta / np.linalg.norm(delta), hit.n, atol=1e-6)
@@ -190,7 +190,7 @@ def test_the_fixed_point_is_one(intercepts, robot, model):
 
 def test_warm_start_from_the_previous_intercept(intercepts, robot, model):
     """The same flight 50 ms later: from the previous frame's n and arc one turn confirms the same hit."""
-    for s0, hit in zip(PLAYABLE, intercepts):
+    for s0, hit in zip(PLAYABLE, intercepts, strict=True):
         later = _twin_flight(np.array(s0), 0.05).y[:, -1]
         cold = inverse_rebound(later, 0.05, np.array(s0[:3]), world=WORLD, robot=robot, model=model)
         warm = inverse_rebound(later, 0.05, np.array(s0[:3]), world=WORLD, robot=robot, model=model, previous=hit)
@@ -200,7 +200,7 @@ def test_warm_start_from_the_previous_intercept(intercepts, robot, model):
 
 
 def test_a_warm_start_from_another_throws_intercept_finds_the_same_hit(intercepts, robot, model):
-    for s0, hit in zip(PLAYABLE, intercepts):
+    for s0, hit in zip(PLAYABLE, intercepts, strict=True):
         for other in intercepts:
             again = inverse_rebound(np.array(s0), 0.0, np.array(s0[:3]), world=WORLD, robot=robot, model=model,
                                     previous=other)
@@ -209,7 +209,7 @@ def test_a_warm_start_from_another_throws_intercept_finds_the_same_hit(intercept
 
 def test_a_late_estimate_inside_the_reach_shell_finds_the_same_hit(intercepts, robot, model):
     """A frame after the ball entered the reach shell but before T: the cold start seeds from where it is."""
-    for s0, hit in zip(PLAYABLE, intercepts):
+    for s0, hit in zip(PLAYABLE, intercepts, strict=True):
         path = flight_path(BALL, np.array(s0), 1e-3, round(hit.T_s / 1e-3))
         inside = np.flatnonzero(np.linalg.norm(path[:, :3] - robot.pivot_m, axis=1) < 0.9 + RHO)
         late = int(inside[0]) + (round(hit.T_s / 1e-3) - int(inside[0])) // 2

@@ -76,7 +76,7 @@ def test_layout_bytes_sequences_and_times(tmp_path):
     assert len(decoded) == len(samples)
     expected_publish = {"state": 3_000_000, "command": 3_000_000, "gains": 50_000_000, "status/plant": 42_000_000,
                         "goal": 1_004}  # a goal has no sim time: its log time
-    for (key, message), (topic, record, proto) in zip(samples, decoded):
+    for (key, message), (topic, record, proto) in zip(samples, decoded, strict=True):
         assert topic == key
         assert record.data == message.encode(), f"{key}: expected the bytes as published"
         assert record.publish_time == expected_publish[topic_suffix(key)], f"{key}: publish_time {record.publish_time}"
@@ -257,7 +257,7 @@ def test_sigkill_leaves_a_file_that_reads_up_to_the_last_flushed_chunk(tmp_path)
     with path.open("rb") as f:  # mcap's own streaming reader, too, reads what is there before the missing end
         streamed = []
         try:
-            for _, channel, message in NonSeekingReader(f).iter_messages(topics=[keys.state(robot)], log_time_order=False):
+            for _, _channel, message in NonSeekingReader(f).iter_messages(topics=[keys.state(robot)], log_time_order=False):
                 streamed.append(message.data)
         except EndOfFile:
             pass

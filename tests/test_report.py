@@ -278,7 +278,7 @@ def test_report_ball_figures_show_the_revisions_and_the_landing_point(catch_file
     fig = refinements_figure(rows)
     estimates = [e for e in decoded("ball", run_catch()) if e.goal_id]
     for ball_id, (p_line, v_line, T_line) in zip((1, 2), zip(fig.axes[0].lines[0::3], fig.axes[1].lines[0::3],
-                                                             fig.axes[2].lines)):
+                                                             fig.axes[2].lines, strict=True), strict=True):
         mine = [e for e in estimates if e.ball_id == ball_id]
         np.testing.assert_allclose(p_line.get_xdata(), [e.tick * 1e-3 for e in mine])
         np.testing.assert_allclose(p_line.get_ydata(), [e.hit_position[0] for e in mine])
@@ -290,7 +290,7 @@ def test_report_ball_figures_show_the_revisions_and_the_landing_point(catch_file
     crosses = [line for line in side.lines if line.get_marker() == "x"]
     ground = default_ball_world().ball.landing_height_m
     assert [line.get_ydata()[0] for line in crosses] == [pytest.approx(ground, abs=1e-12)] * 2
-    for line, row, launched_result in zip(crosses, rows, _launch_results()):
+    for line, row, launched_result in zip(crosses, rows, _launch_results(), strict=True):
         assert (line.get_xdata()[0], line.get_ydata()[0]) == (row.landing_point_m[0], row.landing_point_m[2])
         # The flight ending there comes as close to the target as launch's (the game's) landing error says.
         assert row.landing_error_m == pytest.approx(launched_result.landing_error_m, rel=0, abs=1e-9)

@@ -2,6 +2,7 @@
 the two-point initialisation's covariance, misses, and the track management (new ball, gate, gap, rejections)."""
 
 import dataclasses
+import itertools
 
 import numpy as np
 import pytest
@@ -202,7 +203,7 @@ def test_tracker_step_is_the_filter_then_the_warm_started_inverse_rebound(genera
     steps = _step_through(generated, robot, model, frames)
     assert steps[0][2] is None and steps[0][0].intercept is None  # one measurement: no state yet
     previous = None
-    for state, outcome, hit in steps[1:]:
+    for state, _outcome, hit in steps[1:]:
         assert hit is state.intercept
         again = inverse_rebound(state.track.state, state.track.time_s, generated.throw.target_m, world=WORLD,
                                 robot=robot, model=model, previous=previous)
@@ -230,7 +231,7 @@ def test_tracker_step_takes_the_effective_mass_at_the_forecast(generated, robot,
     schedule = GainSchedule(0, 0, np.zeros((1500, 3, 13)), forecast)
     steps = _step_through(generated, robot, model, 10, forecast=schedule, tick_s=1e-3)
     checked = 0
-    for (before, _, _), (_, _, hit) in zip(steps[1:], steps[2:]):
+    for (before, _, _), (_, _, hit) in itertools.pairwise(steps[1:]):
         if not hit.playable or not before.intercept.playable:
             continue
         q = forecast[round(before.intercept.T_s / 1e-3), :3]

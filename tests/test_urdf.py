@@ -79,7 +79,7 @@ def _lopsided(robot):
     the pivot off the axes, a different gravity, so that a swapped axis or a dropped offset shows."""
     bodies = tuple(Body(b.name, b.mass_kg * (1 + 0.1 * i), com, b.inertia_com_kgm2 * (1 + 0.2 * i))
                    for i, (b, com) in enumerate(zip(robot.bodies, [(0.01, -0.02, 0.03), (-0.03, 0.02, 0.01),
-                                                                   (0.05, -0.04, 0.7)])))
+                                                                   (0.05, -0.04, 0.7)], strict=True)))
     return robot.replace(bodies=bodies, bat_offset_m=[0.12, -0.2, 0.85], pivot_m=[0.1, -0.05, 1.1],
                          gravity_mps2=9.7)
 
@@ -96,7 +96,7 @@ def case(request, robot, pin):
 def _pin_q(model, q):
     """tloc's q as Pinocchio's configuration: a continuous joint is (cos q_i, sin q_i)."""
     out = np.empty(model.nq)
-    for joint, angle in zip(model.joints[1:], q):
+    for joint, angle in zip(model.joints[1:], q, strict=True):
         assert joint.nq == 2 and joint.nv == 1
         out[joint.idx_q:joint.idx_q + 2] = np.cos(angle), np.sin(angle)
     return out

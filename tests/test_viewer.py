@@ -9,6 +9,7 @@ files read back with ``rerun.chunk.RrdReader`` (rerun-sdk 0.41 has no
 
 from __future__ import annotations
 
+import itertools
 import os
 import signal
 import subprocess
@@ -91,7 +92,7 @@ def column(chunks: list, name: str) -> list:
         values = batch.column(name)
         if pa.types.is_duration(values.type):
             values = values.cast(pa.int64())  # exact ns, as in the messages
-        pairs += zip(batch.column("sim_time").cast(pa.int64()).to_pylist(), values.to_pylist())
+        pairs += zip(batch.column("sim_time").cast(pa.int64()).to_pylist(), values.to_pylist(), strict=True)
     return [value for _, value in sorted(pairs, key=lambda pair: pair[0])]
 
 
@@ -163,7 +164,7 @@ def test_robot_is_drawn_from_its_urdf_and_moves_with_q(robot, rng, tmp_path):
         assert [r[0] for r in rows] == tick.tolist()
     assert {rows[0][1] for rows in moving.values()} == {"doggy/base", "doggy/hip", "doggy/yoke"}
     chained = np.array([a[2] @ b[2] @ c[2] @ bat_centre for a, b, c in zip(
-        moving["doggy/hip"], moving["doggy/yoke"], moving["doggy/bat"])])
+        moving["doggy/hip"], moving["doggy/yoke"], moving["doggy/bat"], strict=True)])
     # The .rrd holds float32: measured at most 9e-8 m off over a lever arm of about 1 m.
     np.testing.assert_allclose(chained[:, :3, 3], f_kin(robot, q), rtol=0, atol=3e-7)
 
@@ -185,7 +186,7 @@ def test_bat_path_cut_into_flushes_is_the_file_views_path(rng, cut):
     first = rl.path_segments(tick[:cut], ns[:cut], position[:cut])
     second = rl.path_segments(tick[cut:], ns[cut:], position[cut:], start_m=position[cut - 1])
     for segments in (whole, first[2] + second[2]):
-        for before, after in zip(segments, segments[1:]):
+        for before, after in itertools.pairwise(segments):
             np.testing.assert_array_equal(after[0], before[-1])
         np.testing.assert_array_equal(segments[0][0], position[0])
         np.testing.assert_array_equal(segments[-1][-1], position[-1])
@@ -221,14 +222,14 @@ def test_goal_lanes_mark_every_T_when_goals_arrive_one_by_one(tmp_path):
     for chunk in chunks["/events/aim"]:
         batch = chunk.to_record_batch()
         rows = zip(batch.column("rerun.controls.RowId").to_pylist(),
-                   batch.column("sim_time").cast(pa.int64()).to_pylist(), batch.column("StateChange:state").to_pylist())
+                   batch.column("sim_time").cast(pa.int64()).to_pylist(), batch.column("StateChange:state").to_pylist(), strict=True)
         for _, t, state in sorted(rows):  # row ids grow in logging order
             latest[t] = state
     assert latest == {0: ["goal 1, T = 0.400 s"], times_ns[0]: ["goal 2, T = 0.900 s"],
                       times_ns[1]: ["goal 3, T = 1.300 s"], times_ns[2]: [None]}
     assert _rows(chunks["/events/reached"], "StateChange:state") == [
         (t, [f"|Δp| {i + 1}.00 mm, |Δv| {i + 4}.00 mm/s, goal {i + 1}"]) for i, t in enumerate(times_ns)]
-    desired = [(t, np.linalg.norm(g.velocity)) for t, g in zip(times_ns, goals)]
+    desired = [(t, np.linalg.norm(g.velocity)) for t, g in zip(times_ns, goals, strict=True)]
     assert _rows(chunks["/plots/bat_speed/goal"], "Scalars:scalars") == [(t, [v]) for t, v in desired]
 
 
@@ -299,7 +300,7 @@ def assert_a_user_sees_the_run(rrd: Path, status_nodes: tuple[str, ...]) -> None
     assert [t for t, _ in _rows(chunks["/world/forecast/beads"], "Points3D:positions")] == updates
 
     segments = [np.array(strip) for _, [strip] in _rows(chunks["/world/bat_path"], "LineStrips3D:strips")]
-    for before, after in zip(segments, segments[1:]):
+    for before, after in itertools.pairwise(segments):
         np.testing.assert_array_equal(after[0], before[-1])  # joined: no gap between segments
     path = np.concatenate(segments)
     every_5ms = np.array([s.bat_position for s in decoded("state") if s.tick % 5 == 0])
@@ -319,7 +320,7 @@ def _rows(chunks: list, name: str) -> list[tuple[int, object]]:
     pairs = []
     for chunk in chunks:
         batch = chunk.to_record_batch()
-        pairs += zip(batch.column("sim_time").cast(pa.int64()).to_pylist(), batch.column(name).to_pylist())
+        pairs += zip(batch.column("sim_time").cast(pa.int64()).to_pylist(), batch.column(name).to_pylist(), strict=True)
     return sorted(pairs, key=lambda pair: pair[0])
 
 
@@ -513,7 +514,7 @@ def assert_a_user_sees_the_ball_game(rrd: Path, records) -> None:
     predicted = _rows(chunks["/world/ball/prediction"], "LineStrips3D:strips")
     assert [t for t, _ in predicted] == [e.tick * TICK_NS for e in tracked]
     ends = []
-    for (_, [strip]), e in zip(predicted, tracked):
+    for (_, [strip]), e in zip(predicted, tracked, strict=True):
         np.testing.assert_allclose(strip[0], e.state[:3], atol=1e-6)
         if e.playable:
             ends.append(np.linalg.norm(np.array(strip[-1]) - _flown(e.state, (e.hit_time_ns - e.tick * TICK_NS) * 1e-9)))
@@ -549,7 +550,7 @@ def assert_a_user_sees_the_ball_game(rrd: Path, records) -> None:
     assert [t for t, _ in flights] == [t for t, _ in landings] == [m.contact_time_ns for m in impacts]
     assert len(impacts) == len(throws) == 2
     for m, (_, [flight]), (_, [landing]), (_, [label]), result in zip(impacts, flights, landings, landing_labels,
-                                                                       expected):
+                                                                       expected, strict=True):
         np.testing.assert_allclose(flight[0], m.ball_position, atol=1e-6)
         twin = _flown(np.concatenate([m.ball_position, m.ball_velocity_after]), 5.0, until_ground=True)
         # Linear interpolation between 1 ms samples: measured 3.4e-7 and 6.8e-7 m (float64), and float32.

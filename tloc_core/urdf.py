@@ -156,7 +156,7 @@ def urdf_text(robot: Robot) -> str:
            radius=STAND_RADIUS_M, length=pivot[2])
 
     parent = BASE_LINK
-    for i, (body, name, axis) in enumerate(zip(robot.bodies, JOINT_NAMES, JOINT_AXES)):
+    for i, (body, name, axis) in enumerate(zip(robot.bodies, JOINT_NAMES, JOINT_AXES, strict=True)):
         link = ET.SubElement(root, "link", name=body.name)
         _inertial(link, body)
         _joint(root, name, "continuous", parent, body.name, pivot if i == 0 else np.zeros(3), axis)

@@ -169,7 +169,7 @@ class RunMonitor:
             reasons += self._plant_failures() + self._optimiser_failures()
         reasons += self._recorder_failures()
         missing = [f"{i} (T = {g.hit_time_s:.3f} s)" for i, (g, tick) in
-                   enumerate(zip(self.scenario.goals, self.goal_ticks), start=1) if tick not in self.states_at_goals]
+                   enumerate(zip(self.scenario.goals, self.goal_ticks, strict=True), start=1) if tick not in self.states_at_goals]
         if missing:
             reasons.append(f"goal{'s' if len(missing) > 1 else ''} {', '.join(missing)} not reached: no State at T "
                            f"(the plant got to tick {self.last_tick} of {self.end_tick})")

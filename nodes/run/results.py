@@ -21,7 +21,7 @@ __all__ = ["goal_results", "format_results", "report"]
 
 def goal_results(mon: RunMonitor) -> list[dict[str, Any]]:
     out = []
-    for g, tick in zip(mon.scenario.goals, mon.goal_ticks):
+    for g, tick in zip(mon.scenario.goals, mon.goal_ticks, strict=True):
         s = mon.states_at_goals.get(tick)
         row: dict[str, Any] = {"hit_time_s": g.hit_time_s, "tick": tick, "desired_position_m": list(g.p_m),
                                "desired_velocity_mps": list(g.v_mps)}

@@ -242,7 +242,7 @@ def _log_series_styles(rec: rr.RecordingStream) -> None:
             static=True)
     rec.log("plots/bat_speed/goal", rr.SeriesPoints(colors=GOAL_COLOUR, names="desired |v| at T", markers="Diamond",
                                                     marker_sizes=5.0), static=True)
-    colours, markers, _ = zip(*(TIMING_STYLE[name] for name in TIMING_FIELDS))
+    colours, markers, _ = zip(*(TIMING_STYLE[name] for name in TIMING_FIELDS), strict=True)
     rec.log("plots/optimiser", rr.SeriesPoints(names=[name.removesuffix("_ms") for name in TIMING_FIELDS],
                                                colors=colours, markers=markers, marker_sizes=3.0), static=True)
 
@@ -509,7 +509,7 @@ def log_impacts(rec: rr.RecordingStream, ball: Ball, impacts: Iterable[msg.Impac
     rec.send_columns("world/ball/after_hit", indexes=index, columns=rr.LineStrips3D.columns(
         strips=paths, radii=np.full(n, PATH_RADIUS_M), colors=_colours(AFTER_HIT_COLOUR, n)))
     labels = [f"ball {m.ball_id} lands {closest_approach_m(path, targets_m[m.ball_id]) * 100:.1f} cm from its "
-              "target" if m.ball_id in targets_m else f"ball {m.ball_id} lands" for m, path in zip(impacts, paths)]
+              "target" if m.ball_id in targets_m else f"ball {m.ball_id} lands" for m, path in zip(impacts, paths, strict=True)]
     rec.send_columns("world/ball/landing", indexes=index, columns=rr.Points3D.columns(
         positions=np.array([path[-1] for path in paths]), radii=np.full(n, 0.03),
         colors=_colours(AFTER_HIT_COLOUR, n), labels=labels, show_labels=np.full(n, True)))
