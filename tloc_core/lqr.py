@@ -59,14 +59,15 @@ _TAYLOR_THETAS = (0.05016187769488725, 0.30608499749137436, 0.8147526971970065)
 # --------------------------------------------------------------------------- #
 
 
-def _as_float_array(name: str, value, ndim_expected: tuple[int, ...], shape_text: str) -> np.ndarray:
+def _as_float_array(name: str, value, ndim_expected: tuple[int, ...], shape_text: str,
+                    check_finite: bool = True) -> np.ndarray:
     arr = np.asarray(value)
     if arr.dtype.kind not in "iuf":
         raise ValueError(f"{name} must be a real float array of shape {shape_text}, got dtype {arr.dtype}")
     if arr.ndim not in ndim_expected:
         raise ValueError(f"{name} must have shape {shape_text}, got {arr.shape}")
     arr = np.ascontiguousarray(arr, dtype=np.float64)
-    if not all_finite(arr):
+    if check_finite and not all_finite(arr):
         idx = tuple(int(i) for i in np.argwhere(~np.isfinite(arr))[0])
         raise ValueError(f"{name} must be finite, got {arr[idx]} at index {idx}")
     return arr
@@ -77,9 +78,9 @@ def _check_shape(name: str, arr: np.ndarray, expected: tuple[int, ...], shape_te
         raise ValueError(f"{name} must have shape {shape_text} = {expected}, got {arr.shape}")
 
 
-def _per_step(name: str, value, N: int, size: int, letter: str) -> np.ndarray:
+def _per_step(name: str, value, N: int, size: int, letter: str, check_finite: bool) -> np.ndarray:
     """A cost matrix given per step, (N, size, size), or once for all steps, (size, size) -> (1, size, size)."""
-    arr = _as_float_array(name, value, (2, 3), f"(N, {letter}, {letter}) or ({letter}, {letter})")
+    arr = _as_float_array(name, value, (2, 3), f"(N, {letter}, {letter}) or ({letter}, {letter})", check_finite)
     if arr.ndim == 2:
         _check_shape(name, arr, (size, size), f"({letter}, {letter})")
         return arr[None]
@@ -87,9 +88,9 @@ def _per_step(name: str, value, N: int, size: int, letter: str) -> np.ndarray:
     return arr
 
 
-def _validate_continuous(A_bar, B_bar, dt) -> tuple[np.ndarray, np.ndarray, float]:
-    A_bar = _as_float_array("A_bar", A_bar, (3,), "(N, n, n)")
-    B_bar = _as_float_array("B_bar", B_bar, (3,), "(N, n, m)")
+def _validate_continuous(A_bar, B_bar, dt, check_finite: bool) -> tuple[np.ndarray, np.ndarray, float]:
+    A_bar = _as_float_array("A_bar", A_bar, (3,), "(N, n, n)", check_finite)
+    B_bar = _as_float_array("B_bar", B_bar, (3,), "(N, n, m)", check_finite)
     N, n, n2 = A_bar.shape
     if n != n2 or n < 1:
         raise ValueError(f"A_bar must have shape (N, n, n) with n >= 1, got {A_bar.shape}")
@@ -366,7 +367,9 @@ def _zoh_kernel(A_bar, B_bar, dt, thetas, A_d, B_d) -> int:
     return -1
 
 
-def discretise_zoh(A_bar: np.ndarray, B_bar: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+def discretise_zoh(
+    A_bar: np.ndarray, B_bar: np.ndarray, dt: float, *, check_finite: bool = True
+) -> tuple[np.ndarray, np.ndarray]:
     """Exact zero-order-hold discretisation of the augmented affine system (Eq. 36-37).
 
     The firmware holds u constant over each sample, so the exact discrete system is
@@ -376,6 +379,9 @@ def discretise_zoh(A_bar: np.ndarray, B_bar: np.ndarray, dt: float) -> tuple[np.
         A_bar: (N, n, n) continuous Ā_k = [[A_k, c_k], [0, 0]]; last row must be zero.
         B_bar: (N, n, m) continuous B̄_k = [[B_k], [0]]; last row must be zero.
         dt: sample time T_s > 0.
+        check_finite: check that the inputs are finite (the default). The
+            optimiser turns it off for arrays its own kernels built from
+            checked inputs: the check is a pass over every (N, n, n) array.
 
     Returns:
         A_d: (N, n, n) = [[exp(A dt), Γ_c], [0, 1]], last row exactly (0, …, 0, 1).
@@ -398,7 +404,7 @@ def discretise_zoh(A_bar: np.ndarray, B_bar: np.ndarray, dt: float) -> tuple[np.
             A_bar or B_bar, dt not positive and finite, or ‖A dt‖ so large that
             the powers overflow.
     """
-    A_bar, B_bar, dt = _validate_continuous(A_bar, B_bar, dt)
+    A_bar, B_bar, dt = _validate_continuous(A_bar, B_bar, dt, check_finite)
     N, n, m = B_bar.shape
     A_d = np.empty((N, n, n))
     B_d = np.empty((N, n, m))
@@ -415,7 +421,9 @@ def discretise_zoh(A_bar: np.ndarray, B_bar: np.ndarray, dt: float) -> tuple[np.
     return A_d, B_d
 
 
-def discretise_euler(A_bar: np.ndarray, B_bar: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+def discretise_euler(
+    A_bar: np.ndarray, B_bar: np.ndarray, dt: float, *, check_finite: bool = True
+) -> tuple[np.ndarray, np.ndarray]:
     """First-order (explicit Euler) discretisation, the paper's Eq. 38.
 
     ``[[A_d, B_d], [0, I]] = I + [[Ā, B̄], [0, 0]] dt``, i.e. A_d = I + Ā dt, B_d = B̄ dt.
@@ -424,12 +432,15 @@ def discretise_euler(A_bar: np.ndarray, B_bar: np.ndarray, dt: float) -> tuple[n
         A_bar: (N, n, n) continuous Ā_k; last row must be zero.
         B_bar: (N, n, m) continuous B̄_k; last row must be zero.
         dt: sample time T_s > 0.
+        check_finite: check that the inputs are finite (the default). The
+            optimiser turns it off for arrays its own kernels built from
+            checked inputs: the check is a pass over every (N, n, n) array.
 
     Returns:
         A_d: (N, n, n), last row exactly (0, …, 0, 1).
         B_d: (N, n, m), last row exactly 0.
     """
-    A_bar, B_bar, dt = _validate_continuous(A_bar, B_bar, dt)
+    A_bar, B_bar, dt = _validate_continuous(A_bar, B_bar, dt, check_finite)
     n = A_bar.shape[1]
     A_d = A_bar * dt
     A_d += np.eye(n)  # broadcasts over time; one allocation in total
@@ -560,6 +571,7 @@ def dplqr_affine(
     Q_f: np.ndarray,
     *,
     S: np.ndarray | None = None,
+    check_finite: bool = True,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Finite-horizon time-varying LQR by backward dynamic programming (dplqrAffine, Eq. 39-41).
 
@@ -577,6 +589,11 @@ def dplqr_affine(
         R: (N, m, m) or (m, m) (broadcast over time) input cost, symmetric positive definite.
         Q_f: (n, n) final cost, symmetric PSD.
         S: (N, m, n) cross term, or None for zero.
+        check_finite: check that A, B, Q and S are finite (the default; R and
+            Q_f are always checked). The optimiser turns it off for arrays its
+            own kernels built from checked inputs: the check is a pass over
+            every (N, n, n) array. Unchecked non-finite input gives non-finite
+            gains or cost-to-go, or an H_k reported as not positive definite.
 
     Returns:
         K: (N, m, n) feedback gains, u_k = K_k x̄_k (Eq. 41).
@@ -588,22 +605,22 @@ def dplqr_affine(
             or R_k + B_kᵀP_{k+1}B_k not positive definite (non-convex problem,
             e.g. an indefinite Q).
     """
-    A = _as_float_array("A", A, (3,), "(N, n, n)")
+    A = _as_float_array("A", A, (3,), "(N, n, n)", check_finite)
     N, n, n2 = A.shape
     if n != n2 or n < 1:
         raise ValueError(f"A must have shape (N, n, n) with n >= 1, got {A.shape}")
-    B = _as_float_array("B", B, (3,), "(N, n, m)")
+    B = _as_float_array("B", B, (3,), "(N, n, m)", check_finite)
     if B.shape[:2] != (N, n):
         raise ValueError(f"B must have shape (N, n, m) = ({N}, {n}, m) to match A, got {B.shape}")
     m = B.shape[2]
-    Q = _per_step("Q", Q, N, n, "n")
-    R = _per_step("R", R, N, m, "m")
+    Q = _per_step("Q", Q, N, n, "n", check_finite)
+    R = _per_step("R", R, N, m, "m", True)
     Q_f = _as_float_array("Q_f", Q_f, (2,), "(n, n)")
     _check_shape("Q_f", Q_f, (n, n), "(n, n)")
     if S is None:
         S = np.zeros((0, m, n))
     else:
-        S = _as_float_array("S", S, (3,), "(N, m, n)")
+        S = _as_float_array("S", S, (3,), "(N, m, n)", check_finite)
         _check_shape("S", S, (N, m, n), "(N, m, n)")
 
     bad = _first_non_pd(R)

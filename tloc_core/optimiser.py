@@ -427,7 +427,10 @@ class Optimiser:
         if plan is None or not (plan.first_tick <= first_tick < plan.end_tick):
             return self.initial_guess(self.robot, self.model, x_first, goal.p_m, goal.v_mps, N)
         j = first_tick - plan.first_tick
-        steps = j + _retimed(plan.N - j, N)
+        if plan.N - j == N:  # T did not move: the remaining gains as they are (a view, not a copy)
+            steps = slice(j, j + N)
+        else:
+            steps = j + _retimed(plan.N - j, N)
         gains = plan.gains[steps]
         if self.settings.forecast == "linear":
             xs, us = np.empty((N + 1, 12)), np.empty((N, 3))
@@ -442,13 +445,16 @@ class Optimiser:
         # Eq. 20-24: the model is f_dyn(x, u + d̂); d̂ only shifts the affine term.
         A_bar, B_bar = augmented_models(self.model, x_star[:-1], u_star, disturbance=disturbance)
         t1 = time.perf_counter()
+        # A_bar, B_bar, A_d, B_d and Q come from compiled kernels on the forecast, which augmented_models
+        # checked: no finiteness pass over each (N, 13, 13) array. An overflow still fails (the ZOH's
+        # norm bound, H_k of the DP, or the schedule's finite gains).
         discretise = discretise_zoh if self.settings.discretisation == "zoh" else discretise_euler
-        A_d, B_d = discretise(A_bar, B_bar, dt)
+        A_d, B_d = discretise(A_bar, B_bar, dt, check_finite=False)
         t2 = time.perf_counter()
         goal = self.goal
         Q_f = linearise_final_cost(self.robot, x_star[-1], goal.p_m, goal.v_mps, goal.weights)  # Eq. 28
         Q, R = self._running_costs(x_star[:-1], goal.weights)
-        K, P = dplqr_affine(A_d, B_d, Q, R, Q_f)  # Eq. 40-41
+        K, P = dplqr_affine(A_d, B_d, Q, R, Q_f, check_finite=False)  # Eq. 40-41
         t3 = time.perf_counter()
         parts["linearise_ms"] += (t1 - t0) * 1e3
         parts["discretise_ms"] += (t2 - t1) * 1e3
