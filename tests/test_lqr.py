@@ -425,6 +425,41 @@ def test_dplqr_rejects_non_finite(name, bad):
         dplqr_affine(**args)
 
 
+@pytest.mark.parametrize("fn", [discretise_zoh, discretise_euler])
+def test_discretise_without_the_finiteness_check(fn):
+    # check_finite=False skips only the pass over the inputs' values: the same numbers on
+    # finite input, shapes and the augmented form still checked.
+    rng = np.random.default_rng(2)
+    A_bar, B_bar = realistic_sequence(rng, 4)
+    for got, want in zip(fn(A_bar, B_bar, 1e-3, check_finite=False), fn(A_bar, B_bar, 1e-3)):
+        assert np.array_equal(got, want)
+    A_row = A_bar.copy()
+    A_row[2, -1, 0] = 1e-3
+    with pytest.raises(ValueError, match="A_bar must be in augmented form with a zero last row.*time step 2"):
+        fn(A_row, B_bar, 1e-3, check_finite=False)
+
+
+def test_dplqr_without_the_finiteness_check():
+    # The same gains on finite input; a NaN in A, no longer rejected up front, shows in the
+    # result (non-finite gains or an H_k that is not positive definite), never as finite gains.
+    A, B, Q, R, Q_f, S = _good_lq()
+    for got, want in zip(dplqr_affine(A, B, Q, R, Q_f, S=S, check_finite=False), dplqr_affine(A, B, Q, R, Q_f, S=S)):
+        assert np.array_equal(got, want)
+    for k in range(A.shape[0]):
+        A_nan = A.copy()
+        A_nan[k, 1, 2] = np.nan
+        try:
+            K, _ = dplqr_affine(A_nan, B, Q, R, Q_f, check_finite=False)
+        except ValueError as e:
+            assert "must be positive definite" in str(e)
+        else:
+            assert not np.all(np.isfinite(K))
+    R_nan = R.copy()
+    R_nan.flat[0] = np.nan
+    with pytest.raises(ValueError, match="^R must be finite"):
+        dplqr_affine(A, B, Q, R_nan, Q_f, check_finite=False)
+
+
 def test_dplqr_rejects_non_pd_R_and_non_convex_problem():
     A, B, Q, R, Q_f, S = _good_lq()
     R_bad = R.copy()
