@@ -5,7 +5,8 @@
 
 Each size also prints the time per horizon step (iteration / N): every part
 is one pass over the horizon, so it should be flat in N
-(``--sizes 100 300 500 1000 2000``).
+(``--sizes 100 300 500 1000 2000``), and the fastest update and fastest
+part, what the code costs when it has the CPU (``fastest_ms`` in the JSON).
 
 One iteration = systemForecast (nonlinear rollout of the previous policy),
 linearisation along it, zero-order-hold discretisation, lineariseFpv and the
@@ -54,7 +55,8 @@ def _warm_optimiser(N: int, settings: OptimiserSettings) -> Optimiser:
     return optimiser
 
 
-def bench_iteration(N: int, repeat: int, settings: OptimiserSettings) -> dict[str, float]:
+def bench_iteration(N: int, repeat: int, settings: OptimiserSettings) -> tuple[dict[str, float], dict[str, float]]:
+    """Median and fastest [ms] of the total and of each part over ``repeat`` updates."""
     optimiser = _warm_optimiser(N, settings)
     x0 = np.zeros(12)
     samples = {part: [] for part in (*PARTS, "total")}
@@ -63,7 +65,8 @@ def bench_iteration(N: int, repeat: int, settings: OptimiserSettings) -> dict[st
         for part in PARTS:
             samples[part].append(getattr(t, f"{part}_ms"))
         samples["total"].append(t.total_ms)
-    return {part: float(np.median(values)) for part, values in samples.items()}
+    return ({part: float(np.median(values)) for part, values in samples.items()},
+            {part: float(np.min(values)) for part, values in samples.items()})
 
 
 def bench_plant_step(repeat: int) -> float:
@@ -153,21 +156,25 @@ def main(argv: list[str] | None = None) -> int:
     info = machine()
     print(f"machine: {info.get('cpu_model', info['processor'])}, {info['cpus']} cpus, {info['platform']}")
     print(f"numpy {info['numpy']}, scipy {info['scipy']}, numba {info['numba']}; medians of {args.repeat} runs")
-    iteration, parts, per_step = {}, {}, {}
+    iteration, parts, per_step, fastest = {}, {}, {}, {}
     for N in args.sizes:
-        r = bench_iteration(N, args.repeat, settings)
+        r, f = bench_iteration(N, args.repeat, settings)
         iteration[str(N)] = r["total"]
         parts[str(N)] = {part: r[part] for part in PARTS}
         per_step[str(N)] = r["total"] / N * 1e3
+        fastest[str(N)] = f
         detail = ", ".join(f"{part} {r[part]:.3f}" for part in PARTS)
         print(f"N = {N:4d}: one Algorithm 1 iteration {r['total']:.3f} ms ({detail} ms), "
               f"{per_step[str(N)]:.2f} µs per step")
+        detail = ", ".join(f"{part} {f[part]:.3f}" for part in PARTS)
+        print(f"          fastest {f['total']:.3f} ms ({detail} ms)")
     step = bench_plant_step(max(3, args.repeat // 5))
     print(f"one 1 ms plant step (RK4, {Plant.from_robot(params.robot).substeps} substeps): {step * 1e3:.1f} µs")
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps({"iteration_ms": iteration, "parts_ms": parts, "per_step_us": per_step,
-                                              "plant_step_ms": step, "machine": info}, indent=2))
+                                              "fastest_ms": fastest, "plant_step_ms": step, "machine": info},
+                                             indent=2))
         print(f"written {args.json}")
     return 0
 

@@ -41,6 +41,9 @@ def test_tiny_run_writes_json(script, tmp_path):
     if script == "bench_optimiser.py":
         assert set(data["iteration_ms"]) == {"20", "30"} and data["plant_step_ms"] > 0
         assert data["per_step_us"]["30"] == pytest.approx(data["iteration_ms"]["30"] / 30 * 1e3)
+        fastest = data["fastest_ms"]["30"]
+        assert 0 < fastest["total"] <= data["iteration_ms"]["30"]
+        assert all(0 < fastest[part] <= data["parts_ms"]["30"][part] for part in ("forecast", "linearise", "discretise", "dp"))
     if script == "bench_world.py":
         assert {"plant_step", "world_step no ball", "world_step contact"} <= set(data["median_us"])
     if script == "bench_refinement.py":
