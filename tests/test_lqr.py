@@ -460,6 +460,17 @@ def test_dplqr_without_the_finiteness_check():
         dplqr_affine(A, B, Q, R_nan, Q_f, check_finite=False)
 
 
+@pytest.mark.parametrize("N", [0, 1, 4])
+def test_dplqr_with_only_the_first_cost_to_go(N):
+    # all_cost_to_go=False keeps two slots: the same gains and P_0, bit for bit.
+    rng = np.random.default_rng(3)
+    A, B, Q, R, Q_f, S = random_affine_lq(rng, N, 5, 2, cross=True)
+    K_all, P_all = dplqr_affine(A, B, Q, R, Q_f, S=S)
+    K_one, P_one = dplqr_affine(A, B, Q, R, Q_f, S=S, all_cost_to_go=False)
+    assert P_all.shape == (N + 1, 5, 5) and P_one.shape == (1, 5, 5)
+    assert np.array_equal(K_one, K_all) and np.array_equal(P_one[0], P_all[0])
+
+
 def test_dplqr_rejects_non_pd_R_and_non_convex_problem():
     A, B, Q, R, Q_f, S = _good_lq()
     R_bad = R.copy()

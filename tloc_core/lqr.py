@@ -477,6 +477,7 @@ def _first_non_pd(R: np.ndarray) -> int:
 def _dplqr_kernel(A, B, Q, R, Q_f, S, K, P) -> int:
     # Backward Riccati recursion (Eq. 40-41 with cross term).  Q and R have a
     # leading dimension of N or 1 (broadcast); S has N or 0 (no cross term).
+    # P has N + 1 slots (every P_k) or 2: then P_k is in slot k mod 2, P_0 in slot 0.
     # Returns -1 on success, else the step k where H_k was not positive definite.
     N, n, _ = A.shape
     m = B.shape[2]
@@ -492,9 +493,10 @@ def _dplqr_kernel(A, B, Q, R, Q_f, S, K, P) -> int:
     Gt = np.empty((m, n))   # L⁻¹ G_k
 
     # Only the symmetric part of Q_f, Q, R enters the cost (x̄ᵀQx̄ = x̄ᵀ sym(Q) x̄).
+    nP = P.shape[0]
     for i in range(n):
         for j in range(n):
-            P[N, i, j] = 0.5 * (Q_f[i, j] + Q_f[j, i])
+            P[N % nP, i, j] = 0.5 * (Q_f[i, j] + Q_f[j, i])
 
     for k in range(N - 1, -1, -1):
         kq = k if nQ > 1 else 0
@@ -508,7 +510,8 @@ def _dplqr_kernel(A, B, Q, R, Q_f, S, K, P) -> int:
         # (n, n+m) and one (n+m, n+m) product per step instead of four.  The
         # full square Z costs a little more than its triangle but keeps dgemm;
         # only Z's upper triangle is read below.
-        np.dot(P[k + 1], AB, M)
+        np.dot(P[(k + 1) % nP], AB, M)
+        Pk = P[k % nP]
         np.dot(AB.T, M, Z)
         # H = R + BᵀPB (Z's lower-right block) -> Cholesky H = L Lᵀ.
         for j in range(m):
@@ -552,14 +555,14 @@ def _dplqr_kernel(A, B, Q, R, Q_f, S, K, P) -> int:
         # depend on which triangle a product happens to read).
         for i in range(n):
             for j in range(i, n):
-                P[k, i, j] = Z[i, j] + 0.5 * (Q[kq, i, j] + Q[kq, j, i])
+                Pk[i, j] = Z[i, j] + 0.5 * (Q[kq, i, j] + Q[kq, j, i])
             for l in range(m):
                 g = Gt[l, i]
                 for j in range(i, n):
-                    P[k, i, j] -= g * Gt[l, j]
+                    Pk[i, j] -= g * Gt[l, j]
         for i in range(1, n):
             for j in range(i):
-                P[k, i, j] = P[k, j, i]
+                Pk[i, j] = Pk[j, i]
     return -1
 
 
@@ -572,6 +575,7 @@ def dplqr_affine(
     *,
     S: np.ndarray | None = None,
     check_finite: bool = True,
+    all_cost_to_go: bool = True,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Finite-horizon time-varying LQR by backward dynamic programming (dplqrAffine, Eq. 39-41).
 
@@ -594,11 +598,15 @@ def dplqr_affine(
             own kernels built from checked inputs: the check is a pass over
             every (N, n, n) array. Unchecked non-finite input gives non-finite
             gains or cost-to-go, or an H_k reported as not positive definite.
+        all_cost_to_go: return every P_k (the default), or only P_0: the
+            recursion then keeps P_k and P_(k+1) in two slots instead of
+            writing N + 1 matrices (the optimiser needs P_0 alone).
 
     Returns:
         K: (N, m, n) feedback gains, u_k = K_k x̄_k (Eq. 41).
-        P: (N + 1, n, n) symmetric cost-to-go matrices, P_N = Q_f (sym. part);
-           the optimal cost from x̄_0 is x̄_0ᵀ P_0 x̄_0.
+        P: (N + 1, n, n) symmetric cost-to-go matrices, P_N = Q_f (sym. part),
+           or (1, n, n) = P_0 with all_cost_to_go=False; the optimal cost from
+           x̄_0 is x̄_0ᵀ P_0 x̄_0.
 
     Raises:
         ValueError: on wrong shapes, non-finite entries, R_k not positive definite,
@@ -631,11 +639,11 @@ def dplqr_affine(
         )
 
     K = np.empty((N, m, n))
-    P = np.empty((N + 1, n, n))
+    P = np.empty((N + 1 if all_cost_to_go else 2, n, n))
     bad = _dplqr_kernel(A, B, Q, R, Q_f, S, K, P)
     if bad >= 0:
         raise ValueError(
             f"R_k + B_kᵀ P_(k+1) B_k must be positive definite, but is not at k = {bad}: "
             f"the LQ problem is not convex (Q and Q_f must be positive semidefinite)"
         )
-    return K, P
+    return K, (P if all_cost_to_go else P[:1])

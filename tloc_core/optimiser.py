@@ -454,7 +454,7 @@ class Optimiser:
         goal = self.goal
         Q_f = linearise_final_cost(self.robot, x_star[-1], goal.p_m, goal.v_mps, goal.weights)  # Eq. 28
         Q, R = self._running_costs(x_star[:-1], goal.weights)
-        K, P = dplqr_affine(A_d, B_d, Q, R, Q_f, check_finite=False)  # Eq. 40-41
+        K, P = dplqr_affine(A_d, B_d, Q, R, Q_f, check_finite=False, all_cost_to_go=False)  # Eq. 40-41
         t3 = time.perf_counter()
         parts["linearise_ms"] += (t1 - t0) * 1e3
         parts["discretise_ms"] += (t2 - t1) * 1e3
