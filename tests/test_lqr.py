@@ -439,6 +439,18 @@ def test_discretise_without_the_finiteness_check(fn):
         fn(A_row, B_bar, 1e-3, check_finite=False)
 
 
+@pytest.mark.parametrize("fn", [discretise_zoh, discretise_euler])
+def test_discretise_into_its_input(fn):
+    # overwrite_input=True writes the same numbers into Ā, B̄ (each step is read before it is written).
+    rng = np.random.default_rng(4)
+    A_bar, B_bar = realistic_sequence(rng, 5)
+    A_ref, B_ref = fn(A_bar, B_bar, 1e-3)
+    A_in, B_in = A_bar.copy(), B_bar.copy()
+    A_d, B_d = fn(A_in, B_in, 1e-3, overwrite_input=True)
+    assert A_d is A_in and B_d is B_in
+    assert np.array_equal(A_d, A_ref) and np.array_equal(B_d, B_ref)
+
+
 def test_dplqr_without_the_finiteness_check():
     # The same gains on finite input; a NaN in A, no longer rejected up front, shows in the
     # result (non-finite gains or an H_k that is not positive definite), never as finite gains.

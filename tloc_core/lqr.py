@@ -368,7 +368,7 @@ def _zoh_kernel(A_bar, B_bar, dt, thetas, A_d, B_d) -> int:
 
 
 def discretise_zoh(
-    A_bar: np.ndarray, B_bar: np.ndarray, dt: float, *, check_finite: bool = True
+    A_bar: np.ndarray, B_bar: np.ndarray, dt: float, *, check_finite: bool = True, overwrite_input: bool = False
 ) -> tuple[np.ndarray, np.ndarray]:
     """Exact zero-order-hold discretisation of the augmented affine system (Eq. 36-37).
 
@@ -382,6 +382,10 @@ def discretise_zoh(
         check_finite: check that the inputs are finite (the default). The
             optimiser turns it off for arrays its own kernels built from
             checked inputs: the check is a pass over every (N, n, n) array.
+        overwrite_input: write A_d, B_d into A_bar, B_bar (when they are
+            C-contiguous float64 already) instead of new arrays: the optimiser
+            drops Ā, B̄ once discretised, and reusing their memory keeps an
+            update's arrays fewer (step k is read before it is written).
 
     Returns:
         A_d: (N, n, n) = [[exp(A dt), Γ_c], [0, 1]], last row exactly (0, …, 0, 1).
@@ -406,8 +410,8 @@ def discretise_zoh(
     """
     A_bar, B_bar, dt = _validate_continuous(A_bar, B_bar, dt, check_finite)
     N, n, m = B_bar.shape
-    A_d = np.empty((N, n, n))
-    B_d = np.empty((N, n, m))
+    A_d = A_bar if overwrite_input else np.empty((N, n, n))
+    B_d = B_bar if overwrite_input else np.empty((N, n, m))
     if n == 1:  # no x at all, only the constant component
         A_d[:] = 1.0
         B_d[:] = 0.0
@@ -422,7 +426,7 @@ def discretise_zoh(
 
 
 def discretise_euler(
-    A_bar: np.ndarray, B_bar: np.ndarray, dt: float, *, check_finite: bool = True
+    A_bar: np.ndarray, B_bar: np.ndarray, dt: float, *, check_finite: bool = True, overwrite_input: bool = False
 ) -> tuple[np.ndarray, np.ndarray]:
     """First-order (explicit Euler) discretisation, the paper's Eq. 38.
 
@@ -435,6 +439,10 @@ def discretise_euler(
         check_finite: check that the inputs are finite (the default). The
             optimiser turns it off for arrays its own kernels built from
             checked inputs: the check is a pass over every (N, n, n) array.
+        overwrite_input: write A_d, B_d into A_bar, B_bar (when they are
+            C-contiguous float64 already) instead of new arrays: the optimiser
+            drops Ā, B̄ once discretised, and reusing their memory keeps an
+            update's arrays fewer (step k is read before it is written).
 
     Returns:
         A_d: (N, n, n), last row exactly (0, …, 0, 1).
@@ -442,9 +450,14 @@ def discretise_euler(
     """
     A_bar, B_bar, dt = _validate_continuous(A_bar, B_bar, dt, check_finite)
     n = A_bar.shape[1]
-    A_d = A_bar * dt
-    A_d += np.eye(n)  # broadcasts over time; one allocation in total
-    B_d = B_bar * dt
+    if overwrite_input:
+        A_bar *= dt
+        B_bar *= dt
+        A_d, B_d = A_bar, B_bar
+    else:
+        A_d = A_bar * dt
+        B_d = B_bar * dt
+    A_d += np.eye(n)  # broadcasts over time
     return A_d, B_d
 
 

@@ -449,7 +449,7 @@ class Optimiser:
         # checked: no finiteness pass over each (N, 13, 13) array. An overflow still fails (the ZOH's
         # norm bound, H_k of the DP, or the schedule's finite gains).
         discretise = discretise_zoh if self.settings.discretisation == "zoh" else discretise_euler
-        A_d, B_d = discretise(A_bar, B_bar, dt, check_finite=False)
+        A_d, B_d = discretise(A_bar, B_bar, dt, check_finite=False, overwrite_input=True)
         t2 = time.perf_counter()
         goal = self.goal
         Q_f = linearise_final_cost(self.robot, x_star[-1], goal.p_m, goal.v_mps, goal.weights)  # Eq. 28
