@@ -22,6 +22,7 @@ import json
 import platform
 import sys
 import time
+from functools import partial
 from pathlib import Path
 
 import numba
@@ -118,9 +119,9 @@ def main(argv: list[str] | None = None) -> int:
         A_d, B_d = discretise_zoh(A_bar, B_bar, DT)
         row = {
             "N": N,
-            "discretise_zoh_s": median_time(lambda: discretise_zoh(A_bar, B_bar, DT), args.repeat),
-            "discretise_euler_s": median_time(lambda: discretise_euler(A_bar, B_bar, DT), args.repeat),
-            "dplqr_affine_s": median_time(lambda: dplqr_affine(A_d, B_d, Q, R, Q_f), args.repeat),
+            "discretise_zoh_s": median_time(partial(discretise_zoh, A_bar, B_bar, DT), args.repeat),
+            "discretise_euler_s": median_time(partial(discretise_euler, A_bar, B_bar, DT), args.repeat),
+            "dplqr_affine_s": median_time(partial(dplqr_affine, A_d, B_d, Q, R, Q_f), args.repeat),
         }
         results.append(row)
         print(

@@ -33,7 +33,7 @@ def _body_rotations(q):
 def _kinetic_energy_twin(robot, q, qd, h=1e-4):
     """½ Σ ωᵀ I ω with ω from a central difference of the rotations: no RNEA, no axes."""
     total = 0.0
-    for body, Rp, Rm, R in zip(robot.bodies, _body_rotations(q + h * qd), _body_rotations(q - h * qd), _body_rotations(q)):
+    for body, Rp, Rm, R in zip(robot.bodies, _body_rotations(q + h * qd), _body_rotations(q - h * qd), _body_rotations(q), strict=True):
         W = (Rp - Rm) / (2 * h) @ R.T  # Ṙ Rᵀ = [ω]×
         w = np.array([W[2, 1], W[0, 2], W[1, 0]])
         I = R @ body.inertia_about_pivot() @ R.T

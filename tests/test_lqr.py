@@ -87,8 +87,8 @@ def expm_reference(A_bar: np.ndarray, B_bar: np.ndarray, dt: float):
 def test_taylor_thresholds_rederived():
     # theta_q solves Σ_{j≥q} θ^j/(j+1)! = 2⁻⁵³ for q = 8, 12, 16.
     u = 2.0**-53
-    for q, theta in zip((8, 12, 16), _TAYLOR_THETAS):
-        h = lambda t: sum(t**j / math.factorial(j + 1) for j in range(q, q + 80)) - u  # noqa: E731
+    for q, theta in zip((8, 12, 16), _TAYLOR_THETAS, strict=True):
+        h = lambda t, q=q: sum(t**j / math.factorial(j + 1) for j in range(q, q + 80)) - u  # noqa: E731
         assert brentq(h, 1e-6, 4.0, xtol=1e-15) == pytest.approx(theta, rel=1e-12)
 
 
@@ -191,7 +191,7 @@ def test_zoh_matches_solve_ivp_with_constant_input(dt: float):
         x0 = np.append(rng.standard_normal(12), 1.0)
         u = rng.standard_normal(3)
         sol = solve_ivp(
-            lambda t, x, k=k: A_bar[k] @ x + B_bar[k] @ u,
+            lambda t, x, k=k, u=u: A_bar[k] @ x + B_bar[k] @ u,
             (0.0, dt),
             x0,
             method="DOP853",
@@ -431,7 +431,7 @@ def test_discretise_without_the_finiteness_check(fn):
     # finite input, shapes and the augmented form still checked.
     rng = np.random.default_rng(2)
     A_bar, B_bar = realistic_sequence(rng, 4)
-    for got, want in zip(fn(A_bar, B_bar, 1e-3, check_finite=False), fn(A_bar, B_bar, 1e-3)):
+    for got, want in zip(fn(A_bar, B_bar, 1e-3, check_finite=False), fn(A_bar, B_bar, 1e-3), strict=True):
         assert np.array_equal(got, want)
     A_row = A_bar.copy()
     A_row[2, -1, 0] = 1e-3
@@ -455,7 +455,7 @@ def test_dplqr_without_the_finiteness_check():
     # The same gains on finite input; a NaN in A, no longer rejected up front, shows in the
     # result (non-finite gains or an H_k that is not positive definite), never as finite gains.
     A, B, Q, R, Q_f, S = _good_lq()
-    for got, want in zip(dplqr_affine(A, B, Q, R, Q_f, S=S, check_finite=False), dplqr_affine(A, B, Q, R, Q_f, S=S)):
+    for got, want in zip(dplqr_affine(A, B, Q, R, Q_f, S=S, check_finite=False), dplqr_affine(A, B, Q, R, Q_f, S=S), strict=True):
         assert np.array_equal(got, want)
     for k in range(A.shape[0]):
         A_nan = A.copy()

@@ -24,8 +24,8 @@ from tloc_core.plant import (
 def _reference(plant, x0, us, taus, dt):
     """DOP853 at rtol 1e-12, restarted at every tick because u jumps there."""
     x = x0.copy()
-    for u, tau in zip(us, taus):
-        x = solve_ivp(lambda t, s: plant_rhs(plant, s, u, tau), (0, dt), x, method="DOP853", rtol=1e-12, atol=1e-12).y[:, -1]
+    for u, tau in zip(us, taus, strict=True):
+        x = solve_ivp(lambda t, s, u=u, tau=tau: plant_rhs(plant, s, u, tau), (0, dt), x, method="DOP853", rtol=1e-12, atol=1e-12).y[:, -1]
     return x
 
 
@@ -38,7 +38,7 @@ def test_integration_error_against_fine_reference(robot, params, rng, with_frict
     taus = np.where(np.arange(ticks)[:, None] >= 40, np.array([10.0, 0.0, 2.0]), 0.0)
     x0 = random_state(rng)
     x = x0.copy()
-    for u, tau in zip(us, taus):
+    for u, tau in zip(us, taus, strict=True):
         x = plant_step(plant, x, u, tau, dt)
     ref = _reference(plant, x0, us, taus, dt)
     err = np.abs(x - ref)

@@ -160,7 +160,7 @@ def _check_step_inputs(x: np.ndarray, u: np.ndarray, tau_dist: np.ndarray | None
     inputs = (_vector(x, STATE_DIM, "x"), _vector(u, INPUT_DIM, "u"),
               np.zeros(3) if tau_dist is None else _vector(tau_dist, 3, "tau_dist"))
     if not all_finite(np.concatenate(inputs)):
-        for value, name in zip(inputs, ("x", "u", "tau_dist")):
+        for value, name in zip(inputs, ("x", "u", "tau_dist"), strict=True):
             if not all_finite(value):
                 raise ValueError(f"{name}: expected finite values, got {value.tolist()}")
     if not (math.isfinite(dt) and dt > 0.0):
