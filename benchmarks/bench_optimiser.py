@@ -46,7 +46,7 @@ from _machine import machine  # noqa: E402
 PARTS = ("forecast", "linearise", "discretise", "dp")
 
 
-def _warm_optimiser(N: int, settings: OptimiserSettings) -> Optimiser:
+def warm_optimiser(N: int, settings: OptimiserSettings) -> Optimiser:
     """An optimiser on experiment a's goal at T = N ms, past its initial guess."""
     params = default_parameters()
     optimiser = Optimiser(params.robot, params.timing, settings=settings)
@@ -57,7 +57,7 @@ def _warm_optimiser(N: int, settings: OptimiserSettings) -> Optimiser:
 
 def bench_iteration(N: int, repeat: int, settings: OptimiserSettings) -> tuple[dict[str, float], dict[str, float]]:
     """Median and fastest [ms] of the total and of each part over ``repeat`` updates."""
-    optimiser = _warm_optimiser(N, settings)
+    optimiser = warm_optimiser(N, settings)
     x0 = np.zeros(12)
     samples = {part: [] for part in (*PARTS, "total")}
     for _ in range(repeat):
@@ -90,7 +90,7 @@ def serve(sizes: list[int]) -> int:
     """Worker of --against: answer each line "N" on stdin with the median and minimum of BATCH updates [ms]."""
     params = default_parameters()
     warm_up(params.robot, params.timing, OptimiserSettings())
-    optimisers = {N: _warm_optimiser(N, OptimiserSettings()) for N in sizes}
+    optimisers = {N: warm_optimiser(N, OptimiserSettings()) for N in sizes}
     print("ready", flush=True)
     for line in sys.stdin:
         optimiser, times = optimisers[int(line)], []

@@ -1,5 +1,6 @@
 """Every benchmark script answers --help and completes a tiny run with its JSON (speed is not asserted here)."""
 
+import importlib.util
 import json
 import subprocess
 import sys
@@ -17,7 +18,9 @@ TINY = {
     "bench_world.py": ["--repeat", "2"],
     "bench_refinement.py": ["--seeds", "1", "--random-goals", "0"],
     "bench_tracker.py": ["--throws", "1", "--repeat", "1"],
+    "bench_crocoddyl.py": ["--sizes", "20", "--rounds", "2", "--batch", "2"],
 }
+HAS_CROCODDYL = importlib.util.find_spec("crocoddyl") is not None  # optional: not a tloc dependency
 
 
 @pytest.mark.parametrize("script", sorted(TINY))
@@ -59,6 +62,33 @@ def test_tiny_run_writes_json(script, tmp_path):
         assert set(data["realtime_lateness_us"]) == {"p50", "p99", "max"}
         assert len(data["steal_ms"]["lockstep"]) == len(data["steal_ms"]["realtime"]) == 1
         assert all(v > 0 for v in data["python_loop_ms"]["start"].values())
+
+
+@pytest.mark.timeout(600)
+@pytest.mark.skipif(HAS_CROCODDYL, reason="crocoddyl is installed")
+def test_crocoddyl_benchmark_without_crocoddyl_says_how_to_install_it(tmp_path):
+    out = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "bench_crocoddyl.py"), *TINY["bench_crocoddyl.py"]],
+                         cwd=ROOT, env=env(), capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2 and "pip install crocoddyl" in out.stderr and out.stderr.count("\n") == 1
+
+
+@pytest.mark.skipif(not HAS_CROCODDYL, reason="crocoddyl is not installed (optional)")
+@pytest.mark.timeout(600)
+@pytest.mark.parametrize("form", ["affine", "homogeneous"])
+def test_crocoddyl_benchmark_solves_tlocs_problem_and_writes_ratios(tmp_path, form):
+    path = tmp_path / "out.json"
+    out = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "bench_crocoddyl.py"), *TINY["bench_crocoddyl.py"],
+                          "--form", form, "--json", str(path)],
+                         cwd=ROOT, env=env(), capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stdout + out.stderr
+    data = json.loads(path.read_text())
+    assert data["form"] == form and "machine" in data
+    assert data["gain_mismatch"]["20"] < 1e-6  # Crocoddyl's DDP step and tloc's DP give the same gains
+    assert data["crocoddyl_cpu_per_wall"]["20"] < 1.5  # one thread
+    for name in ("crocoddyl_iteration", "crocoddyl_backward", "tloc_iteration", "tloc_dp"):
+        assert 0 < data[f"{name}_ms"]["20"]["fastest"] <= data[f"{name}_ms"]["20"]["median"]
+    fastest = {name: data[f"{name}_ms"]["20"]["fastest"] for name in ("crocoddyl_iteration", "tloc_iteration")}
+    assert data["ratio_iteration"]["20"]["fastest"] == pytest.approx(fastest["tloc_iteration"] / fastest["crocoddyl_iteration"])
 
 
 @pytest.mark.timeout(600)
