@@ -16,7 +16,8 @@ x' = Ax + Bu + f, so the matrices go in doubled, and the augmented state
 x̄ = (x, 1) either as x (12) with f and q from x̄'s last column (``--form
 affine``, the default: what a Crocoddyl user would write) or as x̄ itself (13,
 ``--form homogeneous``: the very matrices tloc's DP gets). Before timing, the
-gains of one Crocoddyl solve are checked against tloc's (``dplqr_affine``).
+policy of one Crocoddyl solve (gains and feedforward) is checked against
+tloc's K̄ (``dplqr_affine``).
 
 Timed per N, in batches of ``--batch`` calls that alternate (Crocoddyl, tloc,
 tloc, Crocoddyl, …) so that the host's load hits both alike:
@@ -118,8 +119,8 @@ def crocoddyl_problem(croc, lq: LQProblem, form: str):
     Q̄_f = J̄ᵀWJ̄ has rank 6, and its zero eigenvalues come out of rounding as ±1e-17 · max |Q̄_f|, which
     ActionModelLQR may reject as not PSD. Then the terminal model gets Q̄_f + ε I with the smallest
     ε = 10⁻ᵏ · max |Q̄_f| (k = 16 … 12) it accepts; ε is returned (0 when none was needed). Along Q̄_f's
-    null space only the running costs hold the final state, so even ε = 1e-12 · max |Q̄_f| moves the final
-    gains by 1e-6 of their largest.
+    null space only the running costs hold the final state, so ε = 1e-12 · max |Q̄_f| would move the final
+    gains by 3e-6 of their largest (N = 300).
     """
     n = 12 if form == "affine" else 13
     m = lq.B.shape[2]
@@ -152,7 +153,7 @@ class CrocoddylRun:
     """A DDP solver on the problem and its feasible warm start (the LQ model's rollout of the forecast's torques).
 
     Regularisation 0 (Crocoddyl's default, 1e-9 on Vxx and Quu, changes the gains by 1e-8 of their largest
-    here): the solver then solves exactly tloc's problem, with the same operations.
+    here): the solver then solves exactly tloc's problem, and adding 0 costs what adding 1e-9 does.
     """
 
     solver: object
@@ -179,17 +180,24 @@ def crocoddyl_run(croc, lq: LQProblem, form: str) -> CrocoddylRun:
 
 
 def gain_mismatch(run: CrocoddylRun, lq: LQProblem) -> float:
-    """max |K_croc + K̄[:, :n]| / max |K̄| after one solve (Crocoddyl: u = u_s − k − K (x − x_s), tloc: u = K̄ x̄).
+    """max |K̄_croc − K̄| / max |K̄| after one solve, over every gain and feedforward term, (N, 3, 13).
 
-    One DDP iteration solves an LQ problem exactly: rounding (1e-13 here), or the terminal shift.
+    Crocoddyl's policy u = u_s − k − K (x − x_s) about its warm start (x_s, u_s) is K̄_croc x̄ with the
+    first n columns −K and u_s − k + K x_s added to the last (the affine form's feedforward; 0 in the
+    homogeneous form, where x̄'s 1 is in x). One DDP iteration solves an LQ problem exactly: the mismatch is
+    rounding (below 1e-13 here) or the terminal shift.
     """
     run.iteration()
-    if abs(run.solver.stepLength - 1.0) > 0.0:
+    if run.solver.stepLength != 1.0:
         raise RuntimeError(f"crocoddyl took a step of {run.solver.stepLength}, not the full step: not one forward pass")
     K = tloc_dp(lq)
-    n = len(run.xs[0])
-    K_croc = np.array([np.asarray(k) for k in run.solver.K])
-    return float(np.max(np.abs(K_croc + K[:, :, :n])) / np.max(np.abs(K[:, :, :n])))
+    K_c = np.array([np.asarray(g) for g in run.solver.K])  # (N, 3, n)
+    k_c = np.array([np.asarray(g) for g in run.solver.k])  # (N, 3)
+    xs, us = np.array(list(run.xs)[:-1]), np.array(list(run.us))
+    K_croc = np.zeros_like(K)
+    K_croc[:, :, : K_c.shape[2]] = -K_c
+    K_croc[:, :, 12] += us - k_c + np.einsum("kij,kj->ki", K_c, xs)
+    return float(np.max(np.abs(K_croc - K)) / np.max(np.abs(K)))
 
 
 def timed_batch(fn, batch: int) -> tuple[list[float], float]:
