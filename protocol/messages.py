@@ -5,10 +5,20 @@ mcap-python's ``records.py``: ``encode() -> bytes`` and
 ``classmethod decode(data) -> Self``. Vectors are read-only float64 numpy
 arrays, ticks and times are Python ints (times in integer ns, never floats).
 
+Each dataclass field declares its *kind* beside its type hint
+(``tick: int = wire(TICK)``): what it holds, its shape or range and its
+unit. One generic engine (:class:`_Layout`), driven by these kinds and the
+protobuf descriptor, validates on construction, fills the protobuf message
+and reads it back; a message adds only its cross-field rules (``_shapes``:
+which optional or N-long arrays the other fields call for; ``_rules``:
+constraints between fields). At import every field of the .proto (but the
+header) must have a kind that fits its wire type, and every kind a field,
+so a field added to the .proto without one fails loudly.
+
 Construction validates (types, shapes, finiteness, ranges) and ``decode``
-reuses the same checks, so every instance in the system is well formed.
-Every failure raises :class:`ProtocolError` naming the field, what was
-expected and what came.
+applies the same checks to the parsed fields, so every instance in the
+system is well formed. Every failure raises :class:`ProtocolError` naming
+the field, what was expected and what came.
 """
 
 from __future__ import annotations
@@ -19,12 +29,13 @@ import enum
 import functools
 import itertools
 import math
-from collections.abc import Mapping, Sequence
+import operator
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any, ClassVar, Final, Self
 
 import numpy as np
-from google.protobuf.descriptor import FileDescriptor
+from google.protobuf.descriptor import Descriptor, FieldDescriptor, FileDescriptor
 from google.protobuf.descriptor_pb2 import FileDescriptorSet
 from google.protobuf.message import DecodeError
 from google.protobuf.message import Message as PbMessage
@@ -44,6 +55,7 @@ N_JOINTS: Final = 3
 STATE_DIM: Final = 12  # x = (q, q_dot, theta, theta_dot), 3 joints each
 GAIN_COLUMNS: Final = STATE_DIM + 1  # gains act on the homogeneous state (x, 1)
 CARTESIAN_DIM: Final = 3
+BALL_STATE_DIM: Final = 6  # (b, b_dot): ball centre [m] and velocity [m/s]
 
 UINT32_MAX: Final = 2**32 - 1
 UINT64_MAX: Final = 2**64 - 1
@@ -118,20 +130,6 @@ def _integer(field: str, value: object, low: int, high: int, unit: str = "") -> 
     return number
 
 
-def _uint64(field: str, value: object, low: int = 0) -> int:
-    return _integer(field, value, low, UINT64_MAX)
-
-
-def _tick(field: str, value: object) -> int:
-    """A tick of a run: 0 <= tick <= MAX_TICK."""
-    return _integer(field, value, 0, MAX_TICK)
-
-
-def _time_ns(field: str, value: object) -> int:
-    """Sim time: integer ns from the start of the simulation, so >= 0, and at most MAX_RUN_NS."""
-    return _integer(field, value, 0, MAX_RUN_NS, unit=" number of ns")
-
-
 def header_tail(run_id: int) -> bytes:
     """The last bytes of every canonical payload of run ``run_id`` (b"" for 0, no run).
 
@@ -139,7 +137,7 @@ def header_tail(run_id: int) -> bytes:
     so ``payload.endswith(header_tail(run))`` tells a run's messages from every other
     run's without parsing: a test of a few ns, where parsing takes µs.
     """
-    run_id = _uint64("run_id", run_id)
+    run_id = _integer("run_id", run_id, 0, UINT64_MAX)
     return _RUN_ID_TAG + run_id.to_bytes(8, "little") if run_id else b""
 
 
@@ -181,89 +179,445 @@ def _frozen(field: str, array: np.ndarray, shape: tuple[int, ...]) -> np.ndarray
     return array
 
 
-def _array(field: str, value: object, shape: tuple[int, ...]) -> np.ndarray:
-    """Return a read-only float64 copy of ``value`` with exactly ``shape``, all finite."""
-    return _frozen(field, _float_array(field, value), shape)
-
-
-def _unpack(field: str, values: Sequence[float], shape: tuple[int, ...], expected: str = "") -> np.ndarray:
-    """Check a decoded repeated field's length before reshaping it to ``shape``.
-
-    ``expected`` explains the count, e.g. "N*3*13 = 19500 values for N=500".
-    """
-    count = math.prod(shape)
-    if len(values) != count:
-        raise ProtocolError(f"{field}: expected {expected or f'{count} values'}, got {len(values)}")
-    return np.asarray(values, dtype=np.float64).reshape(shape)
-
-
-def _set(instance: object, name: str, value: object) -> None:
-    """Store a normalised value on a frozen dataclass from its __post_init__."""
-    object.__setattr__(instance, name, value)
-
-
 def _decoded(cls: type, **fields: object) -> Any:
-    """An instance of ``cls`` from decoded fields that the caller has already checked.
+    """An instance of ``cls`` from fields that the caller has already checked.
 
-    Decoding State, Command (1 kHz), GainSchedule (100 kB at N = 300) and the
-    Header skips __post_init__: their checks (lengths, finiteness, ranges)
-    are done once on the protobuf fields, where they cost a third of the
-    generic path and copy nothing twice. Same checks, same errors.
+    Decoding skips __post_init__: the checks (lengths, finiteness, ranges) are
+    done once on the protobuf fields, where they copy nothing twice. Same
+    checks, same errors.
     """
     instance = object.__new__(cls)
     instance.__dict__.update(fields)  # one dict update: a third of six object.__setattr__ calls
     return instance
 
 
-def _packed(message_name: str, fields: tuple[tuple[str, Sequence[float], int], ...]) -> list[np.ndarray]:
-    """Read-only float64 arrays of decoded repeated fields (name, values, expected length), all finite.
+def _is_repeated(field: FieldDescriptor) -> bool:
+    """``FieldDescriptor.is_repeated``; protobuf < 6 only has ``label`` (protobuf 7 dropped it)."""
+    return field.is_repeated if hasattr(field, "is_repeated") else field.label == field.LABEL_REPEATED
 
-    One array holds them all (one allocation, one finiteness check); each
-    field is a view of it.
+
+# --------------------------------------------------------------- field kinds
+
+
+class Kind(abc.ABC):
+    """What one protobuf field holds in its dataclass: how it is checked, written and read back.
+
+    ``where`` is "<Message>.<field>", the start of every error message.
     """
-    for name, values, count in fields:
-        if len(values) != count:
-            raise ProtocolError(f"{message_name}.{name}: expected {count} values, got {len(values)}")
-    flat = np.fromiter(itertools.chain.from_iterable([values for _, values, _ in fields]), np.float64)
-    return _finite_views(message_name, fields, flat)
+
+    @abc.abstractmethod
+    def problem(self, field: FieldDescriptor) -> str | None:
+        """Why this kind cannot describe the wire ``field`` (type, repetition, presence, range), or None."""
+
+    @abc.abstractmethod
+    def check(self, where: str, value: object) -> Any:
+        """The normalised ``value`` of a constructor argument; raise ProtocolError if it is not one."""
+
+    def read(self, where: str, message: Any, name: str) -> Any:
+        """The field ``name`` of a parsed protobuf ``message``, checked as on construction."""
+        return self.check(where, getattr(message, name))
+
+    def write(self, message: Any, name: str, value: Any) -> None:
+        """Set the field ``name`` of the protobuf ``message`` to ``value``."""
+        setattr(message, name, value)
 
 
-def _vectors(message_name: str, fields: tuple[tuple[str, object, int], ...]) -> list[np.ndarray]:
-    """Read-only float64 copies of vector fields (name, value, expected length), all finite.
+def _scalar_problem(field: FieldDescriptor, types: tuple[int, ...], presence: bool = False) -> str | None:
+    if field.type not in types or _is_repeated(field):
+        return f"a singular field of type {types}, got type {field.type}{' repeated' if _is_repeated(field) else ''}"
+    if field.has_presence != presence:
+        return "a field with presence (proto3 `optional`)" if presence else "a field without presence"
+    return None
 
-    As :func:`_packed`, for construction: one copy holds them all, so the
-    message never changes with the caller's arrays, and each field is a view
-    of it. State and Command are built every 1 ms tick; three separate
-    copies and checks cost three times as much.
-    """
-    parts = []
-    for name, value, count in fields:
+
+_INTEGER_TYPES: Final = {
+    FieldDescriptor.TYPE_UINT32: (0, UINT32_MAX),
+    FieldDescriptor.TYPE_UINT64: (0, UINT64_MAX),
+    FieldDescriptor.TYPE_FIXED64: (0, UINT64_MAX),
+    FieldDescriptor.TYPE_INT64: (-(2**63), INT64_MAX),
+}
+
+
+@dataclass(frozen=True)
+class Integer(Kind):
+    """An int in [low, high] (bools and floats are rejected, not truncated); ``optional``: None when absent."""
+
+    low: int
+    high: int
+    unit: str = ""  # in the type error, e.g. " number of ns"
+    optional: bool = False
+
+    def problem(self, field: FieldDescriptor) -> str | None:
+        if (problem := _scalar_problem(field, tuple(_INTEGER_TYPES), self.optional)) is not None:
+            return problem
+        low, high = _INTEGER_TYPES[field.type]
+        return None if low <= self.low and self.high <= high else f"a range within [{low}, {high}]"
+
+    def check(self, where: str, value: object) -> int | None:
+        if type(value) is int and self.low <= value <= self.high:
+            return value
+        if value is None and self.optional:
+            return None
+        return _integer(where, value, self.low, self.high, self.unit)
+
+    def read(self, where: str, message: Any, name: str) -> int | None:
+        if self.optional and not message.HasField(name):
+            return None
+        value = getattr(message, name)
+        return value if self.low <= value <= self.high else _integer(where, value, self.low, self.high)
+
+    def write(self, message: Any, name: str, value: Any) -> None:
+        if value is not None:
+            setattr(message, name, value)
+
+
+TICK: Final = Integer(0, MAX_TICK)
+"""A tick of the run [1 ms firmware periods]: 0 <= tick <= MAX_TICK."""
+TIME_NS: Final = Integer(0, MAX_RUN_NS, unit=" number of ns")
+"""Sim time [ns] from the start of the simulation: 0 <= t <= MAX_RUN_NS."""
+COUNT: Final = Integer(0, UINT64_MAX)
+"""A uint64: a count, a sequence number, or an id where 0 means "none"."""
+ID: Final = Integer(1, UINT64_MAX)
+"""A uint64 id, >= 1."""
+REVISION: Final = Integer(0, UINT32_MAX)
+"""A uint32 revision, 0 the first."""
+
+
+@dataclass(frozen=True)
+class Real(Kind):
+    """A finite float >= low (a double on the wire)."""
+
+    low: float = -math.inf
+
+    def problem(self, field: FieldDescriptor) -> str | None:
+        return _scalar_problem(field, (FieldDescriptor.TYPE_DOUBLE,))
+
+    def check(self, where: str, value: object) -> float:
+        return _real(where, value, self.low)
+
+
+@dataclass(frozen=True)
+class Flag(Kind):
+    """A bool (ints are rejected)."""
+
+    def problem(self, field: FieldDescriptor) -> str | None:
+        return _scalar_problem(field, (FieldDescriptor.TYPE_BOOL,))
+
+    def check(self, where: str, value: object) -> bool:
+        if not isinstance(value, bool):
+            raise ProtocolError(f"{where}: expected a bool, got {type(value).__name__}")
+        return value
+
+
+@dataclass(frozen=True)
+class Text(Kind):
+    """Any str."""
+
+    def problem(self, field: FieldDescriptor) -> str | None:
+        return _scalar_problem(field, (FieldDescriptor.TYPE_STRING,))
+
+    def check(self, where: str, value: object) -> str:
+        if not isinstance(value, str):
+            raise ProtocolError(f"{where}: expected a str, got {type(value).__name__}")
+        return value
+
+
+@dataclass(frozen=True)
+class Name(Text):
+    """A str that can be one chunk of a key expression (:func:`validate_name`)."""
+
+    def check(self, where: str, value: object) -> str:
+        return validate_name(value, where)
+
+
+@dataclass(frozen=True)
+class Choice(Kind):
+    """A member of ``enum`` (an IntEnum mirroring the proto enum ``proto``, whose 0 is "unset", not a member)."""
+
+    enum: type[enum.IntEnum]
+    proto: str  # full name of the proto enum
+
+    def problem(self, field: FieldDescriptor) -> str | None:
+        return _scalar_problem(field, (FieldDescriptor.TYPE_ENUM,)) or (
+            None if field.enum_type.full_name == self.proto else f"the enum {self.proto}")
+
+    def check(self, where: str, value: object) -> enum.IntEnum:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ProtocolError(f"{where}: expected a {self.enum.__name__}, got {type(value).__name__} {value!r}")
         try:
-            part = np.asarray(value, dtype=np.float64)
-        except (TypeError, ValueError) as error:
-            raise ProtocolError(f"{message_name}.{name}: expected an array of floats, got {type(value).__name__}") from error
-        if part.shape != (count,):
-            raise ProtocolError(f"{message_name}.{name}: expected shape {(count,)}, got {part.shape}")
-        parts.append(part)
-    return _finite_views(message_name, fields, np.concatenate(parts) if len(parts) > 1 else parts[0].copy())
+            return self.enum(value)
+        except ValueError:
+            names = ", ".join(member.name for member in self.enum)
+            raise ProtocolError(f"{where}: expected one of {names}, got {value}") from None
 
 
-def _finite_views(message_name: str, fields: tuple[tuple[str, Any, int], ...], flat: np.ndarray) -> list[np.ndarray]:
-    """``flat`` made read-only and split into one view per field, after checking it is all finite
-    (the error names the first field with a NaN or inf, and its index)."""
-    if not _all_finite(flat):
-        start = 0
-        for name, _, count in fields:
-            _frozen(f"{message_name}.{name}", flat[start:start + count], (count,))  # raises at the first bad field
-            start += count
-    flat.flags.writeable = False
-    if len(fields) == 1:
-        return [flat]
-    out, start = [], 0
-    for _, _, count in fields:
-        out.append(flat[start:start + count])
-        start += count
-    return out
+@dataclass(frozen=True)
+class Counts(Kind):
+    """A map of non-empty str keys to uint64 counts (``map<string, uint64>``).
+
+    Held as a plain dict copy rather than a read-only proxy so that
+    dataclasses.asdict and copy.deepcopy keep working; treat it as read-only.
+    """
+
+    def problem(self, field: FieldDescriptor) -> str | None:
+        entry = field.message_type
+        if entry is None or not entry.GetOptions().map_entry:
+            return "a map<string, uint64>"
+        key, value = entry.fields_by_name["key"], entry.fields_by_name["value"]
+        ok = key.type == FieldDescriptor.TYPE_STRING and value.type == FieldDescriptor.TYPE_UINT64
+        return None if ok else "a map<string, uint64>"
+
+    def check(self, where: str, value: object) -> dict[str, int]:
+        if not isinstance(value, Mapping):
+            raise ProtocolError(f"{where}: expected a mapping str -> int, got {type(value).__name__}")
+        for key in value:
+            if not isinstance(key, str) or not key:
+                raise ProtocolError(f"{where}: expected non-empty str keys, got {key!r}")
+        return {key: _integer(f"{where}[{key!r}]", count, 0, UINT64_MAX) for key, count in value.items()}
+
+    def read(self, where: str, message: Any, name: str) -> dict[str, int]:
+        return self.check(where, dict(getattr(message, name)))
+
+    def write(self, message: Any, name: str, value: Any) -> None:
+        getattr(message, name).update(value)
+
+
+@dataclass(frozen=True)
+class Part(Kind):
+    """A nested message (not the header): an instance of ``cls``, a dataclass with a layout of its own."""
+
+    cls: type
+
+    def problem(self, field: FieldDescriptor) -> str | None:
+        if field.message_type is None or _is_repeated(field):
+            return f"a singular {self.cls._PB.DESCRIPTOR.full_name}"
+        return None if field.message_type.full_name == self.cls._PB.DESCRIPTOR.full_name else \
+            f"a {self.cls._PB.DESCRIPTOR.full_name}"
+
+    def check(self, where: str, value: object) -> object:
+        if not isinstance(value, self.cls):
+            raise ProtocolError(f"{where}: expected {self.cls.__name__}, got {type(value).__name__}")
+        return value
+
+    def read(self, where: str, message: Any, name: str) -> object:
+        return _decoded(self.cls, **self.cls._LAYOUT.read(getattr(message, name)))
+
+    def write(self, message: Any, name: str, value: Any) -> None:
+        self.cls._LAYOUT.fill(getattr(message, name), value)
+
+
+@dataclass(frozen=True)
+class Floats(Kind):
+    """A read-only float64 array, all finite; a packed ``repeated double`` on the wire, row-major.
+
+    ``shape`` holds ints, or names of sizes that other fields give (e.g.
+    ``("N", 3, 13)``, ``("N+1", 12)``); ``optional``: None when absent (no
+    values on the wire). Such arrays are *variable*: the message's
+    ``_shapes`` says which shape (or None) its other fields call for.
+    """
+
+    shape: tuple[int | str, ...]
+    optional: bool = False
+
+    @property
+    def variable(self) -> bool:
+        return self.optional or not all(isinstance(size, int) for size in self.shape)
+
+    def problem(self, field: FieldDescriptor) -> str | None:
+        ok = field.type == FieldDescriptor.TYPE_DOUBLE and _is_repeated(field)
+        return None if ok else "a repeated double"
+
+    def check(self, where: str, value: object) -> np.ndarray:
+        """A fixed-shape array (variable ones are checked against their message's ``_shapes``)."""
+        return _frozen(where, _float_array(where, value), self.shape)  # type: ignore[arg-type]
+
+    def count_text(self, shape: tuple[int, ...]) -> str:
+        """How many values ``shape`` takes on the wire, e.g. "N*3*13 = 78 values" (names from the spec)."""
+        count = math.prod(shape)
+        if all(isinstance(size, int) for size in self.shape):
+            return f"{count} values"
+        formula = "*".join(f"({size})" if isinstance(size, str) and "+" in size else str(size) for size in self.shape)
+        return f"{formula} = {count} values"
+
+    def write(self, message: Any, name: str, value: Any) -> None:
+        if value is not None:
+            getattr(message, name).extend(value.reshape(-1).tolist())  # tolist: ~2x faster than from numpy
+
+
+def wire(kind: Kind, **field_options: Any) -> Any:
+    """A dataclass field with its wire kind (``dataclasses.field`` options such as ``default`` pass on)."""
+    return dataclasses.field(metadata={"kind": kind}, **field_options)
+
+
+Expected = tuple[tuple[int, ...] | None, str]
+"""A variable array's shape (None: absent) and why, e.g. ``((3,), "when playable")``, ``((4, 3, 13), "for N=4")``."""
+
+
+# -------------------------------------------------------------------- engine
+
+
+class _Layout:
+    """The kinds of one message's fields, checked against its protobuf descriptor, and the generic
+    code that validates, fills and reads them.
+
+    Derived fields are on the wire but not constructor arguments: the class
+    has a property of the same name that ``fill`` writes (``seen``,
+    ``horizon``), and decoding reads them only for ``_shapes``.
+    """
+
+    def __init__(self, cls: type, descriptor: Descriptor, derived: Mapping[str, Kind]) -> None:
+        self.owner = cls.__name__
+        self.kinds = {f.name: f.metadata["kind"] for f in dataclasses.fields(cls) if f.name != "header"}
+        self.derived = dict(derived)
+        if problems := _layout_problems(cls, descriptor, self.kinds, self.derived):
+            raise TypeError(f"{self.owner} does not match {descriptor.full_name}: " + "; ".join(problems))
+        every = self.kinds | self.derived
+        by_number = sorted(every, key=lambda name: descriptor.fields_by_name[name].number)
+        self.numbers = {name: descriptor.fields_by_name[name].number for name in by_number}
+        self.written = tuple((name, every[name]) for name in by_number)
+        self.fixed = tuple((name, kind.shape, math.prod(kind.shape)) for name, kind in self.kinds.items()
+                           if isinstance(kind, Floats) and not kind.variable)
+        self.fixed_names = tuple(name for name, *_ in self.fixed)
+        self.fixed_counts = [count for *_, count in self.fixed]
+        self._get_fixed = operator.attrgetter(*self.fixed_names) if len(self.fixed) > 1 else \
+            lambda message: tuple(getattr(message, name) for name in self.fixed_names)
+        ends = list(itertools.accumulate(self.fixed_counts))
+        self.fixed_slices = tuple((end - count, end, shape if len(shape) > 1 else None)
+                                  for (_, shape, count), end in zip(self.fixed, ends, strict=True))
+        self.variable = tuple((name, kind) for name, kind in self.kinds.items() if isinstance(kind, Floats) and kind.variable)
+        floats = {name for name, *_ in self.fixed} | {name for name, _ in self.variable}
+        self.others = tuple((name, f"{self.owner}.{name}", kind) for name, kind in self.kinds.items() if name not in floats)
+        self.read_others = tuple((name, f"{self.owner}.{name}", kind) for name, kind in (self.kinds | self.derived).items()
+                                 if name not in floats)
+        self.shapes: Callable[[dict[str, Any], bool], Mapping[str, Expected]] = getattr(cls, "_shapes", _no_shapes)
+        self.rules: Callable[[dict[str, Any]], None] = getattr(cls, "_rules", _no_rules)
+
+    def checked(self, instance: object) -> dict[str, Any]:
+        """The normalised fields (but the header) of a dataclass being constructed."""
+        values = {name: kind.check(where, getattr(instance, name)) for name, where, kind in self.others}
+        if self.fixed:
+            values.update(zip(self.fixed_names, self._vectors(instance), strict=True))
+        if self.variable:
+            for name, _ in self.variable:
+                value = getattr(instance, name)
+                values[name] = None if value is None else _float_array(f"{self.owner}.{name}", value)
+            expected = self.shapes(values, False)
+            for name, _ in self.variable:
+                values[name] = self._built(name, values[name], *expected[name], type(getattr(instance, name)).__name__)
+        self.rules(values)
+        return values
+
+    def _vectors(self, instance: object) -> list[np.ndarray]:
+        """The fixed-shape arrays, copied into one buffer (one allocation, one finiteness check): State and
+        Command are built every 1 ms tick, where three separate copies and checks cost three times as much."""
+        parts = []
+        for name, shape, _ in self.fixed:
+            value = getattr(instance, name)
+            try:
+                part = np.asarray(value, dtype=np.float64)
+            except (TypeError, ValueError) as error:
+                raise ProtocolError(f"{self.owner}.{name}: expected an array of floats, got {type(value).__name__}") from error
+            if part.shape != shape:
+                raise ProtocolError(f"{self.owner}.{name}: expected shape {shape}, got {part.shape}")
+            parts.append(part if len(shape) == 1 else part.reshape(-1))
+        return self._views(np.concatenate(parts) if len(parts) > 1 else parts[0].copy())
+
+    def _views(self, flat: np.ndarray) -> list[np.ndarray]:
+        """``flat`` made read-only and split into one view per fixed array, after checking it is all finite
+        (the error names the first field with a NaN or inf, and its index)."""
+        if not _all_finite(flat):
+            for (name, shape, _), (start, stop, _) in zip(self.fixed, self.fixed_slices, strict=True):
+                _frozen(f"{self.owner}.{name}", flat[start:stop].reshape(shape), shape)  # raises at the first bad one
+        flat.flags.writeable = False
+        if len(self.fixed_slices) == 1 and self.fixed_slices[0][2] is None:
+            return [flat]
+        return [flat[start:stop] if shape is None else flat[start:stop].reshape(shape) for start, stop, shape in self.fixed_slices]
+
+    def _built(self, name: str, array: np.ndarray | None, shape: tuple[int, ...] | None, why: str,
+               given: str) -> np.ndarray | None:
+        where = f"{self.owner}.{name}"
+        if shape is None:
+            if array is not None:
+                raise ProtocolError(f"{where}: expected None {why}, got {given}")
+            return None
+        if array is None:
+            what = f"{shape[0]} values" if len(shape) == 1 else f"a {shape} {name}"
+            raise ProtocolError(f"{where}: expected {what} {why}, got None")
+        return _frozen(where, array, shape)
+
+    def read(self, message: Any) -> dict[str, Any]:
+        """The checked fields (but the header) of a parsed protobuf message, derived ones dropped."""
+        values = {name: kind.read(where, message, name) for name, where, kind in self.read_others}
+        if self.fixed:
+            fields = self._get_fixed(message)
+            if [len(got) for got in fields] != self.fixed_counts:
+                for (name, _, count), got in zip(self.fixed, fields, strict=True):
+                    if len(got) != count:
+                        raise ProtocolError(f"{self.owner}.{name}: expected {count} values, got {len(got)}")
+            flat = fields[0][:]  # a list: joining lists and one np.array is the cheapest way out of protobuf's containers
+            for more in fields[1:]:
+                flat += more
+            values.update(zip(self.fixed_names, self._views(np.array(flat, dtype=np.float64)), strict=True))
+        if self.variable:
+            for name, kind in self.variable:
+                got = getattr(message, name)
+                values[name] = None if kind.optional and not got else got
+            expected = self.shapes(values, True)
+            for name, kind in self.variable:
+                values[name] = self._unpacked(kind, name, values[name], *expected[name])
+        self.rules(values)
+        for name in self.derived:
+            del values[name]
+        return values
+
+    def _unpacked(self, kind: Floats, name: str, got: Any, shape: tuple[int, ...] | None, why: str) -> np.ndarray | None:
+        count = 0 if got is None else len(got)
+        expected = 0 if shape is None else math.prod(shape)
+        if count != expected:
+            text = f"{expected} values" if shape is None else kind.count_text(shape)
+            raise ProtocolError(f"{self.owner}.{name}: expected {text}{' ' + why if why else ''}, got {count}")
+        if shape is None:
+            return None
+        return _frozen(f"{self.owner}.{name}", np.asarray(got, dtype=np.float64).reshape(shape), shape)
+
+    def fill(self, message: Any, instance: object) -> None:
+        """Write every field but the header, derived ones included, into the protobuf ``message``."""
+        for name, kind in self.written:
+            kind.write(message, name, getattr(instance, name))
+
+
+def _no_shapes(values: dict[str, Any], wire: bool) -> Mapping[str, Expected]:
+    return {}
+
+
+def _no_rules(values: dict[str, Any]) -> None:
+    return None
+
+
+def _layout_problems(cls: type, descriptor: Descriptor, kinds: Mapping[str, Kind], derived: Mapping[str, Kind]) -> list[str]:
+    """What keeps ``kinds`` (dataclass fields) and ``derived`` (properties) from describing ``descriptor``'s fields."""
+    on_wire = {field.name: field for field in descriptor.fields if field.name != "header"}
+    problems = [f"tloc.proto field {name!r} has no kind" for name in on_wire if name not in kinds and name not in derived]
+    for name, kind in {**kinds, **derived}.items():
+        if name not in on_wire:
+            problems.append(f"{name!r} is not a field of the .proto")
+        elif (problem := kind.problem(on_wire[name])) is not None:
+            problems.append(f"{name!r}: {type(kind).__name__} expects {problem}")
+    for name in derived:
+        if not isinstance(getattr(cls, name, None), property):
+            problems.append(f"derived field {name!r} has no property to write it from")
+    return problems
+
+
+def _wire_layout(derived: Mapping[str, Kind] | None = None) -> Callable[[type], type]:
+    """Class decorator (outside @dataclass): give the class its :class:`_Layout`; raise TypeError at import
+    if its fields and kinds do not match its protobuf message ``cls._PB``."""
+
+    def apply(cls: type) -> type:
+        cls._LAYOUT = _Layout(cls, cls._PB.DESCRIPTOR, derived or {})  # type: ignore[attr-defined]
+        return cls
+
+    return apply
 
 
 # ------------------------------------------------------------------ messages
@@ -285,26 +639,35 @@ class Header:
     def __post_init__(self) -> None:
         validate_name(self.robot, "Header.robot")
         validate_name(self.publisher, "Header.publisher")
-        _set(self, "sequence", _uint64("Header.sequence", self.sequence))
-        _set(self, "run_id", _uint64("Header.run_id", self.run_id))
+        object.__setattr__(self, "sequence", _integer("Header.sequence", self.sequence, 0, UINT64_MAX))
+        object.__setattr__(self, "run_id", _integer("Header.run_id", self.run_id, 0, UINT64_MAX))
 
 
 class Message(abc.ABC):
-    """Base of the tloc messages: protobuf encoding, decoding and schema access."""
+    """Base of the tloc messages: validation, protobuf encoding and decoding, schema access.
+
+    A subclass is a frozen dataclass whose fields declare their kinds
+    (:func:`wire`), decorated with :func:`_wire_layout`; it may add
+    ``_shapes(values, wire) -> {name: Expected}`` for its variable arrays
+    (``values``: the other fields, checked; ``wire``: decoding, where derived
+    fields are in ``values``) and ``_rules(values)`` for cross-field
+    constraints, both raising ProtocolError.
+    """
 
     _PB: ClassVar[type[PbMessage]]  # generated protobuf class
     _TYPE: ClassVar[int]  # tloc.v1.MessageType value written into the header
+    _LAYOUT: ClassVar[_Layout]
     header: Header
 
     def __post_init__(self) -> None:
         if not isinstance(self.header, Header):
             raise ProtocolError(f"{type(self).__name__}.header: expected a Header, got {type(self.header).__name__}")
-        self._validate()
+        self.__dict__.update(self._LAYOUT.checked(self))  # one update: fields are frozen, and a State comes every 1 ms
 
     def encode(self) -> bytes:
         """Serialize to protobuf bytes; deterministic (map keys sorted)."""
         message = self._PB()
-        self._fill(message)
+        self._LAYOUT.fill(message, self)
         _fill_header(message.header, self.header, self._TYPE)
         return message.SerializeToString(deterministic=True)
 
@@ -321,7 +684,8 @@ class Message(abc.ABC):
                 f"{cls.__name__}: cannot parse {len(data)} bytes as {cls.protobuf_type()} "
                 f"(truncated or not protobuf): {error}"
             ) from error
-        return cls._from_pb(_header_from_pb(cls, message), message)
+        header = _header_from_pb(cls, message)
+        return _decoded(cls, header=header, **cls._LAYOUT.read(message))
 
     @classmethod
     def parse_ours(cls, data: bytes) -> Any | None:
@@ -346,19 +710,6 @@ class Message(abc.ABC):
     def file_descriptor_set(cls) -> bytes:
         """Serialized FileDescriptorSet of tloc.proto and its dependencies (the MCAP schema data)."""
         return _file_descriptor_set(cls._PB.DESCRIPTOR.file)
-
-    @abc.abstractmethod
-    def _validate(self) -> None:
-        """Check and normalise the fields other than the header (called on construction)."""
-
-    @abc.abstractmethod
-    def _fill(self, message: Any) -> None:
-        """Copy the fields other than the header into the protobuf ``message``."""
-
-    @classmethod
-    @abc.abstractmethod
-    def _from_pb(cls, header: Header, message: Any) -> Self:
-        """Build the dataclass from a parsed protobuf ``message`` (validating via __init__)."""
 
     def __eq__(self, other: object) -> bool:
         """Field-wise equality; arrays compare element-wise (the default would fail on them)."""
@@ -436,6 +787,7 @@ def _file_descriptor_set(file: FileDescriptor) -> bytes:
     return files.SerializeToString()
 
 
+@_wire_layout()
 @dataclass(frozen=True, kw_only=True, eq=False)
 class State(Message):
     """Plant state at one tick.
@@ -449,38 +801,15 @@ class State(Message):
     _TYPE: ClassVar = pb.MESSAGE_TYPE_STATE
 
     header: Header
-    tick: int
-    sim_time_ns: int
-    x: np.ndarray  # (12,)
-    bat_position: np.ndarray  # (3,) [m]
-    bat_velocity: np.ndarray  # (3,) [m/s]
-    impacts: int = 0  # ball-bat impacts in the world so far
-
-    def _validate(self) -> None:
-        tick, sim_time_ns = _tick("State.tick", self.tick), _time_ns("State.sim_time_ns", self.sim_time_ns)
-        x, p, v = _vectors("State", (("x", self.x, STATE_DIM), ("bat_position", self.bat_position, CARTESIAN_DIM),
-                                     ("bat_velocity", self.bat_velocity, CARTESIAN_DIM)))
-        # As _set, in one call: a State is built every 1 ms.
-        impacts = self.impacts if type(self.impacts) is int and self.impacts >= 0 else _uint64("State.impacts", self.impacts)
-        self.__dict__.update(tick=tick, sim_time_ns=sim_time_ns, x=x, bat_position=p, bat_velocity=v, impacts=impacts)
-
-    def _fill(self, message: Any) -> None:
-        message.tick = self.tick
-        message.sim_time_ns = self.sim_time_ns
-        message.x.extend(self.x.tolist())  # tolist: ~2x faster than extending from numpy
-        message.bat_position.extend(self.bat_position.tolist())
-        message.bat_velocity.extend(self.bat_velocity.tolist())
-        message.impacts = self.impacts
-
-    @classmethod
-    def _from_pb(cls, header: Header, message: Any) -> Self:
-        x, p, v = _packed("State", (("x", message.x, STATE_DIM), ("bat_position", message.bat_position, CARTESIAN_DIM),
-                                    ("bat_velocity", message.bat_velocity, CARTESIAN_DIM)))
-        return _decoded(cls, header=header, tick=_tick("State.tick", message.tick),
-                        sim_time_ns=_time_ns("State.sim_time_ns", message.sim_time_ns),
-                        x=x, bat_position=p, bat_velocity=v, impacts=message.impacts)
+    tick: int = wire(TICK)
+    sim_time_ns: int = wire(TIME_NS)
+    x: np.ndarray = wire(Floats((STATE_DIM,)))  # (12,) [rad, rad/s]
+    bat_position: np.ndarray = wire(Floats((CARTESIAN_DIM,)))  # (3,) [m]
+    bat_velocity: np.ndarray = wire(Floats((CARTESIAN_DIM,)))  # (3,) [m/s]
+    impacts: int = wire(COUNT, default=0)  # ball-bat impacts in the world so far
 
 
+@_wire_layout()
 @dataclass(frozen=True, kw_only=True, eq=False)
 class Command(Message):
     """Joint-side torque u [N·m] for one tick, and the gain schedule that produced it (0 = none yet)."""
@@ -489,43 +818,30 @@ class Command(Message):
     _TYPE: ClassVar = pb.MESSAGE_TYPE_COMMAND
 
     header: Header
-    tick: int
-    torque: np.ndarray  # (3,) [N·m]
-    gain_schedule_id: int
-
-    def _validate(self) -> None:
-        tick = _tick("Command.tick", self.tick)
-        (torque,) = _vectors("Command", (("torque", self.torque, N_JOINTS),))
-        # As _set, in one call: a Command is built every 1 ms.
-        self.__dict__.update(tick=tick, torque=torque, gain_schedule_id=_uint64("Command.gain_schedule_id", self.gain_schedule_id))
-
-    def _fill(self, message: Any) -> None:
-        message.tick = self.tick
-        message.torque.extend(self.torque.tolist())
-        message.gain_schedule_id = self.gain_schedule_id
-
-    @classmethod
-    def _from_pb(cls, header: Header, message: Any) -> Self:
-        (torque,) = _packed("Command", (("torque", message.torque, N_JOINTS),))
-        return _decoded(cls, header=header, tick=_tick("Command.tick", message.tick), torque=torque,
-                        gain_schedule_id=message.gain_schedule_id)
+    tick: int = wire(TICK)
+    torque: np.ndarray = wire(Floats((N_JOINTS,)))  # (3,) [N·m]
+    gain_schedule_id: int = wire(COUNT)
 
 
+@_wire_layout()
 @dataclass(frozen=True, kw_only=True)
 class OptimiserTiming:
     """Wall-clock time [ms] the optimiser spent on each part of one gain schedule."""
 
-    forecast_ms: float
-    linearise_ms: float
-    discretise_ms: float
-    dp_ms: float
-    total_ms: float
+    _PB: ClassVar = pb.OptimiserTiming
+    _LAYOUT: ClassVar[_Layout]
+
+    forecast_ms: float = wire(Real(low=0.0))
+    linearise_ms: float = wire(Real(low=0.0))
+    discretise_ms: float = wire(Real(low=0.0))
+    dp_ms: float = wire(Real(low=0.0))
+    total_ms: float = wire(Real(low=0.0))
 
     def __post_init__(self) -> None:
-        for field in dataclasses.fields(self):
-            _set(self, field.name, _real(f"OptimiserTiming.{field.name}", getattr(self, field.name), low=0.0))
+        self.__dict__.update(self._LAYOUT.checked(self))
 
 
+@_wire_layout(derived={"horizon": Integer(0, MAX_TICK)})
 @dataclass(frozen=True, kw_only=True, eq=False)
 class GainSchedule(Message):
     """Time-varying feedback gains for N firmware ticks from ``first_tick``.
@@ -544,33 +860,32 @@ class GainSchedule(Message):
     _TYPE: ClassVar = pb.MESSAGE_TYPE_GAIN_SCHEDULE
 
     header: Header
-    id: int  # >= 1; 0 means "no schedule" in Command
-    first_tick: int
-    gains: np.ndarray  # (N, 3, 13)
-    forecast: np.ndarray  # (N + 1, 12), units as State.x
-    goal_id: int  # Goal.id aimed at; 0 = none
-    timing: OptimiserTiming
-    ends_at_impact: bool = False  # a hit's schedule: dropped by the firmware when the ball is hit
-
-    def _validate(self) -> None:
-        _set(self, "id", _uint64("GainSchedule.id", self.id, low=1))
-        _set(self, "first_tick", _tick("GainSchedule.first_tick", self.first_tick))
-        gains = _float_array("GainSchedule.gains", self.gains)
-        if gains.ndim != 3:
-            raise ProtocolError(f"GainSchedule.gains: expected shape (N, 3, 13) with N >= 0, got {gains.shape}")
-        horizon = _schedule_horizon(self.first_tick, gains.shape[0])
-        _set(self, "gains", _frozen("GainSchedule.gains", gains, (horizon, N_JOINTS, GAIN_COLUMNS)))
-        _set(self, "forecast", _array("GainSchedule.forecast", self.forecast, (horizon + 1, STATE_DIM)))
-        _set(self, "goal_id", _uint64("GainSchedule.goal_id", self.goal_id))
-        if not isinstance(self.timing, OptimiserTiming):
-            raise ProtocolError(f"GainSchedule.timing: expected OptimiserTiming, got {type(self.timing).__name__}")
-        if not isinstance(self.ends_at_impact, bool):
-            raise ProtocolError(f"GainSchedule.ends_at_impact: expected a bool, got {type(self.ends_at_impact).__name__}")
+    id: int = wire(ID)  # 0 means "no schedule" in Command
+    first_tick: int = wire(TICK)
+    gains: np.ndarray = wire(Floats(("N", N_JOINTS, GAIN_COLUMNS)))  # (N, 3, 13), on (x, 1) -> [N·m]
+    forecast: np.ndarray = wire(Floats(("N+1", STATE_DIM)))  # (N + 1, 12), units as State.x
+    goal_id: int = wire(COUNT)  # Goal.id aimed at; 0 = none
+    timing: OptimiserTiming = wire(Part(OptimiserTiming))
+    ends_at_impact: bool = wire(Flag(), default=False)  # a hit's schedule: dropped by the firmware when the ball is hit
 
     @property
     def horizon(self) -> int:
         """N, the number of ticks the schedule covers."""
         return self.gains.shape[0]
+
+    @staticmethod
+    def _shapes(values: dict[str, Any], wire: bool) -> Mapping[str, Expected]:
+        """N is the horizon on the wire, the gains' length when built; the schedule must end within the
+        run (first_tick + N <= MAX_TICK)."""
+        if wire:
+            n = values["horizon"]
+        else:
+            gains = values["gains"]
+            if gains.ndim != 3:
+                raise ProtocolError(f"GainSchedule.gains: expected shape (N, 3, 13) with N >= 0, got {gains.shape}")
+            n = gains.shape[0]
+        n = _integer("GainSchedule.horizon", n, 0, MAX_TICK - values["first_tick"])
+        return {"gains": ((n, N_JOINTS, GAIN_COLUMNS), f"for N={n}"), "forecast": ((n + 1, STATE_DIM), f"for N={n}")}
 
     def encode(self) -> bytes:
         """Message.encode, byte for byte, with the two arrays written from memory.
@@ -580,42 +895,15 @@ class GainSchedule(Message):
         ``repeated double`` on the wire is its tag, its byte length and the
         little-endian values; serialisers write fields in number order, so
         the fields before the arrays (1-3), the arrays (4, 5) and the rest
-        (6, 7 and the header, 15, still last) joined are what protobuf
+        (6, 7, 8 and the header, 15, still last) joined are what protobuf
         would write (a test compares the bytes).
         """
         head = self._PB(id=self.id, first_tick=self.first_tick, horizon=self.horizon).SerializeToString(deterministic=True)
-        return head + _packed_doubles(_GAINS_FIELD, self.gains) + _packed_doubles(_FORECAST_FIELD, self.forecast) + super().encode()
-
-    def _fill(self, message: Any) -> None:
-        """The fields after the arrays; encode writes those before them and the arrays themselves."""
-        message.goal_id = self.goal_id
-        for field in dataclasses.fields(self.timing):
-            setattr(message.timing, field.name, getattr(self.timing, field.name))
-        message.ends_at_impact = self.ends_at_impact
-
-    @classmethod
-    def _from_pb(cls, header: Header, message: Any) -> Self:
-        schedule_id = _uint64("GainSchedule.id", message.id, low=1)
-        n = _schedule_horizon(_tick("GainSchedule.first_tick", message.first_tick), message.horizon)
-        gains_shape = (n, N_JOINTS, GAIN_COLUMNS)
-        forecast_shape = (n + 1, STATE_DIM)
-        # The checks of _validate, done once on the fresh arrays: through __init__ the 100 kB of a
-        # 300-tick schedule would be copied and checked a second time, on the firmware's tick CPU.
-        gains = _frozen("GainSchedule.gains", _unpack(
-            "GainSchedule.gains", message.gains, gains_shape,
-            f"N*{N_JOINTS}*{GAIN_COLUMNS} = {math.prod(gains_shape)} values for N={n}"), gains_shape)
-        forecast = _frozen("GainSchedule.forecast", _unpack(
-            "GainSchedule.forecast", message.forecast, forecast_shape,
-            f"(N+1)*{STATE_DIM} = {math.prod(forecast_shape)} values for N={n}"), forecast_shape)
-        timing = OptimiserTiming(**{field.name: getattr(message.timing, field.name) for field in dataclasses.fields(OptimiserTiming)})
-        return _decoded(cls, header=header, id=schedule_id, first_tick=message.first_tick,
-                        gains=gains, forecast=forecast, goal_id=message.goal_id, timing=timing,
-                        ends_at_impact=message.ends_at_impact)
-
-
-def _schedule_horizon(first_tick: int, horizon: int) -> int:
-    """N, if the schedule ends within the run (first_tick + N <= MAX_TICK)."""
-    return _integer("GainSchedule.horizon", horizon, 0, MAX_TICK - first_tick)
+        tail = self._PB(goal_id=self.goal_id, ends_at_impact=self.ends_at_impact)
+        OptimiserTiming._LAYOUT.fill(tail.timing, self.timing)
+        _fill_header(tail.header, self.header, self._TYPE)
+        return (head + _packed_doubles(_GAINS_FIELD, self.gains) + _packed_doubles(_FORECAST_FIELD, self.forecast)
+                + tail.SerializeToString(deterministic=True))
 
 
 _GAINS_FIELD: Final = pb.GainSchedule.DESCRIPTOR.fields_by_name["gains"].number
@@ -640,6 +928,7 @@ def _varint(value: int) -> bytes:
     return bytes(out)
 
 
+@_wire_layout()
 @dataclass(frozen=True, kw_only=True, eq=False)
 class Goal(Message):
     """Batting goal: bat at ``position`` [m] with ``velocity`` [m/s] at sim time ``hit_time_ns``.
@@ -655,57 +944,19 @@ class Goal(Message):
     _TYPE: ClassVar = pb.MESSAGE_TYPE_GOAL
 
     header: Header
-    id: int  # >= 1; 0 means "no goal" in GainSchedule
-    position: np.ndarray  # (3,) [m], world frame
-    velocity: np.ndarray  # (3,) [m/s], world frame
-    hit_time_ns: int  # T, absolute sim time [ns]
-    q_p: float
-    q_v: float
-    q_vib: float
-    r_tau: float
-    revision: int = 0  # >= 0; 0 is the first
-    ends_at_impact: bool = False  # a hit: the goal is over when the ball is hit
-
-    def _validate(self) -> None:
-        _set(self, "id", _uint64("Goal.id", self.id, low=1))
-        if not isinstance(self.ends_at_impact, bool):
-            raise ProtocolError(f"Goal.ends_at_impact: expected a bool, got {type(self.ends_at_impact).__name__}")
-        _set(self, "revision", _integer("Goal.revision", self.revision, 0, UINT32_MAX))
-        _set(self, "position", _array("Goal.position", self.position, (CARTESIAN_DIM,)))
-        _set(self, "velocity", _array("Goal.velocity", self.velocity, (CARTESIAN_DIM,)))
-        _set(self, "hit_time_ns", _time_ns("Goal.hit_time_ns", self.hit_time_ns))
-        for name in ("q_p", "q_v", "q_vib", "r_tau"):
-            _set(self, name, _real(f"Goal.{name}", getattr(self, name), low=0.0))
-
-    def _fill(self, message: Any) -> None:
-        message.id = self.id
-        message.position.extend(self.position.tolist())
-        message.velocity.extend(self.velocity.tolist())
-        message.hit_time_ns = self.hit_time_ns
-        message.q_p = self.q_p
-        message.q_v = self.q_v
-        message.q_vib = self.q_vib
-        message.r_tau = self.r_tau
-        message.revision = self.revision
-        message.ends_at_impact = self.ends_at_impact
-
-    @classmethod
-    def _from_pb(cls, header: Header, message: Any) -> Self:
-        return cls(
-            header=header,
-            id=message.id,
-            revision=message.revision,
-            position=_unpack("Goal.position", message.position, (CARTESIAN_DIM,)),
-            velocity=_unpack("Goal.velocity", message.velocity, (CARTESIAN_DIM,)),
-            hit_time_ns=message.hit_time_ns,
-            q_p=message.q_p,
-            q_v=message.q_v,
-            q_vib=message.q_vib,
-            r_tau=message.r_tau,
-            ends_at_impact=message.ends_at_impact,
-        )
+    id: int = wire(ID)  # 0 means "no goal" in GainSchedule
+    position: np.ndarray = wire(Floats((CARTESIAN_DIM,)))  # (3,) [m], world frame
+    velocity: np.ndarray = wire(Floats((CARTESIAN_DIM,)))  # (3,) [m/s], world frame
+    hit_time_ns: int = wire(TIME_NS)  # T, absolute sim time [ns]
+    q_p: float = wire(Real(low=0.0))
+    q_v: float = wire(Real(low=0.0))
+    q_vib: float = wire(Real(low=0.0))
+    r_tau: float = wire(Real(low=0.0))
+    revision: int = wire(REVISION, default=0)  # 0 is the first
+    ends_at_impact: bool = wire(Flag(), default=False)  # a hit: the goal is over when the ball is hit
 
 
+@_wire_layout()
 @dataclass(frozen=True, kw_only=True, eq=False)
 class Disturbance(Message):
     """External torque [N·m] per joint, acting over sim time [start_ns, end_ns); end_ns None = open."""
@@ -714,41 +965,22 @@ class Disturbance(Message):
     _TYPE: ClassVar = pb.MESSAGE_TYPE_DISTURBANCE
 
     header: Header
-    torque: np.ndarray  # (3,) [N·m]
-    start_ns: int
-    end_ns: int | None = None
+    torque: np.ndarray = wire(Floats((N_JOINTS,)))  # (3,) [N·m]
+    start_ns: int = wire(TIME_NS)
+    end_ns: int | None = wire(Integer(0, MAX_RUN_NS, unit=" number of ns", optional=True), default=None)
 
-    def _validate(self) -> None:
-        _set(self, "torque", _array("Disturbance.torque", self.torque, (N_JOINTS,)))
-        _set(self, "start_ns", _time_ns("Disturbance.start_ns", self.start_ns))
-        if self.end_ns is not None:
-            end_ns = _time_ns("Disturbance.end_ns", self.end_ns)
-            if end_ns <= self.start_ns:
-                raise ProtocolError(
-                    f"Disturbance.end_ns: expected > start_ns = {self.start_ns} or None (open), got {end_ns}"
-                )
-            _set(self, "end_ns", end_ns)
+    @staticmethod
+    def _rules(values: dict[str, Any]) -> None:
+        end_ns, start_ns = values["end_ns"], values["start_ns"]
+        if end_ns is not None and end_ns <= start_ns:
+            raise ProtocolError(f"Disturbance.end_ns: expected > start_ns = {start_ns} or None (open), got {end_ns}")
 
     def is_active(self, sim_time_ns: int) -> bool:
         """Whether the torque acts at ``sim_time_ns`` [ns]: start inclusive, end exclusive."""
         return self.start_ns <= sim_time_ns and (self.end_ns is None or sim_time_ns < self.end_ns)
 
-    def _fill(self, message: Any) -> None:
-        message.torque.extend(self.torque.tolist())
-        message.start_ns = self.start_ns
-        if self.end_ns is not None:
-            message.end_ns = self.end_ns
 
-    @classmethod
-    def _from_pb(cls, header: Header, message: Any) -> Self:
-        return cls(
-            header=header,
-            torque=_unpack("Disturbance.torque", message.torque, (N_JOINTS,)),
-            start_ns=message.start_ns,
-            end_ns=message.end_ns if message.HasField("end_ns") else None,
-        )
-
-
+@_wire_layout()
 @dataclass(frozen=True, kw_only=True, eq=False)
 class Clock(Message):
     """Simulation clock: firmware tick and sim time [ns]."""
@@ -757,22 +989,11 @@ class Clock(Message):
     _TYPE: ClassVar = pb.MESSAGE_TYPE_CLOCK
 
     header: Header
-    tick: int
-    sim_time_ns: int
-
-    def _validate(self) -> None:
-        _set(self, "tick", _tick("Clock.tick", self.tick))
-        _set(self, "sim_time_ns", _time_ns("Clock.sim_time_ns", self.sim_time_ns))
-
-    def _fill(self, message: Any) -> None:
-        message.tick = self.tick
-        message.sim_time_ns = self.sim_time_ns
-
-    @classmethod
-    def _from_pb(cls, header: Header, message: Any) -> Self:
-        return cls(header=header, tick=message.tick, sim_time_ns=message.sim_time_ns)
+    tick: int = wire(TICK)
+    sim_time_ns: int = wire(TIME_NS)
 
 
+@_wire_layout()
 @dataclass(frozen=True, kw_only=True, eq=False)
 class Status(Message):
     """Health report of one node: lifecycle state, counters, last error ("" = none), sim time [ns]."""
@@ -781,94 +1002,17 @@ class Status(Message):
     _TYPE: ClassVar = pb.MESSAGE_TYPE_STATUS
 
     header: Header
-    node: str
-    state: NodeState
-    sim_time_ns: int
-    counters: Mapping[str, int] = dataclasses.field(default_factory=dict)
-    last_error: str = ""
-
-    def _validate(self) -> None:
-        validate_name(self.node, "Status.node")
-        _set(self, "state", _node_state(self.state))
-        _set(self, "sim_time_ns", _time_ns("Status.sim_time_ns", self.sim_time_ns))
-        _set(self, "counters", _counters(self.counters))
-        if not isinstance(self.last_error, str):
-            raise ProtocolError(f"Status.last_error: expected a str, got {type(self.last_error).__name__}")
-
-    def _fill(self, message: Any) -> None:
-        message.node = self.node
-        message.state = self.state
-        message.sim_time_ns = self.sim_time_ns
-        message.counters.update(self.counters)
-        message.last_error = self.last_error
-
-    @classmethod
-    def _from_pb(cls, header: Header, message: Any) -> Self:
-        return cls(
-            header=header,
-            node=message.node,
-            state=message.state,
-            sim_time_ns=message.sim_time_ns,
-            counters=dict(message.counters),
-            last_error=message.last_error,
-        )
-
-
-def _node_state(value: object) -> NodeState:
-    if isinstance(value, bool) or not isinstance(value, int):
-        raise ProtocolError(f"Status.state: expected a NodeState, got {type(value).__name__} {value!r}")
-    try:
-        return NodeState(value)
-    except ValueError:
-        names = ", ".join(state.name for state in NodeState)
-        raise ProtocolError(f"Status.state: expected one of {names}, got {value}") from None
-
-
-def _counters(value: object) -> dict[str, int]:
-    """A copy with non-empty str keys and uint64 values.
-
-    A plain dict rather than a read-only proxy so that dataclasses.asdict and
-    copy.deepcopy keep working on Status; treat it as read-only.
-    """
-    if not isinstance(value, Mapping):
-        raise ProtocolError(f"Status.counters: expected a mapping str -> int, got {type(value).__name__}")
-    for key in value:
-        if not isinstance(key, str) or not key:
-            raise ProtocolError(f"Status.counters: expected non-empty str keys, got {key!r}")
-    return {key: _uint64(f"Status.counters[{key!r}]", count) for key, count in value.items()}
+    node: str = wire(Name())
+    state: NodeState = wire(Choice(NodeState, pb.NodeState.DESCRIPTOR.full_name))
+    sim_time_ns: int = wire(TIME_NS)
+    counters: Mapping[str, int] = wire(Counts(), default_factory=dict)  # e.g. "messages_sent"
+    last_error: str = wire(Text(), default="")
 
 
 # ------------------------------------------------------------------ the ball game
 
 
-BALL_STATE_DIM: Final = 6  # (b, b_dot): ball centre [m] and velocity [m/s]
-
-
-def _optional(message_name: str, name: str, value: object, count: int, present: bool, why: str) -> np.ndarray | None:
-    """A read-only (count,) vector when ``present``, else None; ``why`` says when it must be there."""
-    if not present:
-        if value is not None:
-            raise ProtocolError(f"{message_name}.{name}: expected None {why}, got {type(value).__name__}")
-        return None
-    if value is None:
-        raise ProtocolError(f"{message_name}.{name}: expected {count} values {why}, got None")
-    return _array(f"{message_name}.{name}", value, (count,))
-
-
-def _optional_pb(message_name: str, name: str, values: Sequence[float], count: int, present: bool,
-                 why: str) -> np.ndarray | None:
-    """A decoded optional vector: ``count`` values when ``present``, none otherwise."""
-    expected = count if present else 0
-    if len(values) != expected:
-        raise ProtocolError(f"{message_name}.{name}: expected {expected} values {why}, got {len(values)}")
-    return np.asarray(values, dtype=np.float64) if present else None
-
-
-def _fill_optional(target: Any, value: np.ndarray | None) -> None:
-    if value is not None:
-        target.extend(value.reshape(-1).tolist())
-
-
+@_wire_layout()
 @dataclass(frozen=True, kw_only=True, eq=False)
 class Throw(Message):
     """A ball released by the thrower at ``release_time_ns`` from ``release_position`` [m] with
@@ -878,32 +1022,14 @@ class Throw(Message):
     _TYPE: ClassVar = pb.MESSAGE_TYPE_THROW
 
     header: Header
-    ball_id: int  # >= 1, a new one per throw
-    release_time_ns: int
-    release_position: np.ndarray  # (3,) [m]
-    release_velocity: np.ndarray  # (3,) [m/s]
-    target: np.ndarray  # (3,) [m]
-
-    def _validate(self) -> None:
-        _set(self, "ball_id", _uint64("Throw.ball_id", self.ball_id, low=1))
-        _set(self, "release_time_ns", _time_ns("Throw.release_time_ns", self.release_time_ns))
-        for name in ("release_position", "release_velocity", "target"):
-            _set(self, name, _array(f"Throw.{name}", getattr(self, name), (CARTESIAN_DIM,)))
-
-    def _fill(self, message: Any) -> None:
-        message.ball_id = self.ball_id
-        message.release_time_ns = self.release_time_ns
-        message.release_position.extend(self.release_position.tolist())
-        message.release_velocity.extend(self.release_velocity.tolist())
-        message.target.extend(self.target.tolist())
-
-    @classmethod
-    def _from_pb(cls, header: Header, message: Any) -> Self:
-        return cls(header=header, ball_id=message.ball_id, release_time_ns=message.release_time_ns,
-                   **{name: _unpack(f"Throw.{name}", getattr(message, name), (CARTESIAN_DIM,))
-                      for name in ("release_position", "release_velocity", "target")})
+    ball_id: int = wire(ID)  # a new one per throw
+    release_time_ns: int = wire(TIME_NS)
+    release_position: np.ndarray = wire(Floats((CARTESIAN_DIM,)))  # (3,) [m]
+    release_velocity: np.ndarray = wire(Floats((CARTESIAN_DIM,)))  # (3,) [m/s]
+    target: np.ndarray = wire(Floats((CARTESIAN_DIM,)))  # (3,) [m]
 
 
+@_wire_layout(derived={"seen": Flag()})
 @dataclass(frozen=True, kw_only=True, eq=False)
 class BallObservation(Message):
     """One camera frame at an update tick: the measured ball centre [m], or None (a miss, or no ball:
@@ -913,42 +1039,29 @@ class BallObservation(Message):
     _TYPE: ClassVar = pb.MESSAGE_TYPE_BALL_OBSERVATION
 
     header: Header
-    tick: int
-    sim_time_ns: int
-    ball_id: int  # 0 = no ball in flight
-    position: np.ndarray | None = None  # (3,) [m] when the frame saw the ball
-    impacts: int = 0  # ball-bat impacts in the world so far
-
-    def _validate(self) -> None:
-        _set(self, "tick", _tick("BallObservation.tick", self.tick))
-        _set(self, "sim_time_ns", _time_ns("BallObservation.sim_time_ns", self.sim_time_ns))
-        _set(self, "ball_id", _uint64("BallObservation.ball_id", self.ball_id))
-        if self.ball_id == 0 and self.position is not None:
-            raise ProtocolError("BallObservation.position: expected None without a ball (ball_id 0)")
-        _set(self, "position", None if self.position is None else
-             _array("BallObservation.position", self.position, (CARTESIAN_DIM,)))
-        _set(self, "impacts", _uint64("BallObservation.impacts", self.impacts))
+    tick: int = wire(TICK)
+    sim_time_ns: int = wire(TIME_NS)
+    ball_id: int = wire(COUNT)  # 0 = no ball in flight
+    position: np.ndarray | None = wire(Floats((CARTESIAN_DIM,), optional=True), default=None)  # (3,) [m] when seen
+    impacts: int = wire(COUNT, default=0)  # ball-bat impacts in the world so far
 
     @property
     def seen(self) -> bool:
         return self.position is not None
 
-    def _fill(self, message: Any) -> None:
-        message.tick = self.tick
-        message.sim_time_ns = self.sim_time_ns
-        message.ball_id = self.ball_id
-        message.seen = self.seen
-        _fill_optional(message.position, self.position)
-        message.impacts = self.impacts
+    @staticmethod
+    def _shapes(values: dict[str, Any], wire: bool) -> Mapping[str, Expected]:
+        """On the wire ``seen`` says whether the position is there."""
+        seen = values["seen"] if wire else values["position"] is not None
+        return {"position": ((CARTESIAN_DIM,) if seen else None, "when seen" if seen else "when not seen")}
 
-    @classmethod
-    def _from_pb(cls, header: Header, message: Any) -> Self:
-        position = _optional_pb("BallObservation", "position", message.position, CARTESIAN_DIM, message.seen,
-                                "when seen" if message.seen else "when not seen")
-        return cls(header=header, tick=message.tick, sim_time_ns=message.sim_time_ns, ball_id=message.ball_id,
-                   position=position, impacts=message.impacts)
+    @staticmethod
+    def _rules(values: dict[str, Any]) -> None:
+        if values["ball_id"] == 0 and values["position"] is not None:
+            raise ProtocolError("BallObservation.position: expected None without a ball (ball_id 0)")
 
 
+@_wire_layout()
 @dataclass(frozen=True, kw_only=True, eq=False)
 class BallEstimate(Message):
     """The tracker's answer to the camera frame of ``tick``: the ball estimate (b [m], ḃ [m/s]) and its
@@ -961,89 +1074,41 @@ class BallEstimate(Message):
     _TYPE: ClassVar = pb.MESSAGE_TYPE_BALL_ESTIMATE
 
     header: Header
-    tick: int
-    ball_id: int
-    state: np.ndarray | None = None  # (6,)
-    covariance: np.ndarray | None = None  # (6, 6)
-    playable: bool = False
-    hit_time_ns: int = 0
-    hit_position: np.ndarray | None = None  # (3,) [m]
-    hit_velocity: np.ndarray | None = None  # (3,) [m/s]
-    effective_mass: float = 0.0  # [kg]
-    reason: str = ""
-    goal_id: int = 0
-    revision: int = 0
-    rest_goal_id: int = 0
-    impacts: int = 0
-
-    def _validate(self) -> None:
-        name = "BallEstimate"
-        _set(self, "tick", _tick(f"{name}.tick", self.tick))
-        _set(self, "ball_id", _uint64(f"{name}.ball_id", self.ball_id))
-        tracked = self.state is not None
-        _set(self, "state", _optional(name, "state", self.state, BALL_STATE_DIM, tracked, "with a track"))
-        covariance = None if self.covariance is None else _float_array(f"{name}.covariance", self.covariance)
-        if tracked and covariance is None:
-            raise ProtocolError(f"{name}.covariance: expected a (6, 6) covariance with a state, got None")
-        if not tracked and covariance is not None:
-            raise ProtocolError(f"{name}.covariance: expected None without a state")
-        _set(self, "covariance", None if covariance is None else
-             _frozen(f"{name}.covariance", covariance, (BALL_STATE_DIM, BALL_STATE_DIM)))
-        if not isinstance(self.playable, bool):
-            raise ProtocolError(f"{name}.playable: expected a bool, got {type(self.playable).__name__}")
-        why = "when playable" if self.playable else "unless playable"
-        _set(self, "hit_time_ns", _time_ns(f"{name}.hit_time_ns", self.hit_time_ns))
-        _set(self, "hit_position", _optional(name, "hit_position", self.hit_position, CARTESIAN_DIM, self.playable, why))
-        _set(self, "hit_velocity", _optional(name, "hit_velocity", self.hit_velocity, CARTESIAN_DIM, self.playable, why))
-        _set(self, "effective_mass", _real(f"{name}.effective_mass", self.effective_mass, low=0.0))
-        if not isinstance(self.reason, str):
-            raise ProtocolError(f"{name}.reason: expected a str, got {type(self.reason).__name__}")
-        _set(self, "goal_id", _uint64(f"{name}.goal_id", self.goal_id))
-        _set(self, "revision", _integer(f"{name}.revision", self.revision, 0, UINT32_MAX))
-        _set(self, "rest_goal_id", _uint64(f"{name}.rest_goal_id", self.rest_goal_id))
-        _set(self, "impacts", _uint64(f"{name}.impacts", self.impacts))
+    tick: int = wire(TICK)
+    ball_id: int = wire(COUNT)
+    state: np.ndarray | None = wire(Floats((BALL_STATE_DIM,), optional=True), default=None)  # (6,) [m, m/s]
+    covariance: np.ndarray | None = wire(Floats((BALL_STATE_DIM, BALL_STATE_DIM), optional=True), default=None)  # (6, 6)
+    playable: bool = wire(Flag(), default=False)
+    hit_time_ns: int = wire(TIME_NS, default=0)
+    hit_position: np.ndarray | None = wire(Floats((CARTESIAN_DIM,), optional=True), default=None)  # (3,) [m]
+    hit_velocity: np.ndarray | None = wire(Floats((CARTESIAN_DIM,), optional=True), default=None)  # (3,) [m/s]
+    effective_mass: float = wire(Real(low=0.0), default=0.0)  # [kg]
+    reason: str = wire(Text(), default="")
+    goal_id: int = wire(COUNT, default=0)
+    revision: int = wire(REVISION, default=0)
+    rest_goal_id: int = wire(COUNT, default=0)
+    impacts: int = wire(COUNT, default=0)
 
     @property
     def goals(self) -> tuple[int, ...]:
         """The ids of the goals sent for this frame (at ``revision``)."""
         return tuple(i for i in (self.goal_id, self.rest_goal_id) if i)
 
-    def _fill(self, message: Any) -> None:
-        message.tick = self.tick
-        message.ball_id = self.ball_id
-        _fill_optional(message.state, self.state)
-        _fill_optional(message.covariance, self.covariance)
-        message.playable = self.playable
-        message.hit_time_ns = self.hit_time_ns
-        _fill_optional(message.hit_position, self.hit_position)
-        _fill_optional(message.hit_velocity, self.hit_velocity)
-        message.effective_mass = self.effective_mass
-        message.reason = self.reason
-        message.goal_id = self.goal_id
-        message.revision = self.revision
-        message.rest_goal_id = self.rest_goal_id
-        message.impacts = self.impacts
-
-    @classmethod
-    def _from_pb(cls, header: Header, message: Any) -> Self:
-        name, tracked, playable = "BallEstimate", len(message.state) > 0, message.playable
-        state = _optional_pb(name, "state", message.state, BALL_STATE_DIM, tracked, "with a track")
-        covariance = _optional_pb(name, "covariance", message.covariance, BALL_STATE_DIM**2, tracked,
-                                  "with a state" if tracked else "without a state")
-        why = "when playable" if playable else "unless playable"
-        return cls(header=header, tick=message.tick, ball_id=message.ball_id, state=state,
-                   covariance=None if covariance is None else covariance.reshape(6, 6),
-                   playable=playable, hit_time_ns=message.hit_time_ns,
-                   hit_position=_optional_pb(name, "hit_position", message.hit_position, CARTESIAN_DIM, playable, why),
-                   hit_velocity=_optional_pb(name, "hit_velocity", message.hit_velocity, CARTESIAN_DIM, playable, why),
-                   effective_mass=message.effective_mass, reason=message.reason, goal_id=message.goal_id,
-                   revision=message.revision, rest_goal_id=message.rest_goal_id, impacts=message.impacts)
+    @staticmethod
+    def _shapes(values: dict[str, Any], wire: bool) -> Mapping[str, Expected]:
+        """A state (a track) comes with its covariance; the intercept's bat position and velocity with ``playable``."""
+        tracked, playable = values["state"] is not None, values["playable"]
+        intercept, why = ((CARTESIAN_DIM,) if playable else None), ("when playable" if playable else "unless playable")
+        return {
+            "state": ((BALL_STATE_DIM,) if tracked else None, "with a track"),
+            "covariance": ((BALL_STATE_DIM, BALL_STATE_DIM) if tracked else None,
+                           "with a state" if tracked else "without a state"),
+            "hit_position": (intercept, why),
+            "hit_velocity": (intercept, why),
+        }
 
 
-_IMPACT_VECTORS: Final = ("normal", "ball_position", "ball_velocity_before", "ball_velocity_after", "bat_position",
-                          "bat_velocity_before", "bat_velocity_after")
-
-
+@_wire_layout()
 @dataclass(frozen=True, kw_only=True, eq=False)
 class Impact(Message):
     """A ball–bat impact at ``contact_time_ns``: normal n (bat point to ball centre), impulse j on the ball
@@ -1054,44 +1119,21 @@ class Impact(Message):
     _TYPE: ClassVar = pb.MESSAGE_TYPE_IMPACT
 
     header: Header
-    ball_id: int
-    contact_time_ns: int
-    normal: np.ndarray
-    impulse: float  # [N s]
-    inverse_effective_mass: float  # [1/kg]
-    ball_position: np.ndarray
-    ball_velocity_before: np.ndarray
-    ball_velocity_after: np.ndarray
-    bat_position: np.ndarray
-    bat_velocity_before: np.ndarray
-    bat_velocity_after: np.ndarray
-
-    def _validate(self) -> None:
-        _set(self, "ball_id", _uint64("Impact.ball_id", self.ball_id, low=1))
-        _set(self, "contact_time_ns", _time_ns("Impact.contact_time_ns", self.contact_time_ns))
-        for name in _IMPACT_VECTORS:
-            _set(self, name, _array(f"Impact.{name}", getattr(self, name), (CARTESIAN_DIM,)))
-        _set(self, "impulse", _real("Impact.impulse", self.impulse, low=0.0))
-        _set(self, "inverse_effective_mass", _real("Impact.inverse_effective_mass", self.inverse_effective_mass, low=0.0))
+    ball_id: int = wire(ID)
+    contact_time_ns: int = wire(TIME_NS)
+    normal: np.ndarray = wire(Floats((CARTESIAN_DIM,)))  # (3,) unit
+    impulse: float = wire(Real(low=0.0))  # [N s]
+    inverse_effective_mass: float = wire(Real(low=0.0))  # [1/kg]
+    ball_position: np.ndarray = wire(Floats((CARTESIAN_DIM,)))  # (3,) [m]
+    ball_velocity_before: np.ndarray = wire(Floats((CARTESIAN_DIM,)))  # (3,) [m/s]
+    ball_velocity_after: np.ndarray = wire(Floats((CARTESIAN_DIM,)))  # (3,) [m/s]
+    bat_position: np.ndarray = wire(Floats((CARTESIAN_DIM,)))  # (3,) [m]
+    bat_velocity_before: np.ndarray = wire(Floats((CARTESIAN_DIM,)))  # (3,) [m/s]
+    bat_velocity_after: np.ndarray = wire(Floats((CARTESIAN_DIM,)))  # (3,) [m/s]
 
     @property
     def effective_mass_kg(self) -> float:
         return math.inf if self.inverse_effective_mass == 0.0 else 1.0 / self.inverse_effective_mass
-
-    def _fill(self, message: Any) -> None:
-        message.ball_id = self.ball_id
-        message.contact_time_ns = self.contact_time_ns
-        message.impulse = self.impulse
-        message.inverse_effective_mass = self.inverse_effective_mass
-        for name in _IMPACT_VECTORS:
-            getattr(message, name).extend(getattr(self, name).tolist())
-
-    @classmethod
-    def _from_pb(cls, header: Header, message: Any) -> Self:
-        return cls(header=header, ball_id=message.ball_id, contact_time_ns=message.contact_time_ns,
-                   impulse=message.impulse, inverse_effective_mass=message.inverse_effective_mass,
-                   **{name: _unpack(f"Impact.{name}", getattr(message, name), (CARTESIAN_DIM,))
-                      for name in _IMPACT_VECTORS})
 
 
 MESSAGE_TYPES: Final[tuple[type[Message], ...]] = (State, Command, GainSchedule, Goal, Disturbance, Clock, Status,
