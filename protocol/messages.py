@@ -30,6 +30,7 @@ import functools
 import itertools
 import math
 import operator
+import sys
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any, ClassVar, Final, Self
@@ -224,11 +225,15 @@ class Kind(abc.ABC):
 
 def _scalar_problem(field: FieldDescriptor, types: tuple[int, ...], presence: bool = False) -> str | None:
     if field.type not in types or _is_repeated(field):
-        return f"a singular field of type {types}, got type {field.type}{' repeated' if _is_repeated(field) else ''}"
+        got = f"{'repeated ' if _is_repeated(field) else ''}{_TYPE_NAMES[field.type]}"
+        return f"a singular {' or '.join(_TYPE_NAMES[t] for t in types)}, got {got}"
     if field.has_presence != presence:
         return "a field with presence (proto3 `optional`)" if presence else "a field without presence"
     return None
 
+
+_TYPE_NAMES: Final = {getattr(FieldDescriptor, name): name.removeprefix("TYPE_").lower()
+                      for name in dir(FieldDescriptor) if name.startswith("TYPE_")}
 
 _INTEGER_TYPES: Final = {
     FieldDescriptor.TYPE_UINT32: (0, UINT32_MAX),
@@ -428,8 +433,8 @@ class Floats(Kind):
         return None if ok else "a repeated double"
 
     def check(self, where: str, value: object) -> np.ndarray:
-        """A fixed-shape array (variable ones are checked against their message's ``_shapes``)."""
-        return _frozen(where, _float_array(where, value), self.shape)  # type: ignore[arg-type]
+        """A float64 copy of ``value``, of any shape: the layout checks it against the shape it expects."""
+        return _float_array(where, value)
 
     def count_text(self, shape: tuple[int, ...]) -> str:
         """How many values ``shape`` takes on the wire, e.g. "N*3*13 = 78 values" (names from the spec)."""
@@ -467,7 +472,7 @@ class _Layout:
 
     def __init__(self, cls: type, descriptor: Descriptor, derived: Mapping[str, Kind]) -> None:
         self.owner = cls.__name__
-        self.kinds = {f.name: f.metadata["kind"] for f in dataclasses.fields(cls) if f.name != "header"}
+        self.kinds = {f.name: f.metadata.get("kind") for f in dataclasses.fields(cls) if f.name != "header"}
         self.derived = dict(derived)
         if problems := _layout_problems(cls, descriptor, self.kinds, self.derived):
             raise TypeError(f"{self.owner} does not match {descriptor.full_name}: " + "; ".join(problems))
@@ -498,9 +503,9 @@ class _Layout:
         if self.fixed:
             values.update(zip(self.fixed_names, self._vectors(instance), strict=True))
         if self.variable:
-            for name, _ in self.variable:
+            for name, kind in self.variable:
                 value = getattr(instance, name)
-                values[name] = None if value is None else _float_array(f"{self.owner}.{name}", value)
+                values[name] = None if value is None else kind.check(f"{self.owner}.{name}", value)
             expected = self.shapes(values, False)
             for name, _ in self.variable:
                 values[name] = self._built(name, values[name], *expected[name], type(getattr(instance, name)).__name__)
@@ -599,7 +604,9 @@ def _layout_problems(cls: type, descriptor: Descriptor, kinds: Mapping[str, Kind
     on_wire = {field.name: field for field in descriptor.fields if field.name != "header"}
     problems = [f"tloc.proto field {name!r} has no kind" for name in on_wire if name not in kinds and name not in derived]
     for name, kind in {**kinds, **derived}.items():
-        if name not in on_wire:
+        if kind is None:
+            problems.append(f"field {name!r} has no kind: declare it with wire(...)")
+        elif name not in on_wire:
             problems.append(f"{name!r} is not a field of the .proto")
         elif (problem := kind.problem(on_wire[name])) is not None:
             problems.append(f"{name!r}: {type(kind).__name__} expects {problem}")
@@ -614,10 +621,180 @@ def _wire_layout(derived: Mapping[str, Kind] | None = None) -> Callable[[type], 
     if its fields and kinds do not match its protobuf message ``cls._PB``."""
 
     def apply(cls: type) -> type:
-        cls._LAYOUT = _Layout(cls, cls._PB.DESCRIPTOR, derived or {})  # type: ignore[attr-defined]
+        layout = cls._LAYOUT = _Layout(cls, cls._PB.DESCRIPTOR, derived or {})  # type: ignore[attr-defined]
+        message_type = getattr(cls, "_TYPE", None)
+        if message_type is not None:
+            cls._CANONICAL = _Canonical(layout, message_type) if _Canonical.fits(layout, message_type) else None  # type: ignore[attr-defined]
         return cls
 
     return apply
+
+
+# ----------------------------------------------------- canonical fast codec
+
+
+def _packed_doubles(number: int, values: np.ndarray) -> bytes:
+    """Field ``number`` as a packed ``repeated double`` on the wire; nothing for no values, as proto3 writes it."""
+    if values.size == 0:
+        return b""
+    data = np.ascontiguousarray(values, dtype="<f8").tobytes()
+    return _varint(number << 3 | 2) + _varint(len(data)) + data  # wire type 2: length-delimited
+
+
+def _varint(value: int) -> bytes:
+    """Protobuf's base-128 varint of a non-negative integer: 7 bits per byte, low first, high bit = more."""
+    out = bytearray()
+    while value > 0x7F:
+        out.append(value & 0x7F | 0x80)
+        value >>= 7
+    out.append(value)
+    return bytes(out)
+
+
+
+
+class _Canonical:
+    """Encoder and decoder of the exact bytes protobuf writes for a *flat* message (ints and fixed arrays
+    only: State, Command, Clock, Throw), without protobuf.
+
+    Canonical bytes are what deterministic serialisation writes: fields in
+    number order, ints as varints unless 0, arrays packed, the header last
+    with its fields in order. ``encode`` writes them (tests compare them with
+    protobuf's serialiser). ``decode`` reads a payload only if it has that
+    layout *and* every int is in range; anything else (another layout
+    protobuf would still accept: unpacked or repeated fields, unknown ones,
+    varints of 10 bytes; a bad count or range, a name not yet seen) returns
+    None and the protobuf path decides, so both give the same message or the
+    same error (a NaN raises the same error on either path). State and Command come every 1 ms tick: this halves their
+    decode and encode (benchmarks/bench_protocol.py).
+    """
+
+    def __init__(self, layout: _Layout, message_type: int) -> None:
+        self.layout = layout
+        # In field-number order: an array's (tag byte, name, kind, its length prefix, its size in bytes),
+        # an int's (tag byte, name, kind, b"", 0)
+        self.steps = tuple(
+            (layout.numbers[name] << 3 | 2, name, kind, _varint(8 * math.prod(kind.shape)), 8 * math.prod(kind.shape))
+            if isinstance(kind, Floats) else (layout.numbers[name] << 3, name, kind, b"", 0)
+            for name, kind in layout.written
+        )
+        self.type = message_type
+        self.header_start = b"\x08" + _varint(SCHEMA_VERSION) + b"\x10" + _varint(message_type)
+
+    @staticmethod
+    def fits(layout: _Layout, message_type: int) -> bool:
+        """Whether the message is flat: non-negative ints below 2**63 and fixed arrays, field numbers below 15."""
+        ints = all(isinstance(kind, Integer) and not kind.optional and 0 <= kind.low for _, kind in layout.written
+                   if not isinstance(kind, Floats))
+        arrays = all(not kind.variable for _, kind in layout.written if isinstance(kind, Floats))
+        small = max(layout.numbers.values()) < 15 and message_type < 0x80  # one-byte tags and type
+        return ints and arrays and small and not layout.derived and sys.byteorder == "little"
+
+    def encode(self, instance: Any) -> bytes:
+        out = bytearray()
+        for tag, name, _, length, _ in self.steps:
+            value = getattr(instance, name)
+            if length:
+                out.append(tag)
+                out += length
+                out += value.tobytes()  # C order, native = little-endian (fits() is checked only there)
+            elif value:
+                out.append(tag)
+                out += _varint(value)
+        header = instance.header
+        body = self.header_start + (b"\x18" + _varint(header.sequence) if header.sequence else b"") + \
+            _header_names(header.robot, header.publisher, header.run_id)
+        out.append(_HEADER_TAG)
+        out += _varint(len(body))
+        out += body
+        return bytes(out)
+
+    def decode(self, cls: type, data: bytes) -> Any | None:
+        """The message, if ``data`` is canonical and valid; else None."""
+        try:
+            return self._decode(cls, data)
+        except (IndexError, UnicodeDecodeError, _NotCanonical):  # truncated, a bad name, a varint left to protobuf
+            return None
+
+    def _decode(self, cls: type, data: bytes) -> Any | None:
+        values: dict[str, Any] = {}
+        spans = []
+        pos = 0
+        for tag, name, kind, length, size in self.steps:
+            if size:
+                start = pos + 1 + len(length)
+                if data[pos] != tag or data[pos + 1:start] != length:
+                    return None
+                pos = start + size
+                spans.append(data[start:pos])
+                continue
+            value = 0
+            if data[pos] == tag:
+                value, pos = _varint_at(data, pos + 1)
+            if not kind.low <= value <= kind.high:
+                return None
+            values[name] = value
+        if data[pos] != _HEADER_TAG:
+            return None
+        size, pos = _varint_at(data, pos + 1)
+        if pos + size != len(data) or data[pos:pos + len(self.header_start)] != self.header_start:
+            return None
+        pos += len(self.header_start)
+        sequence = 0
+        if data[pos] == 0x18:
+            sequence, pos = _varint_at(data, pos + 1)
+        names = []
+        for tag in (0x22, 0x2A):  # robot and publisher: never empty, so always there
+            if data[pos] != tag:
+                return None
+            size, pos = _varint_at(data, pos + 1)
+            names.append(data[pos:pos + size].decode())
+            pos += size
+        run_id = 0
+        if pos < len(data):
+            if data[pos] != _RUN_ID_TAG[0] or pos + 9 != len(data):
+                return None
+            run_id = int.from_bytes(data[pos + 1:], "little")
+        if pos > len(data) or not _VALID_NAMES.issuperset(names):  # overrun; a name not seen yet is validated there
+            return None
+        flat = np.frombuffer(b"".join(spans), np.float64).copy()  # a copy: aligned, and not a view of the payload
+        values.update(zip(self.layout.fixed_names, self.layout._views(flat), strict=True))
+        header = _decoded(Header, robot=names[0], publisher=names[1], sequence=sequence, run_id=run_id)
+        return _decoded(cls, header=header, **values)
+
+
+class _NotCanonical(Exception):
+    """A payload the fast decoder leaves to protobuf."""
+
+
+_HEADER_TAG: Final = pb.State.DESCRIPTOR.fields_by_name["header"].number << 3 | 2
+
+
+@functools.lru_cache(maxsize=64)
+def _header_names(robot: str, publisher: str, run_id: int) -> bytes:
+    """Header fields 4-6 on the wire: the same for every message of one publisher in one run."""
+    out = b""
+    for tag, name in ((b"\x22", robot), (b"\x2a", publisher)):
+        data = name.encode()
+        out += tag + _varint(len(data)) + data
+    return out + (_RUN_ID_TAG + run_id.to_bytes(8, "little") if run_id else b"")
+
+
+def _varint_at(data: bytes, pos: int) -> tuple[int, int]:
+    """The varint at ``pos`` and the position after it; one of 10 bytes (its meaning depends on the
+    field's type) is left to protobuf."""
+    value = data[pos]
+    if value < 0x80:
+        return value, pos + 1  # most of them: lengths, small ids, a 0 or 1
+    value &= 0x7F
+    shift, end = 7, pos + 1
+    while (byte := data[end]) >= 0x80:
+        value |= (byte & 0x7F) << shift
+        shift += 7
+        end += 1
+        if shift > 56:
+            raise _NotCanonical
+    return value | byte << shift, end + 1
 
 
 # ------------------------------------------------------------------ messages
@@ -657,6 +834,8 @@ class Message(abc.ABC):
     _PB: ClassVar[type[PbMessage]]  # generated protobuf class
     _TYPE: ClassVar[int]  # tloc.v1.MessageType value written into the header
     _LAYOUT: ClassVar[_Layout]
+    _CANONICAL: ClassVar[_Canonical | None]  # the fast codec of a flat message
+    _ARRAYS_BY_HAND: ClassVar[bool] = False  # encode writes the packed arrays from memory
     header: Header
 
     def __post_init__(self) -> None:
@@ -666,16 +845,53 @@ class Message(abc.ABC):
 
     def encode(self) -> bytes:
         """Serialize to protobuf bytes; deterministic (map keys sorted)."""
+        if self._CANONICAL is not None:
+            return self._CANONICAL.encode(self)
+        return self._with_arrays_by_hand() if self._ARRAYS_BY_HAND else self._serialised()
+
+    def _serialised(self) -> bytes:
+        """encode() through protobuf's serialiser."""
         message = self._PB()
         self._LAYOUT.fill(message, self)
         _fill_header(message.header, self.header, self._TYPE)
         return message.SerializeToString(deterministic=True)
+
+    def _with_arrays_by_hand(self) -> bytes:
+        """_serialised(), byte for byte, with the packed arrays written from memory.
+
+        Filled through protobuf, the arrays of a 300-tick GainSchedule (15 000
+        floats) took 0.3 ms of every update's critical path. A packed
+        ``repeated double`` on the wire is its tag, its byte length and the
+        little-endian values; serialisers write fields in number order, so the
+        runs of other fields between the arrays, serialised by protobuf, and the
+        arrays joined in that order are what protobuf would write (tests
+        compare the bytes).
+        """
+        pieces, part = [], self._PB()
+        for name, kind in self._LAYOUT.written:
+            value = getattr(self, name)
+            if isinstance(kind, Floats):
+                pieces.append(part.SerializeToString(deterministic=True))
+                pieces.append(b"" if value is None else _packed_doubles(self._LAYOUT.numbers[name], value))
+                part = self._PB()
+            else:
+                kind.write(part, name, value)
+        _fill_header(part.header, self.header, self._TYPE)
+        pieces.append(part.SerializeToString(deterministic=True))
+        return b"".join(pieces)
 
     @classmethod
     def decode(cls, data: bytes | bytearray | memoryview) -> Self:
         """Parse and validate protobuf bytes; raise :class:`ProtocolError` if they are not one of ours."""
         if not isinstance(data, bytes):
             data = bytes(data)  # protobuf < 6 parses only bytes
+        if cls._CANONICAL is not None and (message := cls._CANONICAL.decode(cls, data)) is not None:
+            return message
+        return cls._parsed(data)
+
+    @classmethod
+    def _parsed(cls, data: bytes) -> Self:
+        """decode() through protobuf's parser."""
         message = cls._PB()
         try:
             message.ParseFromString(data)
@@ -858,6 +1074,7 @@ class GainSchedule(Message):
 
     _PB: ClassVar = pb.GainSchedule
     _TYPE: ClassVar = pb.MESSAGE_TYPE_GAIN_SCHEDULE
+    _ARRAYS_BY_HAND: ClassVar = True  # 100-200 kB of them, every 50 ms
 
     header: Header
     id: int = wire(ID)  # 0 means "no schedule" in Command
@@ -886,46 +1103,6 @@ class GainSchedule(Message):
             n = gains.shape[0]
         n = _integer("GainSchedule.horizon", n, 0, MAX_TICK - values["first_tick"])
         return {"gains": ((n, N_JOINTS, GAIN_COLUMNS), f"for N={n}"), "forecast": ((n + 1, STATE_DIM), f"for N={n}")}
-
-    def encode(self) -> bytes:
-        """Message.encode, byte for byte, with the two arrays written from memory.
-
-        Filled through protobuf, the arrays of a 300-tick schedule (15 000
-        floats) took 0.3 ms of every update's critical path. A packed
-        ``repeated double`` on the wire is its tag, its byte length and the
-        little-endian values; serialisers write fields in number order, so
-        the fields before the arrays (1-3), the arrays (4, 5) and the rest
-        (6, 7, 8 and the header, 15, still last) joined are what protobuf
-        would write (a test compares the bytes).
-        """
-        head = self._PB(id=self.id, first_tick=self.first_tick, horizon=self.horizon).SerializeToString(deterministic=True)
-        tail = self._PB(goal_id=self.goal_id, ends_at_impact=self.ends_at_impact)
-        OptimiserTiming._LAYOUT.fill(tail.timing, self.timing)
-        _fill_header(tail.header, self.header, self._TYPE)
-        return (head + _packed_doubles(_GAINS_FIELD, self.gains) + _packed_doubles(_FORECAST_FIELD, self.forecast)
-                + tail.SerializeToString(deterministic=True))
-
-
-_GAINS_FIELD: Final = pb.GainSchedule.DESCRIPTOR.fields_by_name["gains"].number
-_FORECAST_FIELD: Final = pb.GainSchedule.DESCRIPTOR.fields_by_name["forecast"].number
-
-
-def _packed_doubles(number: int, values: np.ndarray) -> bytes:
-    """Field ``number`` as a packed ``repeated double`` on the wire; nothing for no values, as proto3 writes it."""
-    if values.size == 0:
-        return b""
-    data = np.ascontiguousarray(values, dtype="<f8").tobytes()
-    return _varint(number << 3 | 2) + _varint(len(data)) + data  # wire type 2: length-delimited
-
-
-def _varint(value: int) -> bytes:
-    """Protobuf's base-128 varint of a non-negative integer: 7 bits per byte, low first, high bit = more."""
-    out = bytearray()
-    while value > 0x7F:
-        out.append(value & 0x7F | 0x80)
-        value >>= 7
-    out.append(value)
-    return bytes(out)
 
 
 @_wire_layout()

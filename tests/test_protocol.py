@@ -718,3 +718,208 @@ def test_decoding_rejects_ticks_and_times_beyond_the_longest_run(pb_type, fields
     message.header.CopyFrom(pb.Header(schema_version=protocol.SCHEMA_VERSION, type=cls._TYPE, robot=ROBOT, publisher="x"))
     with pytest.raises(ProtocolError, match=pattern):
         cls.decode(message.SerializeToString())
+
+
+# ------------------------------------------- kinds against the descriptor
+
+
+def _state_descriptor_with(change: Callable[[Any], None]) -> Any:
+    """tloc.v1.State as the .proto would describe it after ``change`` (of its DescriptorProto), in a fresh pool."""
+    file = descriptor_pb2.FileDescriptorProto.FromString(pb.DESCRIPTOR.serialized_pb)
+    change(next(m for m in file.message_type if m.name == "State"))
+    pool = descriptor_pool.DescriptorPool()
+    pool.Add(file)
+    return pool.FindMessageTypeByName("tloc.v1.State")
+
+
+F = descriptor_pb2.FieldDescriptorProto
+
+
+@pytest.mark.parametrize(
+    ("change", "pattern"),
+    [
+        (lambda m: m.field.add(name="spin", number=7, type=F.TYPE_DOUBLE, label=F.LABEL_OPTIONAL),
+         r"State does not match tloc\.v1\.State: tloc\.proto field 'spin' has no kind"),
+        (lambda m: m.field.remove(next(f for f in m.field if f.name == "impacts")), r"'impacts' is not a field of the \.proto"),
+        (lambda m: setattr(next(f for f in m.field if f.name == "tick"), "type", F.TYPE_DOUBLE), r"'tick': Integer expects"),
+        (lambda m: setattr(next(f for f in m.field if f.name == "impacts"), "type", F.TYPE_UINT32),
+         r"'impacts': Integer expects a range within \[0, 4294967295\]"),
+        (lambda m: setattr(next(f for f in m.field if f.name == "x"), "label", F.LABEL_OPTIONAL), r"'x': Floats expects a repeated double"),
+    ],
+)
+def test_a_field_and_its_kind_must_agree(change: Callable[[Any], None], pattern: str) -> None:
+    """What runs at import for every message: a .proto field without a kind, or of another type, fails loudly."""
+    from protocol.messages import _Layout
+
+    with pytest.raises(TypeError, match=pattern):
+        _Layout(State, _state_descriptor_with(change), {})
+    _Layout(State, _state_descriptor_with(lambda m: None), {})  # unchanged: fine
+
+
+# ------------------------------------------------- canonical fast codec
+
+FLAT = [cls for cls in protocol.MESSAGE_TYPES if cls._CANONICAL is not None]
+
+
+def test_the_flat_messages_have_the_fast_codec() -> None:
+    assert FLAT == [State, Command, Clock, Throw]
+
+
+def _random_flat(cls: type[Message], rng: np.random.Generator) -> Message:
+    """A valid message of a flat class: ints anywhere in their range (0 and the bounds often), awkward doubles."""
+    names = ["doggy", "plant", "ünï", "a" * 200]
+
+    def integer(low: int, high: int) -> int:
+        choice = rng.integers(4)
+        return [low, high, int(rng.integers(low, min(high, 2**62)))][min(choice, 2)] if choice < 3 else \
+            int(rng.integers(low, min(high, 200) + 1))
+
+    header = Header(robot=str(rng.choice(names)), publisher=str(rng.choice(names)), sequence=integer(0, UINT64_MAX),
+                    run_id=integer(0, UINT64_MAX))
+    values: dict[str, Any] = {}
+    for field in dataclasses.fields(cls):
+        kind = field.metadata.get("kind")
+        if isinstance(kind, protocol.messages.Integer):
+            values[field.name] = integer(kind.low, kind.high)
+        elif isinstance(kind, protocol.messages.Floats):
+            values[field.name] = rng.standard_normal(kind.shape) * 10.0 ** rng.integers(-300, 300) if rng.integers(2) \
+                else rng.permutation(_awkward(rng, kind.shape).ravel()).reshape(kind.shape)
+    return cls(header=header, **values)
+
+
+def _outcome(decode: Callable[[], Message]) -> tuple[str, Any]:
+    try:
+        message = decode()
+    except ProtocolError as error:
+        return "error", str(error)
+    return "message", (message, message.header, [getattr(message, f.name).tobytes() for f in dataclasses.fields(message)
+                                                 if isinstance(getattr(message, f.name), np.ndarray)])
+
+
+def _same_as_protobuf(cls: type[Message], data: bytes) -> tuple[str, Any]:
+    """Decode ``data`` (fast path first) and through protobuf's parser: the same message, bit for bit, or the same error."""
+    fast, slow = _outcome(lambda: cls.decode(data)), _outcome(lambda: cls._parsed(data))
+    assert fast == slow, data
+    return fast
+
+
+@pytest.mark.parametrize("cls", FLAT)
+def test_fast_codec_round_trips_random_messages_as_protobuf_does(cls: type[Message]) -> None:
+    rng = np.random.default_rng(11)
+    fast_decodes = 0
+    for _ in range(400):
+        message = _random_flat(cls, rng)
+        data = message.encode()
+        assert data == message._serialised()  # protobuf's deterministic serialisation, byte for byte
+        assert _same_as_protobuf(cls, data)[1][0] == message
+        fast_decodes += cls._CANONICAL.decode(cls, data) is not None
+    assert fast_decodes > 100  # the fast path does read canonical payloads (only 10-byte varints are left to protobuf)
+
+
+def _varint(value: int) -> bytes:
+    return protocol.messages._varint(value % 2**64)
+
+
+def _wire_fields(message: Message) -> list[tuple[int, bytes]]:
+    """(field number, encoded field) of ``message``'s canonical payload, in order (header last)."""
+    raw = type(message)._PB.FromString(message.encode())
+    out = []
+    for field, value in raw.ListFields():
+        single = type(message)._PB()
+        getattr(single, field.name).MergeFrom(value) if field.message_type or _is_list(value) else setattr(single, field.name, value)
+        out.append((field.number, single.SerializeToString()))
+    return out
+
+
+def _is_list(value: Any) -> bool:
+    return hasattr(value, "__len__") and not isinstance(value, (str, bytes))
+
+
+def _unpacked(number: int, values: np.ndarray) -> bytes:
+    return b"".join(_varint(number << 3 | 1) + np.float64(v).tobytes() for v in values.ravel())
+
+
+def _packed(number: int, values: np.ndarray) -> bytes:
+    data = np.ascontiguousarray(values, dtype="<f8").tobytes()
+    return _varint(number << 3 | 2) + _varint(len(data)) + data
+
+
+def _rewrapped(header: bytes, more: bytes) -> bytes:
+    """The header field ``header`` (tag, length, body) with ``more`` appended to its body."""
+    size, start = protocol.messages._varint_at(header, 1)
+    return header[:1] + _varint(size + len(more)) + header[start:] + more
+
+
+def _variants(message: Message, rng: np.random.Generator) -> list[bytes]:
+    """Valid non-canonical encodings of ``message`` and invalid ones, all decodable by protobuf or not."""
+    cls = type(message)
+    fields = _wire_fields(message)
+    numbers = {f.name: f.number for f in cls._PB.DESCRIPTOR.fields}
+    arrays = [f.name for f in dataclasses.fields(message) if isinstance(getattr(message, f.name), np.ndarray)]
+    ints = [f.name for f in dataclasses.fields(message) if type(getattr(message, f.name)) is int]
+    body, header = b"".join(d for n, d in fields if n != 15), dict(fields)[15]
+    out = [
+        header + body,  # header first
+        b"".join(d for _, d in reversed(fields)),
+        body + _varint(20 << 3) + b"\x05" + header,  # an unknown varint field
+        body + header + _varint(21 << 3 | 2) + b"\x02ab",  # an unknown field after the header: the run-id tail check fails
+        body + header + header,  # a duplicate header: merged
+        body + _rewrapped(header, b"\x31" + bytes(range(8))),  # the header's run id twice: the last wins
+        body + _rewrapped(header, b"\x48\x01"),  # an unknown field in the header
+        body[:-1] + header if body else header,  # truncated field
+    ]
+    for name in ints:  # a default value written explicitly; a duplicate, the last one wins; a non-minimal varint
+        number = numbers[name]
+        out += [_varint(number << 3) + b"\x00" + body + header, body + _varint(number << 3) + _varint(7) + header,
+                _varint(number << 3) + b"\x81\x00" + body + header, _varint(number << 3) + b"\xff" * 9 + b"\x01" + body + header]
+    for name in arrays:
+        number, value = numbers[name], getattr(message, name)
+        rest = b"".join(d for n, d in fields if n not in (numbers[name], 15))
+        half = value.size // 2
+        out += [
+            rest + _unpacked(number, value) + header,  # unpacked, after the others
+            rest + _packed(number, value.ravel()[:half]) + _packed(number, value.ravel()[half:]) + header,  # in two chunks
+            rest + _packed(number, value) + _packed(number, value) + header,  # twice: concatenated, too many
+            rest + _packed(number, value.ravel()[:-1]) + header,  # one short
+            rest + _packed(number, np.where(np.arange(value.size) == rng.integers(value.size), math.nan, value.ravel())) + header,
+            rest + header,  # missing
+        ]
+    return out
+
+
+@pytest.mark.parametrize("cls", FLAT)
+def test_fast_decoder_agrees_with_protobuf_on_other_encodings(cls: type[Message]) -> None:
+    """Payloads protobuf accepts though ours never write them, and broken ones: the same message or the same error."""
+    rng = np.random.default_rng(12)
+    kinds = set()
+    for _ in range(40):
+        message = _random_flat(cls, rng)
+        for data in _variants(message, rng):
+            kinds.add(_same_as_protobuf(cls, data)[0])
+        data = message.encode()
+        for length in range(0, len(data), 7):
+            _same_as_protobuf(cls, data[:length])
+        for position in rng.integers(len(data), size=20):  # a flipped bit anywhere
+            _same_as_protobuf(cls, data[:position] + bytes([data[position] ^ 1 << int(rng.integers(8))]) + data[position + 1:])
+    assert kinds == {"message", "error"}
+
+
+def test_fast_decoder_leaves_new_names_to_validation() -> None:
+    """A name not seen yet is validated by the protobuf path (which remembers it), with its error if bad."""
+    fresh = pb.Clock(tick=3)
+    fresh.header.CopyFrom(pb.Header(schema_version=protocol.SCHEMA_VERSION, type=pb.MESSAGE_TYPE_CLOCK,
+                                    robot="brand-new-robot", publisher="a b"))
+    data = fresh.SerializeToString()
+    assert Clock._CANONICAL.decode(Clock, data) is None
+    assert _same_as_protobuf(Clock, data) == ("error", "Header.publisher: 'a b' contains ' '; names must be non-empty, "
+                                                       "printable and contain no '/', '*', '$', '?', '#' or whitespace")
+
+
+@pytest.mark.parametrize("message", SAMPLES, ids=IDS)
+def test_every_encoder_writes_protobufs_deterministic_bytes(message: Message) -> None:
+    """encode() (the fast codec, arrays by hand or protobuf) and the arrays-by-hand path on any message."""
+    reference = message._serialised()
+    assert message.encode() == reference
+    assert message._with_arrays_by_hand() == reference
+    if type(message)._CANONICAL is not None:
+        assert type(message)._CANONICAL.encode(message) == reference
