@@ -135,7 +135,7 @@ def test_read_only_inputs_need_no_second_compilation(model):
 
 
 def test_all_finite_agrees_with_isfinite_on_every_kind_of_value():
-    from protocol.messages import _all_finite
+    from protocol.layout import _all_finite
     from tloc_core.checks import all_finite
 
     rng = np.random.default_rng(3)

@@ -749,7 +749,7 @@ F = descriptor_pb2.FieldDescriptorProto
 )
 def test_a_field_and_its_kind_must_agree(change: Callable[[Any], None], pattern: str) -> None:
     """What runs at import for every message: a .proto field without a kind, or of another type, fails loudly."""
-    from protocol.messages import _Layout
+    from protocol.layout import _Layout
 
     with pytest.raises(TypeError, match=pattern):
         _Layout(State, _state_descriptor_with(change), {})
@@ -779,9 +779,9 @@ def _random_flat(cls: type[Message], rng: np.random.Generator) -> Message:
     values: dict[str, Any] = {}
     for field in dataclasses.fields(cls):
         kind = field.metadata.get("kind")
-        if isinstance(kind, protocol.messages.Integer):
+        if isinstance(kind, protocol.layout.Integer):
             values[field.name] = integer(kind.low, kind.high)
-        elif isinstance(kind, protocol.messages.Floats):
+        elif isinstance(kind, protocol.layout.Floats):
             values[field.name] = rng.standard_normal(kind.shape) * 10.0 ** rng.integers(-300, 300) if rng.integers(2) \
                 else rng.permutation(_awkward(rng, kind.shape).ravel()).reshape(kind.shape)
     return cls(header=header, **values)
