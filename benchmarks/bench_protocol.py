@@ -1,24 +1,35 @@
-"""Measure the two candidate encodings of the protocol's bulk arrays.
+"""Measure the protocol's encodings and the shipped message classes.
 
-Packed ``repeated double`` versus raw little-endian ``bytes``, for a
-GainSchedule with N=500 (gains 500×3×13 + forecast 501×12 doubles) and for a
-State (12 + 3 + 3 doubles): encode time (numpy arrays -> payload), decode
-time (payload -> numpy arrays) and payload size. Both variants are built
-from the same field layout as tloc.proto, differing only in the array
-fields' type; the shipped ``protocol`` dataclasses (packed, with
-validation) are measured too.
+1. The two candidate encodings of the bulk arrays: packed ``repeated double``
+   versus raw little-endian ``bytes``, for a GainSchedule with N=500 (gains
+   500×3×13 + forecast 501×12 doubles) and for a State (12 + 3 + 3 doubles):
+   encode time (numpy arrays -> payload), decode time (payload -> numpy
+   arrays) and payload size. Both variants are built from the same field
+   layout as tloc.proto, differing only in the array fields' type; the
+   shipped ``protocol`` dataclasses (packed, with validation) are measured too.
+2. The shipped messages the nodes exchange most (State, Command, GainSchedule
+   N=300 and 500, Goal): construction (with validation), ``encode()`` and
+   ``decode()``; for the messages with the canonical fast codec also the same
+   through protobuf's serialiser and parser (``_serialised``, ``_parsed``).
+
+``--against DIR`` loads DIR's ``protocol`` package beside this checkout's and
+times part 2 in both, alternating rounds (this, other, other, this, ...), so
+that the host's load falls on both alike.
 
 Usage::
 
     OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/bench_protocol.py [--repeat 11] [--json FILE]
+    OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/bench_protocol.py --against DIR [--rounds 9]
 
-Prints medians over ``--repeat`` runs of an auto-ranged loop, plus the machine.
+Prints medians over ``--repeat`` runs of an auto-ranged loop (with
+``--against``: medians and minima over the rounds), plus the machine.
 """
 
 from __future__ import annotations
 
 import argparse
 import functools
+import importlib.util
 import json
 import os
 import platform
@@ -27,6 +38,7 @@ import sys
 import timeit
 from collections.abc import Callable
 from pathlib import Path
+from types import ModuleType
 from typing import Any
 
 import numpy as np
@@ -137,6 +149,82 @@ def _protocol_codec(
     return encode, cls.decode
 
 
+def _shipped_cases(module: ModuleType) -> dict[str, tuple[type, dict[str, Any]]]:
+    """Per case, a message class of ``module`` (a protocol package) and its constructor arguments."""
+    rng = np.random.default_rng(1)
+    header = module.Header(robot="doggy", publisher="bench", sequence=41_000, run_id=0x5EED_0F_70C)
+    timing = module.OptimiserTiming(forecast_ms=1.0, linearise_ms=2.0, discretise_ms=3.0, dp_ms=4.0, total_ms=10.0)
+    cases: dict[str, tuple[type, dict[str, Any]]] = {
+        "State": (module.State, dict(header=header, tick=41_000, sim_time_ns=41_000_000_000, x=rng.standard_normal(12),
+                                     bat_position=rng.standard_normal(3), bat_velocity=rng.standard_normal(3), impacts=1)),
+        "Command": (module.Command, dict(header=header, tick=41_000, torque=rng.standard_normal(3), gain_schedule_id=820)),
+    }
+    for n in (300, 500):
+        cases[f"GainSchedule N={n}"] = (module.GainSchedule, dict(
+            header=header, id=820, first_tick=41_000, gains=rng.standard_normal((n, 3, 13)),
+            forecast=rng.standard_normal((n + 1, 12)), goal_id=3, timing=timing))
+    cases["Goal"] = (module.Goal, dict(header=header, id=3, position=rng.standard_normal(3), velocity=rng.standard_normal(3),
+                                       hit_time_ns=42_000_000_000, q_p=1e4, q_v=1e2, q_vib=1.0, r_tau=1e-3, revision=2))
+    return cases
+
+
+def _shipped_timings(cls: type, kwargs: dict[str, Any], time_us: Callable[[Callable[[], object]], float]) -> dict[str, Any]:
+    """build / encode / decode [µs] of one message; the protobuf path too where a fast codec stands in for it."""
+    message = cls(**kwargs)
+    data = message.encode()
+    row: dict[str, Any] = {"size_bytes": len(data), "build_us": time_us(lambda: cls(**kwargs)),
+                           "encode_us": time_us(message.encode), "decode_us": time_us(lambda: cls.decode(data))}
+    if getattr(cls, "_CANONICAL", None) is not None:
+        row["encode_protobuf_us"] = time_us(message._serialised)
+        row["decode_protobuf_us"] = time_us(lambda: cls._parsed(data))
+    return row
+
+
+def run_shipped(repeat: int) -> list[dict[str, Any]]:
+    """Part 2: this checkout's shipped messages."""
+    return [{"message": name, **_shipped_timings(cls, kwargs, lambda f: _median_us(f, repeat))}
+            for name, (cls, kwargs) in _shipped_cases(protocol).items()]
+
+
+def _load_protocol(checkout: Path) -> ModuleType:
+    """``checkout``'s protocol package, importable beside this one (as "protocol_against")."""
+    package = checkout / "protocol"
+    spec = importlib.util.spec_from_file_location("protocol_against", package / "__init__.py",
+                                                  submodule_search_locations=[str(package)])
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["protocol_against"] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+def alternate(against: Path, rounds: int) -> dict[str, dict[str, dict[str, float]]]:
+    """Part 2 in this checkout and in ``against``, rounds alternating; per case and timing the median and
+    minimum over the rounds [µs] of each. The two must write the same bytes."""
+    modules = {"this": protocol, "other": _load_protocol(against)}
+    cases = {side: _shipped_cases(module) for side, module in modules.items()}
+    for name, (cls, kwargs) in cases["this"].items():
+        other_cls, other_kwargs = cases["other"][name]
+        assert cls(**kwargs).encode() == other_cls(**other_kwargs).encode(), f"{name}: the checkouts encode differently"
+    samples: dict[str, dict[str, dict[str, list[float]]]] = {side: {} for side in modules}
+    for r in range(rounds):
+        for side in ("this", "other") if r % 2 == 0 else ("other", "this"):
+            for name, (cls, kwargs) in cases[side].items():
+                row = _shipped_timings(cls, kwargs, lambda f: _fastest_us(f))
+                for key, value in row.items():
+                    if key.endswith("_us"):
+                        samples[side].setdefault(name, {}).setdefault(key, []).append(value)
+    return {side: {name: {key: {"median": statistics.median(v), "min": min(v)} for key, v in timings.items()}
+                   for name, timings in by_name.items()} for side, by_name in samples.items()}
+
+
+def _fastest_us(function: Callable[[], object]) -> float:
+    """The fastest of three auto-ranged loops [µs per call]: one sample of a round."""
+    timer = timeit.Timer(function)
+    loops, _ = timer.autorange()
+    return min(timer.repeat(repeat=3, number=loops)) / loops * 1e6
+
+
 def _median_us(function: Callable[[], object], repeat: int) -> float:
     """Median over ``repeat`` runs of the per-call time [µs] of an auto-ranged loop."""
     timer = timeit.Timer(function)
@@ -182,7 +270,7 @@ def run(repeat: int) -> dict[str, Any]:
                     "decode_us": _median_us(functools.partial(decode, data), repeat),
                 }
             )
-    return {"machine": _machine(), "repeat": repeat, "horizon": HORIZON, "results": results}
+    return {"machine": _machine(), "repeat": repeat, "horizon": HORIZON, "results": results, "shipped": run_shipped(repeat)}
 
 
 def _print(report: dict[str, Any]) -> None:
@@ -193,15 +281,39 @@ def _print(report: dict[str, Any]) -> None:
     for row in report["results"]:
         sizes = f"{row['message']:<13} {row['variant']:<29} {row['size_bytes']:>9}"
         print(f"{sizes} {row['encode_us']:>12.1f} {row['decode_us']:>12.1f}")
+    print("\nshipped messages [µs] (protobuf: the same through protobuf's serialiser / parser)")
+    print(f"{'message':<19} {'size [B]':>9} {'build':>8} {'encode':>8} {'decode':>8} {'protobuf enc':>13} {'protobuf dec':>13}")
+    for row in report["shipped"]:
+        protobuf = f"{row['encode_protobuf_us']:>13.1f} {row['decode_protobuf_us']:>13.1f}" if "encode_protobuf_us" in row else ""
+        print(f"{row['message']:<19} {row['size_bytes']:>9} {row['build_us']:>8.1f} {row['encode_us']:>8.1f} "
+              f"{row['decode_us']:>8.1f} {protobuf}")
+
+
+def _print_alternating(result: dict[str, Any], rounds: int) -> None:
+    print(f"this checkout (this) against --against (other), {rounds} alternating rounds [µs]: median (fastest)")
+    for name, timings in result["this"].items():
+        for key, this in timings.items():
+            other = result["other"][name].get(key)
+            against = f"{other['median']:8.2f} ({other['min']:7.2f})" if other else f"{'-':>8} {'':9}"
+            print(f"{name:<19} {key.removesuffix('_us'):<15} this {this['median']:8.2f} ({this['min']:7.2f})   other {against}")
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description="Benchmark packed vs bytes encodings of the tloc bulk arrays.")
+    parser = argparse.ArgumentParser(description="Benchmark the tloc protocol's encodings and message classes.")
     parser.add_argument("--repeat", type=int, default=11, help="timed runs per case (default 11)")
     parser.add_argument("--json", type=Path, metavar="FILE", help="also write the results as JSON")
+    parser.add_argument("--against", type=Path, metavar="DIR", help="compare the shipped messages with DIR's, alternating")
+    parser.add_argument("--rounds", type=int, default=9, help="alternating rounds with --against (default: %(default)s)")
     args = parser.parse_args(argv)
-    report = run(args.repeat)
-    _print(report)
+    if args.against is not None and not (args.against / "protocol" / "__init__.py").is_file():
+        parser.error(f"--against: expected a checkout with a protocol package, got {args.against}")
+    if args.against is not None:
+        report = {"machine": _machine(), "against": str(args.against), "rounds": args.rounds,
+                  "alternating_us": alternate(args.against, args.rounds)}
+        _print_alternating(report["alternating_us"], args.rounds)
+    else:
+        report = run(args.repeat)
+        _print(report)
     if args.json:
         args.json.write_text(json.dumps(report, indent=2) + "\n")
     return 0
