@@ -451,7 +451,7 @@ class _Layout:
         if self.variable:
             for name, kind in self.variable:
                 value = getattr(instance, name)
-                values[name] = None if value is None else kind.check(f"{self.owner}.{name}", value)
+                values[name] = None if value is None and kind.optional else kind.check(f"{self.owner}.{name}", value)
             expected = self.shapes(values, False)
             for name, _ in self.variable:
                 values[name] = self._built(name, values[name], *expected[name], type(getattr(instance, name)).__name__)

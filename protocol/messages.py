@@ -551,7 +551,7 @@ class OptimiserTiming:
         self.__dict__.update(self._LAYOUT.checked(self))
 
 
-@_wire_layout(derived={"horizon": Integer(0, MAX_TICK)})
+@_wire_layout(derived={"horizon": Integer(0, UINT32_MAX)})  # bounded by _shapes
 @dataclass(frozen=True, kw_only=True, eq=False)
 class GainSchedule(Message):
     """Time-varying feedback gains for N firmware ticks from ``first_tick``.

@@ -923,3 +923,15 @@ def test_every_encoder_writes_protobufs_deterministic_bytes(message: Message) ->
     assert message._with_arrays_by_hand() == reference
     if type(message)._CANONICAL is not None:
         assert type(message)._CANONICAL.encode(message) == reference
+
+
+def test_a_missing_gain_array_and_a_long_horizon_are_protocol_errors() -> None:
+    with pytest.raises(ProtocolError, match=r"^GainSchedule\.gains: expected shape \(N, 3, 13\) with N >= 0, got \(\)$"):
+        _schedule(gains=None)
+    with pytest.raises(ProtocolError, match=r"^GainSchedule\.forecast: expected shape \(3, 12\), got \(\)$"):
+        _schedule(forecast=None)
+    raw = pb.GainSchedule(id=1, first_tick=MAX_TICK - 3, horizon=MAX_TICK + 1)
+    raw.header.CopyFrom(pb.Header(schema_version=protocol.SCHEMA_VERSION, type=pb.MESSAGE_TYPE_GAIN_SCHEDULE, robot=ROBOT,
+                                  publisher="x"))
+    with pytest.raises(ProtocolError, match=r"^GainSchedule\.horizon: expected 0 <= value <= 3, got 3600001$"):
+        GainSchedule.decode(raw.SerializeToString())
