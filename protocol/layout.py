@@ -139,7 +139,7 @@ def _decoded(cls: type, **fields: object) -> Any:
 
 
 def _is_repeated(field: FieldDescriptor) -> bool:
-    """``FieldDescriptor.is_repeated``; protobuf < 6 only has ``label`` (protobuf 7 dropped it)."""
+    """``FieldDescriptor.is_repeated``; older protobuf (5.x) has only ``label``, which protobuf 7 dropped."""
     return field.is_repeated if hasattr(field, "is_repeated") else field.label == field.LABEL_REPEATED
 
 
