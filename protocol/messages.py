@@ -223,24 +223,41 @@ class _Canonical:
         sequence = 0
         if data[pos] == 0x18:
             sequence, pos = _varint_at(data, pos + 1)
-        names = []
-        for tag in (0x22, 0x2A):  # robot and publisher: never empty, so always there
-            if data[pos] != tag:
+        end = data[pos:]
+        if (known := _HEADER_ENDS.get(end)) is None:
+            if (known := _header_end(end)) is None:
                 return None
-            size, pos = _varint_at(data, pos + 1)
-            names.append(data[pos:pos + size].decode())
-            pos += size
-        run_id = 0
-        if pos < len(data):
-            if data[pos] != _RUN_ID_TAG[0] or pos + 9 != len(data):
-                return None
-            run_id = int.from_bytes(data[pos + 1:], "little")
-        if pos > len(data) or not _VALID_NAMES.issuperset(names):  # overrun; a name not seen yet is validated there
-            return None
+            if len(_HEADER_ENDS) < 256:  # bounded, as the valid names
+                _HEADER_ENDS[end] = known
+        robot, publisher, run_id = known
         flat = np.frombuffer(b"".join(spans), np.float64).copy()  # a copy: aligned, and not a view of the payload
         values.update(zip(self.layout.fixed_names, self.layout._views(flat), strict=True))
-        header = _decoded(Header, robot=names[0], publisher=names[1], sequence=sequence, run_id=run_id)
+        header = _decoded(Header, robot=robot, publisher=publisher, sequence=sequence, run_id=run_id)
         return _decoded(cls, header=header, **values)
+
+
+def _header_end(data: bytes) -> tuple[str, str, int] | None:
+    """Robot, publisher and run id from the header's canonical last fields (4-6), if the names are
+    valid ones already seen (a name not seen yet is validated by the protobuf path); else None."""
+    names, pos = [], 0
+    for tag in (0x22, 0x2A):  # robot and publisher: never empty, so always there
+        if data[pos] != tag:
+            return None
+        size, pos = _varint_at(data, pos + 1)
+        names.append(data[pos:pos + size].decode())
+        pos += size
+    run_id = 0
+    if pos < len(data):
+        if data[pos] != _RUN_ID_TAG[0] or pos + 9 != len(data):
+            return None
+        run_id = int.from_bytes(data[pos + 1:], "little")
+    if pos > len(data) or not _VALID_NAMES.issuperset(names):  # an overrun
+        return None
+    return names[0], names[1], run_id
+
+
+_HEADER_ENDS: dict[bytes, tuple[str, str, int]] = {}
+"""The header ends seen, and what they hold: every message of one publisher in one run ends alike."""
 
 
 class _NotCanonical(Exception):
