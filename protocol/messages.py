@@ -456,6 +456,23 @@ def _field_equal(a: object, b: object) -> bool:
     return a == b
 
 
+_HEADER_FIELDS: Final = ("schema_version", "type", "sequence", "robot", "publisher", "run_id")
+"""tloc.v1.Header's fields, numbered 1-6 in this order. Unlike the messages' fields, the header's are
+written and read by hand (``_fill_header``, ``_header_from_pb``, the canonical codec, ``header_tail``):
+a field added to or moved in the .proto must fail here, at import, not be dropped on the wire."""
+
+
+def check_header_fields(descriptor: Any) -> None:
+    """Raise TypeError unless the Header ``descriptor`` has exactly :data:`_HEADER_FIELDS`, numbered 1-6."""
+    fields = [(f.name, f.number) for f in descriptor.fields]
+    if fields != [(name, i) for i, name in enumerate(_HEADER_FIELDS, 1)]:
+        raise TypeError(f"{descriptor.full_name} has fields {fields}; protocol/messages.py handles "
+                        f"{[(name, i) for i, name in enumerate(_HEADER_FIELDS, 1)]} by hand: update both")
+
+
+check_header_fields(pb.Header.DESCRIPTOR)
+
+
 def _fill_header(target: Any, header: Header, message_type: int) -> None:
     target.schema_version = SCHEMA_VERSION
     target.type = message_type

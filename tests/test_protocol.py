@@ -756,6 +756,28 @@ def test_a_field_and_its_kind_must_agree(change: Callable[[Any], None], pattern:
     _Layout(State, _state_descriptor_with(lambda m: None), {})  # unchanged: fine
 
 
+def _header_descriptor_with(change: Callable[[Any], None]) -> Any:
+    file = descriptor_pb2.FileDescriptorProto.FromString(pb.DESCRIPTOR.serialized_pb)
+    change(next(m for m in file.message_type if m.name == "Header"))
+    pool = descriptor_pool.DescriptorPool()
+    pool.Add(file)
+    return pool.FindMessageTypeByName("tloc.v1.Header")
+
+
+@pytest.mark.parametrize("change", [
+    lambda m: m.field.add(name="host", number=7, type=F.TYPE_STRING, label=F.LABEL_OPTIONAL),  # after run_id: breaks the tail
+    lambda m: m.field.remove(next(f for f in m.field if f.name == "sequence")),
+    lambda m: setattr(next(f for f in m.field if f.name == "run_id"), "number", 9),
+])
+def test_the_hand_written_header_must_match_the_proto(change: Callable[[Any], None]) -> None:
+    """The header is encoded and decoded by hand (and the run id must stay its last field): any change fails at import."""
+    from protocol.messages import check_header_fields
+
+    with pytest.raises(TypeError, match=r"tloc\.v1\.Header has fields .* by hand: update both"):
+        check_header_fields(_header_descriptor_with(change))
+    check_header_fields(_header_descriptor_with(lambda m: None))
+
+
 # ------------------------------------------------- canonical fast codec
 
 FLAT = [cls for cls in protocol.MESSAGE_TYPES if cls._CANONICAL is not None]
