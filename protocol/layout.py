@@ -23,7 +23,7 @@ import math
 import operator
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from typing import Any, Final
+from typing import Any, ClassVar, Final
 
 import numpy as np
 from google.protobuf.descriptor import Descriptor, FieldDescriptor
@@ -248,29 +248,34 @@ class Real(Kind):
 
 
 @dataclass(frozen=True)
-class Flag(Kind):
-    """A bool (ints are rejected)."""
+class _Exact(Kind):
+    """A scalar of exactly one Python type (``_TYPE``) on one protobuf type (``_WIRE``)."""
+
+    _TYPE: ClassVar[type]
+    _WIRE: ClassVar[int]
+    _NOUN: ClassVar[str]
 
     def problem(self, field: FieldDescriptor) -> str | None:
-        return _scalar_problem(field, (FieldDescriptor.TYPE_BOOL,))
+        return _scalar_problem(field, (self._WIRE,))
 
-    def check(self, where: str, value: object) -> bool:
-        if not isinstance(value, bool):
-            raise ProtocolError(f"{where}: expected a bool, got {type(value).__name__}")
+    def check(self, where: str, value: object) -> Any:
+        if not isinstance(value, self._TYPE):
+            raise ProtocolError(f"{where}: expected {self._NOUN}, got {type(value).__name__}")
         return value
 
 
 @dataclass(frozen=True)
-class Text(Kind):
+class Flag(_Exact):
+    """A bool (ints are rejected: 1 is not a bool)."""
+
+    _TYPE, _WIRE, _NOUN = bool, FieldDescriptor.TYPE_BOOL, "a bool"
+
+
+@dataclass(frozen=True)
+class Text(_Exact):
     """Any str."""
 
-    def problem(self, field: FieldDescriptor) -> str | None:
-        return _scalar_problem(field, (FieldDescriptor.TYPE_STRING,))
-
-    def check(self, where: str, value: object) -> str:
-        if not isinstance(value, str):
-            raise ProtocolError(f"{where}: expected a str, got {type(value).__name__}")
-        return value
+    _TYPE, _WIRE, _NOUN = str, FieldDescriptor.TYPE_STRING, "a str"
 
 
 @dataclass(frozen=True)

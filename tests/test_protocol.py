@@ -723,13 +723,13 @@ def test_decoding_rejects_ticks_and_times_beyond_the_longest_run(pb_type, fields
 # ------------------------------------------- kinds against the descriptor
 
 
-def _state_descriptor_with(change: Callable[[Any], None]) -> Any:
-    """tloc.v1.State as the .proto would describe it after ``change`` (of its DescriptorProto), in a fresh pool."""
+def _descriptor_with(name: str, change: Callable[[Any], None]) -> Any:
+    """tloc.v1.<name> as the .proto would describe it after ``change`` (of its DescriptorProto), in a fresh pool."""
     file = descriptor_pb2.FileDescriptorProto.FromString(pb.DESCRIPTOR.serialized_pb)
-    change(next(m for m in file.message_type if m.name == "State"))
+    change(next(m for m in file.message_type if m.name == name))
     pool = descriptor_pool.DescriptorPool()
     pool.Add(file)
-    return pool.FindMessageTypeByName("tloc.v1.State")
+    return pool.FindMessageTypeByName(f"tloc.v1.{name}")
 
 
 F = descriptor_pb2.FieldDescriptorProto
@@ -752,16 +752,8 @@ def test_a_field_and_its_kind_must_agree(change: Callable[[Any], None], pattern:
     from protocol.layout import _Layout
 
     with pytest.raises(TypeError, match=pattern):
-        _Layout(State, _state_descriptor_with(change), {})
-    _Layout(State, _state_descriptor_with(lambda m: None), {})  # unchanged: fine
-
-
-def _header_descriptor_with(change: Callable[[Any], None]) -> Any:
-    file = descriptor_pb2.FileDescriptorProto.FromString(pb.DESCRIPTOR.serialized_pb)
-    change(next(m for m in file.message_type if m.name == "Header"))
-    pool = descriptor_pool.DescriptorPool()
-    pool.Add(file)
-    return pool.FindMessageTypeByName("tloc.v1.Header")
+        _Layout(State, _descriptor_with("State", change), {})
+    _Layout(State, _descriptor_with("State", lambda m: None), {})  # unchanged: fine
 
 
 @pytest.mark.parametrize("change", [
@@ -774,8 +766,8 @@ def test_the_hand_written_header_must_match_the_proto(change: Callable[[Any], No
     from protocol.messages import check_header_fields
 
     with pytest.raises(TypeError, match=r"tloc\.v1\.Header has fields .* by hand: update both"):
-        check_header_fields(_header_descriptor_with(change))
-    check_header_fields(_header_descriptor_with(lambda m: None))
+        check_header_fields(_descriptor_with("Header", change))
+    check_header_fields(_descriptor_with("Header", lambda m: None))
 
 
 # ------------------------------------------------- canonical fast codec

@@ -436,13 +436,7 @@ def discretise_euler(
         A_bar: (N, n, n) continuous Ā_k; last row must be zero.
         B_bar: (N, n, m) continuous B̄_k; last row must be zero.
         dt: sample time T_s > 0.
-        check_finite: check that the inputs are finite (the default). The
-            optimiser turns it off for arrays its own kernels built from
-            checked inputs: the check is a pass over every (N, n, n) array.
-        overwrite_input: write A_d, B_d into A_bar, B_bar (when they are
-            C-contiguous float64 already) instead of new arrays: the optimiser
-            drops Ā, B̄ once discretised, and reusing their memory keeps an
-            update's arrays fewer (step k is read before it is written).
+        check_finite, overwrite_input: as in :func:`discretise_zoh`.
 
     Returns:
         A_d: (N, n, n), last row exactly (0, …, 0, 1).
