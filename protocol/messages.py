@@ -812,6 +812,14 @@ class BallEstimate(Message):
             "hit_velocity": (intercept, why),
         }
 
+    @staticmethod
+    def _rules(values: dict[str, Any]) -> None:
+        """Without an intercept there is no T and no m_eff: both 0, as the .proto says."""
+        if not values["playable"]:
+            for name in ("hit_time_ns", "effective_mass"):
+                if values[name] != 0:
+                    raise ProtocolError(f"BallEstimate.{name}: expected 0 unless playable, got {values[name]}")
+
 
 @_wire_layout()
 @dataclass(frozen=True, kw_only=True, eq=False)

@@ -368,6 +368,16 @@ def test_decode_rejects_non_finite_floats(message: Message, path: tuple[str, ...
         type(message).decode(_mutated(message, poison))
 
 
+def test_decode_rejects_an_intercept_time_or_mass_without_an_intercept() -> None:
+    """A non-playable estimate carries no T and no m_eff: a payload with either is rejected, as on construction."""
+    unplayable = BallEstimate(header=Header(robot="doggy", publisher="tracker", sequence=1), tick=3, ball_id=1)
+    for name, value in (("hit_time_ns", 5), ("effective_mass", 0.5)):
+        message = pb.BallEstimate.FromString(unplayable.encode())
+        setattr(message, name, value)
+        with pytest.raises(ProtocolError, match=rf"BallEstimate\.{name}: expected 0 unless playable, got {value}"):
+            BallEstimate.decode(message.SerializeToString())
+
+
 @pytest.mark.parametrize("state", [0, 99])
 def test_decode_rejects_unknown_node_states(state: int) -> None:
     data = _mutated(SAMPLES[6], lambda raw: setattr(raw, "state", state))
@@ -462,6 +472,10 @@ def _schedule(**changes: Any) -> GainSchedule:
         (lambda: dataclasses.replace(SMALL[9], playable=False), r"BallEstimate\.hit_position: expected None unless playable"),
         (lambda: dataclasses.replace(SMALL[9], hit_velocity=None), r"BallEstimate\.hit_velocity: expected 3 values when playable"),
         (lambda: dataclasses.replace(SMALL[9], playable=1), r"BallEstimate\.playable: expected a bool"),
+        (lambda: dataclasses.replace(SMALL[9], playable=False, hit_position=None, hit_velocity=None),
+         r"BallEstimate\.hit_time_ns: expected 0 unless playable, got \d+"),
+        (lambda: dataclasses.replace(SMALL[9], playable=False, hit_position=None, hit_velocity=None, hit_time_ns=0),
+         r"BallEstimate\.effective_mass: expected 0 unless playable, got [\d.]+"),
         (lambda: dataclasses.replace(SMALL[9], effective_mass=math.inf), r"BallEstimate\.effective_mass: expected a finite"),
         (lambda: dataclasses.replace(SMALL[10], impulse=-1.0), r"Impact\.impulse: expected a float >= 0"),
         (lambda: dataclasses.replace(SMALL[10], inverse_effective_mass=-1e-3),
