@@ -131,8 +131,6 @@ def _varint(value: int) -> bytes:
     return bytes(out)
 
 
-
-
 class _Canonical:
     """Encoder and decoder of the exact bytes protobuf writes for a *flat* message (ints and fixed arrays
     only: State, Command, Clock, Throw), without protobuf.
@@ -264,7 +262,10 @@ class _NotCanonical(Exception):
     """A payload the fast decoder leaves to protobuf."""
 
 
-_HEADER_TAG: Final = pb.State.DESCRIPTOR.fields_by_name["header"].number << 3 | 2
+_HEADER_NUMBER: Final = 15
+"""Every message's ``Header header = 15``, its last field: header_tail and the canonical codec rely on both
+(checked for each message at import, :func:`check_header_field`)."""
+_HEADER_TAG: Final = _HEADER_NUMBER << 3 | 2
 
 
 @functools.lru_cache(maxsize=64)
@@ -302,6 +303,7 @@ def _wire_layout(derived: Mapping[str, Kind] | None = None) -> Callable[[type], 
         layout = cls._LAYOUT = _Layout(cls, cls._PB.DESCRIPTOR, derived or {})  # type: ignore[attr-defined]
         message_type = getattr(cls, "_TYPE", None)
         if message_type is not None:
+            check_header_field(cls._PB.DESCRIPTOR)
             cls._CANONICAL = _Canonical(layout, message_type) if _Canonical.fits(layout, message_type) else None  # type: ignore[attr-defined]
         return cls
 
@@ -465,9 +467,21 @@ a field added to or moved in the .proto must fail here, at import, not be droppe
 def check_header_fields(descriptor: Any) -> None:
     """Raise TypeError unless the Header ``descriptor`` has exactly :data:`_HEADER_FIELDS`, numbered 1-6."""
     fields = [(f.name, f.number) for f in descriptor.fields]
-    if fields != [(name, i) for i, name in enumerate(_HEADER_FIELDS, 1)]:
-        raise TypeError(f"{descriptor.full_name} has fields {fields}; protocol/messages.py handles "
-                        f"{[(name, i) for i, name in enumerate(_HEADER_FIELDS, 1)]} by hand: update both")
+    expected = [(name, i) for i, name in enumerate(_HEADER_FIELDS, 1)]
+    if fields != expected:
+        raise TypeError(f"{descriptor.full_name} has fields {fields}; protocol/messages.py handles {expected} "
+                        f"by hand: update both")
+
+
+def check_header_field(descriptor: Any) -> None:
+    """Raise TypeError unless the message ``descriptor`` has ``Header header = 15`` as its last field."""
+    header = descriptor.fields_by_name.get("header")
+    last = max(f.number for f in descriptor.fields)
+    if header is None or header.message_type is None or header.message_type.full_name != "tloc.v1.Header" \
+            or header.number != _HEADER_NUMBER or last != _HEADER_NUMBER:
+        raise TypeError(f"{descriptor.full_name}: expected `Header header = {_HEADER_NUMBER};` as its last field "
+                        f"(header_tail and the canonical codec rely on it), got fields "
+                        f"{[(f.name, f.number) for f in descriptor.fields]}")
 
 
 check_header_fields(pb.Header.DESCRIPTOR)

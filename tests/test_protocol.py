@@ -784,6 +784,20 @@ def test_the_hand_written_header_must_match_the_proto(change: Callable[[Any], No
     check_header_fields(_descriptor_with("Header", lambda m: None))
 
 
+@pytest.mark.parametrize("change", [
+    lambda m: m.field.add(name="spin", number=16, type=F.TYPE_DOUBLE, label=F.LABEL_OPTIONAL),  # after the header
+    lambda m: setattr(next(f for f in m.field if f.name == "header"), "number", 14),
+    lambda m: m.field.remove(next(f for f in m.field if f.name == "header")),
+])
+def test_every_message_ends_with_its_header(change: Callable[[Any], None]) -> None:
+    """header_tail and the canonical codec read the header as field 15, the last: anything else fails at import."""
+    from protocol.messages import check_header_field
+
+    with pytest.raises(TypeError, match=r"tloc\.v1\.State: expected `Header header = 15;` as its last field"):
+        check_header_field(_descriptor_with("State", change))
+    check_header_field(_descriptor_with("State", lambda m: None))
+
+
 # ------------------------------------------------- canonical fast codec
 
 FLAT = [cls for cls in protocol.MESSAGE_TYPES if cls._CANONICAL is not None]
