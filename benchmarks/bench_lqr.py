@@ -19,18 +19,19 @@ os.environ.setdefault("NUMBA_NUM_THREADS", "1")
 
 import argparse
 import json
-import platform
 import sys
 import time
 from functools import partial
 from pathlib import Path
 
-import numba
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from tloc_core.lqr import discretise_euler, discretise_zoh, dplqr_affine  # noqa: E402
+
+from _machine import machine  # noqa: E402
 
 N_STATE, N_INPUT = 13, 3
 DT = 1e-3
@@ -75,29 +76,6 @@ def median_time(fn, repeat: int) -> float:
     return float(np.median(times))
 
 
-def cpu_model() -> str:
-    try:  # Linux; platform.processor() often only says "x86_64"
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
-def machine() -> dict:
-    return {
-        "cpu": cpu_model(),
-        "processor": platform.processor() or platform.machine(),
-        "uname": " ".join(platform.uname()),
-        "cpu_count": os.cpu_count(),
-        "python": platform.python_version(),
-        "numpy": np.__version__,
-        "numba": numba.__version__,
-        "OPENBLAS_NUM_THREADS": os.environ.get("OPENBLAS_NUM_THREADS"),
-    }
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", type=int, nargs="+", default=[300, 500], help="horizons N")
@@ -105,7 +83,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", type=Path, default=None, help="also write results to this file")
     args = parser.parse_args(argv)
 
-    info = machine()
+    info = machine() | {"OPENBLAS_NUM_THREADS": os.environ.get("OPENBLAS_NUM_THREADS")}
     for key, value in info.items():
         print(f"{key:>21}: {value}")
     print(f"\nmedian of {args.repeat} calls, n = {N_STATE}, m = {N_INPUT}, dt = {DT}")

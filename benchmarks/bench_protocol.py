@@ -31,8 +31,6 @@ import argparse
 import functools
 import importlib.util
 import json
-import os
-import platform
 import statistics
 import sys
 import timeit
@@ -47,7 +45,10 @@ from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 from google.protobuf.internal import api_implementation
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # run from a checkout without installing
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 import protocol  # noqa: E402
+
+from _machine import machine  # noqa: E402
 
 HORIZON = 500
 F = descriptor_pb2.FieldDescriptorProto
@@ -220,33 +221,23 @@ def alternate(against: Path, rounds: int) -> dict[str, dict[str, dict[str, float
 
 def _fastest_us(function: Callable[[], object]) -> float:
     """The fastest of three auto-ranged loops [µs per call]: one sample of a round."""
-    timer = timeit.Timer(function)
-    loops, _ = timer.autorange()
-    return min(timer.repeat(repeat=3, number=loops)) / loops * 1e6
+    return _loop_us(function, 3, min)
 
 
 def _median_us(function: Callable[[], object], repeat: int) -> float:
     """Median over ``repeat`` runs of the per-call time [µs] of an auto-ranged loop."""
+    return _loop_us(function, repeat, statistics.median)
+
+
+def _loop_us(function: Callable[[], object], repeat: int, statistic: Callable[[list[float]], float]) -> float:
+    """``statistic`` over ``repeat`` runs of an auto-ranged loop of ``function``, per call [µs]."""
     timer = timeit.Timer(function)
     loops, _ = timer.autorange()
-    return statistics.median(timer.repeat(repeat=repeat, number=loops)) / loops * 1e6
+    return statistic(timer.repeat(repeat=repeat, number=loops)) / loops * 1e6
 
 
 def _machine() -> dict[str, Any]:
-    model = "unknown"
-    if Path("/proc/cpuinfo").exists():
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
-    return {
-        "cpu": model,
-        "cores": os.cpu_count(),
-        "platform": platform.platform(),
-        "python": platform.python_version(),
-        "numpy": np.__version__,
-        "protobuf": f"{protobuf_version} ({api_implementation.Type()})",
-    }
+    return machine() | {"protobuf": f"{protobuf_version} ({api_implementation.Type()})"}
 
 
 def run(repeat: int) -> dict[str, Any]:
