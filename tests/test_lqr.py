@@ -120,6 +120,22 @@ def test_zoh_matches_expm(kind: str, dt: float):
     assert np.array_equal(B_d[:, -1, :], np.zeros_like(B_d[:, -1, :]))
 
 
+@pytest.mark.parametrize("nonzero_fraction", [0.2, 0.45, 0.55, 0.9])
+def test_zoh_sparse_and_dense_products_match_expm(nonzero_fraction: float):
+    # The powers of X go through its nonzeros when at most half of X is
+    # nonzero, else through dgemm: both sides of that switch, and a pattern
+    # that changes from step to step (an entry exactly zero at some steps only).
+    rng = np.random.default_rng(int(nonzero_fraction * 100))
+    A_bar, B_bar = random_sequence(rng, 16, 13, 3, scale=20.0)
+    A_bar[:, :12, :12] *= rng.random((16, 12, 12)) < nonzero_fraction
+    A_bar[1::3, 3, :] = 0.0  # a zero row at every third step
+    for dt in (1e-3, 5e-2):
+        A_d, B_d = discretise_zoh(A_bar, B_bar, dt)
+        A_ref, B_ref = expm_reference(A_bar, B_bar, dt)
+        for k in range(A_bar.shape[0]):
+            assert rel(np.hstack([A_d[k], B_d[k]]), np.hstack([A_ref[k], B_ref[k]])) <= 1e-12, (dt, k)
+
+
 def _expm_longdouble(F: np.ndarray) -> np.ndarray:
     """exp(F) by Taylor + squaring in extended precision (80-bit on x86-64)."""
     F = F.astype(np.longdouble)

@@ -211,21 +211,70 @@ def _balance(X: np.ndarray, Y: np.ndarray, d: np.ndarray, rs: np.ndarray, cs: np
 
 
 @njit(cache=True)
-def _powers(X, P1, P2, P3, P4, colsum) -> float:
+def _row_pattern(X: np.ndarray, cols: np.ndarray, count: np.ndarray) -> int:
+    # The columns of X's nonzero entries, row by row, into cols (nx, nx) and
+    # count (nx,); returns the number of nonzeros.  Read from X itself at every
+    # step, so a product through it is exact for any X (an entry that happens
+    # to be zero at one point only drops a term that is zero).
+    nnz = 0
+    for i in range(X.shape[0]):
+        c = 0
+        for j in range(X.shape[1]):
+            if X[i, j] != 0.0:
+                cols[i, c] = j
+                c += 1
+        count[i] = c
+        nnz += c
+    return nnz
+
+
+@njit(cache=True)
+def _sparse_rows_product(X: np.ndarray, cols: np.ndarray, count: np.ndarray, P: np.ndarray, out: np.ndarray) -> None:
+    # out = X P with X given by its row pattern: each row of out is a sum of
+    # the rows of P that X's nonzeros pick, the inner loop running over P's
+    # contiguous columns (it vectorises).  Why: the flexible-joint X = A dt has
+    # 54 nonzeros of 144 (six rows q̇, θ̇ with one entry, three θ̈ rows with four,
+    # three dense q̈ rows), and at 12 x 16 this costs 0.21 µs against dgemm's
+    # 0.33 µs (dgemm's fixed cost per call dominates at this size).
+    w = P.shape[1]
+    for i in range(X.shape[0]):
+        if count[i] == 0:
+            for j in range(w):
+                out[i, j] = 0.0
+            continue
+        k = cols[i, 0]
+        a = X[i, k]
+        for j in range(w):
+            out[i, j] = a * P[k, j]
+        for t in range(1, count[i]):
+            k = cols[i, t]
+            a = X[i, k]
+            for j in range(w):
+                out[i, j] += a * P[k, j]
+
+
+@njit(cache=True)
+def _powers(X, P1, P2, P3, P4, colsum, cols, count) -> float:
     # P1 = [X, Y] (X block copied in), P_{k+1} = X P_k for Paterson-Stockmeyer
     # with block size 4 (3 products).  Returns α for the truncation bound:
     # ‖h(X)‖ ≤ h(α) for a power series h with nonnegative coefficients starting
     # at power ℓ ≥ p(p-1), α = max(‖X^p‖^{1/p}, ‖X^{p+1}‖^{1/(p+1)}) (Al-Mohy &
     # Higham 2009, Thm 4.2).  With p = 3 (ℓ ≥ 8 here) α is close to the spectral
     # radius even when ‖X‖ overestimates it (non-normal X), and X³, X⁴ are
-    # needed anyway.
+    # needed anyway.  The products go row by row through X's nonzeros when at
+    # most half of X is nonzero (measured break-even: about 60 %), else dgemm.
     nx = X.shape[0]
     for i in range(nx):
         for j in range(nx):
             P1[i, j] = X[i, j]
-    np.dot(X, P1, P2)
-    np.dot(X, P2, P3)
-    np.dot(X, P3, P4)
+    if 2 * _row_pattern(X, cols, count) <= nx * nx:
+        _sparse_rows_product(X, cols, count, P1, P2)
+        _sparse_rows_product(X, cols, count, P2, P3)
+        _sparse_rows_product(X, cols, count, P3, P4)
+    else:
+        np.dot(X, P1, P2)
+        np.dot(X, P2, P3)
+        np.dot(X, P3, P4)
     return max(np.cbrt(_norm1(P3, nx, colsum)), math.sqrt(math.sqrt(_norm1(P4, nx, colsum))))
 
 
@@ -236,8 +285,9 @@ def _zoh_kernel(A_bar, B_bar, dt, thetas, A_d, B_d) -> int:
     # F^k = [[X^k, X^{k-1} Y], [0, 0]], so every block we need lives in an
     # (nx, w) array P_k = [X^k, X^{k-1} Y], w = nx + 1 + m, with P_{k+1} = X P_k.
     # exp(F dt) = [[Φ, Γ], [0, I]],  Φ = exp(X),  Γ = Σ_j X^j Y/(j+1)!.
-    # Products go through np.dot (BLAS dgemm): ~3x faster than numba loops at
-    # 12x16 because numba does not SLP-vectorise short fixed loops.
+    # The powers X^k P go through X's nonzeros (_powers); the Horner products
+    # with the dense X⁴ through np.dot (dgemm), which at 12 x 16 is 1.6x
+    # faster than numba's loops (numba does not SLP-vectorise them).
     # Returns -1, or the first step whose powers overflowed.
     N, n, _ = A_bar.shape
     m = B_bar.shape[2]
@@ -259,6 +309,8 @@ def _zoh_kernel(A_bar, B_bar, dt, thetas, A_d, B_d) -> int:
     dinv = np.ones(nx)
     colsum = np.empty(nx)
     rs = np.empty(nx)
+    cols = np.empty((nx, nx), dtype=np.int64)
+    count = np.empty(nx, dtype=np.int64)
     coef = np.empty(17)  # 1/k!, k = 0..16
     coef[0] = 1.0
     for k in range(1, 17):
@@ -277,12 +329,12 @@ def _zoh_kernel(A_bar, B_bar, dt, thetas, A_d, B_d) -> int:
                 P1[i, nx + 1 + j] = B_bar[k, i, j] * di
         if k == 0:
             _balance(X, P1[:, nx:], d, rs, colsum)
-        alpha = _powers(X, P1, P2, P3, P4, colsum)
+        alpha = _powers(X, P1, P2, P3, P4, colsum, cols, count)
         # Re-balance only if the inherited D is not good enough for the top
         # degree without squaring; a balancing sweep costs about as much as the
         # products it could save, so it is not run every step.
         if alpha > thetas[2] and k > 0 and _balance(X, P1[:, nx:], d, rs, colsum):
-            alpha = _powers(X, P1, P2, P3, P4, colsum)
+            alpha = _powers(X, P1, P2, P3, P4, colsum, cols, count)
         if not math.isfinite(alpha):  # X⁴ overflowed: ‖A dt‖ ≳ 1e77
             return k
         for i in range(nx):
