@@ -82,6 +82,8 @@ def test_bad_goals_and_settings(robot, params):
         OptimiserSettings(forecast="quadratic")
     with pytest.raises(ValueError, match="proximal_weight"):
         OptimiserSettings(proximal_weight=-1.0)
+    with pytest.raises(ValueError, match="prediction_substeps: expected >= 1, got 1, 1, 0"):
+        OptimiserSettings(prediction_substeps=0)
 
 
 def test_unreachable_goal_ends_at_the_closest_reachable_point(params):
@@ -134,27 +136,29 @@ def test_optimiser_latency_runs(params):
     assert r.position_error < FACTOR * 0.0219e-3  # measured
 
 
-def test_nonlinear_forecast_is_where_the_policy_really_goes(params):
+@pytest.mark.parametrize("substeps, q_apart_rad, bat_apart_m", [(1, 7.1e-7, 4.3e-8), (2, 4.4e-8, 2.9e-9)])
+def test_nonlinear_forecast_is_where_the_policy_really_goes(params, substeps, q_apart_rad, bat_apart_m):
     """What the nonlinear forecast buys: the linearisation points x*_n are the motion the plant makes under
     the previous policy; the paper's linear forecast (Eq. 18-19) strays from it where the motion is large.
 
     On elasticity (where the README's table shows the forecast's effect), the second update's forecast from
     the measured state, against the plant (RK4, 10 substeps) driven by the first schedule from that state.
-    Measured: max |q* − q| 4.4e-8 rad (nonlinear) and 0.085 rad (linear); the bat at T 2.9 nm and 6.85 mm apart.
+    Measured: max |q* − q| 7.1e-7 rad with one RK4 step per ms (the default), 4.4e-8 with two (RK4's h⁴),
+    and 0.085 rad with the linear forecast; the bat at T 43 nm, 2.9 nm and 6.85 mm apart.
     """
     e, robot = scenario("elasticity").goals[0], params.robot
     run = _run(params, e.p_m, e.v_mps, e.hit_time_s, weights=e.weights)
     k = run.update_ticks[1]
     apart = {}
     for forecast in ("nonlinear", "linear"):
-        opt = Optimiser(robot, params.timing, settings=OptimiserSettings(forecast=forecast))
+        opt = Optimiser(robot, params.timing, settings=OptimiserSettings(forecast=forecast, rollout_substeps=substeps))
         opt.set_goal(run.goal)
         first = opt.update(run.x[0], 0)
         second = opt.update(run.x[k], k)
         moved, _ = simulate_policy(Plant.from_robot(robot), run.x[k], first.gains[k:], None, params.timing.firmware_period_s)
         bat_apart = np.linalg.norm(f_kin(robot, second.forecast[-1, :3]) - f_kin(robot, moved[-1, :3]))
         apart[forecast] = (np.abs(second.forecast[:, :3] - moved[:, :3]).max(), bat_apart)
-    assert apart["nonlinear"][0] < FACTOR * 4.4e-8 and apart["nonlinear"][1] < FACTOR * 2.9e-9, apart
+    assert apart["nonlinear"][0] < FACTOR * q_apart_rad and apart["nonlinear"][1] < FACTOR * bat_apart_m, apart
     assert apart["linear"][0] > 0.085 / FACTOR and apart["linear"][1] > 6.85e-3 / FACTOR, apart
 
 
@@ -176,7 +180,13 @@ def _roll_as_firmware(plant, schedules, x, tick, end_tick, dt):
     return x
 
 
+def _prediction_plant(optimiser):
+    """The optimiser's model integrated as it predicts the robot (the state at k + D, d̂'s prediction)."""
+    return Plant(model=optimiser.model, friction=None, substeps=optimiser.settings.prediction_substeps)
+
+
 def _forecast_plant(optimiser):
+    """The optimiser's model integrated as its forecast (the linearisation points)."""
     return Plant(model=optimiser.model, friction=None, substeps=optimiser.settings.rollout_substeps)
 
 
@@ -188,7 +198,7 @@ def test_with_latency_every_iteration_plans_from_where_the_running_schedule_lead
     opt = Optimiser(params.robot, params.timing, settings=settings)
     opt.set_goal(Goal(p_m=np.array([0, 0, 1.9]), v_mps=np.array([5.0, 0, 0]), T_tick=300, goal_id=1))
     opt.update(np.zeros(12), 0, latency_ticks=10)
-    running, plant, dt = opt.plan, _forecast_plant(opt), params.timing.firmware_period_s
+    running, plant, dt = opt.plan, _prediction_plant(opt), params.timing.firmware_period_s
     x50 = _roll_as_firmware(plant, [running], np.zeros(12), 10, 50, dt)  # at rest upright until 10
     opt.update(x50, 50, latency_ticks=10)
     expected = _roll_as_firmware(plant, [running], x50, 50, 60, dt)
@@ -212,7 +222,7 @@ def test_after_an_off_grid_hand_over_the_next_update_plans_from_both_running_sch
     handover = opt.plan
     x300 = last.x_star[40]
     opt.update(x300, 300, latency_ticks=10)
-    expected = _roll_as_firmware(_forecast_plant(opt), [last, handover], x300, 300, 310, params.timing.firmware_period_s)
+    expected = _roll_as_firmware(_prediction_plant(opt), [last, handover], x300, 300, 310, params.timing.firmware_period_s)
     np.testing.assert_allclose(opt.plan.x_star[0], expected, rtol=0, atol=1e-9)
     assert np.linalg.norm(expected[:6] - x300[:6]) > 1e-2
 

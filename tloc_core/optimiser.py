@@ -136,7 +136,9 @@ class OptimiserSettings:
     Attributes:
         discretisation: "zoh" (exact zero-order hold, default) or "euler" (Eq. 38).
         forecast: "nonlinear" (roll the policy through f_dyn) or "linear" (Eq. 18-19 with the previous models).
-        rollout_substeps: RK4 substeps per 1 ms in the nonlinear forecast.
+        rollout_substeps: RK4 substeps per 1 ms in the nonlinear forecast, the linearisation points x*_n.
+        prediction_substeps: RK4 substeps per 1 ms where the update predicts the robot's state: the state at
+            k + D the schedules handed out lead to, and the prediction d̂ is estimated against.
         iterations_per_update: Algorithm 1 iterations from the same measured state (the paper: 1).
         proximal_weight: ρ of the proximal term on x − x* (0 disables it) [per state unit²].
         estimate_disturbance: estimate and compensate a constant unmodelled motor torque.
@@ -146,7 +148,11 @@ class OptimiserSettings:
 
     discretisation: Literal["zoh", "euler"] = "zoh"
     forecast: Literal["nonlinear", "linear"] = "nonlinear"
-    rollout_substeps: int = 2
+    # One RK4 step per 1 ms puts x*_n within 1e-6 rad of the model's exact motion, where the linearisation
+    # error and the plant's own departure from the nominal model (mrad) dwarf it; the predictions are
+    # compared with measured states, so they integrate finer (see docs/performance.md).
+    rollout_substeps: int = 1
+    prediction_substeps: int = 2
     iterations_per_update: int = 1
     proximal_weight: float = 1.0
     estimate_disturbance: bool = True
@@ -160,11 +166,10 @@ class OptimiserSettings:
             raise ValueError(f"forecast: expected 'nonlinear' or 'linear', got {self.forecast!r}")
         if self.running_cost_scale not in ("per_step", "integral"):
             raise ValueError(f"running_cost_scale: expected 'per_step' or 'integral', got {self.running_cost_scale!r}")
-        if int(self.iterations_per_update) < 1 or int(self.rollout_substeps) < 1:
-            raise ValueError(
-                "iterations_per_update and rollout_substeps: expected >= 1, "
-                f"got {self.iterations_per_update} and {self.rollout_substeps}"
-            )
+        counts = ("iterations_per_update", "rollout_substeps", "prediction_substeps")
+        if any(int(getattr(self, name)) < 1 for name in counts):
+            raise ValueError(f"{', '.join(counts)}: expected >= 1, got "
+                             f"{', '.join(str(getattr(self, name)) for name in counts)}")
         if not (np.isfinite(self.proximal_weight) and self.proximal_weight >= 0.0):
             raise ValueError(f"proximal_weight: expected a finite number >= 0, got {self.proximal_weight!r}")
 
@@ -270,8 +275,9 @@ class Optimiser:
         self.settings = settings or OptimiserSettings()
         self.model = Model.from_robot(robot)
         self.initial_guess = initial_guess
-        # The forecast integrates the nominal, frictionless model.
+        # Forecast and predictions integrate the nominal, frictionless model.
         self._forecast_plant = Plant(model=self.model, friction=None, substeps=self.settings.rollout_substeps)
+        self._prediction_plant = Plant(model=self.model, friction=None, substeps=self.settings.prediction_substeps)
         self.goal: Goal | None = None
         self.plan: Plan | None = None  # the current goal's latest plan, which the next update warm-starts from
         self._handed_out: list[Plan] = []  # plans the firmware may still run, by first tick
@@ -384,7 +390,7 @@ class Optimiser:
         if first_tick == tick:
             return x
         gains = self._running_gains(tick, first_tick)
-        xs, _ = simulate_policy(self._forecast_plant, x, gains, disturbance, self.timing.firmware_period_s)
+        xs, _ = simulate_policy(self._prediction_plant, x, gains, disturbance, self.timing.firmware_period_s)
         return xs[-1]
 
     def _running_gains(self, start: int, end: int) -> np.ndarray:
@@ -487,7 +493,7 @@ class Optimiser:
             return self._disturbance
         j = tick - plan.first_tick
         dt = self.timing.firmware_period_s
-        predicted, _ = simulate_policy(self._forecast_plant, plan.x_star[0], plan.gains[:j], plan.disturbance, dt)
+        predicted, _ = simulate_policy(self._prediction_plant, plan.x_star[0], plan.gains[:j], plan.disturbance, dt)
         S = _torque_sensitivity(plan.A_d[:j], plan.B_d[:j], plan.gains[:j])
         residual = x - predicted[-1]
         # Positions weighted by 1/interval so that they count like the velocities they integrate.
