@@ -81,7 +81,8 @@ class LQProblem:
     """The discrete LQ problem of one update (Eq. 39): x̄_{k+1} = A_k x̄_k + B_k u_k, x̄ = (x, 1).
 
     Attributes:
-        A: (N, 13, 13); B: (N, 13, 3); Q: (N, 13, 13) Q̄_n; R: (3, 3); Q_f: (13, 13) Q̄_f.
+        A: (N, 13, 13); B: (N, 13, 3); Q: (13, 13) and q: (N, 13), Q̄_n = Q + q_n e₁₃ᵀ + e₁₃ q_nᵀ;
+        R: (3, 3); Q_f: (13, 13) Q̄_f.
         x0: the first state x(0), (12,).
         u_guess: the forecast's torques u*_n, (N, 3) [N m] (Crocoddyl's warm start).
     """
@@ -89,23 +90,31 @@ class LQProblem:
     A: np.ndarray
     B: np.ndarray
     Q: np.ndarray
+    q: np.ndarray
     R: np.ndarray
     Q_f: np.ndarray
     x0: np.ndarray
     u_guess: np.ndarray
 
+    def Q_bar(self, k: int) -> np.ndarray:
+        """Q̄_k, the whole state cost of step k, (13, 13)."""
+        Q = self.Q.copy()
+        Q[:, 12] += self.q[k]
+        Q[12, :] += self.q[k]
+        return Q
+
 
 def lq_problem(optimiser: Optimiser) -> LQProblem:
     """The matrices the DP of the optimiser's latest update got (its plan's A_d, B_d; its costs rebuilt)."""
     plan, goal = optimiser.plan, optimiser.goal
-    Q, R = optimiser._running_costs(plan.x_star[:-1], goal.weights)
+    Q, q, R = optimiser.running_costs(plan.x_star[:-1], goal.weights)
     Q_f = linearise_final_cost(optimiser.robot, plan.x_star[-1], goal.p_m, goal.v_mps, goal.weights)
-    return LQProblem(plan.A_d, plan.B_d, Q, R, Q_f, plan.x_star[0].copy(), plan.u_star.copy())
+    return LQProblem(plan.A_d, plan.B_d, Q, q, R, Q_f, plan.x_star[0].copy(), plan.u_star.copy())
 
 
 def tloc_dp(lq: LQProblem) -> np.ndarray:
     """dplqr_affine as the optimiser calls it; the gains K̄_n, (N, 3, 13)."""
-    K, _ = dplqr_affine(lq.A, lq.B, lq.Q, lq.R, lq.Q_f, check_finite=False, all_cost_to_go=False)
+    K, _ = dplqr_affine(lq.A, lq.B, lq.Q, lq.R, lq.Q_f, q=lq.q, check_finite=False, all_cost_to_go=False)
     return K
 
 
@@ -132,7 +141,7 @@ def crocoddyl_problem(croc, lq: LQProblem, form: str):
         return croc.ActionModelLQR(np.ascontiguousarray(A[:n, :n]), np.ascontiguousarray(B[:n]),
                                    2.0 * Q[:n, :n], 2.0 * lq.R, zeros_nm, f, q, zeros_m)
 
-    running = [model(lq.A[k], lq.B[k], lq.Q[k]) for k in range(lq.A.shape[0])]
+    running = [model(lq.A[k], lq.B[k], lq.Q_bar(k)) for k in range(lq.A.shape[0])]
     scale = float(np.max(np.abs(lq.Q_f)))
     for shift in (0.0, *(10.0 ** -k * scale for k in range(16, 11, -1))):
         try:  # only its cost enters: a terminal model has no step

@@ -327,6 +327,33 @@ def trajectory_cost(X, U, Q, R, Q_f, S):
 
 
 @pytest.mark.parametrize("cross", [False, True])
+def test_dplqr_linear_terms_are_the_last_column_of_Q(cross: bool):
+    # q_k adds 2 q_kᵀ x̄ = x̄ᵀ(q_k e_nᵀ + e_n q_kᵀ)x̄: the same problem as that written into every Q_k,
+    # against the batch solution; with Q's last column zero (the optimiser's proximal term), bit for bit.
+    rng = np.random.default_rng(40 + cross)
+    N, n, m = 12, 6, 2
+    A, B, Q, R, Q_f, S = random_affine_lq(rng, N, n, m, cross=cross)
+    Q_c = Q[0].copy()
+    q = rng.standard_normal((N, n))
+    Q_k = np.broadcast_to(Q_c, (N, n, n)).copy()
+    Q_k[:, :, -1] += q
+    Q_k[:, -1, :] += q
+    K, P = dplqr_affine(A, B, Q_c, R, Q_f, q=q, S=S)
+    for k in range(N):
+        Umap, Pmap = batch_lq(A[k:], B[k:], Q_k[k:], R[k:], Q_f, None if S is None else S[k:])
+        assert rel(K[k], Umap[:m]) <= 1e-8, k
+        assert rel(P[k], Pmap) <= 1e-8, k
+    Q_c[:, -1] = Q_c[-1, :] = 0.0
+    Q_k = np.broadcast_to(Q_c, (N, n, n)).copy()
+    Q_k[:, :-1, -1] = Q_k[:, -1, :-1] = q[:, :-1]
+    Q_k[:, -1, -1] = 2.0 * q[:, -1]
+    for all_cost_to_go in (True, False):
+        K_q, P_q = dplqr_affine(A, B, Q_c, R, Q_f, q=q, S=S, all_cost_to_go=all_cost_to_go)
+        K_Q, P_Q = dplqr_affine(A, B, Q_k, R, Q_f, S=S, all_cost_to_go=all_cost_to_go)
+        assert np.array_equal(K_q, K_Q) and np.array_equal(P_q, P_Q)
+
+
+@pytest.mark.parametrize("cross", [False, True])
 def test_dplqr_matches_dense_batch_solution(cross: bool):
     rng = np.random.default_rng(20 + cross)
     N, n, m = 12, 6, 2
@@ -419,6 +446,8 @@ def _good_lq():
         ("R", np.zeros((3, 2, 2)), r"R must have shape \(N, m, m\) = \(4, 2, 2\)"),
         ("Q_f", np.eye(4), r"Q_f must have shape \(n, n\) = \(5, 5\)"),
         ("S", np.zeros((4, 5, 2)), r"S must have shape \(N, m, n\) = \(4, 2, 5\)"),
+        ("q", np.zeros((4, 4)), r"q must have shape \(N, n\) = \(4, 5\)"),
+        ("q", np.zeros((4, 5, 1)), r"q must have shape \(N, n\), got \(4, 5, 1\)"),
     ],
 )
 def test_dplqr_rejects_bad_shapes(name, value, match):
@@ -429,11 +458,11 @@ def test_dplqr_rejects_bad_shapes(name, value, match):
         dplqr_affine(**args)
 
 
-@pytest.mark.parametrize("name", ["A", "B", "Q", "R", "Q_f", "S"])
+@pytest.mark.parametrize("name", ["A", "B", "Q", "R", "Q_f", "S", "q"])
 @pytest.mark.parametrize("bad", [np.nan, np.inf])
 def test_dplqr_rejects_non_finite(name, bad):
     A, B, Q, R, Q_f, S = _good_lq()
-    args = dict(A=A, B=B, Q=Q, R=R, Q_f=Q_f, S=S)
+    args = dict(A=A, B=B, Q=Q, R=R, Q_f=Q_f, S=S, q=np.zeros((4, 5)))
     arr = args[name].copy()
     arr.flat[3] = bad
     args[name] = arr

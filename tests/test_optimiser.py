@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from nodes.run.scenarios import scenario
-from tloc_core.costs import vibration_cost
+from tloc_core.costs import torque_cost, vibration_cost
 from tloc_core.experiments import random_reachable_goals
 from tloc_core.kinematics import f_kin
 from tloc_core.optimiser import Goal, Optimiser, OptimiserSettings
@@ -420,12 +420,15 @@ def test_simulate_rejects_bad_goal_events(params, events, message):
 def test_running_cost_is_vibration_plus_the_proximal_term(robot, params, rng, rho):
     opt = Optimiser(robot, params.timing, settings=OptimiserSettings(proximal_weight=rho))
     x_star, x = rng.normal(size=(40, 12)), rng.normal(size=(40, 12))
-    Q, _ = opt._running_costs(x_star, Weights())
+    Q, q, R = opt.running_costs(x_star, Weights())
     Q_vib = vibration_cost(Weights())
     xbar = np.concatenate([x, np.ones((40, 1))], axis=1)
-    # x̄ᵀ Q̄_n x̄ = x̄ᵀ Q_vib x̄ + ρ |x − x*_n|² (Eq. 32 plus the proximal term), written out.
+    # x̄ᵀ Q x̄ + 2 q_nᵀ x̄ = x̄ᵀ Q_vib x̄ + ρ |x − x*_n|² (Eq. 32 plus the proximal term), written out.
     expected = np.einsum("ni,ij,nj->n", xbar, Q_vib, xbar) + rho * np.sum((x - x_star) ** 2, axis=1)
-    np.testing.assert_allclose(np.einsum("ni,nij,nj->n", xbar, Q, xbar), expected, rtol=3e-15)  # measured 8e-16
-    np.testing.assert_array_equal(Q, np.swapaxes(Q, 1, 2))
+    got = np.einsum("ni,ij,nj->n", xbar, Q, xbar) + 2.0 * np.einsum("ni,ni->n", q, xbar)
+    np.testing.assert_allclose(got, expected, rtol=3e-15)  # measured 7e-16
+    np.testing.assert_array_equal(Q, Q.T)
+    np.testing.assert_array_equal(R, torque_cost(Weights()))
     if rho == 0.0:
-        np.testing.assert_array_equal(Q, np.broadcast_to(Q_vib, Q.shape))
+        np.testing.assert_array_equal(Q, Q_vib)
+        np.testing.assert_array_equal(q, 0.0)

@@ -19,7 +19,7 @@ Discretisation with sample time dt (Eq. 35-38)::
 
 Discrete LQ problem solved by :func:`dplqr_affine` (Eq. 39, plus a cross term)::
 
-    minimise   J = x̄_Nᵀ Q_f x̄_N + Σ_{k=0}^{N-1} ( x̄_kᵀ Q_k x̄_k + u_kᵀ R_k u_k + 2 u_kᵀ S_k x̄_k )
+    minimise   J = x̄_Nᵀ Q_f x̄_N + Σ_{k=0}^{N-1} ( x̄_kᵀ Q_k x̄_k + 2 q_kᵀ x̄_k + u_kᵀ R_k u_k + 2 u_kᵀ S_k x̄_k )
     subject to x̄_{k+1} = A_k x̄_k + B_k u_k,    x̄_0 given.
 
 Backward Riccati recursion (Eq. 40-41), P_N = Q_f::
@@ -31,7 +31,9 @@ Backward Riccati recursion (Eq. 40-41), P_N = Q_f::
 
 Because the last state component is the constant 1, the affine terms (c_k, the
 linear cost terms) live in the last row/column of the matrices and the plain LQ
-recursion handles them without special cases.
+recursion handles them without special cases: 2 q_kᵀ x̄_k is the state cost
+q_k e_nᵀ + e_n q_kᵀ, which the recursion adds to Q_k itself when q is given
+(so that a constant Q need not be copied into every step).
 """
 
 from __future__ import annotations
@@ -533,9 +535,9 @@ def _first_non_pd(R: np.ndarray) -> int:
 
 
 @njit(cache=True)
-def _dplqr_kernel(A, B, Q, R, Q_f, S, K, P) -> int:
+def _dplqr_kernel(A, B, Q, q, R, Q_f, S, K, P) -> int:
     # Backward Riccati recursion (Eq. 40-41 with cross term).  Q and R have a
-    # leading dimension of N or 1 (broadcast); S has N or 0 (no cross term).
+    # leading dimension of N or 1 (broadcast); S and q have N or 0 (none).
     # P has N + 1 slots (every P_k) or 2: then P_k is in slot k mod 2, P_0 in slot 0.
     # Returns -1 on success, else the step k where H_k was not positive definite.
     N, n, _ = A.shape
@@ -544,6 +546,7 @@ def _dplqr_kernel(A, B, Q, R, Q_f, S, K, P) -> int:
     nQ = Q.shape[0]
     nR = R.shape[0]
     nS = S.shape[0]
+    nq = q.shape[0]
     AB = np.empty((n, w))   # [A_k, B_k]
     M = np.empty((n, w))    # P_{k+1} [A_k, B_k] = [PA, PB]
     Z = np.empty((w, w))    # [A, B]ᵀ P_{k+1} [A, B] (upper triangle used)
@@ -615,6 +618,8 @@ def _dplqr_kernel(A, B, Q, R, Q_f, S, K, P) -> int:
         for i in range(n):
             for j in range(i, n):
                 Pk[i, j] = Z[i, j] + 0.5 * (Q[kq, i, j] + Q[kq, j, i])
+            if nq > 0:  # q_k e_nᵀ + e_n q_kᵀ: the last column, twice on the diagonal
+                Pk[i, n - 1] += q[k, i] if i < n - 1 else 2.0 * q[k, i]
             for l in range(m):
                 g = Gt[l, i]
                 for j in range(i, n):
@@ -632,6 +637,7 @@ def dplqr_affine(
     R: np.ndarray,
     Q_f: np.ndarray,
     *,
+    q: np.ndarray | None = None,
     S: np.ndarray | None = None,
     check_finite: bool = True,
     all_cost_to_go: bool = True,
@@ -651,11 +657,15 @@ def dplqr_affine(
         Q: (N, n, n) or (n, n) (broadcast over time) state cost, symmetric PSD.
         R: (N, m, m) or (m, m) (broadcast over time) input cost, symmetric positive definite.
         Q_f: (n, n) final cost, symmetric PSD.
+        q: (N, n) linear cost terms, or None: the state cost of step k is then
+            Q_k + q_k e_nᵀ + e_n q_kᵀ, i.e. x̄ᵀQ_k x̄ + 2 q_kᵀx̄ with x̄'s last
+            component the constant 1. With Q broadcast (n, n) this is a
+            time-varying cost (a tracking term) without an (N, n, n) array.
         S: (N, m, n) cross term, or None for zero.
         check_finite: check that A, B, Q and S are finite (the default; R and
             Q_f are always checked). The optimiser turns it off for arrays its
             own kernels built from checked inputs: the check is a pass over
-            every (N, n, n) array. Unchecked non-finite input gives non-finite
+            every (N, n, n) array (q is always checked). Unchecked non-finite input gives non-finite
             gains or cost-to-go, or an H_k reported as not positive definite.
         all_cost_to_go: return every P_k (the default), or only P_0: the
             recursion then keeps P_k and P_(k+1) in two slots instead of
@@ -684,6 +694,11 @@ def dplqr_affine(
     R = _per_step("R", R, N, m, "m", True)
     Q_f = _as_float_array("Q_f", Q_f, (2,), "(n, n)")
     _check_shape("Q_f", Q_f, (n, n), "(n, n)")
+    if q is None:
+        q = np.zeros((0, n))
+    else:
+        q = _as_float_array("q", q, (2,), "(N, n)")
+        _check_shape("q", q, (N, n), "(N, n)")
     if S is None:
         S = np.zeros((0, m, n))
     else:
@@ -699,7 +714,7 @@ def dplqr_affine(
 
     K = np.empty((N, m, n))
     P = np.empty((N + 1 if all_cost_to_go else 2, n, n))
-    bad = _dplqr_kernel(A, B, Q, R, Q_f, S, K, P)
+    bad = _dplqr_kernel(A, B, Q, q, R, Q_f, S, K, P)
     if bad >= 0:
         raise ValueError(
             f"R_k + B_kᵀ P_(k+1) B_k must be positive definite, but is not at k = {bad}: "

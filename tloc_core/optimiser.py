@@ -234,21 +234,18 @@ def _torque_sensitivity(A_d, B_d, gains):
 
 
 @njit(cache=True)
-def _running_cost_kernel(Q_vib, rho, x_star, Q):
-    """Q̄_n = Q_vib + ρ |x − x*_n|² in augmented form into Q (N, 13, 13); x_star (N, 12).
+def _proximal_terms(rho, x_star, q):
+    """The linear terms q_n (N, 13) of ρ |x − x*_n|² in augmented form, x_star (N, 12).
 
-    ρ |x − x*_n|² = x̄ᵀ [[ρI, −ρx*_n], [−ρx*_nᵀ, ρ|x*_n|²]] x̄; ρ = 0 leaves Q_vib.
+    ρ |x − x*_n|² = x̄ᵀ [[ρI, 0], [0, 0]] x̄ + 2 q_nᵀ x̄ with q_n = (−ρ x*_n, ρ |x*_n|² / 2): the ρI block is
+    the same at every step and goes into the constant Q̄; dplqr_affine adds q_n e₁₃ᵀ + e₁₃ q_nᵀ.
     """
-    for n in range(Q.shape[0]):
-        Q[n] = Q_vib
-        if rho > 0.0:
-            sq = 0.0
-            for i in range(12):
-                Q[n, i, i] += rho
-                Q[n, i, 12] -= rho * x_star[n, i]
-                Q[n, 12, i] -= rho * x_star[n, i]
-                sq += x_star[n, i] * x_star[n, i]
-            Q[n, 12, 12] += rho * sq
+    for n in range(q.shape[0]):
+        sq = 0.0
+        for i in range(12):
+            q[n, i] = -rho * x_star[n, i]
+            sq += x_star[n, i] * x_star[n, i]
+        q[n, 12] = 0.5 * (rho * sq)
 
 
 class Optimiser:
@@ -459,21 +456,31 @@ class Optimiser:
         t2 = time.perf_counter()
         goal = self.goal
         Q_f = linearise_final_cost(self.robot, x_star[-1], goal.p_m, goal.v_mps, goal.weights)  # Eq. 28
-        Q, R = self._running_costs(x_star[:-1], goal.weights)
-        K, P = dplqr_affine(A_d, B_d, Q, R, Q_f, check_finite=False, all_cost_to_go=False)  # Eq. 40-41
+        Q, q, R = self.running_costs(x_star[:-1], goal.weights)
+        K, P = dplqr_affine(A_d, B_d, Q, R, Q_f, q=q, check_finite=False, all_cost_to_go=False)  # Eq. 40-41
         t3 = time.perf_counter()
         parts["linearise_ms"] += (t1 - t0) * 1e3
         parts["discretise_ms"] += (t2 - t1) * 1e3
         parts["dp_ms"] += (t3 - t2) * 1e3
         return Plan(first_tick, x_star, u_star, A_d, B_d, K, P[0], disturbance)
 
-    def _running_costs(self, x_star: np.ndarray, weights: Weights) -> tuple[np.ndarray, np.ndarray]:
-        """Q̄_n (N, 13, 13): vibration (Eq. 32) plus the proximal term; R (3, 3) (Eq. 34)."""
+    def running_costs(self, x_star: np.ndarray, weights: Weights) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The running cost of the LQ problem along a forecast x_star (N, 12): vibration (Eq. 32), the proximal
+        term and the torque cost (Eq. 34).
+
+        Returns:
+            Q: (13, 13) the same at every step: Q_vib plus ρI on the x block.
+            q: (N, 13) per-step linear terms of the proximal term (all zero when ρ = 0): the state cost of
+                step n is Q + q_n e₁₃ᵀ + e₁₃ q_nᵀ (as dplqr_affine takes it).
+            R: (3, 3).
+        """
         scale = self.timing.firmware_period_s if self.settings.running_cost_scale == "integral" else 1.0
-        Q = np.empty((x_star.shape[0], 13, 13))
-        _running_cost_kernel(vibration_cost(weights, scale=scale), float(self.settings.proximal_weight),
-                             np.ascontiguousarray(x_star), Q)
-        return Q, torque_cost(weights, scale=scale)
+        rho = float(self.settings.proximal_weight)
+        Q = vibration_cost(weights, scale=scale).copy()
+        Q[np.arange(12), np.arange(12)] += rho
+        q = np.empty((x_star.shape[0], 13))
+        _proximal_terms(rho, np.ascontiguousarray(x_star), q)
+        return Q, q, torque_cost(weights, scale=scale)
 
     def _estimate_disturbance(self, x: np.ndarray, tick: int) -> np.ndarray:
         """d̂ after comparing the measured state with what the applied policy predicts for this tick.
