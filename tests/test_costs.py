@@ -27,7 +27,11 @@ def test_linearised_final_cost_is_exact_at_the_point_and_first_order_nearby(robo
     for _ in range(10):
         x = random_state(rng)
         Qf = linearise_final_cost(robot, x, p, v, W)
-        np.testing.assert_allclose(Qf, Qf.T)
+        np.testing.assert_array_equal(Qf, Qf.T)  # exactly: the DP relies on it
+        # Eq. 26-28 in numpy from the numpy residual and Jacobian: J̄ᵀ W J̄, J̄ = [J_f, f_pv − J_f x].
+        J = final_residual_jacobian(robot, x)
+        J_bar = np.hstack([J, (final_residual(robot, x, p, v) - J @ x)[:, None]])
+        np.testing.assert_allclose(Qf, J_bar.T @ np.diag([W.q_p] * 3 + [W.q_v] * 3) @ J_bar, rtol=1e-12, atol=1e-12 * np.abs(Qf).max())
         assert _bar(x) @ Qf @ _bar(x) == pytest.approx(final_cost(robot, x, p, v, W), rel=1e-12)
         # Gradients agree at the linearisation point (Gauss-Newton is exact to first order).
         h = 1e-7

@@ -19,6 +19,8 @@ changes.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numba import njit
 
@@ -104,13 +106,37 @@ def linearise_final_cost(robot: Robot, x_star: np.ndarray, p: np.ndarray, v: np.
 
     This is the paper's lineariseFpv (Algorithm 1, line 7).
     """
-    x_star = check_state(x_star, "x_star")
-    residual, Jf = final_residual_and_jacobian(robot, x_star, p, v)
-    c = residual - Jf @ x_star  # Eq. 26
-    J_bar = np.hstack([Jf, c[:, None]])
-    scaled = np.sqrt([weights.q_p] * 3 + [weights.q_v] * 3)[:, None] * J_bar  # W_f^½ J̄_f
-    Q_f = scaled.T @ scaled
-    return 0.5 * (Q_f + Q_f.T)  # exactly symmetric: the DP relies on it
+    x, p, v = (np.array(a, dtype=float) for a in (check_state(x_star, "x_star"), p, v))  # copies: see above
+    Q_f = np.empty((13, 13))
+    _final_cost_kernel(x, robot.pivot_m, robot.bat_offset_m, p, v, float(weights.q_p), float(weights.q_v), Q_f)
+    return Q_f
+
+
+@njit(cache=True)
+def _final_cost_kernel(x, pivot, offset, p, v, q_p, q_v, Q_f):
+    """Q̄_f = J̄_fᵀ W_f J̄_f (13, 13) with J̄_f = [J_f, f_pv − J_f x] (Eq. 26-28), W_f = diag(q_p I, q_v I).
+
+    Compiled, as the residual it starts from: in numpy its dozen small-array calls were a tenth of the
+    DP part of an update. The upper triangle is computed and mirrored, so Q̄_f is exactly symmetric
+    (the DP relies on it).
+    """
+    residual, J = np.empty(6), np.zeros((6, 12))
+    _final_residual_kernel(x, pivot, offset, p, v, residual, J)
+    J_bar = np.empty((6, 13))
+    for r in range(6):
+        w = math.sqrt(q_p if r < 3 else q_v)  # W_f^½ J̄_f
+        c = residual[r]
+        for j in range(12):
+            c -= J[r, j] * x[j]
+            J_bar[r, j] = w * J[r, j]
+        J_bar[r, 12] = w * c  # Eq. 26
+    for i in range(13):
+        for j in range(i, 13):
+            s = 0.0
+            for r in range(6):
+                s += J_bar[r, i] * J_bar[r, j]
+            Q_f[i, j] = s
+            Q_f[j, i] = s
 
 
 def vibration_cost(weights: Weights, *, scale: float = 1.0) -> np.ndarray:

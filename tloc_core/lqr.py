@@ -90,6 +90,17 @@ def _per_step(name: str, value, N: int, size: int, letter: str, check_finite: bo
     return arr
 
 
+@njit(cache=True)
+def _first_nonzero_last_row(M: np.ndarray) -> int:
+    # The first k whose M[k, -1, :] is not all zero (NaN counts as nonzero), or -1: one compiled pass
+    # over the last rows instead of numpy's strided gather and temporaries on every update.
+    for k in range(M.shape[0]):
+        for j in range(M.shape[2]):
+            if M[k, M.shape[1] - 1, j] != 0.0:
+                return k
+    return -1
+
+
 def _validate_continuous(A_bar, B_bar, dt, check_finite: bool) -> tuple[np.ndarray, np.ndarray, float]:
     A_bar = _as_float_array("A_bar", A_bar, (3,), "(N, n, n)", check_finite)
     B_bar = _as_float_array("B_bar", B_bar, (3,), "(N, n, m)", check_finite)
@@ -99,14 +110,12 @@ def _validate_continuous(A_bar, B_bar, dt, check_finite: bool) -> tuple[np.ndarr
     if B_bar.shape[:2] != (N, n):
         raise ValueError(f"B_bar must have shape (N, n, m) = ({N}, {n}, m) to match A_bar, got {B_bar.shape}")
     # Augmented form x̄ = (x, 1): d/dt of the constant component is 0 (Eq. 23-24).
-    if np.any(A_bar[:, -1, :] != 0.0):
-        k = int(np.nonzero(np.any(A_bar[:, -1, :] != 0.0, axis=1))[0][0])
+    if (k := _first_nonzero_last_row(A_bar)) >= 0:
         raise ValueError(
             f"A_bar must be in augmented form with a zero last row (x̄ = (x, 1)), "
             f"got nonzero last row at time step {k}: {A_bar[k, -1, :]}"
         )
-    if np.any(B_bar[:, -1, :] != 0.0):
-        k = int(np.nonzero(np.any(B_bar[:, -1, :] != 0.0, axis=1))[0][0])
+    if (k := _first_nonzero_last_row(B_bar)) >= 0:
         raise ValueError(
             f"B_bar must be in augmented form with a zero last row, got nonzero last row at time step {k}: "
             f"{B_bar[k, -1, :]}"

@@ -71,6 +71,7 @@ Pure numerics: no I/O, no bus, no clock but the perf counter that times the part
 
 from __future__ import annotations
 
+import functools
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -476,11 +477,10 @@ class Optimiser:
         """
         scale = self.timing.firmware_period_s if self.settings.running_cost_scale == "integral" else 1.0
         rho = float(self.settings.proximal_weight)
-        Q = vibration_cost(weights, scale=scale).copy()
-        Q[np.arange(12), np.arange(12)] += rho
+        Q, R = _constant_running_costs(weights, scale, rho)
         q = np.empty((x_star.shape[0], 13))
         _proximal_terms(rho, np.ascontiguousarray(x_star), q)
-        return Q, q, torque_cost(weights, scale=scale)
+        return Q.copy(), q, R.copy()  # writable, as numba's kernels are compiled for
 
     def _estimate_disturbance(self, x: np.ndarray, tick: int) -> np.ndarray:
         """d̂ after comparing the measured state with what the applied policy predicts for this tick.
@@ -513,6 +513,21 @@ class Optimiser:
         # but a broken prediction (e.g. a schedule applied late): do not let it drive the plan.
         limit = self.settings.disturbance_limit_nm
         return np.clip(estimate, -limit, limit)
+
+
+@functools.lru_cache(maxsize=16)
+def _constant_running_costs(weights: Weights, scale: float, rho: float) -> tuple[np.ndarray, np.ndarray]:
+    """Q̄ = Q_vib + ρI on the x block (13, 13) and R (3, 3) of one goal's weights, read-only (callers copy).
+
+    Cached: they are the same at every update of a goal, and building them (a dozen small numpy calls)
+    was a tenth of an update's Python.
+    """
+    Q = vibration_cost(weights, scale=scale)
+    Q[np.arange(12), np.arange(12)] += rho
+    R = torque_cost(weights, scale=scale)
+    for a in (Q, R):
+        a.setflags(write=False)
+    return Q, R
 
 
 def _retimed(M: int, N: int) -> np.ndarray:
