@@ -18,6 +18,7 @@ from tloc_core.dynamics import (
     mass_matrix,
     potential_energy,
 )
+from tloc_core.params import Body
 from tloc_core.plant import Plant, plant_step
 
 
@@ -49,6 +50,67 @@ def _mass_matrix_twin(robot, q):
         for j in range(3):
             M[i, j] = _kinetic_energy_twin(robot, q, E[i] + E[j]) - _kinetic_energy_twin(robot, q, E[i] - E[j])
     return M / 2.0
+
+
+def _world_crba_rnea(robot, q, qd, qdd):
+    """(M, τ) by the textbook CRBA and RNEA in world coordinates, numpy on scipy's rotations.
+
+    No body frames, no elementary rotations: I_i = R_i I_i^o R_iᵀ, a_i the world joint axes,
+    ω_i = ω_{i−1} + a_i q̇_i, α_i = α_{i−1} + a_i q̈_i + ω_{i−1} × a_i q̇_i,
+    n_i = I_i α_i + ω_i × I_i ω_i − (m_i c_i) × g, f_i = n_i + f_{i+1}, τ_i = a_i · f_i.
+    """
+    Rs = _body_rotations(q)
+    axes = [np.array([0.0, 0.0, 1.0]), Rs[0] @ [0.0, 1.0, 0.0], Rs[1] @ [-1.0, 0.0, 0.0]]
+    Is = [R @ b.inertia_about_pivot() @ R.T for R, b in zip(Rs, robot.bodies, strict=True)]
+    hs = [R @ (b.mass_kg * b.com_m) for R, b in zip(Rs, robot.bodies, strict=True)]
+    g = np.array([0.0, 0.0, -robot.gravity_mps2])
+    M = np.array([[axes[i] @ sum(Is[max(i, j):]) @ axes[j] for j in range(3)] for i in range(3)])
+    w, al, n = np.zeros(3), np.zeros(3), []
+    for a, I, h, v, dv in zip(axes, Is, hs, qd, qdd, strict=True):
+        al = al + a * dv + np.cross(w, a * v)
+        w = w + a * v
+        n.append(I @ al + np.cross(w, I @ w) - np.cross(h, g))
+    f = np.cumsum(n[::-1], axis=0)[::-1]
+    return M, np.array([a @ fi for a, fi in zip(axes, f, strict=True)])
+
+
+def _lopsided(robot):
+    """Doggy with every centre of mass off every axis: the pivot inertias get all their off-diagonal terms."""
+    com = ([0.03, -0.02, 0.01], [-0.04, 0.05, 0.02], [0.06, -0.05, 0.78])
+    return robot.replace(bodies=tuple(Body(b.name, b.mass_kg, c, b.inertia_com_kgm2) for b, c in zip(robot.bodies, com, strict=True)))
+
+
+@pytest.fixture(params=["nominal", "lopsided"])
+def any_robot(request, robot):
+    return robot if request.param == "nominal" else _lopsided(robot)
+
+
+def test_mass_matrix_and_inverse_dynamics_against_world_frame_twin(any_robot, rng):
+    """The body-frame CRBA and RNEA against the world-frame ones, to rounding, also far from the start pose."""
+    robot, model = any_robot, Model.from_robot(any_robot)
+    for _ in range(200):
+        q, qd, qdd = rng.uniform(-7, 7, 3), rng.uniform(-10, 10, 3), rng.uniform(-100, 100, 3)
+        M, tau = _world_crba_rnea(robot, q, qd, qdd)
+        np.testing.assert_allclose(mass_matrix(model, q), M, rtol=0, atol=1e-14)
+        np.testing.assert_allclose(inverse_dynamics(model, q, qd, qdd), tau, rtol=0, atol=1e-12 * np.abs(tau).max())
+        np.testing.assert_allclose(bias_torques(model, q, qd), _world_crba_rnea(robot, q, qd, np.zeros(3))[1],
+                                   rtol=0, atol=1e-12 * np.abs(tau).max())
+
+
+@pytest.mark.parametrize("damping", [0.0, 30.0])
+def test_f_dyn_against_world_frame_twin(any_robot, rng, damping):
+    """ẋ of Eq. 10 composed in numpy from the world-frame twin's M and bias."""
+    robot = any_robot
+    model = Model.from_robot(robot.replace(damping_nms_per_rad=np.full(3, damping)))
+    K, D, B = robot.stiffness_nm_per_rad, model.D, robot.motor_inertia_kgm2
+    for _ in range(200):
+        x, u, tau_m = rng.uniform(-7, 7, 12), rng.uniform(-50, 50, 3), rng.uniform(-5, 5, 3)
+        q, qd, th, thd = x[:3], x[3:6], x[6:9], x[9:]
+        M, bias = _world_crba_rnea(robot, q, qd, np.zeros(3))
+        spring = K * (th - q) + D * (thd - qd)
+        expected = np.concatenate([qd, np.linalg.solve(M, spring - bias), thd, (u + tau_m - spring) / B])
+        got = f_dyn(model, x, u, tau_m)
+        np.testing.assert_allclose(got, expected, rtol=0, atol=1e-12 * np.abs(expected).max())
 
 
 def test_mass_matrix_symmetric_positive_definite(model, rng):

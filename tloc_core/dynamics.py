@@ -7,8 +7,7 @@ is a rigid body turning about a fixed point. In Featherstone's spatial algebra,
 expressed at the pivot, every spatial velocity then has a zero linear part and
 the joint forces' linear parts pass through the pivot where they do no work:
 the recursive Newton-Euler algorithm (RNEA) and the composite-rigid-body
-algorithm (CRBA) reduce exactly to their angular (3-D) halves, written here in
-world coordinates:
+algorithm (CRBA) reduce exactly to their angular (3-D) halves:
 
     forward   ω_i = ω_{i-1} + a_i q̇_i
               α_i = α_{i-1} + a_i q̈_i + ω_{i-1} × a_i q̇_i      (a_i fixed in body i-1)
@@ -16,8 +15,19 @@ world coordinates:
     backward  f_i = n_i + f_{i+1},   τ_i = a_i · f_i
     CRBA      M_ij = a_i · (Σ_{k ≥ max(i,j)} I_k) a_j
 
-with I_i = R_i I_i^o R_iᵀ the body's inertia about the pivot in world axes and
-m_i c_i its first moment of mass.
+with I_i the body's inertia about the pivot and m_i c_i its first moment of mass.
+
+f_dyn, M and τ evaluate these in body frames (Featherstone's choice): every
+vector of body i is carried in body i's own axes, where I_i = I_i^o and m_i c_i
+are the constants of the Model, the axes are constant in the bodies they turn
+(a1 = e_z, a2 = e_y, a3 = −e_x), and carrying a vector from one body to the
+next is one elementary rotation (Rz(q1), Ry(q2), Rx(−q3) of Eq. 1: four
+products). The CRBA term of body k is a_i^(k)ᵀ I_k^o a_j^(k) with the earlier
+axes seen from body k (a1^(2) = (−s2, 0, c2), a1^(3) = Rx(q3) a1^(2),
+a2^(3) = (0, c3, s3)), and gravity enters each body as g^(i), so no world
+inertia R_i I_i^o R_iᵀ is formed: about 140 products for M and the bias, where
+the world-frame form needs about 430 (most of them in R_i I_i^o R_iᵀ). The exact derivatives below still run in world coordinates, with
+I_i = R_i I_i^o R_iᵀ.
 
 Flexible joints (Eq. 4-10), state x = (q, q̇, θ, θ̇) ∈ R¹², input u ∈ R³:
 
@@ -190,6 +200,107 @@ def _solve_spd(M, b):
 
 
 # --------------------------------------------------------------------------- #
+# Body-frame recursion (what f_dyn, M and τ use). Every vector is carried in
+# the frame of its body, where I_i^o and m_i c_i are constant, and one frame
+# turns into the next by one elementary rotation (Eq. 1; 4 products a vector):
+#     v^(1) = Rz(q1)ᵀ v^(0),  v^(2) = Ry(q2)ᵀ v^(1),  v^(3) = Rx(−q3)ᵀ v^(2) = Rx(q3) v^(2).
+# The joint axes are constant in the bodies they turn: a1^(1) = e_z,
+# a2^(2) = e_y, a3^(3) = −e_x. ``cs`` is (c1, s1, c2, s2, c3, s3), c_i = cos q_i.
+
+@njit(cache=True)
+def _joint_cs(q0, q1, q2):
+    """(cos q1, sin q1, cos q2, sin q2, cos q3, sin q3) of the joint angles (the paper's 1-based q)."""
+    return (np.cos(q0), np.sin(q0), np.cos(q1), np.sin(q1), np.cos(q2), np.sin(q2))
+
+
+@njit(cache=True)
+def _rz_t(c, s, v):
+    """Rz(φ)ᵀ v, (c, s) = (cos φ, sin φ)."""
+    return (c * v[0] + s * v[1], c * v[1] - s * v[0], v[2])
+
+
+@njit(cache=True)
+def _ry_t(c, s, v):
+    """Ry(φ)ᵀ v."""
+    return (c * v[0] - s * v[2], v[1], s * v[0] + c * v[2])
+
+
+@njit(cache=True)
+def _rx(c, s, v):
+    """Rx(φ) v."""
+    return (v[0], c * v[1] - s * v[2], s * v[1] + c * v[2])
+
+
+@njit(cache=True)
+def _rx_t(c, s, v):
+    """Rx(φ)ᵀ v."""
+    return (v[0], c * v[1] + s * v[2], c * v[2] - s * v[1])
+
+
+@njit(cache=True)
+def _body_velocities(cs, qd, qdd):
+    """ω_i^(i), α_i^(i) of bodies 2 and 3 in their own frames; body 1 has ω_1 = q̇1 e_z, α_1 = q̈1 e_z.
+
+    The forward recursion of the module docstring, ω_i = ω_{i−1} + a_i q̇_i and
+    α_i = α_{i−1} + a_i q̈_i + ω_i × a_i q̇_i (ω_{i−1} × a_i = ω_i × a_i), each term carried into frame i.
+    """
+    c2, s2, c3, s3 = cs[2], cs[3], cs[4], cs[5]
+    w2 = (-s2 * qd[0], qd[1], c2 * qd[0])
+    al2 = (-s2 * qdd[0] - w2[2] * qd[1], qdd[1], c2 * qdd[0] + w2[0] * qd[1])  # ω2 × e_y = (−ω_z, 0, ω_x)
+    w3 = _rx(c3, s3, w2)
+    w3 = (w3[0] - qd[2], w3[1], w3[2])
+    al3 = _rx(c3, s3, al2)
+    al3 = (al3[0] - qdd[2], al3[1] - w3[2] * qd[2], al3[2] + w3[1] * qd[2])  # ω3 × (−e_x) = (0, −ω_z, ω_y)
+    return w2, al2, w3, al3
+
+
+@njit(cache=True)
+def _body_gravity(cs, g):
+    """g^(1), g^(2), g^(3): the gravity vector in the frames of the three bodies."""
+    g1 = _rz_t(cs[0], cs[1], g)
+    g2 = _ry_t(cs[2], cs[3], g1)
+    return g1, g2, _rx(cs[4], cs[5], g2)
+
+
+@njit(cache=True)
+def _mass_matrix_body(cs, inertia):
+    """M(q) (Eq. 3) by the CRBA in body frames: M_ij = Σ_{k ≥ max(i,j)} a_i^(k)ᵀ I_k^o a_j^(k).
+
+    The axes seen from the later bodies: a1^(2) = (−s2, 0, c2), a1^(3) = Rx(q3) a1^(2)
+    = (−s2, −s3 c2, c3 c2), a2^(3) = (0, c3, s3); I_k^o is symmetric (M_ji = M_ij).
+    """
+    c2, s2, c3, s3 = cs[2], cs[3], cs[4], cs[5]
+    I2, I3 = _as_mat(inertia[1]), _as_mat(inertia[2])
+    a13 = (-s2, -s3 * c2, c3 * c2)
+    p = _sub(_scale(_col(I2, 2), c2), _scale(_col(I2, 0), s2))  # I2 a1^(2)
+    u = _matvec(I3, a13)  # I3 a1^(3)
+    v = _add(_scale(_col(I3, 1), c3), _scale(_col(I3, 2), s3))  # I3 a2^(3)
+    w = _col(I3, 0)  # −I3 a3^(3)
+    m11 = inertia[0, 2, 2] + (c2 * p[2] - s2 * p[0]) + _dot(a13, u)
+    m12 = (c2 * I2[2][1] - s2 * I2[0][1]) + _dot(a13, v)
+    m13 = -_dot(a13, w)
+    m22 = I2[1][1] + (c3 * v[1] + s3 * v[2])
+    m23 = -(c3 * w[1] + s3 * w[2])
+    m33 = I3[0][0]
+    return ((m11, m12, m13), (m12, m22, m23), (m13, m23, m33))
+
+
+@njit(cache=True)
+def _rnea_body(cs, inertia, mass_com, g, qd, qdd):
+    """τ = M q̈ + c + τ_g (Eq. 3) by the RNEA in body frames.
+
+    n_i = I_i^o α_i + ω_i × I_i^o ω_i − (m_i c_i) × g^(i) about the pivot, f_i = n_i + f_{i+1}
+    with f_{i+1} carried into frame i, τ_i = a_i^(i) · f_i: τ1 = f_1z, τ2 = f_2y, τ3 = −f_3x.
+    Body 1 turns about e_z alone, so only the z part of its moment counts, and (ω1 × I1 ω1)_z = 0.
+    """
+    w2, al2, w3, al3 = _body_velocities(cs, qd, qdd)
+    g1, g2, g3 = _body_gravity(cs, g)
+    f3 = _moment(_as_mat(inertia[2]), _as_vec(mass_com[2]), g3, w3, al3)
+    f2 = _add(_moment(_as_mat(inertia[1]), _as_vec(mass_com[1]), g2, w2, al2), _rx_t(cs[4], cs[5], f3))
+    n1z = inertia[0, 2, 2] * qdd[0] - (mass_com[0, 0] * g1[1] - mass_com[0, 1] * g1[0])
+    return (n1z + (cs[2] * f2[2] - cs[3] * f2[0]), f2[1], -f3[0])  # f_1z = n_1z + (Ry(q2) f2)_z
+
+# --------------------------------------------------------------------------- #
 # Kinematic chain (Eq. 1) and rigid-body algorithms.
 
 @njit(cache=True)
@@ -217,21 +328,6 @@ def _bodies_in_world(R1, R2, R3, inertia, mass_com):
     h2 = _matvec(R2, _as_vec(mass_com[1]))
     h3 = _matvec(R3, _as_vec(mass_com[2]))
     return I1, I2, I3, h1, h2, h3
-
-
-@njit(cache=True)
-def _crba(a1, a2, a3, I1, I2, I3):
-    """Joint-space inertia M(q) from the composite inertias about the pivot."""
-    C3 = I3
-    C2 = _madd(I2, C3)
-    C1 = _madd(I1, C2)
-    m11 = _dot(a1, _matvec(C1, a1))
-    m12 = _dot(a1, _matvec(C2, a2))
-    m13 = _dot(a1, _matvec(C3, a3))
-    m22 = _dot(a2, _matvec(C2, a2))
-    m23 = _dot(a2, _matvec(C3, a3))
-    m33 = _dot(a3, _matvec(C3, a3))
-    return ((m11, m12, m13), (m12, m22, m23), (m13, m23, m33))
 
 
 @njit(cache=True)
@@ -317,16 +413,18 @@ def _unit(k):
 def _rigid_kernel(q, qd, qdd, inertia, mass_com, g, want_jacobians, M_out, tau_out, dq_out, dqd_out):
     zero = (0.0, 0.0, 0.0)
     for p in range(q.shape[0]):
-        R1, R2, R3, a1, a2, a3 = _chain(q[p, 0], q[p, 1], q[p, 2])
-        I1, I2, I3, h1, h2, h3 = _bodies_in_world(R1, R2, R3, inertia, mass_com)
-        M = _crba(a1, a2, a3, I1, I2, I3)
+        cs = _joint_cs(q[p, 0], q[p, 1], q[p, 2])
+        M = _mass_matrix_body(cs, inertia)
         vqd, vqdd = _as_vec(qd[p]), _as_vec(qdd[p])
-        tau, w1, w2, _, _, _, _, f1, f2, f3 = _rnea(a1, a2, a3, I1, I2, I3, h1, h2, h3, g, vqd, vqdd)
+        tau = _rnea_body(cs, inertia, mass_com, g, vqd, vqdd)
         for i in range(3):
             tau_out[p, i] = tau[i]
             for j in range(3):
                 M_out[p, i, j] = M[i][j]
         if want_jacobians:
+            R1, R2, R3, a1, a2, a3 = _chain(q[p, 0], q[p, 1], q[p, 2])
+            I1, I2, I3, h1, h2, h3 = _bodies_in_world(R1, R2, R3, inertia, mass_com)
+            _, w1, w2, _, _, _, _, f1, f2, f3 = _rnea(a1, a2, a3, I1, I2, I3, h1, h2, h3, g, vqd, vqdd)
             for k in range(3):
                 e = _unit(k)
                 dq = _rnea_tangent(a1, a2, a3, I1, I2, I3, h1, h2, h3, g, vqd, vqdd, w1, w2, f1, f2, f3, e, zero)
@@ -338,13 +436,12 @@ def _rigid_kernel(q, qd, qdd, inertia, mass_com, g, want_jacobians, M_out, tau_o
 
 @njit(cache=True)
 def _flexible_point(x, u, tau_motor, inertia, mass_com, g, B, K, D):
-    """ẋ of Eq. 10 (with damping and an extra motor torque) at one point, and the pieces the Jacobian reuses."""
+    """(q̇, q̈, θ̇, θ̈) of Eq. 10 (with damping and an extra motor torque) at one point, and M(q) for the Jacobian."""
     q, qd = (x[0], x[1], x[2]), (x[3], x[4], x[5])
     th, thd = (x[6], x[7], x[8]), (x[9], x[10], x[11])
-    R1, R2, R3, a1, a2, a3 = _chain(q[0], q[1], q[2])
-    I1, I2, I3, h1, h2, h3 = _bodies_in_world(R1, R2, R3, inertia, mass_com)
-    M = _crba(a1, a2, a3, I1, I2, I3)
-    bias = _rnea(a1, a2, a3, I1, I2, I3, h1, h2, h3, g, qd, (0.0, 0.0, 0.0))[0]
+    cs = _joint_cs(q[0], q[1], q[2])
+    M = _mass_matrix_body(cs, inertia)
+    bias = _rnea_body(cs, inertia, mass_com, g, qd, (0.0, 0.0, 0.0))
     # Belt torque acting on the joints: K(θ − q) + D(θ̇ − q̇).
     spring = (
         K[0] * (th[0] - q[0]) + D[0] * (thd[0] - qd[0]),
@@ -357,7 +454,7 @@ def _flexible_point(x, u, tau_motor, inertia, mass_com, g, B, K, D):
         (u[1] + tau_motor[1] - spring[1]) / B[1],
         (u[2] + tau_motor[2] - spring[2]) / B[2],
     )
-    return qd, qdd, thd, thdd, (a1, a2, a3, I1, I2, I3, h1, h2, h3, M)
+    return qd, qdd, thd, thdd, M
 
 
 @njit(cache=True)
@@ -377,8 +474,9 @@ def _f_dyn_jacobian_kernel(x, u, inertia, mass_com, g, B, K, D, xdot_out, A_out,
     for p in range(x.shape[0]):
         A_out[p, :, :] = 0.0
         B_out[p, :, :] = 0.0
-        qd, qdd, thd, thdd, rigid = _flexible_point(x[p], u[p], zero, inertia, mass_com, g, B, K, D)
-        a1, a2, a3, I1, I2, I3, h1, h2, h3, M = rigid
+        qd, qdd, thd, thdd, M = _flexible_point(x[p], u[p], zero, inertia, mass_com, g, B, K, D)
+        R1, R2, R3, a1, a2, a3 = _chain(x[p, 0], x[p, 1], x[p, 2])
+        I1, I2, I3, h1, h2, h3 = _bodies_in_world(R1, R2, R3, inertia, mass_com)
         _, w1, w2, _, _, _, _, f1, f2, f3 = _rnea(a1, a2, a3, I1, I2, I3, h1, h2, h3, g, qd, qdd)
         for i in range(3):
             xdot_out[p, i] = qd[i]
@@ -412,13 +510,13 @@ def _f_dyn_jacobian_kernel(x, u, inertia, mass_com, g, B, K, D, xdot_out, A_out,
 @njit(cache=True)
 def _energy_kernel(x, inertia, mass_com, g, B, K, out):
     for p in range(x.shape[0]):
-        R1, R2, R3, a1, a2, a3 = _chain(x[p, 0], x[p, 1], x[p, 2])
-        I1, I2, I3, h1, h2, h3 = _bodies_in_world(R1, R2, R3, inertia, mass_com)
-        w1 = _scale(a1, x[p, 3])
-        w2 = _add(w1, _scale(a2, x[p, 4]))
-        w3 = _add(w2, _scale(a3, x[p, 5]))
-        kinetic = 0.5 * (_dot(w1, _matvec(I1, w1)) + _dot(w2, _matvec(I2, w2)) + _dot(w3, _matvec(I3, w3)))
-        potential = -_dot(_add(_add(h1, h2), h3), g)  # relative to the pivot's height
+        cs = _joint_cs(x[p, 0], x[p, 1], x[p, 2])
+        w2, _, w3, _ = _body_velocities(cs, (x[p, 3], x[p, 4], x[p, 5]), (0.0, 0.0, 0.0))
+        g1, g2, g3 = _body_gravity(cs, g)
+        I2, I3 = _as_mat(inertia[1]), _as_mat(inertia[2])
+        kinetic = 0.5 * (inertia[0, 2, 2] * x[p, 3] ** 2 + _dot(w2, _matvec(I2, w2)) + _dot(w3, _matvec(I3, w3)))
+        # Relative to the pivot's height: −Σ (m_i c_i) · g, each in its body's frame.
+        potential = -(_dot(_as_vec(mass_com[0]), g1) + _dot(_as_vec(mass_com[1]), g2) + _dot(_as_vec(mass_com[2]), g3))
         motor_and_spring = 0.0
         for i in range(3):
             motor_and_spring += 0.5 * B[i] * x[p, 9 + i] ** 2 + 0.5 * K[i] * (x[p, i] - x[p, 6 + i]) ** 2
