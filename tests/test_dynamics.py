@@ -1,5 +1,7 @@
 """Rigid-body and flexible-joint dynamics: derivatives, energy, independent twins."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 from conftest import random_state
@@ -52,20 +54,29 @@ def _mass_matrix_twin(robot, q):
     return M / 2.0
 
 
-def _world_crba_rnea(robot, q, qd, qdd):
-    """(M, τ) by the textbook CRBA and RNEA in world coordinates, numpy on scipy's rotations.
+def _elementary_rotations(q):
+    """R1 = Rz(q1), R2 = R1 Ry(q2), R3 = R2 Rx(−q3) written out, so that complex q can pass (complex step)."""
+    c, s = np.cos(q), np.sin(q)
+    one, zero = np.ones_like(c[0]), np.zeros_like(c[0])
+    Rz = np.array([[c[0], -s[0], zero], [s[0], c[0], zero], [zero, zero, one]])
+    Ry = np.array([[c[1], zero, s[1]], [zero, one, zero], [-s[1], zero, c[1]]])
+    Rx = np.array([[one, zero, zero], [zero, c[2], s[2]], [zero, -s[2], c[2]]])
+    return [Rz, Rz @ Ry, Rz @ Ry @ Rx]
+
+
+def _world_crba_rnea(robot, g, q, qd, qdd, rotations=_body_rotations):
+    """(M, τ) by the textbook CRBA and RNEA in world coordinates (gravity g), numpy on scipy's rotations.
 
     No body frames, no elementary rotations: I_i = R_i I_i^o R_iᵀ, a_i the world joint axes,
     ω_i = ω_{i−1} + a_i q̇_i, α_i = α_{i−1} + a_i q̈_i + ω_{i−1} × a_i q̇_i,
     n_i = I_i α_i + ω_i × I_i ω_i − (m_i c_i) × g, f_i = n_i + f_{i+1}, τ_i = a_i · f_i.
     """
-    Rs = _body_rotations(q)
+    Rs = rotations(q)
     axes = [np.array([0.0, 0.0, 1.0]), Rs[0] @ [0.0, 1.0, 0.0], Rs[1] @ [-1.0, 0.0, 0.0]]
     Is = [R @ b.inertia_about_pivot() @ R.T for R, b in zip(Rs, robot.bodies, strict=True)]
     hs = [R @ (b.mass_kg * b.com_m) for R, b in zip(Rs, robot.bodies, strict=True)]
-    g = np.array([0.0, 0.0, -robot.gravity_mps2])
     M = np.array([[axes[i] @ sum(Is[max(i, j):]) @ axes[j] for j in range(3)] for i in range(3)])
-    w, al, n = np.zeros(3), np.zeros(3), []
+    w, al, n = np.zeros(3, dtype=np.result_type(q, qd)), np.zeros(3), []
     for a, I, h, v, dv in zip(axes, Is, hs, qd, qdd, strict=True):
         al = al + a * dv + np.cross(w, a * v)
         w = w + a * v
@@ -75,42 +86,62 @@ def _world_crba_rnea(robot, q, qd, qdd):
 
 
 def _lopsided(robot):
-    """Doggy with every centre of mass off every axis: the pivot inertias get all their off-diagonal terms."""
+    """Doggy with every centre of mass off every axis, so that the pivot inertias get all their off-diagonal
+    terms, and gravity tilted off the first joint's axis (it then pulls on q1 too)."""
     com = ([0.03, -0.02, 0.01], [-0.04, 0.05, 0.02], [0.06, -0.05, 0.78])
-    return robot.replace(bodies=tuple(Body(b.name, b.mass_kg, c, b.inertia_com_kgm2) for b, c in zip(robot.bodies, com, strict=True)))
+    robot = robot.replace(bodies=tuple(Body(b.name, b.mass_kg, c, b.inertia_com_kgm2) for b, c in zip(robot.bodies, com, strict=True)))
+    return robot, dataclasses.replace(Model.from_robot(robot), gravity=np.array([1.2, -0.7, -9.7]))
 
 
 @pytest.fixture(params=["nominal", "lopsided"])
 def any_robot(request, robot):
-    return robot if request.param == "nominal" else _lopsided(robot)
+    """(robot, model): Doggy, or the lopsided variant."""
+    return (robot, Model.from_robot(robot)) if request.param == "nominal" else _lopsided(robot)
 
 
 def test_mass_matrix_and_inverse_dynamics_against_world_frame_twin(any_robot, rng):
     """The body-frame CRBA and RNEA against the world-frame ones, to rounding, also far from the start pose."""
-    robot, model = any_robot, Model.from_robot(any_robot)
+    robot, model = any_robot
     for _ in range(200):
         q, qd, qdd = rng.uniform(-7, 7, 3), rng.uniform(-10, 10, 3), rng.uniform(-100, 100, 3)
-        M, tau = _world_crba_rnea(robot, q, qd, qdd)
-        np.testing.assert_allclose(mass_matrix(model, q), M, rtol=0, atol=1e-14)
-        np.testing.assert_allclose(inverse_dynamics(model, q, qd, qdd), tau, rtol=0, atol=1e-12 * np.abs(tau).max())
-        np.testing.assert_allclose(bias_torques(model, q, qd), _world_crba_rnea(robot, q, qd, np.zeros(3))[1],
-                                   rtol=0, atol=1e-12 * np.abs(tau).max())
+        M, tau = _world_crba_rnea(robot, model.gravity, q, qd, qdd)
+        # Measured: 1.2e-15 on M, 3.4e-15 of the largest τ.
+        np.testing.assert_allclose(mass_matrix(model, q), M, rtol=0, atol=5e-15)
+        np.testing.assert_allclose(inverse_dynamics(model, q, qd, qdd), tau, rtol=0, atol=1.5e-14 * np.abs(tau).max())
+        np.testing.assert_allclose(bias_torques(model, q, qd), _world_crba_rnea(robot, model.gravity, q, qd, np.zeros(3))[1],
+                                   rtol=0, atol=1.5e-14 * np.abs(tau).max())
+
+
+def test_inverse_dynamics_jacobians_against_complex_step_of_the_twin(any_robot, rng):
+    """∂τ/∂q, ∂τ/∂q̇ against the world-frame twin's complex-step derivatives (no subtraction: exact to rounding)."""
+    robot, model = any_robot
+    h = 1e-30
+    assert np.allclose(_elementary_rotations(np.array([0.3, -1.1, 2.0])), _body_rotations([0.3, -1.1, 2.0]), atol=1e-15)
+    for _ in range(50):
+        q, qd, qdd = rng.uniform(-7, 7, 3), rng.uniform(-10, 10, 3), rng.uniform(-100, 100, 3)
+        dq, dqd = inverse_dynamics_jacobians(model, q, qd, qdd)
+        steps = [(q + 1j * h * e, qd) for e in np.eye(3)] + [(q, qd + 1j * h * e) for e in np.eye(3)]
+        cs = np.stack([_world_crba_rnea(robot, model.gravity, *a, qdd, _elementary_rotations)[1].imag / h for a in steps], 1)
+        cs_q, cs_qd = cs[:, :3], cs[:, 3:]
+        scale = max(np.abs(cs_q).max(), np.abs(cs_qd).max())
+        np.testing.assert_allclose(dq, cs_q, rtol=0, atol=5e-15 * scale)  # measured: 1.2e-15
+        np.testing.assert_allclose(dqd, cs_qd, rtol=0, atol=5e-15 * scale)
 
 
 @pytest.mark.parametrize("damping", [0.0, 30.0])
 def test_f_dyn_against_world_frame_twin(any_robot, rng, damping):
     """ẋ of Eq. 10 composed in numpy from the world-frame twin's M and bias."""
-    robot = any_robot
-    model = Model.from_robot(robot.replace(damping_nms_per_rad=np.full(3, damping)))
+    robot, model = any_robot
+    model = dataclasses.replace(model, D=np.full(3, damping))
     K, D, B = robot.stiffness_nm_per_rad, model.D, robot.motor_inertia_kgm2
     for _ in range(200):
         x, u, tau_m = rng.uniform(-7, 7, 12), rng.uniform(-50, 50, 3), rng.uniform(-5, 5, 3)
         q, qd, th, thd = x[:3], x[3:6], x[6:9], x[9:]
-        M, bias = _world_crba_rnea(robot, q, qd, np.zeros(3))
+        M, bias = _world_crba_rnea(robot, model.gravity, q, qd, np.zeros(3))
         spring = K * (th - q) + D * (thd - qd)
         expected = np.concatenate([qd, np.linalg.solve(M, spring - bias), thd, (u + tau_m - spring) / B])
         got = f_dyn(model, x, u, tau_m)
-        np.testing.assert_allclose(got, expected, rtol=0, atol=1e-12 * np.abs(expected).max())
+        np.testing.assert_allclose(got, expected, rtol=0, atol=2e-14 * np.abs(expected).max())  # measured: 5.1e-15
 
 
 def test_mass_matrix_symmetric_positive_definite(model, rng):

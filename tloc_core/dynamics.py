@@ -26,8 +26,7 @@ products). The CRBA term of body k is a_i^(k)ᵀ I_k^o a_j^(k) with the earlier
 axes seen from body k (a1^(2) = (−s2, 0, c2), a1^(3) = Rx(q3) a1^(2),
 a2^(3) = (0, c3, s3)), and gravity enters each body as g^(i), so no world
 inertia R_i I_i^o R_iᵀ is formed: about 140 products for M and the bias, where
-the world-frame form needs about 430 (most of them in R_i I_i^o R_iᵀ). The exact derivatives below still run in world coordinates, with
-I_i = R_i I_i^o R_iᵀ.
+the world-frame form needs about 430 (most of them in R_i I_i^o R_iᵀ).
 
 Flexible joints (Eq. 4-10), state x = (q, q̇, θ, θ̇) ∈ R¹², input u ∈ R³:
 
@@ -37,8 +36,9 @@ Flexible joints (Eq. 4-10), state x = (q, q̇, θ, θ̇) ∈ R¹², input u ∈ 
 (τ_motor: any extra motor-side torque — a disturbance or friction in the plant;
 zero in the controller's model.)
 
-Derivatives are exact: the tangent of every RNEA line is propagated alongside
-it (forward-mode differentiation written out by hand), and the forward-dynamics
+Derivatives are exact: the tangent of every line of the body-frame RNEA is
+propagated alongside it (forward-mode differentiation written out by hand; in
+body frames q moves only the elementary rotations, see _rnea_tangent), and the forward-dynamics
 Jacobian uses ∂q̈/∂(q, q̇) = −M⁻¹ ∂ID(q, q̇, q̈)/∂(q, q̇) at the current q̈
 (Carpentier & Mansard's identity), so no finite difference is in the hot path.
 
@@ -161,16 +161,6 @@ def _matmul(A, B):
 
 
 @njit(cache=True)
-def _transpose(A):
-    return (_col(A, 0), _col(A, 1), _col(A, 2))
-
-
-@njit(cache=True)
-def _madd(A, B):
-    return (_add(A[0], B[0]), _add(A[1], B[1]), _add(A[2], B[2]))
-
-
-@njit(cache=True)
 def _as_mat(a):
     return ((a[0, 0], a[0, 1], a[0, 2]), (a[1, 0], a[1, 1], a[1, 2]), (a[2, 0], a[2, 1], a[2, 2]))
 
@@ -286,19 +276,87 @@ def _mass_matrix_body(cs, inertia):
 
 
 @njit(cache=True)
+def _moment(I, h, g, w, Iw, al):
+    """n = I α + ω × I ω − h × g: moment about the pivot that moves one body (Iw = I ω)."""
+    return _sub(_add(_matvec(I, al), _cross(w, Iw)), _cross(h, g))
+
+
+@njit(cache=True)
 def _rnea_body(cs, inertia, mass_com, g, qd, qdd):
-    """τ = M q̈ + c + τ_g (Eq. 3) by the RNEA in body frames.
+    """τ = M q̈ + c + τ_g (Eq. 3) by the RNEA in body frames, and the values its tangent reuses.
 
     n_i = I_i^o α_i + ω_i × I_i^o ω_i − (m_i c_i) × g^(i) about the pivot, f_i = n_i + f_{i+1}
     with f_{i+1} carried into frame i, τ_i = a_i^(i) · f_i: τ1 = f_1z, τ2 = f_2y, τ3 = −f_3x.
     Body 1 turns about e_z alone, so only the z part of its moment counts, and (ω1 × I1 ω1)_z = 0.
+
+    Returns:
+        τ, and (ω2, α2, ω3, α3, g^(1), g^(2), g^(3), I2 ω2, I3 ω3, f2, f3 in frame 2), all in body frames.
     """
     w2, al2, w3, al3 = _body_velocities(cs, qd, qdd)
     g1, g2, g3 = _body_gravity(cs, g)
-    f3 = _moment(_as_mat(inertia[2]), _as_vec(mass_com[2]), g3, w3, al3)
-    f2 = _add(_moment(_as_mat(inertia[1]), _as_vec(mass_com[1]), g2, w2, al2), _rx_t(cs[4], cs[5], f3))
+    I2, I3 = _as_mat(inertia[1]), _as_mat(inertia[2])
+    Iw2, Iw3 = _matvec(I2, w2), _matvec(I3, w3)
+    f3 = _moment(I3, _as_vec(mass_com[2]), g3, w3, Iw3, al3)
+    f3_in_2 = _rx_t(cs[4], cs[5], f3)
+    f2 = _add(_moment(I2, _as_vec(mass_com[1]), g2, w2, Iw2, al2), f3_in_2)
     n1z = inertia[0, 2, 2] * qdd[0] - (mass_com[0, 0] * g1[1] - mass_com[0, 1] * g1[0])
-    return (n1z + (cs[2] * f2[2] - cs[3] * f2[0]), f2[1], -f3[0])  # f_1z = n_1z + (Ry(q2) f2)_z
+    tau = (n1z + (cs[2] * f2[2] - cs[3] * f2[0]), f2[1], -f3[0])  # f_1z = n_1z + (Ry(q2) f2)_z
+    return tau, (w2, al2, w3, al3, g1, g2, g3, Iw2, Iw3, f2, f3_in_2)
+
+
+@njit(cache=True)
+def _moment_tangent(I, h, w, Iw, dw, dal, dg):
+    """δn = I δα + δω × I ω + ω × I δω − h × δg: the tangent of _moment in a body frame (I, h constant)."""
+    return _sub(_add(_matvec(I, dal), _add(_cross(dw, Iw), _cross(w, _matvec(I, dw)))), _cross(h, dg))
+
+
+@njit(cache=True)
+def _rnea_tangent(cs, inertia, mass_com, qd, qdd, rnea, dq, dqd):
+    """δτ of the body-frame RNEA along (δq, δq̇) with δq̈ = 0: forward-mode differentiation.
+
+    In body frames q enters only through the elementary rotations: turning joint i
+    by δq_i changes a vector carried into frame i, E_iᵀ v, by (E_iᵀ v) × a_i δq_i, and
+    a force carried out of it, E_i f, by a_i × (E_i f) δq_i; I_i^o and m_i c_i stay.
+    Tangent of each line of _body_velocities and _rnea_body:
+        δω_i = E_iᵀ δω_{i−1} + (ω_i × a_i) δq_i + a_i δq̇_i
+        δα_i = E_iᵀ δα_{i−1} + (ᾱ_i × a_i) δq_i + (δω_i × a_i) q̇_i + (ω_i × a_i) δq̇_i,  ᾱ_i = E_iᵀ α_{i−1}
+        δg_i = E_iᵀ δg_{i−1} + (g_i × a_i) δq_i
+        δf_i = δn_i + E_{i+1} δf_{i+1} + a_{i+1} × (E_{i+1} f_{i+1}) δq_{i+1},  δτ_i = a_i · δf_i
+
+    Args:
+        rnea: the second value _rnea_body returned at (q, q̇, q̈).
+    """
+    c2, s2, c3, s3 = cs[2], cs[3], cs[4], cs[5]
+    w2, al2, w3, _, g1, g2, g3, Iw2, Iw3, f2, f3_in_2 = rnea
+    dg1 = (g1[1] * dq[0], -g1[0] * dq[0], 0.0)  # g1 × e_z
+    # Body 2, a2 = e_y, v × e_y = (−v_z, 0, v_x); ᾱ2 = q̈1 (−s2, 0, c2).
+    dw2 = (-s2 * dqd[0] - w2[2] * dq[1], dqd[1], c2 * dqd[0] + w2[0] * dq[1])
+    dal2 = (-c2 * qdd[0] * dq[1] - dw2[2] * qd[1] - w2[2] * dqd[1], 0.0,
+            -s2 * qdd[0] * dq[1] + dw2[0] * qd[1] + w2[0] * dqd[1])
+    dg2 = _ry_t(c2, s2, dg1)
+    dg2 = (dg2[0] - g2[2] * dq[1], dg2[1], dg2[2] + g2[0] * dq[1])
+    # Body 3, a3 = −e_x, v × (−e_x) = (0, −v_z, v_y); ᾱ3 = Rx(q3) α2.
+    dw3 = _rx(c3, s3, dw2)
+    dw3 = (dw3[0] - dqd[2], dw3[1] - w3[2] * dq[2], dw3[2] + w3[1] * dq[2])
+    ab3 = _rx(c3, s3, al2)
+    dal3 = _rx(c3, s3, dal2)
+    dal3 = (dal3[0], dal3[1] - ab3[2] * dq[2] - dw3[2] * qd[2] - w3[2] * dqd[2],
+            dal3[2] + ab3[1] * dq[2] + dw3[1] * qd[2] + w3[1] * dqd[2])
+    dg3 = _rx(c3, s3, dg2)
+    dg3 = (dg3[0], dg3[1] - g3[2] * dq[2], dg3[2] + g3[1] * dq[2])
+    # Backward: (−e_x) × F = (0, F_z, −F_y), (e_y × F)_z = −F_x.
+    df3 = _moment_tangent(_as_mat(inertia[2]), _as_vec(mass_com[2]), w3, Iw3, dw3, dal3, dg3)
+    df2 = _add(_moment_tangent(_as_mat(inertia[1]), _as_vec(mass_com[1]), w2, Iw2, dw2, dal2, dg2), _rx_t(c3, s3, df3))
+    df2 = (df2[0], df2[1] + f3_in_2[2] * dq[2], df2[2] - f3_in_2[1] * dq[2])
+    dn1z = -(mass_com[0, 0] * dg1[1] - mass_com[0, 1] * dg1[0])  # δω1, δα1 along e_z add nothing to n_1z
+    df1z = dn1z + (c2 * df2[2] - s2 * df2[0]) - (c2 * f2[0] + s2 * f2[2]) * dq[1]
+    return (df1z, df2[1], -df3[0])
+
+
+@njit(cache=True)
+def _unit(k):
+    return (1.0 if k == 0 else 0.0, 1.0 if k == 1 else 0.0, 1.0 if k == 2 else 0.0)
+
 
 # --------------------------------------------------------------------------- #
 # Kinematic chain (Eq. 1) and rigid-body algorithms.
@@ -318,94 +376,6 @@ def _chain(q0, q1, q2):
     return R1, R2, R3, a1, a2, a3
 
 
-@njit(cache=True)
-def _bodies_in_world(R1, R2, R3, inertia, mass_com):
-    """I_i = R_i I_i^o R_iᵀ and m_i c_i in world coordinates."""
-    I1 = _matmul(_matmul(R1, _as_mat(inertia[0])), _transpose(R1))
-    I2 = _matmul(_matmul(R2, _as_mat(inertia[1])), _transpose(R2))
-    I3 = _matmul(_matmul(R3, _as_mat(inertia[2])), _transpose(R3))
-    h1 = _matvec(R1, _as_vec(mass_com[0]))
-    h2 = _matvec(R2, _as_vec(mass_com[1]))
-    h3 = _matvec(R3, _as_vec(mass_com[2]))
-    return I1, I2, I3, h1, h2, h3
-
-
-@njit(cache=True)
-def _moment(I, h, g, w, al):
-    """n = I α + ω × I ω − h × g: moment about the pivot that moves one body."""
-    return _sub(_add(_matvec(I, al), _cross(w, _matvec(I, w))), _cross(h, g))
-
-
-@njit(cache=True)
-def _rnea(a1, a2, a3, I1, I2, I3, h1, h2, h3, g, qd, qdd):
-    """Inverse dynamics τ = M q̈ + c + τ_g, and the forward-pass velocities."""
-    w1 = _scale(a1, qd[0])
-    w2 = _add(w1, _scale(a2, qd[1]))
-    w3 = _add(w2, _scale(a3, qd[2]))
-    al1 = _scale(a1, qdd[0])
-    al2 = _add(_add(al1, _scale(a2, qdd[1])), _cross(w1, _scale(a2, qd[1])))
-    al3 = _add(_add(al2, _scale(a3, qdd[2])), _cross(w2, _scale(a3, qd[2])))
-    f3 = _moment(I3, h3, g, w3, al3)
-    f2 = _add(_moment(I2, h2, g, w2, al2), f3)
-    f1 = _add(_moment(I1, h1, g, w1, al1), f2)
-    tau = (_dot(a1, f1), _dot(a2, f2), _dot(a3, f3))
-    return tau, w1, w2, w3, al1, al2, al3, f1, f2, f3
-
-
-@njit(cache=True)
-def _inertia_tangent(I, dR, v, dv):
-    """δ(I v) with δI = [δR]× I − I [δR]× (the body turned by the small rotation δR)."""
-    return _add(_sub(_cross(dR, _matvec(I, v)), _matvec(I, _cross(dR, v))), _matvec(I, dv))
-
-
-@njit(cache=True)
-def _moment_tangent(I, h, g, w, al, dR, dw, dal):
-    """Tangent of _moment along a small rotation dR of the body and (dw, dal)."""
-    d_Ial = _inertia_tangent(I, dR, al, dal)
-    Iw = _matvec(I, w)
-    d_Iw = _inertia_tangent(I, dR, w, dw)
-    d_gyro = _add(_cross(dw, Iw), _cross(w, d_Iw))
-    d_h = _cross(dR, h)
-    return _sub(_add(d_Ial, d_gyro), _cross(d_h, g))
-
-
-@njit(cache=True)
-def _rnea_tangent(a1, a2, a3, I1, I2, I3, h1, h2, h3, g, qd, qdd, w1, w2, f1, f2, f3, dq, dqd):
-    """δτ of the RNEA along (δq, δq̇) with δq̈ = 0: forward-mode differentiation.
-
-    A joint perturbation δq turns body i by the small world rotation
-    δR_i = Σ_{j≤i} a_j δq_j, which moves its axis, inertia and first moment.
-    """
-    dR1 = _scale(a1, dq[0])
-    dR2 = _add(dR1, _scale(a2, dq[1]))
-    dR3 = _add(dR2, _scale(a3, dq[2]))
-    da2 = _cross(dR1, a2)
-    da3 = _cross(dR2, a3)
-    dw1 = _scale(a1, dqd[0])
-    dw2 = _add(dw1, _add(_scale(da2, qd[1]), _scale(a2, dqd[1])))
-    dw3 = _add(dw2, _add(_scale(da3, qd[2]), _scale(a3, dqd[2])))
-    dal1 = (0.0, 0.0, 0.0)
-    v2 = _scale(a2, qd[1])
-    dv2 = _add(_scale(da2, qd[1]), _scale(a2, dqd[1]))
-    dal2 = _add(_add(dal1, _scale(da2, qdd[1])), _add(_cross(dw1, v2), _cross(w1, dv2)))
-    v3 = _scale(a3, qd[2])
-    dv3 = _add(_scale(da3, qd[2]), _scale(a3, dqd[2]))
-    dal3 = _add(_add(dal2, _scale(da3, qdd[2])), _add(_cross(dw2, v3), _cross(w2, dv3)))
-    al1 = _scale(a1, qdd[0])
-    al2 = _add(_add(al1, _scale(a2, qdd[1])), _cross(w1, v2))
-    al3 = _add(_add(al2, _scale(a3, qdd[2])), _cross(w2, v3))
-    w3 = _add(w2, v3)
-    df3 = _moment_tangent(I3, h3, g, w3, al3, dR3, dw3, dal3)
-    df2 = _add(_moment_tangent(I2, h2, g, w2, al2, dR2, dw2, dal2), df3)
-    df1 = _add(_moment_tangent(I1, h1, g, w1, al1, dR1, dw1, dal1), df2)
-    return (_dot(a1, df1), _dot(a2, df2) + _dot(da2, f2), _dot(a3, df3) + _dot(da3, f3))
-
-
-@njit(cache=True)
-def _unit(k):
-    return (1.0 if k == 0 else 0.0, 1.0 if k == 1 else 0.0, 1.0 if k == 2 else 0.0)
-
-
 # --------------------------------------------------------------------------- #
 # Kernels over stacked points (P, ...).
 
@@ -416,19 +386,16 @@ def _rigid_kernel(q, qd, qdd, inertia, mass_com, g, want_jacobians, M_out, tau_o
         cs = _joint_cs(q[p, 0], q[p, 1], q[p, 2])
         M = _mass_matrix_body(cs, inertia)
         vqd, vqdd = _as_vec(qd[p]), _as_vec(qdd[p])
-        tau = _rnea_body(cs, inertia, mass_com, g, vqd, vqdd)
+        tau, rnea = _rnea_body(cs, inertia, mass_com, g, vqd, vqdd)
         for i in range(3):
             tau_out[p, i] = tau[i]
             for j in range(3):
                 M_out[p, i, j] = M[i][j]
         if want_jacobians:
-            R1, R2, R3, a1, a2, a3 = _chain(q[p, 0], q[p, 1], q[p, 2])
-            I1, I2, I3, h1, h2, h3 = _bodies_in_world(R1, R2, R3, inertia, mass_com)
-            _, w1, w2, _, _, _, _, f1, f2, f3 = _rnea(a1, a2, a3, I1, I2, I3, h1, h2, h3, g, vqd, vqdd)
             for k in range(3):
                 e = _unit(k)
-                dq = _rnea_tangent(a1, a2, a3, I1, I2, I3, h1, h2, h3, g, vqd, vqdd, w1, w2, f1, f2, f3, e, zero)
-                dqd = _rnea_tangent(a1, a2, a3, I1, I2, I3, h1, h2, h3, g, vqd, vqdd, w1, w2, f1, f2, f3, zero, e)
+                dq = _rnea_tangent(cs, inertia, mass_com, vqd, vqdd, rnea, e, zero)
+                dqd = _rnea_tangent(cs, inertia, mass_com, vqd, vqdd, rnea, zero, e)
                 for i in range(3):
                     dq_out[p, i, k] = dq[i]
                     dqd_out[p, i, k] = dqd[i]
@@ -436,12 +403,12 @@ def _rigid_kernel(q, qd, qdd, inertia, mass_com, g, want_jacobians, M_out, tau_o
 
 @njit(cache=True)
 def _flexible_point(x, u, tau_motor, inertia, mass_com, g, B, K, D):
-    """(q̇, q̈, θ̇, θ̈) of Eq. 10 (with damping and an extra motor torque) at one point, and M(q) for the Jacobian."""
+    """(q̇, q̈, θ̇, θ̈) of Eq. 10 (with damping and an extra motor torque) at one point, and (cs, M(q)) for the Jacobian."""
     q, qd = (x[0], x[1], x[2]), (x[3], x[4], x[5])
     th, thd = (x[6], x[7], x[8]), (x[9], x[10], x[11])
     cs = _joint_cs(q[0], q[1], q[2])
     M = _mass_matrix_body(cs, inertia)
-    bias = _rnea_body(cs, inertia, mass_com, g, qd, (0.0, 0.0, 0.0))
+    bias = _rnea_body(cs, inertia, mass_com, g, qd, (0.0, 0.0, 0.0))[0]
     # Belt torque acting on the joints: K(θ − q) + D(θ̇ − q̇).
     spring = (
         K[0] * (th[0] - q[0]) + D[0] * (thd[0] - qd[0]),
@@ -454,7 +421,7 @@ def _flexible_point(x, u, tau_motor, inertia, mass_com, g, B, K, D):
         (u[1] + tau_motor[1] - spring[1]) / B[1],
         (u[2] + tau_motor[2] - spring[2]) / B[2],
     )
-    return qd, qdd, thd, thdd, M
+    return qd, qdd, thd, thdd, (cs, M)
 
 
 @njit(cache=True)
@@ -474,10 +441,8 @@ def _f_dyn_jacobian_kernel(x, u, inertia, mass_com, g, B, K, D, xdot_out, A_out,
     for p in range(x.shape[0]):
         A_out[p, :, :] = 0.0
         B_out[p, :, :] = 0.0
-        qd, qdd, thd, thdd, M = _flexible_point(x[p], u[p], zero, inertia, mass_com, g, B, K, D)
-        R1, R2, R3, a1, a2, a3 = _chain(x[p, 0], x[p, 1], x[p, 2])
-        I1, I2, I3, h1, h2, h3 = _bodies_in_world(R1, R2, R3, inertia, mass_com)
-        _, w1, w2, _, _, _, _, f1, f2, f3 = _rnea(a1, a2, a3, I1, I2, I3, h1, h2, h3, g, qd, qdd)
+        qd, qdd, thd, thdd, (cs, M) = _flexible_point(x[p], u[p], zero, inertia, mass_com, g, B, K, D)
+        rnea = _rnea_body(cs, inertia, mass_com, g, qd, qdd)[1]
         for i in range(3):
             xdot_out[p, i] = qd[i]
             xdot_out[p, 3 + i] = qdd[i]
@@ -494,8 +459,8 @@ def _f_dyn_jacobian_kernel(x, u, inertia, mass_com, g, B, K, D, xdot_out, A_out,
         for k in range(3):
             e = _unit(k)
             # q̈ = M⁻¹(spring − bias): ∂q̈/∂q_k = −M⁻¹(∂ID/∂q_k + K e_k) at the current q̈.
-            dID_dq = _rnea_tangent(a1, a2, a3, I1, I2, I3, h1, h2, h3, g, qd, qdd, w1, w2, f1, f2, f3, e, zero)
-            dID_dqd = _rnea_tangent(a1, a2, a3, I1, I2, I3, h1, h2, h3, g, qd, qdd, w1, w2, f1, f2, f3, zero, e)
+            dID_dq = _rnea_tangent(cs, inertia, mass_com, qd, qdd, rnea, e, zero)
+            dID_dqd = _rnea_tangent(cs, inertia, mass_com, qd, qdd, rnea, zero, e)
             col_q = _solve_spd(M, _scale(_add(dID_dq, _scale(e, K[k])), -1.0))
             col_qd = _solve_spd(M, _scale(_add(dID_dqd, _scale(e, D[k])), -1.0))
             col_th = _solve_spd(M, _scale(e, K[k]))
