@@ -115,6 +115,13 @@ class Model:
 # 3-vector and 3x3 helpers on tuples: numba keeps them in registers, so the
 # kernels below allocate nothing per point.
 
+# The point functions of f_dyn and its Jacobian are inlined by numba into every
+# kernel that calls them (inline="always"): numba compiles each @njit function on
+# its own and LLVM left the larger ones as calls, so values a caller does not use
+# (the RNEA's intermediates in f_dyn) were still computed and nothing was scheduled
+# across the calls. Inlined, one f_dyn evaluation measured 0.09 µs instead of 0.16.
+_inlined = njit(cache=True, inline="always")
+
 @njit(cache=True)
 def _add(a, b):
     return (a[0] + b[0], a[1] + b[1], a[2] + b[2])
@@ -170,7 +177,7 @@ def _as_vec(a):
     return (a[0], a[1], a[2])
 
 
-@njit(cache=True)
+@_inlined
 def _solve_spd(M, b):
     """M⁻¹ b for a symmetric positive definite 3x3 M (adjugate; exact enough for 3x3)."""
     a, b_, c = M[0][0], M[0][1], M[0][2]
@@ -197,7 +204,7 @@ def _solve_spd(M, b):
 # The joint axes are constant in the bodies they turn: a1^(1) = e_z,
 # a2^(2) = e_y, a3^(3) = −e_x. ``cs`` is (c1, s1, c2, s2, c3, s3), c_i = cos q_i.
 
-@njit(cache=True)
+@_inlined
 def _joint_cs(q0, q1, q2):
     """(cos q1, sin q1, cos q2, sin q2, cos q3, sin q3) of the joint angles (the paper's 1-based q)."""
     return (np.cos(q0), np.sin(q0), np.cos(q1), np.sin(q1), np.cos(q2), np.sin(q2))
@@ -227,7 +234,7 @@ def _rx_t(c, s, v):
     return (v[0], c * v[1] + s * v[2], c * v[2] - s * v[1])
 
 
-@njit(cache=True)
+@_inlined
 def _body_velocities(cs, qd, qdd):
     """ω_i^(i), α_i^(i) of bodies 2 and 3 in their own frames; body 1 has ω_1 = q̇1 e_z, α_1 = q̈1 e_z.
 
@@ -244,7 +251,7 @@ def _body_velocities(cs, qd, qdd):
     return w2, al2, w3, al3
 
 
-@njit(cache=True)
+@_inlined
 def _body_gravity(cs, g):
     """g^(1), g^(2), g^(3): the gravity vector in the frames of the three bodies."""
     g1 = _rz_t(cs[0], cs[1], g)
@@ -252,7 +259,7 @@ def _body_gravity(cs, g):
     return g1, g2, _rx(cs[4], cs[5], g2)
 
 
-@njit(cache=True)
+@_inlined
 def _mass_matrix_body(cs, inertia):
     """M(q) (Eq. 3) by the CRBA in body frames: M_ij = Σ_{k ≥ max(i,j)} a_i^(k)ᵀ I_k^o a_j^(k).
 
@@ -275,13 +282,13 @@ def _mass_matrix_body(cs, inertia):
     return ((m11, m12, m13), (m12, m22, m23), (m13, m23, m33))
 
 
-@njit(cache=True)
+@_inlined
 def _moment(I, h, g, w, Iw, al):
     """n = I α + ω × I ω − h × g: moment about the pivot that moves one body (Iw = I ω)."""
     return _sub(_add(_matvec(I, al), _cross(w, Iw)), _cross(h, g))
 
 
-@njit(cache=True)
+@_inlined
 def _rnea_body(cs, inertia, mass_com, g, qd, qdd):
     """τ = M q̈ + c + τ_g (Eq. 3) by the RNEA in body frames, and the values its tangent reuses.
 
@@ -304,13 +311,13 @@ def _rnea_body(cs, inertia, mass_com, g, qd, qdd):
     return tau, (w2, al2, w3, al3, g1, g2, g3, Iw2, Iw3, f2, f3_in_2)
 
 
-@njit(cache=True)
+@_inlined
 def _moment_tangent(I, h, w, Iw, dw, dal, dg):
     """δn = I δα + δω × I ω + ω × I δω − h × δg: the tangent of _moment in a body frame (I, h constant)."""
     return _sub(_add(_matvec(I, dal), _add(_cross(dw, Iw), _cross(w, _matvec(I, dw)))), _cross(h, dg))
 
 
-@njit(cache=True)
+@_inlined
 def _rnea_tangent(cs, inertia, mass_com, qd, qdd, rnea, dq, dqd):
     """δτ of the body-frame RNEA along (δq, δq̇) with δq̈ = 0: forward-mode differentiation.
 
@@ -401,7 +408,7 @@ def _rigid_kernel(q, qd, qdd, inertia, mass_com, g, want_jacobians, M_out, tau_o
                     dqd_out[p, i, k] = dqd[i]
 
 
-@njit(cache=True)
+@_inlined
 def _flexible_point(x, u, tau_motor, inertia, mass_com, g, B, K, D):
     """(q̇, q̈, θ̇, θ̈) of Eq. 10 (with damping and an extra motor torque) at one point, and (cs, M(q)) for the Jacobian."""
     q, qd = (x[0], x[1], x[2]), (x[3], x[4], x[5])

@@ -29,7 +29,7 @@ import numpy as np
 from numba import njit
 
 from .checks import all_finite, check_state
-from .dynamics import INPUT_DIM, STATE_DIM, Model, _add, _chain, _cross, _flexible_point, _matvec, _scale
+from .dynamics import INPUT_DIM, STATE_DIM, Model, _add, _chain, _cross, _flexible_point, _inlined, _matvec, _scale
 from .params import Friction, Robot
 
 __all__ = ["Plant", "plant_step", "simulate_policy", "bat_motion", "plant_rhs", "friction_torque", "perturbed_robot",
@@ -98,7 +98,7 @@ def _friction(thd, fr):
     return (out[0], out[1], out[2])
 
 
-@njit(cache=True)
+@_inlined  # into each RK4 stage, as dynamics inlines its point functions
 def _rhs_into(x, u, tau_dist, fr, inertia, mass_com, g, B, K, D, out):
     """ẋ of the plant at one point, written into out (12,): no allocation in the integrator loop."""
     f = _friction((x[9], x[10], x[11]), fr)
