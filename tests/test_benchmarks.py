@@ -11,6 +11,7 @@ from stack import ROOT, env
 
 TINY = {
     "bench_optimiser.py": ["--sizes", "20", "30", "--repeat", "2"],
+    "bench_dynamics.py": ["--repeat", "2"],
     "bench_lqr.py": ["--sizes", "20", "--repeat", "2"],
     "bench_protocol.py": ["--repeat", "1"],
     "bench_stack.py": ["--quick"],
@@ -31,7 +32,7 @@ def test_help(script):
 
 
 @pytest.mark.timeout(600)
-@pytest.mark.parametrize("script", ["bench_optimiser.py", "bench_lqr.py", "bench_protocol.py", "bench_stack.py",
+@pytest.mark.parametrize("script", ["bench_optimiser.py", "bench_dynamics.py", "bench_lqr.py", "bench_protocol.py", "bench_stack.py",
                                     "bench_world.py", "bench_refinement.py",
                                     "bench_tracker.py"])
 def test_tiny_run_writes_json(script, tmp_path):
@@ -47,6 +48,9 @@ def test_tiny_run_writes_json(script, tmp_path):
         fastest = data["fastest_ms"]["30"]
         assert 0 < fastest["total"] <= data["iteration_ms"]["30"]
         assert all(0 < fastest[part] <= data["parts_ms"]["30"][part] for part in ("forecast", "linearise", "discretise", "dp"))
+    if script == "bench_dynamics.py":
+        assert set(data["us"]) == {"f_dyn independent", "rollout", "f_dyn in the rollout", "jacobian"}
+        assert all(0 < t["fastest"] <= t["median"] for t in data["us"].values())
     if script == "bench_world.py":
         assert {"plant_step", "world_step no ball", "world_step contact"} <= set(data["median_us"])
     if script == "bench_refinement.py":
