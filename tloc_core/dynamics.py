@@ -122,6 +122,7 @@ class Model:
 # across the calls. Inlined, one f_dyn evaluation measured 0.09 µs instead of 0.16.
 _inlined = njit(cache=True, inline="always")
 
+
 @njit(cache=True)
 def _add(a, b):
     return (a[0] + b[0], a[1] + b[1], a[2] + b[2])
@@ -366,7 +367,8 @@ def _unit(k):
 
 
 # --------------------------------------------------------------------------- #
-# Kinematic chain (Eq. 1) and rigid-body algorithms.
+# World rotations of the kinematic chain (Eq. 1): the bat's pose and the joint
+# axes in world coordinates, for the costs, the impact and the plant's bat motion.
 
 @njit(cache=True)
 def _chain(q0, q1, q2):
