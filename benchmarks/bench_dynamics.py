@@ -4,8 +4,8 @@
 
 What is timed (the compiled kernels themselves, no Python entry point; numba warmed up first):
     f_dyn independent   _f_dyn_kernel over 2 400 random states at once, per evaluation: the arithmetic
-    rollout             the forecast's rollout (_policy_rollout_kernel: 300 steps of RK4 with 2 substeps,
-                        4 stages each), and per evaluation of its 2 400, each waiting for the one before
+    rollout             the forecast's rollout (_policy_rollout_kernel: 300 steps of RK4 with the optimiser's
+                        rollout_substeps, 4 stages each), and per evaluation, each waiting for the one before
     jacobian            _f_dyn_jacobian_kernel (ẋ, ∂f/∂x, ∂f/∂u, Eq. 20) over the same 2 400 states, per point
 The timings take turns (one batch of each, repeat times); the states are seeded, angles within ±1.5 rad.
 Run it in two checkouts alternately to compare them.
@@ -29,12 +29,14 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from tloc_core import dynamics  # noqa: E402
 from tloc_core import plant as plant_module  # noqa: E402
+from tloc_core.optimiser import OptimiserSettings  # noqa: E402
 from tloc_core.params import default_parameters  # noqa: E402
 
 from _machine import machine  # noqa: E402
 
 POINTS = 2400
-STEPS, SUBSTEPS = 300, 2  # the forecast of an N = 300 update: 300 × 2 × 4 = 2 400 evaluations
+STEPS = 300  # the forecast of an N = 300 update
+SUBSTEPS = OptimiserSettings().rollout_substeps
 
 
 def timings_us(calls: dict[str, tuple[Callable[[], object], int]], repeat: int) -> dict[str, dict[str, float]]:
