@@ -7,8 +7,7 @@ is a rigid body turning about a fixed point. In Featherstone's spatial algebra,
 expressed at the pivot, every spatial velocity then has a zero linear part and
 the joint forces' linear parts pass through the pivot where they do no work:
 the recursive Newton-Euler algorithm (RNEA) and the composite-rigid-body
-algorithm (CRBA) reduce exactly to their angular (3-D) halves, written here in
-world coordinates:
+algorithm (CRBA) reduce exactly to their angular (3-D) halves:
 
     forward   ω_i = ω_{i-1} + a_i q̇_i
               α_i = α_{i-1} + a_i q̈_i + ω_{i-1} × a_i q̇_i      (a_i fixed in body i-1)
@@ -16,8 +15,18 @@ world coordinates:
     backward  f_i = n_i + f_{i+1},   τ_i = a_i · f_i
     CRBA      M_ij = a_i · (Σ_{k ≥ max(i,j)} I_k) a_j
 
-with I_i = R_i I_i^o R_iᵀ the body's inertia about the pivot in world axes and
-m_i c_i its first moment of mass.
+with I_i the body's inertia about the pivot and m_i c_i its first moment of mass.
+
+f_dyn, M and τ evaluate these in body frames (Featherstone's choice): every
+vector of body i is carried in body i's own axes, where I_i = I_i^o and m_i c_i
+are the constants of the Model, the axes are constant in the bodies they turn
+(a1 = e_z, a2 = e_y, a3 = −e_x), and carrying a vector from one body to the
+next is one elementary rotation (Rz(q1), Ry(q2), Rx(−q3) of Eq. 1: four
+products). The CRBA term of body k is a_i^(k)ᵀ I_k^o a_j^(k) with the earlier
+axes seen from body k (a1^(2) = (−s2, 0, c2), a1^(3) = Rx(q3) a1^(2),
+a2^(3) = (0, c3, s3)), and gravity enters each body as g^(i), so no world
+inertia R_i I_i^o R_iᵀ is formed: about 140 products for M and the bias, where
+the world-frame form needs about 430 (most of them in R_i I_i^o R_iᵀ).
 
 Flexible joints (Eq. 4-10), state x = (q, q̇, θ, θ̇) ∈ R¹², input u ∈ R³:
 
@@ -27,8 +36,9 @@ Flexible joints (Eq. 4-10), state x = (q, q̇, θ, θ̇) ∈ R¹², input u ∈ 
 (τ_motor: any extra motor-side torque — a disturbance or friction in the plant;
 zero in the controller's model.)
 
-Derivatives are exact: the tangent of every RNEA line is propagated alongside
-it (forward-mode differentiation written out by hand), and the forward-dynamics
+Derivatives are exact: the tangent of every line of the body-frame RNEA is
+propagated alongside it (forward-mode differentiation written out by hand; in
+body frames q moves only the elementary rotations, see _rnea_tangent), and the forward-dynamics
 Jacobian uses ∂q̈/∂(q, q̇) = −M⁻¹ ∂ID(q, q̇, q̈)/∂(q, q̇) at the current q̈
 (Carpentier & Mansard's identity), so no finite difference is in the hot path.
 
@@ -105,6 +115,14 @@ class Model:
 # 3-vector and 3x3 helpers on tuples: numba keeps them in registers, so the
 # kernels below allocate nothing per point.
 
+# The point functions of f_dyn and its Jacobian are inlined by numba into every
+# kernel that calls them (inline="always"): numba compiles each @njit function on
+# its own and LLVM left the larger ones as calls, so values a caller does not use
+# (the RNEA's intermediates in f_dyn) were still computed and nothing was scheduled
+# across the calls. Inlined, one f_dyn evaluation measured 0.09 µs instead of 0.16.
+_inlined = njit(cache=True, inline="always")
+
+
 @njit(cache=True)
 def _add(a, b):
     return (a[0] + b[0], a[1] + b[1], a[2] + b[2])
@@ -151,16 +169,6 @@ def _matmul(A, B):
 
 
 @njit(cache=True)
-def _transpose(A):
-    return (_col(A, 0), _col(A, 1), _col(A, 2))
-
-
-@njit(cache=True)
-def _madd(A, B):
-    return (_add(A[0], B[0]), _add(A[1], B[1]), _add(A[2], B[2]))
-
-
-@njit(cache=True)
 def _as_mat(a):
     return ((a[0, 0], a[0, 1], a[0, 2]), (a[1, 0], a[1, 1], a[1, 2]), (a[2, 0], a[2, 1], a[2, 2]))
 
@@ -170,7 +178,7 @@ def _as_vec(a):
     return (a[0], a[1], a[2])
 
 
-@njit(cache=True)
+@_inlined
 def _solve_spd(M, b):
     """M⁻¹ b for a symmetric positive definite 3x3 M (adjugate; exact enough for 3x3)."""
     a, b_, c = M[0][0], M[0][1], M[0][2]
@@ -190,7 +198,177 @@ def _solve_spd(M, b):
 
 
 # --------------------------------------------------------------------------- #
-# Kinematic chain (Eq. 1) and rigid-body algorithms.
+# Body-frame recursion (what f_dyn, M and τ use). Every vector is carried in
+# the frame of its body, where I_i^o and m_i c_i are constant, and one frame
+# turns into the next by one elementary rotation (Eq. 1; 4 products a vector):
+#     v^(1) = Rz(q1)ᵀ v^(0),  v^(2) = Ry(q2)ᵀ v^(1),  v^(3) = Rx(−q3)ᵀ v^(2) = Rx(q3) v^(2).
+# The joint axes are constant in the bodies they turn: a1^(1) = e_z,
+# a2^(2) = e_y, a3^(3) = −e_x. ``cs`` is (c1, s1, c2, s2, c3, s3), c_i = cos q_i.
+
+@_inlined
+def _joint_cs(q0, q1, q2):
+    """(cos q1, sin q1, cos q2, sin q2, cos q3, sin q3) of the joint angles (the paper's 1-based q)."""
+    return (np.cos(q0), np.sin(q0), np.cos(q1), np.sin(q1), np.cos(q2), np.sin(q2))
+
+
+@njit(cache=True)
+def _rz_t(c, s, v):
+    """Rz(φ)ᵀ v, (c, s) = (cos φ, sin φ)."""
+    return (c * v[0] + s * v[1], c * v[1] - s * v[0], v[2])
+
+
+@njit(cache=True)
+def _ry_t(c, s, v):
+    """Ry(φ)ᵀ v."""
+    return (c * v[0] - s * v[2], v[1], s * v[0] + c * v[2])
+
+
+@njit(cache=True)
+def _rx(c, s, v):
+    """Rx(φ) v."""
+    return (v[0], c * v[1] - s * v[2], s * v[1] + c * v[2])
+
+
+@njit(cache=True)
+def _rx_t(c, s, v):
+    """Rx(φ)ᵀ v."""
+    return (v[0], c * v[1] + s * v[2], c * v[2] - s * v[1])
+
+
+@_inlined
+def _body_velocities(cs, qd, qdd):
+    """ω_i^(i), α_i^(i) of bodies 2 and 3 in their own frames; body 1 has ω_1 = q̇1 e_z, α_1 = q̈1 e_z.
+
+    The forward recursion of the module docstring, ω_i = ω_{i−1} + a_i q̇_i and
+    α_i = α_{i−1} + a_i q̈_i + ω_i × a_i q̇_i (ω_{i−1} × a_i = ω_i × a_i), each term carried into frame i.
+    """
+    c2, s2, c3, s3 = cs[2], cs[3], cs[4], cs[5]
+    w2 = (-s2 * qd[0], qd[1], c2 * qd[0])
+    al2 = (-s2 * qdd[0] - w2[2] * qd[1], qdd[1], c2 * qdd[0] + w2[0] * qd[1])  # ω2 × e_y = (−ω_z, 0, ω_x)
+    w3 = _rx(c3, s3, w2)
+    w3 = (w3[0] - qd[2], w3[1], w3[2])
+    al3 = _rx(c3, s3, al2)
+    al3 = (al3[0] - qdd[2], al3[1] - w3[2] * qd[2], al3[2] + w3[1] * qd[2])  # ω3 × (−e_x) = (0, −ω_z, ω_y)
+    return w2, al2, w3, al3
+
+
+@_inlined
+def _body_gravity(cs, g):
+    """g^(1), g^(2), g^(3): the gravity vector in the frames of the three bodies."""
+    g1 = _rz_t(cs[0], cs[1], g)
+    g2 = _ry_t(cs[2], cs[3], g1)
+    return g1, g2, _rx(cs[4], cs[5], g2)
+
+
+@_inlined
+def _mass_matrix_body(cs, inertia):
+    """M(q) (Eq. 3) by the CRBA in body frames: M_ij = Σ_{k ≥ max(i,j)} a_i^(k)ᵀ I_k^o a_j^(k).
+
+    The axes seen from the later bodies: a1^(2) = (−s2, 0, c2), a1^(3) = Rx(q3) a1^(2)
+    = (−s2, −s3 c2, c3 c2), a2^(3) = (0, c3, s3); I_k^o is symmetric (M_ji = M_ij).
+    """
+    c2, s2, c3, s3 = cs[2], cs[3], cs[4], cs[5]
+    I2, I3 = _as_mat(inertia[1]), _as_mat(inertia[2])
+    a13 = (-s2, -s3 * c2, c3 * c2)
+    p = _sub(_scale(_col(I2, 2), c2), _scale(_col(I2, 0), s2))  # I2 a1^(2)
+    u = _matvec(I3, a13)  # I3 a1^(3)
+    v = _add(_scale(_col(I3, 1), c3), _scale(_col(I3, 2), s3))  # I3 a2^(3)
+    w = _col(I3, 0)  # −I3 a3^(3)
+    m11 = inertia[0, 2, 2] + (c2 * p[2] - s2 * p[0]) + _dot(a13, u)
+    m12 = (c2 * I2[2][1] - s2 * I2[0][1]) + _dot(a13, v)
+    m13 = -_dot(a13, w)
+    m22 = I2[1][1] + (c3 * v[1] + s3 * v[2])
+    m23 = -(c3 * w[1] + s3 * w[2])
+    m33 = I3[0][0]
+    return ((m11, m12, m13), (m12, m22, m23), (m13, m23, m33))
+
+
+@_inlined
+def _moment(I, h, g, w, Iw, al):
+    """n = I α + ω × I ω − h × g: moment about the pivot that moves one body (Iw = I ω)."""
+    return _sub(_add(_matvec(I, al), _cross(w, Iw)), _cross(h, g))
+
+
+@_inlined
+def _rnea_body(cs, inertia, mass_com, g, qd, qdd):
+    """τ = M q̈ + c + τ_g (Eq. 3) by the RNEA in body frames, and the values its tangent reuses.
+
+    n_i = I_i^o α_i + ω_i × I_i^o ω_i − (m_i c_i) × g^(i) about the pivot, f_i = n_i + f_{i+1}
+    with f_{i+1} carried into frame i, τ_i = a_i^(i) · f_i: τ1 = f_1z, τ2 = f_2y, τ3 = −f_3x.
+    Body 1 turns about e_z alone, so only the z part of its moment counts, and (ω1 × I1 ω1)_z = 0.
+
+    Returns:
+        τ, and (ω2, α2, ω3, α3, g^(1), g^(2), g^(3), I2 ω2, I3 ω3, f2, f3 in frame 2), all in body frames.
+    """
+    w2, al2, w3, al3 = _body_velocities(cs, qd, qdd)
+    g1, g2, g3 = _body_gravity(cs, g)
+    I2, I3 = _as_mat(inertia[1]), _as_mat(inertia[2])
+    Iw2, Iw3 = _matvec(I2, w2), _matvec(I3, w3)
+    f3 = _moment(I3, _as_vec(mass_com[2]), g3, w3, Iw3, al3)
+    f3_in_2 = _rx_t(cs[4], cs[5], f3)
+    f2 = _add(_moment(I2, _as_vec(mass_com[1]), g2, w2, Iw2, al2), f3_in_2)
+    n1z = inertia[0, 2, 2] * qdd[0] - (mass_com[0, 0] * g1[1] - mass_com[0, 1] * g1[0])
+    tau = (n1z + (cs[2] * f2[2] - cs[3] * f2[0]), f2[1], -f3[0])  # f_1z = n_1z + (Ry(q2) f2)_z
+    return tau, (w2, al2, w3, al3, g1, g2, g3, Iw2, Iw3, f2, f3_in_2)
+
+
+@_inlined
+def _moment_tangent(I, h, w, Iw, dw, dal, dg):
+    """δn = I δα + δω × I ω + ω × I δω − h × δg: the tangent of _moment in a body frame (I, h constant)."""
+    return _sub(_add(_matvec(I, dal), _add(_cross(dw, Iw), _cross(w, _matvec(I, dw)))), _cross(h, dg))
+
+
+@_inlined
+def _rnea_tangent(cs, inertia, mass_com, qd, qdd, rnea, dq, dqd):
+    """δτ of the body-frame RNEA along (δq, δq̇) with δq̈ = 0: forward-mode differentiation.
+
+    In body frames q enters only through the elementary rotations: turning joint i
+    by δq_i changes a vector carried into frame i, E_iᵀ v, by (E_iᵀ v) × a_i δq_i, and
+    a force carried out of it, E_i f, by a_i × (E_i f) δq_i; I_i^o and m_i c_i stay.
+    Tangent of each line of _body_velocities and _rnea_body:
+        δω_i = E_iᵀ δω_{i−1} + (ω_i × a_i) δq_i + a_i δq̇_i
+        δα_i = E_iᵀ δα_{i−1} + (ᾱ_i × a_i) δq_i + (δω_i × a_i) q̇_i + (ω_i × a_i) δq̇_i,  ᾱ_i = E_iᵀ α_{i−1}
+        δg_i = E_iᵀ δg_{i−1} + (g_i × a_i) δq_i
+        δf_i = δn_i + E_{i+1} δf_{i+1} + a_{i+1} × (E_{i+1} f_{i+1}) δq_{i+1},  δτ_i = a_i · δf_i
+
+    Args:
+        rnea: the second value _rnea_body returned at (q, q̇, q̈).
+    """
+    c2, s2, c3, s3 = cs[2], cs[3], cs[4], cs[5]
+    w2, al2, w3, _, g1, g2, g3, Iw2, Iw3, f2, f3_in_2 = rnea
+    dg1 = (g1[1] * dq[0], -g1[0] * dq[0], 0.0)  # g1 × e_z
+    # Body 2, a2 = e_y, v × e_y = (−v_z, 0, v_x); ᾱ2 = q̈1 (−s2, 0, c2).
+    dw2 = (-s2 * dqd[0] - w2[2] * dq[1], dqd[1], c2 * dqd[0] + w2[0] * dq[1])
+    dal2 = (-c2 * qdd[0] * dq[1] - dw2[2] * qd[1] - w2[2] * dqd[1], 0.0,
+            -s2 * qdd[0] * dq[1] + dw2[0] * qd[1] + w2[0] * dqd[1])
+    dg2 = _ry_t(c2, s2, dg1)
+    dg2 = (dg2[0] - g2[2] * dq[1], dg2[1], dg2[2] + g2[0] * dq[1])
+    # Body 3, a3 = −e_x, v × (−e_x) = (0, −v_z, v_y); ᾱ3 = Rx(q3) α2.
+    dw3 = _rx(c3, s3, dw2)
+    dw3 = (dw3[0] - dqd[2], dw3[1] - w3[2] * dq[2], dw3[2] + w3[1] * dq[2])
+    ab3 = _rx(c3, s3, al2)
+    dal3 = _rx(c3, s3, dal2)
+    dal3 = (dal3[0], dal3[1] - ab3[2] * dq[2] - dw3[2] * qd[2] - w3[2] * dqd[2],
+            dal3[2] + ab3[1] * dq[2] + dw3[1] * qd[2] + w3[1] * dqd[2])
+    dg3 = _rx(c3, s3, dg2)
+    dg3 = (dg3[0], dg3[1] - g3[2] * dq[2], dg3[2] + g3[1] * dq[2])
+    # Backward: (−e_x) × F = (0, F_z, −F_y), (e_y × F)_z = −F_x.
+    df3 = _moment_tangent(_as_mat(inertia[2]), _as_vec(mass_com[2]), w3, Iw3, dw3, dal3, dg3)
+    df2 = _add(_moment_tangent(_as_mat(inertia[1]), _as_vec(mass_com[1]), w2, Iw2, dw2, dal2, dg2), _rx_t(c3, s3, df3))
+    df2 = (df2[0], df2[1] + f3_in_2[2] * dq[2], df2[2] - f3_in_2[1] * dq[2])
+    dn1z = -(mass_com[0, 0] * dg1[1] - mass_com[0, 1] * dg1[0])  # δω1, δα1 along e_z add nothing to n_1z
+    df1z = dn1z + (c2 * df2[2] - s2 * df2[0]) - (c2 * f2[0] + s2 * f2[2]) * dq[1]
+    return (df1z, df2[1], -df3[0])
+
+
+@njit(cache=True)
+def _unit(k):
+    return (1.0 if k == 0 else 0.0, 1.0 if k == 1 else 0.0, 1.0 if k == 2 else 0.0)
+
+
+# --------------------------------------------------------------------------- #
+# World rotations of the kinematic chain (Eq. 1): the bat's pose and the joint
+# axes in world coordinates, for the costs, the impact and the plant's bat motion.
 
 @njit(cache=True)
 def _chain(q0, q1, q2):
@@ -207,109 +385,6 @@ def _chain(q0, q1, q2):
     return R1, R2, R3, a1, a2, a3
 
 
-@njit(cache=True)
-def _bodies_in_world(R1, R2, R3, inertia, mass_com):
-    """I_i = R_i I_i^o R_iᵀ and m_i c_i in world coordinates."""
-    I1 = _matmul(_matmul(R1, _as_mat(inertia[0])), _transpose(R1))
-    I2 = _matmul(_matmul(R2, _as_mat(inertia[1])), _transpose(R2))
-    I3 = _matmul(_matmul(R3, _as_mat(inertia[2])), _transpose(R3))
-    h1 = _matvec(R1, _as_vec(mass_com[0]))
-    h2 = _matvec(R2, _as_vec(mass_com[1]))
-    h3 = _matvec(R3, _as_vec(mass_com[2]))
-    return I1, I2, I3, h1, h2, h3
-
-
-@njit(cache=True)
-def _crba(a1, a2, a3, I1, I2, I3):
-    """Joint-space inertia M(q) from the composite inertias about the pivot."""
-    C3 = I3
-    C2 = _madd(I2, C3)
-    C1 = _madd(I1, C2)
-    m11 = _dot(a1, _matvec(C1, a1))
-    m12 = _dot(a1, _matvec(C2, a2))
-    m13 = _dot(a1, _matvec(C3, a3))
-    m22 = _dot(a2, _matvec(C2, a2))
-    m23 = _dot(a2, _matvec(C3, a3))
-    m33 = _dot(a3, _matvec(C3, a3))
-    return ((m11, m12, m13), (m12, m22, m23), (m13, m23, m33))
-
-
-@njit(cache=True)
-def _moment(I, h, g, w, al):
-    """n = I α + ω × I ω − h × g: moment about the pivot that moves one body."""
-    return _sub(_add(_matvec(I, al), _cross(w, _matvec(I, w))), _cross(h, g))
-
-
-@njit(cache=True)
-def _rnea(a1, a2, a3, I1, I2, I3, h1, h2, h3, g, qd, qdd):
-    """Inverse dynamics τ = M q̈ + c + τ_g, and the forward-pass velocities."""
-    w1 = _scale(a1, qd[0])
-    w2 = _add(w1, _scale(a2, qd[1]))
-    w3 = _add(w2, _scale(a3, qd[2]))
-    al1 = _scale(a1, qdd[0])
-    al2 = _add(_add(al1, _scale(a2, qdd[1])), _cross(w1, _scale(a2, qd[1])))
-    al3 = _add(_add(al2, _scale(a3, qdd[2])), _cross(w2, _scale(a3, qd[2])))
-    f3 = _moment(I3, h3, g, w3, al3)
-    f2 = _add(_moment(I2, h2, g, w2, al2), f3)
-    f1 = _add(_moment(I1, h1, g, w1, al1), f2)
-    tau = (_dot(a1, f1), _dot(a2, f2), _dot(a3, f3))
-    return tau, w1, w2, w3, al1, al2, al3, f1, f2, f3
-
-
-@njit(cache=True)
-def _inertia_tangent(I, dR, v, dv):
-    """δ(I v) with δI = [δR]× I − I [δR]× (the body turned by the small rotation δR)."""
-    return _add(_sub(_cross(dR, _matvec(I, v)), _matvec(I, _cross(dR, v))), _matvec(I, dv))
-
-
-@njit(cache=True)
-def _moment_tangent(I, h, g, w, al, dR, dw, dal):
-    """Tangent of _moment along a small rotation dR of the body and (dw, dal)."""
-    d_Ial = _inertia_tangent(I, dR, al, dal)
-    Iw = _matvec(I, w)
-    d_Iw = _inertia_tangent(I, dR, w, dw)
-    d_gyro = _add(_cross(dw, Iw), _cross(w, d_Iw))
-    d_h = _cross(dR, h)
-    return _sub(_add(d_Ial, d_gyro), _cross(d_h, g))
-
-
-@njit(cache=True)
-def _rnea_tangent(a1, a2, a3, I1, I2, I3, h1, h2, h3, g, qd, qdd, w1, w2, f1, f2, f3, dq, dqd):
-    """δτ of the RNEA along (δq, δq̇) with δq̈ = 0: forward-mode differentiation.
-
-    A joint perturbation δq turns body i by the small world rotation
-    δR_i = Σ_{j≤i} a_j δq_j, which moves its axis, inertia and first moment.
-    """
-    dR1 = _scale(a1, dq[0])
-    dR2 = _add(dR1, _scale(a2, dq[1]))
-    dR3 = _add(dR2, _scale(a3, dq[2]))
-    da2 = _cross(dR1, a2)
-    da3 = _cross(dR2, a3)
-    dw1 = _scale(a1, dqd[0])
-    dw2 = _add(dw1, _add(_scale(da2, qd[1]), _scale(a2, dqd[1])))
-    dw3 = _add(dw2, _add(_scale(da3, qd[2]), _scale(a3, dqd[2])))
-    dal1 = (0.0, 0.0, 0.0)
-    v2 = _scale(a2, qd[1])
-    dv2 = _add(_scale(da2, qd[1]), _scale(a2, dqd[1]))
-    dal2 = _add(_add(dal1, _scale(da2, qdd[1])), _add(_cross(dw1, v2), _cross(w1, dv2)))
-    v3 = _scale(a3, qd[2])
-    dv3 = _add(_scale(da3, qd[2]), _scale(a3, dqd[2]))
-    dal3 = _add(_add(dal2, _scale(da3, qdd[2])), _add(_cross(dw2, v3), _cross(w2, dv3)))
-    al1 = _scale(a1, qdd[0])
-    al2 = _add(_add(al1, _scale(a2, qdd[1])), _cross(w1, v2))
-    al3 = _add(_add(al2, _scale(a3, qdd[2])), _cross(w2, v3))
-    w3 = _add(w2, v3)
-    df3 = _moment_tangent(I3, h3, g, w3, al3, dR3, dw3, dal3)
-    df2 = _add(_moment_tangent(I2, h2, g, w2, al2, dR2, dw2, dal2), df3)
-    df1 = _add(_moment_tangent(I1, h1, g, w1, al1, dR1, dw1, dal1), df2)
-    return (_dot(a1, df1), _dot(a2, df2) + _dot(da2, f2), _dot(a3, df3) + _dot(da3, f3))
-
-
-@njit(cache=True)
-def _unit(k):
-    return (1.0 if k == 0 else 0.0, 1.0 if k == 1 else 0.0, 1.0 if k == 2 else 0.0)
-
-
 # --------------------------------------------------------------------------- #
 # Kernels over stacked points (P, ...).
 
@@ -317,11 +392,10 @@ def _unit(k):
 def _rigid_kernel(q, qd, qdd, inertia, mass_com, g, want_jacobians, M_out, tau_out, dq_out, dqd_out):
     zero = (0.0, 0.0, 0.0)
     for p in range(q.shape[0]):
-        R1, R2, R3, a1, a2, a3 = _chain(q[p, 0], q[p, 1], q[p, 2])
-        I1, I2, I3, h1, h2, h3 = _bodies_in_world(R1, R2, R3, inertia, mass_com)
-        M = _crba(a1, a2, a3, I1, I2, I3)
+        cs = _joint_cs(q[p, 0], q[p, 1], q[p, 2])
+        M = _mass_matrix_body(cs, inertia)
         vqd, vqdd = _as_vec(qd[p]), _as_vec(qdd[p])
-        tau, w1, w2, _, _, _, _, f1, f2, f3 = _rnea(a1, a2, a3, I1, I2, I3, h1, h2, h3, g, vqd, vqdd)
+        tau, rnea = _rnea_body(cs, inertia, mass_com, g, vqd, vqdd)
         for i in range(3):
             tau_out[p, i] = tau[i]
             for j in range(3):
@@ -329,22 +403,21 @@ def _rigid_kernel(q, qd, qdd, inertia, mass_com, g, want_jacobians, M_out, tau_o
         if want_jacobians:
             for k in range(3):
                 e = _unit(k)
-                dq = _rnea_tangent(a1, a2, a3, I1, I2, I3, h1, h2, h3, g, vqd, vqdd, w1, w2, f1, f2, f3, e, zero)
-                dqd = _rnea_tangent(a1, a2, a3, I1, I2, I3, h1, h2, h3, g, vqd, vqdd, w1, w2, f1, f2, f3, zero, e)
+                dq = _rnea_tangent(cs, inertia, mass_com, vqd, vqdd, rnea, e, zero)
+                dqd = _rnea_tangent(cs, inertia, mass_com, vqd, vqdd, rnea, zero, e)
                 for i in range(3):
                     dq_out[p, i, k] = dq[i]
                     dqd_out[p, i, k] = dqd[i]
 
 
-@njit(cache=True)
+@_inlined
 def _flexible_point(x, u, tau_motor, inertia, mass_com, g, B, K, D):
-    """ẋ of Eq. 10 (with damping and an extra motor torque) at one point, and the pieces the Jacobian reuses."""
+    """(q̇, q̈, θ̇, θ̈) of Eq. 10 (with damping and an extra motor torque) at one point, and (cs, M(q)) for the Jacobian."""
     q, qd = (x[0], x[1], x[2]), (x[3], x[4], x[5])
     th, thd = (x[6], x[7], x[8]), (x[9], x[10], x[11])
-    R1, R2, R3, a1, a2, a3 = _chain(q[0], q[1], q[2])
-    I1, I2, I3, h1, h2, h3 = _bodies_in_world(R1, R2, R3, inertia, mass_com)
-    M = _crba(a1, a2, a3, I1, I2, I3)
-    bias = _rnea(a1, a2, a3, I1, I2, I3, h1, h2, h3, g, qd, (0.0, 0.0, 0.0))[0]
+    cs = _joint_cs(q[0], q[1], q[2])
+    M = _mass_matrix_body(cs, inertia)
+    bias = _rnea_body(cs, inertia, mass_com, g, qd, (0.0, 0.0, 0.0))[0]
     # Belt torque acting on the joints: K(θ − q) + D(θ̇ − q̇).
     spring = (
         K[0] * (th[0] - q[0]) + D[0] * (thd[0] - qd[0]),
@@ -357,7 +430,7 @@ def _flexible_point(x, u, tau_motor, inertia, mass_com, g, B, K, D):
         (u[1] + tau_motor[1] - spring[1]) / B[1],
         (u[2] + tau_motor[2] - spring[2]) / B[2],
     )
-    return qd, qdd, thd, thdd, (a1, a2, a3, I1, I2, I3, h1, h2, h3, M)
+    return qd, qdd, thd, thdd, (cs, M)
 
 
 @njit(cache=True)
@@ -377,9 +450,8 @@ def _f_dyn_jacobian_kernel(x, u, inertia, mass_com, g, B, K, D, xdot_out, A_out,
     for p in range(x.shape[0]):
         A_out[p, :, :] = 0.0
         B_out[p, :, :] = 0.0
-        qd, qdd, thd, thdd, rigid = _flexible_point(x[p], u[p], zero, inertia, mass_com, g, B, K, D)
-        a1, a2, a3, I1, I2, I3, h1, h2, h3, M = rigid
-        _, w1, w2, _, _, _, _, f1, f2, f3 = _rnea(a1, a2, a3, I1, I2, I3, h1, h2, h3, g, qd, qdd)
+        qd, qdd, thd, thdd, (cs, M) = _flexible_point(x[p], u[p], zero, inertia, mass_com, g, B, K, D)
+        rnea = _rnea_body(cs, inertia, mass_com, g, qd, qdd)[1]
         for i in range(3):
             xdot_out[p, i] = qd[i]
             xdot_out[p, 3 + i] = qdd[i]
@@ -396,8 +468,8 @@ def _f_dyn_jacobian_kernel(x, u, inertia, mass_com, g, B, K, D, xdot_out, A_out,
         for k in range(3):
             e = _unit(k)
             # q̈ = M⁻¹(spring − bias): ∂q̈/∂q_k = −M⁻¹(∂ID/∂q_k + K e_k) at the current q̈.
-            dID_dq = _rnea_tangent(a1, a2, a3, I1, I2, I3, h1, h2, h3, g, qd, qdd, w1, w2, f1, f2, f3, e, zero)
-            dID_dqd = _rnea_tangent(a1, a2, a3, I1, I2, I3, h1, h2, h3, g, qd, qdd, w1, w2, f1, f2, f3, zero, e)
+            dID_dq = _rnea_tangent(cs, inertia, mass_com, qd, qdd, rnea, e, zero)
+            dID_dqd = _rnea_tangent(cs, inertia, mass_com, qd, qdd, rnea, zero, e)
             col_q = _solve_spd(M, _scale(_add(dID_dq, _scale(e, K[k])), -1.0))
             col_qd = _solve_spd(M, _scale(_add(dID_dqd, _scale(e, D[k])), -1.0))
             col_th = _solve_spd(M, _scale(e, K[k]))
@@ -412,13 +484,13 @@ def _f_dyn_jacobian_kernel(x, u, inertia, mass_com, g, B, K, D, xdot_out, A_out,
 @njit(cache=True)
 def _energy_kernel(x, inertia, mass_com, g, B, K, out):
     for p in range(x.shape[0]):
-        R1, R2, R3, a1, a2, a3 = _chain(x[p, 0], x[p, 1], x[p, 2])
-        I1, I2, I3, h1, h2, h3 = _bodies_in_world(R1, R2, R3, inertia, mass_com)
-        w1 = _scale(a1, x[p, 3])
-        w2 = _add(w1, _scale(a2, x[p, 4]))
-        w3 = _add(w2, _scale(a3, x[p, 5]))
-        kinetic = 0.5 * (_dot(w1, _matvec(I1, w1)) + _dot(w2, _matvec(I2, w2)) + _dot(w3, _matvec(I3, w3)))
-        potential = -_dot(_add(_add(h1, h2), h3), g)  # relative to the pivot's height
+        cs = _joint_cs(x[p, 0], x[p, 1], x[p, 2])
+        w2, _, w3, _ = _body_velocities(cs, (x[p, 3], x[p, 4], x[p, 5]), (0.0, 0.0, 0.0))
+        g1, g2, g3 = _body_gravity(cs, g)
+        I2, I3 = _as_mat(inertia[1]), _as_mat(inertia[2])
+        kinetic = 0.5 * (inertia[0, 2, 2] * x[p, 3] ** 2 + _dot(w2, _matvec(I2, w2)) + _dot(w3, _matvec(I3, w3)))
+        # Relative to the pivot's height: −Σ (m_i c_i) · g, each in its body's frame.
+        potential = -(_dot(_as_vec(mass_com[0]), g1) + _dot(_as_vec(mass_com[1]), g2) + _dot(_as_vec(mass_com[2]), g3))
         motor_and_spring = 0.0
         for i in range(3):
             motor_and_spring += 0.5 * B[i] * x[p, 9 + i] ** 2 + 0.5 * K[i] * (x[p, i] - x[p, 6 + i]) ** 2
