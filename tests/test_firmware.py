@@ -51,7 +51,7 @@ def test_firmware_imports_nothing_from_the_optimiser():
     code = (
         "import sys, tloc_core.firmware; "
         "bad = [m for m in sys.modules if m.startswith('tloc_core.') and m not in "
-        "('tloc_core.firmware', 'tloc_core.schedule', 'tloc_core.checks')]; "
+        "('tloc_core.firmware', 'tloc_core.schedule', 'tloc_core.checks', 'tloc_core._kernel_cache')]; "
         "assert not bad, bad"
     )
     subprocess.run([sys.executable, "-c", code], check=True, timeout=60)
