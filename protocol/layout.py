@@ -28,6 +28,8 @@ from typing import Any, ClassVar, Final
 import numpy as np
 from google.protobuf.descriptor import Descriptor, FieldDescriptor
 
+from tloc_core.checks import all_finite as _all_finite
+
 UINT32_MAX: Final = 2**32 - 1
 UINT64_MAX: Final = 2**64 - 1
 INT64_MAX: Final = 2**63 - 1
@@ -108,10 +110,6 @@ def _float_array(field: str, value: object) -> np.ndarray:
         raise ProtocolError(f"{field}: expected an array of floats, got {type(value).__name__}") from error
 
 
-def _all_finite(flat: np.ndarray) -> bool:
-    """Whether every value of ``flat`` is finite: ``np.isfinite(flat).all()`` at half the cost (``all``
-    is a Python wrapper; count_nonzero is not), for the checks that run every 1 ms tick."""
-    return np.count_nonzero(np.isfinite(flat)) == flat.size
 
 
 def _frozen(field: str, array: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:

@@ -139,7 +139,10 @@ def test_all_finite_agrees_with_isfinite_on_every_kind_of_value():
     from tloc_core.checks import all_finite
 
     rng = np.random.default_rng(3)
-    specials = [0.0, -0.0, 5e-324, -1e308, 1e308, np.nan, np.inf, -np.inf]
+    # NaNs of every sign and payload, and the finite values whose top byte is an inf's or a NaN's (from 2**1009 up)
+    nans = np.array([0x7FF8000000000000, 0xFFF8000000000000, 0x7FF0000000000001, 0xFFFFFFFFFFFFFFFF], np.uint64).view(np.float64)
+    specials = [0.0, -0.0, 5e-324, -1e308, 1e308, np.nan, np.inf, -np.inf, *nans, 2.0**1009, -(2.0**1009),
+                np.nextafter(2.0**1009, 0.0), np.finfo(np.float64).max, -np.finfo(np.float64).max]
     for n in (1, 3, 12, 18, 64, 65, 200):
         for _ in range(50):
             a = rng.normal(size=n) * 10.0 ** rng.integers(-300, 300, size=n)
@@ -147,3 +150,8 @@ def test_all_finite_agrees_with_isfinite_on_every_kind_of_value():
             expected = bool(np.isfinite(a).all())
             assert all_finite(a) == expected
             assert bool(_all_finite(a)) == expected
+    with_inf = np.array([[1.0, np.inf], [2.0, 3.0]])
+    others = [with_inf, with_inf[:, 0], with_inf.T, np.array([1.0, np.inf], np.float32), np.array([1.0, 2.0], ">f8"),
+              np.array([1.0, np.nan], ">f8"), np.arange(3), np.zeros(0)]  # 2-D, strided, other dtypes and byte orders, empty
+    for a in others:
+        assert all_finite(a) == bool(np.isfinite(a).all()), a

@@ -2,15 +2,32 @@
 
 from __future__ import annotations
 
+import sys
+
 import numpy as np
 
 __all__ = ["all_finite", "check_state"]
 
 
 def all_finite(a: np.ndarray) -> bool:
-    """Whether every value of ``a`` is finite: ``np.isfinite(a).all()`` at half the cost (``all``
-    is a Python wrapper; count_nonzero is not), for the checks that run every 1 ms tick."""
+    """Whether every value of ``a`` is finite, for the checks that run every 1 ms tick.
+
+    A float64 is inf or NaN only if its top byte (the sign and the exponent's top seven bits) is
+    0x7F or 0xFF, which a finite one has only from 2**1009 up. So the top bytes (every eighth,
+    little-endian) clear almost every array without numpy's ufunc machinery: in the running stack,
+    where each tick starts with cold caches, ``np.isfinite`` costs ten times its warm ~1 µs. The
+    rare array they do not clear, and any other dtype, ``np.isfinite`` decides (with
+    ``count_nonzero``: ``all`` is a Python wrapper).
+    """
+    if a.dtype is _FLOAT64 and _LITTLE_ENDIAN:
+        top = a.tobytes()[7::8]
+        if top.translate(None, b"\xff\x7f") == top:  # no byte deleted: no top byte 0x7F or 0xFF
+            return True
     return np.count_nonzero(np.isfinite(a)) == a.size
+
+
+_FLOAT64 = np.dtype(np.float64)  # the native one, which numpy's float64 arrays carry: compared by identity
+_LITTLE_ENDIAN = sys.byteorder == "little"
 
 
 def check_state(x: np.ndarray, name: str = "x") -> np.ndarray:
