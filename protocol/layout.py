@@ -110,6 +110,9 @@ def _float_array(field: str, value: object) -> np.ndarray:
         raise ProtocolError(f"{field}: expected an array of floats, got {type(value).__name__}") from error
 
 
+_FLOAT64: Final = np.dtype(np.float64)
+"""The native float64 dtype, which every float64 array numpy makes carries (checked by identity: a dtype's ==
+costs more than the rest of a check)."""
 
 
 def _frozen(field: str, array: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
@@ -445,6 +448,38 @@ class _Layout:
                                  if name not in floats)
         self.shapes: Callable[[dict[str, Any], bool], Mapping[str, Expected]] = getattr(cls, "_shapes", _no_shapes)
         self.rules: Callable[[dict[str, Any]], None] = getattr(cls, "_rules", _no_rules)
+        # What as_given() takes as it comes: only a flat message's (plain ints and fixed arrays, no rules)
+        plain = all(type(kind) is Integer and not kind.optional for _, _, kind in self.others)
+        self.plain_ints = tuple((name, kind.low, kind.high) for name, _, kind in self.others) if plain else None
+        self.flat = plain and not self.variable and not self.derived and self.rules is _no_rules
+        self.arguments = frozenset(self.kinds)
+
+    def as_given(self, fields: Mapping[str, Any]) -> dict[str, Any] | None:
+        """The normalised fields of a flat message (ints and fixed arrays only), if ``fields`` holds every
+        one already in the form :meth:`checked` leaves it: each int an ``int`` in its range, each array a
+        float64 ndarray of its shape. Else None: the constructor converts, or says what is wrong.
+
+        The same checks as on construction, without the conversions: the arrays are copied into one
+        read-only buffer and checked finite (a NaN raises the constructor's ProtocolError). A node's
+        own State and Command, every 1 ms tick, come in that form.
+        """
+        if not self.flat or fields.keys() != self.arguments:
+            return None
+        for name, low, high in self.plain_ints:
+            value = fields[name]
+            if type(value) is not int or not low <= value <= high:
+                return None
+        parts = []
+        for name, shape, _ in self.fixed:
+            part = fields[name]
+            if type(part) is not np.ndarray or part.dtype is not _FLOAT64 or part.shape != shape:
+                return None
+            parts.append(part if len(shape) == 1 else part.reshape(-1))
+        values = dict(fields)
+        if parts:
+            values.update(zip(self.fixed_names, self._views(np.concatenate(parts) if len(parts) > 1 else parts[0].copy()),
+                              strict=True))
+        return values
 
     def checked(self, instance: object) -> dict[str, Any]:
         """The normalised fields (but the header) of a dataclass being constructed."""
@@ -482,7 +517,7 @@ class _Layout:
         if not _all_finite(flat):
             for (name, shape, _), (start, stop, _) in zip(self.fixed, self.fixed_slices, strict=True):
                 _frozen(f"{self.owner}.{name}", flat[start:stop].reshape(shape), shape)  # raises at the first bad one
-        flat.flags.writeable = False
+        flat.setflags(write=False)  # a third cheaper than through flat.flags
         if len(self.fixed_slices) == 1 and self.fixed_slices[0][2] is None:
             return [flat]
         return [flat[start:stop] if shape is None else flat[start:stop].reshape(shape) for start, stop, shape in self.fixed_slices]

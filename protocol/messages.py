@@ -123,12 +123,17 @@ def _packed_doubles(number: int, values: np.ndarray) -> bytes:
 
 def _varint(value: int) -> bytes:
     """Protobuf's base-128 varint of a non-negative integer: 7 bits per byte, low first, high bit = more."""
+    if value < 0x80:
+        return _ONE_BYTE[value]  # most of them: lengths, small ids and counts
     out = bytearray()
     while value > 0x7F:
         out.append(value & 0x7F | 0x80)
         value >>= 7
     out.append(value)
     return bytes(out)
+
+
+_ONE_BYTE: Final = tuple(bytes([value]) for value in range(0x80))
 
 
 class _Canonical:
@@ -149,11 +154,11 @@ class _Canonical:
 
     def __init__(self, layout: _Layout, message_type: int) -> None:
         self.layout = layout
-        # In field-number order: an array's (tag byte, name, kind, its length prefix, its size in bytes),
-        # an int's (tag byte, name, kind, b"", 0)
+        # In field-number order: an array's (its tag and length prefix, name, 0, 0, its size in bytes),
+        # an int's (its tag, name, its range, 0): one tuple shape, so that one loop reads both
         self.steps = tuple(
-            (layout.numbers[name] << 3 | 2, name, kind, _varint(8 * math.prod(kind.shape)), 8 * math.prod(kind.shape))
-            if isinstance(kind, Floats) else (layout.numbers[name] << 3, name, kind, b"", 0)
+            (bytes([layout.numbers[name] << 3 | 2]) + _varint(8 * math.prod(kind.shape)), name, 0, 0, 8 * math.prod(kind.shape))
+            if isinstance(kind, Floats) else (layout.numbers[name] << 3, name, kind.low, kind.high, 0)
             for name, kind in layout.written
         )
         self.type = message_type
@@ -169,17 +174,17 @@ class _Canonical:
         return ints and arrays and small and not layout.derived and sys.byteorder == "little"
 
     def encode(self, instance: Any) -> bytes:
+        fields = instance.__dict__  # where the dataclass keeps them: one dict lookup each instead of getattr
         out = bytearray()
-        for tag, name, _, length, _ in self.steps:
-            value = getattr(instance, name)
-            if length:
-                out.append(tag)
-                out += length
-                out += value.tobytes()  # C order, native = little-endian (fits() is checked only there)
+        for prefix, name, _, _, size in self.steps:
+            value = fields[name]
+            if size:
+                out += prefix
+                out += value.data  # C order (every instance's arrays are contiguous), native = little-endian (fits())
             elif value:
-                out.append(tag)
+                out.append(prefix)
                 out += _varint(value)
-        header = instance.header
+        header = fields["header"]
         body = self.header_start + (b"\x18" + _varint(header.sequence) if header.sequence else b"") + \
             _header_names(header.robot, header.publisher, header.run_id)
         out.append(_HEADER_TAG)
@@ -198,24 +203,24 @@ class _Canonical:
         values: dict[str, Any] = {}
         spans = []
         pos = 0
-        for tag, name, kind, length, size in self.steps:
+        for prefix, name, low, high, size in self.steps:
             if size:
-                start = pos + 1 + len(length)
-                if data[pos] != tag or data[pos + 1:start] != length:
+                if not data.startswith(prefix, pos):  # a truncated payload fails here or at the next data[pos]
                     return None
-                pos = start + size
-                spans.append(data[start:pos])
+                pos += len(prefix)
+                spans.append(data[pos:pos + size])
+                pos += size
                 continue
             value = 0
-            if data[pos] == tag:
+            if data[pos] == prefix:
                 value, pos = _varint_at(data, pos + 1)
-            if not kind.low <= value <= kind.high:
+            if not low <= value <= high:
                 return None
             values[name] = value
         if data[pos] != _HEADER_TAG:
             return None
         size, pos = _varint_at(data, pos + 1)
-        if pos + size != len(data) or data[pos:pos + len(self.header_start)] != self.header_start:
+        if pos + size != len(data) or not data.startswith(self.header_start, pos):
             return None
         pos += len(self.header_start)
         sequence = 0
@@ -228,7 +233,8 @@ class _Canonical:
             if len(_HEADER_ENDS) < 256:  # bounded, as the valid names
                 _HEADER_ENDS[end] = known
         robot, publisher, run_id = known
-        flat = np.frombuffer(b"".join(spans), np.float64).copy()  # a copy: aligned, and not a view of the payload
+        # The joined spans are a new bytes object: its doubles are aligned, read-only and not the payload's memory.
+        flat = np.frombuffer(b"".join(spans), np.float64)
         values.update(zip(self.layout.fixed_names, self.layout._views(flat), strict=True))
         header = _decoded(Header, robot=robot, publisher=publisher, sequence=sequence, run_id=run_id)
         return _decoded(cls, header=header, **values)
@@ -326,6 +332,15 @@ class Header:
     sequence: int  # per publisher, +1 per message, so gaps reveal loss
     run_id: int = 0  # the run (launch draws one per run); 0 = no run, for tools only
 
+    @classmethod
+    def fast(cls, robot: str, publisher: str, sequence: int, run_id: int = 0) -> Header:
+        """``Header(...)``, sooner for names already validated once (every message of a node carries the
+        same two) and plain ints in range; anything else goes through the constructor's checks."""
+        if type(robot) is str and type(publisher) is str and robot in _VALID_NAMES and publisher in _VALID_NAMES \
+                and type(sequence) is int and type(run_id) is int and 0 <= sequence <= UINT64_MAX and 0 <= run_id <= UINT64_MAX:
+            return _decoded(cls, robot=robot, publisher=publisher, sequence=sequence, run_id=run_id)
+        return cls(robot=robot, publisher=publisher, sequence=sequence, run_id=run_id)
+
     def __post_init__(self) -> None:
         validate_name(self.robot, "Header.robot")
         validate_name(self.publisher, "Header.publisher")
@@ -355,6 +370,16 @@ class Message(abc.ABC):
         if not isinstance(self.header, Header):
             raise ProtocolError(f"{type(self).__name__}.header: expected a Header, got {type(self.header).__name__}")
         self.__dict__.update(self._LAYOUT.checked(self))  # one update: fields are frozen, and a State comes every 1 ms
+
+    @classmethod
+    def fast(cls, header: Header, **fields: Any) -> Self:
+        """``cls(header=header, **fields)``, sooner when the message is flat (State, Command, Clock, Throw) and
+        ``fields`` gives every field in the form the constructor leaves it (plain ints in range, float64
+        arrays of the right shape): the same message, or the same ProtocolError for a NaN. Anything
+        else goes through the constructor, which converts or says what is wrong (see _Layout.as_given)."""
+        if type(header) is Header and (values := cls._LAYOUT.as_given(fields)) is not None:
+            return _decoded(cls, header=header, **values)
+        return cls(header=header, **fields)
 
     def encode(self) -> bytes:
         """Serialize to protobuf bytes; deterministic (map keys sorted)."""

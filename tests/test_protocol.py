@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import inspect
 import math
+import re
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -856,6 +857,78 @@ def test_fast_codec_round_trips_random_messages_as_protobuf_does(cls: type[Messa
         assert _same_as_protobuf(cls, data)[1][0] == message
         fast_decodes += cls._CANONICAL.decode(cls, data) is not None
     assert fast_decodes > 100  # the fast path does read canonical payloads (only 10-byte varints are left to protobuf)
+
+
+def _fields(message: Message) -> dict[str, Any]:
+    return {f.name: getattr(message, f.name) for f in dataclasses.fields(message) if f.name != "header"}
+
+
+def _built(build: Callable[..., Message], *args: Any, **fields: Any) -> tuple[str, Any]:
+    """What ``build(*args, **fields)`` gives: the message (equal, the same bytes, read-only arrays) or its error."""
+    try:
+        message = build(*args, **fields)
+    except ProtocolError as error:
+        return "error", str(error)
+    arrays = [value for value in _fields(message).values() if isinstance(value, np.ndarray)]
+    assert not any(a.flags.writeable for a in arrays)
+    return "message", (message, message.header, message.encode(), [a.tobytes() for a in arrays], [a.shape for a in arrays])
+
+
+@pytest.mark.parametrize("cls", FLAT)
+def test_fast_constructor_builds_the_constructors_message(cls: type[Message]) -> None:
+    """``fast`` on a node's own numbers (plain ints, float64 arrays) gives what the constructor gives, bit for
+    bit, in copies; on anything else (lists, other dtypes, numpy ints, a wrong shape, a field left to its
+    default, a NaN, a bad range) the constructor's message or its error."""
+    rng = np.random.default_rng(5)
+    as_given = 0
+    for _ in range(300):
+        message = _random_flat(cls, rng)
+        fields = {name: value.copy() if isinstance(value, np.ndarray) else value for name, value in _fields(message).items()}
+        arrays = [name for name, value in fields.items() if isinstance(value, np.ndarray)]
+        ints = [name for name, value in fields.items() if type(value) is int]
+        change = rng.integers(9) if arrays else rng.choice([0, 5, 6, 8])
+        name = str(rng.choice(arrays if 1 <= change <= 4 or change == 7 else ints))
+        if change == 1:
+            fields[name] = fields[name].tolist()
+        elif change == 2:
+            fields[name] = fields[name].astype(">f8")  # float64, but not the native dtype
+        elif change == 3:
+            fields[name] = np.append(fields[name], 1.0)
+        elif change == 4:
+            fields[name] = fields[name].copy()
+            fields[name][rng.integers(fields[name].size)] = rng.choice([np.nan, np.inf, -np.inf])
+        elif change == 5:
+            fields[name] = np.uint64(fields[name])
+        elif change == 6:
+            fields[name] = -1 if rng.integers(2) else 2**64
+        elif change == 7:
+            fields[name] = fields[name][::-1]  # a view with negative strides
+        elif change == 8 and cls is State:
+            del fields["impacts"]  # to its default
+        as_given += change == 0
+        fast = _built(cls.fast, message.header, **fields)
+        assert fast == _built(cls, header=message.header, **fields), (change, name)
+        if fast[0] == "message":
+            for value in fields.values():
+                if isinstance(value, np.ndarray):
+                    value[...] = 7.0  # the message holds copies
+            assert _built(dataclasses.replace, fast[1][0]) == fast
+    assert as_given > 20
+
+
+def test_fast_header_is_the_constructors_header() -> None:
+    assert Header.fast(ROBOT, "plant", 5, 2**64 - 1) == Header(robot=ROBOT, publisher="plant", sequence=5, run_id=2**64 - 1)
+    assert Header.fast(ROBOT, "firmware", 0) == Header(robot=ROBOT, publisher="firmware", sequence=0)
+    for robot, publisher, sequence, run_id, error in [
+        (ROBOT, "a/b", 1, 0, "Header.publisher: 'a/b' contains '/'"),
+        ("", "plant", 1, 0, "Header.robot: expected a non-empty name"),
+        (ROBOT, "plant", -1, 0, "Header.sequence: expected 0 <= value"),
+        (ROBOT, "plant", 1, 2**64, "Header.run_id: expected 0 <= value"),
+        (ROBOT, "plant", 1.0, 0, "Header.sequence: expected an integer"),
+    ]:
+        with pytest.raises(ProtocolError, match=re.escape(error)):
+            Header.fast(robot, publisher, sequence, run_id)
+    assert Header.fast(ROBOT, "plant", np.uint64(3)).sequence.__class__ is int  # converted, as by the constructor
 
 
 def _varint(value: int) -> bytes:
