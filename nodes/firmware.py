@@ -138,8 +138,8 @@ def command(state: FirmwareState, s: msg.State) -> list[Output]:
     state.sim_time_ns = s.sim_time_ns
     out: list[Output] = [(
         "command",
-        msg.Command(header=state.header("command"), tick=s.tick, torque=u,
-                    gain_schedule_id=state.active.schedule_id if covered else 0),
+        msg.Command.fast(state.header("command"), tick=s.tick, torque=u,
+                         gain_schedule_id=state.active.schedule_id if covered else 0),
     )]
     if s.tick % 100 == 0:
         out.append(status(state))

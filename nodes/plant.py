@@ -164,8 +164,8 @@ def disturbance_torque(state: PlantState) -> np.ndarray | None:
 
 def state_message(state: PlantState) -> msg.State:
     p, v = bat_motion(state.robot, state.x)
-    return msg.State(header=state.header("state"), tick=state.tick, sim_time_ns=state.sim_time_ns,
-                     x=state.x, bat_position=p, bat_velocity=v, impacts=state.health.counters["impacts"])
+    return msg.State.fast(state.header("state"), tick=state.tick, sim_time_ns=state.sim_time_ns,
+                          x=state.x, bat_position=p, bat_velocity=v, impacts=state.health.counters["impacts"])
 
 
 def state_outputs(state: PlantState) -> list[Output]:

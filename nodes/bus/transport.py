@@ -366,7 +366,7 @@ class Transport(abc.ABC):
         """The next header for a message on ``topic``: sequence numbers count per publisher and topic."""
         n = self._sequence.get(topic, 0)
         self._sequence[topic] = n + 1
-        return Header(robot=self.robot, publisher=self.node, sequence=n, run_id=self.run_id)
+        return Header.fast(self.robot, self.node, n, self.run_id)
 
     def key(self, topic: str) -> str:
         return keys.status(self.robot, self.node) if topic == "status" else f"{keys.PREFIX}/{self.robot}/{topic}"
