@@ -32,7 +32,8 @@ _LITTLE_ENDIAN = sys.byteorder == "little"
 
 def check_state(x: np.ndarray, name: str = "x") -> np.ndarray:
     """x as a float array of shape (12,) = (q, q̇, θ, θ̇), all finite, or a ValueError."""
-    x = np.asarray(x, dtype=float)
+    if type(x) is not np.ndarray or x.dtype is not _FLOAT64:  # asarray would return such an x as it is, later
+        x = np.asarray(x, dtype=float)
     if x.shape != (12,):
         raise ValueError(f"{name}: expected shape (12,) = (q, q̇, θ, θ̇), got {x.shape}")
     if not all_finite(x):
