@@ -14,12 +14,12 @@ def all_finite(a: np.ndarray) -> bool:
 
     A float64 is inf or NaN only if its top byte (the sign and the exponent's top seven bits) is
     0x7F or 0xFF, which a finite one has only from 2**1009 up. So the top bytes (every eighth,
-    little-endian) clear almost every array without numpy's ufunc machinery: in the running stack,
-    where each tick starts with cold caches, ``np.isfinite`` costs ten times its warm ~1 µs. The
-    rare array they do not clear, and any other dtype, ``np.isfinite`` decides (with
-    ``count_nonzero``: ``all`` is a Python wrapper).
+    little-endian) clear almost every small array without numpy's ufunc machinery: in the running
+    stack, where each tick starts with cold caches, ``np.isfinite`` costs ten times its warm ~1 µs.
+    Larger arrays (a gain schedule's), the rare small one they do not clear, and any other dtype,
+    ``np.isfinite`` decides (with ``count_nonzero``: ``all`` is a Python wrapper).
     """
-    if a.dtype is _FLOAT64 and _LITTLE_ENDIAN:
+    if a.size <= _BYTE_CHECK_MAX and a.dtype is _FLOAT64 and _LITTLE_ENDIAN:
         top = a.tobytes()[7::8]
         if top.translate(None, b"\xff\x7f") == top:  # no byte deleted: no top byte 0x7F or 0xFF
             return True
@@ -28,6 +28,7 @@ def all_finite(a: np.ndarray) -> bool:
 
 _FLOAT64 = np.dtype(np.float64)  # the native one, which numpy's float64 arrays carry: compared by identity
 _LITTLE_ENDIAN = sys.byteorder == "little"
+_BYTE_CHECK_MAX = 64  # values: the 1 kHz messages' arrays have 3-18; past a few hundred numpy is faster warm
 
 
 def check_state(x: np.ndarray, name: str = "x") -> np.ndarray:
