@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numba import njit
@@ -56,10 +56,17 @@ class Plant:
     model: Model
     friction: Friction | None = None
     substeps: int = DEFAULT_SUBSTEPS
+    _friction: np.ndarray = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         if int(self.substeps) < 1:
             raise ValueError(f"Plant.substeps: expected >= 1, got {self.substeps}")
+        f = self.friction
+        # Built once: the plant steps every 1 ms tick, where each numpy call counts (docs/performance.md).
+        # Writable, as the kernels are compiled for; they only read it.
+        friction = np.array([0.0, 0.0, 0.0, 1.0, 1.0]) if f is None else \
+            np.array([1.0, f.static_nm, f.coulomb_nm, f.stribeck_velocity_radps, f.smoothing_velocity_radps])
+        object.__setattr__(self, "_friction", friction)
 
     @classmethod
     def from_robot(cls, robot: Robot, *, friction: Friction | None = None, substeps: int | None = None) -> Plant:
@@ -69,11 +76,8 @@ class Plant:
         return cls(model=Model.from_robot(robot), friction=friction, substeps=substeps)
 
     def _friction_array(self) -> np.ndarray:
-        """(enabled, F_s, F_c, v_s, ε) for the kernel."""
-        f = self.friction
-        if f is None:
-            return np.array([0.0, 0.0, 0.0, 1.0, 1.0])
-        return np.array([1.0, f.static_nm, f.coulomb_nm, f.stribeck_velocity_radps, f.smoothing_velocity_radps])
+        """(enabled, F_s, F_c, v_s, ε) for the kernel, (5,)."""
+        return self._friction
 
 
 def perturbed_robot(robot: Robot, *, B_scale: np.ndarray, K_scale: np.ndarray, D: np.ndarray) -> Robot:
@@ -150,19 +154,21 @@ def _vector(value: object, size: int, name: str) -> np.ndarray:
     return a
 
 
+_NO_TORQUE = np.zeros(3)  # τ_dist = None: read, never written, by the kernels
+
+
 def _check_step_inputs(x: np.ndarray, u: np.ndarray, tau_dist: np.ndarray | None, dt: float):
     """Validated (x (12,), u (3,), τ_dist (3,)) as writable float64 copies, or a ValueError saying what came.
 
-    This runs every 1 ms tick in the plant node, so the finiteness of all
-    three is checked in one pass (a NumPy call costs ~1 µs here) and the
-    offending input is named only once one is found.
+    This runs every 1 ms tick in the plant node, where a numpy call costs
+    about ten times its warm ~1 µs: no disturbance is a shared zero array
+    (the kernels only read it), and all_finite clears small arrays without one.
     """
     inputs = (_vector(x, STATE_DIM, "x"), _vector(u, INPUT_DIM, "u"),
-              np.zeros(3) if tau_dist is None else _vector(tau_dist, 3, "tau_dist"))
-    if not all_finite(np.concatenate(inputs)):
-        for value, name in zip(inputs, ("x", "u", "tau_dist"), strict=True):
-            if not all_finite(value):
-                raise ValueError(f"{name}: expected finite values, got {value.tolist()}")
+              _NO_TORQUE if tau_dist is None else _vector(tau_dist, 3, "tau_dist"))
+    for value, name in zip(inputs, ("x", "u", "tau_dist"), strict=True):
+        if not all_finite(value):
+            raise ValueError(f"{name}: expected finite values, got {value.tolist()}")
     if not (math.isfinite(dt) and dt > 0.0):
         raise ValueError(f"dt: expected a positive finite step [s], got {dt!r}")
     return inputs
