@@ -151,7 +151,7 @@ class OptimiserSettings:
     forecast: Literal["nonlinear", "linear"] = "nonlinear"
     # One RK4 step per 1 ms puts x*_n within 1e-6 rad of the model's exact motion, where the linearisation
     # error and the plant's own departure from the nominal model (mrad) dwarf it; the predictions are
-    # compared with measured states, so they integrate finer (see docs/performance.md).
+    # compared with measured states, so they integrate finer (docs/model-and-verification.md, the nonlinear forecast).
     rollout_substeps: int = 1
     prediction_substeps: int = 2
     iterations_per_update: int = 1

@@ -158,7 +158,8 @@ _NO_TORQUE = np.zeros(3)  # τ_dist = None: read, never written, by the kernels
 
 
 def _check_step_inputs(x: np.ndarray, u: np.ndarray, tau_dist: np.ndarray | None, dt: float):
-    """Validated (x (12,), u (3,), τ_dist (3,)) as writable float64 copies, or a ValueError saying what came.
+    """Validated (x (12,), u (3,), τ_dist (3,)) as writable float64 copies (τ_dist None: the shared zero array,
+    which callers only read), or a ValueError saying what came.
 
     This runs every 1 ms tick in the plant node, where a numpy call costs
     about ten times its warm ~1 µs: no disturbance is a shared zero array
