@@ -29,6 +29,7 @@ import numpy as np
 from google.protobuf.descriptor import Descriptor, FieldDescriptor
 
 from tloc_core.checks import all_finite as _all_finite
+from tloc_core.checks import is_float64
 
 UINT32_MAX: Final = 2**32 - 1
 UINT64_MAX: Final = 2**64 - 1
@@ -108,11 +109,6 @@ def _float_array(field: str, value: object) -> np.ndarray:
         return np.array(value, dtype=np.float64)
     except (TypeError, ValueError) as error:
         raise ProtocolError(f"{field}: expected an array of floats, got {type(value).__name__}") from error
-
-
-_FLOAT64: Final = np.dtype(np.float64)
-"""The native float64 dtype, which every float64 array numpy makes carries (checked by identity: a dtype's ==
-costs more than the rest of a check)."""
 
 
 def _frozen(field: str, array: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
@@ -472,7 +468,7 @@ class _Layout:
         parts = []
         for name, shape, _ in self.fixed:
             part = fields[name]
-            if type(part) is not np.ndarray or part.dtype is not _FLOAT64 or part.shape != shape:
+            if type(part) is not np.ndarray or not is_float64(part) or part.shape != shape:
                 return None
             parts.append(part if len(shape) == 1 else part.reshape(-1))
         values = dict(fields)

@@ -1,5 +1,7 @@
 """The plant's fixed-step integration against a much finer adaptive one, and its extras."""
 
+import pickle
+
 import numpy as np
 import pytest
 from conftest import random_state
@@ -134,6 +136,28 @@ def test_read_only_inputs_need_no_second_compilation(model):
     assert [len(k.signatures) for k in kernels] == before
 
 
+def test_arrays_of_compiled_kernels_take_the_1ms_fast_paths(robot):
+    """numba's cached kernels hand out arrays whose dtype is an unpickled copy of float64, equal to numpy's
+    but not the same object (the plant's x every tick): the 1 ms checks and State.fast treat them as float64
+    (by identity alone they fell back to a copy and to the constructor, ~10 µs of a warm plant tick);
+    another byte order is still converted."""
+    from protocol.messages import State
+    from tloc_core.checks import check_state
+
+    unpickled = pickle.loads(pickle.dumps(np.dtype(np.float64)))
+    assert unpickled is not np.dtype(np.float64)
+    x = np.zeros(12, unpickled)
+    x[:] = np.linspace(-1.0, 1.0, 12)
+    assert x.dtype is unpickled and check_state(x) is x
+    stepped = plant_step(Plant.from_robot(robot), x, np.ones(3), None, 1e-3)
+    assert check_state(stepped) is stepped
+    fields = {"tick": 1, "sim_time_ns": 1_000_000, "x": x, "bat_position": np.zeros(3, unpickled),
+              "bat_velocity": np.ones(3, unpickled), "impacts": 0}
+    assert State._LAYOUT.as_given(fields) is not None
+    swapped = x.astype(">f8")
+    assert check_state(swapped) is not swapped and State._LAYOUT.as_given(fields | {"x": swapped}) is None
+
+
 def test_all_finite_agrees_with_isfinite_on_every_kind_of_value():
     from protocol.layout import _all_finite
     from tloc_core.checks import all_finite
@@ -152,6 +176,7 @@ def test_all_finite_agrees_with_isfinite_on_every_kind_of_value():
             assert bool(_all_finite(a)) == expected
     with_inf = np.array([[1.0, np.inf], [2.0, 3.0]])
     others = [with_inf, with_inf[:, 0], with_inf.T, np.array([1.0, np.inf], np.float32), np.array([1.0, 2.0], ">f8"),
-              np.array([1.0, np.nan], ">f8"), np.arange(3), np.zeros(0)]  # 2-D, strided, other dtypes and byte orders, empty
+              np.array([1.0, np.nan], ">f8"), np.arange(3), np.zeros(0),
+              np.array([1.0, np.nan], pickle.loads(pickle.dumps(np.dtype(np.float64))))]  # 2-D, strided, other dtypes and byte orders, empty
     for a in others:
         assert all_finite(a) == bool(np.isfinite(a).all()), a
