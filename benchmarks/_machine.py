@@ -62,3 +62,32 @@ def python_speed_ms(cpu: int, adds: int = 300_000) -> float:
         return sorted(timings[1:])[2]
     finally:
         os.sched_setaffinity(0, before)
+
+
+def host_gaps(cpu: int, seconds: float, *, over_us: float = 500.0) -> dict[str, object]:
+    """The gaps over ``over_us`` [µs] a loop reading the clock, pinned alone to ``cpu``, saw in ``seconds``.
+
+    The loop only reads the clock, so a gap between two reads is time the CPU spent elsewhere: the
+    hypervisor's steal at a resolution /proc/stat's 10 ms cannot show, or the kernel's own work. A
+    realtime tick's command has ~0.6 ms of slack, so a gap that long in its chain misses the tick
+    whatever the code does: run where the tick processes run, for as long as they ticked, the count
+    is the host's share to hold the missed ticks against. Returns the count over ``over_us``, the
+    count over 1 ms, and the ten largest gaps [µs].
+    """
+    import time
+
+    before = os.sched_getaffinity(0)
+    os.sched_setaffinity(0, {cpu})
+    try:
+        gaps = []
+        threshold, now = int(over_us * 1e3), time.perf_counter_ns()
+        end = now + int(seconds * 1e9)
+        while now < end:
+            read = time.perf_counter_ns()
+            if read - now > threshold:
+                gaps.append((read - now) // 1000)
+            now = read
+    finally:
+        os.sched_setaffinity(0, before)
+    return {"cpu": cpu, "seconds": seconds, f"over_{over_us:.0f}us": len(gaps), "over_1ms": sum(g > 1000 for g in gaps),
+            "largest_us": sorted(gaps)[-10:][::-1]}

@@ -24,7 +24,11 @@ in the same run, for the ratio.
 
 On a shared host the figures move with the neighbours: it prints, per run,
 the time the hypervisor took each CPU away ("steal" in /proc/stat, 10 ms
-steps), and a fixed pure-Python loop per CPU at the start and the end.
+steps), and a fixed pure-Python loop per CPU at the start and the end. After
+the realtime runs a loop that only reads the clock runs alone on the tick CPU
+for as long as they ticked and counts the gaps over 0.5 ms it saw: time the
+host took that steal cannot resolve, and a tick whose chain meets such a gap
+is missed whatever the code does — the host's share beside the missed ticks.
 """
 
 from __future__ import annotations
@@ -50,7 +54,7 @@ from nodes import ZENOH_RUNTIME  # noqa: E402
 from nodes.bus import trace  # noqa: E402
 from nodes.run.supervise import free_port  # noqa: E402
 
-from _machine import machine, python_speed_ms, steal_ms  # noqa: E402
+from _machine import host_gaps, machine, python_speed_ms, steal_ms  # noqa: E402
 
 
 def launch(scenario: str, mode: str, tmp: Path, extra: list[str] = (), env: dict[str, str] | None = None) -> dict:
@@ -208,6 +212,10 @@ def main(argv: list[str] | None = None) -> int:
               f"max {lateness['max']} µs (worst run); missed ticks {missed} of {ticks} "
               f"({_listed([c['missed_ticks'] for c in counters], '{}')}); worst position error {worst * 1e3:.2f} mm; "
               f"stolen by the host per run: {_stolen(results)}")
+        gaps = host_gaps(cpus[-1], ticks * 1e-3)  # where launch runs plant and firmware, as long as they ticked
+        print(f"  the host's share: a loop reading the clock alone on cpu{gaps['cpu']} for as long ({gaps['seconds']:.1f} s) "
+              f"saw {gaps['over_500us']} gaps over 0.5 ms ({gaps['over_1ms']} over 1 ms; largest "
+              f"{_listed(gaps['largest_us'][:5], '{}')} µs)")
         speed_after = speeds(cpus)
         print(f"pure-Python loop again at the end (ms): {_per_cpu(speed_after)}")
     if args.json:
@@ -217,7 +225,7 @@ def main(argv: list[str] | None = None) -> int:
             "cpu_per_tick_us": tick_cpu, "trace": hops,
             "realtime_lateness_us": lateness, "missed_ticks": missed, "realtime_ticks": ticks,
             "zenoh_round_trip_us": rtt, "machine": info,
-            "realtime_missed_per_run": [c["missed_ticks"] for c in counters],
+            "realtime_missed_per_run": [c["missed_ticks"] for c in counters], "host_gaps": gaps,
             "steal_ms": {"lockstep": lockstep_steal, "realtime": [r["steal_ms"] for r in results]},
             "python_loop_ms": {"start": speed_before, "end": speed_after},
         }, indent=2))

@@ -2,6 +2,7 @@
 
 import importlib.util
 import json
+import os
 import subprocess
 import sys
 
@@ -66,6 +67,32 @@ def test_tiny_run_writes_json(script, tmp_path):
         assert set(data["realtime_lateness_us"]) == {"p50", "p99", "max"}
         assert len(data["steal_ms"]["lockstep"]) == len(data["steal_ms"]["realtime"]) == 1
         assert all(v > 0 for v in data["python_loop_ms"]["start"].values())
+        gaps = data["host_gaps"]
+        assert gaps["seconds"] == pytest.approx(data["realtime_ticks"] * 1e-3) and gaps["over_1ms"] <= gaps["over_500us"]
+        assert len(gaps["largest_us"]) == min(10, gaps["over_500us"]) and all(g > 500 for g in gaps["largest_us"])
+
+
+def test_host_gaps_sees_the_time_its_cpu_spent_elsewhere():
+    """A thread that holds the interpreter for ~20 ms three times takes the probe's CPU away as the host
+    would: the probe counts each such stretch as a gap over 1 ms (and at most a few others)."""
+    import threading
+    import time
+
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    from _machine import host_gaps
+
+    def hold() -> None:
+        for _ in range(3):
+            time.sleep(0.1)
+            end = time.perf_counter() + 0.02
+            while time.perf_counter() < end:  # pure Python: the probe gets the interpreter back only at a switch
+                pass
+
+    holder = threading.Thread(target=hold)
+    holder.start()
+    gaps = host_gaps(min(os.sched_getaffinity(0)), 0.5)
+    holder.join()
+    assert gaps["over_1ms"] >= 3 and gaps["largest_us"][0] > 1000
 
 
 @pytest.mark.timeout(600)
