@@ -175,8 +175,9 @@ def test_all_finite_agrees_with_isfinite_on_every_kind_of_value():
             assert all_finite(a) == expected
             assert bool(_all_finite(a)) == expected
     with_inf = np.array([[1.0, np.inf], [2.0, 3.0]])
+    unpickled = pickle.loads(pickle.dumps(np.dtype(np.float64)))  # float64 as numba's cached kernels return it
     others = [with_inf, with_inf[:, 0], with_inf.T, np.array([1.0, np.inf], np.float32), np.array([1.0, 2.0], ">f8"),
               np.array([1.0, np.nan], ">f8"), np.arange(3), np.zeros(0),
-              np.array([1.0, np.nan], pickle.loads(pickle.dumps(np.dtype(np.float64))))]  # 2-D, strided, other dtypes and byte orders, empty
+              np.array([1.0, np.nan], unpickled)]  # 2-D, strided, other dtypes and byte orders, empty, float64 unpickled
     for a in others:
         assert all_finite(a) == bool(np.isfinite(a).all()), a
