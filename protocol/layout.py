@@ -534,8 +534,12 @@ class _Layout:
             raise ProtocolError(f"{where}: expected {what} {why}, got None")
         return _frozen(where, array, shape)
 
-    def read(self, message: Any) -> dict[str, Any]:
-        """The checked fields (but the header) of a parsed protobuf message, derived ones dropped."""
+    def read(self, message: Any, arrays: Mapping[str, np.ndarray] | None = None) -> dict[str, Any]:
+        """The checked fields (but the header) of a parsed protobuf message, derived ones dropped.
+
+        ``arrays``: the variable arrays as flat float64 arrays, where the caller took them from the payload
+        itself (protobuf then parsed the rest); checked as the protobuf message's would be.
+        """
         values = {name: kind.read(where, message, name) for name, where, kind in self.read_others}
         if self.fixed:
             fields = self._get_fixed(message)
@@ -549,8 +553,8 @@ class _Layout:
             values.update(zip(self.fixed_names, self._views(np.array(flat, dtype=np.float64)), strict=True))
         if self.variable:
             for name, kind in self.variable:
-                got = getattr(message, name)
-                values[name] = None if kind.optional and not got else got
+                got = getattr(message, name) if arrays is None else arrays[name]
+                values[name] = None if kind.optional and not len(got) else got
             expected = self.shapes(values, True)
             for name, kind in self.variable:
                 values[name] = self._unpacked(kind, name, values[name], *expected[name])
