@@ -301,6 +301,140 @@ def _varint_at(data: bytes, pos: int) -> tuple[int, int]:
     return value | byte << shift, end + 1
 
 
+# ------------------------------------------------- arrays taken from the payload
+
+
+class _ArraysByHand:
+    """Decoder of a message whose packed arrays are most of its payload (GainSchedule: 100-200 kB every 50 ms),
+    the counterpart of :meth:`Message._with_arrays_by_hand`.
+
+    Through protobuf the arrays pass through its repeated containers into
+    numpy: 65 µs warm at N = 300, ~190 µs in the firmware's 1 ms loop, on the
+    critical path of every update. ``decode`` walks the payload's top-level
+    fields (a tag, then the value skipped by its wire type's size) to find the
+    arrays, hands protobuf the payload without them (a few hundred bytes) and
+    copies each array from the payload into aligned memory of its own (a view
+    at an arbitrary byte offset is unaligned, and numpy may then take another
+    path through the firmware's products, with other rounding).
+
+    It does so only where it reads each array as protobuf would: the field
+    at most once (protobuf joins repeats), packed (length-delimited, a whole
+    number of doubles), and nothing before it that protobuf may read
+    otherwise (a tag longer than it needs or above 32 bits, a group, field
+    number 0, a varint over 10 bytes), nor a field past the end. Anything
+    else returns None and the protobuf path decides, as it does when the rest
+    does not parse (its error names the whole payload). Cutting whole fields
+    out leaves protobuf the same other fields, and the engine checks the
+    arrays as it checks protobuf's, so both paths give the same message or
+    the same error (tests compare them on payloads ours never write).
+    """
+
+    def __init__(self, layout: _Layout) -> None:
+        self.layout = layout
+        self.names = {layout.numbers[name]: name for name, kind in layout.written if isinstance(kind, Floats)}
+        self.steps = tuple(self._step(tag) for tag in range(0x80))  # of the one-byte tags
+
+    @staticmethod
+    def fits(layout: _Layout) -> bool:
+        """Whether every array is variable: the engine takes those as they come, fixed ones only from protobuf
+        (it joins them into one buffer)."""
+        return all(kind.variable for _, kind in layout.written if isinstance(kind, Floats))
+
+    def decode(self, cls: type[Message], data: bytes) -> Any | None:
+        """The message, or its ProtocolError, if ``data``'s arrays can be taken from it; else None."""
+        try:
+            spans = self._spans(data)
+        except (IndexError, _NotCanonical):  # truncated, or left to protobuf
+            return None
+        arrays, pieces, pos = dict.fromkeys(self.names.values(), _NO_VALUES), [], 0
+        for name, (start, values, end) in spans.items():
+            pieces.append(data[pos:start])
+            arrays[name] = _owned_doubles(data, values, end)
+            pos = end
+        pieces.append(data[pos:])
+        message = cls._PB()
+        try:
+            message.ParseFromString(b"".join(pieces))
+        except DecodeError:
+            return None  # the protobuf path parses the whole payload and says why in its own words
+        return cls._read(message, arrays)
+
+    def _spans(self, data: bytes) -> dict[str, tuple[int, int, int]]:
+        """Per array field in ``data``, in order: where its tag starts, where its values start and end.
+
+        Raises _NotCanonical for a payload left to protobuf, IndexError for one truncated in a varint.
+        """
+        spans: dict[str, tuple[int, int, int]] = {}
+        steps, pos, size = self.steps, 0, len(data)
+        while pos < size:
+            start = pos
+            if (tag := data[pos]) < 0x80:
+                step, pos = steps[tag], pos + 1  # field numbers up to 15: every one of the .proto's
+            else:
+                tag, pos = _varint_at(data, pos)
+                if tag > UINT32_MAX or data[pos - 1] == 0:
+                    raise _NotCanonical  # a tag protobuf rejects or reads otherwise (not its shortest form)
+                step = self._step(tag)
+            if step == _VARINT:
+                pos = pos + 1 if data[pos] < 0x80 else _varint_end(data, pos)
+            elif step == _SIZED or type(step) is str:
+                length, pos = _varint_at(data, pos) if data[pos] >= 0x80 else (data[pos], pos + 1)
+                if type(step) is str:
+                    if length % 8 or step in spans:
+                        raise _NotCanonical  # a partial double, or repeats that protobuf joins
+                    spans[step] = start, pos, pos + length
+                pos += length
+            elif step is None:
+                raise _NotCanonical
+            else:
+                pos += step  # a fixed value
+        if pos != size:
+            raise _NotCanonical  # the last field runs past the end
+        return spans
+
+    def _step(self, tag: int) -> str | int | None:
+        """What follows the tag ``tag`` in a payload: an array's name (its packed values), _VARINT, _SIZED (a
+        length and as many bytes), the size of a fixed value, or None for what is left to protobuf: field
+        number 0, a group (wire types 3, 4) or no wire type (6, 7), an array's number with another wire type
+        (unpacked doubles)."""
+        number, wire_type = tag >> 3, tag & 7
+        name = self.names.get(number)
+        if number == 0 or (name is not None and wire_type != 2):
+            return None
+        return name or {0: _VARINT, 1: 8, 2: _SIZED, 5: 4}.get(wire_type)
+
+
+_VARINT: Final = 0
+"""A _step: a varint follows (wire type 0)."""
+_SIZED: Final = -1
+"""A _step: a length follows, and as many bytes (wire type 2)."""
+
+
+_NO_VALUES: Final = np.empty(0)
+"""An array field absent from the payload: no values, as protobuf reads it."""
+_NO_VALUES.setflags(write=False)
+
+
+def _owned_doubles(data: bytes, start: int, end: int) -> np.ndarray:
+    """The little-endian doubles of ``data[start:end]``, copied into a read-only native float64 array of their
+    own: aligned, and not a view of the payload."""
+    values = np.frombuffer(data, _LITTLE_DOUBLE, (end - start) // 8, start).astype(np.float64)
+    values.setflags(write=False)
+    return values
+
+
+_LITTLE_DOUBLE: Final = np.dtype("<f8")
+
+
+def _varint_end(data: bytes, pos: int) -> int:
+    """Where the varint at ``pos`` ends, whatever its value (a field's, skipped); one over 10 bytes is left to
+    protobuf, which rejects it."""
+    for end in range(pos, pos + 10):
+        if data[end] < 0x80:
+            return end + 1
+    raise _NotCanonical
+
+
 def _wire_layout(derived: Mapping[str, Kind] | None = None) -> Callable[[type], type]:
     """Class decorator (outside @dataclass): give the class its :class:`_Layout`; raise TypeError at import
     if its fields and kinds do not match its protobuf message ``cls._PB``."""
@@ -311,6 +445,7 @@ def _wire_layout(derived: Mapping[str, Kind] | None = None) -> Callable[[type], 
         if message_type is not None:
             check_header_field(cls._PB.DESCRIPTOR)
             cls._CANONICAL = _Canonical(layout, message_type) if _Canonical.fits(layout, message_type) else None  # type: ignore[attr-defined]
+            cls._BY_HAND = _ArraysByHand(layout) if cls._ARRAYS_BY_HAND and _ArraysByHand.fits(layout) else None  # type: ignore[attr-defined]
         return cls
 
     return apply
@@ -363,7 +498,8 @@ class Message(abc.ABC):
     _TYPE: ClassVar[int]  # tloc.v1.MessageType value written into the header
     _LAYOUT: ClassVar[_Layout]
     _CANONICAL: ClassVar[_Canonical | None]  # the fast codec of a flat message
-    _ARRAYS_BY_HAND: ClassVar[bool] = False  # encode writes the packed arrays from memory
+    _ARRAYS_BY_HAND: ClassVar[bool] = False  # encode writes the packed arrays from memory, decode takes them from the payload
+    _BY_HAND: ClassVar[_ArraysByHand | None]  # the decoder that takes them
     header: Header
 
     def __post_init__(self) -> None:
@@ -425,6 +561,8 @@ class Message(abc.ABC):
             data = bytes(data)  # protobuf < 6 parses only bytes
         if cls._CANONICAL is not None and (message := cls._CANONICAL.decode(cls, data)) is not None:
             return message
+        if cls._BY_HAND is not None and (message := cls._BY_HAND.decode(cls, data)) is not None:
+            return message
         return cls._parsed(data)
 
     @classmethod
@@ -438,8 +576,14 @@ class Message(abc.ABC):
                 f"{cls.__name__}: cannot parse {len(data)} bytes as {cls.protobuf_type()} "
                 f"(truncated or not protobuf): {error}"
             ) from error
+        return cls._read(message)
+
+    @classmethod
+    def _read(cls, message: Any, arrays: Mapping[str, np.ndarray] | None = None) -> Self:
+        """The message from a parsed protobuf ``message``, header first (later errors would mislead);
+        ``arrays``: its variable arrays, if taken from the payload by hand (:class:`_ArraysByHand`)."""
         header = _header_from_pb(cls, message)
-        return _decoded(cls, header=header, **cls._LAYOUT.read(message))
+        return _decoded(cls, header=header, **cls._LAYOUT.read(message, arrays))
 
     @classmethod
     def parse_ours(cls, data: bytes) -> Any | None:

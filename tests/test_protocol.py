@@ -1050,3 +1050,165 @@ def test_a_missing_gain_array_and_a_long_horizon_are_protocol_errors() -> None:
                                   publisher="x"))
     with pytest.raises(ProtocolError, match=r"^GainSchedule\.horizon: expected 0 <= value <= 3, got 3600001$"):
         GainSchedule.decode(raw.SerializeToString())
+
+
+# ------------------------------------------------- arrays taken from the payload
+
+BY_HAND = GainSchedule._BY_HAND
+
+
+def test_the_gain_schedule_alone_takes_its_arrays_from_the_payload() -> None:
+    """Every message that writes its arrays by hand reads them by hand; only variable arrays can be (fixed ones
+    the engine joins into one buffer from protobuf's fields)."""
+    from protocol.messages import _ArraysByHand
+
+    assert [cls for cls in protocol.MESSAGE_TYPES if cls._ARRAYS_BY_HAND] == [GainSchedule]
+    assert [cls for cls in protocol.MESSAGE_TYPES if cls._BY_HAND is not None] == [GainSchedule]
+    assert _ArraysByHand.fits(GainSchedule._LAYOUT) and _ArraysByHand.fits(BallEstimate._LAYOUT)
+    assert not _ArraysByHand.fits(Goal._LAYOUT) and not _ArraysByHand.fits(State._LAYOUT)
+
+
+def _random_schedule(rng: np.random.Generator, horizon: int) -> GainSchedule:
+    """A valid schedule: ints small or at their bounds (10-byte varints), the optional fields there or not."""
+    big = bool(rng.integers(2))
+    timing = OptimiserTiming(forecast_ms=0.0, linearise_ms=0.0, discretise_ms=0.0, dp_ms=0.0, total_ms=0.0) \
+        if rng.integers(2) else OptimiserTiming(**{name: float(rng.uniform(0, 50)) for name in
+                                                   ("forecast_ms", "linearise_ms", "discretise_ms", "dp_ms", "total_ms")})
+    return GainSchedule(
+        header=_header(int(rng.integers(2**62)) if big else 3, run_id=UINT64_MAX if big else 0),
+        id=UINT64_MAX if big else int(rng.integers(1, 1000)), first_tick=MAX_TICK - horizon if big else int(rng.integers(100)),
+        gains=_awkward(rng, (horizon, 3, 13)), forecast=_awkward(rng, (horizon + 1, 12)),
+        goal_id=UINT64_MAX if big else int(rng.integers(2)), timing=timing, ends_at_impact=bool(rng.integers(2)))
+
+
+@pytest.mark.parametrize("horizon", [0, 1, 2, 50, 300])
+def test_gain_schedules_decode_by_hand_as_through_protobuf(horizon: int) -> None:
+    """Real schedules, the acknowledgement (N = 0) among them, with and without their optional fields: the
+    fast path takes each one and gives protobuf's message, bit for bit."""
+    rng = np.random.default_rng(horizon)
+    for _ in range(8):
+        message = _random_schedule(rng, horizon)
+        data = message.encode()
+        assert BY_HAND.decode(GainSchedule, data) is not None
+        assert _same_as_protobuf(GainSchedule, data)[1][0] == message
+
+
+def test_gain_schedule_decode_takes_the_fast_path(monkeypatch: pytest.MonkeyPatch) -> None:
+    """With protobuf's path gone, a schedule still decodes (a NaN still fails with its error); a payload the
+    walk leaves to protobuf gets there."""
+    message = _random_schedule(np.random.default_rng(1), 5)
+    nan = dataclasses.replace(message, gains=np.zeros((5, 3, 13)))
+    poisoned = nan.encode().replace(np.float64(0.0).tobytes(), np.float64(math.nan).tobytes(), 1)
+    monkeypatch.setattr(GainSchedule, "_parsed", classmethod(lambda cls, data: pytest.fail("the protobuf path")))
+    assert GainSchedule.decode(message.encode()) == message
+    with pytest.raises(ProtocolError, match=re.escape("GainSchedule.gains: expected finite values, got nan at index [0, 0, 0]")):
+        GainSchedule.decode(poisoned)
+    monkeypatch.setattr(GainSchedule, "_parsed", classmethod(lambda cls, data: "protobuf's"))
+    assert GainSchedule.decode(message.encode() + _packed(4, np.zeros(39))) == "protobuf's"  # the gains repeated
+
+
+def test_decoded_arrays_are_aligned_read_only_copies() -> None:
+    """The payload's doubles start at an odd offset: a view would be unaligned (another path through numpy
+    and BLAS, other rounding). The arrays are copies of their own: changing the payload changes nothing."""
+    message = _random_schedule(np.random.default_rng(2), 40)
+    data = bytearray(message.encode())
+    start = BY_HAND._spans(bytes(data))["gains"][1]
+    assert not np.frombuffer(data, "<f8", 40 * 39, start).flags.aligned
+    decoded = BY_HAND.decode(GainSchedule, data)
+    data[:] = bytes(len(data))
+    assert decoded == message
+    for array in (decoded.gains, decoded.forecast):
+        assert array.dtype == np.float64 and array.flags.c_contiguous and array.flags.aligned
+        assert not array.flags.writeable and not array.base.flags.writeable and array.base.flags.owndata
+        with pytest.raises(ValueError):
+            array[0] = 1.0
+
+
+def _gain_schedule_variants(message: GainSchedule, rng: np.random.Generator) -> list[bytes]:
+    """Besides _variants: what the walk must leave to protobuf (or read as protobuf does) in a schedule."""
+    data, gains, forecast = message.encode(), message.gains.ravel(), message.forecast.ravel()
+    spans = BY_HAND._spans(data)
+    (g_start, g_values, g_end), (f_start, _, f_end) = spans["gains"], spans["forecast"]
+    head, between, tail = data[:g_start], data[g_end:f_start], data[f_end:]
+    packed_forecast = data[f_start:f_end]
+    return [
+        head + _packed(4, gains) + _packed(4, gains[:0]) + between + packed_forecast + tail,  # an empty repeat
+        head + _packed(4, gains[:0]) + _packed(4, gains) + between + packed_forecast + tail,
+        data + _packed(5, forecast),  # the forecast repeated after the header
+        head + _unpacked(4, gains[:3]) + _packed(4, gains[3:]) + between + packed_forecast + tail,  # unpacked, then packed
+        head + b"\x22" + _varint(len(gains) * 8 + 1) + gains.tobytes() + b"\x00" + between + packed_forecast + tail,  # 8k + 1
+        head + b"\x22" + _varint(len(gains) * 8 - 4) + gains.tobytes()[:-4] + between + packed_forecast + tail,  # 8k - 4
+        head + b"\xa2\x00" + _varint(len(gains) * 8) + gains.tobytes() + between + packed_forecast + tail,  # a long tag
+        head + b"\xa2\x80\x80\x80\x80\x00" + _varint(len(gains) * 8) + gains.tobytes() + between + packed_forecast + tail,  # too long
+        head + b"\x22\x80\x80\x80\x80\x00" + between + packed_forecast + tail,  # no gains, their length 0 in 6 bytes
+        head + b"\x22" + bytes([len(gains) * 8 & 0x7F | 0x80]) + bytes([len(gains) * 8 >> 7 | 0x80]) + b"\x00" + gains.tobytes()
+        + between + packed_forecast + tail,  # a length not in its shortest form
+        head + b"\x20\x05" + between + packed_forecast + tail,  # the gains' number as a varint
+        head + b"\x25" + bytes(4) + between + packed_forecast + tail,  # ... as a fixed32
+        _varint(100 << 3) + b"\x01" + data,  # an unknown field with a two-byte tag
+        _varint(100 << 3) + b"\x81\x00" + data,
+        b"\x80\x01\x01" + data,  # a two-byte tag of field number 16, varint
+        b"\x80\x80\x01\x01" + data,
+        _varint(2**29 - 1 << 3 | 5) + bytes(4) + data,  # the highest field number
+        _varint(2**29 << 3) + b"\x01" + data,  # above it
+        b"\x00\x01" + data,  # field number 0
+        _varint(20 << 3 | 3) + _varint(20 << 3 | 4) + data,  # an empty group
+        _varint(20 << 3 | 6) + data,  # no wire type
+        _varint(20 << 3 | 7) + data,
+        _varint(20 << 3 | 1) + bytes(8) + data,
+        _varint(20 << 3) + b"\xff" * 9 + b"\x01" + data,  # a 10-byte varint
+        _varint(20 << 3) + b"\xff" * 10 + b"\x01" + data,  # an 11-byte one
+        _varint(20 << 3) + b"\xff" * 9 + b"\x7f" + data,  # 10 bytes, beyond 64 bits
+        _varint(20 << 3 | 2) + b"\xff" * 9 + b"\x01" + data,  # a length beyond the payload
+        data + _varint(20 << 3 | 1) + bytes(7),  # the last field a byte short
+        data + _varint(20 << 3 | 5),
+        data[:g_start] + data[g_values:],  # no tag: the values read as fields
+        bytes(rng.permutation(np.frombuffer(data, np.uint8))),  # the bytes shuffled
+    ]
+
+
+def test_gain_schedule_decode_by_hand_agrees_with_protobuf_on_other_encodings() -> None:
+    """Payloads protobuf accepts though ours never write them, and broken ones: the same message or the same
+    error, whether the fast path reads them or leaves them to protobuf (both happen)."""
+    rng = np.random.default_rng(13)
+    outcomes = set()
+    for horizon in (1, 2, 3, 7):
+        for _ in range(4):
+            message = _random_schedule(rng, horizon)
+            for data in _variants(message, rng) + _gain_schedule_variants(message, rng):
+                outcomes.add((_same_as_protobuf(GainSchedule, data)[0], _taken(data)))
+    assert outcomes == {("message", True), ("message", False), ("error", True), ("error", False)}
+
+
+def _taken(data: bytes) -> bool:
+    """Whether the fast path decides ``data`` (a message or a ProtocolError) rather than leave it to protobuf."""
+    try:
+        return BY_HAND.decode(GainSchedule, data) is not None
+    except ProtocolError:
+        return True
+
+
+def test_gain_schedule_decode_by_hand_agrees_with_protobuf_on_truncations_and_mutations() -> None:
+    """Every prefix of a small schedule, and a few thousand seeded changes of bytes (a random byte, a flipped
+    bit, a byte inserted or deleted) anywhere: the same message or the same error."""
+    rng = np.random.default_rng(14)
+    message = _random_schedule(rng, 2)
+    data = message.encode()
+    for length in range(len(data) + 1):
+        _same_as_protobuf(GainSchedule, data[:length])
+    outcomes = set()
+    for _ in range(3000):
+        message = _random_schedule(rng, int(rng.integers(4)))
+        data = bytearray(message.encode())
+        for _ in range(int(rng.integers(1, 4))):
+            position, change = int(rng.integers(len(data))), rng.integers(4)
+            if change == 0:
+                data[position] = int(rng.integers(256))
+            elif change == 1:
+                data[position] ^= 1 << int(rng.integers(8))
+            elif change == 2:
+                data.insert(position, int(rng.integers(256)))
+            else:
+                del data[position]
+        outcomes.add((_same_as_protobuf(GainSchedule, bytes(data))[0], _taken(bytes(data))))
+    assert outcomes == {("message", True), ("error", True), ("error", False)}
