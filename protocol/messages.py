@@ -309,8 +309,10 @@ class _ArraysByHand:
     the counterpart of :meth:`Message._with_arrays_by_hand`.
 
     Through protobuf the arrays pass through its repeated containers into
-    numpy: 65 µs warm at N = 300, ~190 µs in the firmware's 1 ms loop, on the
-    critical path of every update. ``decode`` walks the payload's top-level
+    numpy, at a cost that grows with N and with cold caches (N = 3000, 1.2 MB:
+    150 µs warm, 1.7 ms after other work flushed the caches, where this takes
+    0.12 and 0.15 ms; docs/performance.md), in the firmware's 1 ms loop on
+    the critical path of every update. ``decode`` walks the payload's top-level
     fields (a tag, then the value skipped by its wire type's size) to find the
     arrays, hands protobuf the payload without them (a few hundred bytes) and
     copies each array from the payload into aligned memory of its own (a view
