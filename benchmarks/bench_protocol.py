@@ -9,8 +9,9 @@
    shipped ``protocol`` dataclasses (packed, with validation) are measured too.
 2. The shipped messages the nodes exchange most (State, Command, GainSchedule
    N=300 and 500, Goal): construction (with validation), ``encode()`` and
-   ``decode()``; for the messages with the canonical fast codec also the same
-   through protobuf's serialiser and parser (``_serialised``, ``_parsed``).
+   ``decode()``; for the messages with a codec of their own (the canonical
+   one; GainSchedule's arrays by hand) also the same through protobuf's
+   serialiser and parser (``_serialised``, ``_parsed``).
 
 ``--against DIR`` loads DIR's ``protocol`` package beside this checkout's and
 times part 2 in both, alternating rounds (this, other, other, this, ...), so
@@ -170,12 +171,12 @@ def _shipped_cases(module: ModuleType) -> dict[str, tuple[type, dict[str, Any]]]
 
 
 def _shipped_timings(cls: type, kwargs: dict[str, Any], time_us: Callable[[Callable[[], object]], float]) -> dict[str, Any]:
-    """build / encode / decode [µs] of one message; the protobuf path too where a fast codec stands in for it."""
+    """build / encode / decode [µs] of one message; the protobuf path too where a codec of its own stands in for it."""
     message = cls(**kwargs)
     data = message.encode()
     row: dict[str, Any] = {"size_bytes": len(data), "build_us": time_us(lambda: cls(**kwargs)),
                            "encode_us": time_us(message.encode), "decode_us": time_us(lambda: cls.decode(data))}
-    if getattr(cls, "_CANONICAL", None) is not None:
+    if getattr(cls, "_CANONICAL", None) is not None or getattr(cls, "_ARRAYS_BY_HAND", False):
         row["encode_protobuf_us"] = time_us(message._serialised)
         row["decode_protobuf_us"] = time_us(lambda: cls._parsed(data))
     return row
