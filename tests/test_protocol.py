@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 import inspect
 import math
 import re
@@ -1068,6 +1069,25 @@ def test_the_gain_schedule_alone_takes_its_arrays_from_the_payload() -> None:
     assert not _ArraysByHand.fits(Goal._LAYOUT) and not _ArraysByHand.fits(State._LAYOUT)
 
 
+def test_the_decoder_by_hand_serves_optional_arrays_too() -> None:
+    """BallEstimate's arrays are variable, some absent: a decoder by hand built for it gives protobuf's message
+    or error on its samples and their variants (it is not used for BallEstimate, whose arrays are small)."""
+    from protocol.messages import _ArraysByHand
+
+    by_hand, rng, taken = _ArraysByHand(BallEstimate._LAYOUT), np.random.default_rng(15), 0
+    for message in (m for m in SAMPLES if isinstance(m, BallEstimate)):
+        for data in [message.encode()] + _variants(message, rng):
+            fast = _outcome(functools.partial(_by_hand_or_parsed, by_hand, BallEstimate, data))
+            assert fast == _outcome(functools.partial(BallEstimate._parsed, data)), data
+            taken += _taken(data, by_hand, BallEstimate)
+    assert taken > 10
+
+
+def _by_hand_or_parsed(by_hand: Any, cls: type[Message], data: bytes) -> Message:
+    """What Message.decode does with a decoder by hand."""
+    return by_hand.decode(cls, data) or cls._parsed(data)
+
+
 def _random_schedule(rng: np.random.Generator, horizon: int) -> GainSchedule:
     """A valid schedule: ints small or at their bounds (10-byte varints), the optional fields there or not."""
     big = bool(rng.integers(2))
@@ -1180,10 +1200,10 @@ def test_gain_schedule_decode_by_hand_agrees_with_protobuf_on_other_encodings() 
     assert outcomes == {("message", True), ("message", False), ("error", True), ("error", False)}
 
 
-def _taken(data: bytes) -> bool:
+def _taken(data: bytes, by_hand: Any = BY_HAND, cls: type[Message] = GainSchedule) -> bool:
     """Whether the fast path decides ``data`` (a message or a ProtocolError) rather than leave it to protobuf."""
     try:
-        return BY_HAND.decode(GainSchedule, data) is not None
+        return by_hand.decode(cls, data) is not None
     except ProtocolError:
         return True
 
