@@ -130,6 +130,26 @@ def test_lower_own_priority_reaches_every_thread():
     assert done_run.stdout.strip() == f"[{min(base + 5, 19)}]", done_run.stderr
 
 
+@pytest.mark.skipif(not Path("/proc/self/autogroup").exists(), reason="no Linux autogroups here")
+def test_an_observer_child_is_niced_in_its_own_session_group_too(tmp_path):
+    """Each child runs in a session of its own, and Linux schedules sessions (autogroups) fairly first:
+    a niced process in its own group would take as much CPU as the optimiser's group beside it. The
+    observer's group gets its niceness, a control node's keeps 0."""
+    from nodes.run.supervise import OBSERVER_NICE, Child
+
+    code = "import os; print(open('/proc/self/autogroup').read().strip(), os.getpriority(os.PRIO_PROCESS, 0))"
+    groups = {}
+    for name, nice in (("recorder", OBSERVER_NICE), ("optimiser", 0)):
+        child = Child(name, [sys.executable, "-c", code], tmp_path / f"{name}.log", nice=nice)
+        child.start(dict(os.environ))
+        assert child.process.wait(timeout=60) == 0
+        groups[name] = child.log_path.read_text().split()  # "/autogroup-<id>", "nice", "<n>", "<niceness>"
+    base = os.getpriority(os.PRIO_PROCESS, 0)
+    assert groups["recorder"][1:] == ["nice", str(OBSERVER_NICE), str(min(base + OBSERVER_NICE, 19))]
+    assert groups["optimiser"][1:3] == ["nice", "0"] and groups["recorder"][0] != groups["optimiser"][0]
+    assert open("/proc/self/autogroup").read().split()[0] not in (groups["recorder"][0], groups["optimiser"][0])
+
+
 def test_the_monitor_reads_the_same_result_from_the_recording_as_from_the_bus(tmp_path):
     """Launch reads the result from the finished recording instead of following 1 kHz topics; the same
     messages give the same result either way."""

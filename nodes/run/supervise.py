@@ -32,9 +32,22 @@ CONTROL_NODES = ("plant", "firmware", "optimiser", "tracker")
 OBSERVER_NICE = 10
 """Niceness added to the children outside the control loop (recorder, viewer, goal): they may lag a
 few ms behind, the optimiser sharing their CPU in realtime may not. With equal niceness an update of
-~5 ms CPU took 27 ms of wall time in realtime batting, time-sliced with the recorder. (Not launch
-itself until every child has started: Linux niceness is per thread and inherited, so a reniced
-launch would start the control nodes reniced too.)"""
+~5 ms CPU took 27 ms of wall time in realtime batting, time-sliced with the recorder. Each child
+runs in a session of its own, and where Linux groups sessions (autogroup) it shares the CPU between
+the groups first, so the observer's group gets the niceness too: with the process alone reniced,
+lockstep batting's update ticks took 4.6-4.9 ms (median; 4.2-4.3 with the group), the recorder
+beside the optimiser on CPU 0. (Not launch itself until every child has started: Linux niceness is
+per thread and inherited, so a reniced launch would start the control nodes reniced too; and
+launch's group is its caller's session.)"""
+
+
+def _lower_own_autogroup(nice: int) -> None:
+    """Linux's autogroup: give this process's session group the niceness ``nice`` (in the child, after setsid)."""
+    try:
+        with open("/proc/self/autogroup", "w") as f:
+            f.write(str(nice))
+    except OSError:  # no autogroups here (another OS, or a kernel without them): niceness alone decides
+        pass
 
 
 def lower_own_priority(nice: int) -> None:
@@ -120,6 +133,7 @@ class Child:
             os.sched_setaffinity(0, self.cpus)  # before exec: every thread of the node inherits it
         if self.nice:
             os.nice(self.nice)
+            _lower_own_autogroup(self.nice)
 
     def start(self, env: dict[str, str]) -> None:
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
