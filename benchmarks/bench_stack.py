@@ -213,9 +213,9 @@ def main(argv: list[str] | None = None) -> int:
               f"({_listed([c['missed_ticks'] for c in counters], '{}')}); worst position error {worst * 1e3:.2f} mm; "
               f"stolen by the host per run: {_stolen(results)}")
         gaps = host_gaps(cpus[-1], ticks * 1e-3)  # where launch runs plant and firmware, as long as they ticked
+        largest = f"; largest {_listed(gaps['largest_us'][:5], '{}')} µs" if gaps["largest_us"] else ""
         print(f"  the host's share: a loop reading the clock alone on cpu{gaps['cpu']} for as long ({gaps['seconds']:.1f} s) "
-              f"saw {gaps['over_500us']} gaps over 0.5 ms ({gaps['over_1ms']} over 1 ms; largest "
-              f"{_listed(gaps['largest_us'][:5], '{}')} µs)")
+              f"saw {gaps['over_500us']} gaps over 0.5 ms ({gaps['over_1ms']} over 1 ms{largest})")
         speed_after = speeds(cpus)
         print(f"pure-Python loop again at the end (ms): {_per_cpu(speed_after)}")
     if args.json:
