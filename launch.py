@@ -50,7 +50,7 @@ from nodes.logs.mcap_file import NotMcapError  # noqa: E402
 from nodes.run.arguments import check as check_arguments  # noqa: E402
 from nodes.run.config import CONFIG_FILE, RunConfig, RunConfigError, resolve, serve_run_config  # noqa: E402
 from nodes.run.monitor import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_USAGE, NODES, RunMonitor, drain, follow, wait_alive  # noqa: E402
-from nodes.run.placement import cpu_placement, format_placement, idle_cpus_awake  # noqa: E402
+from nodes.run.placement import TICK_PROCESSES, cpu_placement, format_placement, idle_cpus_awake, tick_priority  # noqa: E402
 from nodes.run.results import report  # noqa: E402
 from nodes.run.scenarios import PARAMS_HELP, add_override_arguments, load_scenario, scenario_names, with_overrides  # noqa: E402
 from nodes.run.supervise import CONTROL_NODES, OBSERVER_NICE, Child, claim_stem, free_port, lower_own_priority  # noqa: E402
@@ -108,6 +108,10 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                         help="during the run, ask Linux to keep idle CPUs polling rather than halting (PM QoS "
                              "/dev/cpu_dma_latency = 0, as cyclictest does; needs root, skipped otherwise): a message "
                              "then wakes its receiver ~100 µs sooner on a VM (default: on)")
+    parser.add_argument("--tick-priority", action=argparse.BooleanOptionalAction, default=True,
+                        help="realtime: run plant and firmware under SCHED_FIFO (as cyclictest -p does; needs root, "
+                             "CAP_SYS_NICE or an rtprio limit, skipped otherwise), so that a tick's chain is not held "
+                             "up by whatever else runs on their CPU (default: on)")
     args = parser.parse_args(argv)
     try:
         args.placement = cpu_placement(args.cpus)
@@ -190,8 +194,9 @@ def main(argv: list[str] | None = None) -> int:
     commands = {**observer_commands(args, bus, endpoint, observer_endpoints, stem, sc.name),
                 **node_commands(args, bus, endpoint, config_file, tuple(observer_endpoints.values()))}
     placement = args.placement
+    fifo, fifo_said = tick_priority(args.tick_priority and config.mode == "realtime")
     children = {name: Child(name, argv_, run_dir / f"{name}.log", cpus=placement.get(name, placement.get("rest")),
-                            nice=0 if name in CONTROL_NODES else OBSERVER_NICE)
+                            nice=0 if name in CONTROL_NODES else OBSERVER_NICE, fifo=fifo if name in TICK_PROCESSES else None)
                 for name, argv_ in commands.items()}
     if own_cpus := placement.get("launch", placement.get("rest")):
         os.sched_setaffinity(0, own_cpus)
@@ -224,7 +229,8 @@ def main(argv: list[str] | None = None) -> int:
     awake = contextlib.ExitStack()
     try:
         print(f"      CPUs: {format_placement(placement)}; idle CPUs awake: "
-              f"{awake.enter_context(idle_cpus_awake(args.hold_cpus_awake))}")
+              f"{awake.enter_context(idle_cpus_awake(args.hold_cpus_awake))}"
+              + (f"; plant and firmware: {fifo_said}" if config.mode == "realtime" else ""))
         # Observers first, alive before anything else starts, so that they miss nothing.
         for name in (*observers, *run_nodes(sc)):
             if name not in children:  # --without: it joins from elsewhere

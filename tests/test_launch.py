@@ -16,7 +16,7 @@ from nodes.bus.node import settle_after_warm_up
 from nodes.bus.transport import Received
 from nodes.plant import sleep_until
 from nodes.run.monitor import RunMonitor
-from nodes.run.placement import cpu_placement, idle_cpus_awake
+from nodes.run.placement import TICK_PRIORITY, cpu_placement, idle_cpus_awake, tick_priority
 from nodes.run.results import goal_results
 from nodes.run.scenarios import scenario
 from protocol import keys
@@ -64,6 +64,36 @@ def test_idle_cpus_awake_says_what_it_did_and_releases_the_request():
         if what == "held at 0 µs":
             assert _holds_cpu_latency_request()
     assert not _holds_cpu_latency_request()
+
+
+def test_tick_priority_says_what_it_found_and_leaves_launch_as_it_was():
+    assert tick_priority(False) == (None, "off")
+    priority, said = tick_priority(True)
+    assert (priority, said) == (TICK_PRIORITY, f"SCHED_FIFO {TICK_PRIORITY}") or (priority is None and "not permitted" in said)
+    assert os.sched_getscheduler(0) == os.SCHED_OTHER  # tried on a thread of its own
+
+
+@pytest.mark.skipif(os.geteuid() != 0, reason="needs root to drop to an unprivileged user")
+def test_tick_priority_without_the_privilege_says_so():
+    code = ("import os, resource, sys; sys.path.insert(0, sys.argv[1]); from nodes.run.placement import tick_priority\n"
+            "resource.setrlimit(resource.RLIMIT_RTPRIO, (0, 0)); os.setgid(65534); os.setuid(65534)\n"
+            "print(tick_priority(True))")  # imported first: the interpreter's files may be root's alone
+    done_run = subprocess.run([sys.executable, "-c", code, str(ROOT)], capture_output=True, text=True, timeout=120)
+    assert done_run.stdout.strip() == "(None, 'not permitted (Operation not permitted); normal scheduling')", done_run.stderr
+
+
+@pytest.mark.skipif(tick_priority(True)[0] is None, reason="SCHED_FIFO not permitted here")
+def test_a_tick_child_runs_every_thread_under_sched_fifo(tmp_path):
+    """The policy is set before exec, so the node's threads (Zenoh's, started later) inherit it."""
+    from nodes.run.supervise import Child
+
+    code = ("import os, threading; out = []\n"
+            "t = threading.Thread(target=lambda: out.append(os.sched_getscheduler(0))); t.start(); t.join()\n"
+            "print(os.sched_getscheduler(0) == os.SCHED_FIFO, out[0] == os.SCHED_FIFO, os.sched_getparam(0).sched_priority)")
+    child = Child("plant", [sys.executable, "-c", code], tmp_path / "plant.log", fifo=TICK_PRIORITY)
+    child.start(dict(os.environ))
+    assert child.process.wait(timeout=60) == 0
+    assert child.log_path.read_text().split() == ["True", "True", str(TICK_PRIORITY)]
 
 
 def test_sleep_until_returns_at_the_time_not_before():

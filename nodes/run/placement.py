@@ -5,9 +5,10 @@ from __future__ import annotations
 import contextlib
 import os
 import struct
+import threading
 from collections.abc import Iterator
 
-__all__ = ["TICK_PROCESSES", "cpu_placement", "idle_cpus_awake", "format_placement"]
+__all__ = ["TICK_PROCESSES", "TICK_PRIORITY", "cpu_placement", "idle_cpus_awake", "tick_priority", "format_placement"]
 
 
 def cpu_placement(spec: str) -> dict[str, set[int]]:
@@ -50,6 +51,44 @@ def cpu_placement(spec: str) -> dict[str, set[int]]:
 
 
 TICK_PROCESSES = ("plant", "firmware")
+
+TICK_PRIORITY = 50
+"""SCHED_FIFO priority of the tick processes in realtime (as cyclictest's -p; above the kernel's
+threaded interrupts' default, below its own watchdogs at 99)."""
+
+
+def tick_priority(enabled: bool) -> tuple[int | None, str]:
+    """Whether the tick processes may run under SCHED_FIFO at TICK_PRIORITY here: (the priority or None,
+    what happened, for the log).
+
+    In realtime a tick is late if its chain (State → firmware → Command → plant) is held up past
+    the period. Under the normal policy a woken thread of the chain may wait for whatever runs on
+    its CPU (a kernel worker, the other node's longer work) until the scheduler preempts it;
+    under SCHED_FIFO it runs at once unless another of the chain's threads does. Realtime batting,
+    six alternating pairs on the 2-core VM: missed ticks 5-11 a run against 2-9, p99 lateness
+    19-63 µs against 1-15 µs. Only in realtime: a lockstep chain keeps its CPU busy, and a
+    SCHED_FIFO task that does so is throttled by the kernel (sched_rt_runtime_us) in 50 ms stalls.
+    Needs root, CAP_SYS_NICE or an RLIMIT_RTPRIO of TICK_PRIORITY; tried on a short-lived thread
+    of this process (the policy is per thread on Linux), so launch itself stays as it is.
+    """
+    if not enabled:
+        return None, "off"
+    if not hasattr(os, "SCHED_FIFO"):
+        return None, "not available on this OS"
+    outcome: list[str] = []
+
+    def attempt() -> None:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(TICK_PRIORITY))
+        except OSError as error:
+            outcome.append(error.strerror or str(error))
+
+    probe = threading.Thread(target=attempt)
+    probe.start()
+    probe.join()
+    if outcome:
+        return None, f"not permitted ({outcome[0]}); normal scheduling"
+    return TICK_PRIORITY, f"SCHED_FIFO {TICK_PRIORITY}"
 
 
 @contextlib.contextmanager

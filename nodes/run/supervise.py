@@ -126,6 +126,7 @@ class Child:
     process: subprocess.Popen | None = None
     cpus: set[int] | None = None  # CPU affinity, None: any
     nice: int = 0  # added to the scheduling niceness
+    fifo: int | None = None  # SCHED_FIFO priority (nodes.run.placement.tick_priority), None: the normal policy
 
     def _before_exec(self) -> None:
         _die_with_parent()
@@ -134,6 +135,8 @@ class Child:
         if self.nice:
             os.nice(self.nice)
             _lower_own_autogroup(self.nice)
+        if self.fifo is not None:  # permitted, as launch found out: every thread of the node inherits it
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.fifo))
 
     def start(self, env: dict[str, str]) -> None:
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
