@@ -39,6 +39,7 @@ def is_float64(a: np.ndarray) -> bool:
     """
     return a.dtype is _FLOAT64 or a.dtype == _FLOAT64
 
+
 _LITTLE_ENDIAN = sys.byteorder == "little"
 _BYTE_CHECK_MAX = 64  # values: the 1 kHz messages' arrays have 3-18; past a few hundred numpy is faster warm
 

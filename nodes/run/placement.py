@@ -65,9 +65,10 @@ def tick_priority(enabled: bool) -> tuple[int | None, str]:
     the period. Under the normal policy a woken thread of the chain may wait for whatever runs on
     its CPU (a kernel worker, the other node's longer work) until the scheduler preempts it;
     under SCHED_FIFO it runs at once unless another of the chain's threads does. Realtime batting,
-    six alternating pairs on the 2-core VM: missed ticks 5-11 a run against 2-9, p99 lateness
-    19-63 µs against 1-15 µs. Only in realtime: a lockstep chain keeps its CPU busy, and a
-    SCHED_FIFO task that does so is throttled by the kernel (sched_rt_runtime_us) in 50 ms stalls.
+    six alternating pairs on the 2-core VM: p99 lateness 19-63 µs against 1-15 µs, missed ticks
+    5-11 a run against 2-9 (later runs with it missed up to 14: docs/performance.md). Only in
+    realtime: a lockstep chain keeps its CPU busy, and a SCHED_FIFO task that does so is
+    throttled by the kernel (sched_rt_runtime_us) in 50 ms stalls.
     Needs root, CAP_SYS_NICE or an RLIMIT_RTPRIO of TICK_PRIORITY; tried on a short-lived thread
     of this process (the policy is per thread on Linux), so launch itself stays as it is.
     """
