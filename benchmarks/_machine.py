@@ -2,8 +2,32 @@
 
 from __future__ import annotations
 
+import argparse
 import os
 import platform
+from collections.abc import Callable
+
+
+def argument_parser(description: str) -> argparse.ArgumentParser:
+    """A benchmark's command line: a user's mistake is one line on stderr and exit code 2, as in the nodes."""
+    from nodes.bus.node import UsageParser
+
+    return UsageParser(description=description)
+
+
+def count(low: int = 1) -> Callable[[str], int]:
+    """argparse ``type`` of a count (runs, rounds, horizons): an integer >= ``low``."""
+    def convert(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer >= {low}, got {text!r}") from None
+        if value < low:
+            raise argparse.ArgumentTypeError(f"expected an integer >= {low}, got {value}")
+        return value
+
+    convert.__name__ = f"integer >= {low}"
+    return convert
 
 
 def machine() -> dict[str, object]:

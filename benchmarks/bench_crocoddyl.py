@@ -53,7 +53,6 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("NUMBA_NUM_THREADS", "1")
 
-import argparse
 import json
 import sys
 import time
@@ -70,7 +69,7 @@ from tloc_core.lqr import dplqr_affine  # noqa: E402
 from tloc_core.optimiser import Optimiser, OptimiserSettings, warm_up  # noqa: E402
 from tloc_core.params import default_parameters  # noqa: E402
 
-from _machine import machine  # noqa: E402
+from _machine import argument_parser, count, machine  # noqa: E402
 
 TARGET_RATIO = 1.6  # issue 13: an Algorithm 1 iteration within 1.6× of a C++ DDP iteration on the LQ problem
 TIMED = ("crocoddyl_iteration", "crocoddyl_backward", "tloc_iteration", "tloc_dp")
@@ -256,16 +255,14 @@ def summarise(samples: dict[str, list[float]]) -> dict[str, dict[str, float]]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--sizes", type=int, nargs="+", default=[300, 500], help="horizons N [steps] (default: 300 500)")
-    parser.add_argument("--rounds", type=int, default=20, help="alternating rounds (default: %(default)s)")
-    parser.add_argument("--batch", type=int, default=10, help="timed calls per batch (default: %(default)s)")
+    parser = argument_parser(__doc__.split("\n\n")[0])
+    parser.add_argument("--sizes", type=count(2), nargs="+", default=[300, 500], help="horizons N [steps] (default: 300 500)")
+    parser.add_argument("--rounds", type=count(), default=20, help="alternating rounds (default: %(default)s)")
+    parser.add_argument("--batch", type=count(), default=10, help="timed calls per batch (default: %(default)s)")
     parser.add_argument("--form", choices=("affine", "homogeneous"), default="affine",
                         help="Crocoddyl's state: x (12) with affine terms, or x̄ = (x, 1) (13) (default: %(default)s)")
     parser.add_argument("--json", type=Path, metavar="FILE", help="write the figures as JSON")
     args = parser.parse_args(argv)
-    if any(n < 2 for n in args.sizes) or args.rounds < 1 or args.batch < 1:
-        parser.error("sizes must be >= 2, rounds and batch >= 1")
     try:
         import crocoddyl
     except ImportError:

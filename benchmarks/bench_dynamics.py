@@ -17,7 +17,6 @@ import os
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-import argparse
 import json
 import sys
 import time
@@ -32,7 +31,7 @@ from tloc_core import plant as plant_module  # noqa: E402
 from tloc_core.optimiser import OptimiserSettings  # noqa: E402
 from tloc_core.params import default_parameters  # noqa: E402
 
-from _machine import machine  # noqa: E402
+from _machine import argument_parser, count, machine  # noqa: E402
 
 POINTS = 2400
 STEPS = 300  # the forecast of an N = 300 update
@@ -53,12 +52,10 @@ def timings_us(calls: dict[str, tuple[Callable[[], object], int]], repeat: int) 
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--repeat", type=int, default=200, help="timed turns of each call (default: %(default)s)")
+    parser = argument_parser(__doc__.split("\n\n")[0])
+    parser.add_argument("--repeat", type=count(), default=200, help="timed turns of each call (default: %(default)s)")
     parser.add_argument("--json", type=Path, metavar="FILE", help="write the medians and fastest as JSON")
     args = parser.parse_args(argv)
-    if args.repeat < 1:
-        parser.error("repeat must be >= 1")
     robot = default_parameters().robot
     m = dynamics.Model.from_robot(robot)
     rng = np.random.default_rng(1)

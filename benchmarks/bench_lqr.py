@@ -17,7 +17,6 @@ import os
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("NUMBA_NUM_THREADS", "1")
 
-import argparse
 import json
 import sys
 import time
@@ -31,7 +30,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from tloc_core.lqr import discretise_euler, discretise_zoh, dplqr_affine  # noqa: E402
 
-from _machine import machine  # noqa: E402
+from _machine import argument_parser, count, machine  # noqa: E402
 
 N_STATE, N_INPUT = 13, 3
 DT = 1e-3
@@ -77,9 +76,9 @@ def median_time(fn, repeat: int) -> float:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--sizes", type=int, nargs="+", default=[300, 500], help="horizons N")
-    parser.add_argument("--repeat", type=int, default=50, help="timed calls per function")
+    parser = argument_parser(__doc__.splitlines()[0])
+    parser.add_argument("--sizes", type=count(2), nargs="+", default=[300, 500], help="horizons N")
+    parser.add_argument("--repeat", type=count(), default=50, help="timed calls per function")
     parser.add_argument("--json", type=Path, default=None, help="also write results to this file")
     args = parser.parse_args(argv)
 

@@ -41,7 +41,7 @@ from tloc_core.optimiser import Goal, Optimiser, OptimiserSettings, warm_up  # n
 from tloc_core.params import default_parameters  # noqa: E402
 from tloc_core.plant import Plant, plant_step  # noqa: E402
 
-from _machine import machine  # noqa: E402
+from _machine import argument_parser, count, machine  # noqa: E402
 
 PARTS = ("forecast", "linearise", "discretise", "dp")
 
@@ -134,16 +134,14 @@ def alternate(against: Path, sizes: list[int], rounds: int) -> dict[str, dict[st
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--sizes", type=int, nargs="+", default=[300, 500], help="horizons N [steps] (default: 300 500)")
-    parser.add_argument("--repeat", type=int, default=50, help="timed iterations per size (default: %(default)s)")
+    parser = argument_parser(__doc__.split("\n\n")[0])
+    parser.add_argument("--sizes", type=count(2), nargs="+", default=[300, 500], help="horizons N [steps] (default: 300 500)")
+    parser.add_argument("--repeat", type=count(), default=50, help="timed iterations per size (default: %(default)s)")
     parser.add_argument("--json", type=Path, metavar="FILE", help="write the medians as JSON")
     parser.add_argument("--against", type=Path, metavar="DIR", help="compare with the checkout in DIR, alternating")
-    parser.add_argument("--rounds", type=int, default=20, help="alternating rounds with --against (default: %(default)s)")
+    parser.add_argument("--rounds", type=count(), default=20, help="alternating rounds with --against (default: %(default)s)")
     parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
-    if any(n < 2 for n in args.sizes) or args.repeat < 1 or args.rounds < 1:
-        parser.error("sizes must be >= 2, repeat and rounds >= 1")
     if args.against is not None and not (args.against / "tloc_core").is_dir():
         parser.error(f"--against: expected a checkout with a tloc_core directory, got {args.against}")
     if args.worker:

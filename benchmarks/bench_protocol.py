@@ -28,7 +28,6 @@ Prints medians over ``--repeat`` runs of an auto-ranged loop (with
 
 from __future__ import annotations
 
-import argparse
 import functools
 import importlib.util
 import json
@@ -49,7 +48,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # run from a ch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import protocol  # noqa: E402
 
-from _machine import machine  # noqa: E402
+from _machine import argument_parser, count, machine  # noqa: E402
 
 HORIZON = 500
 F = descriptor_pb2.FieldDescriptorProto
@@ -291,11 +290,11 @@ def _print_alternating(result: dict[str, Any], rounds: int) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description="Benchmark the tloc protocol's encodings and message classes.")
-    parser.add_argument("--repeat", type=int, default=11, help="timed runs per case (default 11)")
+    parser = argument_parser("Benchmark the tloc protocol's encodings and message classes.")
+    parser.add_argument("--repeat", type=count(), default=11, help="timed runs per case (default 11)")
     parser.add_argument("--json", type=Path, metavar="FILE", help="also write the results as JSON")
     parser.add_argument("--against", type=Path, metavar="DIR", help="compare the shipped messages with DIR's, alternating")
-    parser.add_argument("--rounds", type=int, default=9, help="alternating rounds with --against (default: %(default)s)")
+    parser.add_argument("--rounds", type=count(), default=9, help="alternating rounds with --against (default: %(default)s)")
     args = parser.parse_args(argv)
     if args.against is not None and not (args.against / "protocol" / "__init__.py").is_file():
         parser.error(f"--against: expected a checkout with a protocol package, got {args.against}")

@@ -21,7 +21,6 @@ Usage::
 
 from __future__ import annotations
 
-import argparse
 import json
 import multiprocessing
 import os
@@ -51,7 +50,7 @@ from protocol import keys  # noqa: E402
 from protocol import tloc_pb2 as pb  # noqa: E402
 from protocol.messages import GainSchedule, Header, OptimiserTiming, State, Status  # noqa: E402
 
-from _machine import machine  # noqa: E402
+from _machine import argument_parser, count, machine  # noqa: E402
 
 LADDERS = {"state": (1_000, 2_000, 5_000, 10_000, 20_000, 30_000, 50_000),
            "gains": (10, 20, 50, 100, 200, 500, 1_000, 2_000)}
@@ -248,11 +247,12 @@ def best(levels: list[Level]) -> dict[str, float] | None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description="Recorder throughput and its cost to the lockstep stack's real-time factor.")
+    parser = argument_parser("Recorder throughput and its cost to the lockstep stack's real-time factor.")
     parser.add_argument("--json", type=Path, metavar="FILE", help="also write the results as JSON")
     parser.add_argument("--quick", action="store_true", help="tiny CI-size run")
     parser.add_argument("--seconds", type=float, help="length of each throughput level [s] (default 3; quick 1)")
-    parser.add_argument("--repeat", type=int, help="runs of the stack per variant: bare, recorder, recorder+viewer (default 3; quick 1)")
+    parser.add_argument("--repeat", type=count(),
+                        help="runs of the stack per variant: bare, recorder, recorder+viewer (default 3; quick 1)")
     args = parser.parse_args(argv)
     seconds = args.seconds or (1.0 if args.quick else 3.0)
     repeat = args.repeat or (1 if args.quick else 3)

@@ -22,7 +22,6 @@ import os
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-import argparse
 import json
 import sys
 from pathlib import Path
@@ -37,7 +36,7 @@ from tloc_core.params import Parameters, default_parameters  # noqa: E402
 from tloc_core.plant import Plant  # noqa: E402
 from tloc_core.sim import SimResult, simulate  # noqa: E402
 
-from _machine import machine  # noqa: E402
+from _machine import argument_parser, count, machine  # noqa: E402
 
 FIRST_ERROR = dict(p_m=0.03, v_mps=0.3)
 STEP_SIGMA = dict(p_m=0.003, v_mps=0.03)
@@ -114,16 +113,16 @@ def summary(rows: list[dict]) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--seeds", type=int, default=3, help="refinement sequences per goal (default: %(default)s)")
-    parser.add_argument("--random-goals", type=int, default=8, help="random goals besides a, b, elasticity (default: %(default)s)")
+    parser = argument_parser(__doc__.split("\n\n")[0])
+    parser.add_argument("--seeds", type=count(), default=3, help="refinement sequences per goal (default: %(default)s)")
+    parser.add_argument("--random-goals", type=count(0), default=8, help="random goals besides a, b, elasticity (default: %(default)s)")
     parser.add_argument("--latency-ms", type=int, default=0, help="optimiser latency D (default: %(default)s)")
     parser.add_argument("--first-T-error-ms", type=float, default=20.0, help="first revision's T error (default: %(default)s)")
     parser.add_argument("--T-step-ms", type=float, default=3.0, help="σ of T's first random step (default: %(default)s)")
     parser.add_argument("--json", type=Path, metavar="FILE", help="write every run and the summary as JSON")
     args = parser.parse_args(argv)
-    if args.seeds < 1 or min(args.random_goals, args.latency_ms, args.first_T_error_ms, args.T_step_ms) < 0:
-        parser.error("seeds must be >= 1; random-goals, latency-ms and the T errors >= 0")
+    if min(args.latency_ms, args.first_T_error_ms, args.T_step_ms) < 0:
+        parser.error("latency-ms and the T errors: expected >= 0")
     params = default_parameters()
     warm_up(params.robot, params.timing)
     rows = compare(params, seeds=args.seeds, random_goals=args.random_goals, latency_ticks=args.latency_ms,

@@ -37,7 +37,6 @@ import os
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-import argparse
 import json
 import subprocess
 import sys
@@ -54,7 +53,7 @@ from nodes import ZENOH_RUNTIME  # noqa: E402
 from nodes.bus import trace  # noqa: E402
 from nodes.run.supervise import free_port  # noqa: E402
 
-from _machine import host_gaps, machine, python_speed_ms, steal_ms  # noqa: E402
+from _machine import argument_parser, count, host_gaps, machine, python_speed_ms, steal_ms  # noqa: E402
 
 
 def launch(scenario: str, mode: str, tmp: Path, extra: list[str] = (), env: dict[str, str] | None = None) -> dict:
@@ -149,8 +148,8 @@ def cpu_per_tick_us(run: dict) -> dict[str, float | None]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--repeat", type=int, default=3, help="lockstep runs per scenario (default: %(default)s)")
+    parser = argument_parser(__doc__.split("\n\n")[0])
+    parser.add_argument("--repeat", type=count(), default=3, help="lockstep runs per scenario (default: %(default)s)")
     parser.add_argument("--quick", action="store_true", help="one short run of each kind (CI size)")
     parser.add_argument("--json", type=Path, metavar="FILE", help="write the figures as JSON")
     parser.add_argument("--trace", action="store_true", help="also one traced lockstep run of experiment a: its ticks hop by hop")

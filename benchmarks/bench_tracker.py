@@ -20,7 +20,6 @@ import os
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-import argparse
 import json
 import sys
 import time
@@ -38,7 +37,7 @@ from tloc_core.rebound import inverse_rebound  # noqa: E402
 from tloc_core.throws import random_throw  # noqa: E402
 from tloc_core.tracker import TrackerState, tracker_step, tracker_update  # noqa: E402
 
-from _machine import machine  # noqa: E402
+from _machine import argument_parser, count, machine  # noqa: E402
 
 
 def _timed(fn, repeat: int):
@@ -93,14 +92,12 @@ def bench(throws: int, seed: int, repeat: int) -> dict[str, object]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--throws", type=int, default=20, help="generated throws (default: %(default)s)")
+    parser = argument_parser(__doc__.split("\n\n")[0])
+    parser.add_argument("--throws", type=count(), default=20, help="generated throws (default: %(default)s)")
     parser.add_argument("--seed", type=int, default=1, help="seed of the throws and the camera (default: %(default)s)")
-    parser.add_argument("--repeat", type=int, default=5, help="timed calls per frame (default: %(default)s)")
+    parser.add_argument("--repeat", type=count(), default=5, help="timed calls per frame (default: %(default)s)")
     parser.add_argument("--json", type=Path, metavar="FILE", help="write the figures as JSON")
     args = parser.parse_args(argv)
-    if args.throws < 1 or args.repeat < 1:
-        parser.error("throws and repeat must be >= 1")
     bench(1, args.seed + 1, 1)  # warm-up: numba compilation or cache load
     info = machine()
     print(f"machine: {info.get('cpu_model', info['processor'])}, {info['cpus']} cpus, {info['platform']}")

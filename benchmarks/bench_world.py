@@ -20,7 +20,6 @@ import os
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-import argparse
 import json
 import sys
 import time
@@ -35,7 +34,7 @@ from tloc_core.params import default_parameters  # noqa: E402
 from tloc_core.plant import Plant, plant_step  # noqa: E402
 from tloc_core.world import BallPhase, World, WorldState, contact_gap_m, world_step  # noqa: E402
 
-from _machine import machine  # noqa: E402
+from _machine import argument_parser, count, machine  # noqa: E402
 
 DT = 1e-3
 BATCH = 100
@@ -81,12 +80,10 @@ def situations(world: World) -> dict[str, WorldState]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--repeat", type=int, default=200, help="timed batches of 100 steps per situation (default: %(default)s)")
+    parser = argument_parser(__doc__.split("\n\n")[0])
+    parser.add_argument("--repeat", type=count(), default=200, help="timed batches of 100 steps per situation (default: %(default)s)")
     parser.add_argument("--json", type=Path, metavar="FILE", help="write the medians as JSON")
     args = parser.parse_args(argv)
-    if args.repeat < 1:
-        parser.error("repeat must be >= 1")
     params = default_parameters()
     ball_world = default_ball_world()
     plant = Plant.from_robot(params.robot)

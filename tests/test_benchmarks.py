@@ -32,6 +32,22 @@ def test_help(script):
     assert out.returncode == 0 and "--json" in out.stdout
 
 
+BAD_COUNTS = {
+    "bench_optimiser.py": ["--sizes", "300", "1"], "bench_dynamics.py": ["--repeat", "0"], "bench_lqr.py": ["--repeat", "0"],
+    "bench_protocol.py": ["--rounds", "0"], "bench_stack.py": ["--repeat", "0"], "bench_record.py": ["--repeat", "-2"],
+    "bench_world.py": ["--repeat", "x"], "bench_refinement.py": ["--random-goals", "-1"], "bench_tracker.py": ["--throws", "0"],
+    "bench_crocoddyl.py": ["--batch", "0"],
+}
+
+
+@pytest.mark.parametrize("script", sorted(BAD_COUNTS))
+def test_a_bad_count_is_one_line_and_exit_code_2(script):
+    assert set(BAD_COUNTS) == set(TINY)  # every benchmark
+    out = subprocess.run([sys.executable, str(ROOT / "benchmarks" / script), *BAD_COUNTS[script]], cwd=ROOT, env=env(),
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2 and out.stderr.count("\n") == 1 and "expected an integer >=" in out.stderr, out.stderr
+
+
 @pytest.mark.timeout(600)
 @pytest.mark.parametrize("script", ["bench_optimiser.py", "bench_dynamics.py", "bench_lqr.py", "bench_protocol.py", "bench_stack.py",
                                     "bench_world.py", "bench_refinement.py",
