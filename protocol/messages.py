@@ -380,7 +380,7 @@ class _ArraysByHand:
             if step == _VARINT:
                 pos = pos + 1 if data[pos] < 0x80 else _varint_end(data, pos)
             elif step == _SIZED or type(step) is str:
-                length, pos = _varint_at(data, pos) if data[pos] >= 0x80 else (data[pos], pos + 1)
+                length, pos = _varint_at(data, pos)
                 if type(step) is str:
                     if length % 8 or step in spans:
                         raise _NotCanonical  # a partial double, or repeats that protobuf joins
