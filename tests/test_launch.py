@@ -177,7 +177,9 @@ def test_an_observer_child_is_niced_in_its_own_session_group_too(tmp_path):
     base = os.getpriority(os.PRIO_PROCESS, 0)
     assert groups["recorder"][1:] == ["nice", str(OBSERVER_NICE), str(min(base + OBSERVER_NICE, 19))]
     assert groups["optimiser"][1:3] == ["nice", "0"] and groups["recorder"][0] != groups["optimiser"][0]
-    assert open("/proc/self/autogroup").read().split()[0] not in (groups["recorder"][0], groups["optimiser"][0])
+    # The test's own process may sit in the kernel's default group, whose file reads empty (as under CI).
+    own = open("/proc/self/autogroup").read().split()[:1]
+    assert not set(own) & {groups["recorder"][0], groups["optimiser"][0]}
 
 
 def test_the_monitor_reads_the_same_result_from_the_recording_as_from_the_bus(tmp_path):
