@@ -8,8 +8,9 @@
 
 Every node (plant, firmware, optimiser, goal) runs as its own process and
 talks over Eclipse Zenoh in peer mode: launch listens on one loopback
-endpoint, every node connects to it and gossip completes the mesh; no router
-is needed, multicast scouting is off. launch waits until all nodes are alive
+endpoint (for tools a user starts) and on a Unix-domain socket, every node
+listens on a socket of its own and connects to launch's, and gossip completes
+the mesh; no router is needed, multicast scouting is off. launch waits until all nodes are alive
 (liveliness tokens), lets the goal node start the scenario, follows the run,
 stops every child at the end or on Ctrl-C, and prints desired versus reached
 bat position and velocity at each goal time T.
@@ -34,6 +35,7 @@ import datetime as _dt
 import json
 import os
 import secrets
+import shutil
 import signal
 import sys
 import time
@@ -43,7 +45,7 @@ ROOT = Path(__file__).resolve().parent
 sys.path.insert(0, str(ROOT))
 
 import nodes  # noqa: E402,F401  (first: one BLAS thread and one Zenoh runtime thread, before numpy and zenoh load)
-from nodes.bus.addresses import LOOPBACK_LISTEN, beyond_loopback, reachable_endpoints  # noqa: E402
+from nodes.bus.addresses import LOOPBACK_LISTEN, beyond_loopback, local_socket_dir, reachable_endpoints, unix_endpoint  # noqa: E402
 from nodes.bus.node import UsageParser  # noqa: E402
 from nodes.bus.transport import BusConfig, ZenohTransport, run_id_argument  # noqa: E402
 from nodes.logs.mcap_file import NotMcapError  # noqa: E402
@@ -130,17 +132,21 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
 
 
 def node_commands(args: argparse.Namespace, bus: BusConfig, endpoint: str, config_file: Path,
-                  observer_endpoints: tuple[str, ...] = ()) -> dict[str, list[str]]:
-    """The nodes launch starts (all but --without's), on the run configuration's file."""
+                  observer_endpoints: tuple[str, ...] = (), sockets: Path | None = None) -> dict[str, list[str]]:
+    """The nodes launch starts (all but --without's), on the run configuration's file; each listens on a
+    Unix socket of its own in ``sockets`` if given, else where other hosts reach it, else on loopback TCP."""
+    def listen(name: str) -> tuple[str, ...]:
+        return (unix_endpoint(sockets, name),) if sockets else beyond_loopback(bus.listen) or (LOOPBACK_LISTEN,)
+
     # Every node connects to the observers (recorder, viewer) directly: reached only through
     # gossip, an observer would miss what a node publishes in its first milliseconds.
-    child_bus = BusConfig(robot=args.robot, listen=beyond_loopback(bus.listen) or (LOOPBACK_LISTEN,),
-                          connect=(endpoint, *observer_endpoints, *bus.connect), config_file=args.zenoh_config,
-                          run_id=bus.run_id)
-    common = [*child_bus.as_args(), "--config", str(config_file)]
+    def common(name: str) -> list[str]:
+        return BusConfig(robot=args.robot, listen=listen(name), connect=(endpoint, *observer_endpoints, *bus.connect),
+                         config_file=args.zenoh_config, run_id=bus.run_id).as_args()
+
     # The goal node waits for the others as long as launch does (nodes joining from other hosts take a while).
     extra = {"goal": ["--timeout-s", str(args.start_timeout_s)]}
-    return {name: [sys.executable, "-m", f"nodes.{name}", *common, *extra.get(name, [])]
+    return {name: [sys.executable, "-m", f"nodes.{name}", *common(name), "--config", str(config_file), *extra.get(name, [])]
             for name in run_nodes(args.config.scenario) if name not in args.without}
 
 
@@ -174,13 +180,24 @@ def _recording_path(recorder: Child) -> Path:
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
+    listen = tuple(args.listen or (f"tcp/127.0.0.1:{args.port or free_port()}",))
+    # A run on this host alone links its processes by Unix sockets (quicker than loopback TCP, and without
+    # its occasional 40 ms stall: nodes/bus/addresses.py); one that spans hosts keeps TCP for every link.
+    sockets = None if beyond_loopback(listen) else local_socket_dir()
+    try:
+        return _run(args, listen, sockets)
+    finally:
+        if sockets:
+            shutil.rmtree(sockets, ignore_errors=True)
+
+
+def _run(args: argparse.Namespace, listen: tuple[str, ...], sockets: Path | None) -> int:
     config: RunConfig = args.config
     sc = config.scenario
-    port = args.port or free_port()
-    listen = tuple(args.listen or (f"tcp/127.0.0.1:{port}",))
-    bus = BusConfig(robot=args.robot, listen=listen, connect=tuple(args.connect or ()), config_file=args.zenoh_config,
-                    run_id=args.run_id)
-    endpoint = listen[0].replace("0.0.0.0", "127.0.0.1")
+    bus = BusConfig(robot=args.robot, listen=(*listen, *((unix_endpoint(sockets, "launch"),) if sockets else ())),
+                    connect=tuple(args.connect or ()), config_file=args.zenoh_config, run_id=args.run_id)
+    printed = listen[0].replace("0.0.0.0", "127.0.0.1")  # for tools a user starts on this host
+    endpoint = bus.listen[-1] if sockets else printed  # where launch's children connect
     stamp = _dt.datetime.now(_dt.UTC).strftime("%Y%m%dT%H%M%SZ")
     stem = claim_stem(args.recordings, f"{stamp}-{sc.name}", logs=args.run_dir is None)
     run_dir = args.run_dir or Path(f"{stem}-logs")
@@ -190,9 +207,10 @@ def main(argv: list[str] | None = None) -> int:
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
     observers = [name for name, on in (("recorder", args.record), ("viewer", args.viewer)) if on]
-    observer_endpoints = {name: f"tcp/127.0.0.1:{free_port()}" for name in observers}
+    observer_endpoints = {name: unix_endpoint(sockets, name) if sockets else f"tcp/127.0.0.1:{free_port()}"
+                          for name in observers}
     commands = {**observer_commands(args, bus, endpoint, observer_endpoints, stem, sc.name),
-                **node_commands(args, bus, endpoint, config_file, tuple(observer_endpoints.values()))}
+                **node_commands(args, bus, endpoint, config_file, tuple(observer_endpoints.values()), sockets)}
     placement = args.placement
     fifo, fifo_said = tick_priority(args.tick_priority and config.mode == "realtime")
     children = {name: Child(name, argv_, run_dir / f"{name}.log", cpus=placement.get(name, placement.get("rest")),
@@ -212,10 +230,11 @@ def main(argv: list[str] | None = None) -> int:
     transport = ZenohTransport(bus, "launch", subscribe=live, watch=True, gates={t: g for t, g in mon.gates().items() if t in live})
     queryable = serve_run_config(transport.session, config)
     transport.announce()  # nodes that joined from elsewhere end when this token does
-    remote = reachable_endpoints(listen) if beyond_loopback(listen) else [endpoint]
+    remote = reachable_endpoints(listen) if beyond_loopback(listen) else [printed]
     print(f"tloc: scenario {sc.name} ({sc.description}), {config.mode}, latency {config.latency_ms} ms, robot "
           f"{config.robot!r}; bus endpoint {' '.join(remote)}; run id {config.run_id}")
-    print(f"      node logs and the run configuration ({CONFIG_FILE}) in {run_dir}")
+    print(f"      node logs and the run configuration ({CONFIG_FILE}) in {run_dir}"
+          + (f"; the nodes link by Unix sockets in {sockets}" if sockets else ""))
     code = EXIT_FAILED
     interrupted = False
     t_launch = time.monotonic()

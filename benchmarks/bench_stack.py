@@ -8,9 +8,10 @@ the wall time per tick (1 ms / real-time factor: the optimiser's updates
 included) as a multiple of the bare round trip measured in the same run
 (``tick_over_roundtrip``), and beside it the CPU the plant's and the
 firmware's processes spent per tick (their Status ``cpu_us``, every thread).
-The round trip divided by is the one between two processes on one CPU: launch
-puts plant and firmware on one CPU (nodes/run/placement.py), so that is the
-floor under their chain. ``--trace`` adds one traced lockstep run of
+The round trip divided by is the one between two processes on one CPU over a
+Unix socket: launch puts plant and firmware on one CPU (nodes/run/placement.py)
+and links a run's nodes on one host by Unix sockets, so that is the floor
+under their chain (loopback TCP's is printed beside it). ``--trace`` adds one traced lockstep run of
 experiment a and prints its ticks hop by hop (nodes/bus/trace.py), and its
 median tick without an update as a multiple of the round trip: the chain
 alone, without the waits for the optimiser.
@@ -38,6 +39,7 @@ import os
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import json
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -51,6 +53,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from nodes import ZENOH_RUNTIME  # noqa: E402
 from nodes.bus import trace  # noqa: E402
+from nodes.bus.addresses import local_socket_dir  # noqa: E402
 from nodes.run.supervise import free_port  # noqa: E402
 
 from _machine import argument_parser, count, host_gaps, machine, python_speed_ms, steal_ms  # noqa: E402
@@ -75,20 +78,20 @@ def speeds(cpus: list[int]) -> dict[str, float]:
     return {f"cpu{cpu}": round(python_speed_ms(cpu), 1) for cpu in cpus}
 
 
-def zenoh_round_trip_us(count: int, cpus: tuple[int, int] | None = None) -> float:
-    """Median round trip of a 200-byte message between two Python processes over loopback TCP,
-    optionally pinned to the given CPUs (pong, ping)."""
+def zenoh_round_trip_us(count: int, cpus: tuple[int, int] | None = None, *, sockets: Path | None = None) -> float:
+    """Median round trip of a 200-byte message between two Python processes, over a Unix socket in ``sockets``
+    (as launch links its nodes on one host) or else loopback TCP, optionally pinned to the given CPUs (pong, ping)."""
     code = r'''
 import json, queue, sys, time, zenoh
-role, port, n = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
+role, endpoint, n = sys.argv[1], sys.argv[2], int(sys.argv[3])
 c = zenoh.Config()
 c.insert_json5("mode", '"peer"'); c.insert_json5("scouting/multicast/enabled", "false")
-c.insert_json5("listen/endpoints" if role == "pong" else "connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+c.insert_json5("listen/endpoints" if role == "pong" else "connect/endpoints", json.dumps([endpoint]))
 s = zenoh.open(c); q = queue.SimpleQueue()
 me, other = ("ping", "pong") if role == "ping" else ("pong", "ping")
-pub = s.declare_publisher(f"bench/{port}/{me}", congestion_control=zenoh.CongestionControl.BLOCK,
+pub = s.declare_publisher(f"bench/{me}", congestion_control=zenoh.CongestionControl.BLOCK,
                           priority=zenoh.Priority.REAL_TIME, express=True)
-sub = s.declare_subscriber(f"bench/{port}/{other}", lambda x: q.put(x.payload.to_bytes()))
+sub = s.declare_subscriber(f"bench/{other}", lambda x: q.put(x.payload.to_bytes()))
 if role == "pong":
     while (d := q.get(timeout=60)) != b"end":
         pub.put(d)
@@ -100,14 +103,16 @@ else:
 s.close()
 '''
     port = free_port()
+    endpoint = f"unixsock-stream/{sockets}/rtt-{port}.sock" if sockets else f"tcp/127.0.0.1:{port}"
+
     def pin(which: int):
         return (lambda: os.sched_setaffinity(0, {cpus[which]})) if cpus else None
 
     env = dict(os.environ, ZENOH_RUNTIME=ZENOH_RUNTIME)  # as in every node
-    pong = subprocess.Popen([sys.executable, "-c", code, "pong", str(port), "0"], env=env, preexec_fn=pin(0))
+    pong = subprocess.Popen([sys.executable, "-c", code, "pong", endpoint, "0"], env=env, preexec_fn=pin(0))
     try:
         time.sleep(0.5)
-        ping = subprocess.run([sys.executable, "-c", code, "ping", str(port), str(count)], capture_output=True, text=True,
+        ping = subprocess.run([sys.executable, "-c", code, "ping", endpoint, str(count)], capture_output=True, text=True,
                               timeout=120, env=env, preexec_fn=pin(1))
         return float(ping.stdout.strip())
     finally:
@@ -163,11 +168,22 @@ def main(argv: list[str] | None = None) -> int:
         n = 300 if args.quick else 3000
         speed_before = speeds(cpus)
         print(f"pure-Python loop of 300 000 additions per CPU (ms; higher = a busier host): {_per_cpu(speed_before)}")
-        rtt = {"os": zenoh_round_trip_us(n)}
-        if len(cpus) >= 2:
-            rtt |= {"one_cpu": zenoh_round_trip_us(n, (cpus[-1], cpus[-1])), "two_cpus": zenoh_round_trip_us(n, (cpus[0], cpus[-1]))}
-        print("bare Zenoh round trip between two Python processes (median): "
-              + ", ".join(f"{where.replace('_', ' ')} {us:.0f} µs" for where, us in rtt.items()))
+        # Over what launch links its nodes by on one host (a Unix socket where there is one), and loopback TCP
+        # beside it on one CPU: the floor a run that spans hosts would have between two of them.
+        sockets = local_socket_dir()
+        unix = sockets is not None
+        try:
+            rtt = {"os": zenoh_round_trip_us(n, sockets=sockets)}
+            if len(cpus) >= 2:
+                rtt |= {"one_cpu": zenoh_round_trip_us(n, (cpus[-1], cpus[-1]), sockets=sockets),
+                        "two_cpus": zenoh_round_trip_us(n, (cpus[0], cpus[-1]), sockets=sockets)}
+                if unix:
+                    rtt["one_cpu_tcp"] = zenoh_round_trip_us(n, (cpus[-1], cpus[-1]))
+        finally:
+            if sockets:
+                shutil.rmtree(sockets, ignore_errors=True)
+        print(f"bare Zenoh round trip between two Python processes (median; {'Unix socket' if unix else 'loopback TCP'}): "
+              + ", ".join(f"{where.replace('_tcp', ' (loopback TCP)').replace('_', ' ')} {us:.0f} µs" for where, us in rtt.items()))
         floor = rtt.get("one_cpu", rtt["os"])  # where launch puts plant and firmware
         rtf, lockstep_steal, tick_cpu = {}, [], {}
         for scenario in (("a",) if args.quick else ("a", "batting")):
@@ -221,6 +237,7 @@ def main(argv: list[str] | None = None) -> int:
         args.json.write_text(json.dumps({
             "lockstep_rtf": rtf.get("a"), "lockstep_rtf_by_scenario": rtf,
             "tick_over_roundtrip": 1e3 / rtf["a"] / floor, "roundtrip_divided_by": "one_cpu" if "one_cpu" in rtt else "os",
+            "roundtrip_transport": "unixsock-stream" if unix else "tcp",
             "cpu_per_tick_us": tick_cpu, "trace": hops,
             "realtime_lateness_us": lateness, "missed_ticks": missed, "realtime_ticks": ticks,
             "zenoh_round_trip_us": rtt, "machine": info,

@@ -79,6 +79,8 @@ def test_tiny_run_writes_json(script, tmp_path):
     if script == "bench_stack.py":
         assert {"lockstep_rtf", "tick_over_roundtrip", "realtime_lateness_us", "missed_ticks", "steal_ms"} <= set(data)
         assert data["tick_over_roundtrip"] > 0 and data["roundtrip_divided_by"] in ("one_cpu", "os")
+        assert data["roundtrip_transport"] == "unixsock-stream"  # what launch links its nodes by on one host
+        assert "one_cpu" not in data["zenoh_round_trip_us"] or data["zenoh_round_trip_us"]["one_cpu_tcp"] > 0
         assert all(v > 0 for v in data["cpu_per_tick_us"]["a"].values())  # plant and firmware report cpu_us
         assert set(data["realtime_lateness_us"]) == {"p50", "p99", "max"}
         assert len(data["steal_ms"]["lockstep"]) == len(data["steal_ms"]["realtime"]) == 1

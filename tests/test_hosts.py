@@ -7,11 +7,13 @@ otherwise), with addresses 10.200.X.1 and .2 that exist only inside them.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import random
 import shutil
 import subprocess
 import sys
+import tempfile
 import time
 import uuid
 from collections.abc import Iterator
@@ -62,6 +64,62 @@ def test_the_endpoint_for_other_hosts_is_each_interface_address_never_0000(monke
     assert addresses.reachable_endpoints(("tcp/10.1.2.3:7447",)) == ["tcp/10.1.2.3:7447"]
     assert addresses.beyond_loopback(("tcp/0.0.0.0:7447",)) == ("tcp/10.1.2.3:0", "tcp/192.168.7.9:0")
     assert addresses.beyond_loopback(("tcp/127.0.0.1:7447",)) == ()
+    # A Unix socket is on this host whatever its path: never handed to other hosts.
+    assert addresses.beyond_loopback(("unixsock-stream//tmp/x:1.sock", "tcp/127.0.0.1:7447")) == ()
+    assert addresses.reachable_endpoints(("unixsock-stream//tmp/x.sock", "tcp/10.1.2.3:7447")) == ["tcp/10.1.2.3:7447"]
+
+
+def test_a_run_on_one_host_gets_a_private_socket_directory_unless_no_socket_path_fits(monkeypatch, tmp_path):
+    directory = addresses.local_socket_dir()
+    try:
+        assert directory.is_dir() and directory.stat().st_mode & 0o777 == 0o700
+        assert addresses.unix_endpoint(directory, "optimiser") == f"unixsock-stream/{directory}/optimiser.sock"
+        with pytest.raises(ValueError, match="at most 9 characters"):
+            addresses.unix_endpoint(directory, "optimiser2")
+    finally:
+        directory.rmdir()
+    deep = tmp_path / ("d" * 100)  # a socket's address holds 104 bytes at most (macOS; 108 on Linux)
+    deep.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(deep))
+    assert addresses.local_socket_dir() is None and list(deep.iterdir()) == []
+
+
+def _socket_inodes(pid: int) -> set[int]:
+    out = set()
+    for fd in Path(f"/proc/{pid}/fd").iterdir():
+        with contextlib.suppress(FileNotFoundError):  # closed meanwhile
+            if (link := os.readlink(fd)).startswith("socket:["):
+                out.add(int(link[8:-1]))
+    return out
+
+
+def _connected_unix_inodes() -> set[int]:
+    rows = [line.split() for line in Path("/proc/net/unix").read_text().splitlines()[1:]]
+    return {int(row[6]) for row in rows if row[5] == "03"}  # St 03: connected
+
+
+def _tcp_inodes() -> set[int]:
+    return {int(line.split()[9]) for table in ("/proc/net/tcp", "/proc/net/tcp6") if Path(table).exists()
+            for line in Path(table).read_text().splitlines()[1:]}
+
+
+@pytest.mark.skipif(not Path("/proc/net/unix").exists(), reason="reads Linux's socket tables")
+def test_a_run_on_one_host_links_its_nodes_by_unix_sockets_alone_and_removes_them_after(tmp_path):
+    with launched(tmp_path, "--scenario", "batting", "--mode", "realtime", "--no-record") as run:
+        sockets = Path(run.wait_for_line(r"the nodes link by Unix sockets in (\S+)")[1])
+        pids = run.pids()
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:  # until plant and firmware each hold links to launch and each other
+            if all(len(_socket_inodes(pids[n]) & _connected_unix_inodes()) >= 2 for n in ("plant", "firmware")):
+                break
+            time.sleep(0.05)
+        else:
+            pytest.fail(f"plant and firmware never held two Unix links each:\n{run.output}")
+        assert {"launch.sock", "plant.sock", "firmware.sock"} <= {p.name for p in sockets.iterdir()}
+        for node in ("plant", "firmware"):
+            assert not _socket_inodes(pids[node]) & _tcp_inodes(), f"{node} holds a TCP socket"
+        assert run.wait() == 0, run.output
+    assert not sockets.exists()
 
 
 def test_a_node_listens_where_the_hosts_it_connects_to_reach_it():
