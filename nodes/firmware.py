@@ -18,6 +18,8 @@ schedule in right after its next Command has gone out, in the slack before
 the following State (decoding 100-200 kB took 250-330 µs of the tick CPU
 on a loaded 2-core VM: a State that came meanwhile had its Command after the
 tick's deadline), and the schedule applies from the next tick it covers.
+That intake and its Status run in the background (nodes.run.placement.background):
+under SCHED_FIFO they would otherwise hold up the Command just sent.
 
 A hit's schedule (``ends_at_impact``, a tracker's goal) is dropped at the
 first State whose impact count has risen: the goal is over, and the
@@ -53,6 +55,7 @@ from nodes.bus.node import (
     unheard_peers_gate,
 )
 from nodes.bus.transport import Event, PeerAlive, PeerLost, Received, Transport
+from nodes.run.placement import background
 from protocol import messages as msg
 from protocol.messages import Header, NodeState
 from tloc_core.checks import all_finite
@@ -197,10 +200,11 @@ def run(state: FirmwareState, transport: Transport, *, optimiser_timeout_s: floa
     idle = IdleTimer()
     heartbeat = Heartbeat()
     while True:
-        for deferred in transport.deferred():  # realtime: the schedules, once the last event's Command is out
-            state, outputs = step(state, deferred)
-            for topic, message in outputs:
-                transport.publish(topic, message)
+        if transport.deferred_waiting():  # realtime: the schedules, once the last event's Command is out
+            with background():  # the next tick's chain goes first (nodes.run.placement.background)
+                for deferred in transport.deferred():
+                    state, outputs = step(state, deferred)
+                    publish(transport, outputs)
         was_waiting = state.waiting is not None
         event = idle.receive(transport, 0.05)
         if event is None:
@@ -217,8 +221,18 @@ def run(state: FirmwareState, transport: Transport, *, optimiser_timeout_s: floa
             state, outputs = step(state, event)
         if not was_waiting:
             idle.reset()  # the wait for the answer starts now, if it does
-        for topic, message in outputs:
+        publish(transport, outputs)
+
+
+def publish(transport: Transport, outputs: list[Output]) -> None:
+    """The Commands among ``outputs`` first, at the tick's priority; the rest (Status) in the background."""
+    for topic, message in outputs:
+        if topic == "command":
             transport.publish(topic, message)
+    if rest := [(topic, message) for topic, message in outputs if topic != "command"]:
+        with background():
+            for topic, message in rest:
+                transport.publish(topic, message)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import contextlib
 import gc
 import os
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -16,7 +18,7 @@ from nodes.bus.node import settle_after_warm_up
 from nodes.bus.transport import Received
 from nodes.plant import sleep_until
 from nodes.run.monitor import RunMonitor
-from nodes.run.placement import TICK_PRIORITY, cpu_placement, idle_cpus_awake, tick_priority
+from nodes.run.placement import TICK_PRIORITY, background, cpu_placement, idle_cpus_awake, tick_priority
 from nodes.run.results import goal_results
 from nodes.run.scenarios import scenario
 from protocol import keys
@@ -80,6 +82,27 @@ def test_tick_priority_without_the_privilege_says_so():
             "print(tick_priority(True))")  # imported first: the interpreter's files may be root's alone
     done_run = subprocess.run([sys.executable, "-c", code, str(ROOT)], capture_output=True, text=True, timeout=120)
     assert done_run.stdout.strip() == "(None, 'not permitted (Operation not permitted); normal scheduling')", done_run.stderr
+
+
+def test_background_is_a_no_op_under_the_normal_policy_and_returns_to_sched_fifo_even_on_an_error():
+    with background():
+        assert os.sched_getscheduler(0) == os.SCHED_OTHER
+    assert os.sched_getscheduler(0) == os.SCHED_OTHER
+    if tick_priority(True)[0] is None:
+        return  # SCHED_FIFO not permitted here: the rest needs it
+    seen: list[int] = []
+
+    def fifo_thread() -> None:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(TICK_PRIORITY - 1))
+        with contextlib.suppress(KeyError), background():
+            seen.append(os.sched_getscheduler(0))
+            raise KeyError("inside")
+        seen.extend((os.sched_getscheduler(0), os.sched_getparam(0).sched_priority))
+
+    thread = threading.Thread(target=fifo_thread)
+    thread.start()
+    thread.join(timeout=60)
+    assert seen == [os.SCHED_OTHER, os.SCHED_FIFO, TICK_PRIORITY - 1]
 
 
 @pytest.mark.skipif(tick_priority(True)[0] is None, reason="SCHED_FIFO not permitted here")

@@ -1,6 +1,8 @@
 """Node logic through the in-memory transport: no sessions, real encode/decode."""
 
 import dataclasses
+import os
+import threading
 import time
 
 import numpy as np
@@ -12,6 +14,7 @@ from nodes import plant as P
 from nodes.bus.node import StopRequested
 from nodes.bus.transport import MemoryBus, PeerAlive, PeerLost, Received, Rejected
 from nodes.experiments import run_experiment
+from nodes.run.placement import TICK_PRIORITY, tick_priority
 from nodes.run.scenarios import plant_for, scenario
 from protocol import keys
 from protocol import messages as msg
@@ -121,18 +124,24 @@ class _Scripted:
 
     def __init__(self, events, later) -> None:
         self.events, self.later, self.published = list(events), list(later), []
+        self.policies: list[tuple[str, int]] = []  # (a topic published or "deferred", the thread's policy then)
 
     def receive(self, timeout):
         if not self.events:
             raise StopRequested("script done")
         return self.events.pop(0)
 
+    def deferred_waiting(self):
+        return bool(self.later and self.published)
+
     def deferred(self):
         later, self.later = (self.later, []) if self.published else ([], self.later)
+        self.policies.append(("deferred", os.sched_getscheduler(0)))
         return later
 
     def publish(self, topic, message):
         self.published.append((topic, message))
+        self.policies.append((topic, os.sched_getscheduler(0)))
 
 
 def test_realtime_firmware_takes_in_a_schedule_after_the_command_it_came_during():
@@ -143,6 +152,30 @@ def test_realtime_firmware_takes_in_a_schedule_after_the_command_it_came_during(
     commands = [m for topic, m in transport.published if topic == "command"]
     assert [(c.tick, c.gain_schedule_id) for c in commands] == [(5, 0), (6, 1)]
     assert fw.health.counters["schedules"] == 1
+
+
+@pytest.mark.skipif(tick_priority(True)[0] is None, reason="SCHED_FIFO not permitted here")
+def test_under_sched_fifo_the_firmware_sends_its_commands_at_once_and_does_the_rest_in_the_background():
+    """Threads of one SCHED_FIFO priority do not preempt each other: the Status due at tick 100 and a
+    schedule's intake run under the normal policy, so that the Command's way to the plant goes first."""
+    fw = _firmware(lockstep=False)
+    transport = _Scripted([Received("state", _state(100)), Received("state", _state(101))],
+                          [Received("gains", _schedule(0, N=200))])
+    after: list[int] = []
+
+    def firmware_thread() -> None:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(TICK_PRIORITY))
+        with pytest.raises(StopRequested):
+            F.run(fw, transport, optimiser_timeout_s=1.0)
+        after.extend((os.sched_getscheduler(0), os.sched_getparam(0).sched_priority))
+
+    thread = threading.Thread(target=firmware_thread)
+    thread.start()
+    thread.join(timeout=60)
+    assert transport.policies == [("command", os.SCHED_FIFO), ("status", os.SCHED_OTHER),
+                                  ("deferred", os.SCHED_OTHER), ("command", os.SCHED_FIFO)]
+    assert after == [os.SCHED_FIFO, TICK_PRIORITY]
+    assert [m.gain_schedule_id for topic, m in transport.published if topic == "command"] == [0, 1]
 
 
 @pytest.mark.filterwarnings("ignore:overflow encountered in matmul:RuntimeWarning")  # the overflow is the point

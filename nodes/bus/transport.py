@@ -433,6 +433,10 @@ class Transport(abc.ABC):
         decoded now; none on a transport without such topics."""
         return []
 
+    def deferred_waiting(self) -> bool:
+        """Whether ``deferred`` would return something (without decoding it)."""
+        return False
+
     def announce(self) -> None:
         """Declare this node alive (after its warm-up, so that 'alive' means 'ready')."""
 
@@ -575,6 +579,9 @@ class ZenohTransport(Transport):
             node, instance = _alive_parts(topic_or_key)
             return PeerAlive(node, instance) if payload == zenoh.SampleKind.PUT else PeerLost(node, instance)
         return self._event(topic_or_key, payload, stamp)
+
+    def deferred_waiting(self) -> bool:
+        return not self._later.empty()
 
     def deferred(self) -> list[Received | Rejected]:
         events = []

@@ -93,6 +93,29 @@ def tick_priority(enabled: bool) -> tuple[int | None, str]:
 
 
 @contextlib.contextmanager
+def background() -> Iterator[None]:
+    """Run the block under the normal policy if the calling thread runs under SCHED_FIFO (a tick process in
+    realtime, ``tick_priority``), and return to it after; elsewhere a no-op.
+
+    Threads of one SCHED_FIFO priority do not preempt each other: while the firmware's main thread
+    took in a gain schedule or published its Status right after a Command, its own Zenoh thread
+    (sending that Command) and the plant's threads (receiving it) waited until it blocked. Traced
+    realtime batting: a Command took 316 µs from its put to the plant's callback on the ticks with a
+    Status and 418 µs with a schedule taken in, against 87 µs on the others; with this block around
+    that work, 130 µs on the Status ticks, and the schedules no longer held a Command up.
+    """
+    if not hasattr(os, "sched_getscheduler") or os.sched_getscheduler(0) != os.SCHED_FIFO:
+        yield
+        return
+    param = os.sched_getparam(0)
+    os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    try:
+        yield
+    finally:
+        os.sched_setscheduler(0, os.SCHED_FIFO, param)  # permitted: this thread had it
+
+
+@contextlib.contextmanager
 def idle_cpus_awake(enabled: bool) -> Iterator[str]:
     """Hold Linux's CPU wake-up latency request at 0 µs (PM QoS) while the block runs, as cyclictest does.
 
