@@ -10,10 +10,10 @@ Every node (plant, firmware, optimiser, goal) runs as its own process and
 talks over Eclipse Zenoh in peer mode: launch listens on one loopback
 endpoint (for tools a user starts) and on a Unix-domain socket, every node
 listens on a socket of its own and connects to launch's, and gossip completes
-the mesh; no router is needed, multicast scouting is off. launch waits until all nodes are alive
-(liveliness tokens), lets the goal node start the scenario, follows the run,
-stops every child at the end or on Ctrl-C, and prints desired versus reached
-bat position and velocity at each goal time T.
+the mesh; no router is needed, multicast scouting is off. launch waits until
+all nodes are alive (liveliness tokens), lets the goal node start the
+scenario, follows the run, stops every child at the end or on Ctrl-C, and
+prints desired versus reached bat position and velocity at each goal time T.
 
 Several hosts: ``--listen tcp/0.0.0.0:7447 --without optimiser`` starts
 every node but the optimiser, with every process listening on this host's

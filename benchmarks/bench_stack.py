@@ -169,7 +169,7 @@ def main(argv: list[str] | None = None) -> int:
         speed_before = speeds(cpus)
         print(f"pure-Python loop of 300 000 additions per CPU (ms; higher = a busier host): {_per_cpu(speed_before)}")
         # Over what launch links its nodes by on one host (a Unix socket where there is one), and loopback TCP
-        # beside it on one CPU: the floor a run that spans hosts would have between two of them.
+        # beside it on one CPU (what a run that spans hosts uses between its processes on this one).
         sockets = local_socket_dir()
         unix = sockets is not None
         try:

@@ -82,6 +82,8 @@ def test_a_run_on_one_host_gets_a_private_socket_directory_unless_no_socket_path
     deep.mkdir()
     monkeypatch.setattr(tempfile, "tempdir", str(deep))
     assert addresses.local_socket_dir() is None and list(deep.iterdir()) == []
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path / "gone"))  # no such directory: TCP, no traceback
+    assert addresses.local_socket_dir() is None
 
 
 def _socket_inodes(pid: int) -> set[int]:

@@ -93,10 +93,13 @@ def is_unix(endpoint: str) -> bool:
 
 def local_socket_dir() -> Path | None:
     """A new private directory (mode 0700) for the sockets of a run's processes on this host, or None where
-    there can be none: not POSIX, or the temporary directory's path too long for a socket's address."""
+    there can be none: not POSIX, no writable temporary directory, or its path too long for a socket's address."""
     if os.name != "posix":
         return None
-    directory = Path(tempfile.mkdtemp(prefix="tloc-"))
+    try:
+        directory = Path(tempfile.mkdtemp(prefix="tloc-"))
+    except OSError:
+        return None
     if len(os.fsencode(directory)) + _LONGEST_SOCKET >= _SUN_PATH:
         directory.rmdir()
         return None
