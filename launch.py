@@ -194,10 +194,11 @@ def main(argv: list[str] | None = None) -> int:
 def _run(args: argparse.Namespace, listen: tuple[str, ...], sockets: Path | None) -> int:
     config: RunConfig = args.config
     sc = config.scenario
-    bus = BusConfig(robot=args.robot, listen=(*listen, *((unix_endpoint(sockets, "launch"),) if sockets else ())),
+    own_socket = unix_endpoint(sockets, "launch") if sockets else None
+    bus = BusConfig(robot=args.robot, listen=(*listen, *((own_socket,) if own_socket else ())),
                     connect=tuple(args.connect or ()), config_file=args.zenoh_config, run_id=args.run_id)
     printed = listen[0].replace("0.0.0.0", "127.0.0.1")  # for tools a user starts on this host
-    endpoint = bus.listen[-1] if sockets else printed  # where launch's children connect
+    endpoint = own_socket or printed  # where launch's children connect
     stamp = _dt.datetime.now(_dt.UTC).strftime("%Y%m%dT%H%M%SZ")
     stem = claim_stem(args.recordings, f"{stamp}-{sc.name}", logs=args.run_dir is None)
     run_dir = args.run_dir or Path(f"{stem}-logs")

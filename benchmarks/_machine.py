@@ -17,17 +17,18 @@ def argument_parser(description: str) -> argparse.ArgumentParser:
 
 def count(low: int = 1) -> Callable[[str], int]:
     """argparse ``type`` of a count (runs, rounds, horizons): an integer >= ``low``."""
-    def convert(text: str) -> int:
+    from nodes.bus.transport import argument_type
+
+    def check(text: str) -> int:
         try:
             value = int(text)
         except ValueError:
-            raise argparse.ArgumentTypeError(f"expected an integer >= {low}, got {text!r}") from None
+            raise ValueError(f"expected an integer >= {low}, got {text!r}") from None
         if value < low:
-            raise argparse.ArgumentTypeError(f"expected an integer >= {low}, got {value}")
+            raise ValueError(f"expected an integer >= {low}, got {value}")
         return value
 
-    convert.__name__ = f"integer >= {low}"
-    return convert
+    return argument_type(check, f"integer >= {low}")
 
 
 def machine() -> dict[str, object]:

@@ -53,7 +53,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from nodes import ZENOH_RUNTIME  # noqa: E402
 from nodes.bus import trace  # noqa: E402
-from nodes.bus.addresses import local_socket_dir  # noqa: E402
+from nodes.bus.addresses import local_socket_dir, unix_endpoint  # noqa: E402
 from nodes.run.supervise import free_port  # noqa: E402
 
 from _machine import argument_parser, count, host_gaps, machine, python_speed_ms, steal_ms  # noqa: E402
@@ -103,7 +103,7 @@ else:
 s.close()
 '''
     port = free_port()
-    endpoint = f"unixsock-stream/{sockets}/rtt-{port}.sock" if sockets else f"tcp/127.0.0.1:{port}"
+    endpoint = unix_endpoint(sockets, f"rtt{port}") if sockets else f"tcp/127.0.0.1:{port}"
 
     def pin(which: int):
         return (lambda: os.sched_setaffinity(0, {cpus[which]})) if cpus else None
