@@ -18,8 +18,8 @@ schedule in right after its next Command has gone out, in the slack before
 the following State (decoding 100-200 kB took 250-330 µs of the tick CPU
 on a loaded 2-core VM: a State that came meanwhile had its Command after the
 tick's deadline), and the schedule applies from the next tick it covers.
-That intake and its Status run in the background (nodes.run.placement.background):
-under SCHED_FIFO they would otherwise hold up the Command just sent.
+That intake and its Status run in the background (nodes.run.placement.background,
+one SCHED_FIFO priority lower): at the tick's priority they would hold up the Command just sent.
 
 A hit's schedule (``ends_at_impact``, a tracker's goal) is dropped at the
 first State whose impact count has risen: the goal is over, and the

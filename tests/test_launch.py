@@ -84,7 +84,7 @@ def test_tick_priority_without_the_privilege_says_so():
     assert done_run.stdout.strip() == "(None, 'not permitted (Operation not permitted); normal scheduling')", done_run.stderr
 
 
-def test_background_is_a_no_op_under_the_normal_policy_and_returns_to_sched_fifo_even_on_an_error():
+def test_background_is_a_no_op_under_the_normal_policy_and_one_fifo_priority_lower_until_the_end_even_on_an_error():
     with background():
         assert os.sched_getscheduler(0) == os.SCHED_OTHER
     assert os.sched_getscheduler(0) == os.SCHED_OTHER
@@ -95,14 +95,14 @@ def test_background_is_a_no_op_under_the_normal_policy_and_returns_to_sched_fifo
     def fifo_thread() -> None:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(TICK_PRIORITY - 1))
         with contextlib.suppress(KeyError), background():
-            seen.append(os.sched_getscheduler(0))
+            seen.extend((os.sched_getscheduler(0), os.sched_getparam(0).sched_priority))
             raise KeyError("inside")
         seen.extend((os.sched_getscheduler(0), os.sched_getparam(0).sched_priority))
 
     thread = threading.Thread(target=fifo_thread)
     thread.start()
     thread.join(timeout=60)
-    assert seen == [os.SCHED_OTHER, os.SCHED_FIFO, TICK_PRIORITY - 1]
+    assert seen == [os.SCHED_FIFO, TICK_PRIORITY - 2, os.SCHED_FIFO, TICK_PRIORITY - 1]
 
 
 @pytest.mark.skipif(tick_priority(True)[0] is None, reason="SCHED_FIFO not permitted here")

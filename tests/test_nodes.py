@@ -118,13 +118,18 @@ def test_firmware_safe_command_past_the_schedule_and_realtime_never_waits():
     assert fw.health.counters["safe_commands"] == 1
 
 
+def _policy() -> tuple[int, int]:
+    """The calling thread's scheduling policy and priority."""
+    return os.sched_getscheduler(0), os.sched_getparam(0).sched_priority
+
+
 class _Scripted:
     """A transport whose receive hands out ``events`` and then stops the loop, and whose deferred topics hold
     ``later``, come in while the first event was being handled (deferred() has them once anything went out)."""
 
     def __init__(self, events, later) -> None:
         self.events, self.later, self.published = list(events), list(later), []
-        self.policies: list[tuple[str, int]] = []  # (a topic published or "deferred", the thread's policy then)
+        self.policies: list[tuple[str, tuple[int, int]]] = []  # (a topic published or "deferred", _policy() then)
 
     def receive(self, timeout):
         if not self.events:
@@ -136,12 +141,12 @@ class _Scripted:
 
     def deferred(self):
         later, self.later = (self.later, []) if self.published else ([], self.later)
-        self.policies.append(("deferred", os.sched_getscheduler(0)))
+        self.policies.append(("deferred", _policy()))
         return later
 
     def publish(self, topic, message):
         self.published.append((topic, message))
-        self.policies.append((topic, os.sched_getscheduler(0)))
+        self.policies.append((topic, _policy()))
 
 
 def test_realtime_firmware_takes_in_a_schedule_after_the_command_it_came_during():
@@ -157,7 +162,7 @@ def test_realtime_firmware_takes_in_a_schedule_after_the_command_it_came_during(
 @pytest.mark.skipif(tick_priority(True)[0] is None, reason="SCHED_FIFO not permitted here")
 def test_under_sched_fifo_the_firmware_sends_its_commands_at_once_and_does_the_rest_in_the_background():
     """Threads of one SCHED_FIFO priority do not preempt each other: the Status due at tick 100 and a
-    schedule's intake run under the normal policy, so that the Command's way to the plant goes first."""
+    schedule's intake run one priority lower, so that the Command's way to the plant goes first."""
     fw = _firmware(lockstep=False)
     transport = _Scripted([Received("state", _state(100)), Received("state", _state(101))],
                           [Received("gains", _schedule(0, N=200))])
@@ -172,8 +177,9 @@ def test_under_sched_fifo_the_firmware_sends_its_commands_at_once_and_does_the_r
     thread = threading.Thread(target=firmware_thread)
     thread.start()
     thread.join(timeout=60)
-    assert transport.policies == [("command", os.SCHED_FIFO), ("status", os.SCHED_OTHER),
-                                  ("deferred", os.SCHED_OTHER), ("command", os.SCHED_FIFO)]
+    below = TICK_PRIORITY - 1  # still above every process under the normal policy
+    assert transport.policies == [("command", (os.SCHED_FIFO, TICK_PRIORITY)), ("status", (os.SCHED_FIFO, below)),
+                                  ("deferred", (os.SCHED_FIFO, below)), ("command", (os.SCHED_FIFO, TICK_PRIORITY))]
     assert after == [os.SCHED_FIFO, TICK_PRIORITY]
     assert [m.gain_schedule_id for topic, m in transport.published if topic == "command"] == [0, 1]
 

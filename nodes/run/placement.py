@@ -94,25 +94,27 @@ def tick_priority(enabled: bool) -> tuple[int | None, str]:
 
 @contextlib.contextmanager
 def background() -> Iterator[None]:
-    """Run the block under the normal policy if the calling thread runs under SCHED_FIFO (a tick process in
-    realtime, ``tick_priority``), and return to it after; elsewhere a no-op.
+    """Run the block one SCHED_FIFO priority below the calling thread's if it runs under SCHED_FIFO (a tick
+    process in realtime, ``tick_priority``), and return to it after; elsewhere a no-op.
 
     Threads of one SCHED_FIFO priority do not preempt each other: while the firmware's main thread
     took in a gain schedule or published its Status right after a Command, its own Zenoh thread
     (sending that Command) and the plant's threads (receiving it) waited until it blocked. Traced
     realtime batting: a Command took 316 µs from its put to the plant's callback on the ticks with a
     Status and 418 µs with a schedule taken in, against 87 µs on the others; with this block around
-    that work, 130 µs on the Status ticks, and the schedules no longer held a Command up.
+    that work, 130 µs on the Status ticks, and the schedules no longer held a Command up. One below,
+    not the normal policy: there the work shared the CPU with any other process (the suite's other
+    worker), holding the GIL its own tick threads need, and a realtime run lost its firmware for 0.5 s.
     """
     if not hasattr(os, "sched_getscheduler") or os.sched_getscheduler(0) != os.SCHED_FIFO:
         yield
         return
-    param = os.sched_getparam(0)
-    os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    priority = os.sched_getparam(0).sched_priority
+    os.sched_setparam(0, os.sched_param(max(priority - 1, 1)))  # lowering one's own priority is always permitted
     try:
         yield
     finally:
-        os.sched_setscheduler(0, os.SCHED_FIFO, param)  # permitted: this thread had it
+        os.sched_setparam(0, os.sched_param(priority))  # permitted: this thread had it
 
 
 @contextlib.contextmanager
