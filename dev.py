@@ -62,8 +62,9 @@ def experiments(args: list[str]) -> int:
 
 
 def test(args: list[str]) -> int:
-    # Two pytest workers for two cores; each test that starts processes cleans up after itself.
-    command = [str(PYTHON), "-m", "pytest", "-n", "2", *args]
+    # Two pytest workers for two cores; each test that starts processes cleans up after itself. loadgroup:
+    # the tests marked xdist_group("realtime") run on one worker, one after the other (tests/stack.py).
+    command = [str(PYTHON), "-m", "pytest", "-n", "2", "--dist", "loadgroup", *args]
     return subprocess.run(command, cwd=ROOT, env=_env()).returncode
 
 

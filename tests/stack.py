@@ -21,10 +21,17 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from nodes.run.supervise import free_port  # noqa: E402
+
+REALTIME = pytest.mark.xdist_group("realtime")
+"""For a test that starts a realtime stack: launch runs its plant and firmware under SCHED_FIFO on the
+last CPU, and two such stacks at once there starve each other (a realtime run lost its firmware for
+0.5 s beside another); with ``--dist loadgroup`` (dev.py) these tests run one after the other."""
 
 
 def unique_robot() -> str:

@@ -8,7 +8,7 @@ import sys
 
 import pytest
 
-from stack import ROOT, env
+from stack import REALTIME, ROOT, env
 
 TINY = {
     "bench_optimiser.py": ["--sizes", "20", "30", "--repeat", "2"],
@@ -49,7 +49,8 @@ def test_a_bad_count_is_one_line_and_exit_code_2(script):
 
 
 @pytest.mark.timeout(600)
-@pytest.mark.parametrize("script", ["bench_optimiser.py", "bench_dynamics.py", "bench_lqr.py", "bench_protocol.py", "bench_stack.py",
+@pytest.mark.parametrize("script", ["bench_optimiser.py", "bench_dynamics.py", "bench_lqr.py", "bench_protocol.py",
+                                    pytest.param("bench_stack.py", marks=REALTIME),  # its quick run has a realtime one
                                     "bench_world.py", "bench_refinement.py",
                                     "bench_tracker.py"])
 def test_tiny_run_writes_json(script, tmp_path):

@@ -107,7 +107,8 @@ def _tcp_inodes() -> set[int]:
 
 @pytest.mark.skipif(not Path("/proc/net/unix").exists(), reason="reads Linux's socket tables")
 def test_a_run_on_one_host_links_its_nodes_by_unix_sockets_alone_and_removes_them_after(tmp_path):
-    with launched(tmp_path, "--scenario", "batting", "--mode", "realtime", "--no-record") as run:
+    # Lockstep: the wiring is the same in either mode, and a realtime stack would need the REALTIME group.
+    with launched(tmp_path, "--scenario", "batting", "--no-record") as run:
         sockets = Path(run.wait_for_line(r"the nodes link by Unix sockets in (\S+)")[1])
         pids = run.pids()
         deadline = time.monotonic() + 60

@@ -27,7 +27,7 @@ from tloc_core.params import load_parameters
 
 from acceptance import FACTOR, assert_batting_goals
 from memory_stack import MemoryStack
-from stack import ROOT, env, launched, processes, run_config_file, unique_robot
+from stack import REALTIME, ROOT, env, launched, processes, run_config_file, unique_robot
 
 pytestmark = pytest.mark.timeout(400)
 
@@ -106,6 +106,7 @@ def test_lockstep_catch_equals_the_in_process_game(tmp_path):
     Path(got["recording"]).unlink()
 
 
+@REALTIME
 def test_realtime_catch_hits(tmp_path):
     """The ball game in realtime, the optimiser's real compute time as latency: the throw is hit near where
     lockstep hits it. Where the hit lands depends on when the optimiser's answers come, and this test shares
@@ -139,6 +140,7 @@ def test_two_robots_on_one_network_never_hear_each_other(tmp_path, params):
         assert r["nodes"]["firmware"]["counters"].get("rejected", 0) == 0
 
 
+@REALTIME
 def test_realtime_mode_runs_and_reports_lateness(tmp_path):
     with launched(tmp_path, "--scenario", "b", "--mode", "realtime") as run:
         code = run.wait()
@@ -201,6 +203,7 @@ def test_killing_the_firmware_mid_run(tmp_path):
     assert "run complete" not in run.output
 
 
+@REALTIME
 def test_realtime_plant_keeps_its_clock_while_the_firmware_is_stopped(tmp_path):
     """SIGSTOP the firmware for the last 0.5 s of a realtime run: the plant ticks on at 1 kHz on zero torque,
     counting each such tick as missed. (It used to block 50 ms per tick, and then every put to the
