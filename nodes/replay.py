@@ -52,6 +52,7 @@ from typing import Final
 import numpy as np
 import zenoh
 
+from nodes.bus import stop
 from nodes.bus.node import POSITIVE, StopRequested, install_stop_handler, node_parser, setup_logging
 from nodes.bus.transport import PeerLost, Received, Transport, alive_key, instance_name
 from nodes.logs.mcap_file import RUN_METADATA, NotMcapError, RecordedMessage, RecordingFile, reroot, sim_time_ns, topic_suffix
@@ -193,7 +194,8 @@ def replay(recording: RecordingFile, selection: Selection, robot: str, rate: flo
     total = 0
     while True:
         published = 0
-        for item in paced(replay_items(recording.messages(), selection, robot), rate):
+        for item in paced(replay_items(recording.messages(), selection, robot), rate, sleep=stop.sleep):
+            stop.check()  # replay waits nowhere else: a stop point per item, also at --fast
             publishers.publish(item)
             published += isinstance(item, Payload)
         if recording.problem and total == 0:

@@ -5,17 +5,16 @@ from __future__ import annotations
 import argparse
 import gc
 import logging
-import signal
 import sys
 import time
 from collections import Counter
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
+from nodes.bus.stop import STOP_SIGNALS, StopRequested, deferred_stop, install_stop_handler
 from nodes.bus.transport import Received, Rejected, Transport, argument_type
 from protocol import messages as msg
 from protocol.messages import Header, NodeState
@@ -204,42 +203,6 @@ def setup_logging(node: str, level: str = "INFO") -> logging.Logger:
         stream=sys.stderr,
     )
     return logging.getLogger(f"tloc.{node}")
-
-
-class StopRequested(Exception):
-    """SIGTERM or SIGINT: finish cleanly (Status STOPPED, session closed)."""
-
-
-STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT)
-
-
-@contextmanager
-def deferred_stop() -> Iterator[None]:
-    """Hold SIGTERM/SIGINT until the block is done, then raise StopRequested.
-
-    install_stop_handler raises StopRequested wherever the main thread is;
-    inside the MCAP writer that could cut a chunk in half and corrupt the
-    file, so writes happen inside this block.
-    """
-    caught: list[int] = []
-    previous = {s: signal.getsignal(s) for s in STOP_SIGNALS}
-    for s in STOP_SIGNALS:
-        signal.signal(s, lambda signum, frame: caught.append(signum))  # noqa: ARG005
-    try:
-        yield
-    finally:
-        for s, handler in previous.items():
-            signal.signal(s, handler)
-    if caught:
-        raise StopRequested(signal.Signals(caught[0]).name)
-
-
-def install_stop_handler() -> None:
-    def _stop(signum, frame):  # noqa: ARG001
-        raise StopRequested(signal.Signals(signum).name)
-
-    signal.signal(signal.SIGTERM, _stop)
-    signal.signal(signal.SIGINT, _stop)
 
 
 def _positive(text: str) -> float:

@@ -64,6 +64,7 @@ from typing import Any
 
 import zenoh
 
+from nodes.bus import stop
 from nodes.bus.addresses import default_listen
 from nodes.bus.trace import Trace, trace_from_env
 from protocol import keys
@@ -426,7 +427,8 @@ class Transport(abc.ABC):
 
     @abc.abstractmethod
     def receive(self, timeout: float | None) -> Event | None:
-        """The next event, or None after ``timeout`` seconds (None: wait for ever)."""
+        """The next event, or None after ``timeout`` seconds (None: wait for ever). A stop point
+        (nodes.bus.stop): raises StopRequested if a stop was requested before or during the wait."""
 
     def deferred(self) -> list[Received | Rejected]:
         """The messages of the deferred topics (ZenohTransport's ``defer``) that came since the last call,
@@ -483,6 +485,10 @@ def gate_refuses(topic: str, payload: bytes, gate: Callable[[Any], bool]) -> boo
     return message is not None and not gate(message)
 
 
+_WAKE = ("", b"", None)
+"""What the stop handler puts into a ZenohTransport's inbox: a receive blocked on it returns at once."""
+
+
 def _end_with(sample: zenoh.Sample) -> None:
     """A followed liveliness token is gone: SIGTERM this process (on a Zenoh thread; Python handles the signal
     in the main thread, where the node's stop handler ends it cleanly)."""
@@ -530,6 +536,7 @@ class ZenohTransport(Transport):
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._subscribers = []
         self._token = None
+        self._unwake = stop.wake_on_stop(partial(self._inbox.put, _WAKE))  # SimpleQueue.put is safe in a signal handler
         self.trace = trace_from_env(node)
         for topic in subscribe:
             key = f"{keys.PREFIX}/{self.robot}/status/*" if topic == "status" else self.key(topic)
@@ -571,8 +578,12 @@ class ZenohTransport(Transport):
         publisher.put(payload)
 
     def receive(self, timeout: float | None) -> Event | None:
+        stop.check()
         item = self._next(timeout)
         if item is None:
+            return None
+        if item is _WAKE:  # a stop was requested while waiting
+            stop.check()
             return None
         topic_or_key, payload, stamp = item
         if stamp is None:  # liveliness: the key names the node and its instance
@@ -628,6 +639,7 @@ class ZenohTransport(Transport):
             self._token = None
 
     def close(self) -> None:
+        self._unwake()
         try:
             self.withdraw()
             for sub in self._subscribers:
@@ -678,6 +690,7 @@ class MemoryTransport(Transport):
         self.bus.deliver(self, topic, payload)
 
     def receive(self, timeout: float | None) -> Event | None:
+        stop.check()
         if not self.inbox:
             return None
         topic, payload = self.inbox.popleft()
