@@ -245,6 +245,30 @@ def _launch_results():
     return throw_results(catch_scenario(*CATCH), log)
 
 
+def test_rest_error_of_a_run_that_did_not_hear_the_rest_ticks_state_is_the_nearest_states():
+    """A realtime run read live may miss the State of the rest goal's very tick (dropped on a congested link):
+    the nearest heard within REST_SLACK_TICKS stands in (the bat is at rest there), beyond that NaN."""
+    from nodes.run.catch import REST_SLACK_TICKS
+
+    log = CatchLog(dt_ns=1_000_000)
+    for topic in ("state", "command", *CATCH_TOPICS):
+        for m in decoded(topic, run_catch()):
+            log.take(topic, m)
+    heard = throw_results(catch_scenario(*CATCH), log)
+    for r in heard:
+        for k in range(r.end_tick - REST_SLACK_TICKS + 1, r.end_tick + 1):
+            del log.bat_positions[k]
+    nearest = throw_results(catch_scenario(*CATCH), log)
+    for a, b in zip(heard, nearest, strict=True):
+        assert b.rest_error_m == pytest.approx(a.rest_error_m, rel=0, abs=1e-4)  # measured ≲ 1 µm apart
+        assert b.rest_error_m != a.rest_error_m  # another State's
+    for r in heard:
+        del log.bat_positions[r.end_tick - REST_SLACK_TICKS]
+        for k in range(r.end_tick + 1, r.end_tick + REST_SLACK_TICKS + 1):
+            log.bat_positions.pop(k, None)
+    assert all(np.isnan(r.rest_error_m) for r in throw_results(catch_scenario(*CATCH), log))
+
+
 def test_report_catch_table_is_launchs_result_per_throw(catch_file, tmp_path):
     out = tmp_path / "report"
     result = run_cli(str(catch_file), "--out", str(out))

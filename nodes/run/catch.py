@@ -9,7 +9,8 @@ tracker's BallEstimates and goals, and the commands and states, and rebuilds eac
 * impact, contact time: the plant's Impact (the link velocity jump is not on the wire: NaN);
 * landing error: ``game.landing_error_m`` on the Impact's ball position and outgoing velocity;
 * peak torque: max |u| over the commands of the throw's slot up to its rest goal's T (the game's run);
-* rest error: ‖p(T_rest) − p_rest‖ from the State at the rest goal's T (the latest revision's);
+* rest error: ‖p(T_rest) − p_rest‖ from the State at the rest goal's T (the latest revision's), or the nearest
+  heard within :data:`REST_SLACK_TICKS` (see there);
 * declined frames: the BallEstimates whose reason is an intercept declined;
 * x, u: the States and Commands of the throw's ticks; the ball's state is not on the wire (NaN).
 """
@@ -33,6 +34,12 @@ __all__ = ["CatchLog", "throw_results", "catch_result"]
 
 TOPICS = ("camera", "ball", "impact", "goal")
 """The ball game's topics launch reads, besides states and commands."""
+
+REST_SLACK_TICKS = 5
+"""How far from the rest goal's T the State may be that stands in for p(T_rest) when T's own was not heard: a
+realtime run without a recording reads States live, and those are dropped, not queued, on a congested link.
+At T the bat comes to rest (v = 0); 5 ms off at the few m/s² it decelerates with moves it by < 0.1 mm, against
+rest errors of millimetres."""
 
 
 @dataclass
@@ -84,6 +91,14 @@ def _revisions(estimates: list[msg.BallEstimate], dt_ns: int) -> tuple[Revision,
                  for e in estimates if e.goal_id)
 
 
+def _nearest(by_tick: dict[int, np.ndarray], tick: int, slack: int) -> np.ndarray | None:
+    """The value at ``tick``, else at the nearest tick heard within ``slack`` (the earlier on a tie); None if none."""
+    for k in sorted(range(tick - slack, tick + slack + 1), key=lambda k: abs(k - tick)):
+        if k in by_tick:
+            return by_tick[k]
+    return None
+
+
 def throw_results(sc: Scenario, log: CatchLog) -> list[ThrowResult]:
     """One ThrowResult per throw of the scenario, from the run's messages."""
     world = make_game(sc.params, default_ball_world()).world
@@ -101,7 +116,7 @@ def throw_results(sc: Scenario, log: CatchLog) -> list[ThrowResult]:
         start = i * slot_ticks
         u = np.array([log.torques[k] for k in range(start, end) if k in log.torques]).reshape(-1, 3)
         x = np.array([log.states[k] for k in range(start, end + 1) if k in log.states]).reshape(-1, 12)
-        p_end = log.bat_positions.get(end)
+        p_end = _nearest(log.bat_positions, end, REST_SLACK_TICKS)
         declined = tuple((e.tick, e.reason) for e in estimates
                          if e.reason and e.reason not in NOT_DECLINED and not e.reason.startswith("rejected"))
         reason = declined[-1][1] if declined else "no camera frame measured the ball"
