@@ -52,7 +52,16 @@ from nodes.logs.mcap_file import NotMcapError  # noqa: E402
 from nodes.run.arguments import check as check_arguments  # noqa: E402
 from nodes.run.config import CONFIG_FILE, RunConfig, RunConfigError, resolve, serve_run_config  # noqa: E402
 from nodes.run.monitor import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_USAGE, NODES, RunMonitor, drain, follow, wait_alive  # noqa: E402
-from nodes.run.placement import TICK_PROCESSES, cpu_placement, format_placement, idle_cpus_awake, tick_priority  # noqa: E402
+from nodes.run.placement import (  # noqa: E402
+    TICK_PROCESSES,
+    TickCpusTaken,
+    claim_tick_cpus,
+    cpu_placement,
+    format_placement,
+    idle_cpus_awake,
+    tick_cpus,
+    tick_priority,
+)
 from nodes.run.results import report  # noqa: E402
 from nodes.run.scenarios import PARAMS_HELP, add_override_arguments, load_scenario, scenario_names, with_overrides  # noqa: E402
 from nodes.run.supervise import CONTROL_NODES, OBSERVER_NICE, Child, claim_stem, free_port, lower_own_priority  # noqa: E402
@@ -183,12 +192,19 @@ def main(argv: list[str] | None = None) -> int:
     listen = tuple(args.listen or (f"tcp/127.0.0.1:{args.port or free_port()}",))
     # A run on this host alone links its processes by Unix sockets (quicker than loopback TCP, and without
     # its occasional 40 ms stall: nodes/bus/addresses.py); one that spans hosts keeps TCP for every link.
-    sockets = None if beyond_loopback(listen) else local_socket_dir()
-    try:
-        return _run(args, listen, sockets)
-    finally:
-        if sockets:
-            shutil.rmtree(sockets, ignore_errors=True)
+    with contextlib.ExitStack() as claimed:
+        if args.config.mode == "realtime":
+            try:
+                claimed.enter_context(claim_tick_cpus(tick_cpus(args.placement, args.without)))
+            except TickCpusTaken as error:
+                print(f"python launch.py: error: {error}", file=sys.stderr)
+                return EXIT_USAGE
+        sockets = None if beyond_loopback(listen) else local_socket_dir()
+        try:
+            return _run(args, listen, sockets)
+        finally:
+            if sockets:
+                shutil.rmtree(sockets, ignore_errors=True)
 
 
 def _run(args: argparse.Namespace, listen: tuple[str, ...], sockets: Path | None) -> int:

@@ -18,7 +18,16 @@ from nodes.bus.node import settle_after_warm_up
 from nodes.bus.transport import Received
 from nodes.plant import sleep_until
 from nodes.run.monitor import RunMonitor
-from nodes.run.placement import TICK_PRIORITY, background, cpu_placement, idle_cpus_awake, tick_priority
+from nodes.run.placement import (
+    TICK_PRIORITY,
+    TickCpusTaken,
+    background,
+    claim_tick_cpus,
+    cpu_placement,
+    idle_cpus_awake,
+    tick_cpus,
+    tick_priority,
+)
 from nodes.run.results import goal_results
 from nodes.run.scenarios import scenario
 from protocol import keys
@@ -50,6 +59,44 @@ def test_a_bad_cpus_option_is_a_usage_error():
     done = subprocess.run([sys.executable, str(ROOT / "launch.py"), "--cpus", "plant=99"], cwd=ROOT,
                           capture_output=True, text=True, timeout=120)
     assert done.returncode == 2 and "--cpus: expected auto, off or NAME=CPU" in done.stderr
+
+
+def test_tick_cpus_are_those_the_placement_gives_plant_and_firmware():
+    assert tick_cpus({"plant": {CPUS[-1]}, "firmware": {CPUS[-1]}, "rest": {CPUS[0]}}) == {CPUS[-1]}
+    assert tick_cpus({"plant": {CPUS[0]}, "rest": {CPUS[-1]}}) == {CPUS[0], CPUS[-1]}  # the firmware with the rest
+    assert tick_cpus({}) == set(CPUS)
+    assert tick_cpus({"plant": {CPUS[0]}, "rest": {CPUS[-1]}}, without=("firmware",)) == {CPUS[0]}
+    assert tick_cpus({}, without=("plant", "firmware")) == set()
+
+
+def test_a_tick_cpu_is_claimed_by_one_realtime_run_at_a_time(tmp_path):
+    with claim_tick_cpus({0, 1}, directory=tmp_path):
+        assert (tmp_path / "tloc-realtime-cpu1.lock").read_text() == f"{os.getpid()}\n"
+        with pytest.raises(TickCpusTaken, match=rf"CPU 1 runs the plant and firmware of another realtime run "
+                                                rf"\(launch PID {os.getpid()};"):
+            with claim_tick_cpus({1, 2}, directory=tmp_path):
+                pass
+        with claim_tick_cpus({2}, directory=tmp_path):  # another CPU is free
+            pass
+    with claim_tick_cpus({1, 2}, directory=tmp_path):  # released at the end of the block ...
+        pass
+    with pytest.raises(RuntimeError, match="boom"), claim_tick_cpus({1}, directory=tmp_path):
+        raise RuntimeError("boom")
+    with claim_tick_cpus({1}, directory=tmp_path):  # ... also after an exception
+        pass
+
+
+def test_a_second_realtime_launch_on_the_same_cpus_is_refused_in_one_line(tmp_path):
+    """TMPDIR: the claim files (and the run's socket directory) of this test only, not of a real run here."""
+    env = {**os.environ, "TMPDIR": str(tmp_path)}
+    with claim_tick_cpus({CPUS[-1]}, directory=tmp_path):
+        done = subprocess.run([sys.executable, str(ROOT / "launch.py"), "--scenario", "a", "--mode", "realtime",
+                               "--recordings", str(tmp_path / "recordings")], cwd=ROOT, env=env,
+                              capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2 and done.stderr.count("\n") == 1, done.stderr
+    assert done.stderr.startswith(f"python launch.py: error: CPU {CPUS[-1]} runs the plant and firmware of another "
+                                  f"realtime run (launch PID {os.getpid()};"), done.stderr
+    assert list((tmp_path / "recordings").iterdir()) == []  # refused before anything was made in it
 
 
 def _holds_cpu_latency_request() -> bool:

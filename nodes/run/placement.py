@@ -5,10 +5,13 @@ from __future__ import annotations
 import contextlib
 import os
 import struct
+import tempfile
 import threading
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
+from pathlib import Path
 
-__all__ = ["TICK_PROCESSES", "TICK_PRIORITY", "cpu_placement", "idle_cpus_awake", "tick_priority", "format_placement"]
+__all__ = ["TICK_PROCESSES", "TICK_PRIORITY", "TickCpusTaken", "claim_tick_cpus", "cpu_placement", "tick_cpus", "idle_cpus_awake",
+           "tick_priority", "format_placement"]
 
 
 def cpu_placement(spec: str) -> dict[str, set[int]]:
@@ -146,3 +149,59 @@ def format_placement(placement: dict[str, set[int]]) -> str:
     if not placement:
         return "as the OS decides"
     return ", ".join(f"{name} on {','.join(map(str, sorted(cpus)))}" for name, cpus in placement.items())
+
+
+def tick_cpus(placement: dict[str, set[int]], without: Iterable[str] = ()) -> set[int]:
+    """The CPUs the tick processes started here (TICK_PROCESSES but ``without``) may run on under ``placement``."""
+    everywhere = set(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else set(range(os.cpu_count() or 1))
+    return set().union(*(placement.get(name, placement.get("rest", everywhere)) for name in TICK_PROCESSES
+                         if name not in set(without)))
+
+
+class TickCpusTaken(RuntimeError):
+    """Another realtime run's tick processes hold a CPU this one's would run on."""
+
+
+@contextlib.contextmanager
+def claim_tick_cpus(cpus: Iterable[int], *, directory: Path | None = None) -> Iterator[None]:
+    """Hold this host's claim on ``cpus`` for a realtime run's tick processes while the block runs; raise
+    TickCpusTaken if another process holds one of them.
+
+    Two realtime runs whose plant and firmware share a CPU starve each other: four SCHED_FIFO processes on
+    it, each run's tick chain waiting for the other's (two at once in the test suite: a plant stalled for
+    0.5 s, then lost its firmware). The claim is an exclusive ``flock`` per CPU on
+    ``<directory>/tloc-realtime-cpu<N>.lock`` (default: the temporary directory), which the kernel releases
+    when its holder ends however it ends; the file names the holder's PID for the message. Where flock
+    does not exist (not POSIX), nothing is claimed.
+    """
+    try:
+        import fcntl
+    except ImportError:
+        yield
+        return
+    directory = Path(tempfile.gettempdir()) if directory is None else directory
+    held: list[int] = []
+    try:
+        for cpu in sorted(set(cpus)):
+            path = directory / f"tloc-realtime-cpu{cpu}.lock"
+            try:
+                fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
+            except PermissionError:  # another user's claim file: flock works on a read-only descriptor too
+                fd = os.open(path, os.O_RDONLY)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                holder = os.pread(fd, 32, 0).decode("ascii", errors="replace").strip() or "unknown"
+                os.close(fd)
+                raise TickCpusTaken(
+                    f"CPU {cpu} runs the plant and firmware of another realtime run (launch PID {holder}; {path}): two "
+                    "realtime runs on one CPU starve each other; wait for it to end, give this run other CPUs "
+                    "(--cpus), or run it --mode lockstep") from None
+            held.append(fd)
+            with contextlib.suppress(OSError):  # read-only: the claim holds, the PID is not written
+                os.ftruncate(fd, 0)
+                os.pwrite(fd, f"{os.getpid()}\n".encode("ascii"), 0)
+        yield
+    finally:
+        for fd in held:
+            os.close(fd)
