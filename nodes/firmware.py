@@ -250,7 +250,8 @@ def main(argv: list[str] | None = None) -> int:
     realtime = config.mode == "realtime"
     transport = ZenohTransport(bus, NODE, subscribe=("state", "gains", "status"), watch=True,
                                spin_s=spin_seconds(args, config.mode), realtime=realtime,
-                               gates={"status": unheard_peers_gate(health)}, defer=("gains",) if realtime else ())
+                               gates={"status": unheard_peers_gate(health)}, defer=("gains",) if realtime else (),
+                               publish=("command", "status"))
     state = FirmwareState(lockstep=config.mode == "lockstep", latency_ticks=config.latency_ms,
                           update_period_ticks=config.params.timing.ticks_per_update, header=transport.header, health=health)
     return serve(transport, state.health, lambda: status(state),

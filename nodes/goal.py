@@ -8,6 +8,12 @@ disturbances, re-sends until the optimiser and the plant acknowledge them on
 Status, and then publishes Clock(tick = 0), which starts the plant. Goals are
 all known before tick 0, so a lockstep run is deterministic.
 
+It then stays on the bus, idle, until stopped (launch stops it at the end of
+the run; exit code 0 once it has started the run, 1 if it could not): a peer
+that leaves mid-run makes every other Zenoh session update its routes, ~1 ms
+on the tick CPU, and a realtime run missed a tick 0.2 s after every start
+when the goal node left then.
+
 In a ball game it is also the thrower: it publishes the scenario's throws
 (``Throw``) and starts the clock only once the plant (``throws_received``)
 and the tracker (``throws_known``) have them all; the hits' goals are then
@@ -177,15 +183,17 @@ def main(argv: list[str] | None = None) -> int:
     install_stop_handler()
     transport = ZenohTransport(bus, NODE, subscribe=("status",), watch=True)
     state = GoalState(scenario=config.scenario, header=transport.header)
+    ok = False
     try:
         transport.announce()
         ok = run(state, transport, timeout_s=args.timeout_s)
-        time.sleep(0.2)
+        while ok:  # on the bus until stopped (module docstring)
+            transport.receive(None)
     except DuplicateRole as error:
         log.error("refusing to start: %s", error)
         return EXIT_DUPLICATE
-    except StopRequested:
-        ok = False
+    except StopRequested as stop:
+        log.info("stopped (%s)", stop)
     finally:
         transport.close()
     return 0 if ok else 1

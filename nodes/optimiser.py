@@ -398,7 +398,7 @@ def main(argv: list[str] | None = None) -> int:
     config, bus = configured(parser, args)
     params, settings, sc = config.params, config.settings, config.scenario
     install_stop_handler()
-    transport = ZenohTransport(bus, NODE, subscribe=("update_state", "goal", "status", "ball"))
+    transport = ZenohTransport(bus, NODE, subscribe=("update_state", "goal", "status", "ball"), publish=("gains", "status"))
     horizon_s = max(args.max_horizon_s, sc.end_tick * params.timing.firmware_period_s if sc.ball_game else 0.0)
     state = OptimiserNodeState(optimiser=Optimiser(params.robot, params.timing, settings=settings), timing=params.timing,
                                latency_ticks=config.latency_ms, lockstep=config.mode == "lockstep", header=transport.header,

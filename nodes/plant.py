@@ -394,6 +394,10 @@ def run_lockstep(state: PlantState, transport: Transport, *, command_timeout_s: 
             idle.reset()
 
 
+MISSED_LOGGED = 50
+"""A realtime plant logs its first this many missed ticks, each with its tick and how late (the rest are counted)."""
+
+
 def run_realtime(state: PlantState, transport: Transport, *, command_timeout_s: float, stop: Callable[[], bool]) -> dict:
     """Ticks paced by the wall clock at 1 kHz; returns tick lateness [µs] and missed ticks.
 
@@ -441,6 +445,10 @@ def run_realtime(state: PlantState, transport: Transport, *, command_timeout_s: 
             if isinstance(event, NoCommand) or (isinstance(event, Received) and event.topic == "command"
                                                 and event.message.tick == tick and time.perf_counter() > deadline):
                 missed += 1
+                if missed <= MISSED_LOGGED:
+                    log.info("missed tick %d: %s %.0f µs after its deadline", tick,
+                             f"no command ({event.reason}):" if isinstance(event, NoCommand) else "Command came",
+                             (time.perf_counter() - deadline) * 1e6)
             state, outputs = step(state, event)
             if state.tick != tick:
                 # Status (every 100 ticks) goes out now, in the slack before the deadline: after
@@ -527,7 +535,8 @@ def main(argv: list[str] | None = None) -> int:
     health = NodeHealth(NODE, NodeState.WAITING)
     transport = ZenohTransport(bus, NODE, subscribe=("command", "disturbance", "clock", "status", "throw"), watch=True,
                                spin_s=spin_seconds(args, mode), realtime=mode == "realtime",
-                               gates={"status": unheard_peers_gate(health)})
+                               gates={"status": unheard_peers_gate(health)},
+                               publish=("state", "update_state", "status", *(("camera", "impact") if sc.ball_game else ())))
     state = PlantState(robot=robot, plant=plant, dt_ns=params.timing.firmware_period_ns, end_tick=state_end,
                        header=transport.header, update_period_ticks=params.timing.ticks_per_update,
                        game=ball_game(sc, plant) if sc.ball_game else None, health=health)

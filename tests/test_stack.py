@@ -2,6 +2,7 @@
 
 import contextlib
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -17,6 +18,7 @@ from test_game_nodes import assert_same_throw
 from nodes.bus.transport import BusConfig, Received, ZenohTransport
 from nodes.experiments import run_experiment
 from nodes.logs.mcap_file import RecordingFile
+from nodes.plant import MISSED_LOGGED
 from nodes.run.config import load_run_config
 from nodes.run.scenarios import ScriptedDisturbance, scenario
 from nodes.run.supervise import free_port
@@ -45,6 +47,14 @@ def _started(run):
     """The plant has started its clock (its log says so)."""
     path = run.run_dir / "plant.log"
     return path.exists() and "clock started" in path.read_text(errors="replace")
+
+
+def _running(pid: int) -> bool:
+    """Whether the process runs (exists and is not a zombie launch has yet to reap)."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] not in "ZX"
+    except (FileNotFoundError, ProcessLookupError):
+        return False
 
 
 def _bus(run) -> ZenohTransport:
@@ -168,10 +178,14 @@ def test_killing_the_optimiser_mid_run(tmp_path):
         pids = run.pids()
         _wait_for(lambda: _started(run), what="the run to start")
         time.sleep(0.5)
+        # The goal node stays on the bus until launch stops it: a peer leaving mid-run costs every session a
+        # route update (a missed realtime tick 0.2 s into every run when it left then).
+        assert _running(pids["goal"])
         subprocess.run(["kill", "-9", str(pids["optimiser"])], check=True)  # by PID
         code = run.wait()
         r = run.result()["batting"]
     assert code == 1, run.output  # a node failed: the exit code says so
+    assert "stopped (SIGTERM)" in run.log("goal")
     assert r["failed_nodes"] == ["optimiser"]
     fw = r["nodes"]["firmware"]
     assert fw["counters"]["optimiser_lost"] == 1 and "optimiser lost" in fw["last_error"]
@@ -230,6 +244,10 @@ def test_realtime_plant_keeps_its_clock_while_the_firmware_is_stopped(tmp_path):
     # firmware lost: 400-600 measured; under heavy load host stalls of the firmware add some (731 seen).
     assert 300 <= plant["ticks_without_command"] <= 800, plant
     assert plant["missed_ticks"] >= plant["ticks_without_command"]
+    # The first missed ticks are logged one by one, naming tick and lateness; the rest only counted.
+    missed = re.findall(r"missed tick (\d+): (.*) ([\d]+) µs after its deadline", run.log("plant"))
+    assert len(missed) == MISSED_LOGGED and [int(t) for t, _, _ in missed] == sorted(int(t) for t, _, _ in missed)
+    assert any(why.startswith("no command (firmware lost):") for _, why, _ in missed), missed
     # Measured 0.62 alone and 0.35 at a load average of 15 on 2 cores (the 100 ms wait and a slow start of a
     # 0.8 s run); waiting 50 ms per tick gave < 0.05.
     assert r["real_time_factor"] > 0.2, r["real_time_factor"]

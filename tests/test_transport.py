@@ -144,6 +144,27 @@ def test_deferred_topics_are_subscribed_and_ungated():
         ZenohTransport(config, "x", subscribe=("state",), gates={"state": due}, defer=("state",))
 
 
+def test_publishers_of_the_publish_topics_are_declared_before_the_first_message():
+    """A declaration at the first put made every peer update its routes on the tick's path (realtime tick 0
+    was missed so); with ``publish`` the publisher exists, matched by a subscriber, before anything is put."""
+    port = free_port()
+    listener = ZenohTransport(BusConfig(robot="early", listen=(f"tcp/127.0.0.1:{port}",)), "plant", subscribe=("command",))
+    firmware = ZenohTransport(BusConfig(robot="early", listen=(), connect=(f"tcp/127.0.0.1:{port}",)), "firmware",
+                              publish=("command", "status"))
+    try:
+        assert set(firmware._publishers) == {"command", "status"} and firmware.published == {}
+        deadline = time.monotonic() + 10
+        while not firmware._publishers["command"].matching_status.matching and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert firmware._publishers["command"].matching_status.matching
+        assert not firmware._publishers["status"].matching_status.matching  # nobody subscribes to it here
+    finally:
+        firmware.close()
+        listener.close()
+    with pytest.raises(ValueError, match="publish: expected topics from"):
+        ZenohTransport(BusConfig(robot="early", listen=(f"tcp/127.0.0.1:{free_port()}",)), "x", publish=("nope",))
+
+
 def test_gates_only_for_subscribed_topics():
     with pytest.raises(ValueError, match="gates: expected gates only for subscribed topics"):
         ZenohTransport(BusConfig(robot="gated", listen=(f"tcp/127.0.0.1:{free_port()}",)), "x", subscribe=("goal",),

@@ -502,13 +502,15 @@ class ZenohTransport(Transport):
     def __init__(
         self, config: BusConfig, node: str, *, subscribe: Iterable[str] = (), watch: bool = False, spin_s: float = 0.0,
         gates: Mapping[str, Callable[[Any], bool]] | None = None, realtime: bool = False, defer: Iterable[str] = (),
+        publish: Iterable[str] = (),
     ) -> None:
         """``gates``: topic -> predicate on the parsed protobuf message; well-formed messages it
         refuses are dropped and counted in ``counters["gated.<topic>"]`` (see :func:`gate_refuses`).
         ``realtime``: the 1 kHz samples are dropped, not blocked, on a congested link
         (``protocol.keys.REALTIME_DROPPED``). ``defer``: subscribed topics whose messages wait, undecoded,
         outside the inbox until the node asks for them (:meth:`deferred`): they neither wake the loop
-        nor hold up what comes after them."""
+        nor hold up what comes after them. ``publish``: topics whose publishers are declared now rather than at
+        their first message (see :meth:`_publisher`)."""
         super().__init__(config.robot, node, config.run_id, subscribe)
         self.config = config
         self.realtime = realtime
@@ -520,9 +522,11 @@ class ZenohTransport(Transport):
         self.spin_s = spin_s
         gates = dict(gates or {})
         subscribe = tuple(subscribe)
-        for topic in (*subscribe, *gates):  # checked before the session opens: nothing to close on a bad call
-            if topic not in keys.TOPIC_MESSAGES:
-                raise ValueError(f"subscribe: expected topics from {sorted(keys.TOPIC_MESSAGES)}, got {topic!r}")
+        publish = tuple(publish)
+        for option, topics in (("subscribe", (*subscribe, *gates)), ("publish", publish)):  # before the session opens:
+            for topic in topics:  # nothing to close on a bad call
+                if topic not in keys.TOPIC_MESSAGES:
+                    raise ValueError(f"{option}: expected topics from {sorted(keys.TOPIC_MESSAGES)}, got {topic!r}")
         if unknown := set(gates) - set(subscribe):
             raise ValueError(f"gates: expected gates only for subscribed topics {sorted(subscribe)}, got {sorted(unknown)}")
         defer = frozenset(defer)
@@ -543,6 +547,8 @@ class ZenohTransport(Transport):
             callback = (partial(self._on_gated, topic, gates[topic]) if topic in gates else
                         partial(self._on_sample, topic, self._later if topic in defer else self._inbox))
             self._subscribers.append(self.session.declare_subscriber(key, callback))
+        for topic in publish:
+            self._publisher(topic)
         if watch:
             self._subscribers.append(
                 self.session.liveliness().declare_subscriber(alive_key(self.robot, "*", self.run_id or None), self._on_liveliness,
@@ -571,11 +577,17 @@ class ZenohTransport(Transport):
         self._inbox.put((str(sample.key_expr), sample.kind, None))
 
     def _send(self, topic: str, payload: bytes) -> None:
+        self._publisher(topic).put(payload)
+
+    def _publisher(self, topic: str) -> zenoh.Publisher:
+        """The topic's publisher, declared on first use. A declaration goes to every peer, and each peer's Zenoh
+        updates its routes: ~0.3 ms of the tick CPU when the firmware's Command publisher was declared at the first
+        Command (realtime tick 0 was missed so); the tick's nodes declare theirs at start (``publish``)."""
         publisher = self._publishers.get(topic)
         if publisher is None:
             publisher = self.session.declare_publisher(self.key(topic), **keys.publisher_options(topic, realtime=self.realtime))
             self._publishers[topic] = publisher
-        publisher.put(payload)
+        return publisher
 
     def receive(self, timeout: float | None) -> Event | None:
         stop.check()

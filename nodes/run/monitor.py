@@ -76,7 +76,7 @@ class RunMonitor:
             if not self.instances.get(event.node):
                 self.alive.discard(event.node)
             if self.started_wall is not None and self.ended_wall is None and not self.stopping and event.node != "goal":
-                self.lost.append(event.node)  # during the run; the goal node leaves once it has started it
+                self.lost.append(event.node)  # during the run; the goal node may leave once it has started it
         elif isinstance(event, Rejected):
             self.rejected += 1
         elif isinstance(event, Received):
