@@ -235,6 +235,35 @@ def publish(transport: Transport, outputs: list[Output]) -> None:
                 transport.publish(topic, message)
 
 
+WARM_UP_ROUNDS = 10
+"""How often the warm-up runs the tick's path: Python specialises a function's bytecode after a few calls."""
+
+
+def warm_up(state: FirmwareState, transport: Transport, *, horizon: int = 300) -> None:
+    """Run the tick's path on made-up messages before the node announces itself: a gain schedule of
+    ``horizon`` steps decoded and taken in, a State decoded, its Command computed and encoded — on a
+    rehearsal copy of ``state``, so that nothing of it (counters, sequence numbers) reaches the run.
+
+    Run cold, the first State of a realtime run took ~430 µs of the firmware's CPU against ~60 warm
+    (traced, ftrace on the tick CPU), and its Command came after the tick's deadline in 2 of 6 runs.
+    """
+    firmware_step(None, 0, np.zeros(12))  # the compiled kernels
+    robot, run_id = transport.robot, transport.run_id
+    header = lambda node: Header.fast(robot, node, 0, run_id)  # noqa: E731
+    schedule = msg.GainSchedule(header=header("optimiser"), id=1, first_tick=0, gains=np.zeros((horizon, 3, 13)),
+                                forecast=np.zeros((horizon + 1, 12)), goal_id=1, timing=msg.OptimiserTiming(
+                                    forecast_ms=0.0, linearise_ms=0.0, discretise_ms=0.0, dp_ms=0.0, total_ms=0.0))
+    for tick in range(WARM_UP_ROUNDS):
+        rehearsal = FirmwareState(lockstep=False, latency_ticks=state.latency_ticks,
+                                  update_period_ticks=state.update_period_ticks, header=lambda topic: header(NODE))
+        s = msg.State.fast(header("plant"), tick=tick, sim_time_ns=tick * 1_000_000, x=np.zeros(12),
+                           bat_position=np.zeros(3), bat_velocity=np.zeros(3), impacts=0)
+        for topic, message in (("gains", schedule), ("state", s)):
+            _, outputs = step(rehearsal, transport.rehearse(topic, message))
+            for _, output in outputs:
+                output.encode()
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = node_parser("python -m nodes.firmware", __doc__.split("\n\n")[0], run_config=True)
     add_spin_argument(parser)
@@ -256,7 +285,7 @@ def main(argv: list[str] | None = None) -> int:
                           update_period_ticks=config.params.timing.ticks_per_update, header=transport.header, health=health)
     return serve(transport, state.health, lambda: status(state),
                  lambda: run(state, transport, optimiser_timeout_s=args.optimiser_timeout_s), log,
-                 warm_up=lambda: firmware_step(None, 0, np.zeros(12)))
+                 warm_up=lambda: warm_up(state, transport))
 
 
 if __name__ == "__main__":

@@ -68,6 +68,25 @@ def _firmware(lockstep=True, latency=0):
     return F.FirmwareState(lockstep=lockstep, latency_ticks=latency, update_period_ticks=50, header=t.header)
 
 
+def test_the_firmwares_warm_up_runs_its_tick_path_and_leaves_no_trace_in_the_run():
+    bus = MemoryBus()
+    t, listener = bus.endpoint("firmware", ()), bus.endpoint("plant", ("command", "status"))
+    fw = F.FirmwareState(lockstep=True, latency_ticks=10, update_period_ticks=50, header=t.header)
+    before = (dict(fw.health.counters), fw.health.last_error)
+    calls = []
+    rehearse = t.rehearse
+    t.rehearse = lambda topic, message: calls.append(topic) or rehearse(topic, message)
+    F.warm_up(fw, t, horizon=20)
+    assert calls == ["gains", "state"] * F.WARM_UP_ROUNDS  # a schedule taken in, then a State on it, each round
+    assert (dict(fw.health.counters), fw.health.last_error) == before and fw.active is None and fw.pending == []
+    assert t.published == {} and t.header("command").sequence == 0 and listener.receive(0) is None
+    # What it rehearses is what a State on the wire becomes: the same message through encode and decode.
+    s = _state(3)
+    ours = dataclasses.replace(s, header=dataclasses.replace(s.header, run_id=t.run_id))
+    assert t.rehearse("state", ours) == Received("state", ours, 0)
+    assert isinstance(t.rehearse("state", s), Rejected)  # checked as on the wire: of another run
+
+
 def test_firmware_waits_for_the_update_answer_in_lockstep():
     fw = _firmware()
     fw, out = F.step(fw, PeerAlive("optimiser"))

@@ -422,6 +422,11 @@ class Transport(abc.ABC):
             log.warning("%s dropped %d messages before decoding (foreign: of another run or none; overflow: inbox "
                         "full): %s", self.node, sum(dropped.values()), ", ".join(f"{k} {n}" for k, n in sorted(dropped.items())))
 
+    def rehearse(self, topic: str, message: Message) -> Received | Rejected:
+        """The event ``message`` would be on arriving on ``topic``: encoded and decoded as on the wire, counting
+        nothing. For a node to run its path once before it announces itself (see the firmware's warm-up)."""
+        return _decode(topic, message.encode(), 0, robot=self.robot, run_id=self.run_id)
+
     @abc.abstractmethod
     def _send(self, topic: str, payload: bytes) -> None: ...
 
