@@ -1033,6 +1033,17 @@ class Impact(Message):
     def effective_mass_kg(self) -> float:
         return math.inf if self.inverse_effective_mass == 0.0 else 1.0 / self.inverse_effective_mass
 
+    NORMAL_TOLERANCE: ClassVar = 1e-9
+    """How far |n| may be from 1: the plant's normal is a difference divided by its norm (|n| − 1 ~ 1e-16)."""
+
+    @staticmethod
+    def _rules(values: dict[str, Any]) -> None:
+        """n is a unit vector: the impulse j n and every reader's projections onto n assume it."""
+        norm = math.sqrt(sum(float(c) * float(c) for c in values["normal"]))
+        if not abs(norm - 1.0) <= Impact.NORMAL_TOLERANCE:
+            raise ProtocolError(f"Impact.normal: expected a unit vector (|n| = 1 within {Impact.NORMAL_TOLERANCE:g}), "
+                                f"got |n| = {norm!r}")
+
 
 MESSAGE_TYPES: Final[tuple[type[Message], ...]] = (State, Command, GainSchedule, Goal, Disturbance, Clock, Status,
                                                     Throw, BallObservation, BallEstimate, Impact)

@@ -57,6 +57,10 @@ def _awkward(rng: np.random.Generator, shape: tuple[int, ...]) -> np.ndarray:
     return values
 
 
+UNIT_AWKWARD = np.array([-0.0, 5e-324, 1.0])
+"""A unit vector (Impact.normal) holding the values a lossy encoding would get wrong that a unit vector can hold."""
+
+
 def _samples(extreme: bool, horizon: int = 500) -> list[Message]:
     """One message of each type; ``extreme`` puts every integer at its maximum, else at 0."""
     rng = np.random.default_rng(1 if extreme else 2)
@@ -125,8 +129,8 @@ def _samples(extreme: bool, horizon: int = 500) -> list[Message]:
                      reason="" if extreme else "unplayable: n radial ‖·‖", goal_id=big,
                      revision=UINT32_MAX if extreme else 0, rest_goal_id=big, impacts=big),
         Impact(header=header, ball_id=big or 1, contact_time_ns=time, impulse=1.0 / 3 if extreme else 0.0,
-               inverse_effective_mass=0.0 if extreme else 5e-324,
-               **{name: _awkward(rng, (3,)) for name in ("normal", "ball_position", "ball_velocity_before",
+               inverse_effective_mass=0.0 if extreme else 5e-324, normal=UNIT_AWKWARD,
+               **{name: _awkward(rng, (3,)) for name in ("ball_position", "ball_velocity_before",
                                                           "ball_velocity_after", "bat_position",
                                                           "bat_velocity_before", "bat_velocity_after")}),
     ]
@@ -380,6 +384,20 @@ def test_decode_rejects_an_intercept_time_or_mass_without_an_intercept() -> None
             BallEstimate.decode(message.SerializeToString())
 
 
+def _with_normal(normal: list[float]) -> Callable[[Any], None]:
+    def change(raw: Any) -> None:
+        raw.ClearField("normal")
+        raw.normal.extend(normal)
+    return change
+
+
+def test_decode_rejects_an_impact_normal_that_is_no_unit_vector() -> None:
+    for normal in ([0.0, 0.0, 0.0], [0.6, 0.8, 1e-4]):
+        with pytest.raises(ProtocolError, match=r"Impact\.normal: expected a unit vector"):
+            Impact.decode(_mutated(SAMPLES[10], _with_normal(normal)))
+    assert Impact.decode(_mutated(SAMPLES[10], _with_normal([0.6, 0.8, 0.0]))).normal.tolist() == [0.6, 0.8, 0.0]
+
+
 @pytest.mark.parametrize("state", [0, 99])
 def test_decode_rejects_unknown_node_states(state: int) -> None:
     data = _mutated(SAMPLES[6], lambda raw: setattr(raw, "state", state))
@@ -482,6 +500,9 @@ def _schedule(**changes: Any) -> GainSchedule:
         (lambda: dataclasses.replace(SMALL[10], impulse=-1.0), r"Impact\.impulse: expected a float >= 0"),
         (lambda: dataclasses.replace(SMALL[10], inverse_effective_mass=-1e-3),
          r"Impact\.inverse_effective_mass: expected a float >= 0"),
+        (lambda: dataclasses.replace(SMALL[10], normal=[0.0, 0.0, 2.0]),
+         r"Impact\.normal: expected a unit vector \(\|n\| = 1 within 1e-09\), got \|n\| = 2\.0"),
+        (lambda: dataclasses.replace(SMALL[10], normal=[0.0, 0.0, 1.0 + 2e-9]), r"Impact\.normal: expected a unit vector"),
     ],
 )
 def test_construction_validates(build: Callable[[], object], pattern: str) -> None:
