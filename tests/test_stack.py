@@ -289,15 +289,17 @@ def test_bad_messages_to_every_topic_of_a_running_stack(tmp_path):
     ending with this run's id; ticks of 2**64-1, a goal at T = 2**63-1 ns, headers naming another robot; forged
     Status: dropped or rejected, counted, no node dies, launch's table and the result do not change."""
     with launched(tmp_path, "--scenario", "batting") as run:
-        _wait_for(lambda: _started(run), what="the run to start")
+        # On the bus before the nodes start, the tester's session learns every subscriber while they warm up
+        # (puts before that are lost): then it sends at once, well before a quick host ends the 3.6 s run.
+        run.wait_for_line(r"^tloc: scenario batting")
         tester = _bus(run)
+        _wait_for(lambda: _started(run), what="the run to start")
         tail = msg.header_tail(run.run_id)
         forged = msg.Status(header=msg.Header(robot=run.robot, publisher="plant", sequence=0, run_id=run.run_id),
                             node="forged", state=msg.NodeState.FAILED, sim_time_ns=0, counters={"ticks": 1})
         impostor = msg.Status(header=msg.Header(robot=run.robot, publisher="tester", sequence=0, run_id=run.run_id),
                               node="plant", state=msg.NodeState.FAILED, sim_time_ns=0, counters={"ticks": 1})
         try:
-            time.sleep(1.0)  # until the tester's session has learnt every subscriber (puts before that are lost)
             topics = ("state", "update_state", "command", "gains", "goal", "disturbance", "clock")
             hostile = _hostile(run.robot, run.run_id)
             for _ in range(3):
@@ -310,7 +312,7 @@ def test_bad_messages_to_every_topic_of_a_running_stack(tmp_path):
                         tester.session.put(key, payload)
                 tester.session.put(f"tloc/{run.robot}/status/forged", forged.encode())
                 tester.session.put(f"tloc/{run.robot}/status/plant", impostor.encode())
-                time.sleep(0.2)
+                time.sleep(0.1)
         finally:
             tester.close()
         assert run.wait() == 0, run.output
