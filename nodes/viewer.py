@@ -74,6 +74,7 @@ class LiveScene:
             tick of the tracker's answer that names it), until the other half comes.
         ball: the thrown ball's parameters (its radius and flight).
         targets: each thrown ball's target, by ball id.
+        impacts: each hit's Impact, by ball id (its landing is labelled again if its Throw comes after it).
         reached: the ids of the goals whose State at T has been logged with its errors.
         disturbances: each disturbance once, by (publisher, sequence).
         latest_status: the latest Status of each node (for the status board).
@@ -90,6 +91,7 @@ class LiveScene:
     revisions: dict[tuple[int, int], msg.Goal | int] = field(default_factory=dict)
     ball: Ball = field(default_factory=lambda: default_ball_world().ball)
     targets: dict[int, np.ndarray] = field(default_factory=dict)
+    impacts: dict[int, msg.Impact] = field(default_factory=dict)
     reached: set[int] = field(default_factory=set)
     disturbances: dict[tuple[str, int], msg.Disturbance] = field(default_factory=dict)
     latest_status: dict[str, msg.Status] = field(default_factory=dict)
@@ -127,11 +129,14 @@ class LiveScene:
                 self.rec.send_blueprint(rl.blueprint(ball_game=True))
             self.targets[m.ball_id] = m.target
             rl.log_throws(self.rec, [m])
+            if m.ball_id in self.impacts:  # on two keys of other priorities the Impact may overtake its Throw
+                rl.log_impacts(self.rec, self.ball, [self.impacts[m.ball_id]], self.targets)  # (a replay at --fast)
         elif event.topic == "camera":
             rl.log_observations(self.rec, self.ball, [m])
         elif event.topic == "ball":
             self._estimate(m)
         elif event.topic == "impact":
+            self.impacts[m.ball_id] = m
             rl.log_impacts(self.rec, self.ball, [m], self.targets)
         elif event.topic == "disturbance":
             self.disturbances[(m.header.publisher, m.header.sequence)] = m

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import itertools
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -324,6 +325,11 @@ def _rows(chunks: list, name: str) -> list[tuple[int, object]]:
     return sorted(pairs, key=lambda pair: pair[0])
 
 
+def _latest(rows: list[tuple[int, object]]) -> list[tuple[int, object]]:
+    """The rows a viewer shows: at each time the last logged (an entity logged again at a time replaces it)."""
+    return sorted(dict(rows).items(), key=lambda pair: pair[0])
+
+
 def test_view_shows_what_a_user_must_see(mcap_file, tmp_path):
     out = tmp_path / "view.rrd"
     result = run_module("nodes.view", str(mcap_file), "--save", str(out))
@@ -544,9 +550,9 @@ def assert_a_user_sees_the_ball_game(rrd: Path, records) -> None:
 
     impacts = decoded("impact", records)
     expected = throw_results(catch_scenario(*CATCH), _catch_log(records))
-    flights = _rows(chunks["/world/ball/after_hit"], "LineStrips3D:strips")
-    landings = _rows(chunks["/world/ball/landing"], "Points3D:positions")
-    landing_labels = _rows(chunks["/world/ball/landing"], "Points3D:labels")
+    flights = _latest(_rows(chunks["/world/ball/after_hit"], "LineStrips3D:strips"))
+    landings = _latest(_rows(chunks["/world/ball/landing"], "Points3D:positions"))
+    landing_labels = _latest(_rows(chunks["/world/ball/landing"], "Points3D:labels"))
     assert [t for t, _ in flights] == [t for t, _ in landings] == [m.contact_time_ns for m in impacts]
     assert len(impacts) == len(throws) == 2
     for m, (_, [flight]), (_, [landing]), (_, [label]), result in zip(impacts, flights, landings, landing_labels,
@@ -619,3 +625,23 @@ def test_live_viewer_draws_a_revision_whichever_half_comes_first(tmp_path):
     np.testing.assert_allclose([p for _, [p] in rows], [goals[(e.goal_id, e.revision)].position for e in estimates],
                                atol=1e-6)
     assert not scene.revisions  # nothing left waiting
+
+
+def test_live_viewer_labels_a_landing_whose_throw_came_after_its_impact(tmp_path):
+    """On two keys of other priorities an Impact may overtake its Throw (a replay at --fast publishes a run in a
+    burst): the landing is labelled with its distance to the target once the Throw is in."""
+    from nodes.viewer import LiveScene
+    from tloc_core.params import default_parameters
+
+    impact, throw = decoded("impact", run_catch())[0], decoded("throw", run_catch())[0]
+    assert impact.ball_id == throw.ball_id
+    rrd = tmp_path / "order.rrd"
+    rec = rr.RecordingStream(rl.APPLICATION_ID)
+    rec.set_sinks(rr.FileSink(rrd))
+    scene = LiveScene(rec, default_parameters().robot)
+    scene.handle(Received("impact", impact))
+    scene.handle(Received("throw", throw))
+    rec.flush()
+    rec.disconnect()
+    [(t, [label])] = _latest(_rows(rrd_contents(rrd)[1]["/world/ball/landing"], "Points3D:labels"))
+    assert t == impact.contact_time_ns and re.fullmatch(rf"ball {impact.ball_id} lands \d+\.\d cm from its target", label)
