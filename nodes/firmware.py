@@ -82,6 +82,8 @@ class FirmwareState:
         waiting: the State held while waiting for the optimiser.
         optimiser_alive: whether the optimiser's liveliness token is present.
         scheduled: a schedule has covered a tick already (safe commands from then on are counted apart).
+        status_due: the Status of every 100th tick (from tick 100) is to go out after the tick's Command
+            (``publish``): built on the Command's way, it took ~60 µs of it.
     """
 
     lockstep: bool
@@ -96,6 +98,7 @@ class FirmwareState:
     hits: set[int] = field(default_factory=set)  # ids of the schedules that end at an impact
     impacts: int = 0  # the impact count of the latest State
     scheduled: bool = False
+    status_due: bool = False
     sim_time_ns: int = 0
     health: NodeHealth = field(default_factory=lambda: NodeHealth(NODE, NodeState.RUNNING))
 
@@ -139,14 +142,20 @@ def command(state: FirmwareState, s: msg.State) -> list[Output]:
     state.scheduled |= covered
     state.answered.discard(s.tick)
     state.sim_time_ns = s.sim_time_ns
-    out: list[Output] = [(
+    state.status_due |= s.tick % 100 == 0 and s.tick > 0  # not at tick 0, where every path is still cold
+    return [(
         "command",
         msg.Command.fast(state.header("command"), tick=s.tick, torque=u,
                          gain_schedule_id=state.active.schedule_id if covered else 0),
     )]
-    if s.tick % 100 == 0:
-        out.append(status(state))
-    return out
+
+
+def due_status(state: FirmwareState) -> list[Output]:
+    """The Status due after a Command (``status_due``), once."""
+    if not state.status_due:
+        return []
+    state.status_due = False
+    return [status(state)]
 
 
 def status(state: FirmwareState) -> Output:
@@ -204,7 +213,7 @@ def run(state: FirmwareState, transport: Transport, *, optimiser_timeout_s: floa
             with background():  # the next tick's chain goes first (nodes.run.placement.background)
                 for deferred in transport.deferred():
                     state, outputs = step(state, deferred)
-                    publish(transport, outputs)
+                    publish(transport, outputs, state)
         was_waiting = state.waiting is not None
         event = idle.receive(transport, 0.05)
         if event is None:
@@ -221,17 +230,19 @@ def run(state: FirmwareState, transport: Transport, *, optimiser_timeout_s: floa
             state, outputs = step(state, event)
         if not was_waiting:
             idle.reset()  # the wait for the answer starts now, if it does
-        publish(transport, outputs)
+        publish(transport, outputs, state)
 
 
-def publish(transport: Transport, outputs: list[Output]) -> None:
-    """The Commands among ``outputs`` first, at the tick's priority; the rest (Status) in the background."""
+def publish(transport: Transport, outputs: list[Output], state: FirmwareState) -> None:
+    """The Commands among ``outputs`` first, at the tick's priority; the rest (Status), and a Status due, built
+    only now, in the background."""
     for topic, message in outputs:
         if topic == "command":
             transport.publish(topic, message)
-    if rest := [(topic, message) for topic, message in outputs if topic != "command"]:
+    rest = [(topic, message) for topic, message in outputs if topic != "command"]
+    if rest or state.status_due:
         with background():
-            for topic, message in rest:
+            for topic, message in rest + due_status(state):
                 transport.publish(topic, message)
 
 

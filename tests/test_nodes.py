@@ -217,6 +217,20 @@ def test_firmware_commands_zero_torque_when_its_gains_overflow():
     assert fw.health.counters["nonfinite_commands"] == 2 and "is not finite" in fw.health.last_error
 
 
+def test_the_firmwares_status_of_every_100th_tick_is_built_after_its_command_is_out():
+    bus = MemoryBus()
+    t, plant = bus.endpoint("firmware", ()), bus.endpoint("plant", ("command", "status"))
+    fw = F.FirmwareState(lockstep=False, latency_ticks=0, update_period_ticks=50, header=t.header)
+    for tick in (0, 1, 100):
+        _, out = F.step(fw, Received("state", _state(tick)))
+        assert [topic for topic, _ in out] == ["command"]  # the Status is not built on the Command's way
+        assert fw.status_due == (tick == 100)  # none at tick 0, where every path is still cold
+        F.publish(t, out, fw)
+    got = [(e.topic, e.message) for e in iter(lambda: plant.receive(0), None)]
+    assert [topic for topic, _ in got] == ["command", "command", "command", "status"]
+    assert got[-1][1].counters["commands"] == 3 and not fw.status_due and F.due_status(fw) == []
+
+
 def test_firmware_latency_shifts_the_waits():
     fw = _firmware(latency=5)
     F.step(fw, PeerAlive("optimiser"))
