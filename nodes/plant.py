@@ -423,7 +423,10 @@ def run_realtime(state: PlantState, transport: Transport, *, command_timeout_s: 
             transport.publish(*status(state))
         if event is not None:
             state, outputs = step(state, event)
-            for topic, message in outputs:
+            # The start's Status (RUNNING at tick 0) before State(0), as every Status goes out in the slack before
+            # its tick's State: after it, the plant's thread held the tick CPU (one SCHED_FIFO priority) while the
+            # firmware's waited with State(0) (~50 µs of tick 0's chain, when every path is still cold).
+            for topic, message in sorted(outputs, key=lambda output: output[0] in MEASUREMENTS):
                 transport.publish(topic, message)
     period = state.dt_ns * 1e-9
     lateness, missed = [], 0

@@ -250,6 +250,22 @@ def _plant(end_tick=100):
     return P.PlantState(robot=robot, plant=plant, dt_ns=1_000_000, end_tick=end_tick, header=t.header)
 
 
+def test_a_realtime_plant_sends_its_start_status_before_state_0():
+    """Every Status goes out before its tick's State: after State(0), the start's Status held the tick CPU
+    (one SCHED_FIFO priority for plant and firmware) while the firmware waited with State(0)."""
+    bus = MemoryBus()
+    t, listener = bus.endpoint("plant", ("clock",)), bus.endpoint("firmware", ("state", "update_state", "status"))
+    robot, plant = plant_for(scenario("a"))
+    ps = P.PlantState(robot=robot, plant=plant, dt_ns=1_000_000, end_tick=2, header=t.header)
+    bus.deliver(None, "clock", msg.Clock(header=msg.Header(robot=bus.robot, publisher="goal", sequence=0, run_id=bus.run_id),
+                                         tick=0, sim_time_ns=0).encode())
+    stats = P.run_realtime(ps, t, command_timeout_s=0.01, stop=lambda: False)  # no firmware: zero torque, missed
+    got = [(e.topic, e.message) for e in iter(lambda: listener.receive(0), None)]
+    first_state = next(i for i, (topic, _) in enumerate(got) if topic == "state")
+    assert got[first_state][1].tick == 0 and stats["missed_ticks"] == 2
+    assert [topic for topic, _ in got[:first_state]] == ["status"] and got[0][1].state == msg.NodeState.RUNNING
+
+
 def test_plant_advances_on_the_matching_command_only():
     ps = _plant()
     ps, out = P.step(ps, Received("clock", msg.Clock(header=_header(), tick=0, sim_time_ns=0)))
