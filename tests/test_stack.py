@@ -177,7 +177,7 @@ def test_killing_the_optimiser_mid_run(tmp_path):
     with launched(tmp_path, "--scenario", "batting") as run:
         pids = run.pids()
         _wait_for(lambda: _started(run), what="the run to start")
-        time.sleep(0.5)
+        time.sleep(0.2)  # mid-run on a quick host too (lockstep batting: ~1.3 s at a real-time factor of 2.7)
         # The goal node stays on the bus until launch stops it: a peer leaving mid-run costs every session a
         # route update (a missed realtime tick 0.2 s into every run when it left then).
         assert _running(pids["goal"])
@@ -202,7 +202,7 @@ def test_killing_the_firmware_mid_run(tmp_path):
     with launched(tmp_path, "--scenario", "batting") as run:
         pids = run.pids()
         _wait_for(lambda: _started(run), what="the run to start")
-        time.sleep(0.5)
+        time.sleep(0.2)
         subprocess.run(["kill", "-9", str(pids["firmware"])], check=True)
         code = run.wait()
         r = run.result()["batting"]
