@@ -340,26 +340,22 @@ def _goal(tester, goal_id: int, tick: int) -> msg.Goal:
 
 
 def test_goals_sent_to_a_running_stack_that_cannot_be_met_fail_the_run(tmp_path):
-    """A goal in the past is rejected; one due before the next update (accepted, never planned) is missed. The
-    scenario's own goals are still reached, but two goals sent to the run were not met: exit code 1, a line each."""
+    """A goal in the past is rejected; one accepted but never planned is missed: it has the T of a scenario goal
+    and a larger id, so it is never the earliest goal (ties go by id) until its T has passed. The scenario's own
+    goals are still reached, but two goals sent to the run were not met: exit code 1, a line each. (Nothing
+    here races the run: a goal due before the next update, the way to miss one that once was used, lost that
+    race on a quick host.)"""
+    tied = scenario("batting").goal_ticks()[-2]  # goal 7's T: 3.1 s
     with launched(tmp_path, "--scenario", "batting") as run:
-        _wait_for(lambda: _started(run), what="the run to start")
+        run.wait_for_line(r"^tloc: scenario batting")  # on the bus before the nodes start: it learns their subscriptions
         tester = ZenohTransport(BusConfig(robot=run.robot, listen=(f"tcp/127.0.0.1:{free_port()}",),
                                           connect=(run.endpoint,), run_id=run.run_id), "tester", subscribe=("gains",))
         try:
-            def answered(after_tick: int) -> int:
-                """The update tick u of the optimiser's next answer (a schedule from u) from ``after_tick`` on."""
-                while not isinstance(event := tester.receive(10.0), Received) or event.message.first_tick < after_tick:
-                    pass
-                return event.message.first_tick
-
-            answered(0)
-            time.sleep(0.5)  # the optimiser hears the tester (its subscription has reached the tester's session)
-            tester.publish("goal", _goal(tester, 99, 1))
-            # Lockstep: the optimiser has answered update u, so a goal due at u + 49 is ahead of it (accepted), and
-            # the plant needs 50 more ticks (> 50 ms) before the update at u + 50 finds the goal's T passed.
-            tester.publish("goal", _goal(tester, 98, answered(1000) + 49))
-            time.sleep(0.5)
+            deadline = time.monotonic() + 120
+            while not (isinstance(event := tester.receive(0.1), Received) and event.message.first_tick >= 100):
+                assert time.monotonic() < deadline, "no schedule from tick 100 on"  # the optimiser is at 100 or later
+            tester.publish("goal", _goal(tester, 99, 1))  # T = 1 ms, passed
+            tester.publish("goal", _goal(tester, 98, tied))
         finally:
             tester.close()
         code = run.wait()
