@@ -3,9 +3,13 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import platform
-from collections.abc import Callable
+import re
+import subprocess
+from collections.abc import Callable, Iterable, Iterator
+from pathlib import Path
 
 
 def argument_parser(description: str) -> argparse.ArgumentParser:
@@ -116,3 +120,68 @@ def host_gaps(cpu: int, seconds: float, *, over_us: float = 500.0) -> dict[str, 
         os.sched_setaffinity(0, before)
     return {"cpu": cpu, "seconds": seconds, f"over_{over_us:.0f}us": len(gaps), "over_1ms": sum(g > 1000 for g in gaps),
             "largest_us": sorted(gaps)[-10:][::-1]}
+
+
+TRACEFS = Path("/sys/kernel/tracing")
+SCHEDULER_EVENTS = ("sched:sched_switch", "sched:sched_wakeup", "irq:irq_handler_entry", "irq:softirq_entry")
+_EVENT_LINE = re.compile(r"^\s*(?P<comm>.+?)-(?P<pid>\d+)\s+\[(?P<cpu>\d+)\]\s+\S+\s+(?P<t>[\d.]+): (?P<event>\w+): (?P<rest>.*)$")
+_NEXT_PID = re.compile(r"next_pid=(\d+)")
+
+
+def tracefs_ready() -> str | None:
+    """None if Linux's ftrace can be used here (root; tracefs mounted, or mounted now), else why not."""
+    if not (TRACEFS / "trace").exists():
+        done = subprocess.run(["mount", "-t", "tracefs", "nodev", str(TRACEFS)], capture_output=True, text=True)
+        if done.returncode != 0:
+            return f"tracefs not mounted and mount failed: {done.stderr.strip() or done.returncode}"
+    return None if os.access(TRACEFS / "trace", os.W_OK) else "no write access to tracefs (needs root)"
+
+
+@contextlib.contextmanager
+def scheduler_events(cpu: int) -> Iterator[list[str]]:
+    """Record the scheduler's and the interrupts' events on ``cpu`` (ftrace, CLOCK_MONOTONIC) while the block
+    runs; the yielded list holds the trace's lines once it ends. Call tracefs_ready() first."""
+    def write(name: str, text: str) -> None:
+        (TRACEFS / name).write_text(text)
+
+    lines: list[str] = []
+    write("tracing_on", "0")
+    write("trace_clock", "mono")
+    write("tracing_cpumask", f"{1 << cpu:x}")
+    write("buffer_size_kb", "32768")
+    write("set_event", "\n".join(SCHEDULER_EVENTS))
+    write("trace", "")
+    write("tracing_on", "1")
+    try:
+        yield lines
+    finally:
+        write("tracing_on", "0")
+        lines += (TRACEFS / "trace").read_text(errors="replace").splitlines()
+        write("set_event", "")
+        write("trace", "")
+
+
+def silent_gaps_us(lines: Iterable[str], cpu: int, start_s: float, end_s: float, *, over_us: float = 1000.0) -> list[float]:
+    """The stretches [µs] over ``over_us`` between two consecutive events on ``cpu`` in [start_s, end_s]
+    (CLOCK_MONOTONIC) during which a task, not the idle one, was running there, longest first.
+
+    A tick process computes 0.02-0.3 ms at a time (a schedule's intake, the longest, up to ~0.6 ms cold), and
+    any wake-up, switch or interrupt on its CPU is an event; a stretch of over a millisecond with none while
+    it runs is time the virtual CPU did not run: the hypervisor's, which /proc/stat's steal (10 ms steps)
+    cannot resolve. (At HZ = 250 a task computing for 4 ms sees no event either: meaningful only on a CPU
+    whose tasks never compute that long, the tick CPU's while it ticks.)
+    """
+    gaps, last, running = [], None, None
+    for line in lines:
+        m = _EVENT_LINE.match(line)
+        if m is None or int(m["cpu"]) != cpu:
+            continue
+        t = float(m["t"])
+        if last is not None and running and start_s <= last and t <= end_s and (t - last) * 1e6 > over_us:
+            gaps.append((t - last) * 1e6)
+        if m["event"] == "sched_switch" and (next_pid := _NEXT_PID.search(m["rest"])):
+            running = int(next_pid[1]) != 0
+        elif running is None:
+            running = int(m["pid"]) != 0  # the task the first event came from
+        last = t
+    return sorted(gaps, reverse=True)

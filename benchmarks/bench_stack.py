@@ -1,6 +1,6 @@
 """The full stack's speed: lockstep real-time factor, realtime tick lateness.
 
-    python benchmarks/bench_stack.py [--repeat 3] [--json FILE] [--quick] [--trace]
+    python benchmarks/bench_stack.py [--repeat 3] [--json FILE] [--quick] [--trace] [--ftrace]
 
 Lockstep: launch.py runs plant, firmware, optimiser and goal on experiment a
 (and batting, a longer run) and reports simulated seconds per wall second;
@@ -30,6 +30,11 @@ the realtime runs a loop that only reads the clock runs alone on the tick CPU
 for as long as they ticked and counts the gaps over 0.5 ms it saw: time the
 host took that steal cannot resolve, and a tick whose chain meets such a gap
 is missed whatever the code does — the host's share beside the missed ticks.
+That loop runs after the realtime runs, not during them; ``--ftrace`` (root)
+measures the host's share in the same runs: Linux's scheduler and interrupt
+events on the tick CPU, and the stretches of over 1 ms without one while a
+task ran there (the virtual CPU was not running; no tick's work takes that
+long).
 """
 
 from __future__ import annotations
@@ -39,6 +44,7 @@ import os
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import json
+import re
 import shutil
 import subprocess
 import sys
@@ -56,7 +62,17 @@ from nodes.bus import trace  # noqa: E402
 from nodes.bus.addresses import local_socket_dir, unix_endpoint  # noqa: E402
 from nodes.run.supervise import free_port  # noqa: E402
 
-from _machine import argument_parser, count, host_gaps, machine, python_speed_ms, steal_ms  # noqa: E402
+from _machine import (  # noqa: E402
+    argument_parser,
+    count,
+    host_gaps,
+    machine,
+    python_speed_ms,
+    scheduler_events,
+    silent_gaps_us,
+    steal_ms,
+    tracefs_ready,
+)
 
 
 def launch(scenario: str, mode: str, tmp: Path, extra: list[str] = (), env: dict[str, str] | None = None) -> dict:
@@ -71,7 +87,30 @@ def launch(scenario: str, mode: str, tmp: Path, extra: list[str] = (), env: dict
     stolen = {cpu: ms - stolen_before[cpu] for cpu, ms in steal_ms().items()}
     if done.returncode != 0:
         raise RuntimeError(f"launch failed ({done.returncode}):\n{done.stdout[-2000:]}\n{done.stderr[-2000:]}")
-    return json.loads(out.read_text())["experiments"][scenario] | {"steal_ms": stolen}
+    return json.loads(out.read_text())["experiments"][scenario] | {"steal_ms": stolen, "run_dir": str(tmp / robot)}
+
+
+def ticking_window(plant_log: Path, ticks: int) -> tuple[float, float]:
+    """When a realtime plant ticked, as CLOCK_MONOTONIC [s]: from its log's "clock started" (wall-clock time to
+    the millisecond, shifted by the clocks' offset now) for ``ticks`` ms, its ticks being paced at 1 kHz (what it
+    computes and logs after its last tick is not ticking)."""
+    import datetime as dt
+
+    offset = time.time() - time.monotonic()
+    line = next(line for line in plant_log.read_text(errors="replace").splitlines() if "clock started" in line)
+    start = dt.datetime.strptime(line[:23], "%Y-%m-%d %H:%M:%S,%f").timestamp() - offset
+    # The first 10 ms left out: the log's millisecond, and the start's own work before State(0) (up to ~4 ms).
+    return start + 0.01, start + ticks * 1e-3
+
+
+def missed_ticks_logged(plant_log: Path) -> list[str]:
+    """The missed ticks a realtime plant logged (its first 50), as "tick (how late)"."""
+    found = re.findall(r"missed tick (\d+): .*?(\d+) µs after its deadline", plant_log.read_text(errors="replace"))
+    return [f"{tick} ({int(late) / 1e3:.1f} ms)" for tick, late in found]
+
+
+def silent_summary(gaps: list[float]) -> str:
+    return f"{len(gaps)}" + (f" (largest {', '.join(f'{g / 1e3:.1f}' for g in gaps[:3])} ms)" if gaps else "")
 
 
 def speeds(cpus: list[int]) -> dict[str, float]:
@@ -158,6 +197,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--quick", action="store_true", help="one short run of each kind (CI size)")
     parser.add_argument("--json", type=Path, metavar="FILE", help="write the figures as JSON")
     parser.add_argument("--trace", action="store_true", help="also one traced lockstep run of experiment a: its ticks hop by hop")
+    parser.add_argument("--ftrace", action="store_true",
+                        help="during the realtime runs, record the scheduler's events on the tick CPU (Linux ftrace; root, "
+                             "mounts tracefs if needed) and count the stretches over 1 ms with no event while a task "
+                             "ran: the host's share in the same run")
     args = parser.parse_args(argv)
     repeat = 1 if args.quick else args.repeat
     info = machine()
@@ -217,7 +260,17 @@ def main(argv: list[str] | None = None) -> int:
                   f"({', '.join(f'{v:.2f}' for v in values)}); with launch's defaults {rtf['batting'] / rtf['batting_os_placement']:.2f}x")
         # Realtime: batting three times (3 x 3.6 s, about 10 s of 1 kHz ticks); the worst run's percentiles count.
         realtime_scenario, runs = ("a", 1) if args.quick else ("batting", 3)
-        results = [launch(realtime_scenario, "realtime", tmp) for _ in range(runs)]
+        why_not = tracefs_ready() if args.ftrace else "off (--ftrace)"
+        results, silent = [], []
+        for _ in range(runs):
+            if why_not is not None:
+                results.append(launch(realtime_scenario, "realtime", tmp))
+                continue
+            with scheduler_events(cpus[-1]) as events:
+                results.append(launch(realtime_scenario, "realtime", tmp))
+            run = results[-1]
+            silent.append(silent_gaps_us(events, cpus[-1], *ticking_window(Path(run["run_dir"]) / "plant.log",
+                                                                            run["nodes"]["plant"]["counters"]["ticks"])))
         counters = [r["nodes"]["plant"]["counters"] for r in results]
         lateness = {k: max(c[f"lateness_{k}_us"] for c in counters) for k in ("p50", "p99", "max")}
         missed = sum(c["missed_ticks"] for c in counters)
@@ -227,6 +280,14 @@ def main(argv: list[str] | None = None) -> int:
               f"max {lateness['max']} µs (worst run); missed ticks {missed} of {ticks} "
               f"({_listed([c['missed_ticks'] for c in counters], '{}')}); worst position error {worst * 1e3:.2f} mm; "
               f"stolen by the host per run: {_stolen(results)}")
+        logged = [missed_ticks_logged(Path(r["run_dir"]) / "plant.log") for r in results]
+        if any(logged):
+            print("  the missed ticks, per run: " + "; ".join(", ".join(run[:10]) or "none" for run in logged))
+        if why_not is None:
+            print(f"  the host's share in those runs (ftrace on cpu{cpus[-1]}: stretches over 1 ms with no event while a "
+                  f"task ran, per run): {', '.join(silent_summary(g) for g in silent)}")
+        else:
+            print(f"  silent stretches of the tick CPU: not recorded, {why_not}")
         gaps = host_gaps(cpus[-1], ticks * 1e-3)  # where launch runs plant and firmware, as long as they ticked
         largest = f"; largest {_listed(gaps['largest_us'][:5], '{}')} µs" if gaps["largest_us"] else ""
         print(f"  the host's share: a loop reading the clock alone on cpu{gaps['cpu']} for as long ({gaps['seconds']:.1f} s) "
@@ -242,6 +303,8 @@ def main(argv: list[str] | None = None) -> int:
             "realtime_lateness_us": lateness, "missed_ticks": missed, "realtime_ticks": ticks,
             "zenoh_round_trip_us": rtt, "machine": info,
             "realtime_missed_per_run": [c["missed_ticks"] for c in counters], "host_gaps": gaps,
+            "silent_gaps_us": [[round(g) for g in run] for run in silent] if why_not is None else None,
+            "missed_ticks_logged": logged,
             "steal_ms": {"lockstep": lockstep_steal, "realtime": [r["steal_ms"] for r in results]},
             "python_loop_ms": {"start": speed_before, "end": speed_after},
         }, indent=2))

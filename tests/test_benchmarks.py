@@ -114,6 +114,29 @@ def test_host_gaps_sees_the_time_its_cpu_spent_elsewhere():
     assert gaps["over_1ms"] >= 3 and gaps["largest_us"][0] > 1000
 
 
+def test_silent_gaps_are_the_stretches_without_an_event_while_a_task_ran_on_that_cpu():
+    """Synthetic ftrace lines: on CPU 1 a task runs (pid 846), then idles (a switch to pid 0), then runs again;
+    another CPU's events and what lies outside the window do not count."""
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    from _machine import silent_gaps_us
+
+    def switch(t: float, cpu: int, prev: int, nxt: int) -> str:
+        return (f"          python-{prev}     [{cpu:03d}] d..2.  {t:.6f}: sched_switch: prev_comm=python prev_pid={prev} "
+                f"prev_prio=49 prev_state=S ==> next_comm=python next_pid={nxt} next_prio=49")
+
+    def softirq(t: float, cpu: int, pid: int) -> str:
+        return f"          python-{pid}     [{cpu:03d}] ..s1.  {t:.6f}: softirq_entry: vec=1 [action=TIMER]"
+
+    lines = [switch(10.0000, 1, 0, 846), softirq(10.0030, 1, 846),  # 3 ms running, no event: a gap
+             switch(10.0032, 1, 846, 0), switch(10.0200, 1, 0, 846),  # 16.8 ms idle: none
+             softirq(10.0205, 0, 7), softirq(10.0212, 1, 846),  # 1.2 ms: CPU 0's event does not break it
+             switch(10.0213, 1, 846, 0), "# a comment line", switch(10.5, 1, 0, 846), softirq(10.6, 1, 846)]
+    assert [round(g) for g in silent_gaps_us(lines, 1, 9.0, 10.1)] == [3000, 1200]
+    assert [round(g) for g in silent_gaps_us(lines, 1, 10.001, 10.1)] == [1200]  # starts before the window
+    assert [round(g) for g in silent_gaps_us(lines, 1, 9.0, 11.0)] == [100_000, 3000, 1200]
+    assert silent_gaps_us(lines, 1, 9.0, 10.1, over_us=5000) == [] and silent_gaps_us(lines, 0, 9.0, 11.0) == []
+
+
 @pytest.mark.timeout(600)
 @pytest.mark.skipif(HAS_CROCODDYL, reason="crocoddyl is installed")
 def test_crocoddyl_benchmark_without_crocoddyl_says_how_to_install_it(tmp_path):
