@@ -39,6 +39,7 @@ import numpy as np
 
 from nodes.bus.node import (
     POSITIVE,
+    STATUS_PERIOD_TICKS,
     Heartbeat,
     IdleTimer,
     NodeHealth,
@@ -82,7 +83,7 @@ class FirmwareState:
         waiting: the State held while waiting for the optimiser.
         optimiser_alive: whether the optimiser's liveliness token is present.
         scheduled: a schedule has covered a tick already (safe commands from then on are counted apart).
-        status_due: the Status of every 100th tick (from tick 100) is to go out after the tick's Command
+        status_due: the Status of every STATUS_PERIOD_TICKS-th tick (not tick 0) is to go out after the tick's Command
             (``publish``): built on the Command's way, it took ~60 µs of it.
     """
 
@@ -142,7 +143,7 @@ def command(state: FirmwareState, s: msg.State) -> list[Output]:
     state.scheduled |= covered
     state.answered.discard(s.tick)
     state.sim_time_ns = s.sim_time_ns
-    state.status_due |= s.tick % 100 == 0 and s.tick > 0  # not at tick 0, where every path is still cold
+    state.status_due |= s.tick % STATUS_PERIOD_TICKS == 0 and s.tick > 0  # not at tick 0, where every path is still cold
     return [(
         "command",
         msg.Command.fast(state.header("command"), tick=s.tick, torque=u,

@@ -42,6 +42,7 @@ import numpy as np
 from nodes.bus.node import (
     EXIT_DUPLICATE,
     POSITIVE,
+    STATUS_PERIOD_TICKS,
     Heartbeat,
     IdleTimer,
     NodeHealth,
@@ -301,7 +302,7 @@ def _advance(state: PlantState, u: np.ndarray) -> list[Output]:
         state.done = True
         state.health.state = NodeState.STOPPED
         outputs.append(status(state))
-    elif state.tick % 100 == 0:
+    elif state.tick % STATUS_PERIOD_TICKS == 0:
         outputs.append(status(state))
     return outputs
 
@@ -454,7 +455,7 @@ def run_realtime(state: PlantState, transport: Transport, *, command_timeout_s: 
                              (time.perf_counter() - deadline) * 1e6)
             state, outputs = step(state, event)
             if state.tick != tick:
-                # Status (every 100 ticks) goes out now, in the slack before the deadline: after
+                # Status (every STATUS_PERIOD_TICKS) goes out now, in the slack before the deadline: after
                 # State(k+1) it competed with the firmware's answer on this CPU (3-4 of the ~25
                 # missed ticks of a realtime batting run fell on those ticks).
                 for topic, message in outputs:

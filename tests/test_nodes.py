@@ -180,11 +180,12 @@ def test_realtime_firmware_takes_in_a_schedule_after_the_command_it_came_during(
 
 @pytest.mark.skipif(tick_priority(True)[0] is None, reason="SCHED_FIFO not permitted here")
 def test_under_sched_fifo_the_firmware_sends_its_commands_at_once_and_does_the_rest_in_the_background():
-    """Threads of one SCHED_FIFO priority do not preempt each other: the Status due at tick 100 and a
+    """Threads of one SCHED_FIFO priority do not preempt each other: a periodic Status due and a
     schedule's intake run one priority lower, so that the Command's way to the plant goes first."""
     fw = _firmware(lockstep=False)
-    transport = _Scripted([Received("state", _state(100)), Received("state", _state(101))],
-                          [Received("gains", _schedule(0, N=200))])
+    due = F.STATUS_PERIOD_TICKS
+    transport = _Scripted([Received("state", _state(due)), Received("state", _state(due + 1))],
+                          [Received("gains", _schedule(0, N=due + 100))])
     after: list[int] = []
 
     def firmware_thread() -> None:
@@ -217,14 +218,14 @@ def test_firmware_commands_zero_torque_when_its_gains_overflow():
     assert fw.health.counters["nonfinite_commands"] == 2 and "is not finite" in fw.health.last_error
 
 
-def test_the_firmwares_status_of_every_100th_tick_is_built_after_its_command_is_out():
+def test_the_firmwares_periodic_status_is_built_after_its_command_is_out():
     bus = MemoryBus()
     t, plant = bus.endpoint("firmware", ()), bus.endpoint("plant", ("command", "status"))
     fw = F.FirmwareState(lockstep=False, latency_ticks=0, update_period_ticks=50, header=t.header)
-    for tick in (0, 1, 100):
+    for tick in (0, 1, F.STATUS_PERIOD_TICKS):
         _, out = F.step(fw, Received("state", _state(tick)))
         assert [topic for topic, _ in out] == ["command"]  # the Status is not built on the Command's way
-        assert fw.status_due == (tick == 100)  # none at tick 0, where every path is still cold
+        assert fw.status_due == (tick == F.STATUS_PERIOD_TICKS)  # none at tick 0, where every path is still cold
         F.publish(t, out, fw)
     got = [(e.topic, e.message) for e in iter(lambda: plant.receive(0), None)]
     assert [topic for topic, _ in got] == ["command", "command", "command", "status"]

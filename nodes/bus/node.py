@@ -41,10 +41,17 @@ __all__ = [
     "spin_seconds",
     "serve",
     "EXIT_DUPLICATE",
+    "STATUS_PERIOD_TICKS",
     "settle_after_warm_up",
     "deferred_stop",
     "STOP_SIGNALS",
 ]
+
+STATUS_PERIOD_TICKS = 500
+"""Plant and firmware publish a Status every this many ticks while running (2 Hz in realtime). Status is for
+people, the recorder and launch's progress line; each one costs the tick CPU its building and its fan-out to
+every peer, and on a slow host hour the tick after a Status tick was the one realtime missed most (with 100:
+6 of a run's 8 misses)."""
 
 EXIT_DUPLICATE = 2
 """A node's exit code when its role is already on the bus: it never started (launch fails the run at once)."""

@@ -92,7 +92,7 @@ class RunMonitor:
 
     def _follow_plant(self, status) -> None:
         """Progress and the run's wall-clock span, from the plant's Status: it reports when the clock
-        starts (RUNNING at tick 0), every 100 ticks, and when it reaches the end tick."""
+        starts (RUNNING at tick 0), every STATUS_PERIOD_TICKS, and when it reaches the end tick."""
         now = time.monotonic()
         tick = status.sim_time_ns // self.scenario.params.timing.firmware_period_ns
         if status.state == NodeState.RUNNING and self.started_wall is None:
