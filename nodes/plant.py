@@ -395,6 +395,14 @@ def run_lockstep(state: PlantState, transport: Transport, *, command_timeout_s: 
             idle.reset()
 
 
+def publish_all_but_measurements(transport: Transport, outputs: list[Output]) -> list[Output]:
+    """Publish the outputs that are not State(k)'s (MEASUREMENTS: those go out at t_k) and return the rest."""
+    for topic, message in outputs:
+        if topic not in MEASUREMENTS:
+            transport.publish(topic, message)
+    return [(topic, message) for topic, message in outputs if topic in MEASUREMENTS]
+
+
 MISSED_LOGGED = 50
 """A realtime plant logs its first this many missed ticks, each with its tick and how late (the rest are counted)."""
 
@@ -424,10 +432,9 @@ def run_realtime(state: PlantState, transport: Transport, *, command_timeout_s: 
             transport.publish(*status(state))
         if event is not None:
             state, outputs = step(state, event)
-            # The start's Status (RUNNING at tick 0) before State(0), as every Status goes out in the slack before
-            # its tick's State: after it, the plant's thread held the tick CPU (one SCHED_FIFO priority) while the
-            # firmware's waited with State(0) (~50 µs of tick 0's chain, when every path is still cold).
-            for topic, message in sorted(outputs, key=lambda output: output[0] in MEASUREMENTS):
+            # The start's Status (RUNNING at tick 0) before State(0): after it, the plant's thread held the tick
+            # CPU (one SCHED_FIFO priority) while the firmware's waited with State(0) (~50 µs of tick 0's chain).
+            for topic, message in publish_all_but_measurements(transport, outputs):
                 transport.publish(topic, message)
     period = state.dt_ns * 1e-9
     lateness, missed = [], 0
@@ -458,10 +465,7 @@ def run_realtime(state: PlantState, transport: Transport, *, command_timeout_s: 
                 # Status (every STATUS_PERIOD_TICKS) goes out now, in the slack before the deadline: after
                 # State(k+1) it competed with the firmware's answer on this CPU (3-4 of the ~25
                 # missed ticks of a realtime batting run fell on those ticks).
-                for topic, message in outputs:
-                    if topic not in MEASUREMENTS:
-                        transport.publish(topic, message)
-                outputs = [(topic, message) for topic, message in outputs if topic in MEASUREMENTS]
+                outputs = publish_all_but_measurements(transport, outputs)
                 sleep_until(deadline)  # State(k+1) goes out at t_k+1, not when it is ready
                 now = time.perf_counter()
                 lateness.append(max(0.0, now - deadline) * 1e6)

@@ -1039,7 +1039,7 @@ class Impact(Message):
     @staticmethod
     def _rules(values: dict[str, Any]) -> None:
         """n is a unit vector: the impulse j n and every reader's projections onto n assume it."""
-        norm = math.sqrt(sum(float(c) * float(c) for c in values["normal"]))
+        norm = math.hypot(*values["normal"])
         if not abs(norm - 1.0) <= Impact.NORMAL_TOLERANCE:
             raise ProtocolError(f"Impact.normal: expected a unit vector (|n| = 1 within {Impact.NORMAL_TOLERANCE:g}), "
                                 f"got |n| = {norm!r}")

@@ -50,8 +50,8 @@ __all__ = [
 STATUS_PERIOD_TICKS = 500
 """Plant and firmware publish a Status every this many ticks while running (2 Hz in realtime). Status is for
 people, the recorder and launch's progress line; each one costs the tick CPU its building and its fan-out to
-every peer, and on a slow host hour the tick after a Status tick was the one realtime missed most (with 100:
-6 of a run's 8 misses)."""
+every peer, and on a slow host hour the tick after a Status tick was the one realtime missed most (every
+100 ticks, six alternating pairs of realtime batting: 20 missed, 11 of them after a Status tick; every 500: 4)."""
 
 EXIT_DUPLICATE = 2
 """A node's exit code when its role is already on the bus: it never started (launch fails the run at once)."""

@@ -154,8 +154,8 @@ def format_placement(placement: dict[str, set[int]]) -> str:
 def tick_cpus(placement: dict[str, set[int]], without: Iterable[str] = ()) -> set[int]:
     """The CPUs the tick processes started here (TICK_PROCESSES but ``without``) may run on under ``placement``."""
     everywhere = set(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else set(range(os.cpu_count() or 1))
-    return set().union(*(placement.get(name, placement.get("rest", everywhere)) for name in TICK_PROCESSES
-                         if name not in set(without)))
+    here = [name for name in TICK_PROCESSES if name not in set(without)]
+    return set().union(*(placement.get(name, placement.get("rest", everywhere)) for name in here))
 
 
 class TickCpusTaken(RuntimeError):
