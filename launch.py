@@ -140,6 +140,20 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     return args
 
 
+LOWLATENCY_NODES = ("plant", "firmware", "recorder")
+"""The processes on Zenoh's low-latency transport in a lockstep run (BusConfig.lowlatency): the tick's two and
+the recorder, which takes a copy of each of their messages. Alternating lockstep batting runs with and without:
+CPU per tick of plant and firmware ~25 µs lower each (docs/performance.md). Only between the three: with the
+recorder on the usual transport, plant and firmware alone were slower. Never the optimiser: its gain schedules
+are larger than that transport carries."""
+
+
+def lowlatency(args: argparse.Namespace, name: str) -> bool:
+    """Whether ``name`` runs on the low-latency transport: in lockstep only, where a put may wait anyway
+    (in realtime an observer's full link must drop the 1 kHz copies, not hold the clock)."""
+    return args.config.mode == "lockstep" and name in LOWLATENCY_NODES
+
+
 def node_commands(args: argparse.Namespace, bus: BusConfig, endpoint: str, config_file: Path,
                   observer_endpoints: tuple[str, ...] = (), sockets: Path | None = None) -> dict[str, list[str]]:
     """The nodes launch starts (all but --without's), on the run configuration's file; each listens on a
@@ -151,7 +165,7 @@ def node_commands(args: argparse.Namespace, bus: BusConfig, endpoint: str, confi
     # gossip, an observer would miss what a node publishes in its first milliseconds.
     def common(name: str) -> list[str]:
         return BusConfig(robot=args.robot, listen=listen(name), connect=(endpoint, *observer_endpoints, *bus.connect),
-                         config_file=args.zenoh_config, run_id=bus.run_id).as_args()
+                         config_file=args.zenoh_config, run_id=bus.run_id, lowlatency=lowlatency(args, name)).as_args()
 
     # The goal node waits for the others as long as launch does (nodes joining from other hosts take a while).
     extra = {"goal": ["--timeout-s", str(args.start_timeout_s)]}
@@ -170,7 +184,8 @@ def observer_commands(args: argparse.Namespace, bus: BusConfig, endpoint: str, e
     def common(name: str) -> list[str]:
         # Local nodes connect to the loopback endpoint; nodes on other hosts reach it through gossip.
         return BusConfig(robot=args.robot, listen=(endpoints[name], *beyond_loopback(bus.listen)),
-                         connect=(endpoint, *bus.connect), config_file=args.zenoh_config, run_id=bus.run_id).as_args()
+                         connect=(endpoint, *bus.connect), config_file=args.zenoh_config, run_id=bus.run_id,
+                         lowlatency=lowlatency(args, name)).as_args()
 
     commands = {}
     if "recorder" in endpoints:

@@ -92,3 +92,20 @@ def test_launch_gives_every_node_the_same_file_and_no_separate_settings(tmp_path
         assert argv[argv.index("--config") + 1] == str(tmp_path / "run-config.json")
         assert not {"--mode", "--latency-ms", "--scenario", "--iterations"} & set(argv)
     assert (args.config.mode, args.config.latency_ms) == ("realtime", 7)
+
+
+@pytest.mark.parametrize("mode", ["lockstep", "realtime"])
+def test_launch_puts_plant_firmware_and_recorder_on_the_low_latency_transport_in_lockstep_only(mode, tmp_path):
+    """In realtime a full link to an observer must drop the 1 kHz copies, which that transport cannot; the
+    optimiser's gain schedules are larger than it carries (nodes.bus.transport.LOWLATENCY_MAX_BYTES)."""
+    import launch
+    from nodes.bus.transport import BusConfig
+
+    args = launch.parse_args(["--scenario", "batting", "--mode", mode, "--robot", "r1"])
+    bus = BusConfig(robot="r1")
+    commands = {**launch.node_commands(args, bus, "tcp/127.0.0.1:1", tmp_path / "run-config.json"),
+                **launch.observer_commands(args, bus, "tcp/127.0.0.1:1", {"recorder": "tcp/127.0.0.1:2",
+                                                                         "viewer": "tcp/127.0.0.1:3"}, tmp_path / "run", "batting")}
+    quick = {name for name, argv in commands.items() if "--lowlatency" in argv}
+    assert quick == ({"plant", "firmware", "recorder"} if mode == "lockstep" else set())
+    assert {"optimiser", "goal", "viewer"} <= set(commands)
