@@ -489,6 +489,32 @@ def warm_up_world(world: World) -> None:
     world_step(world, throw_ball(world, WorldState(x=x), ball_id=1, ball_state=ball), np.zeros(3), None, 1e-3, t_s=0.0)
 
 
+WARM_UP_ROUNDS = 10
+"""Ticks the warm-up rehearses: Python specialises a function's bytecode after a few calls (as the firmware's)."""
+
+
+def warm_up(state: PlantState, transport: Transport) -> None:
+    """Run the tick's path before the node announces itself: the start's State(0) (and update_state, a ball
+    game's camera frame) built and encoded, then WARM_UP_ROUNDS ticks of a Command decoded, the robot (or the
+    world) integrated and State(k+1) built and encoded — on a rehearsal copy of ``state``, so that nothing of it
+    (counters, sequence numbers, the game's throws) reaches the run.
+
+    Without it the first tick of a realtime run paid every first call: traced, State(0) went out ~4.5 ms after
+    the clock message and the first integration took 270-500 µs against ~45 warm (tick 0 was missed in 2 of 3
+    runs of bench_stack)."""
+    header = lambda node: Header.fast(transport.robot, node, 0, transport.run_id)  # noqa: E731
+    game = None if state.game is None else replace(state.game, now=WorldState(x=state.x.copy()), throws={}, rngs={})
+    rehearsal = PlantState(robot=state.robot, plant=state.plant, dt_ns=state.dt_ns, end_tick=WARM_UP_ROUNDS,
+                           header=lambda topic: header(NODE), update_period_ticks=state.update_period_ticks,
+                           x=state.x.copy(), started=True, health=NodeHealth(NODE, NodeState.RUNNING), game=game)
+    outputs = [*state_outputs(rehearsal), status(rehearsal)]  # what the clock's start sends
+    for tick in range(WARM_UP_ROUNDS):
+        for _, message in outputs:
+            message.encode()
+        command = msg.Command.fast(header("firmware"), tick=tick, torque=np.zeros(3), gain_schedule_id=0)
+        _, outputs = step(rehearsal, transport.rehearse("command", command))
+
+
 def ball_game(sc, plant: Plant) -> BallGame:
     """The world of a ball-game scenario: the default ball world with the scenario's camera, on ``plant``."""
     from tloc_core.ball import default_ball_world
@@ -552,6 +578,7 @@ def main(argv: list[str] | None = None) -> int:
         plant_step(plant, state.x, np.zeros(3), None, 1e-3)  # compile before announcing 'ready'
         if state.game is not None:
             warm_up_world(state.game.world)
+        warm_up(state, transport)
         settle_after_warm_up()
         try:
             transport.announce()

@@ -200,6 +200,21 @@ def test_a_refinement_whose_T_has_passed_is_rejected_and_the_plan_kept(params):
     assert opt.goals[3].revision == 0 and opt.refused[3] == 1
 
 
+def test_the_plants_warm_up_leaves_a_ball_games_throws_and_world_alone():
+    sc = catch_scenario(1, 1, "default")
+    bus = MemoryBus()
+    robot, plant = plant_for(sc)
+    t = bus.endpoint("plant")
+    state = P.PlantState(robot=robot, plant=plant, dt_ns=1_000_000, end_tick=sc.end_tick, header=t.header,
+                         game=P.ball_game(sc, plant))
+    P.step(state, Received("throw", _throw_message(sc.throws[0])))
+    game = state.game
+    before = (dict(game.throws), dict(game.rngs), game.now, dict(state.health.counters))
+    P.warm_up(state, t)
+    assert state.game is game and (dict(game.throws), dict(game.rngs), game.now, dict(state.health.counters)) == before
+    assert t.published == {} and t.header("camera").sequence == 0
+
+
 def test_plant_rejects_a_throw_released_in_the_past_or_with_an_old_ball_id():
     sc = catch_scenario(1, 1, "default")
     bus = MemoryBus()

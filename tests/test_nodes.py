@@ -87,6 +87,23 @@ def test_the_firmwares_warm_up_runs_its_tick_path_and_leaves_no_trace_in_the_run
     assert isinstance(t.rehearse("state", s), Rejected)  # checked as on the wire: of another run
 
 
+def test_the_plants_warm_up_runs_its_tick_path_and_leaves_no_trace_in_the_run():
+    bus = MemoryBus()
+    t, listener = bus.endpoint("plant", ()), bus.endpoint("firmware", ("state", "update_state", "status"))
+    robot, plant = plant_for(scenario("a"))
+    ps = P.PlantState(robot=robot, plant=plant, dt_ns=1_000_000, end_tick=100, header=t.header)
+    ps.x[0] = 0.1
+    before = (dict(ps.health.counters), ps.health.state, ps.x.copy(), ps.tick, ps.started)
+    calls = []
+    rehearse = t.rehearse
+    t.rehearse = lambda topic, message: calls.append((topic, message.tick)) or rehearse(topic, message)
+    P.warm_up(ps, t)
+    assert calls == [("command", k) for k in range(P.WARM_UP_ROUNDS)]  # a Command for each rehearsed tick
+    after = (dict(ps.health.counters), ps.health.state, ps.x, ps.tick, ps.started)
+    assert after[:2] == before[:2] and np.array_equal(after[2], before[2]) and after[3:] == before[3:]
+    assert t.published == {} and t.header("state").sequence == 0 and listener.receive(0) is None
+
+
 def test_firmware_waits_for_the_update_answer_in_lockstep():
     fw = _firmware()
     fw, out = F.step(fw, PeerAlive("optimiser"))
