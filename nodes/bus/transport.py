@@ -199,7 +199,11 @@ class BusConfig:
             cost less (see docs/performance.md). What it gives up: it does not fragment (no message over
             LOWLATENCY_MAX_BYTES: ZenohTransport refuses those), it has no priorities, and a put on a full
             socket waits instead of dropping — so launch uses it only in lockstep, where every put may wait
-            anyway, and never on the optimiser, whose gain schedules are larger.
+            anyway, and never on the optimiser, whose gain schedules are larger. Such a session never connects
+            to a peer on its own (gossip's autoconnect off): that transport holds one link per peer, and two
+            low-latency peers opening links to each other at once could end with none (seen: a lockstep run
+            whose plant and firmware never heard each other). Its links are to its ``connect`` endpoints and
+            from the peers that connect to it (every usual-transport peer does, through gossip).
     """
 
     robot: str = "doggy"
@@ -231,6 +235,7 @@ class BusConfig:
         if self.lowlatency:
             config.insert_json5("transport/unicast/lowlatency", "true")
             config.insert_json5("transport/unicast/qos/enabled", "false")
+            config.insert_json5("scouting/gossip/autoconnect", "[]")
         if self.listen:
             config.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
         if self.connect:
@@ -340,8 +345,9 @@ def add_bus_arguments(parser: argparse.ArgumentParser, *, robot_from_config: boo
                             "run's messages are kept (0: no run, follow any; default: %(default)s)")
     group.add_argument("--lowlatency", action="store_true",
                        help="Zenoh's low-latency transport to peers that use it too: quicker small messages, but no "
-                            f"priorities, none over {LOWLATENCY_MAX_BYTES} bytes, and a put waits on a full link "
-                            "(launch uses it in lockstep for plant, firmware and recorder)")
+                            f"priorities, none over {LOWLATENCY_MAX_BYTES} bytes, a put waits on a full link, and "
+                            "no connecting to peers on its own: only to --connect's (launch uses it in lockstep for "
+                            "plant, firmware and recorder)")
 
 
 def bus_config_from_args(args: argparse.Namespace) -> BusConfig:
