@@ -31,6 +31,7 @@ schedule begins the firmware commands zero torque, as the in-process game's.
 from __future__ import annotations
 
 import logging
+import time
 from bisect import insort
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -85,6 +86,8 @@ class FirmwareState:
         scheduled: a schedule has covered a tick already (safe commands from then on are counted apart).
         status_due: the Status of every STATUS_PERIOD_TICKS-th tick (not tick 0) is to go out after the tick's Command
             (``publish``): built on the Command's way, it took ~60 µs of it.
+        tick_ns: the firmware's period [ns].
+        state_received_ns: when the latest State reached this node (its callback, CLOCK_MONOTONIC) [ns]; 0: none yet.
     """
 
     lockstep: bool
@@ -102,6 +105,25 @@ class FirmwareState:
     status_due: bool = False
     sim_time_ns: int = 0
     health: NodeHealth = field(default_factory=lambda: NodeHealth(NODE, NodeState.RUNNING))
+    tick_ns: int = 1_000_000
+    state_received_ns: int = 0
+
+
+INTAKE_NS = 450_000
+"""What a realtime firmware leaves for taking a gain schedule in (decoding and checking 100-200 kB: ~110 µs warm,
+389 µs traced with cold caches) before the next State is due."""
+
+
+def intake_fits(state: FirmwareState, now_ns: int) -> bool:
+    """Whether a realtime firmware may take in a waiting gain schedule now: the next State, due one tick after the
+    latest came, is INTAKE_NS or more away — or overdue by a tick (the plant is not ticking; waiting gains nothing).
+
+    Else the schedule waits for the next Command. Begun late, an intake held the next State in the inbox: traced,
+    a schedule taken in from 159 µs after State(k+1)'s put (the background priority had kept the thread off the
+    CPU through the slack) held that State until 652 µs, and tick k+1 was missed. A tick's schedule is due
+    D = latency_ticks after its update and arrives a few ticks before: a tick's wait costs nothing."""
+    elapsed = now_ns - state.state_received_ns
+    return not state.state_received_ns or elapsed <= state.tick_ns - INTAKE_NS or elapsed >= 2 * state.tick_ns
 
 
 def _due(state: FirmwareState, tick: int) -> bool:
@@ -195,6 +217,7 @@ def step(state: FirmwareState, event: Event) -> tuple[FirmwareState, list[Output
             return state, command(state, held)
         return state, []
     if event.topic == "state":
+        state.state_received_ns = event.receive_ns
         if state.health.cpu_since_ns is None:
             state.health.start_cpu_clock()  # the run's first tick
         if state.lockstep and state.optimiser_alive and _due(state, m.tick) and m.tick not in state.answered:
@@ -212,9 +235,11 @@ def run(state: FirmwareState, transport: Transport, *, optimiser_timeout_s: floa
     while True:
         if transport.deferred_waiting():  # realtime: the schedules, once the last event's Command is out
             with background():  # the next tick's chain goes first (nodes.run.placement.background)
-                for deferred in transport.deferred():
-                    state, outputs = step(state, deferred)
-                    publish(transport, outputs, state)
+                # Asked once this thread runs again at its lower priority, which may be late in the tick.
+                if intake_fits(state, time.monotonic_ns()):
+                    for deferred in transport.deferred():
+                        state, outputs = step(state, deferred)
+                        publish(transport, outputs, state)
         was_waiting = state.waiting is not None
         event = idle.receive(transport, 0.05)
         if event is None:
@@ -294,7 +319,8 @@ def main(argv: list[str] | None = None) -> int:
                                gates={"status": unheard_peers_gate(health)}, defer=("gains",) if realtime else (),
                                publish=("command", "status"))
     state = FirmwareState(lockstep=config.mode == "lockstep", latency_ticks=config.latency_ms,
-                          update_period_ticks=config.params.timing.ticks_per_update, header=transport.header, health=health)
+                          update_period_ticks=config.params.timing.ticks_per_update, header=transport.header, health=health,
+                          tick_ns=config.params.timing.firmware_period_ns)
     return serve(transport, state.health, lambda: status(state),
                  lambda: run(state, transport, optimiser_timeout_s=args.optimiser_timeout_s), log,
                  warm_up=lambda: warm_up(state, transport))

@@ -104,6 +104,18 @@ def test_the_plants_warm_up_runs_its_tick_path_and_leaves_no_trace_in_the_run():
     assert t.published == {} and t.header("state").sequence == 0 and listener.receive(0) is None
 
 
+def test_a_realtime_firmware_takes_a_schedule_in_only_with_room_before_the_next_state():
+    fw = _firmware(lockstep=False)
+    assert F.intake_fits(fw, 123)  # no State yet: nothing to hold up
+    fw, _ = F.step(fw, Received("state", _state(5), 10_000_000))
+    assert fw.state_received_ns == 10_000_000
+    room = fw.tick_ns - F.INTAKE_NS
+    assert F.intake_fits(fw, 10_000_000 + 200_000) and F.intake_fits(fw, 10_000_000 + room)
+    assert not F.intake_fits(fw, 10_000_000 + room + 1)  # State(6) is too near: after its Command
+    assert not F.intake_fits(fw, 10_000_000 + 2 * fw.tick_ns - 1)
+    assert F.intake_fits(fw, 10_000_000 + 2 * fw.tick_ns)  # a tick overdue: the plant is not ticking
+
+
 def test_firmware_waits_for_the_update_answer_in_lockstep():
     fw = _firmware()
     fw, out = F.step(fw, PeerAlive("optimiser"))
