@@ -499,7 +499,7 @@ def warm_up(state: PlantState, transport: Transport) -> None:
     world) integrated and State(k+1) built and encoded — on a rehearsal copy of ``state``, so that nothing of it
     (counters, sequence numbers, the game's throws) reaches the run.
 
-    Without it the first tick of a realtime run paid every first call: traced, State(0) went out ~4.5 ms after
+    Without it the first tick of a realtime run paid every first call: traced, State(0) went out 4-7 ms after
     the clock message and the first integration took 270-500 µs against ~45 warm (tick 0 was missed in 2 of 3
     runs of bench_stack)."""
     header = lambda node: Header.fast(transport.robot, node, 0, transport.run_id)  # noqa: E731
