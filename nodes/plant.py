@@ -403,6 +403,11 @@ def publish_all_but_measurements(transport: Transport, outputs: list[Output]) ->
     return [(topic, message) for topic, message in outputs if topic in MEASUREMENTS]
 
 
+STALL_S = 0.01
+"""A wait for a command that returns this much later than asked was this process not running (the host, or the
+kernel's real-time throttling, which freezes plant and firmware alike): that time is not counted as the firmware's
+silence."""
+
 MISSED_LOGGED = 50
 """A realtime plant logs its first this many missed ticks, each with its tick and how late (the rest are counted)."""
 
@@ -418,7 +423,9 @@ def run_realtime(state: PlantState, transport: Transport, *, command_timeout_s: 
     for it rather than run the tick on an older command, because the
     flexible robot under these gains does not tolerate held stale commands
     (holding them made batting diverge within 1.5 s on this machine). It
-    waits command_timeout_s at most: then (or at once when the firmware's
+    waits command_timeout_s at most, not counting its own stalls (STALL_S;
+    once in CI the kernel's real-time throttling froze both nodes for ~100 ms
+    and the plant blamed the firmware): then (or at once when the firmware's
     liveliness token goes) the firmware is lost, and every tick runs at its
     deadline on zero torque, each counted as missed, until a command for the
     current tick comes again — the clock keeps its 1 kHz whatever the peers
@@ -445,7 +452,11 @@ def run_realtime(state: PlantState, transport: Transport, *, command_timeout_s: 
         waited_since = time.monotonic()
         while state.tick == tick and not state.done:
             # With the firmware lost the clock does not wait for it: the tick runs at its deadline.
-            event = transport.receive(max(0.0, deadline - time.perf_counter()) if state.firmware_lost else 0.05)
+            timeout = max(0.0, deadline - time.perf_counter()) if state.firmware_lost else 0.05
+            asked = time.monotonic()
+            event = transport.receive(timeout)
+            if (stalled := time.monotonic() - asked - timeout) > STALL_S:
+                waited_since += stalled  # this process did not run: no evidence against the firmware
             if event is None:
                 if state.firmware_lost and time.perf_counter() >= deadline:
                     event = NoCommand("firmware lost")

@@ -296,6 +296,37 @@ def test_a_realtime_plant_sends_its_start_status_before_state_0():
     assert [topic for topic, _ in got[:first_state]] == ["status"] and got[0][1].state == msg.NodeState.RUNNING
 
 
+def test_a_realtime_plant_does_not_count_its_own_stall_as_the_firmwares_silence():
+    """Plant and firmware frozen together for longer than the command timeout (the kernel's real-time throttling,
+    seen in CI): the plant's wait returns 0.15 s late, the firmware answers right after. Not a lost firmware: no
+    zero torque, only a late tick."""
+    bus = MemoryBus()
+    t, firmware = bus.endpoint("plant", ("clock", "command")), bus.endpoint("firmware", ("state",))
+    robot, plant = plant_for(scenario("a"))
+    ps = P.PlantState(robot=robot, plant=plant, dt_ns=1_000_000, end_tick=4, header=t.header)
+    header = msg.Header(robot=bus.robot, publisher="goal", sequence=0, run_id=bus.run_id)
+    bus.deliver(None, "clock", msg.Clock(header=header, tick=0, sim_time_ns=0).encode())
+    receive, frozen, due = t.receive, [], []
+
+    def receive_with_a_stall(timeout):
+        if (event := firmware.receive(0)) is not None:  # the firmware takes State(k) ...
+            due.append(event.message.tick)
+            if event.message.tick == 2 and not frozen:  # ... and at tick 2 both freeze before it answers
+                frozen.append(time.sleep(0.15))
+                return None
+        for k in due:
+            bus.deliver(None, "command", msg.Command.fast(dataclasses.replace(header, publisher="firmware"), tick=k,
+                                                          torque=np.zeros(3), gain_schedule_id=0).encode())
+        due.clear()
+        return receive(timeout)
+
+    t.receive = receive_with_a_stall
+    stats = P.run_realtime(ps, t, command_timeout_s=0.1, stop=lambda: False)
+    assert frozen and ps.tick == 4 and not ps.firmware_lost
+    assert ps.health.counters["ticks_without_command"] == 0 and ps.health.counters["commands"] == 4
+    assert stats["missed_ticks"] >= 1  # tick 2 was late, and counted so (a loaded host may make others late too)
+
+
 def test_plant_advances_on_the_matching_command_only():
     ps = _plant()
     ps, out = P.step(ps, Received("clock", msg.Clock(header=_header(), tick=0, sim_time_ns=0)))
