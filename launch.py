@@ -39,7 +39,6 @@ import shutil
 import signal
 import sys
 import time
-from collections.abc import Iterable
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent
@@ -141,38 +140,18 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     return args
 
 
-LOWLATENCY_NODES = frozenset({"plant", "firmware", "recorder"})
-"""The processes on Zenoh's low-latency transport in a lockstep run (BusConfig.lowlatency): the tick's two and
-the recorder, which takes a copy of each of their messages. Alternating lockstep batting runs with and without:
-CPU per tick of plant and firmware ~25 µs lower each (docs/performance.md). All three or none: with the
-recorder on the usual transport, plant and firmware alone were slower. Never the optimiser: its gain schedules
-are larger than that transport carries."""
-
-
-def lowlatency_nodes(mode: str, observers: Iterable[str], sockets: Path | None) -> frozenset[str]:
-    """The run's processes on the low-latency transport: LOWLATENCY_NODES in a lockstep run on this host that
-    records, none else. Lockstep only, where a put may wait anyway (in realtime an observer's full link must drop
-    the 1 kHz copies, not hold the clock); on this host only (Unix sockets), where launch knows every endpoint
-    and so wires those sessions itself (they do not connect to peers on their own)."""
-    return LOWLATENCY_NODES if mode == "lockstep" and sockets is not None and "recorder" in observers else frozenset()
-
-
 def node_commands(args: argparse.Namespace, bus: BusConfig, endpoint: str, config_file: Path,
-                  observer_endpoints: tuple[str, ...] = (), sockets: Path | None = None, *,
-                  lowlatency: frozenset[str] = frozenset()) -> dict[str, list[str]]:
+                  observer_endpoints: tuple[str, ...] = (), sockets: Path | None = None) -> dict[str, list[str]]:
     """The nodes launch starts (all but --without's), on the run configuration's file; each listens on a
-    Unix socket of its own in ``sockets`` if given, else where other hosts reach it, else on loopback TCP.
-    Those in ``lowlatency`` (see lowlatency_nodes) on the low-latency transport."""
+    Unix socket of its own in ``sockets`` if given, else where other hosts reach it, else on loopback TCP."""
     def listen(name: str) -> tuple[str, ...]:
         return (unix_endpoint(sockets, name),) if sockets else beyond_loopback(bus.listen) or (LOOPBACK_LISTEN,)
 
     # Every node connects to the observers (recorder, viewer) directly: reached only through
-    # gossip, an observer would miss what a node publishes in its first milliseconds. A low-latency firmware
-    # connects to its plant too: neither would connect to the other on its own.
+    # gossip, an observer would miss what a node publishes in its first milliseconds.
     def common(name: str) -> list[str]:
-        plant = listen("plant") if name == "firmware" and {"plant", "firmware"} <= lowlatency else ()
-        return BusConfig(robot=args.robot, listen=listen(name), connect=(endpoint, *observer_endpoints, *plant, *bus.connect),
-                         config_file=args.zenoh_config, run_id=bus.run_id, lowlatency=name in lowlatency).as_args()
+        return BusConfig(robot=args.robot, listen=listen(name), connect=(endpoint, *observer_endpoints, *bus.connect),
+                         config_file=args.zenoh_config, run_id=bus.run_id).as_args()
 
     # The goal node waits for the others as long as launch does (nodes joining from other hosts take a while).
     extra = {"goal": ["--timeout-s", str(args.start_timeout_s)]}
@@ -186,14 +165,12 @@ def run_nodes(sc) -> tuple[str, ...]:
 
 
 def observer_commands(args: argparse.Namespace, bus: BusConfig, endpoint: str, endpoints: dict[str, str],
-                      stem: Path, scenario_name: str, *, lowlatency: frozenset[str] = frozenset()) -> dict[str, list[str]]:
-    """The recorder (MCAP) and the live viewer (Rerun .rrd), each listening on its own endpoint; those in
-    ``lowlatency`` on the low-latency transport."""
+                      stem: Path, scenario_name: str) -> dict[str, list[str]]:
+    """The recorder (MCAP) and the live viewer (Rerun .rrd), each listening on its own endpoint."""
     def common(name: str) -> list[str]:
         # Local nodes connect to the loopback endpoint; nodes on other hosts reach it through gossip.
         return BusConfig(robot=args.robot, listen=(endpoints[name], *beyond_loopback(bus.listen)),
-                         connect=(endpoint, *bus.connect), config_file=args.zenoh_config, run_id=bus.run_id,
-                         lowlatency=name in lowlatency).as_args()
+                         connect=(endpoint, *bus.connect), config_file=args.zenoh_config, run_id=bus.run_id).as_args()
 
     commands = {}
     if "recorder" in endpoints:
@@ -249,10 +226,8 @@ def _run(args: argparse.Namespace, listen: tuple[str, ...], sockets: Path | None
     observers = [name for name, on in (("recorder", args.record), ("viewer", args.viewer)) if on]
     observer_endpoints = {name: unix_endpoint(sockets, name) if sockets else f"tcp/127.0.0.1:{free_port()}"
                           for name in observers}
-    quick = lowlatency_nodes(config.mode, observers, sockets)
-    commands = {**observer_commands(args, bus, endpoint, observer_endpoints, stem, sc.name, lowlatency=quick),
-                **node_commands(args, bus, endpoint, config_file, tuple(observer_endpoints.values()), sockets,
-                                lowlatency=quick)}
+    commands = {**observer_commands(args, bus, endpoint, observer_endpoints, stem, sc.name),
+                **node_commands(args, bus, endpoint, config_file, tuple(observer_endpoints.values()), sockets)}
     placement = args.placement
     fifo, fifo_said = tick_priority(args.tick_priority and config.mode == "realtime")
     children = {name: Child(name, argv_, run_dir / f"{name}.log", cpus=placement.get(name, placement.get("rest")),
@@ -276,8 +251,7 @@ def _run(args: argparse.Namespace, listen: tuple[str, ...], sockets: Path | None
     print(f"tloc: scenario {sc.name} ({sc.description}), {config.mode}, latency {config.latency_ms} ms, robot "
           f"{config.robot!r}; bus endpoint {' '.join(remote)}; run id {config.run_id}")
     print(f"      node logs and the run configuration ({CONFIG_FILE}) in {run_dir}"
-          + (f"; the nodes link by Unix sockets in {sockets}" if sockets else "")
-          + (f" ({', '.join(sorted(quick))}: Zenoh's low-latency transport)" if quick else ""))
+          + (f"; the nodes link by Unix sockets in {sockets}" if sockets else ""))
     code = EXIT_FAILED
     interrupted = False
     t_launch = time.monotonic()

@@ -9,12 +9,9 @@ included) as a multiple of the bare round trip measured in the same run
 (``tick_over_roundtrip``), and beside it the CPU the plant's and the
 firmware's processes spent per tick (their Status ``cpu_us``, every thread).
 The round trip divided by is the one between two processes on one CPU over a
-Unix socket on Zenoh's low-latency transport: launch puts plant and firmware
-on one CPU (nodes/run/placement.py), links a run's nodes on one host by Unix
-sockets and, in lockstep, plant and firmware by that transport
-(BusConfig.lowlatency), so that is the floor under their chain (the usual
-transport's and loopback TCP's are printed beside it;
-``tick_over_usual_roundtrip`` is the tick over the usual one's). ``--trace`` adds one traced lockstep run of
+Unix socket: launch puts plant and firmware on one CPU (nodes/run/placement.py)
+and links a run's nodes on one host by Unix sockets, so that is the floor
+under their chain (loopback TCP's is printed beside it). ``--trace`` adds one traced lockstep run of
 experiment a and prints its ticks hop by hop (nodes/bus/trace.py), and its
 median tick without an update as a multiple of the round trip: the chain
 alone, without the waits for the optimiser.
@@ -120,19 +117,15 @@ def speeds(cpus: list[int]) -> dict[str, float]:
     return {f"cpu{cpu}": round(python_speed_ms(cpu), 1) for cpu in cpus}
 
 
-def zenoh_round_trip_us(count: int, cpus: tuple[int, int] | None = None, *, sockets: Path | None = None,
-                        lowlatency: bool = False) -> float:
+def zenoh_round_trip_us(count: int, cpus: tuple[int, int] | None = None, *, sockets: Path | None = None) -> float:
     """Median round trip of a 200-byte message between two Python processes, over a Unix socket in ``sockets``
-    (as launch links its nodes on one host) or else loopback TCP, optionally pinned to the given CPUs (pong, ping),
-    on Zenoh's usual transport or its low-latency one (as lockstep's plant and firmware: BusConfig.lowlatency)."""
+    (as launch links its nodes on one host) or else loopback TCP, optionally pinned to the given CPUs (pong, ping)."""
     code = r'''
 import json, queue, sys, time, zenoh
-role, endpoint, n, lowlatency = sys.argv[1], sys.argv[2], int(sys.argv[3]), sys.argv[4] == "1"
+role, endpoint, n = sys.argv[1], sys.argv[2], int(sys.argv[3])
 c = zenoh.Config()
 c.insert_json5("mode", '"peer"'); c.insert_json5("scouting/multicast/enabled", "false")
 c.insert_json5("listen/endpoints" if role == "pong" else "connect/endpoints", json.dumps([endpoint]))
-if lowlatency:
-    c.insert_json5("transport/unicast/lowlatency", "true"); c.insert_json5("transport/unicast/qos/enabled", "false")
 s = zenoh.open(c); q = queue.SimpleQueue()
 me, other = ("ping", "pong") if role == "ping" else ("pong", "ping")
 pub = s.declare_publisher(f"bench/{me}", congestion_control=zenoh.CongestionControl.BLOCK,
@@ -155,23 +148,15 @@ s.close()
         return (lambda: os.sched_setaffinity(0, {cpus[which]})) if cpus else None
 
     env = dict(os.environ, ZENOH_RUNTIME=ZENOH_RUNTIME)  # as in every node
-    flag = str(int(lowlatency))
-    pong = subprocess.Popen([sys.executable, "-c", code, "pong", endpoint, "0", flag], env=env, preexec_fn=pin(0))
+    pong = subprocess.Popen([sys.executable, "-c", code, "pong", endpoint, "0"], env=env, preexec_fn=pin(0))
     try:
         time.sleep(0.5)
-        ping = subprocess.run([sys.executable, "-c", code, "ping", endpoint, str(count), flag], capture_output=True, text=True,
+        ping = subprocess.run([sys.executable, "-c", code, "ping", endpoint, str(count)], capture_output=True, text=True,
                               timeout=120, env=env, preexec_fn=pin(1))
         return float(ping.stdout.strip())
     finally:
         pong.kill()
         pong.wait()
-
-
-def _where(key: str) -> str:
-    """A round trip's key as words: "one_cpu_tcp" -> "one cpu (loopback TCP)"."""
-    for suffix, words in (("_tcp", " (loopback TCP)"), ("_lowlatency", " (low-latency transport)")):
-        key = key.replace(suffix, words)
-    return key.replace("_", " ")
 
 
 def _median(values: list[float | None]) -> float | None:
@@ -234,19 +219,15 @@ def main(argv: list[str] | None = None) -> int:
             rtt = {"os": zenoh_round_trip_us(n, sockets=sockets)}
             if len(cpus) >= 2:
                 rtt |= {"one_cpu": zenoh_round_trip_us(n, (cpus[-1], cpus[-1]), sockets=sockets),
-                        "two_cpus": zenoh_round_trip_us(n, (cpus[0], cpus[-1]), sockets=sockets),
-                        "one_cpu_lowlatency": zenoh_round_trip_us(n, (cpus[-1], cpus[-1]), sockets=sockets, lowlatency=True)}
+                        "two_cpus": zenoh_round_trip_us(n, (cpus[0], cpus[-1]), sockets=sockets)}
                 if unix:
                     rtt["one_cpu_tcp"] = zenoh_round_trip_us(n, (cpus[-1], cpus[-1]))
         finally:
             if sockets:
                 shutil.rmtree(sockets, ignore_errors=True)
         print(f"bare Zenoh round trip between two Python processes (median; {'Unix socket' if unix else 'loopback TCP'}): "
-              + ", ".join(f"{_where(where)} {us:.0f} µs" for where, us in rtt.items()))
-        # The floor of a lockstep tick: the round trip where launch puts plant and firmware (one CPU), on the
-        # transport that links them in lockstep (Zenoh's low-latency one); the usual transport's beside it.
-        divided_by = "one_cpu_lowlatency" if "one_cpu_lowlatency" in rtt else "os"
-        floor, usual = rtt[divided_by], rtt.get("one_cpu", rtt["os"])
+              + ", ".join(f"{where.replace('_tcp', ' (loopback TCP)').replace('_', ' ')} {us:.0f} µs" for where, us in rtt.items()))
+        floor = rtt.get("one_cpu", rtt["os"])  # where launch puts plant and firmware
         rtf, lockstep_steal, tick_cpu = {}, [], {}
         for scenario in (("a",) if args.quick else ("a", "batting")):
             scenario_runs = [launch(scenario, "lockstep", tmp) for _ in range(repeat)]
@@ -256,8 +237,7 @@ def main(argv: list[str] | None = None) -> int:
             cpu = [cpu_per_tick_us(r) for r in scenario_runs]
             tick_cpu[scenario] = {node: _median([c[node] for c in cpu]) for node in ("plant", "firmware")}
             print(f"lockstep {scenario}: real-time factor median {rtf[scenario]:.2f} over {repeat} runs ({_listed(values)}); "
-                  f"a tick {1e3 / rtf[scenario]:.0f} µs of wall time = {1e3 / rtf[scenario] / floor:.1f}x the one-CPU round trip "
-                  f"({1e3 / rtf[scenario] / usual:.1f}x the usual transport's); "
+                  f"a tick {1e3 / rtf[scenario]:.0f} µs of wall time = {1e3 / rtf[scenario] / floor:.1f}x the one-CPU round trip; "
                   f"CPU per tick: plant {_us(tick_cpu[scenario]['plant'])}, firmware {_us(tick_cpu[scenario]['firmware'])} "
                   f"(per run: {_listed((c['plant'] for c in cpu), '{}')} / {_listed((c['firmware'] for c in cpu), '{}')}); "
                   f"stolen by the host per run: {_stolen(scenario_runs)}")
@@ -317,8 +297,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.json:
         args.json.write_text(json.dumps({
             "lockstep_rtf": rtf.get("a"), "lockstep_rtf_by_scenario": rtf,
-            "tick_over_roundtrip": 1e3 / rtf["a"] / floor, "roundtrip_divided_by": divided_by,
-            "tick_over_usual_roundtrip": 1e3 / rtf["a"] / usual,
+            "tick_over_roundtrip": 1e3 / rtf["a"] / floor, "roundtrip_divided_by": "one_cpu" if "one_cpu" in rtt else "os",
             "roundtrip_transport": "unixsock-stream" if unix else "tcp",
             "cpu_per_tick_us": tick_cpu, "trace": hops,
             "realtime_lateness_us": lateness, "missed_ticks": missed, "realtime_ticks": ticks,

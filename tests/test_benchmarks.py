@@ -79,8 +79,7 @@ def test_tiny_run_writes_json(script, tmp_path):
         assert all(v["p50"] > 0 for clock in data["ms"].values() for v in clock.values())
     if script == "bench_stack.py":
         assert {"lockstep_rtf", "tick_over_roundtrip", "realtime_lateness_us", "missed_ticks", "steal_ms"} <= set(data)
-        assert data["tick_over_roundtrip"] > 0 and data["roundtrip_divided_by"] in ("one_cpu_lowlatency", "os")
-        assert data["tick_over_usual_roundtrip"] > 0
+        assert data["tick_over_roundtrip"] > 0 and data["roundtrip_divided_by"] in ("one_cpu", "os")
         assert data["roundtrip_transport"] == "unixsock-stream"  # what launch links its nodes by on one host
         assert "one_cpu" not in data["zenoh_round_trip_us"] or data["zenoh_round_trip_us"]["one_cpu_tcp"] > 0
         assert all(v > 0 for v in data["cpu_per_tick_us"]["a"].values())  # plant and firmware report cpu_us

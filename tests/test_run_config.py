@@ -92,39 +92,3 @@ def test_launch_gives_every_node_the_same_file_and_no_separate_settings(tmp_path
         assert argv[argv.index("--config") + 1] == str(tmp_path / "run-config.json")
         assert not {"--mode", "--latency-ms", "--scenario", "--iterations"} & set(argv)
     assert (args.config.mode, args.config.latency_ms) == ("realtime", 7)
-
-
-@pytest.mark.parametrize("mode", ["lockstep", "realtime"])
-def test_launch_puts_plant_firmware_and_recorder_on_the_low_latency_transport_in_lockstep_only(mode, tmp_path):
-    """In realtime a full link to an observer must drop the 1 kHz copies, which that transport cannot; the
-    optimiser's gain schedules are larger than it carries (nodes.bus.transport.LOWLATENCY_MAX_BYTES)."""
-    import launch
-    from nodes.bus.addresses import unix_endpoint
-    from nodes.bus.transport import BusConfig
-
-    args = launch.parse_args(["--scenario", "batting", "--mode", mode, "--robot", "r1"])
-    quick = launch.lowlatency_nodes(args.config.mode, ("recorder", "viewer"), tmp_path)
-    bus = BusConfig(robot="r1")
-    observers = {"recorder": unix_endpoint(tmp_path, "recorder"), "viewer": unix_endpoint(tmp_path, "viewer")}
-    commands = {**launch.node_commands(args, bus, "tcp/127.0.0.1:1", tmp_path / "run-config.json",
-                                       tuple(observers.values()), tmp_path, lowlatency=quick),
-                **launch.observer_commands(args, bus, "tcp/127.0.0.1:1", observers, tmp_path / "run", "batting",
-                                           lowlatency=quick)}
-    assert {name for name, argv in commands.items() if "--lowlatency" in argv} == set(quick)
-    assert quick == ({"plant", "firmware", "recorder"} if mode == "lockstep" else set())
-    assert {"optimiser", "goal", "viewer"} <= set(commands)
-    # Those sessions do not connect to peers on their own: the firmware is told where its plant listens.
-    firmware = commands["firmware"]
-    connects = [firmware[i + 1] for i, a in enumerate(firmware) if a == "--connect"]
-    assert (unix_endpoint(tmp_path, "plant") in connects) == (mode == "lockstep")
-    assert BusConfig(lowlatency=True).zenoh_config().get_json("scouting/gossip/autoconnect") == "[]"
-
-
-def test_the_low_latency_transport_only_on_one_host_and_with_a_recording(tmp_path):
-    """Across hosts launch does not know every endpoint to wire those sessions; plant and firmware on it without the
-    recorder were measured slower (with the recorder on the usual transport)."""
-    import launch
-
-    assert launch.lowlatency_nodes("lockstep", ("recorder",), tmp_path) == launch.LOWLATENCY_NODES
-    assert launch.lowlatency_nodes("lockstep", ("recorder",), None) == frozenset()
-    assert launch.lowlatency_nodes("lockstep", ("viewer",), tmp_path) == frozenset()

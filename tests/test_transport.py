@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import time
 
 import numpy as np
@@ -225,79 +224,3 @@ def test_each_topic_inbox_is_bounded_and_a_full_one_does_not_block_the_others():
     bus.inject("state", state)  # room for one again
     assert node.counters == {"overflow.state": 5} and len(node.inbox) == INBOX_LIMIT + 1
     assert sum(isinstance(e, Rejected) for e in iter(lambda: node.receive(0), None)) == 1  # the gains junk, rejected
-
-
-def _schedule(horizon: int) -> msg.GainSchedule:
-    return msg.GainSchedule(header=msg.Header(robot="quick", publisher="optimiser", sequence=0), id=1, first_tick=0,
-                            gains=np.ones((horizon, 3, 13)), forecast=np.zeros((horizon + 1, 12)), goal_id=1,
-                            timing=msg.OptimiserTiming(forecast_ms=0.0, linearise_ms=0.0, discretise_ms=0.0, dp_ms=0.0,
-                                                       total_ms=0.0))
-
-
-def test_lowlatency_is_zenohs_low_latency_transport_without_qos_and_travels_with_the_bus_arguments():
-    from nodes.bus.transport import add_bus_arguments, bus_config_from_args
-
-    assert BusConfig().zenoh_config().get_json("transport/unicast/lowlatency") == "false"
-    quick = BusConfig(lowlatency=True).zenoh_config()
-    assert quick.get_json("transport/unicast/lowlatency") == "true"
-    assert quick.get_json("transport/unicast/qos/enabled") == "false"  # Zenoh refuses the first without the second
-    parser = __import__("argparse").ArgumentParser()
-    add_bus_arguments(parser)
-    for lowlatency in (False, True):
-        config = BusConfig(robot="quick", listen=("tcp/127.0.0.1:7", ), lowlatency=lowlatency)
-        assert bus_config_from_args(parser.parse_args(config.as_args())) == config
-
-
-def test_a_lowlatency_session_takes_the_tick_from_its_kind_and_a_gain_schedule_from_a_usual_peer():
-    """The lockstep firmware's case: State from a low-latency plant (that link is low-latency), gain schedules of
-    ~200 kB from the optimiser on the usual transport (that link falls back to it, which fragments)."""
-    from nodes.bus.transport import LOWLATENCY_MAX_BYTES
-
-    port = free_port()
-    firmware = ZenohTransport(BusConfig(robot="quick", listen=(f"tcp/127.0.0.1:{port}",), lowlatency=True), "firmware",
-                              subscribe=("state", "gains"))
-    plant = ZenohTransport(BusConfig(robot="quick", listen=(), connect=(f"tcp/127.0.0.1:{port}",), lowlatency=True), "plant")
-    optimiser = ZenohTransport(BusConfig(robot="quick", listen=(), connect=(f"tcp/127.0.0.1:{port}",)), "optimiser")
-    schedule = _schedule(500)
-    assert len(schedule.encode()) > 150_000
-    try:
-        deadline = time.monotonic() + 10
-        while firmware.receive(0.05) is None and time.monotonic() < deadline:  # until the sessions have met
-            plant.publish("state", dataclasses.replace(_state(1), header=msg.Header(robot="quick", publisher="plant", sequence=0)))
-        while firmware.receive(0.2) is not None:
-            pass
-        optimiser.publish("gains", schedule)
-        plant.publish("state", dataclasses.replace(_state(2), header=msg.Header(robot="quick", publisher="plant", sequence=1)))
-        largest = _schedule(max(n for n in range(20, 200) if len(_schedule(n).encode()) <= LOWLATENCY_MAX_BYTES))
-        plant.publish("gains", largest)  # the largest message a low-latency session sends, over a low-latency link
-        events = _collect(firmware, 3)
-        assert sorted(type(e.message).__name__ for e in events) == ["GainSchedule", "GainSchedule", "State"]
-        horizons = sorted(e.message.horizon for e in events if isinstance(e.message, msg.GainSchedule))
-        assert horizons == [largest.horizon, 500]
-        got = next(e.message for e in events if isinstance(e.message, msg.GainSchedule) and e.message.horizon == 500)
-        np.testing.assert_array_equal(got.gains, schedule.gains)
-    finally:
-        for transport in (optimiser, plant, firmware):
-            transport.close()
-
-
-def test_a_lowlatency_session_refuses_a_message_its_transport_would_lose():
-    """That transport does not fragment: a payload over one batch would be lost without a word."""
-    from nodes.bus.transport import LOWLATENCY_MAX_BYTES
-
-    quick = ZenohTransport(BusConfig(robot="quick", listen=(f"tcp/127.0.0.1:{free_port()}",), lowlatency=True), "firmware")
-    usual = ZenohTransport(BusConfig(robot="quick", listen=(f"tcp/127.0.0.1:{free_port()}",)), "optimiser")
-    try:
-        big = _schedule(100)
-        assert len(big.encode()) > LOWLATENCY_MAX_BYTES
-        with pytest.raises(ValueError, match=r"a gains message of \d+ bytes on a low-latency session: expected at most 32000"):
-            quick.publish("gains", big)
-        assert quick.published == {}
-        small = _schedule(50)
-        assert len(small.encode()) <= LOWLATENCY_MAX_BYTES
-        quick.publish("gains", small)
-        usual.publish("gains", big)  # the usual transport fragments
-        assert quick.published == usual.published == {"gains": 1}
-    finally:
-        quick.close()
-        usual.close()

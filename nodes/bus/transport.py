@@ -72,7 +72,6 @@ from protocol.messages import UINT64_MAX, Header, Message, ProtocolError, header
 
 __all__ = [
     "BusConfig",
-    "LOWLATENCY_MAX_BYTES",
     "Received",
     "Rejected",
     "PeerAlive",
@@ -103,10 +102,6 @@ INBOX_LIMIT = 10_000
 waiting, a realtime one a few; the limit only bounds what a flood can make it hold."""
 DROP_LOG_PERIOD_S = 1.0
 """Dropped messages (other runs, full inbox) are logged in one line at most this often."""
-LOWLATENCY_MAX_BYTES = 32_000
-"""The largest payload a low-latency session (BusConfig.lowlatency) sends: its transport does not fragment, and
-what does not fit is lost without an error — with Zenoh 1.10.2 here, payloads over ~49 100 bytes on a loopback
-TCP link (65 500 still came over a Unix socket). The plant's and the firmware's messages are under 2 kB."""
 
 UNIQUE_ROLES = ("plant", "firmware", "optimiser", "goal")
 """Roles of which a robot's bus holds at most one node: two of them would both command, or both plan."""
@@ -193,17 +188,6 @@ class BusConfig:
             liveliness token goes: a node that joined a run from another host ends with the run.
         run_id: the run this process belongs to: its messages carry it, and it keeps only messages
             that carry it. 0 = no run: a tool that follows whatever runs (nothing keeps its messages).
-        lowlatency: Zenoh's low-latency transport (and QoS off, which it needs) to every peer that uses it
-            too; to the others the usual one. Its put writes to the socket itself, on the caller's thread,
-            instead of waking Zenoh's transmit thread: a lockstep tick's two hops and the recorder's copies
-            cost less (see docs/performance.md). What it gives up: it does not fragment (no message over
-            LOWLATENCY_MAX_BYTES: ZenohTransport refuses those), it has no priorities, and a put on a full
-            socket waits instead of dropping — so launch uses it only in lockstep, where every put may wait
-            anyway, and never on the optimiser, whose gain schedules are larger. Such a session never connects
-            to a peer on its own (gossip's autoconnect off): that transport holds one link per peer, and two
-            low-latency peers opening links to each other at once could end with none (seen: a lockstep run
-            whose plant and firmware never heard each other). Its links are to its ``connect`` endpoints and
-            from the peers that connect to it (every usual-transport peer does, through gossip).
     """
 
     robot: str = "doggy"
@@ -212,7 +196,6 @@ class BusConfig:
     config_file: Path | None = None
     follow_launch: bool = False
     run_id: int = 0
-    lowlatency: bool = False
 
     def __post_init__(self) -> None:
         keys.validate_name(self.robot)
@@ -232,10 +215,6 @@ class BusConfig:
         # A DROP publisher waits this long for room in a full queue before it drops (Zenoh's default: 1 ms,
         # which held a realtime plant whose firmware was stopped to ~500 ticks/s).
         config.insert_json5("transport/link/tx/queue/congestion_control/drop/wait_before_drop", "50")
-        if self.lowlatency:
-            config.insert_json5("transport/unicast/lowlatency", "true")
-            config.insert_json5("transport/unicast/qos/enabled", "false")
-            config.insert_json5("scouting/gossip/autoconnect", "[]")
         if self.listen:
             config.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
         if self.connect:
@@ -253,8 +232,6 @@ class BusConfig:
             args += ["--zenoh-config", str(self.config_file)]
         if self.run_id:
             args += ["--run-id", str(self.run_id)]
-        if self.lowlatency:
-            args.append("--lowlatency")
         return args
 
 
@@ -343,11 +320,6 @@ def add_bus_arguments(parser: argparse.ArgumentParser, *, robot_from_config: boo
     group.add_argument("--run-id", type=run_id_argument, default=0, metavar="ID",
                        help="the run (launch draws one per run and prints it): messages carry it, and only the "
                             "run's messages are kept (0: no run, follow any; default: %(default)s)")
-    group.add_argument("--lowlatency", action="store_true",
-                       help="Zenoh's low-latency transport to peers that use it too: quicker small messages, but no "
-                            f"priorities, none over {LOWLATENCY_MAX_BYTES} bytes, a put waits on a full link, and "
-                            "no connecting to peers on its own: only to --connect's (launch uses it in lockstep for "
-                            "plant, firmware and recorder)")
 
 
 def bus_config_from_args(args: argparse.Namespace) -> BusConfig:
@@ -357,7 +329,6 @@ def bus_config_from_args(args: argparse.Namespace) -> BusConfig:
         connect=tuple(args.connect or ()),
         config_file=args.zenoh_config,
         run_id=args.run_id,
-        lowlatency=args.lowlatency,
     )
 
 
@@ -548,7 +519,6 @@ class ZenohTransport(Transport):
         super().__init__(config.robot, node, config.run_id, subscribe)
         self.config = config
         self.realtime = realtime
-        self._max_bytes = LOWLATENCY_MAX_BYTES if config.lowlatency else 0
         # Waking a thread blocked on the inbox costs ~100 µs here; a node whose
         # reply is due within a few hundred µs may poll that long first. It
         # shortened a bare plant-firmware round trip from 0.86 to 0.55 ms but
@@ -612,9 +582,6 @@ class ZenohTransport(Transport):
         self._inbox.put((str(sample.key_expr), sample.kind, None))
 
     def _send(self, topic: str, payload: bytes) -> None:
-        if self._max_bytes and len(payload) > self._max_bytes:
-            raise ValueError(f"{self.node}: a {topic} message of {len(payload)} bytes on a low-latency session: expected "
-                             f"at most {self._max_bytes} (that transport does not fragment; run this node without it)")
         self._publisher(topic).put(payload)
 
     def _publisher(self, topic: str) -> zenoh.Publisher:
