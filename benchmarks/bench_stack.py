@@ -43,6 +43,7 @@ import os
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
+import datetime as dt
 import json
 import re
 import shutil
@@ -94,12 +95,10 @@ def ticking_window(plant_log: Path, ticks: int) -> tuple[float, float]:
     """When a realtime plant ticked, as CLOCK_MONOTONIC [s]: from its log's "clock started" (wall-clock time to
     the millisecond, shifted by the clocks' offset now) for ``ticks`` ms, its ticks being paced at 1 kHz (what it
     computes and logs after its last tick is not ticking)."""
-    import datetime as dt
-
     offset = time.time() - time.monotonic()
     line = next(line for line in plant_log.read_text(errors="replace").splitlines() if "clock started" in line)
     start = dt.datetime.strptime(line[:23], "%Y-%m-%d %H:%M:%S,%f").timestamp() - offset
-    # The first 10 ms left out: the log's millisecond, and the start's own work before State(0) (up to ~4 ms).
+    # The first 10 ms left out: the log's millisecond, and the start's own work before State(0) (0.5-0.7 ms traced).
     return start + 0.01, start + ticks * 1e-3
 
 

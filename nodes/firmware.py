@@ -285,8 +285,7 @@ def warm_up(state: FirmwareState, transport: Transport, *, horizon: int = 300) -
     (traced, ftrace on the tick CPU), and its Command came after the tick's deadline in 2 of 6 runs.
     """
     firmware_step(None, 0, np.zeros(12))  # the compiled kernels
-    robot, run_id = transport.robot, transport.run_id
-    header = lambda node: Header.fast(robot, node, 0, run_id)  # noqa: E731
+    header = transport.rehearsal_header
     schedule = msg.GainSchedule(header=header("optimiser"), id=1, first_tick=0, gains=np.zeros((horizon, 3, 13)),
                                 forecast=np.zeros((horizon + 1, 12)), goal_id=1, timing=msg.OptimiserTiming(
                                     forecast_ms=0.0, linearise_ms=0.0, discretise_ms=0.0, dp_ms=0.0, total_ms=0.0))

@@ -513,7 +513,7 @@ def warm_up(state: PlantState, transport: Transport) -> None:
     Without it the first tick of a realtime run paid every first call: traced, State(0) went out 4-7 ms after
     the clock message and the first integration took 270-500 µs against ~45 warm (tick 0 was missed in 2 of 3
     runs of bench_stack)."""
-    header = lambda node: Header.fast(transport.robot, node, 0, transport.run_id)  # noqa: E731
+    header = transport.rehearsal_header
     game = None if state.game is None else replace(state.game, now=WorldState(x=state.x.copy()), throws={}, rngs={})
     rehearsal = PlantState(robot=state.robot, plant=state.plant, dt_ns=state.dt_ns, end_tick=WARM_UP_ROUNDS,
                            header=lambda topic: header(NODE), update_period_ticks=state.update_period_ticks,

@@ -422,6 +422,11 @@ class Transport(abc.ABC):
             log.warning("%s dropped %d messages before decoding (foreign: of another run or none; overflow: inbox "
                         "full): %s", self.node, sum(dropped.values()), ", ".join(f"{k} {n}" for k, n in sorted(dropped.items())))
 
+    def rehearsal_header(self, publisher: str) -> Header:
+        """A header of this run for a made-up message from ``publisher`` (sequence 0, counting nothing): what a
+        node's warm-up hands to :meth:`rehearse`."""
+        return Header.fast(self.robot, publisher, 0, self.run_id)
+
     def rehearse(self, topic: str, message: Message) -> Received | Rejected:
         """The event ``message`` would be on arriving on ``topic``: encoded and decoded as on the wire, counting
         nothing. For a node to run its path once before it announces itself (see the firmware's warm-up)."""
