@@ -415,7 +415,12 @@ MISSED_LOGGED = 50
 def run_realtime(state: PlantState, transport: Transport, *, command_timeout_s: float, stop: Callable[[], bool]) -> dict:
     """Ticks paced by the wall clock at 1 kHz; returns tick lateness [µs] and missed ticks.
 
-    Tick k+1 is due one period after State(k) went out. The plant publishes
+    The clock starts when Command(0) comes, as a robot held at rest until its
+    controller has answered: the start's tick is no deadline, because every
+    cache of the chain is cold after the seconds of the start (traced, the
+    State(0) -> Command(0) chain took 0.9-1.1 ms, against 0.2-0.3 a tick once
+    running, and tick 0 was the miss that recurred). Tick k+1 is due one
+    period after State(k) went out. The plant publishes
     State(k), waits for Command(k) (zero torque after command_timeout_s, as in
     lockstep), integrates [t_k, t_k+1) as soon as it has the command, and
     publishes State(k+1) when t_k+1 comes: its *lateness* is how far after.
@@ -445,27 +450,34 @@ def run_realtime(state: PlantState, transport: Transport, *, command_timeout_s: 
                 transport.publish(topic, message)
     period = state.dt_ns * 1e-9
     lateness, missed = [], 0
-    published = time.perf_counter()  # State(0) went out when the clock started
+    state_0_put, published = time.perf_counter(), math.inf  # the clock starts at Command(0)
     while not state.done and not stop():
         deadline = published + period
         tick = state.tick
         waited_since = time.monotonic()
         while state.tick == tick and not state.done:
-            # With the firmware lost the clock does not wait for it: the tick runs at its deadline.
-            timeout = max(0.0, deadline - time.perf_counter()) if state.firmware_lost else 0.05
+            # With the firmware lost the clock does not wait for it: the tick runs at its deadline (the start's now).
+            due = time.perf_counter() if math.isinf(deadline) else deadline
+            timeout = max(0.0, due - time.perf_counter()) if state.firmware_lost else 0.05
             asked = time.monotonic()
             event = transport.receive(timeout)
             if (stalled := time.monotonic() - asked - timeout) > STALL_S:
                 waited_since += stalled  # this process did not run: no evidence against the firmware
             if event is None:
-                if state.firmware_lost and time.perf_counter() >= deadline:
+                if state.firmware_lost and time.perf_counter() >= due:
                     event = NoCommand("firmware lost")
                 elif time.monotonic() - waited_since > command_timeout_s:
                     event = NoCommand(f"none for {command_timeout_s * 1e3:.0f} ms")
                 else:
                     continue
-            if isinstance(event, NoCommand) or (isinstance(event, Received) and event.topic == "command"
-                                                and event.message.tick == tick and time.perf_counter() > deadline):
+            answers = isinstance(event, NoCommand) or (isinstance(event, Received) and event.topic == "command"
+                                                       and event.message.tick == tick)
+            if answers and math.isinf(deadline):  # the clock starts: with Command(0), or without it at once
+                now = time.perf_counter()
+                deadline = now if isinstance(event, NoCommand) else now + period
+                log.info("ticking from %s, %.0f µs after State(0) went out",
+                         "zero torque" if isinstance(event, NoCommand) else "Command(0)", (now - state_0_put) * 1e6)
+            if isinstance(event, NoCommand) or (answers and time.perf_counter() > deadline):
                 missed += 1
                 if missed <= MISSED_LOGGED:
                     log.info("missed tick %d: %s %.0f µs after its deadline", tick,

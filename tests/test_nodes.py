@@ -1,6 +1,7 @@
 """Node logic through the in-memory transport: no sessions, real encode/decode."""
 
 import dataclasses
+import logging
 import os
 import threading
 import time
@@ -325,6 +326,46 @@ def test_a_realtime_plant_does_not_count_its_own_stall_as_the_firmwares_silence(
     assert frozen and ps.tick == 4 and not ps.firmware_lost
     assert ps.health.counters["ticks_without_command"] == 0 and ps.health.counters["commands"] == 4
     assert stats["missed_ticks"] >= 1  # tick 2 was late, and counted so (a loaded host may make others late too)
+
+
+def _realtime_plant_answered(slow_tick: int, delay_s: float) -> tuple[P.PlantState, dict]:
+    """A realtime plant run to tick 4 whose firmware answers State(k) at once, but State(slow_tick) only
+    after delay_s."""
+    bus = MemoryBus()
+    t, firmware = bus.endpoint("plant", ("clock", "command")), bus.endpoint("firmware", ("state",))
+    robot, plant = plant_for(scenario("a"))
+    ps = P.PlantState(robot=robot, plant=plant, dt_ns=1_000_000, end_tick=4, header=t.header)
+    header = msg.Header(robot=bus.robot, publisher="goal", sequence=0, run_id=bus.run_id)
+    bus.deliver(None, "clock", msg.Clock(header=header, tick=0, sim_time_ns=0).encode())
+    receive = t.receive
+
+    def answering(timeout):
+        while (event := firmware.receive(0)) is not None:
+            if event.message.tick == slow_tick:
+                time.sleep(delay_s)
+            bus.deliver(None, "command", msg.Command.fast(dataclasses.replace(header, publisher="firmware"),
+                                                          tick=event.message.tick, torque=np.zeros(3),
+                                                          gain_schedule_id=0).encode())
+        return receive(timeout)
+
+    t.receive = answering
+    return ps, P.run_realtime(ps, t, command_timeout_s=0.1, stop=lambda: False)
+
+
+def test_a_realtime_plants_clock_starts_with_command_0(caplog):
+    """Command(0) 5 ms after State(0) is no missed tick (the robot rests until its controller answers), the
+    same delay at tick 1 is; either way the run goes on with the firmware's commands."""
+    for slow_tick in (0, 1):
+        caplog.clear()
+        with caplog.at_level(logging.INFO, logger=P.log.name):
+            ps, stats = _realtime_plant_answered(slow_tick, 0.005)
+        assert ps.tick == 4 and ps.health.counters["ticks_without_command"] == 0
+        assert "ticking from Command(0)" in caplog.text
+        # Only the slow tick is asserted on: a loaded host may make another tick late too.
+        if slow_tick == 0:
+            assert "missed tick 0:" not in caplog.text
+        else:
+            assert "missed tick 1: Command came" in caplog.text and stats["missed_ticks"] >= 1
 
 
 def test_plant_advances_on_the_matching_command_only():
