@@ -368,6 +368,24 @@ def test_a_realtime_plants_clock_starts_with_command_0(caplog):
             assert "missed tick 1: Command came" in caplog.text and stats["missed_ticks"] >= 1
 
 
+def test_a_realtime_plant_whose_firmware_is_lost_before_command_0_ticks_on_zero_torque_at_once(caplog):
+    """The firmware's token gone before it answered State(0): the clock starts at once on zero torque (no wait
+    for the command timeout, no wait for ever), a missed tick each, at 1 kHz."""
+    bus = MemoryBus()
+    t = bus.endpoint("plant", ("clock", "command"))
+    robot, plant = plant_for(scenario("a"))
+    ps = P.PlantState(robot=robot, plant=plant, dt_ns=1_000_000, end_tick=3, header=t.header)
+    bus.deliver(None, "clock", msg.Clock(header=msg.Header(robot=bus.robot, publisher="goal", sequence=0,
+                                                           run_id=bus.run_id), tick=0, sim_time_ns=0).encode())
+    receive, lost = t.receive, []
+    t.receive = lambda timeout: (lost.append(PeerLost("firmware")) or lost[-1]) if ps.started and not lost else receive(timeout)
+    began = time.monotonic()
+    with caplog.at_level(logging.INFO, logger=P.log.name):
+        stats = P.run_realtime(ps, t, command_timeout_s=10.0, stop=lambda: False)
+    assert ps.tick == 3 and ps.firmware_lost and stats["missed_ticks"] == 3
+    assert "ticking from zero torque" in caplog.text and time.monotonic() - began < 2.0  # not the 10 s timeout
+
+
 def test_plant_advances_on_the_matching_command_only():
     ps = _plant()
     ps, out = P.step(ps, Received("clock", msg.Clock(header=_header(), tick=0, sim_time_ns=0)))
