@@ -451,6 +451,7 @@ def run_realtime(state: PlantState, transport: Transport, *, command_timeout_s: 
     period = state.dt_ns * 1e-9
     lateness, missed = [], 0
     state_0_put, published = time.perf_counter(), math.inf  # the clock starts at Command(0)
+    held: list[Output] = []
     while not state.done and not stop():
         deadline = published + period
         tick = state.tick
@@ -484,17 +485,25 @@ def run_realtime(state: PlantState, transport: Transport, *, command_timeout_s: 
                              f"no command ({event.reason}):" if isinstance(event, NoCommand) else "Command came",
                              (time.perf_counter() - deadline) * 1e6)
             state, outputs = step(state, event)
-            if state.tick != tick:
-                # Status (every STATUS_PERIOD_TICKS) goes out now, in the slack before the deadline: after
-                # State(k+1) it competed with the firmware's answer on this CPU (3-4 of the ~25
-                # missed ticks of a realtime batting run fell on those ticks).
-                outputs = publish_all_but_measurements(transport, outputs)
-                sleep_until(deadline)  # State(k+1) goes out at t_k+1, not when it is ready
-                now = time.perf_counter()
-                lateness.append(max(0.0, now - deadline) * 1e6)
-                published = max(now, deadline)
+            if state.tick == tick:
+                # What answers another message while the firmware computes (a disturbance's acknowledging
+                # Status, to every peer) waits for the Command: sent at once, it was on the chain's way (the
+                # tick of a disturbance's arrival missed in 2 of 5 realtime runs, by 0.4-0.7 ms).
+                held.extend(outputs)
+                continue
+            # Status (every STATUS_PERIOD_TICKS) goes out now, in the slack before the deadline: after
+            # State(k+1) it competed with the firmware's answer on this CPU (3-4 of the ~25
+            # missed ticks of a realtime batting run fell on those ticks).
+            outputs = publish_all_but_measurements(transport, [*held, *outputs])
+            held.clear()
+            sleep_until(deadline)  # State(k+1) goes out at t_k+1, not when it is ready
+            now = time.perf_counter()
+            lateness.append(max(0.0, now - deadline) * 1e6)
+            published = max(now, deadline)
             for topic, message in outputs:
                 transport.publish(topic, message)
+    for topic, message in held:  # stopped while waiting for a Command
+        transport.publish(topic, message)
     lateness_us = np.array(lateness) if lateness else np.zeros(1)
     return {
         "p50": float(np.percentile(lateness_us, 50)),
