@@ -87,7 +87,8 @@ def main(argv: list[str] | None = None) -> int:
         bus = _bus_of_the_run(args)
     except RunConfigError as error:
         parser.exit(1, f"{parser.prog}: error: {error}\n")
-    transport = ZenohTransport(bus, name, subscribe=("status",))
+    # A client of the peer it connects to, not one more peer of the run (see fetch_run_config).
+    transport = ZenohTransport(dataclasses.replace(bus, client=bool(bus.connect)), name, subscribe=("status",))
     acknowledged = f"disturbances_from.{name}"
     try:
         message = dataclasses.replace(message, header=transport.header("disturbance"))

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import time
 
 import numpy as np
@@ -134,6 +135,38 @@ def test_a_deferred_topic_waits_outside_the_inbox_until_the_node_asks_for_it():
     finally:
         sender.close()
         receiver.close()
+
+
+def test_a_client_reaches_the_run_through_the_peer_it_connects_to_and_links_to_no_other():
+    """A tool joining a running stack as a client (nodes.disturb) talks to every node through the peer it
+    connects to, and no other node opens a link to it; a peer joining the same way is linked to by all of them
+    (gossip), each link a handshake in a running node's process."""
+    a_port, b_port = free_port(), free_port()
+    a = ZenohTransport(BusConfig(robot="joins", listen=(f"tcp/127.0.0.1:{a_port}",)), "launch")
+    b = ZenohTransport(BusConfig(robot="joins", listen=(f"tcp/127.0.0.1:{b_port}",), connect=(f"tcp/127.0.0.1:{a_port}",)),
+                       "plant", subscribe=("disturbance",))
+    joining = BusConfig(robot="joins", connect=(f"tcp/127.0.0.1:{a_port}",))
+    client = ZenohTransport(dataclasses.replace(joining, client=True), "disturb", subscribe=("status",))
+    peer = ZenohTransport(joining, "viewer")
+    disturbance = msg.Disturbance(header=client.header("disturbance"), torque=np.array([1.0, 0, 0]), start_ns=0, end_ns=None)
+    try:
+        got, deadline = [], time.monotonic() + 10
+        while not got and time.monotonic() < deadline:
+            client.publish("disturbance", disturbance)
+            got = [e for e in _collect(b, 1, timeout_s=0.1) if isinstance(e, Received)]
+        assert got and got[0].message.torque.tolist() == [1.0, 0, 0]  # through a
+        b.publish("status", msg.Status(header=b.header("status"), node="plant", state=msg.NodeState.RUNNING,
+                                       counters={}, last_error="", sim_time_ns=0))
+        assert [e.message.node for e in _collect(client, 1, timeout_s=5) if isinstance(e, Received)] == ["plant"]
+        deadline = time.monotonic() + 5
+        while peer.session.info.zid() not in b.session.info.peers_zid() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert peer.session.info.zid() in b.session.info.peers_zid()  # gossip linked b to the joining peer ...
+        assert client.session.info.zid() not in b.session.info.peers_zid()  # ... but not to the client
+        assert list(client.session.info.peers_zid()) == [a.session.info.zid()]  # its one link
+    finally:
+        for t in (peer, client, b, a):
+            t.close()
 
 
 def test_deferred_topics_are_subscribed_and_ungated():

@@ -188,6 +188,8 @@ class BusConfig:
             liveliness token goes: a node that joined a run from another host ends with the run.
         run_id: the run this process belongs to: its messages carry it, and it keeps only messages
             that carry it. 0 = no run: a tool that follows whatever runs (nothing keeps its messages).
+        client: a Zenoh client of the peers in ``connect`` (which route for it) instead of a peer: it links to
+            them alone, not to every peer of the run, and listens nowhere. For what joins a running stack.
     """
 
     robot: str = "doggy"
@@ -196,6 +198,7 @@ class BusConfig:
     config_file: Path | None = None
     follow_launch: bool = False
     run_id: int = 0
+    client: bool = False
 
     def __post_init__(self) -> None:
         keys.validate_name(self.robot)
@@ -203,7 +206,7 @@ class BusConfig:
 
     def zenoh_config(self) -> zenoh.Config:
         config = zenoh.Config.from_file(str(self.config_file)) if self.config_file else zenoh.Config()
-        config.insert_json5("mode", json.dumps("peer"))
+        config.insert_json5("mode", json.dumps("client" if self.client else "peer"))
         config.insert_json5("scouting/multicast/enabled", "false")
         if not self.config_file:
             # Zenoh moves payloads over 3 kB (here: only gain schedules) through a shared-memory pool
@@ -215,7 +218,7 @@ class BusConfig:
         # A DROP publisher waits this long for room in a full queue before it drops (Zenoh's default: 1 ms,
         # which held a realtime plant whose firmware was stopped to ~500 ticks/s).
         config.insert_json5("transport/link/tx/queue/congestion_control/drop/wait_before_drop", "50")
-        if self.listen:
+        if self.listen and not self.client:
             config.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
         if self.connect:
             config.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
