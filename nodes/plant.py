@@ -403,6 +403,22 @@ def publish_all_but_measurements(transport: Transport, outputs: list[Output]) ->
     return [(topic, message) for topic, message in outputs if topic in MEASUREMENTS]
 
 
+DEFERRED = ("disturbance",)
+"""What a realtime plant takes in only in a tick's slack, once the tick's Command is in (Transport ``defer``): taken
+as it came, a disturbance (decoded, checked, logged, acknowledged to every peer) shared the tick CPU with the
+firmware computing the Command. With a nodes.disturb injecting into realtime batting, the tick it came in was
+missed in 4 of 6 runs (by 18-355 µs); it applies from the next tick instead."""
+
+
+def take_deferred(state: PlantState, transport: Transport) -> PlantState:
+    """Take in what waited outside the inbox (DEFERRED) and send its answers."""
+    for event in transport.deferred():
+        state, outputs = step(state, event)
+        for topic, message in outputs:
+            transport.publish(topic, message)
+    return state
+
+
 STALL_S = 0.01
 """A wait for a command that returns this much later than asked was this process not running (the host, or the
 kernel's real-time throttling, which freezes plant and firmware alike): that time is not counted as the firmware's
@@ -442,6 +458,7 @@ def run_realtime(state: PlantState, transport: Transport, *, command_timeout_s: 
         event = transport.receive(0.05)
         if event is None and heartbeat.due():
             transport.publish(*status(state))
+        state = take_deferred(state, transport)
         if event is not None:
             state, outputs = step(state, event)
             # The start's Status (RUNNING at tick 0) before State(0): after it, the plant's thread held the tick
@@ -451,7 +468,6 @@ def run_realtime(state: PlantState, transport: Transport, *, command_timeout_s: 
     period = state.dt_ns * 1e-9
     lateness, missed = [], 0
     state_0_put, published = time.perf_counter(), math.inf  # the clock starts at Command(0)
-    held: list[Output] = []
     while not state.done and not stop():
         deadline = published + period
         tick = state.tick
@@ -485,25 +501,19 @@ def run_realtime(state: PlantState, transport: Transport, *, command_timeout_s: 
                              f"no command ({event.reason}):" if isinstance(event, NoCommand) else "Command came",
                              (time.perf_counter() - deadline) * 1e6)
             state, outputs = step(state, event)
-            if state.tick == tick:
-                # What answers another message while the firmware computes (a disturbance's acknowledging
-                # Status, to every peer) waits for the Command: sent at once, it was on the chain's way (the
-                # tick of a disturbance's arrival missed in 2 of 5 realtime runs, by 0.4-0.7 ms).
-                held.extend(outputs)
-                continue
-            # Status (every STATUS_PERIOD_TICKS) goes out now, in the slack before the deadline: after
-            # State(k+1) it competed with the firmware's answer on this CPU (3-4 of the ~25
-            # missed ticks of a realtime batting run fell on those ticks).
-            outputs = publish_all_but_measurements(transport, [*held, *outputs])
-            held.clear()
-            sleep_until(deadline)  # State(k+1) goes out at t_k+1, not when it is ready
-            now = time.perf_counter()
-            lateness.append(max(0.0, now - deadline) * 1e6)
-            published = max(now, deadline)
+            if state.tick != tick:
+                # Status (every STATUS_PERIOD_TICKS) goes out now, in the slack before the deadline: after
+                # State(k+1) it competed with the firmware's answer on this CPU (3-4 of the ~25
+                # missed ticks of a realtime batting run fell on those ticks). So do the disturbances that
+                # came during the tick, and their acknowledging Status (DEFERRED).
+                outputs = publish_all_but_measurements(transport, outputs)
+                state = take_deferred(state, transport)
+                sleep_until(deadline)  # State(k+1) goes out at t_k+1, not when it is ready
+                now = time.perf_counter()
+                lateness.append(max(0.0, now - deadline) * 1e6)
+                published = max(now, deadline)
             for topic, message in outputs:
                 transport.publish(topic, message)
-    for topic, message in held:  # stopped while waiting for a Command
-        transport.publish(topic, message)
     lateness_us = np.array(lateness) if lateness else np.zeros(1)
     return {
         "p50": float(np.percentile(lateness_us, 50)),
@@ -600,6 +610,7 @@ def main(argv: list[str] | None = None) -> int:
     install_stop_handler()
     health = NodeHealth(NODE, NodeState.WAITING)
     transport = ZenohTransport(bus, NODE, subscribe=("command", "disturbance", "clock", "status", "throw"), watch=True,
+                               defer=DEFERRED if mode == "realtime" else (),
                                spin_s=spin_seconds(args, mode), realtime=mode == "realtime",
                                gates={"status": unheard_peers_gate(health)},
                                publish=("state", "update_state", "status", *(("camera", "impact") if sc.ball_game else ())))

@@ -386,19 +386,19 @@ def test_a_realtime_plant_whose_firmware_is_lost_before_command_0_ticks_on_zero_
     assert "ticking from zero torque" in caplog.text and time.monotonic() - began < 2.0  # not the 10 s timeout
 
 
-def test_a_realtime_plant_acknowledges_a_disturbance_after_the_ticks_command():
-    """A disturbance that comes while the plant waits for Command(1): applied, and its acknowledging Status
-    (to every peer) sent only once Command(1) is in, not on the chain's way."""
+def test_a_realtime_plant_takes_a_disturbance_in_only_after_the_ticks_command():
+    """A disturbance that comes while the plant waits for Command(1) waits too (DEFERRED): taken in, applied and
+    acknowledged (a Status to every peer) once Command(1) is in, not while the firmware computes it."""
     bus = MemoryBus()
-    t = bus.endpoint("plant", ("clock", "command", "disturbance"))
+    t = bus.endpoint("plant", ("clock", "command", "disturbance"), defer=P.DEFERRED)
     firmware, peer = bus.endpoint("firmware", ("state",)), bus.endpoint("disturb", ("status",))
     robot, plant = plant_for(scenario("a"))
     ps = P.PlantState(robot=robot, plant=plant, dt_ns=1_000_000, end_tick=3, header=t.header)
     header = msg.Header(robot=bus.robot, publisher="goal", sequence=0, run_id=bus.run_id)
     bus.deliver(None, "clock", msg.Clock(header=header, tick=0, sim_time_ns=0).encode())
-    receive, unanswered, statuses_at_command_1 = t.receive, [], []
+    receive, unanswered, at_command_1 = t.receive, [], []
 
-    def statuses() -> int:  # the plant's Status messages since the last call that acknowledge it
+    def acknowledgements() -> int:  # the plant's Status messages since the last call that acknowledge it
         return sum(e.message.counters.get("disturbances_from.disturb", 0) for e in iter(lambda: peer.receive(0), None))
 
     def answer(tick: int) -> None:
@@ -406,12 +406,12 @@ def test_a_realtime_plant_acknowledges_a_disturbance_after_the_ticks_command():
                                                       torque=np.zeros(3), gain_schedule_id=0).encode())
 
     def answering(timeout):
-        if unanswered and ps.disturbances:  # the plant has taken the disturbance in: now the firmware answers
-            statuses_at_command_1.append(statuses())
+        if unanswered:  # the plant has been back to its inbox with the disturbance waiting: now the firmware answers
+            at_command_1.append((len(ps.disturbances), acknowledgements()))
             answer(unanswered.pop())
         while (event := firmware.receive(0)) is not None:
             if event.message.tick == 1:
-                statuses()  # the ones before
+                acknowledgements()  # none: nothing was sent yet
                 bus.deliver(None, "disturbance", msg.Disturbance(header=dataclasses.replace(header, publisher="disturb"),
                                                                  torque=np.array([1.0, 0, 0]), start_ns=0, end_ns=None).encode())
                 unanswered.append(1)
@@ -421,9 +421,9 @@ def test_a_realtime_plant_acknowledges_a_disturbance_after_the_ticks_command():
 
     t.receive = answering
     P.run_realtime(ps, t, command_timeout_s=1.0, stop=lambda: False)
+    assert at_command_1 == [(0, 0)]  # neither taken in nor acknowledged while the firmware computed ...
     assert ps.tick == 3 and len(ps.disturbances) == 1 and ps.health.counters["ticks_without_command"] == 0
-    assert statuses_at_command_1 == [0]  # nothing acknowledged while the firmware computed ...
-    assert statuses() >= 1  # ... and the acknowledgement went out after (then the end's Status too)
+    assert acknowledgements() >= 1  # ... but after (and the end's Status too)
 
 
 def test_plant_advances_on_the_matching_command_only():

@@ -689,15 +689,16 @@ class MemoryBus:
     run_id: int = 1
     _endpoints: list[MemoryTransport] = field(default_factory=list)
 
-    def endpoint(self, node: str, subscribe: Iterable[str] = ()) -> MemoryTransport:
-        endpoint = MemoryTransport(self, node, tuple(subscribe))
+    def endpoint(self, node: str, subscribe: Iterable[str] = (), *, defer: Iterable[str] = ()) -> MemoryTransport:
+        """``defer``: subscribed topics whose messages wait for :meth:`Transport.deferred`, as ZenohTransport's."""
+        endpoint = MemoryTransport(self, node, tuple(subscribe), frozenset(defer))
         self._endpoints.append(endpoint)
         return endpoint
 
     def deliver(self, sender: MemoryTransport | None, topic: str, payload: bytes) -> None:
         for endpoint in self._endpoints:
             if topic in endpoint.subscriptions and endpoint is not sender and endpoint._admit(topic, payload):
-                endpoint.inbox.append((topic, payload))
+                (endpoint.later if topic in endpoint.defer else endpoint.inbox).append((topic, payload))
 
     def inject(self, topic: str, payload: bytes) -> None:
         """Deliver raw bytes (garbage included) to every subscriber of ``topic``."""
@@ -705,11 +706,22 @@ class MemoryBus:
 
 
 class MemoryTransport(Transport):
-    def __init__(self, bus: MemoryBus, node: str, subscriptions: tuple[str, ...]) -> None:
+    def __init__(self, bus: MemoryBus, node: str, subscriptions: tuple[str, ...], defer: frozenset[str] = frozenset()) -> None:
         super().__init__(bus.robot, node, bus.run_id, subscriptions)
         self.bus = bus
         self.subscriptions = subscriptions
+        self.defer = defer
         self.inbox: collections.deque[tuple[str, bytes]] = collections.deque()
+        self.later: collections.deque[tuple[str, bytes]] = collections.deque()
+
+    def deferred_waiting(self) -> bool:
+        return bool(self.later)
+
+    def deferred(self) -> list[Received | Rejected]:
+        events = []
+        while self.later:
+            events.append(self._event(*self.later.popleft(), 0))
+        return events
 
     def _send(self, topic: str, payload: bytes) -> None:
         self.bus.deliver(self, topic, payload)
