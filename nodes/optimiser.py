@@ -54,6 +54,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from nodes.bus.node import (
+    STATUS_PERIOD_TICKS,
     NodeHealth,
     Output,
     configured,
@@ -284,6 +285,7 @@ def update(state: OptimiserNodeState, s: msg.State) -> list[Output]:
     if goal is None:
         state.health.state = NodeState.WAITING
         return [("gains", _acknowledge(state, first_tick, s.x))]
+    started = state.health.state != NodeState.RUNNING
     state.health.state = NodeState.RUNNING
     try:
         _plan_for(state, goal, k)
@@ -298,7 +300,11 @@ def update(state: OptimiserNodeState, s: msg.State) -> list[Output]:
     if T < first_tick + state.period and (following := _earliest_goal_after(state, T)) is not None:
         # The next update's schedule starts after T: this is the goal's last one.
         state.handover = HandOver(following, T, schedule.forecast[-1])
-    return [("gains", _schedule_message(state, schedule, goal)), status(state)]
+    # Status on a state change and every STATUS_PERIOD_TICKS, not after every update: every node hears it, the
+    # tick CPU's two on the heels of the schedule (traced realtime batting, four alternating pairs: the p90 of
+    # the ticks a schedule arrived in 1.27-1.45x the others' without it, 1.58-1.59x with it).
+    due = started or k % STATUS_PERIOD_TICKS == 0
+    return [("gains", _schedule_message(state, schedule, goal)), *([status(state)] if due else [])]
 
 
 def hand_over(state: OptimiserNodeState) -> list[Output]:

@@ -527,6 +527,20 @@ def test_optimiser_rejects_a_goal_in_the_past_and_keeps_running(params):
     assert schedules[0].horizon == 250 and schedules[0].goal_id == 2
 
 
+def test_optimiser_sends_its_status_when_it_starts_planning_and_every_status_period_not_every_update(params):
+    """Every node hears the optimiser's Status, the tick CPU's two while a schedule arrives: after the first
+    update of a run (WAITING -> RUNNING) and the updates of every STATUS_PERIOD_TICKS-th tick only."""
+    opt = _optimiser(params)
+    O.step(opt, Received("goal", _goal(1, 1.2)))
+    with_status = []
+    for k in range(0, 1100, 50):
+        opt, out = O.step(opt, Received("update_state", _state(k)))
+        assert [t for t, _ in out][0] == "gains"
+        if any(t == "status" for t, _ in out):
+            with_status.append(k)
+    assert with_status == [0, 500, 1000] and opt.health.counters["updates"] == 22
+
+
 def test_optimiser_rejects_a_goal_beyond_its_horizon_and_plans_the_next(params):
     """T = 1 h (the protocol's longest run) would make the plan's arrays ~15 GB: rejected, counted; 10 s is the limit."""
     opt = _optimiser(params)
