@@ -297,16 +297,29 @@ def test_a_realtime_plant_sends_its_start_status_before_state_0():
     assert [topic for topic, _ in got[:first_state]] == ["status"] and got[0][1].state == msg.NodeState.RUNNING
 
 
+def _started_realtime_plant(end_tick: int, subscribe=("clock", "command"), defer=()):
+    """A plant for run_realtime on a MemoryBus, the clock's start in its inbox: (bus, its transport, a firmware
+    endpoint that hears State, the plant's state, a Header for the others' messages)."""
+    bus = MemoryBus()
+    t, firmware = bus.endpoint("plant", subscribe, defer=defer), bus.endpoint("firmware", ("state",))
+    robot, plant = plant_for(scenario("a"))
+    ps = P.PlantState(robot=robot, plant=plant, dt_ns=1_000_000, end_tick=end_tick, header=t.header)
+    header = msg.Header(robot=bus.robot, publisher="goal", sequence=0, run_id=bus.run_id)
+    bus.deliver(None, "clock", msg.Clock(header=header, tick=0, sim_time_ns=0).encode())
+    return bus, t, firmware, ps, header
+
+
+def _answer(bus: MemoryBus, header: msg.Header, tick: int) -> None:
+    """Command(tick) from the firmware, zero torque."""
+    bus.deliver(None, "command", msg.Command.fast(dataclasses.replace(header, publisher="firmware"), tick=tick,
+                                                  torque=np.zeros(3), gain_schedule_id=0).encode())
+
+
 def test_a_realtime_plant_does_not_count_its_own_stall_as_the_firmwares_silence():
     """Plant and firmware frozen together for longer than the command timeout (the kernel's real-time throttling,
     seen in CI): the plant's wait returns 0.15 s late, the firmware answers right after. Not a lost firmware: no
     zero torque, only a late tick."""
-    bus = MemoryBus()
-    t, firmware = bus.endpoint("plant", ("clock", "command")), bus.endpoint("firmware", ("state",))
-    robot, plant = plant_for(scenario("a"))
-    ps = P.PlantState(robot=robot, plant=plant, dt_ns=1_000_000, end_tick=4, header=t.header)
-    header = msg.Header(robot=bus.robot, publisher="goal", sequence=0, run_id=bus.run_id)
-    bus.deliver(None, "clock", msg.Clock(header=header, tick=0, sim_time_ns=0).encode())
+    bus, t, firmware, ps, header = _started_realtime_plant(4)
     receive, frozen, due = t.receive, [], []
 
     def receive_with_a_stall(timeout):
@@ -316,8 +329,7 @@ def test_a_realtime_plant_does_not_count_its_own_stall_as_the_firmwares_silence(
                 frozen.append(time.sleep(0.15))
                 return None
         for k in due:
-            bus.deliver(None, "command", msg.Command.fast(dataclasses.replace(header, publisher="firmware"), tick=k,
-                                                          torque=np.zeros(3), gain_schedule_id=0).encode())
+            _answer(bus, header, k)
         due.clear()
         return receive(timeout)
 
@@ -331,21 +343,14 @@ def test_a_realtime_plant_does_not_count_its_own_stall_as_the_firmwares_silence(
 def _realtime_plant_answered(slow_tick: int, delay_s: float) -> tuple[P.PlantState, dict]:
     """A realtime plant run to tick 4 whose firmware answers State(k) at once, but State(slow_tick) only
     after delay_s."""
-    bus = MemoryBus()
-    t, firmware = bus.endpoint("plant", ("clock", "command")), bus.endpoint("firmware", ("state",))
-    robot, plant = plant_for(scenario("a"))
-    ps = P.PlantState(robot=robot, plant=plant, dt_ns=1_000_000, end_tick=4, header=t.header)
-    header = msg.Header(robot=bus.robot, publisher="goal", sequence=0, run_id=bus.run_id)
-    bus.deliver(None, "clock", msg.Clock(header=header, tick=0, sim_time_ns=0).encode())
+    bus, t, firmware, ps, header = _started_realtime_plant(4)
     receive = t.receive
 
     def answering(timeout):
         while (event := firmware.receive(0)) is not None:
             if event.message.tick == slow_tick:
                 time.sleep(delay_s)
-            bus.deliver(None, "command", msg.Command.fast(dataclasses.replace(header, publisher="firmware"),
-                                                          tick=event.message.tick, torque=np.zeros(3),
-                                                          gain_schedule_id=0).encode())
+            _answer(bus, header, event.message.tick)
         return receive(timeout)
 
     t.receive = answering
@@ -371,12 +376,7 @@ def test_a_realtime_plants_clock_starts_with_command_0(caplog):
 def test_a_realtime_plant_whose_firmware_is_lost_before_command_0_ticks_on_zero_torque_at_once(caplog):
     """The firmware's token gone before it answered State(0): the clock starts at once on zero torque (no wait
     for the command timeout, no wait for ever), a missed tick each, at 1 kHz."""
-    bus = MemoryBus()
-    t = bus.endpoint("plant", ("clock", "command"))
-    robot, plant = plant_for(scenario("a"))
-    ps = P.PlantState(robot=robot, plant=plant, dt_ns=1_000_000, end_tick=3, header=t.header)
-    bus.deliver(None, "clock", msg.Clock(header=msg.Header(robot=bus.robot, publisher="goal", sequence=0,
-                                                           run_id=bus.run_id), tick=0, sim_time_ns=0).encode())
+    _, t, _, ps, _ = _started_realtime_plant(3)
     receive, lost = t.receive, []
     t.receive = lambda timeout: (lost.append(PeerLost("firmware")) or lost[-1]) if ps.started and not lost else receive(timeout)
     began = time.monotonic()
@@ -389,26 +389,17 @@ def test_a_realtime_plant_whose_firmware_is_lost_before_command_0_ticks_on_zero_
 def test_a_realtime_plant_takes_a_disturbance_in_only_after_the_ticks_command():
     """A disturbance that comes while the plant waits for Command(1) waits too (DEFERRED): taken in, applied and
     acknowledged (a Status to every peer) once Command(1) is in, not while the firmware computes it."""
-    bus = MemoryBus()
-    t = bus.endpoint("plant", ("clock", "command", "disturbance"), defer=P.DEFERRED)
-    firmware, peer = bus.endpoint("firmware", ("state",)), bus.endpoint("disturb", ("status",))
-    robot, plant = plant_for(scenario("a"))
-    ps = P.PlantState(robot=robot, plant=plant, dt_ns=1_000_000, end_tick=3, header=t.header)
-    header = msg.Header(robot=bus.robot, publisher="goal", sequence=0, run_id=bus.run_id)
-    bus.deliver(None, "clock", msg.Clock(header=header, tick=0, sim_time_ns=0).encode())
+    bus, t, firmware, ps, header = _started_realtime_plant(3, ("clock", "command", "disturbance"), defer=P.DEFERRED)
+    peer = bus.endpoint("disturb", ("status",))
     receive, unanswered, at_command_1 = t.receive, [], []
 
     def acknowledgements() -> int:  # the plant's Status messages since the last call that acknowledge it
         return sum(e.message.counters.get("disturbances_from.disturb", 0) for e in iter(lambda: peer.receive(0), None))
 
-    def answer(tick: int) -> None:
-        bus.deliver(None, "command", msg.Command.fast(dataclasses.replace(header, publisher="firmware"), tick=tick,
-                                                      torque=np.zeros(3), gain_schedule_id=0).encode())
-
     def answering(timeout):
         if unanswered:  # the plant has been back to its inbox with the disturbance waiting: now the firmware answers
             at_command_1.append((len(ps.disturbances), acknowledgements()))
-            answer(unanswered.pop())
+            _answer(bus, header, unanswered.pop())
         while (event := firmware.receive(0)) is not None:
             if event.message.tick == 1:
                 acknowledgements()  # none: nothing was sent yet
@@ -416,7 +407,7 @@ def test_a_realtime_plant_takes_a_disturbance_in_only_after_the_ticks_command():
                                                                  torque=np.array([1.0, 0, 0]), start_ns=0, end_ns=None).encode())
                 unanswered.append(1)
             else:
-                answer(event.message.tick)
+                _answer(bus, header, event.message.tick)
         return receive(timeout)
 
     t.receive = answering
