@@ -98,7 +98,8 @@ def ticking_window(plant_log: Path, ticks: int) -> tuple[float, float]:
     offset = time.time() - time.monotonic()
     line = next(line for line in plant_log.read_text(errors="replace").splitlines() if "clock started" in line)
     start = dt.datetime.strptime(line[:23], "%Y-%m-%d %H:%M:%S,%f").timestamp() - offset
-    # The first 10 ms left out: the log's millisecond, and the start's own work before State(0) (0.5-0.7 ms traced).
+    # The first 10 ms left out: the log's millisecond, the start's work before State(0) (0.5-0.7 ms traced) and
+    # Command(0)'s way back, with which the clock starts (0.6-0.9 ms).
     return start + 0.01, start + ticks * 1e-3
 
 
