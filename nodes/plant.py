@@ -407,7 +407,7 @@ DEFERRED = ("disturbance",)
 """What a realtime plant takes in only in a tick's slack, once the tick's Command is in (Transport ``defer``): taken
 as it came, a disturbance (decoded, checked, logged, acknowledged to every peer) shared the tick CPU with the
 firmware computing the Command. With a nodes.disturb injecting into realtime batting, the tick it came in was
-missed in 4 of 6 runs (by 18-355 µs); it applies from the next tick instead."""
+missed in 14 of 36 runs (by 16-523 µs), in 0 of 8 deferred; it applies from the next tick instead."""
 
 
 def take_deferred(state: PlantState, transport: Transport) -> PlantState:

@@ -189,13 +189,14 @@ def fetch_run_config(bus: BusConfig, robot: str | None, timeout_s: float) -> Run
 
     ``bus``: the asking process's bus; the question goes out on a session of its own that only connects (the
     process's may listen on a fixed port, which only one session can hold), as a client of the peers it connects
-    to: a peer session would link to every node of a running stack, and its joining and leaving cost each of
-    them route updates (traced: a missed realtime tick as a nodes.disturb joined). Several robots answering
+    to: a peer session would be linked to by every node of a running stack, each in its own process (with a
+    nodes.disturb joining realtime batting so, ticks were missed in 6 of 8 runs). Several robots answering
     without a ``robot`` is an error naming them.
     """
     import zenoh
 
     zenoh_config = dataclasses.replace(bus, listen=(), client=bool(bus.connect)).zenoh_config()
+    zenoh_config.insert_json5("listen/endpoints", "[]")  # a peer (nothing to connect to) would listen by default
     with zenoh.open(zenoh_config) as session:
         return _ask(session, robot, time.monotonic() + timeout_s, timeout_s)
 
