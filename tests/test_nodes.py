@@ -281,22 +281,6 @@ def _plant(end_tick=100):
     return P.PlantState(robot=robot, plant=plant, dt_ns=1_000_000, end_tick=end_tick, header=t.header)
 
 
-def test_a_realtime_plant_sends_its_start_status_before_state_0():
-    """Every Status goes out before its tick's State: after State(0), the start's Status held the tick CPU
-    (one SCHED_FIFO priority for plant and firmware) while the firmware waited with State(0)."""
-    bus = MemoryBus()
-    t, listener = bus.endpoint("plant", ("clock",)), bus.endpoint("firmware", ("state", "update_state", "status"))
-    robot, plant = plant_for(scenario("a"))
-    ps = P.PlantState(robot=robot, plant=plant, dt_ns=1_000_000, end_tick=2, header=t.header)
-    bus.deliver(None, "clock", msg.Clock(header=msg.Header(robot=bus.robot, publisher="goal", sequence=0, run_id=bus.run_id),
-                                         tick=0, sim_time_ns=0).encode())
-    stats = P.run_realtime(ps, t, command_timeout_s=0.01, stop=lambda: False)  # no firmware: zero torque, missed
-    got = [(e.topic, e.message) for e in iter(lambda: listener.receive(0), None)]
-    first_state = next(i for i, (topic, _) in enumerate(got) if topic == "state")
-    assert got[first_state][1].tick == 0 and stats["missed_ticks"] == 2
-    assert [topic for topic, _ in got[:first_state]] == ["status"] and got[0][1].state == msg.NodeState.RUNNING
-
-
 def _started_realtime_plant(end_tick: int, subscribe=("clock", "command"), defer=()):
     """A plant for run_realtime on a MemoryBus, the clock's start in its inbox: (bus, its transport, a firmware
     endpoint that hears State, the plant's state, a Header for the others' messages)."""
@@ -313,6 +297,18 @@ def _answer(bus: MemoryBus, header: msg.Header, tick: int) -> None:
     """Command(tick) from the firmware, zero torque."""
     bus.deliver(None, "command", msg.Command.fast(dataclasses.replace(header, publisher="firmware"), tick=tick,
                                                   torque=np.zeros(3), gain_schedule_id=0).encode())
+
+
+def test_a_realtime_plant_sends_its_start_status_before_state_0():
+    """Every Status goes out before its tick's State: after State(0), the start's Status held the tick CPU
+    (one SCHED_FIFO priority for plant and firmware) while the firmware waited with State(0)."""
+    bus, t, _, ps, _ = _started_realtime_plant(2, ("clock",))
+    listener = bus.endpoint("listener", ("state", "update_state", "status"))
+    stats = P.run_realtime(ps, t, command_timeout_s=0.01, stop=lambda: False)  # no firmware: zero torque, missed
+    got = [(e.topic, e.message) for e in iter(lambda: listener.receive(0), None)]
+    first_state = next(i for i, (topic, _) in enumerate(got) if topic == "state")
+    assert got[first_state][1].tick == 0 and stats["missed_ticks"] == 2
+    assert [topic for topic, _ in got[:first_state]] == ["status"] and got[0][1].state == msg.NodeState.RUNNING
 
 
 def test_a_realtime_plant_does_not_count_its_own_stall_as_the_firmwares_silence():
